@@ -1,0 +1,3 @@
+"""rephoto: precise drone rephotography by vision alone."""
+
+__version__ = "0.1.0"

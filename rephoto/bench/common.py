@@ -1,0 +1,64 @@
+"""Shared output format of every benchmark: a JSON file and a markdown table beside it."""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float | np.floating):
+        return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+    return str(v)
+
+
+def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None) -> str:
+    """Rows of dicts as a GitHub markdown table, columns in the order given (or of the first row)."""
+    if not rows:
+        return "(no rows)\n"
+    cols = list(columns or rows[0].keys())
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    lines += ["| " + " | ".join(_fmt(r.get(c, "")) for c in cols) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def write_results(
+    name: str,
+    command: str,
+    rows: Sequence[dict[str, Any]],
+    out_dir: Path,
+    *,
+    columns: Sequence[str] | None = None,
+    extra: dict[str, Any] | None = None,
+) -> tuple[Path, Path]:
+    """Write ``<out_dir>/<name>.json`` and ``<out_dir>/<name>.md``; return both paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "benchmark": name,
+        "command": command,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "commit": _git_commit(),
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+    }
+    json_path = out_dir / f"{name}.json"
+    json_path.write_text(json.dumps({**meta, **(extra or {}), "rows": list(rows)}, indent=2, default=float))
+    md = f"### {name}\n\n`{command}` ({meta['date']}, commit {meta['commit']})\n\n" + markdown_table(rows, columns)
+    md_path = out_dir / f"{name}.md"
+    md_path.write_text(md)
+    return json_path, md_path

@@ -1,0 +1,37 @@
+"""The one exception hierarchy. Every user-facing failure is a RephotoError subclass."""
+
+
+class RephotoError(Exception):
+    """Base class: a failure the user can act on. The CLI prints it on one line and exits 2."""
+
+
+class ConfigError(RephotoError):
+    """A bad name, value or option given by the user (unknown site, malformed pose, ...)."""
+
+
+class InputFileError(RephotoError):
+    """A file that is missing, unreadable or malformed. The message names the file."""
+
+
+class RenderError(RephotoError):
+    """The headless renderer could not start or draw."""
+
+
+class LinkError(RephotoError):
+    """The MAVLink link failed: no heartbeat, no answer, a refused command."""
+
+
+class LinkTimeout(LinkError):
+    """A bounded wait on the vehicle ran out."""
+
+
+class CommandRejected(LinkError):
+    """The vehicle answered a command with a result other than MAV_RESULT_ACCEPTED."""
+
+
+class CameraError(RephotoError):
+    """The camera stream or still download failed."""
+
+
+class LocalizationFailed(RephotoError):
+    """An image could not be localized with enough confidence."""

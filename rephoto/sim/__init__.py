@@ -1,0 +1,1 @@
+"""The embedded default world: sites, lighting, scene changes, renderer, vehicle and camera."""
