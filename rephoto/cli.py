@@ -1,0 +1,254 @@
+"""The `rephoto` command line. Each command imports its machinery lazily so `--help` stays fast.
+
+A RephotoError becomes one line on stderr and exit status 2, with no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from rephoto.errors import ConfigError, RephotoError
+
+log = logging.getLogger("rephoto")
+
+
+# ---- argument parsing helpers ---------------------------------------------------------------
+
+
+def parse_floats(text: str, n: int | tuple[int, ...], field: str) -> list[float]:
+    """'1,2,3' -> [1.0, 2.0, 3.0]; ConfigError naming ``field`` when malformed."""
+    counts = (n,) if isinstance(n, int) else n
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) not in counts:
+        want = " or ".join(str(c) for c in counts)
+        raise ConfigError(f"{field}: expected {want} comma-separated numbers, got {text!r}")
+    return values
+
+
+# ---- sim ------------------------------------------------------------------------------------
+
+
+def cmd_sim_serve(args: argparse.Namespace) -> int:
+    from rephoto.sim import serve
+
+    return serve.main(args.serve_args)
+
+
+def cmd_sim_snapshot(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from rephoto import geometry
+    from rephoto.sim import snapshot
+
+    x, y, z, yaw_deg, pitch_deg = parse_floats(args.pose, 5, "--pose")
+    pose = geometry.camera_pose_from_vehicle(np.array([x, y, z]), np.deg2rad(yaw_deg), np.deg2rad(pitch_deg))
+    rgb_path, depth_path = snapshot.snapshot(
+        site=args.site,
+        lighting=args.lighting,
+        changes=args.changes or (),
+        pose=pose,
+        out=Path(args.out),
+        width=args.width,
+        height=args.height,
+        hfov_deg=args.hfov_deg,
+        zoom=args.zoom,
+        noise_seed=args.seed,
+    )
+    print(f"wrote {rgb_path} and {depth_path}")
+    return 0
+
+
+# ---- drone ----------------------------------------------------------------------------------
+
+
+def _connect(args: argparse.Namespace):
+    from rephoto.drone.client import Drone
+
+    return Drone.connect(args.url, timeout_s=args.timeout)
+
+
+def cmd_drone_status(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    with _connect(args) as drone:
+        tel = drone.telemetry()
+        data = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in dataclasses.asdict(tel).items()}
+        print(json.dumps(data, indent=2, default=str))
+    return 0
+
+
+def cmd_drone_takeoff(args: argparse.Namespace) -> int:
+    with _connect(args) as drone:
+        drone.set_mode("GUIDED")
+        drone.arm()
+        drone.takeoff(args.alt, wait=True, timeout_s=args.timeout + 30)
+        print(f"airborne at {-drone.telemetry().position_ned[2]:.2f} m")
+    return 0
+
+
+def cmd_drone_move(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    dx, dy, dz = parse_floats(args.offset, 3, "--offset")
+    with _connect(args) as drone:
+        drone.move_body(dx, dy, dz, np.deg2rad(args.yaw_deg), timeout_s=args.timeout + 30)
+        p = drone.telemetry().position_ned
+        print(f"at NED {p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}")
+    return 0
+
+
+def cmd_drone_land(args: argparse.Namespace) -> int:
+    with _connect(args) as drone:
+        drone.land()
+        print("landing")
+    return 0
+
+
+# ---- stage 2 --------------------------------------------------------------------------------
+
+
+def cmd_align(args: argparse.Namespace) -> int:
+    from rephoto.stage2 import align
+
+    result = align.align_files(
+        Path(args.target), Path(args.current), Path(args.out), method=args.method,
+        checkpoint=Path(args.checkpoint) if args.checkpoint else None,
+    )
+    print(f"E_kpa {result.e_kpa:.2f} px over {result.n_keyflow} key flows ({args.method}); wrote {args.out}")
+    return 0
+
+
+def cmd_train_kadfp(args: argparse.Namespace) -> int:
+    from rephoto.stage2.kadfp import train
+
+    ckpt = train.train(
+        args.preset, Path(args.out), data_dirs=[Path(d) for d in args.data], resume=not args.no_resume,
+        max_steps=args.max_steps,
+    )
+    print(f"checkpoint: {ckpt}")
+    return 0
+
+
+# ---- benchmarks -----------------------------------------------------------------------------
+
+
+def cmd_bench_render(args: argparse.Namespace) -> int:
+    from rephoto.bench import render
+
+    rows = render.run(Path(args.out), sites=args.sites, frames=args.frames, width=args.width, height=args.height)
+    from rephoto.bench.common import markdown_table
+
+    print(markdown_table(rows))
+    print(f"results in {args.out}/render.json and render.md")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from rephoto import demo
+
+    return demo.main(Path(args.out))
+
+
+# ---- parser ---------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rephoto", description=__doc__.splitlines()[0])
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def add(parent, name: str, fn: Callable[[argparse.Namespace], int], help: str) -> argparse.ArgumentParser:
+        sp = parent.add_parser(name, help=help, description=help)
+        sp.set_defaults(func=fn)
+        return sp
+
+    sim = sub.add_parser("sim", help="the embedded simulator").add_subparsers(dest="sim_command", required=True)
+    serve = add(sim, "serve", cmd_sim_serve, "run the simulated vehicle (MAVLink + camera) until stopped")
+    serve.add_argument("serve_args", nargs=argparse.REMAINDER, help="see `rephoto sim serve --help`")
+    snap = add(sim, "snapshot", cmd_sim_snapshot, "render one frame (PNG) and its depth (.npy) at a pose")
+    snap.add_argument("--site", required=True)
+    snap.add_argument("--lighting", default="noon")
+    snap.add_argument("--changes", nargs="*", help="scene changes, e.g. remove:crate_1 damage:wall_east:crack")
+    snap.add_argument("--pose", required=True, help="x,y,z,yaw_deg,pitch_deg: vehicle NED position, yaw, gimbal")
+    snap.add_argument("--out", required=True)
+    snap.add_argument("--width", type=int, default=640)
+    snap.add_argument("--height", type=int, default=480)
+    snap.add_argument("--hfov-deg", type=float, default=70.0)
+    snap.add_argument("--zoom", type=float, default=1.0, help="focal length multiplier")
+    snap.add_argument("--seed", type=int, default=None, help="sensor-noise seed (none: noise-free)")
+
+    drone = sub.add_parser("drone", help="talk to a running vehicle over MAVLink").add_subparsers(
+        dest="drone_command", required=True
+    )
+    for name, fn, help in (
+        ("status", cmd_drone_status, "print telemetry as JSON"),
+        ("takeoff", cmd_drone_takeoff, "GUIDED, arm and take off"),
+        ("move", cmd_drone_move, "move relative to the body frame (FRD metres)"),
+        ("land", cmd_drone_land, "land where it is"),
+    ):
+        sp = add(drone, name, fn, help)
+        sp.add_argument("--url", default="udpout:127.0.0.1:14550", help="MAVLink URL (pymavlink syntax)")
+        sp.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the vehicle")
+        if name == "takeoff":
+            sp.add_argument("--alt", type=float, default=2.0, help="metres above home")
+        if name == "move":
+            sp.add_argument("--offset", required=True, help="forward,right,down in metres")
+            sp.add_argument("--yaw-deg", type=float, default=0.0)
+
+    al = add(sub, "align", cmd_align, "dense flow, key flow and E_kpa between a target photo and a current view")
+    al.add_argument("target")
+    al.add_argument("current")
+    al.add_argument("--out", required=True)
+    al.add_argument("--method", default="kadfp", choices=["kadfp", "dis", "sift"])
+    al.add_argument("--checkpoint", default=None, help="KADFP weights (default: the shipped checkpoint)")
+
+    train = sub.add_parser("train", help="train models").add_subparsers(dest="train_command", required=True)
+    tk = add(train, "kadfp", cmd_train_kadfp, "train KADFP (resumes from the checkpoint in --out)")
+    tk.add_argument("--preset", default="small")
+    tk.add_argument("--out", required=True)
+    tk.add_argument("--data", nargs="*", default=[], help="folders of photos for the synthetic-warp losses")
+    tk.add_argument("--max-steps", type=int, default=None)
+    tk.add_argument("--no-resume", action="store_true")
+
+    bench = sub.add_parser("bench", help="benchmarks (JSON + markdown)").add_subparsers(
+        dest="bench_command", required=True
+    )
+    br = add(bench, "render", cmd_bench_render, "renderer milliseconds per frame, per site")
+    br.add_argument("--out", default="reports/bench")
+    br.add_argument("--sites", nargs="*", default=None)
+    br.add_argument("--frames", type=int, default=30)
+    br.add_argument("--width", type=int, default=640)
+    br.add_argument("--height", type=int, default=480)
+
+    demo = add(sub, "demo", cmd_demo, "the demo on the simulator (what `make demo` runs)")
+    demo.add_argument("--out", default="reports/demo")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:2] == ["sim", "serve"]:  # its options belong to the vehicle process's own parser
+        argv = ["sim", "serve", "--", *argv[2:]]
+    args = build_parser().parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except RephotoError as e:
+        print(f"rephoto: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rephoto: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
