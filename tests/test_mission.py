@@ -1,0 +1,68 @@
+import json
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from rephoto.mission import MissionError, load_mission, mission_json_schema
+
+GOOD = textwrap.dedent(
+    """\
+    schema_version: 1
+    name: demo-indoor
+    site: {kind: sim, name: indoor}
+    targets:
+      - id: gauge_1
+        viewpoint: gauge_1
+        theta_px: 3
+      - id: t2
+        sim_pose: {x: 1, y: 2, z: -1.5, yaw_deg: 90}
+    sim:
+      target_lighting: noon
+      lighting: dusk
+    safety:
+      max_speed_m_s: 1.5
+    """
+)
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "m.yaml"
+    p.write_text(text)
+    return p
+
+
+def test_good_mission_loads(tmp_path):
+    m = load_mission(write(tmp_path, GOOD), check_files=False)
+    assert [t.id for t in m.targets] == ["gauge_1", "t2"]
+    assert m.site.kind == "sim" and m.sim.lighting == "dusk" and m.safety.max_speed_m_s == 1.5
+    assert m.targets[1].sim_pose.yaw_deg == 90
+
+
+@pytest.mark.parametrize(
+    ("edit", "expect"),
+    [
+        (lambda s: s.replace("  max_speed_m_s: 1.5", "  max_sped: 1.5"), r"m.yaml:14: safety.max_sped: unknown key"),
+        (lambda s: s.replace("theta_px: 3", "theta_px: -3"), r"m.yaml:7: targets.0.theta_px"),
+        (lambda s: s.replace("    viewpoint: gauge_1\n", ""), r"targets.0: give exactly one of"),
+        (lambda s: s.replace("id: t2", "id: gauge_1"), r"duplicate target ids: gauge_1"),
+        (lambda s: s.replace("schema_version: 1", "schema_version: 7"), r"m.yaml:1: schema_version"),
+        (lambda s: s.replace("targets:", "targets: [\n"), r"m.yaml:\d+: malformed YAML"),
+    ],
+)
+def test_bad_missions_name_file_line_and_field(tmp_path, edit, expect):
+    with pytest.raises(MissionError, match=expect):
+        load_mission(write(tmp_path, edit(GOOD)), check_files=False)
+
+
+def test_missing_target_photo_is_named(tmp_path):
+    text = GOOD.replace("viewpoint: gauge_1", "photo: photos/nope.jpg")
+    with pytest.raises(MissionError, match=r"targets.0.photo: target photo not found: .*photos/nope.jpg"):
+        load_mission(write(tmp_path, text))
+
+
+def test_json_schema_is_valid_json_and_forbids_unknown_keys():
+    schema = mission_json_schema()
+    text = json.dumps(schema)
+    assert "targets" in schema["properties"] and schema["additionalProperties"] is False
+    assert json.loads(text)["title"] == "rephoto mission"
