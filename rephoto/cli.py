@@ -137,6 +137,39 @@ def cmd_train_kadfp(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- missions and logs ----------------------------------------------------------------------
+
+
+def cmd_mission_validate(args: argparse.Namespace) -> int:
+    from rephoto.mission import load_mission
+
+    for path in args.missions:
+        m = load_mission(path)
+        print(f"{path}: ok ({m.site.kind} site {m.site.name!r}, {len(m.targets)} targets)")
+    return 0
+
+
+def cmd_mission_schema(args: argparse.Namespace) -> int:
+    from rephoto.mission import mission_json_schema
+
+    text = json.dumps(mission_json_schema(), indent=2) + "\n"
+    if args.out:
+        Path(args.out).write_text(text)
+    else:
+        print(text, end="")
+    return 0
+
+
+def cmd_log_summary(args: argparse.Namespace) -> int:
+    from rephoto.flightlog import summarize
+
+    s = summarize(args.file)
+    print(f"{s['file']}: {s['duration_s']:.1f} s")
+    for topic, info in s["topics"].items():
+        print(f"  {topic:<20} {info['schema']:<28} {info['messages']:>6} messages")
+    return 0
+
+
 # ---- benchmarks -----------------------------------------------------------------------------
 
 
@@ -217,6 +250,15 @@ def build_parser() -> argparse.ArgumentParser:
     tk.add_argument("--data", nargs="*", default=[], help="folders of photos for the synthetic-warp losses")
     tk.add_argument("--max-steps", type=int, default=None)
     tk.add_argument("--no-resume", action="store_true")
+
+    mission = sub.add_parser("mission", help="patrol missions").add_subparsers(dest="mission_command", required=True)
+    mv = add(mission, "validate", cmd_mission_validate, "check mission files (schema, names, files)")
+    mv.add_argument("missions", nargs="+")
+    ms = add(mission, "schema", cmd_mission_schema, "print the mission JSON Schema (for editors)")
+    ms.add_argument("--out", default=None)
+
+    lg = sub.add_parser("log", help="flight logs (MCAP)").add_subparsers(dest="log_command", required=True)
+    add(lg, "summary", cmd_log_summary, "topics, schemas and counts of an MCAP flight log").add_argument("file")
 
     bench = sub.add_parser("bench", help="benchmarks (JSON + markdown)").add_subparsers(
         dest="bench_command", required=True

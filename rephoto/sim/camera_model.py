@@ -2,7 +2,7 @@
 
 The renderer's uint8 RGB output is taken as the display-referred (gamma ~2.2) image the scene would
 give at base exposure. The model linearises it, applies lens vignetting, captures it on a sensor with
-a fixed shutter and an analog gain chosen by auto-exposure, adds shot and read noise (both amplified
+an exposure (shutter, then analog gain) chosen by auto-exposure, adds shot and read noise (both amplified
 by the gain, so a brightened night scene is noisier), re-encodes to display space and quantises.
 ``encode_jpeg`` then compresses it as the camera's encoder would.
 
@@ -21,12 +21,14 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.special import ndtri
 
 from rephoto.errors import ConfigError
 
 logger = logging.getLogger(__name__)
 
-_ENCODE_LEVELS = 4096  # resolution of the linear -> display look-up table
+_ENCODE_LEVELS = 4096  # resolution of the metering's linear -> display look-up table
+_NORMAL_QUANTILES = ndtri((np.arange(65536) + 0.5) / 65536).astype(np.float32)
 _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
@@ -35,7 +37,9 @@ class CameraModelConfig:
     """Sensor and ISP parameters of the simulated camera."""
 
     target_mean: float = 0.45  # display-referred mean luma (0..1) auto-exposure aims for
-    gain_min: float = 0.25  # analog gain range (1 = base exposure of the rendered image)
+    # Exposure range relative to the rendered image's own exposure (1): below 1 the shutter shortens,
+    # above 1 analog gain amplifies the same photons (and their noise).
+    gain_min: float = 1.0 / 16.0
     gain_max: float = 16.0
     initial_gain: float = 1.0
     adapt_rate: float = 0.4  # fraction of the remaining exposure error (in stops) corrected per frame
@@ -87,7 +91,6 @@ class CameraModel:
         self.gain = float(c.initial_gain)
         self._decode = ((np.arange(256, dtype=np.float64) / 255.0) ** c.gamma).astype(np.float32)
         levels = np.linspace(0.0, 1.0, _ENCODE_LEVELS)
-        self._encode = np.round(255.0 * levels ** (1.0 / c.gamma)).astype(np.uint8)
         self._encode_f = (levels ** (1.0 / c.gamma)).astype(np.float32)
         self._vignette: np.ndarray | None = None
 
@@ -105,20 +108,20 @@ class CameraModel:
     def linearize(self, rgb: np.ndarray) -> np.ndarray:
         """uint8 H×W×3 display image -> float32 H×W×3 linear irradiance at base exposure, vignetted."""
         _check_rgb(rgb)
-        lin = self._decode[rgb]
+        lin = cv2.LUT(np.ascontiguousarray(rgb), self._decode)
         if self.config.vignetting > 0.0:
             lin *= self.vignette(*rgb.shape[:2])
         return lin
 
     def meter(self, linear: np.ndarray, gain: float) -> float:
-        """Mean display-referred luma (0..1) the sensor would output at ``gain``, without noise."""
+        """Mean display-referred luma (0..1) of ``linear`` (H×W×3) times ``gain``, without noise."""
         s = self.config.metering_stride
         sample = linear[::s, ::s] @ _LUMA
         idx = np.clip(sample * gain, 0.0, 1.0) * (_ENCODE_LEVELS - 1)
         return float(self._encode_f[idx.astype(np.int32)].mean())
 
     def next_gain(self, measured: float, gain: float) -> float:
-        """One auto-exposure step from the metered brightness at ``gain``."""
+        """One auto-exposure step from the brightness ``measured`` at ``gain``."""
         c = self.config
         err_stops = c.gamma * np.log2(c.target_mean / max(measured, 1e-4))
         if abs(err_stops) < c.tolerance_stops:
@@ -126,42 +129,70 @@ class CameraModel:
         step = float(np.clip(c.adapt_rate * err_stops, -c.max_step_stops, c.max_step_stops))
         return float(np.clip(gain * 2.0**step, c.gain_min, c.gain_max))
 
-    def expose(self, linear: np.ndarray, gain: float, seed: int | Sequence[int]) -> np.ndarray:
-        """Capture ``linear`` (float32 H×W×3) at ``gain`` with shot and read noise -> uint8 H×W×3."""
+    def expose(
+        self, linear: np.ndarray, gain: float, seed: int | Sequence[int], *, applied_gain: float = 1.0
+    ) -> np.ndarray:
+        """Capture ``linear`` (float32 H×W×3) at total ``gain`` with shot and read noise -> uint8 H×W×3.
+
+        ``applied_gain`` is the part of the gain already in ``linear`` (a renderer that exposed the
+        HDR image itself, which avoids amplifying its 8-bit quantisation); the rest is applied here.
+        Exposure below 1 is a shorter shutter (fewer photons, the same amplification); above 1 it is
+        analog gain at the full shutter (the same photons, amplified). Shot noise (Poisson, in its
+        Gaussian limit) and read noise are drawn per pixel and channel in electrons at the sensor,
+        then amplified with the signal.
+        """
         c = self.config
         rng = np.random.default_rng(seed)
-        electrons = linear * np.float32(c.full_well_e)
+        shutter, analog = min(gain, 1.0), max(gain, 1.0)
+        electrons = linear * np.float32(c.full_well_e * shutter / applied_gain)
         sigma = np.sqrt(electrons + np.float32(c.read_noise_e**2))
-        noisy = electrons + sigma * rng.standard_normal(linear.shape, dtype=np.float32)
-        out = noisy * np.float32(gain / c.full_well_e)
-        np.clip(out, 0.0, 1.0, out=out)
-        idx = (out * np.float32(_ENCODE_LEVELS - 1) + np.float32(0.5)).astype(np.int32)
-        return self._encode[idx]
+        # Standard normal deviates by inverse CDF of 16-bit uniforms: exact quantiles, ~3x faster
+        # than Generator.standard_normal on this machine.
+        u16 = np.frombuffer(rng.bytes(2 * electrons.size), dtype=np.uint16).reshape(electrons.shape)
+        sigma *= _NORMAL_QUANTILES[u16]
+        electrons += sigma
+        electrons *= np.float32(analog / c.full_well_e)
+        out = np.clip(electrons, 0.0, 1.0, out=electrons)
+        np.power(out, np.float32(1.0 / c.gamma), out=out)
+        out *= np.float32(255.0)
+        out += np.float32(0.5)
+        return out.astype(np.uint8)
 
     # ---- frames --------------------------------------------------------------------------
 
-    def process(self, rgb: np.ndarray, seed: int | Sequence[int]) -> np.ndarray:
-        """One video frame: uint8 H×W×3 render -> uint8 H×W×3 sensor output; then adapt the gain."""
+    def process(self, rgb: np.ndarray, seed: int | Sequence[int], *, applied_gain: float = 1.0) -> np.ndarray:
+        """One video frame at the current ``gain``: uint8 H×W×3 render -> uint8 H×W×3; then adapt.
+
+        ``applied_gain``: 1 when ``rgb`` is at base exposure; ``self.gain`` when the renderer was
+        asked to expose at the current gain itself.
+        """
         linear = self.linearize(rgb)
-        out = self.expose(linear, self.gain, seed)
-        self.gain = self.next_gain(self.meter(linear, self.gain), self.gain)
+        gain = self.gain
+        out = self.expose(linear, gain, seed, applied_gain=applied_gain)
+        self.gain = self.next_gain(self.meter(linear, gain / applied_gain), gain)
         return out
 
-    def converged_gain(self, linear: np.ndarray, start: float | None = None) -> float:
-        """The gain auto-exposure settles on for this (linear, vignetted) image."""
+    def converged_gain(self, linear: np.ndarray, start: float | None = None, applied_gain: float = 1.0) -> float:
+        """The gain auto-exposure settles on for ``linear`` (exposed at ``applied_gain``)."""
         gain = self.gain if start is None else float(start)
         for _ in range(self.config.still_max_iters):
-            new = self.next_gain(self.meter(linear, gain), gain)
+            new = self.next_gain(self.meter(linear, gain / applied_gain), gain)
             if new == gain:
                 break
             gain = new
         return gain
 
-    def still(self, rgb: np.ndarray, seed: int | Sequence[int]) -> tuple[np.ndarray, float]:
-        """A still: exposed at the gain converged on its own image. Returns (uint8 H×W×3, gain)."""
+    def still(
+        self, rgb: np.ndarray, seed: int | Sequence[int], *, applied_gain: float = 1.0
+    ) -> tuple[np.ndarray, float]:
+        """A still exposed at the gain converged on its own image: (uint8 H×W×3, gain).
+
+        The video AE state is left alone. With a renderer that applies the gain itself, render at
+        ``converged_gain`` first and pass it as ``applied_gain`` (see ``camera_service``).
+        """
         linear = self.linearize(rgb)
-        gain = self.converged_gain(linear)
-        return self.expose(linear, gain, seed), gain
+        gain = self.converged_gain(linear, applied_gain=applied_gain)
+        return self.expose(linear, gain, seed, applied_gain=applied_gain), gain
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:

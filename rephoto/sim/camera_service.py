@@ -1,0 +1,620 @@
+"""The simulated drone camera as a network service: MJPEG over HTTP plus downloadable stills.
+
+The vehicle process runs one ``CameraService``. A single render thread owns the renderer (an EGL
+context is bound to the thread that made it), renders at ``fps`` at the pose ``pose_fn`` reports (the
+vehicle's true camera pose), passes each frame through the sensor model (``camera_model``) and
+publishes it as JPEG. Stills are requested from any thread and rendered by that same thread.
+
+HTTP endpoints (what an IP camera on a real drone offers; no pose, no depth):
+
+- ``GET /stream.mjpg``: ``multipart/x-mixed-replace`` MJPEG at ``fps`` (``cv2.VideoCapture`` reads it)
+- ``GET /snapshot.jpg``: the latest video frame (a fresh one when idle rendering is off)
+- ``GET /stills/<i>.jpg``: still number ``i`` (full quality)
+- ``GET /info``: JSON ``width, height, fx, fy, cx, cy, zoom``: datasheet and calibration values
+
+Ground truth for scoring goes through Python only: ``truth_for_still(i)`` gives the pose, intrinsics
+(and depth, with the real renderer) a still was rendered with. Pipeline code must not call it.
+
+With ``render_idle`` off (the default) video frames are rendered only while someone watches the
+stream or waits for a snapshot; a software renderer would otherwise hold a CPU core. ``stats()``
+reports frames rendered and the mean time of each step.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import queue
+import re
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import numpy as np
+
+from rephoto.errors import CameraError, ConfigError, RenderError, RephotoError
+from rephoto.geometry import Intrinsics, Pose
+from rephoto.sim.camera_model import CameraModel, CameraModelConfig, encode_jpeg
+
+logger = logging.getLogger(__name__)
+
+RenderFn = Callable[[Pose, Intrinsics, int], np.ndarray]
+
+BOUNDARY = "rephotoframe"
+ZOOM_RANGE = (1.0, 4.0)
+_STILL_RE = re.compile(r"^/stills/(\d+)\.jpg$")
+_SNAPSHOT_WAIT_S = 10.0  # a snapshot may have to wait for a fresh render
+_STILL_EXPOSURE_ROUNDS = 4  # renders allowed to settle a still's exposure
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The simulated camera: what it looks at, its sensor and its network endpoint."""
+
+    site: str
+    lighting: str
+    changes: tuple[str, ...] = ()
+    width: int = 640
+    height: int = 480
+    hfov_deg: float = 70.0
+    fps: float = 10.0
+    jpeg_quality: int = 90  # video stream
+    host: str = "127.0.0.1"
+    port: int = 0  # 0: any free port
+    seed: int = 0
+    # Render video frames while no one watches the stream (what a real camera does). Off: render only
+    # while a stream client is connected or a snapshot is asked for, which saves a CPU core on a
+    # software renderer. Stills are rendered on request either way.
+    render_idle: bool = False
+    still_jpeg_quality: int = 97
+    model: CameraModelConfig = field(default_factory=CameraModelConfig)
+    start_timeout_s: float = 120.0  # renderer start-up (site build, GL context)
+    still_timeout_s: float = 20.0  # one still render
+    max_stills: int = 1000  # oldest stills are dropped beyond this
+
+    def __post_init__(self) -> None:
+        checks = {
+            "width": self.width >= 16,
+            "height": self.height >= 16,
+            "hfov_deg": 1.0 <= self.hfov_deg <= 170.0,
+            "fps": 0.1 <= self.fps <= 120.0,
+            "jpeg_quality": 1 <= self.jpeg_quality <= 100,
+            "still_jpeg_quality": 1 <= self.still_jpeg_quality <= 100,
+            "port": 0 <= self.port <= 65535,
+            "max_stills": self.max_stills >= 1,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ConfigError(f"CameraConfig.{name}: bad value {getattr(self, name)!r}")
+
+    @property
+    def base_intrinsics(self) -> Intrinsics:
+        return Intrinsics.from_hfov(self.width, self.height, np.deg2rad(self.hfov_deg))
+
+
+@dataclass(frozen=True)
+class StillTruth:
+    """Ground truth of one still, for scoring only: the pose and intrinsics it was rendered with."""
+
+    index: int
+    pose: Pose
+    intrinsics: Intrinsics
+    gain: float
+    time: float  # time.time() when rendered
+    depth: np.ndarray | None = None  # float32 H×W metres along the optical axis (real renderer only)
+
+
+@dataclass
+class _Stats:
+    frames: int = 0
+    late: int = 0  # times the render loop fell more than a frame behind its schedule
+    render_s: float = 0.0
+    model_s: float = 0.0
+    jpeg_s: float = 0.0
+
+    def add(self, render_s: float, model_s: float, jpeg_s: float) -> None:
+        self.frames += 1
+        self.render_s += render_s
+        self.model_s += model_s
+        self.jpeg_s += jpeg_s
+
+    def summary(self) -> dict[str, float]:
+        n = max(self.frames, 1)
+        return {
+            "frames": self.frames,
+            "late": self.late,
+            "render_ms": 1000 * self.render_s / n,
+            "model_ms": 1000 * self.model_s / n,
+            "jpeg_ms": 1000 * self.jpeg_s / n,
+        }
+
+
+@dataclass
+class _StillRequest:
+    done: threading.Event = field(default_factory=threading.Event)
+    index: int = -1
+    error: BaseException | None = None
+
+
+class _Source:
+    """What the render thread draws with: (pose, K, index, gain) -> (rgb, depth or None, applied gain)."""
+
+    applies_gain = False  # the gain passed in is ignored; the camera model applies it digitally
+
+    def __init__(self, render_fn: RenderFn) -> None:
+        self._fn = render_fn
+
+    def __call__(
+        self, pose: Pose, K: Intrinsics, index: int, gain: float
+    ) -> tuple[np.ndarray, np.ndarray | None, float]:
+        return self._fn(pose, K, index), None, 1.0  # a plain render_fn: gain is applied digitally
+
+    def close(self) -> None:
+        pass
+
+
+class _RendererSource(_Source):
+    """The real renderer. Built inside the render thread, which then owns its GL context.
+
+    The auto-exposure gain goes into the renderer's exposure, so it multiplies the linear HDR image
+    before 8-bit quantisation (a brightened night scene is noisy, not banded).
+    """
+
+    applies_gain = True
+
+    def __init__(self, config: CameraConfig) -> None:
+        from rephoto.sim.changes import parse_change
+        from rephoto.sim.lighting import get_lighting
+        from rephoto.sim.render import Renderer
+        from rephoto.sim.sites import get_site
+
+        site = get_site(config.site)
+        self._lighting = get_lighting(config.lighting)
+        self._renderer = Renderer(site, self._lighting, [parse_change(c) for c in config.changes])
+
+    def __call__(
+        self, pose: Pose, K: Intrinsics, index: int, gain: float
+    ) -> tuple[np.ndarray, np.ndarray | None, float]:
+        self._renderer.set_lighting(replace(self._lighting, exposure=self._lighting.exposure * gain))
+        frame = self._renderer.render(pose, K)
+        return frame.rgb, frame.depth, gain
+
+    def close(self) -> None:
+        self._renderer.close()
+
+
+class CameraService:
+    """Renders at the vehicle's pose and serves the frames over loopback HTTP.
+
+    ``pose_fn()`` must be thread-safe and cheap: it is called from the render thread once a frame.
+    ``render_fn(pose, K, frame_index) -> uint8 H×W×3 RGB`` replaces the real renderer (tests); it is
+    also called only from the render thread. ``frame_index`` counts video frames from 0; still ``i``
+    is rendered with ``frame_index = -1 - i``.
+    """
+
+    def __init__(
+        self,
+        config: CameraConfig,
+        pose_fn: Callable[[], Pose],
+        *,
+        render_fn: RenderFn | None = None,
+    ) -> None:
+        self.config = config
+        self._pose_fn = pose_fn
+        self._render_fn_arg = render_fn
+        self._model = CameraModel(config.model)
+        self._base_K = config.base_intrinsics
+        self._zoom = 1.0
+        self._lock = threading.Lock()
+        self._frame_cond = threading.Condition(self._lock)
+        self._latest: tuple[int, float, bytes] | None = None  # (frame index, time.time(), jpeg)
+        self._stills: dict[int, bytes] = {}
+        self._truth: dict[int, StillTruth] = {}
+        self._next_still = 0
+        self._watchers = 0  # open stream connections and waiting snapshot requests
+        self._stats = _Stats()
+        self._requests: queue.Queue[_StillRequest] = queue.Queue()
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._fatal: BaseException | None = None
+        self._render_thread: threading.Thread | None = None
+        self._http_thread: threading.Thread | None = None
+        self._server: ThreadingHTTPServer | None = None
+
+    # ---- public API ----------------------------------------------------------------------
+
+    @property
+    def url(self) -> str:
+        if self._server is None:
+            raise CameraError("camera service: not started, no URL yet")
+        host, port = self._server.server_address[:2]
+        return f"http://{host}:{port}"
+
+    @property
+    def stream_url(self) -> str:
+        return self.url + "/stream.mjpg"
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        """Intrinsics at the current zoom."""
+        with self._lock:
+            return self._base_K.zoomed(self._zoom)
+
+    @property
+    def zoom(self) -> float:
+        with self._lock:
+            return self._zoom
+
+    def set_zoom(self, factor: float) -> None:
+        """Focal length multiplier, clamped to [1, 4]. Takes effect from the next frame."""
+        if not np.isfinite(factor):
+            raise ConfigError(f"zoom: must be a finite number, got {factor!r}")
+        with self._lock:
+            self._zoom = float(np.clip(factor, *ZOOM_RANGE))
+
+    def start(self) -> None:
+        """Bind the port, start the render thread, wait for its first frame, then serve HTTP.
+
+        ConfigError for an unknown site, lighting or change; RenderError if the renderer fails or
+        gives no frame within ``start_timeout_s``; CameraError if the port cannot be bound.
+        """
+        if self._render_thread is not None:
+            return
+        try:
+            self._server = ThreadingHTTPServer((self.config.host, self.config.port), _make_handler(self))
+        except OSError as e:
+            raise CameraError(f"camera service: cannot listen on {self.config.host}:{self.config.port}: {e}") from e
+        self._server.daemon_threads = True
+        self._stop.clear()
+        self._fatal = None
+        self._render_thread = threading.Thread(target=self._render_loop, name="camera-render", daemon=True)
+        self._render_thread.start()
+        if not self._ready.wait(self.config.start_timeout_s) or self._fatal is not None:
+            fatal = self._fatal
+            self.stop()
+            if isinstance(fatal, RephotoError):  # e.g. ConfigError for an unknown site: keep its type
+                raise fatal
+            if fatal is not None:
+                raise RenderError(f"camera renderer failed to start: {fatal}") from fatal
+            raise RenderError(f"camera renderer gave no frame within {self.config.start_timeout_s} s")
+        self._http_thread = threading.Thread(
+            target=self._server.serve_forever, kwargs={"poll_interval": 0.1}, name="camera-http", daemon=True
+        )
+        self._http_thread.start()
+        logger.info(
+            "camera service at %s (%dx%d, %.1f fps)", self.url, self.config.width, self.config.height, self.config.fps
+        )
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop serving and rendering; joins the threads (bounded) and frees the port."""
+        self._stop.set()
+        with self._frame_cond:
+            self._frame_cond.notify_all()
+        if self._server is not None:
+            if self._http_thread is not None and self._http_thread.is_alive():
+                self._server.shutdown()  # returns once serve_forever has left its loop
+            self._server.server_close()
+        for t in (self._http_thread, self._render_thread):
+            if t is not None:
+                t.join(timeout_s)
+                if t.is_alive():
+                    logger.warning("camera service: thread %s did not stop within %.1f s", t.name, timeout_s)
+        self._server = None
+        self._http_thread = None
+        self._render_thread = None
+        self._ready.clear()
+        # Fail any still requests that were never served.
+        while True:
+            try:
+                req = self._requests.get_nowait()
+            except queue.Empty:
+                break
+            req.error = CameraError("camera service stopped")
+            req.done.set()
+
+    def __enter__(self) -> CameraService:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def capture_still(self, timeout_s: float | None = None) -> tuple[int, str]:
+        """Render a still at the current pose; returns (index, URL of the JPEG)."""
+        if self._render_thread is None or not self._render_thread.is_alive():
+            raise CameraError("camera service: not running, cannot capture a still")
+        timeout_s = self.config.still_timeout_s if timeout_s is None else timeout_s
+        req = _StillRequest()
+        self._requests.put(req)
+        if not req.done.wait(timeout_s):
+            raise CameraError(f"camera service: still not rendered within {timeout_s} s")
+        if req.error is not None:
+            raise CameraError(f"camera service: still failed: {req.error}") from req.error
+        return req.index, f"{self.url}/stills/{req.index}.jpg"
+
+    def stats(self) -> dict[str, float]:
+        """Video frames rendered, times the loop fell behind, mean ms per frame in each step."""
+        with self._lock:
+            return self._stats.summary()
+
+    def truth_for_still(self, index: int) -> StillTruth:
+        """Ground-truth channel (scoring and benchmarks only): how still ``index`` was rendered."""
+        with self._lock:
+            if index not in self._truth:
+                raise CameraError(f"camera service: no still {index}")
+            return self._truth[index]
+
+    # ---- what the HTTP handlers read -----------------------------------------------------
+
+    def latest_frame(self) -> tuple[int, float, bytes] | None:
+        with self._lock:
+            return self._latest
+
+    @contextlib.contextmanager
+    def watching(self) -> Iterator[int]:
+        """Mark a consumer of video frames while inside; yields the index of a frame it may
+        use (-1: any; otherwise wait for a newer one, the latest being stale when not rendering idle)."""
+        with self._lock:
+            self._watchers += 1
+            latest = self._latest
+        try:
+            stale = latest is not None and not self.config.render_idle
+            yield latest[0] if stale and latest is not None else -1
+        finally:
+            with self._lock:
+                self._watchers -= 1
+
+    def _wanted(self) -> bool:
+        with self._lock:
+            return self.config.render_idle or self._watchers > 0
+
+    def wait_frame(self, after_index: int, timeout_s: float) -> tuple[int, float, bytes] | None:
+        """The first frame with index > after_index, or None on timeout or stop."""
+        deadline = time.monotonic() + timeout_s
+        with self._frame_cond:
+            while not self._stop.is_set():
+                if self._latest is not None and self._latest[0] > after_index:
+                    return self._latest
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._frame_cond.wait(min(remaining, 0.25))
+        return None
+
+    def still_jpeg(self, index: int) -> bytes | None:
+        with self._lock:
+            return self._stills.get(index)
+
+    def info(self) -> dict[str, float | int]:
+        K = self.intrinsics
+        return {
+            "width": K.width,
+            "height": K.height,
+            "fx": K.fx,
+            "fy": K.fy,
+            "cx": K.cx,
+            "cy": K.cy,
+            "zoom": self.zoom,
+            "fps": self.config.fps,
+        }
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    # ---- render thread -------------------------------------------------------------------
+
+    def _render_loop(self) -> None:
+        source: _Source | None = None
+        try:
+            fn = self._render_fn_arg
+            source = _Source(fn) if fn is not None else _RendererSource(self.config)
+            self._render_frame(source, 0, settle=True)
+        except Exception as e:  # reported to start(), which raises it
+            logger.debug("camera renderer failed to start", exc_info=True)
+            self._fatal = e
+            self._ready.set()
+            self._close_source(source)
+            return
+        self._ready.set()
+        try:
+            self._frame_loop(source)
+        finally:
+            self._close_source(source)
+
+    @staticmethod
+    def _close_source(source: _Source | None) -> None:
+        if source is None:
+            return
+        try:
+            source.close()
+        except Exception:  # a failing GL release must not hide why the loop ended
+            logger.exception("camera renderer did not close cleanly")
+
+    def _frame_loop(self, source: _Source) -> None:
+        period = 1.0 / self.config.fps
+        frame_index = 1
+        next_t = time.monotonic() + period
+        failures = 0
+        while not self._stop.is_set():
+            if not self._wanted():
+                self._serve_stills(source, until=time.monotonic() + 0.05)
+                next_t = time.monotonic()
+                continue
+            self._serve_stills(source, until=next_t)
+            if self._stop.is_set():
+                break
+            try:
+                self._render_frame(source, frame_index)
+                failures = 0
+            except Exception:  # keep the camera alive; a stalled stream shows up client-side
+                failures += 1
+                if failures == 1 or failures % 100 == 0:
+                    logger.exception("camera frame %d failed (%d in a row)", frame_index, failures)
+            frame_index += 1
+            next_t += period
+            now = time.monotonic()
+            if next_t < now - period:  # fell behind: drop frames rather than burst
+                with self._lock:
+                    self._stats.late += 1
+                next_t = now
+        self._serve_stills(source, until=0.0)
+
+    def _serve_stills(self, source: _Source, until: float) -> None:
+        """Handle still requests until monotonic time ``until`` (at least the ones already queued)."""
+        while True:
+            timeout = until - time.monotonic()
+            try:
+                req = self._requests.get(timeout=timeout) if timeout > 0 else self._requests.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                req.index = self._render_still(source)
+            except Exception as e:  # handed back to capture_still's caller
+                logger.exception("camera still failed")
+                req.error = e
+            req.done.set()
+            if self._stop.is_set():
+                return
+
+    def _render_at_pose(
+        self, source: _Source, index: int, gain: float
+    ) -> tuple[np.ndarray, np.ndarray | None, float, Pose, Intrinsics]:
+        pose = self._pose_fn()
+        K = self.intrinsics
+        rgb, depth, applied = source(pose, K, index, gain)
+        expected = (K.height, K.width, 3)
+        if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.shape != expected:
+            got = (getattr(rgb, "shape", None), getattr(rgb, "dtype", None))
+            raise RenderError(f"render_fn returned {got}, expected uint8 {expected}")
+        return rgb, depth, applied, pose, K
+
+    def _render_frame(self, source: _Source, frame_index: int, *, settle: bool = False) -> None:
+        t0 = time.perf_counter()
+        gain = self._model.gain
+        rgb, _, applied, _, _ = self._render_at_pose(source, frame_index, gain)
+        t1 = time.perf_counter()
+        out = self._model.process(rgb, (self.config.seed, 0, frame_index), applied_gain=applied)
+        if settle:  # power-on metering: start the stream near the right exposure
+            self._model.gain = self._model.converged_gain(self._model.linearize(rgb), start=gain, applied_gain=applied)
+        t2 = time.perf_counter()
+        jpeg = encode_jpeg(out, self.config.jpeg_quality)
+        t3 = time.perf_counter()
+        with self._frame_cond:
+            self._latest = (frame_index, time.time(), jpeg)
+            self._stats.add(t1 - t0, t2 - t1, t3 - t2)
+            self._frame_cond.notify_all()
+
+    def _render_still(self, source: _Source) -> int:
+        with self._lock:
+            index = self._next_still
+            self._next_still += 1
+        seed = (self.config.seed, 1, index)
+        if not source.applies_gain:
+            rgb, depth, _, pose, K = self._render_at_pose(source, -1 - index, 1.0)
+            out, gain = self._model.still(rgb, seed)
+        else:
+            # A camera meters before the shot: re-render until the gain the renderer used is the one
+            # auto-exposure converges to on the still's own image.
+            # A camera meters before the shot. Re-render at the gain auto-exposure converges to on
+            # the still's own image, unless the rest can be applied digitally without visible loss:
+            # at most one stop brighter, and not darker with highlights clipped.
+            target = self._model.gain
+            for _ in range(_STILL_EXPOSURE_ROUNDS):
+                rendered = target
+                rgb, depth, _, pose, K = self._render_at_pose(source, -1 - index, rendered)
+                linear = self._model.linearize(rgb)
+                target = self._model.converged_gain(linear, start=rendered, applied_gain=rendered)
+                clipped = float(np.mean(rgb[::4, ::4].max(axis=2) >= 254))
+                darker = target < rendered * 2.0**-self.config.model.tolerance_stops
+                if target <= 2.0 * rendered and not (darker and clipped > 0.005):
+                    break
+            gain = target
+            out = self._model.expose(linear, gain, seed, applied_gain=rendered)
+        jpeg = encode_jpeg(out, self.config.still_jpeg_quality)
+        with self._lock:
+            self._stills[index] = jpeg
+            self._truth[index] = StillTruth(index, pose, K, gain, time.time(), depth)
+            for old in [i for i in self._stills if i <= index - self.config.max_stills]:
+                self._stills.pop(old, None)
+                self._truth.pop(old, None)
+        logger.debug("still %d rendered at gain %.2f", index, gain)
+        return index
+
+
+def _make_handler(service: CameraService) -> type[BaseHTTPRequestHandler]:
+    class Handler(BaseHTTPRequestHandler):
+        server_version = "rephoto-simcam/1.0"
+        timeout = 10.0  # socket timeout for reading the request and for each write
+
+        def log_message(self, format: str, *args: object) -> None:
+            logger.debug("http %s: " + format, self.address_string(), *args)
+
+        def do_GET(self) -> None:
+            path = self.path.split("?", 1)[0]
+            try:
+                if path == "/stream.mjpg":
+                    self._stream()
+                elif path == "/snapshot.jpg":
+                    with service.watching() as after:
+                        frame = service.wait_frame(after, _SNAPSHOT_WAIT_S)
+                    if frame is None:
+                        self._error(HTTPStatus.SERVICE_UNAVAILABLE, "no frame yet")
+                    else:
+                        self._send(frame[2], "image/jpeg", {"X-Frame-Index": str(frame[0])})
+                elif path == "/info":
+                    self._send(json.dumps(service.info()).encode(), "application/json")
+                elif (m := _STILL_RE.match(path)) is not None:
+                    data = service.still_jpeg(int(m.group(1)))
+                    if data is None:
+                        self._error(HTTPStatus.NOT_FOUND, f"no still {m.group(1)}")
+                    else:
+                        self._send(data, "image/jpeg")
+                else:
+                    self._error(HTTPStatus.NOT_FOUND, f"unknown path {path}")
+            except (BrokenPipeError, ConnectionResetError, TimeoutError):
+                logger.debug("http client %s went away", self.address_string())
+
+        def _send(self, body: bytes, ctype: str, extra: dict[str, str] | None = None) -> None:
+            self.send_response(HTTPStatus.OK)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(body)))
+            self.send_header("Cache-Control", "no-store")
+            for k, v in (extra or {}).items():
+                self.send_header(k, v)
+            self.end_headers()
+            self.wfile.write(body)
+
+        def _error(self, status: HTTPStatus, message: str) -> None:
+            self.send_response(status)
+            body = (message + "\n").encode()
+            self.send_header("Content-Type", "text/plain")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def _stream(self) -> None:
+            self.send_response(HTTPStatus.OK)
+            self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
+            self.send_header("Cache-Control", "no-store")
+            self.send_header("Connection", "close")
+            self.end_headers()
+            with service.watching() as last:
+                while not service.stopping:
+                    frame = service.wait_frame(last, 1.0)
+                    if frame is None:
+                        continue
+                    last, stamp, jpeg = frame
+                    head = (
+                        f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n"
+                        f"X-Frame-Index: {last}\r\nX-Timestamp: {stamp:.6f}\r\n\r\n"
+                    )
+                    self.wfile.write(head.encode() + jpeg + b"\r\n")
+                    self.wfile.flush()
+            self.close_connection = True
+
+    return Handler
