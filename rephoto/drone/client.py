@@ -1,0 +1,661 @@
+"""The drone client: a small ground station over MAVLink 2 (ArduPilot Copter first, PX4 best effort).
+
+``Drone.connect(url)`` opens the link (pymavlink URL syntax, e.g. ``udpout:127.0.0.1:14550``),
+sends a HEARTBEAT at once (a ``udpin:`` vehicle learns its peer from the first packet) and waits,
+bounded, for the vehicle's HEARTBEAT. A background thread receives telemetry; another sends the
+ground station's HEARTBEAT at 1 Hz of *vehicle* time (the rate is scaled by how fast the vehicle's
+``time_boot_ms`` runs against the wall clock, so a simulator under ``--speedup`` does not see a
+heartbeat loss).
+
+Every command waits for its COMMAND_ACK (retrying with a bumped ``confirmation``) and raises
+:class:`~rephoto.errors.LinkTimeout` or :class:`~rephoto.errors.CommandRejected`. Every wait has a
+timeout in wall-clock seconds.
+
+Frames: positions and velocities are local NED (metres, m/s) as LOCAL_POSITION_NED reports them;
+body offsets are FRD (forward, right, down) relative to the current heading. Angles are radians.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from rephoto import geometry
+from rephoto.drone import link
+from rephoto.errors import CameraError, CommandRejected, ConfigError, LinkError, LinkTimeout
+from rephoto.geometry import Intrinsics
+
+logger = logging.getLogger(__name__)
+
+NAN = float("nan")
+
+
+@dataclass(frozen=True)
+class ClientConfig:
+    """Identity, rates and tolerances of the ground station."""
+
+    source_system: int = 255
+    source_component: int = link.COMP_MISSIONPLANNER
+    heartbeat_hz: float = 1.0  # in vehicle time
+    command_timeout_s: float = 1.0  # one attempt
+    command_attempts: int = 3
+    telemetry_hz: float = 20.0  # LOCAL_POSITION_NED and ATTITUDE
+    status_hz: float = 2.0  # SYS_STATUS, EXTENDED_SYS_STATE, gimbal attitude
+    position_tolerance_m: float = 0.05
+    yaw_tolerance_rad: float = math.radians(2.0)
+    settle_speed_mps: float = 0.1
+    setpoint_resend_s: float = 0.2  # position setpoints are re-sent this often (vehicle time; PX4 needs > 2 Hz)
+    max_time_scale: float = 200.0  # cap on the measured vehicle-time / wall-time ratio
+    statustext_keep: int = 1000
+
+    def __post_init__(self) -> None:
+        for name in ("heartbeat_hz", "command_timeout_s", "telemetry_hz", "status_hz", "position_tolerance_m",
+                     "yaw_tolerance_rad", "settle_speed_mps", "setpoint_resend_s", "max_time_scale"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"ClientConfig.{name}: must be a positive number, got {v!r}")
+        if self.command_attempts < 1:
+            raise ConfigError(f"ClientConfig.command_attempts: must be ≥ 1, got {self.command_attempts}")
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """The vehicle as its telemetry reports it. Arrays are shape (3,) float64; NaN where unknown."""
+
+    time_s: float  # vehicle time (time_boot_ms of the last LOCAL_POSITION_NED), seconds
+    position_ned: np.ndarray
+    velocity_ned: np.ndarray
+    roll: float
+    pitch: float
+    yaw: float
+    gimbal_pitch: float  # positive up
+    armed: bool
+    mode: str
+    landed: bool | None  # from EXTENDED_SYS_STATE; None when the vehicle does not send it
+    battery_voltage: float
+    battery_remaining_pct: float  # −1 when unknown
+    heartbeat_age_s: float  # wall seconds since the vehicle's last HEARTBEAT
+    received_at: float  # time.monotonic() of the last position update
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    """CAMERA_INFORMATION: the lens and sensor, from which the pinhole intrinsics follow."""
+
+    vendor: str
+    model: str
+    focal_length_mm: float
+    sensor_width_mm: float
+    sensor_height_mm: float
+    width: int
+    height: int
+    flags: int
+
+    def intrinsics(self) -> Intrinsics:
+        """Pinhole intrinsics, principal point at the image centre (as a real camera reports it)."""
+        if not (self.focal_length_mm > 0 and self.sensor_width_mm > 0 and self.sensor_height_mm > 0):
+            raise CameraError(f"CAMERA_INFORMATION without focal length / sensor size: {self}")
+        fx = self.focal_length_mm / self.sensor_width_mm * self.width
+        fy = self.focal_length_mm / self.sensor_height_mm * self.height
+        return Intrinsics(fx, fy, (self.width - 1) / 2.0, (self.height - 1) / 2.0, self.width, self.height)
+
+
+class Drone:
+    """A connected vehicle. Use :meth:`connect`; close with :meth:`close` or a ``with`` block."""
+
+    def __init__(self, conn: Any, url: str, config: ClientConfig) -> None:
+        self._conn = conn
+        self.url = url
+        self.config = config
+        self._d = link.mavlink_dialect()
+        self._send_lock = threading.Lock()
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._hb_stop = threading.Event()
+        self.target_system = 0
+        self.target_component = 0
+        self._camera_component: int | None = None
+        self._autopilot = self._d.MAV_AUTOPILOT_GENERIC
+        self._mav_type = self._d.MAV_TYPE_QUADROTOR
+        self._hb_msg: Any = None
+        self._hb_time = -math.inf
+        self._pos: Any = None
+        self._pos_time = -math.inf
+        self._att: Any = None
+        self._gimbal = NAN
+        self._sys: Any = None
+        self._landed_state: int | None = None
+        self._acks: list[tuple[int, int, int]] = []  # (serial, command, result)
+        self._ack_serial = 0
+        self._captured: list[Any] = []
+        self._latest: dict[str, tuple[int, Any]] = {}  # message type -> (serial, message)
+        self._msg_serial = 0
+        self._statustexts: collections.deque[tuple[float, int, str]] = collections.deque(
+            maxlen=config.statustext_keep
+        )
+        self._scale_ref: tuple[float, float] | None = None  # (wall, vehicle s) at the window start
+        self._time_scale = 1.0
+        self._scale_known = False
+        self._gimbal_limits = (math.radians(-90.0), math.radians(30.0))
+        self._capture_seq = 0
+        self._rx = threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True)
+        self._hb = threading.Thread(target=self._hb_loop, name="mavlink-heartbeat", daemon=True)
+
+    # ---- connection -----------------------------------------------------------------------------
+
+    @classmethod
+    def connect(cls, url: str, timeout_s: float = 10.0, config: ClientConfig | None = None) -> Drone:
+        """Open ``url`` and wait up to ``timeout_s`` for the vehicle's HEARTBEAT; LinkTimeout if none."""
+        config = config or ClientConfig()
+        deadline = time.monotonic() + timeout_s
+        conn = link.connect(url, config.source_system, config.source_component, timeout_s)
+        drone = cls(conn, url, config)
+        drone._rx.start()
+        drone._hb.start()  # sends the first HEARTBEAT immediately
+        try:
+            with drone._cond:
+                if not drone._cond.wait_for(lambda: drone._hb_msg is not None, max(0.0, deadline - time.monotonic())):
+                    raise LinkTimeout(f"no HEARTBEAT from a vehicle at {url} within {timeout_s:g} s")
+            drone._after_connect(deadline)
+        except BaseException:
+            drone.close()
+            raise
+        return drone
+
+    def _after_connect(self, deadline: float) -> None:
+        d = self._d
+        c = self.config
+        logger.info("connected to system %d (%s, %s) at %s", self.target_system,
+                    link.enum_name("MAV_AUTOPILOT", self._autopilot), link.enum_name("MAV_TYPE", self._mav_type),
+                    self.url)
+        rates = {
+            d.MAVLINK_MSG_ID_LOCAL_POSITION_NED: c.telemetry_hz,
+            d.MAVLINK_MSG_ID_ATTITUDE: c.telemetry_hz,
+            d.MAVLINK_MSG_ID_SYS_STATUS: c.status_hz,
+            d.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: c.status_hz,
+            d.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS: c.status_hz,
+        }
+        for msg_id, hz in rates.items():
+            try:
+                self.set_message_interval(msg_id, hz, timeout_s=max(0.2, min(1.0, deadline - time.monotonic())))
+            except LinkError as e:  # a vehicle may not stream everything: telemetry shows NaN there
+                logger.warning("%s", e)
+        try:
+            info = self.request_message(d.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION, timeout_s=0.5)
+            self._gimbal_limits = (float(info.pitch_min), float(info.pitch_max))
+        except LinkError:
+            logger.debug("no GIMBAL_MANAGER_INFORMATION: assuming pitch limits −90°..+30°")
+        with self._cond:
+            self._cond.wait_for(lambda: self._pos is not None, max(0.0, min(2.0, deadline - time.monotonic())))
+
+    def close(self) -> None:
+        """Stop the threads (bounded joins) and close the link."""
+        self._stop.set()
+        self._hb_stop.set()
+        for t in (self._hb, self._rx):
+            if t.is_alive() and t is not threading.current_thread():
+                t.join(2.0)
+        try:
+            self._conn.close()
+        except OSError as e:
+            logger.debug("close: %s", e)
+
+    def __enter__(self) -> Drone:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def stop_heartbeat(self) -> None:
+        """Stop sending the ground-station HEARTBEAT (to exercise the vehicle's failsafe)."""
+        self._hb_stop.set()
+
+    @property
+    def time_scale(self) -> float:
+        """Measured vehicle-time seconds per wall second (1 on a real vehicle, N under --speedup N)."""
+        return self._time_scale
+
+    # ---- threads --------------------------------------------------------------------------------
+
+    def _send(self, method: str, *args: Any) -> None:
+        with self._send_lock:
+            try:
+                getattr(self._conn.mav, method)(*args)
+            except OSError as e:
+                raise LinkError(f"send {method} to {self.url} failed: {e}") from e
+
+    def _hb_loop(self) -> None:
+        d = self._d
+        last = -math.inf
+        while not self._hb_stop.is_set():
+            # period in wall seconds: 1/hz of vehicle time; 4 Hz until the vehicle's clock rate is known
+            period = 0.25 if self._scale_ref is None or not self._scale_known else (
+                1.0 / (self.config.heartbeat_hz * self._time_scale)
+            )
+            now = time.monotonic()
+            if now - last >= period:
+                last = now
+                try:
+                    self._send("heartbeat_send", d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0, d.MAV_STATE_ACTIVE)
+                except LinkError as e:
+                    logger.debug("%s", e)
+            self._hb_stop.wait(min(0.05, period))
+
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._conn.recv_match(blocking=True, timeout=0.1)
+            except (OSError, ValueError) as e:
+                if self._stop.is_set():
+                    return
+                logger.debug("recv: %s", e)
+                self._stop.wait(0.05)
+                continue
+            if msg is None:
+                continue
+            try:
+                self._on_message(msg)
+            except (AttributeError, TypeError, ValueError, IndexError) as e:
+                logger.debug("ignored malformed %s: %s", msg.get_type(), e)
+
+    def _on_message(self, msg: Any) -> None:
+        d = self._d
+        t = msg.get_type()
+        if t == "BAD_DATA":
+            return
+        src = msg.get_srcSystem()
+        if t == "HEARTBEAT":
+            if msg.type == d.MAV_TYPE_GCS or msg.autopilot == d.MAV_AUTOPILOT_INVALID:
+                if msg.type == d.MAV_TYPE_CAMERA and (self.target_system in (0, src)):
+                    self._camera_component = msg.get_srcComponent()
+                return
+            if self.target_system == 0:
+                self.target_system, self.target_component = src, msg.get_srcComponent()
+        if self.target_system == 0 or src != self.target_system:
+            return
+        now = time.monotonic()
+        with self._cond:
+            self._msg_serial += 1
+            self._latest[t] = (self._msg_serial, msg)
+            if t == "HEARTBEAT" and msg.get_srcComponent() == self.target_component:
+                self._hb_msg, self._hb_time = msg, now
+                self._autopilot, self._mav_type = msg.autopilot, msg.type
+            elif t == "LOCAL_POSITION_NED":
+                self._pos, self._pos_time = msg, now
+                self._update_time_scale(now, msg.time_boot_ms / 1000.0)
+            elif t == "ATTITUDE":
+                self._att = msg
+            elif t == "GIMBAL_DEVICE_ATTITUDE_STATUS":
+                w, x, y, z = msg.q
+                self._gimbal = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+            elif t == "MOUNT_STATUS" and math.isnan(self._gimbal):
+                self._gimbal = math.radians(msg.pointing_a / 100.0)
+            elif t == "SYS_STATUS":
+                self._sys = msg
+            elif t == "EXTENDED_SYS_STATE":
+                self._landed_state = msg.landed_state
+            elif t == "COMMAND_ACK":
+                self._ack_serial += 1
+                self._acks.append((self._ack_serial, msg.command, msg.result))
+                del self._acks[:-64]
+            elif t == "CAMERA_IMAGE_CAPTURED":
+                self._captured.append(msg)
+            elif t == "STATUSTEXT":
+                text = link.text_field(msg.text)
+                self._statustexts.append((now, msg.severity, text))
+                logger.info("vehicle says: %s", text)
+            elif t == "CAMERA_INFORMATION" and self._camera_component is None:
+                self._camera_component = msg.get_srcComponent()
+            self._cond.notify_all()
+
+    def _update_time_scale(self, wall: float, vehicle_s: float) -> None:
+        ref = self._scale_ref
+        if ref is None or vehicle_s < ref[1]:  # first sample, or the vehicle rebooted
+            self._scale_ref = (wall, vehicle_s)
+            return
+        dw = wall - ref[0]
+        if dw >= 0.3:
+            scale = max(1.0, min(self.config.max_time_scale, (vehicle_s - ref[1]) / dw))
+            self._time_scale = 0.7 * self._time_scale + 0.3 * scale if self._scale_known else scale
+            self._scale_known = True
+            self._scale_ref = (wall, vehicle_s)
+
+    # ---- telemetry ------------------------------------------------------------------------------
+
+    def telemetry(self) -> Telemetry:
+        """The latest telemetry (never blocks)."""
+        d = self._d
+        with self._cond:
+            pos, att, hb, sys = self._pos, self._att, self._hb_msg, self._sys
+            landed_state, gimbal, pos_time, hb_time = self._landed_state, self._gimbal, self._pos_time, self._hb_time
+        p = np.array([pos.x, pos.y, pos.z]) if pos is not None else np.full(3, NAN)
+        v = np.array([pos.vx, pos.vy, pos.vz]) if pos is not None else np.full(3, NAN)
+        landed = None
+        if landed_state is not None and landed_state != d.MAV_LANDED_STATE_UNDEFINED:
+            landed = landed_state == d.MAV_LANDED_STATE_ON_GROUND
+        volts = sys.voltage_battery / 1000.0 if sys is not None and sys.voltage_battery != 65535 else NAN
+        return Telemetry(
+            time_s=pos.time_boot_ms / 1000.0 if pos is not None else NAN,
+            position_ned=p,
+            velocity_ned=v,
+            roll=float(att.roll) if att is not None else NAN,
+            pitch=float(att.pitch) if att is not None else NAN,
+            yaw=float(att.yaw) if att is not None else NAN,
+            gimbal_pitch=gimbal,
+            armed=bool(hb is not None and hb.base_mode & d.MAV_MODE_FLAG_SAFETY_ARMED),
+            mode=link.mode_string(hb) if hb is not None else "UNKNOWN",
+            landed=landed,
+            battery_voltage=volts,
+            battery_remaining_pct=float(sys.battery_remaining) if sys is not None else -1.0,
+            heartbeat_age_s=time.monotonic() - hb_time,
+            received_at=pos_time,
+        )
+
+    def statustexts(self) -> list[str]:
+        """Every STATUSTEXT received so far (oldest first, the last ``statustext_keep``)."""
+        with self._cond:
+            return [text for _, _, text in self._statustexts]
+
+    def wait_for(self, predicate: Callable[[Telemetry], bool], timeout_s: float, what: str) -> Telemetry:
+        """Wait until ``predicate(telemetry)``; LinkTimeout naming ``what`` after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            tel = self.telemetry()
+            if predicate(tel):
+                return tel
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise LinkTimeout(f"{what}: not reached within {timeout_s:g} s ({self.url})")
+            with self._cond:
+                self._cond.wait(min(remaining, 0.1))
+
+    def wait_mode(self, mode: str, timeout_s: float = 10.0) -> Telemetry:
+        mode = mode.upper()
+        return self.wait_for(lambda t: t.mode == mode, timeout_s, f"mode {mode}")
+
+    # ---- commands -------------------------------------------------------------------------------
+
+    def command_long(
+        self, command: int, params: tuple[float, ...] = (), timeout_s: float | None = None,
+        target_component: int | None = None,
+    ) -> None:
+        """Send COMMAND_LONG and wait for an accepting COMMAND_ACK (IN_PROGRESS keeps waiting)."""
+        c = self.config
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        if len(p) != 7:
+            raise ConfigError(f"command_long: at most 7 parameters, got {len(params)}")
+        name = link.enum_name("MAV_CMD", command)
+        total = c.command_timeout_s * c.command_attempts if timeout_s is None else timeout_s
+        per_try = total / c.command_attempts
+        comp = self.target_component if target_component is None else target_component
+        deadline = time.monotonic() + total
+        attempt = 0
+        in_progress = False
+        with self._cond:
+            texts_mark = len(self._statustexts)
+        while True:
+            with self._cond:
+                mark = self._ack_serial
+            if not in_progress:
+                self._send("command_long_send", self.target_system, comp, command, min(attempt, 255), *p)
+            attempt += 1
+            try_end = deadline if in_progress else min(deadline, time.monotonic() + per_try)
+            result = self._wait_ack(command, mark, try_end)
+            if result is not None:
+                if result == self._d.MAV_RESULT_ACCEPTED:
+                    return
+                if result == self._d.MAV_RESULT_IN_PROGRESS:
+                    in_progress = True
+                    continue
+                with self._cond:
+                    said = [t for _, _, t in list(self._statustexts)[texts_mark:]]
+                reason = f" ({'; '.join(said[-2:])})" if said else ""
+                raise CommandRejected(
+                    f"{name} rejected by {self.url}: {link.enum_name('MAV_RESULT', result)}{reason}"
+                )
+            if time.monotonic() >= deadline:
+                raise LinkTimeout(f"no COMMAND_ACK for {name} from {self.url} within {total:g} s")
+
+    def _wait_ack(self, command: int, mark: int, until: float) -> int | None:
+        with self._cond:
+            while True:
+                for serial, cmd, result in self._acks:
+                    if serial > mark and cmd == command:
+                        return int(result)
+                remaining = until - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(min(remaining, 0.1))
+
+    def set_message_interval(self, msg_id: int | str, hz: float, timeout_s: float | None = None) -> None:
+        """Ask for ``msg_id`` (number or name) at ``hz`` (≤ 0: stop it)."""
+        if isinstance(msg_id, str):
+            msg_id = int(getattr(self._d, f"MAVLINK_MSG_ID_{msg_id.upper()}"))
+        interval = -1.0 if hz <= 0 else 1e6 / hz
+        self.command_long(self._d.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval), timeout_s)
+
+    def request_message(self, msg_id: int | str, timeout_s: float = 3.0, target_component: int | None = None) -> Any:
+        """MAV_CMD_REQUEST_MESSAGE: the next such message after the request (pymavlink object)."""
+        d = self._d
+        if isinstance(msg_id, str):
+            msg_id = int(getattr(d, f"MAVLINK_MSG_ID_{msg_id.upper()}"))
+        name = d.mavlink_map[msg_id].msgname if msg_id in d.mavlink_map else str(msg_id)
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            mark = self._latest.get(name, (0, None))[0]
+        self.command_long(d.MAV_CMD_REQUEST_MESSAGE, (msg_id,), timeout_s, target_component)
+        with self._cond:
+            ok = self._cond.wait_for(lambda: self._latest.get(name, (0, None))[0] > mark,
+                                     max(0.0, deadline - time.monotonic()))
+            if not ok:
+                raise LinkTimeout(f"{name} requested but not received from {self.url} within {timeout_s:g} s")
+            return self._latest[name][1]
+
+    def set_mode(self, mode: str, timeout_s: float = 5.0) -> None:
+        """Switch flight mode (ArduPilot names: GUIDED, LOITER, RTL, LAND, ...) and wait for it."""
+        params, expected = link.mode_request(self._autopilot, self._mav_type, mode)
+        deadline = time.monotonic() + timeout_s
+        self.command_long(self._d.MAV_CMD_DO_SET_MODE, params, timeout_s)
+        self.wait_for(lambda t: t.mode == expected, max(0.1, deadline - time.monotonic()), f"mode {expected}")
+
+    def arm(self, timeout_s: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        self.command_long(self._d.MAV_CMD_COMPONENT_ARM_DISARM, (1,), timeout_s)
+        self.wait_for(lambda t: t.armed, max(0.1, deadline - time.monotonic()), "armed")
+
+    def disarm(self, force: bool = False, timeout_s: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        self.command_long(self._d.MAV_CMD_COMPONENT_ARM_DISARM, (0, 21196 if force else 0), timeout_s)
+        self.wait_for(lambda t: not t.armed, max(0.1, deadline - time.monotonic()), "disarmed")
+
+    def takeoff(self, alt_m: float, wait: bool = True, timeout_s: float = 30.0) -> Telemetry:
+        """MAV_CMD_NAV_TAKEOFF to ``alt_m`` above home (GUIDED, armed); waits until there if ``wait``.
+
+        (PX4 reads param7 as an altitude above mean sea level: not verified here.)
+        """
+        if not (math.isfinite(alt_m) and alt_m > 0):
+            raise ConfigError(f"takeoff: altitude must be a positive number of metres, got {alt_m!r}")
+        deadline = time.monotonic() + timeout_s
+        self.command_long(self._d.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, NAN, NAN, NAN, alt_m), min(timeout_s, 5.0))
+        if not wait:
+            return self.telemetry()
+        tol = max(self.config.position_tolerance_m, 0.03 * alt_m)
+        return self.wait_for(
+            lambda t: abs(-t.position_ned[2] - alt_m) < tol and abs(t.velocity_ned[2]) < self.config.settle_speed_mps,
+            max(0.1, deadline - time.monotonic()),
+            f"takeoff to {alt_m:g} m",
+        )
+
+    def land(self, wait: bool = False, timeout_s: float = 120.0) -> None:
+        """Land where it is (LAND mode); with ``wait``, until it has disarmed on the ground."""
+        deadline = time.monotonic() + timeout_s
+        self.command_long(self._d.MAV_CMD_NAV_LAND, (0, 0, 0, NAN, NAN, NAN, NAN), min(timeout_s, 5.0))
+        if wait:
+            self.wait_for(lambda t: not t.armed, max(0.1, deadline - time.monotonic()), "landed and disarmed")
+
+    def rtl(self) -> None:
+        """Return to launch (RTL mode)."""
+        self.command_long(self._d.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+
+    # ---- setpoints ------------------------------------------------------------------------------
+
+    def _setpoint(self, frame: int, mask: int, pos: tuple[float, float, float], vel: tuple[float, float, float],
+                  yaw: float, yaw_rate: float) -> None:
+        values = [*pos, *vel, yaw, yaw_rate]
+        if not all(math.isfinite(x) for x in values):
+            raise ConfigError(f"setpoint: values must be finite, got {values}")
+        boot_ms = int(max(0.0, self.telemetry().time_s if self._pos is not None else 0.0) * 1000) & 0xFFFFFFFF
+        self._send(
+            "set_position_target_local_ned_send", boot_ms, self.target_system, self.target_component, frame, mask,
+            *pos, *vel, 0.0, 0.0, 0.0, yaw, yaw_rate,
+        )
+
+    def send_velocity_body(self, vx: float, vy: float, vz: float, yaw_rate: float = 0.0) -> None:
+        """Velocity in the body frame (forward, right, down; m/s) and yaw rate (rad/s, positive
+        clockwise seen from above). Lapses after 3 s on ArduPilot: keep sending."""
+        self._setpoint(self._d.MAV_FRAME_BODY_OFFSET_NED, link.TYPE_MASK_VELOCITY_YAW_RATE, (0.0, 0.0, 0.0),
+                       (vx, vy, vz), 0.0, yaw_rate)
+
+    def send_velocity_ned(self, vn: float, ve: float, vd: float, yaw_rate: float = 0.0) -> None:
+        """Velocity in local NED (m/s) and yaw rate (rad/s)."""
+        self._setpoint(self._d.MAV_FRAME_LOCAL_NED, link.TYPE_MASK_VELOCITY_YAW_RATE, (0.0, 0.0, 0.0),
+                       (vn, ve, vd), 0.0, yaw_rate)
+
+    def send_position_ned(self, position: np.ndarray, yaw: float | None = None) -> None:
+        """One position setpoint (shape (3,), local NED). With ``yaw`` None, the heading is kept."""
+        p = np.asarray(position, dtype=float).reshape(3)
+        if yaw is None:
+            yaw = self.telemetry().yaw
+            yaw = 0.0 if math.isnan(yaw) else yaw
+        self._setpoint(self._d.MAV_FRAME_LOCAL_NED, link.TYPE_MASK_POSITION_YAW, (p[0], p[1], p[2]),
+                       (0.0, 0.0, 0.0), geometry.wrap_angle(yaw), 0.0)
+
+    def hover(self) -> None:
+        """Stop: zero velocity, zero yaw rate."""
+        self.send_velocity_ned(0.0, 0.0, 0.0, 0.0)
+
+    def goto_ned(
+        self, position: np.ndarray, yaw: float | None = None, timeout_s: float = 30.0,
+        tolerance_m: float | None = None,
+    ) -> Telemetry:
+        """Fly to ``position`` (shape (3,), local NED) facing ``yaw`` (None: keep the heading) and
+        wait until within tolerance and settled. Re-sends the setpoint (idempotent) while waiting.
+
+        LinkError if the vehicle leaves GUIDED (e.g. a failsafe), LinkTimeout after ``timeout_s``.
+        """
+        c = self.config
+        target = np.asarray(position, dtype=float).reshape(3)
+        if not np.all(np.isfinite(target)):
+            raise ConfigError(f"goto_ned: position must be 3 finite numbers, got {position!r}")
+        if yaw is None:
+            yaw = self.telemetry().yaw
+            yaw = 0.0 if math.isnan(yaw) else yaw
+        yaw = float(geometry.wrap_angle(yaw))
+        tol = c.position_tolerance_m if tolerance_m is None else tolerance_m
+        deadline = time.monotonic() + timeout_s
+        start_mode = self.telemetry().mode
+        next_send = 0.0
+        while True:
+            now = time.monotonic()
+            if now >= next_send:
+                self.send_position_ned(target, yaw)
+                next_send = now + c.setpoint_resend_s / self._time_scale
+            tel = self.telemetry()
+            if tel.mode != start_mode:
+                raise LinkError(f"goto_ned: vehicle left {start_mode} (now {tel.mode}) before arriving")
+            dist = float(np.linalg.norm(tel.position_ned - target))
+            yaw_err = abs(float(geometry.wrap_angle(tel.yaw - yaw)))
+            if dist < tol and yaw_err < c.yaw_tolerance_rad and np.linalg.norm(tel.velocity_ned) < c.settle_speed_mps:
+                return tel
+            if now >= deadline:
+                raise LinkTimeout(
+                    f"goto_ned: {dist:.2f} m and {math.degrees(yaw_err):.1f}° from the target after {timeout_s:g} s"
+                )
+            with self._cond:
+                self._cond.wait(min(0.05, max(0.0, deadline - now)))
+
+    def move_body(
+        self, dx: float, dy: float, dz: float, dyaw: float = 0.0, timeout_s: float = 30.0,
+        tolerance_m: float | None = None,
+    ) -> Telemetry:
+        """Move by (forward, right, down) metres relative to the current position and heading, and
+        turn by ``dyaw``; position-controlled, waits until reached (see :meth:`goto_ned`)."""
+        tel = self.telemetry()
+        if np.any(np.isnan(tel.position_ned)) or math.isnan(tel.yaw):
+            raise LinkError(f"move_body: no position/attitude telemetry from {self.url} yet")
+        target = tel.position_ned + geometry.frd_to_ned(np.array([dx, dy, dz], dtype=float), tel.yaw)
+        return self.goto_ned(target, tel.yaw + dyaw, timeout_s, tolerance_m)
+
+    # ---- gimbal and camera ----------------------------------------------------------------------
+
+    def set_gimbal_pitch(self, pitch_rad: float, wait: bool = True, timeout_s: float = 5.0) -> None:
+        """MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW (gimbal manager v2): pitch (positive up), yaw ahead.
+
+        With ``wait``, until the reported gimbal attitude is within 1° (of the clamped target).
+        """
+        if not math.isfinite(pitch_rad):
+            raise ConfigError(f"gimbal pitch: must be finite, got {pitch_rad!r}")
+        d = self._d
+        deadline = time.monotonic() + timeout_s
+        flags = d.GIMBAL_MANAGER_FLAGS_ROLL_LOCK | d.GIMBAL_MANAGER_FLAGS_PITCH_LOCK
+        self.command_long(d.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
+                          (math.degrees(pitch_rad), 0.0, NAN, NAN, flags, 0, 0), min(timeout_s, 3.0))
+        if wait:
+            lo, hi = self._gimbal_limits
+            goal = min(hi, max(lo, pitch_rad))
+            self.wait_for(lambda t: abs(t.gimbal_pitch - goal) < math.radians(1.0),
+                          max(0.1, deadline - time.monotonic()), f"gimbal pitch {math.degrees(goal):.1f}°")
+
+    def _camera_target(self) -> int:
+        return self._camera_component if self._camera_component is not None else self.target_component
+
+    def camera_info(self, timeout_s: float = 5.0) -> CameraInfo:
+        """CAMERA_INFORMATION (asked with MAV_CMD_REQUEST_MESSAGE)."""
+        m = self.request_message(self._d.MAVLINK_MSG_ID_CAMERA_INFORMATION, timeout_s, self._camera_target())
+        return CameraInfo(
+            vendor=link.text_field(m.vendor_name),
+            model=link.text_field(m.model_name),
+            focal_length_mm=float(m.focal_length),
+            sensor_width_mm=float(m.sensor_size_h),
+            sensor_height_mm=float(m.sensor_size_v),
+            width=int(m.resolution_h),
+            height=int(m.resolution_v),
+            flags=int(m.flags),
+        )
+
+    def video_stream_uri(self, timeout_s: float = 5.0) -> str:
+        """The camera's video stream URI from VIDEO_STREAM_INFORMATION."""
+        m = self.request_message(self._d.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION, timeout_s, self._camera_target())
+        return link.text_field(m.uri)
+
+    def set_zoom_range(self, percent: float) -> None:
+        """MAV_CMD_SET_CAMERA_ZOOM, ZOOM_TYPE_RANGE: 0 = widest, 100 = longest focal length."""
+        self.command_long(self._d.MAV_CMD_SET_CAMERA_ZOOM, (self._d.ZOOM_TYPE_RANGE, percent),
+                          target_component=self._camera_target())
+
+    def capture_still(self, timeout_s: float = 10.0) -> str:
+        """MAV_CMD_IMAGE_START_CAPTURE (one image); waits for CAMERA_IMAGE_CAPTURED, returns file_url."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            mark = len(self._captured)
+        self._capture_seq += 1
+        self.command_long(self._d.MAV_CMD_IMAGE_START_CAPTURE, (0, 0, 1, self._capture_seq),
+                          min(timeout_s, 5.0), self._camera_target())
+        with self._cond:
+            if not self._cond.wait_for(lambda: len(self._captured) > mark, max(0.0, deadline - time.monotonic())):
+                raise LinkTimeout(f"no CAMERA_IMAGE_CAPTURED from {self.url} within {timeout_s:g} s")
+            msg = self._captured[mark]
+        if msg.capture_result != 1:
+            raise CameraError(f"capture failed on the vehicle (image {msg.image_index}); see its STATUSTEXT")
+        url = link.text_field(msg.file_url)
+        if not url:
+            raise CameraError(f"CAMERA_IMAGE_CAPTURED {msg.image_index} carries no file_url")
+        return url

@@ -1,0 +1,351 @@
+"""The simulated vehicle process: autopilot (MAVLink over UDP) + camera service + ground-truth channel.
+
+``rephoto sim serve --site indoor --lighting dusk --mavlink udpin:127.0.0.1:14550`` (or
+``python -m rephoto.sim.serve ...``) prints one line when everything listens::
+
+    READY mavlink=udpin:127.0.0.1:14550 connect=udpout:127.0.0.1:14550 camera=http://127.0.0.1:8554 \
+stream=http://127.0.0.1:8554/stream.mjpg truth=http://127.0.0.1:8555
+
+(``none`` for a part that is off) and runs until SIGTERM/SIGINT. ``connect`` is the URL a ground
+station passes to ``Drone.connect``. :func:`serve_in_subprocess` starts one for tests and benchmarks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import json
+import logging
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+from rephoto.drone import link
+from rephoto.errors import ConfigError, LinkError, LinkTimeout, RephotoError
+from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock
+from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig, WindConfig
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """Everything the vehicle process needs. ``fence=None`` takes the site's bounds box."""
+
+    site: str = "indoor"
+    lighting: str = "noon"
+    changes: tuple[str, ...] = ()
+    wind: WindConfig = field(default_factory=WindConfig)
+    mavlink: str = "udpin:127.0.0.1:14550"  # port 0: any free port (see the READY line)
+    camera: bool = True
+    camera_port: int = 0
+    camera_width: int = 640
+    camera_height: int = 480
+    camera_fps: float = 10.0
+    truth: bool = True
+    truth_port: int = 0
+    speedup: float = 1.0
+    lockstep: bool = False
+    seed: int = 0
+    start_ned: tuple[float, float, float] | None = None  # None: the site's home
+    start_yaw: float = 0.0
+    fence: Fence | None = None
+    # Std of the position-estimate wander (m). None: by site, 0.05 indoors (optical flow / beacons),
+    # 0.3 outdoors (GNSS without RTK). Overrides vehicle.nav_drift_m.
+    nav_drift_m: float | None = None
+    camera_hfov_deg: float = 70.0
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> ServeConfig:
+        try:
+            d = json.loads(text)
+            d["changes"] = tuple(d.get("changes", ()))
+            d["wind"] = WindConfig(**d.get("wind", {}))
+            if d.get("start_ned") is not None:
+                d["start_ned"] = tuple(d["start_ned"])
+            if d.get("fence") is not None:
+                f = d["fence"]
+                d["fence"] = Fence(**{**f, "min_ned": tuple(f["min_ned"]), "max_ned": tuple(f["max_ned"])})
+            d["vehicle"] = VehicleConfig(**d.get("vehicle", {}))
+            ap = dict(d.get("autopilot", {}))
+            if "default_streams" in ap:
+                ap["default_streams"] = tuple((str(n), float(h)) for n, h in ap["default_streams"])
+            d["autopilot"] = AutopilotConfig(**ap)
+            return cls(**d)
+        except (ValueError, TypeError, KeyError) as e:
+            raise ConfigError(f"--config-json: not a ServeConfig: {e}") from e
+
+
+@dataclass(frozen=True)
+class ReadyInfo:
+    """What a running vehicle process listens on (``""`` where a part is off)."""
+
+    mavlink: str
+    connect: str
+    camera: str
+    stream: str
+    truth: str
+
+    def line(self) -> str:
+        return "READY " + " ".join(f"{k}={v or 'none'}" for k, v in asdict(self).items())
+
+    @classmethod
+    def parse(cls, line: str) -> ReadyInfo:
+        parts = dict(p.split("=", 1) for p in line.split()[1:] if "=" in p)
+        names = [f.name for f in fields(cls)]
+        return cls(**{n: "" if parts.get(n, "none") == "none" else parts[n] for n in names})
+
+
+def _site_defaults(config: ServeConfig) -> tuple[Fence, tuple[float, float, float], float]:
+    """Fence, start position and nav drift: from the config, else from the site (bounds, home, indoor)."""
+    start, fence, drift = config.start_ned, config.fence, config.nav_drift_m
+    if fence is None or start is None or drift is None:
+        from rephoto.sim.sites import get_site
+
+        site = get_site(config.site)
+        if fence is None:
+            fence = Fence(tuple(site.bounds_min), tuple(site.bounds_max))
+        if start is None:
+            start = tuple(site.home_ned)
+        if drift is None:
+            drift = 0.05 if site.indoor else 0.3
+    return fence, (float(start[0]), float(start[1]), float(start[2])), float(drift)
+
+
+def serve(
+    config: ServeConfig,
+    stop_event: threading.Event | None = None,
+    on_ready: Callable[[ReadyInfo], None] | None = None,
+) -> ReadyInfo:
+    """Run the vehicle until ``stop_event`` is set; ``on_ready`` is called once all listens.
+
+    Returns the ReadyInfo after a clean shutdown.
+    """
+    stop_event = stop_event or threading.Event()
+    fence, start, drift = _site_defaults(config)
+    vehicle = Vehicle(
+        replace(config.vehicle, initial_yaw=config.start_yaw, nav_drift_m=drift),
+        fence=fence, wind=config.wind, seed=config.seed, start_ned=start,
+    )
+    clock = SimClock(config.speedup, config.lockstep)
+    server = link.UdpServerLink(config.mavlink, config.autopilot.system_id, config.autopilot.component_id)
+    camera = None
+    truth = None
+    try:
+        autopilot = Autopilot(vehicle, server, clock, None, config.autopilot)
+        if config.camera:
+            from rephoto.sim.camera_service import CameraConfig, CameraService
+
+            cam_cfg = CameraConfig(
+                site=config.site, lighting=config.lighting, changes=config.changes, width=config.camera_width,
+                height=config.camera_height, hfov_deg=config.camera_hfov_deg, fps=config.camera_fps,
+                port=config.camera_port, seed=config.seed,
+            )
+            camera = CameraService(cam_cfg, lambda: autopilot.snapshot().camera_pose())
+            camera.start()
+            autopilot.camera = camera
+        if config.truth:
+            from rephoto.sim.truth import TruthServer
+
+            def teleport(p: np.ndarray, yaw: float | None, pitch: float | None) -> None:
+                autopilot.call_in_loop(lambda: vehicle.teleport(p, yaw, pitch))
+
+            def still(index: int) -> Any:
+                assert camera is not None
+                t = camera.truth_for_still(index)
+                return t.pose, t.intrinsics
+
+            truth = TruthServer(autopilot.snapshot, port=config.truth_port, teleport_fn=teleport,
+                                still_fn=still if camera is not None else None)
+            truth.start()
+        info = ReadyInfo(
+            mavlink=server.url,
+            connect=link.peer_url(server.url),
+            camera=camera.url if camera is not None else "",
+            stream=camera.stream_url if camera is not None else "",
+            truth=truth.url if truth is not None else "",
+        )
+        logger.info("vehicle ready: %s", info.line())
+        if on_ready is not None:
+            on_ready(info)
+        autopilot.run(stop_event)
+        return info
+    finally:
+        if truth is not None:
+            truth.stop()
+        if camera is not None:
+            camera.stop()
+        server.close()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rephoto sim serve", description="Run the simulated vehicle until stopped.")
+    p.add_argument("--site", default=ServeConfig.site)
+    p.add_argument("--lighting", default=ServeConfig.lighting)
+    p.add_argument("--changes", nargs="*", default=[], help="scene-change specs")
+    p.add_argument("--wind", default="", help="SPEED[@FROM_DEG][~GUST], m/s and degrees, e.g. 3@270~1")
+    p.add_argument("--mavlink", default=ServeConfig.mavlink, help="udpin:HOST:PORT (port 0: any free port)")
+    p.add_argument("--camera-port", type=int, default=0)
+    p.add_argument("--truth-port", type=int, default=0)
+    p.add_argument("--no-camera", action="store_true")
+    p.add_argument("--no-truth", action="store_true")
+    p.add_argument("--speedup", type=float, default=1.0, help="sim time per wall second (SITL's --speedup)")
+    p.add_argument("--lockstep", action="store_true", help="fixed-step physics as fast as allowed (speedup = cap)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--nav-drift", type=float, default=None,
+                   help="std (m) of the position-estimate wander (default: 0.05 indoors, 0.3 outdoors)")
+    p.add_argument("--no-gcs-failsafe", action="store_true", help="FS_GCS_ENABLE=0")
+    p.add_argument("--gcs-failsafe-timeout", type=float, default=VehicleConfig.gcs_failsafe_timeout_s)
+    p.add_argument("--config-json", default=None, help=argparse.SUPPRESS)
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> ServeConfig:
+    if args.config_json:
+        return ServeConfig.from_json(args.config_json)
+    vehicle = replace(
+        VehicleConfig(), gcs_failsafe=not args.no_gcs_failsafe, gcs_failsafe_timeout_s=args.gcs_failsafe_timeout
+    )
+    link.parse_udp_url(args.mavlink)
+    for name in ("camera_port", "truth_port"):
+        if not 0 <= getattr(args, name) <= 65535:
+            raise ConfigError(f"--{name.replace('_', '-')}: not a port: {getattr(args, name)}")
+    if args.nav_drift is not None and not (math.isfinite(args.nav_drift) and args.nav_drift >= 0):
+        raise ConfigError(f"--nav-drift: must be ≥ 0 metres, got {args.nav_drift}")
+    if not math.isfinite(args.speedup) or args.speedup < 0:
+        raise ConfigError(f"--speedup: must be ≥ 0, got {args.speedup}")
+    return ServeConfig(
+        site=args.site, lighting=args.lighting, changes=tuple(args.changes), wind=WindConfig.parse(args.wind),
+        mavlink=args.mavlink, camera=not args.no_camera, camera_port=args.camera_port, truth=not args.no_truth,
+        truth_port=args.truth_port, speedup=args.speedup, lockstep=args.lockstep, seed=args.seed, vehicle=vehicle,
+        nav_drift_m=args.nav_drift,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Process entry: parse, serve until SIGTERM/SIGINT, exit 0; a bad input prints one line, exits 2."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--"]:
+        argv = argv[1:]
+    args = build_parser().parse_args(argv)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, on_signal)
+
+    def ready(info: ReadyInfo) -> None:
+        sys.stdout.write(info.line() + "\n")
+        sys.stdout.flush()
+
+    try:
+        serve(config_from_args(args), stop, ready)
+    except RephotoError as e:
+        sys.stderr.write(f"error: {e}\n")
+        return 2
+    return 0
+
+
+# ---- for tests and benchmarks --------------------------------------------------------------
+
+
+class VehicleProcess:
+    """A ``python -m rephoto.sim.serve`` child. Output lines are kept (tail) and logged at DEBUG."""
+
+    def __init__(self, proc: subprocess.Popen[str]) -> None:
+        self.proc = proc
+        self.tail: collections.deque[str] = collections.deque(maxlen=50)
+        self._ready_line: str | None = None
+        self._ready = threading.Event()
+        self._threads = [
+            threading.Thread(target=self._drain, args=(proc.stdout, True), daemon=True, name="vehicle-stdout"),
+            threading.Thread(target=self._drain, args=(proc.stderr, False), daemon=True, name="vehicle-stderr"),
+        ]
+        for t in self._threads:
+            t.start()
+
+    def _drain(self, stream: Any, is_stdout: bool) -> None:
+        for line in stream:
+            line = line.rstrip("\n")
+            if is_stdout and line.startswith("READY ") and self._ready_line is None:
+                self._ready_line = line
+                self._ready.set()
+            else:
+                self.tail.append(line)
+                logger.debug("vehicle: %s", line)
+        if is_stdout:
+            self._ready.set()  # EOF: the process ended
+
+    def wait_ready(self, timeout_s: float) -> ReadyInfo:
+        deadline = time.monotonic() + timeout_s
+        while not self._ready.wait(0.1):
+            if time.monotonic() > deadline:
+                self.stop()
+                raise LinkTimeout(f"vehicle process gave no READY line within {timeout_s:g} s")
+        if self._ready_line is None:
+            self.proc.wait(5)
+            last = self.tail[-1] if self.tail else ""
+            raise LinkError(f"vehicle process exited ({self.proc.returncode}) before READY: {last}")
+        return ReadyInfo.parse(self._ready_line)
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        """SIGTERM, then SIGKILL after ``timeout_s``; returns the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                logger.warning("vehicle process %d ignored SIGTERM: killing it", self.proc.pid)
+                self.proc.kill()
+                self.proc.wait(5)
+        for t in self._threads:
+            t.join(2)
+        return int(self.proc.returncode)
+
+
+def serve_in_subprocess(config: ServeConfig, timeout_s: float = 60.0) -> tuple[VehicleProcess, ReadyInfo]:
+    """Start the vehicle process with ``config`` and wait for READY. The caller must ``.stop()`` it."""
+    env = dict(os.environ)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rephoto.sim.serve", "--config-json", config.to_json()],
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )
+    vp = VehicleProcess(proc)
+    try:
+        return vp, vp.wait_ready(timeout_s)
+    except BaseException:
+        vp.stop()
+        raise
+
+
+@contextlib.contextmanager
+def vehicle_process(config: ServeConfig, timeout_s: float = 60.0) -> Iterator[tuple[VehicleProcess, ReadyInfo]]:
+    """``with vehicle_process(cfg) as (proc, info):`` — always stopped on exit."""
+    vp, info = serve_in_subprocess(config, timeout_s)
+    try:
+        yield vp, info
+    finally:
+        vp.stop()
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    sys.exit(main())
