@@ -1,0 +1,309 @@
+"""Training KADFP: ``train(preset_or_config, out_dir, ...) -> checkpoint path``.
+
+CPU or CUDA, resumable (the checkpoint stores configs, step, optimizer and RNG state; each batch
+is a pure function of (seed, step), so a resumed run continues exactly), a tqdm progress bar and
+a JSONL loss log (``loss_log.jsonl``) beside ``checkpoint.pt``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, default_collate
+from tqdm import tqdm
+
+from rephoto.errors import ConfigError
+from rephoto.stage2.kadfp.checkpoint import read_checkpoint, save_checkpoint
+from rephoto.stage2.kadfp.config import MODEL_PRESETS, ModelConfig, config_from_dict
+from rephoto.stage2.kadfp.data import (
+    DataConfig,
+    PhotoWarpDataset,
+    PosedPair,
+    PosedPairDataset,
+    list_images,
+    megadepth_pairs,
+    strecha_pairs,
+    to_tensors,
+)
+from rephoto.stage2.kadfp.losses import LossConfig, total_loss
+from rephoto.stage2.kadfp.model import KADFP, count_parameters
+from rephoto.stage2.kadfp.warps import WarpConfig
+from rephoto.stage2.keypoints import SiftConfig
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_NAME = "checkpoint.pt"
+LOG_NAME = "loss_log.jsonl"
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    model: ModelConfig = field(default_factory=lambda: MODEL_PRESETS["small"])
+    data: DataConfig = field(default_factory=DataConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    steps: int = 20000
+    batch_size: int = 4
+    lr: float = 4e-4
+    weight_decay: float = 1e-4
+    warmup: int = 500
+    min_lr_fraction: float = 0.05
+    clip_grad: float = 1.0
+    seed: int = 0
+    ckpt_every: int = 500
+    num_workers: int = 0
+    device: str = "auto"  # "auto" | "cpu" | "cuda"
+    amp: bool = True  # bf16 autocast, CUDA only
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["model"] = self.model.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        return config_from_dict(cls, d, "TrainConfig")
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # The smoke test: CPU, 2 steps, 64×64 crops, a model of ~0.2 M parameters.
+    "tiny": TrainConfig(
+        model=MODEL_PRESETS["tiny"],
+        data=DataConfig(
+            crop_hw=(64, 64),
+            max_keypoints=32,
+            warp=WarpConfig(max_shift=0.05, scale_range=(0.9, 1.1), tps_grid=3),
+            sift=SiftConfig(max_keypoints=64),
+        ),
+        steps=2,
+        batch_size=1,
+        warmup=1,
+        ckpt_every=1,
+        amp=False,
+    ),
+    # The shipped CPU-inference model; train it on a GPU (one CPU thread does ~23 s per step).
+    "small": TrainConfig(),
+    # Paper-like sizes (RAFT widths, 12 iterations); needs a GPU.
+    "paper": TrainConfig(
+        model=MODEL_PRESETS["paper"],
+        data=DataConfig(crop_hw=(368, 496)),
+        steps=100000,
+        batch_size=8,
+        lr=2.5e-4,
+        warmup=1000,
+        ckpt_every=2000,
+        num_workers=8,
+    ),
+}
+
+
+def resolve_config(preset_or_config: str | TrainConfig) -> TrainConfig:
+    if isinstance(preset_or_config, TrainConfig):
+        return preset_or_config
+    try:
+        return PRESETS[preset_or_config]
+    except KeyError as e:
+        raise ConfigError(f"unknown training preset {preset_or_config!r}; choose one of {sorted(PRESETS)}") from e
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    """Linear warm-up then cosine decay to ``min_lr_fraction`` of ``lr`` (a pure function of step)."""
+    warm = min(1.0, (step + 1) / max(1, cfg.warmup))
+    prog = min(1.0, step / max(1, cfg.steps))
+    cos = cfg.min_lr_fraction + (1 - cfg.min_lr_fraction) * 0.5 * (1 + math.cos(math.pi * prog))
+    return cfg.lr * warm * cos
+
+
+class MixedDataset(Dataset):
+    """Sample ``i`` (any i ≥ 0) of a shuffled, epoch-wise concatenation of datasets.
+
+    Epoch e visits every item of every dataset once, in a permutation seeded by (seed, e); the
+    item is asked for index ``local + len·e`` so its random warp differs from epoch to epoch.
+    """
+
+    def __init__(self, datasets: Sequence[Dataset], seed: int) -> None:
+        self.datasets = [d for d in datasets if len(d)]  # type: ignore[arg-type]
+        if not self.datasets:
+            raise ConfigError("no training data: every source is empty")
+        self.lens = [len(d) for d in self.datasets]  # type: ignore[arg-type]
+        self.offsets = np.cumsum([0, *self.lens])
+        self.total = int(self.offsets[-1])
+        self.seed = seed
+
+    def __len__(self) -> int:
+        return self.total
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        epoch, r = divmod(int(i), self.total)
+        j = int(np.random.default_rng([self.seed, 4, epoch]).permutation(self.total)[r])
+        k = int(np.searchsorted(self.offsets, j, side="right") - 1)
+        local = j - int(self.offsets[k])
+        return self.datasets[k][local + self.lens[k] * epoch]
+
+
+def build_datasets(
+    data_dirs: Sequence[str | Path], cfg: TrainConfig, posed_pairs: Sequence[PosedPair] = ()
+) -> MixedDataset:
+    """Photos under ``data_dirs`` (warps), plus posed pairs found there and those given.
+
+    Recognised inside a folder: Strecha-style scenes (``images/`` + ``gt_cameras/``) and MegaDepth
+    ``scene_info/*.npz`` (image paths relative to that folder).
+    """
+    photos = list_images(data_dirs) if data_dirs else []
+    pairs = list(posed_pairs)
+    for d in data_dirs:
+        d = Path(d)
+        for cams in sorted(d.rglob("gt_cameras")):
+            if (cams.parent / "images").is_dir():
+                pairs += strecha_pairs(cams.parent)
+        for npz in sorted(d.glob("scene_info/*.npz")):
+            pairs += megadepth_pairs(d, npz)
+    sets: list[Dataset] = []
+    if photos:
+        sets.append(PhotoWarpDataset(photos, cfg.data, cfg.seed))
+    if pairs:
+        sets.append(PosedPairDataset(pairs, cfg.data, cfg.seed))
+    if not sets:
+        raise ConfigError(f"no training images in {[str(d) for d in data_dirs]}: pass photo folders with --data DIR")
+    log.info("training data: %d photos, %d posed pairs", len(photos), len(pairs))
+    return MixedDataset(sets, cfg.seed)
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("TrainConfig.device is 'cuda' but no CUDA device is available")
+    return torch.device(name)
+
+
+def _comparable(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in d.items() if k not in ("steps", "device", "num_workers")}
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop log lines after ``step`` (written after the last checkpoint of an interrupted run)."""
+    if not path.is_file():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+    path.write_text("".join(ln + "\n" for ln in keep))
+
+
+def train_step(
+    model: KADFP, batch: dict[str, Any], cfg: TrainConfig, device: torch.device
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Forward both directions of the warp pairs (and of the posed pairs, if any) and the loss."""
+    w, p = batch["warp"], batch["pose"]
+    B = w["img1"].shape[0]
+    idx = torch.nonzero(p["valid"] > 0).flatten()
+    n_pose = len(idx)
+    img1, img2 = w["img1"], w["img2"]
+    if n_pose:
+        img1 = torch.cat([img1, p["img1"][idx]])
+        img2 = torch.cat([img2, p["img2"][idx]])
+    amp = cfg.amp and device.type == "cuda"
+    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp):
+        out12, out21 = model.forward_both(img1, img2, all_preds=True)
+    p12 = [f.float() for f in out12["flow_preds"]]
+    p21 = [f.float() for f in out21["flow_preds"]]
+    fw, bw = [f[:B] for f in p12], [f[:B] for f in p21]
+    if n_pose:
+        ab, ba = [f[B:] for f in p12], [f[B:] for f in p21]
+        pose = {"F": p["F"][idx], "valid": p["valid"][idx]}
+        return total_loss(fw, bw, w, ab, ba, pose, cfg.loss)
+    return total_loss(fw, bw, w, None, None, None, cfg.loss)
+
+
+def train(
+    preset_or_config: str | TrainConfig,
+    out_dir: str | Path,
+    *,
+    data_dirs: Sequence[str | Path] = (),
+    posed_pairs: Sequence[PosedPair] = (),
+    resume: bool = True,
+    max_steps: int | None = None,
+    progress: bool = True,
+) -> Path:
+    """Train (or resume training) KADFP; returns the path of the latest checkpoint.
+
+    ``max_steps`` stops early at that global step (the LR schedule still follows ``cfg.steps``).
+    """
+    cfg = resolve_config(preset_or_config)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path, log_path = out / CHECKPOINT_NAME, out / LOG_NAME
+    device = _device(cfg.device)
+    end = cfg.steps if max_steps is None else min(cfg.steps, max_steps)
+
+    torch.manual_seed(cfg.seed)
+    model = KADFP(cfg.model).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, eps=1e-8)
+    step = 0
+    if resume and ckpt_path.is_file():
+        blob = read_checkpoint(ckpt_path)
+        if _comparable(blob.get("train_config") or {}) != _comparable(cfg.to_dict()):
+            raise ConfigError(f"{ckpt_path} was trained with a different config; use another --out or resume=False")
+        model.load_state_dict(blob["model"])
+        opt.load_state_dict(blob["optimizer"])
+        step = int(blob["step"])
+        if "torch_rng" in blob["extra"]:
+            torch.set_rng_state(blob["extra"]["torch_rng"])
+        _truncate_log(log_path, step)
+        log.info("resuming %s at step %d", ckpt_path, step)
+    elif log_path.exists():
+        log_path.unlink()
+    (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    log.info("KADFP %s encoder, %d parameters, on %s", cfg.model.encoder.value, count_parameters(model), device)
+    if step >= end:
+        if not ckpt_path.is_file():
+            save_checkpoint(ckpt_path, model, cfg.model, step=step, optimizer=opt, train_config=cfg.to_dict())
+        return ckpt_path
+
+    data = build_datasets(data_dirs, cfg, posed_pairs)
+    loader = DataLoader(
+        data,
+        batch_size=cfg.batch_size,
+        sampler=range(step * cfg.batch_size, end * cfg.batch_size),  # type: ignore[arg-type]
+        num_workers=cfg.num_workers,
+        collate_fn=default_collate,
+        pin_memory=device.type == "cuda",
+    )
+
+    def save(at: int) -> None:
+        extra = {"torch_rng": torch.get_rng_state()}
+        save_checkpoint(ckpt_path, model, cfg.model, step=at, optimizer=opt, train_config=cfg.to_dict(), extra=extra)
+
+    model.train()
+    bar = tqdm(total=end, initial=step, disable=not progress, desc="train kadfp", unit="step")
+    with log_path.open("a") as flog:
+        for batch in loader:
+            t0 = time.perf_counter()
+            lr = lr_at(cfg, step)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            loss, parts = train_step(model, to_tensors(batch, device), cfg, device)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite training loss at step {step}: {parts}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_grad)
+            opt.step()
+            step += 1
+            rec = {"step": step, "lr": lr, **parts, "seconds": round(time.perf_counter() - t0, 4)}
+            flog.write(json.dumps(rec) + "\n")
+            flog.flush()
+            bar.update(1)
+            bar.set_postfix(loss=f"{parts['total']:.3f}")
+            if step % cfg.ckpt_every == 0 or step == end:
+                save(step)
+    bar.close()
+    return ckpt_path

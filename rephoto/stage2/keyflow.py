@@ -1,0 +1,83 @@
+"""Key flow and the keypoints-alignment error E_kpa (paper Eq. 3).
+
+A dense flow target->current is trusted at a target SIFT keypoint p when its end p + f(p) lies
+within ``radius`` px of a current SIFT keypoint c and, if a backward flow is given, the backward
+flow at p + f(p) leads back to within ``fb_threshold`` px of p. The key flow
+row is (x_target, y_target, x_current, y_current) with the current end the matched keypoint c
+(``endpoint="keypoint"``, the paper's definition) or the flow end p + f(p) (``"flow"``). Each
+current keypoint is used at most once (the nearest flow end wins).
+E_kpa = mean ‖X_current − X_target‖ over the key flow: 0 when the two views are aligned.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from rephoto.stage2.flowops import check_flow, sample_flow
+from rephoto.stage2.keypoints import SiftConfig
+
+
+@dataclass(frozen=True, kw_only=True)
+class KeyFlowConfig:
+    radius: float = 2.0  # r: flow end within r px of a current keypoint
+    fb_threshold: float = 1.5  # forward-backward round trip error allowed (px); None-like if <= 0
+    endpoint: str = "keypoint"  # "keypoint" (paper) or "flow"
+    sift: SiftConfig = field(default_factory=SiftConfig)
+
+    def __post_init__(self) -> None:
+        if self.endpoint not in ("keypoint", "flow"):
+            raise ValueError(f"KeyFlowConfig.endpoint must be 'keypoint' or 'flow', got {self.endpoint!r}")
+
+
+def select_key_flow(
+    flow_fw: np.ndarray,
+    kp_target: np.ndarray,
+    kp_current: np.ndarray,
+    cfg: KeyFlowConfig = KeyFlowConfig(),
+    flow_bw: np.ndarray | None = None,
+) -> np.ndarray:
+    """The key flow: N×4 float32 (x_target, y_target, x_current, y_current).
+
+    ``flow_fw`` H×W×2 on the target grid; ``flow_bw`` H'×W'×2 on the current grid (optional);
+    keypoints N×2 (x, y) in each image's own pixels. Target keypoints outside the flow grid and
+    flow ends outside the current image are dropped.
+    """
+    flow_fw = check_flow(flow_fw, "flow_fw")
+    kp_t = np.asarray(kp_target, np.float64).reshape(-1, 2)
+    kp_c = np.asarray(kp_current, np.float64).reshape(-1, 2)
+    empty = np.zeros((0, 4), np.float32)
+    if len(kp_t) == 0 or len(kp_c) == 0:
+        return empty
+    H, W = flow_fw.shape[:2]
+    inside = (kp_t[:, 0] >= 0) & (kp_t[:, 0] <= W - 1) & (kp_t[:, 1] >= 0) & (kp_t[:, 1] <= H - 1)
+    kp_t = kp_t[inside]
+    ends = kp_t + sample_flow(flow_fw, kp_t)
+    dist, nn = cKDTree(kp_c).query(ends, k=1)
+    ok = dist <= cfg.radius
+    if flow_bw is not None and cfg.fb_threshold > 0:
+        flow_bw = check_flow(flow_bw, "flow_bw")
+        h2, w2 = flow_bw.shape[:2]
+        in_cur = (ends[:, 0] >= 0) & (ends[:, 0] <= w2 - 1) & (ends[:, 1] >= 0) & (ends[:, 1] <= h2 - 1)
+        back = ends + sample_flow(flow_bw, ends)
+        ok &= in_cur & (np.linalg.norm(back - kp_t, axis=1) <= cfg.fb_threshold)
+    idx = np.flatnonzero(ok)
+    if len(idx) == 0:
+        return empty
+    # One target keypoint per current keypoint: keep the nearest flow end.
+    order = idx[np.argsort(dist[idx], kind="stable")]
+    _, first = np.unique(nn[order], return_index=True)
+    idx = np.sort(order[first])
+    cur = kp_c[nn[idx]] if cfg.endpoint == "keypoint" else ends[idx]
+    return np.concatenate([kp_t[idx], cur], axis=1).astype(np.float32)
+
+
+def e_kpa(keyflow: np.ndarray) -> float:
+    """Eq. 3: mean distance between the two ends of each key flow (N×4). NaN when N = 0."""
+    kf = np.asarray(keyflow, np.float64).reshape(-1, 4)
+    if len(kf) == 0:
+        return math.nan
+    return float(np.linalg.norm(kf[:, 2:4] - kf[:, 0:2], axis=1).mean())

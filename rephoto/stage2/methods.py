@@ -1,0 +1,220 @@
+"""Dense-flow methods behind one interface: ``kadfp`` (learned), ``dis`` and ``sift`` (baselines).
+
+A ``FlowMethod`` maps (target, current) uint8 RGB images (sizes may differ) to
+``(flow_fw, flow_bw)``: flow_fw H×W×2 on the target grid into the current image's own pixels,
+flow_bw H'×W'×2 on the current grid back into the target's pixels.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+import torch
+
+from rephoto.errors import ConfigError, RephotoError
+from rephoto.stage2.flowops import resize_flow
+from rephoto.stage2.imageio import check_rgb
+from rephoto.stage2.kadfp.checkpoint import load_model
+from rephoto.stage2.kadfp.model import KADFP
+from rephoto.stage2.kadfp.padder import InputPadder
+from rephoto.stage2.keypoints import SiftConfig, detect_and_describe
+from rephoto.stage2.normalize import NormalizeConfig, normalize_gray
+
+log = logging.getLogger(__name__)
+
+METHODS = ("kadfp", "dis", "sift")
+
+
+class AlignmentFailed(RephotoError):
+    """No usable correspondence between the target and the current image (e.g. too few matches)."""
+
+
+class FlowMethod(Protocol):
+    name: str
+
+    def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(flow_fw on target grid H×W×2, flow_bw on current grid H'×W'×2), float32."""
+        ...
+
+
+def _resize_to(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    if img.shape[:2] == hw:
+        return img
+    interp = cv2.INTER_AREA if img.shape[0] > hw[0] else cv2.INTER_LINEAR
+    return cv2.resize(img, (hw[1], hw[0]), interpolation=interp)
+
+
+def _work_size(hw: tuple[int, int], long_side: int | None) -> tuple[int, int]:
+    h, w = hw
+    if long_side is None or max(h, w) <= long_side:
+        return h, w
+    s = long_side / max(h, w)
+    return max(8, round(h * s)), max(8, round(w * s))
+
+
+# ---- DIS --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class DISConfig:
+    preset: str = "medium"  # ultrafast | fast | medium
+    long_side: int | None = 640  # work resolution (long side, px); None = full size
+    normalize: NormalizeConfig = field(default_factory=NormalizeConfig)
+
+
+class DISMethod:
+    """OpenCV DIS optical flow on contrast-normalised grey images, both directions."""
+
+    name = "dis"
+
+    def __init__(self, cfg: DISConfig = DISConfig()) -> None:
+        presets = {
+            "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+            "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+            "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+        }
+        if cfg.preset not in presets:
+            raise ConfigError(f"DISConfig.preset: unknown preset {cfg.preset!r}; choose one of {sorted(presets)}")
+        self.cfg, self._preset = cfg, presets[cfg.preset]
+
+    def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        target, current = check_rgb(target, "target"), check_rgb(current, "current")
+        hw = _work_size(target.shape[:2], self.cfg.long_side)
+        a = normalize_gray(_resize_to(target, hw), self.cfg.normalize)
+        b = normalize_gray(_resize_to(current, hw), self.cfg.normalize)
+        dis = cv2.DISOpticalFlow_create(self._preset)
+        fw = dis.calc(a, b, None)
+        bw = dis.calc(b, a, None)
+        return (
+            resize_flow(fw, target.shape[:2], hw, current.shape[:2]),
+            resize_flow(bw, current.shape[:2], hw, target.shape[:2]),
+        )
+
+
+# ---- SIFT + RANSAC ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class SIFTMatchConfig:
+    ratio: float = 0.8  # Lowe's ratio test
+    ransac_threshold: float = 3.0  # px
+    min_inliers: int = 8
+    sift: SiftConfig = field(default_factory=SiftConfig)
+
+
+class SIFTMethod:
+    """SIFT matches, RANSAC homography, and the homography's dense flow in both directions."""
+
+    name = "sift"
+
+    def __init__(self, cfg: SIFTMatchConfig = SIFTMatchConfig()) -> None:
+        self.cfg = cfg
+
+    def homography(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, int]:
+        """3×3 H with x_current ~ H x_target, and the RANSAC inlier count."""
+        kt, dt = detect_and_describe(target, self.cfg.sift)
+        kc, dc = detect_and_describe(current, self.cfg.sift)
+        if len(kt) < 4 or len(kc) < 4:
+            raise AlignmentFailed(f"sift: too few keypoints (target {len(kt)}, current {len(kc)})")
+        knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(dt, dc, k=2)
+        good = [m[0] for m in knn if len(m) == 2 and m[0].distance < self.cfg.ratio * m[1].distance]
+        if len(good) < self.cfg.min_inliers:
+            raise AlignmentFailed(f"sift: only {len(good)} matches pass the ratio test")
+        src = kt[[m.queryIdx for m in good]]
+        dst = kc[[m.trainIdx for m in good]]
+        Hm, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, self.cfg.ransac_threshold, maxIters=5000)
+        n = int(mask.sum()) if mask is not None else 0
+        if Hm is None or n < self.cfg.min_inliers:
+            raise AlignmentFailed(f"sift: RANSAC found only {n} inliers")
+        return Hm, n
+
+    @staticmethod
+    def _dense(Hm: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+        h, w = hw
+        ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+        p = np.stack([xs, ys, np.ones_like(xs)], axis=-1) @ Hm.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = p[..., :2] / p[..., 2:3]
+        f = q - np.stack([xs, ys], axis=-1)
+        return np.nan_to_num(f, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+
+    def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        target, current = check_rgb(target, "target"), check_rgb(current, "current")
+        Hm, _ = self.homography(target, current)
+        return self._dense(Hm, target.shape[:2]), self._dense(np.linalg.inv(Hm), current.shape[:2])
+
+
+# ---- KADFP ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class KADFPInferenceConfig:
+    long_side: int = 320  # the network runs at this long side; flow is upsampled to full size
+    iters: int | None = None  # GRU iterations (None: the model config's)
+    device: str = "cpu"
+    # torch intra-op threads while running (None: leave as is). One by default: next to the
+    # simulator and other work on a small shared CPU, more threads spin and run several times slower.
+    threads: int | None = 1
+
+
+class KADFPMethod:
+    """The learned dense flow. Build from a checkpoint (``from_checkpoint``) or a model in memory."""
+
+    name = "kadfp"
+
+    def __init__(self, model: KADFP, cfg: KADFPInferenceConfig = KADFPInferenceConfig()) -> None:
+        self.model, self.cfg = model.eval(), cfg
+        self.device = torch.device(cfg.device)
+        self.model.to(self.device)
+
+    @classmethod
+    def from_checkpoint(
+        cls, checkpoint: str | Path | None, cfg: KADFPInferenceConfig = KADFPInferenceConfig()
+    ) -> KADFPMethod:
+        """Raises CheckpointError (naming the training command) if missing or corrupt."""
+        model, _ = load_model(checkpoint, device=cfg.device)
+        return cls(model, cfg)
+
+    def flow_small(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Both flows between two same-size uint8 RGB images h×w×3 (h×w×2 each, float32)."""
+        x = torch.from_numpy(np.stack([a, b])).permute(0, 3, 1, 2).float().div_(255.0).to(self.device)
+        padder = InputPadder(x.shape)
+        (x,) = padder.pad_tensors(x)
+        x1, x2 = x[:1], x[1:]
+        prev = torch.get_num_threads()
+        if self.cfg.threads:
+            torch.set_num_threads(self.cfg.threads)
+        try:
+            with torch.inference_mode():
+                fw, bw = self.model.forward_both(x1, x2, iters=self.cfg.iters, all_preds=False)
+        finally:
+            torch.set_num_threads(prev)
+        flow = padder.unpad(torch.cat([fw["flow"], bw["flow"]])).permute(0, 2, 3, 1).cpu().numpy()
+        return flow[0].astype(np.float32), flow[1].astype(np.float32)
+
+    def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        target, current = check_rgb(target, "target"), check_rgb(current, "current")
+        hw = _work_size(target.shape[:2], self.cfg.long_side)
+        fw, bw = self.flow_small(_resize_to(target, hw), _resize_to(current, hw))
+        return (
+            resize_flow(fw, target.shape[:2], hw, current.shape[:2]),
+            resize_flow(bw, current.shape[:2], hw, target.shape[:2]),
+        )
+
+
+def make_method(
+    name: str, checkpoint: str | Path | None = None, kadfp: KADFPInferenceConfig | None = None
+) -> FlowMethod:
+    """``kadfp`` needs a checkpoint (CheckpointError naming the training command otherwise)."""
+    if name == "kadfp":
+        return KADFPMethod.from_checkpoint(checkpoint, kadfp or KADFPInferenceConfig())
+    if name == "dis":
+        return DISMethod()
+    if name == "sift":
+        return SIFTMethod()
+    raise ConfigError(f"unknown alignment method {name!r}; choose one of {', '.join(METHODS)}")

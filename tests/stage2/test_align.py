@@ -1,0 +1,62 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from rephoto.errors import InputFileError
+from rephoto.stage2.align import align_files, overlay_image, read_keyflow_csv
+from rephoto.stage2.kadfp.checkpoint import CheckpointError
+from rephoto.stage2.kadfp.warps import AffineWarp, warp_image
+
+
+def _write(path: Path, img: np.ndarray) -> Path:
+    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    return path
+
+
+def test_align_files_writes_outputs(tmp_path: Path, photo: np.ndarray) -> None:
+    T = AffineWarp(np.array([[1.0, 0.0, 3.0], [0.0, 1.0, 2.0]]))
+    cur, _ = warp_image(photo, T, photo.shape[:2])
+    t = _write(tmp_path / "target.png", photo)
+    c = _write(tmp_path / "current.png", cur)
+    res = align_files(t, c, tmp_path / "out", method="dis")
+    flow = np.load(res.flow_path)
+    assert flow.shape == (256, 256, 2) and flow.dtype == np.float32
+    np.testing.assert_allclose(np.median(flow.reshape(-1, 2), axis=0), (3.0, 2.0), atol=0.3)
+    assert res.keyflow_path.read_text().splitlines()[0] == "x_target,y_target,x_current,y_current"
+    kf = read_keyflow_csv(res.keyflow_path)
+    assert len(kf) == res.n_keyflow > 50
+    summary = json.loads(res.result_path.read_text())
+    assert summary["method"] == "dis" and summary["n_keyflow"] == res.n_keyflow
+    assert summary["e_kpa"] == pytest.approx(np.hypot(3.0, 2.0), abs=0.3)
+    assert summary["seconds"] > 0
+    ov = cv2.imread(str(res.overlay_path))
+    assert ov.shape == (256, 256, 3)
+
+
+def test_overlay_colours(photo: np.ndarray) -> None:
+    kf = np.array([[20.0, 20.0, 60.25, 9.75]])  # current end at (121, 20) on the target grid
+    ov = overlay_image(photo, photo[::2, ::2].copy(), kf)  # current at half size
+    assert ov.shape == photo.shape
+    assert (ov == (255, 0, 0)).all(-1).sum() > 100  # target edges, red
+    assert (ov == (0, 0, 255)).all(-1).sum() > 100  # current edges, blue
+    assert (ov[20, 21:120] == (0, 255, 0)).all()
+    assert not (ov[20, 130:140] == (0, 255, 0)).all()
+
+
+def test_bad_inputs(tmp_path: Path, photo: np.ndarray) -> None:
+    t = _write(tmp_path / "t.png", photo)
+    (tmp_path / "empty.png").write_bytes(b"")
+    (tmp_path / "junk.png").write_bytes(b"this is not an image")
+    with pytest.raises(InputFileError, match=r"empty\.png is empty"):
+        align_files(t, tmp_path / "empty.png", tmp_path / "o", method="dis")
+    with pytest.raises(InputFileError, match=r"junk\.png could not be decoded"):
+        align_files(tmp_path / "junk.png", t, tmp_path / "o", method="dis")
+    with pytest.raises(InputFileError, match=r"nope\.png does not exist"):
+        align_files(t, tmp_path / "nope.png", tmp_path / "o", method="sift")
+    with pytest.raises(CheckpointError, match="rephoto train kadfp"):
+        align_files(t, t, tmp_path / "o")  # default method kadfp, no checkpoint

@@ -1,0 +1,74 @@
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from rephoto.stage2.imageio import read_rgb
+from rephoto.stage2.keyflow import KeyFlowConfig, e_kpa, select_key_flow
+from rephoto.stage2.keypoints import SiftConfig, detect_keypoints
+from rephoto.stage2.normalize import normalize_gray
+
+SHIFT = np.array([4.0, -3.0])
+
+
+def _flow(h: int = 50, w: int = 60, shift: np.ndarray = SHIFT) -> np.ndarray:
+    f = np.zeros((h, w, 2), np.float32)
+    f[...] = shift
+    return f
+
+
+def test_rule_on_known_shift() -> None:
+    kp_t = np.array([[10.0, 10.0], [20.0, 30.0], [40.0, 20.0], [70.0, 5.0]])  # last one off-grid
+    kp_c = np.array([[14.5, 7.0], [24.0, 27.0], [46.0, 17.0]])  # 0.5 px, 0 px, 2 px off
+    cfg = KeyFlowConfig(radius=1.0, fb_threshold=0.0)
+    kf = select_key_flow(_flow(), kp_t, kp_c, cfg)
+    np.testing.assert_allclose(kf, [[10, 10, 14.5, 7], [20, 30, 24, 27]])
+    kf_flow_end = select_key_flow(_flow(), kp_t, kp_c, KeyFlowConfig(radius=1.0, fb_threshold=0.0, endpoint="flow"))
+    np.testing.assert_allclose(kf_flow_end[:, 2:], kp_t[:2] + SHIFT)
+    # a wider radius admits the 2 px one
+    assert len(select_key_flow(_flow(), kp_t, kp_c, KeyFlowConfig(radius=2.5, fb_threshold=0.0))) == 3
+
+
+def test_forward_backward_check_rejects_inconsistent_flow() -> None:
+    kp_t = np.array([[10.0, 10.0], [30.0, 30.0]])
+    kp_c = kp_t + SHIFT
+    bw = _flow(shift=-SHIFT)
+    bw[20:35, 30:40] += 5.0  # the backward flow disagrees around the second point's end
+    cfg = KeyFlowConfig(radius=1.0, fb_threshold=1.0)
+    kf = select_key_flow(_flow(), kp_t, kp_c, cfg, flow_bw=bw)
+    np.testing.assert_allclose(kf[:, :2], kp_t[:1])
+    assert len(select_key_flow(_flow(), kp_t, kp_c, cfg, flow_bw=_flow(shift=-SHIFT))) == 2
+
+
+def test_one_target_per_current_keypoint() -> None:
+    kp_t = np.array([[10.0, 10.0], [10.5, 10.0]])
+    kp_c = np.array([[14.4, 7.0]])
+    kf = select_key_flow(_flow(), kp_t, kp_c, KeyFlowConfig(radius=1.0, fb_threshold=0.0))
+    np.testing.assert_allclose(kf, [[10.5, 10.0, 14.4, 7.0]])
+
+
+def test_e_kpa_known_numbers() -> None:
+    kf = np.array([[0, 0, 3, 4], [10, 10, 10, 11], [5, 5, 5, 5]], np.float32)
+    assert e_kpa(kf) == pytest.approx((5 + 1 + 0) / 3)
+    assert math.isnan(e_kpa(np.zeros((0, 4))))
+    assert e_kpa(select_key_flow(_flow(shift=np.zeros(2)), [[5, 5], [9, 9]], [[5, 5], [9, 9]])) == 0.0
+
+
+def test_contrast_normalisation_recovers_keypoints_at_night(photo: np.ndarray) -> None:
+    night = (photo.astype(np.float32) * 0.08).astype(np.uint8)
+    g = normalize_gray(night)
+    assert g.std() > 4 * night.std()
+    cfg = SiftConfig()
+    sift = cv2.SIFT_create(contrastThreshold=cfg.contrast_threshold)
+    raw = len(sift.detect(cv2.cvtColor(night, cv2.COLOR_RGB2GRAY), None))
+    n_norm = len(detect_keypoints(night, cfg))
+    assert n_norm > 100 and n_norm > 2 * raw
+
+
+def test_real_night_view_yields_keypoints(real_dir: Path) -> None:
+    night = read_rgb(real_dir / "sacre_coeur" / "day_night" / "night.jpg")
+    assert len(detect_keypoints(night)) > 200

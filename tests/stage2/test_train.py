@@ -1,0 +1,103 @@
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from rephoto.errors import ConfigError
+from rephoto.stage2.kadfp.checkpoint import load_model, read_checkpoint
+from rephoto.stage2.kadfp.train import PRESETS, TrainConfig, lr_at, train
+
+
+def test_tiny_training_and_exact_resume(tmp_path: Path, photo_dir: Path) -> None:
+    """The tiny preset trains 2 steps; 1 step + resume to 2 gives bit-identical weights."""
+    b = train("tiny", tmp_path / "b", data_dirs=[photo_dir], progress=False)
+    blob_b = read_checkpoint(b)
+    assert blob_b["step"] == 2 and blob_b["optimizer"] is not None
+    assert TrainConfig.from_dict(blob_b["train_config"]) == PRESETS["tiny"]
+    rows = [json.loads(ln) for ln in (tmp_path / "b" / "loss_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]
+    assert all(r["total"] > 0 and r["bit"] > 0 for r in rows)
+    model, _ = load_model(b)
+    assert model.cfg == PRESETS["tiny"].model
+
+    a = train("tiny", tmp_path / "a", data_dirs=[photo_dir], max_steps=1, progress=False)
+    first = read_checkpoint(a)
+    assert first["step"] == 1
+    assert any(not torch.equal(first["model"][k], blob_b["model"][k]) for k in first["model"])
+    a = train("tiny", tmp_path / "a", data_dirs=[photo_dir], progress=False)
+    blob_a = read_checkpoint(a)
+    assert blob_a["step"] == 2
+    for k in blob_b["model"]:
+        assert torch.equal(blob_a["model"][k], blob_b["model"][k]), k
+    log_a = [json.loads(x)["step"] for x in (tmp_path / "a" / "loss_log.jsonl").read_text().splitlines()]
+    assert log_a == [1, 2]
+    # a different config in the same folder is refused, not silently mixed
+    other = dataclasses.replace(PRESETS["tiny"], lr=1e-3)
+    with pytest.raises(ConfigError, match="different config"):
+        train(other, tmp_path / "a", data_dirs=[photo_dir], progress=False)
+
+
+def test_training_errors(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="unknown training preset"):
+        train("huge", tmp_path)
+    with pytest.raises(ConfigError, match="no training images"):
+        train("tiny", tmp_path / "x", data_dirs=[], progress=False)
+
+
+def test_lr_schedule() -> None:
+    cfg = PRESETS["small"]
+    assert lr_at(cfg, 0) < lr_at(cfg, cfg.warmup) == pytest.approx(cfg.lr, rel=0.01)
+    assert lr_at(cfg, cfg.steps) == pytest.approx(cfg.lr * cfg.min_lr_fraction)
+    assert TrainConfig.from_dict(PRESETS["paper"].to_dict()) == PRESETS["paper"]
+
+
+def test_train_step_uses_posed_pairs() -> None:
+    """A batch mixing a photo-warp sample and a posed pair gives a positive, differentiable SED."""
+    import numpy as np
+    from torch.utils.data import default_collate
+
+    from rephoto import geometry
+    from rephoto.stage2.kadfp.data import PosedPair, PosedPairDataset
+    from rephoto.stage2.kadfp.model import KADFP
+    from rephoto.stage2.kadfp.train import train_step
+
+    cfg = PRESETS["tiny"]
+    K = geometry.Intrinsics.from_hfov(96, 80, 1.0)
+    img = np.random.default_rng(0).integers(0, 255, (80, 96, 3), dtype=np.uint8)
+    pair = PosedPair(img, img, K, K, geometry.Pose.identity(), geometry.Pose(np.eye(3), [-0.5, 0.0, 0.0]))
+    ds = PosedPairDataset([pair], cfg.data, seed=0)
+    batch = default_collate([ds[0], ds[1]])
+    batch["pose"]["valid"][1] = 0.0  # only the first pair counts for SED
+    torch.manual_seed(0)
+    model = KADFP(cfg.model).train()
+    loss, parts = train_step(model, batch, cfg, torch.device("cpu"))
+    assert parts["sed"] > 0 and parts["bit"] > 0
+    loss.backward()
+    assert model.update.flow_head.conv2.weight.grad.abs().sum() > 0
+
+
+@pytest.mark.slow
+def test_tiny_model_fits_one_batch(photo_dir: Path) -> None:
+    """The losses carry a learning signal: 15 Adam steps on one batch cut the loss by > 25 %."""
+    from torch.utils.data import default_collate
+
+    from rephoto.stage2.kadfp.model import KADFP
+    from rephoto.stage2.kadfp.train import build_datasets, train_step
+
+    cfg = PRESETS["tiny"]
+    batch = default_collate([build_datasets([photo_dir], cfg)[0]])
+    torch.manual_seed(0)
+    model = KADFP(cfg.model).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    losses = []
+    for _ in range(15):
+        loss, parts = train_step(model, batch, cfg, torch.device("cpu"))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(parts["total"])
+    assert losses[-1] < 0.75 * losses[0]
