@@ -15,9 +15,13 @@ the texture as it should appear on an upright surface (v = 0 at the top edge).
 
 from __future__ import annotations
 
+import logging
+import os
+import re
 import zlib
 from collections.abc import Callable
 from functools import cache
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -25,6 +29,7 @@ import numpy as np
 from rephoto.errors import ConfigError
 
 RGB = tuple[float, float, float]
+log = logging.getLogger(__name__)
 
 
 def _gray_to_rgb(g: np.ndarray, tint: RGB) -> np.ndarray:
@@ -936,11 +941,44 @@ def _procedural(key_: str) -> np.ndarray:
     return gen(rng) if size is None else gen(rng, size)
 
 
+def cache_dir() -> Path | None:
+    """Where generated textures are kept between processes (``$REPHOTO_CACHE_DIR``, else
+    ``~/.cache/rephoto``), in a folder named after this module's contents so a change to any
+    generator invalidates it. ``REPHOTO_CACHE_DIR=off`` disables the disk cache."""
+    root = os.environ.get("REPHOTO_CACHE_DIR", "")
+    if root.lower() == "off":
+        return None
+    base = Path(root) if root else Path.home() / ".cache" / "rephoto"
+    version = f"{zlib.crc32(Path(__file__).read_bytes()):08x}"
+    return base / "textures" / version
+
+
+def _cached_procedural(key: str) -> np.ndarray:
+    """A procedural texture, from the disk cache when present (lossless PNG, so bit-identical)."""
+    folder = cache_dir()
+    safe = re.fullmatch(r"[a-z]+:\d+(@\d+)?", key) is not None
+    path = folder / (key.replace(":", "_").replace("@", "_") + ".png") if folder and safe else None
+    if path is not None and path.is_file():
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is not None:
+            return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    img = np.ascontiguousarray(_procedural(key), dtype=np.uint8)
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.png")
+            if cv2.imwrite(str(tmp), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
+                tmp.replace(path)
+        except OSError as e:  # a read-only home is fine: generate every time
+            log.debug("texture cache not writable (%s): %s", path, e)
+    return img
+
+
 @cache
 def get_texture(key: str) -> np.ndarray:
     """The texture under ``key`` as uint8 RGB H×W×3 (a fixed key or ``"family:seed"``)."""
     loader = _REGISTRY.get(key)
-    img = loader() if loader is not None else _procedural(key)
+    img = loader() if loader is not None else _cached_procedural(key)
     img = np.ascontiguousarray(img, dtype=np.uint8)
     assert img.ndim == 3 and img.shape[2] == 3, key
     img.setflags(write=False)

@@ -89,3 +89,19 @@ def test_gauge_reading_varies_with_seed():
     faces = [textures.get_texture(f"gauge:{s}@256") for s in range(4)]
     centre = [f[96:160, 96:160].astype(int) for f in faces]
     assert min(np.abs(centre[i] - centre[j]).mean() for i in range(4) for j in range(i + 1, 4)) > 1.0
+
+
+def test_disk_cache_round_trips_bit_identical(tmp_path, monkeypatch):
+    from rephoto.sim import textures
+
+    monkeypatch.setenv("REPHOTO_CACHE_DIR", str(tmp_path))
+    textures.get_texture.cache_clear()
+    first = textures.get_texture("concrete:4242@64").copy()
+    files = list(tmp_path.rglob("concrete_4242_64.png"))
+    assert len(files) == 1
+    textures.get_texture.cache_clear()
+    again = textures.get_texture("concrete:4242@64")
+    assert np.array_equal(first, again)
+    monkeypatch.setenv("REPHOTO_CACHE_DIR", "off")
+    assert textures.cache_dir() is None
+    textures.get_texture.cache_clear()
