@@ -1,0 +1,241 @@
+"""Localization of a photo in a map: retrieval -> local matching -> 2D–3D -> RANSAC PnP + refinement.
+
+``Localizer(map_dir)`` loads the map once. ``localize(image_rgb, K)`` returns a ``LocalizationResult``
+or raises ``LocalizationFailed`` (too few inliers, low inlier ratio, implausible pose) rather than
+returning a wrong pose. ``localize_files`` is what ``rephoto localize`` calls.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from rephoto.errors import InputFileError, LocalizationFailed
+from rephoto.geometry import Intrinsics, Pose
+from rephoto.stage1 import mapstore
+from rephoto.stage1.features import (
+    FeatureConfig,
+    colmap_camera,
+    extract,
+    intrinsics_from_colmap,
+    read_image_rgb,
+    root_sift,
+)
+from rephoto.stage1.mapping import INDEX_FILE, RETRIEVAL_FILE
+from rephoto.stage1.matching import MatchConfig, match_descriptors
+from rephoto.stage1.retrieval import RetrievalIndex
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LocalizeConfig:
+    top_k: int = 8
+    match: MatchConfig = field(default_factory=MatchConfig)
+    ransac_max_error_px: float = 3.0
+    ransac_confidence: float = 0.99999
+    min_inliers: int = 30
+    min_inlier_ratio: float = 0.12
+    max_centre_extent: float = 3.0  # centre within this many map radii of the map's centre
+    features: FeatureConfig | None = None  # None: the map's own feature settings
+    num_threads: int = 2
+    seed: int = 0
+
+
+# "fast": query SIFT from the first octave up (no 2× upsampling): ~4× quicker extraction, still
+# compatible with map descriptors (same SIFT, fewer small-scale features), a lower peak threshold
+# to keep the count up.
+LOCALIZE_PRESETS: dict[str, LocalizeConfig] = {
+    "accurate": LocalizeConfig(),
+    "fast": LocalizeConfig(features=FeatureConfig(first_octave=0, peak_threshold=0.004)),
+}
+
+
+@dataclass(frozen=True)
+class LocalizationResult:
+    """pose: world→camera in the map frame; confidence in [0, 1]."""
+
+    pose: Pose
+    num_inliers: int
+    num_matches: int
+    inlier_ratio: float
+    confidence: float
+    retrieved: list[str]
+    time_s: float
+    map_version: str
+
+    def to_json(self) -> dict:
+        return {
+            "success": True,
+            "R": self.pose.R.tolist(),
+            "t": self.pose.t.tolist(),
+            "center": self.pose.center.tolist(),
+            "num_inliers": self.num_inliers,
+            "num_matches": self.num_matches,
+            "inlier_ratio": self.inlier_ratio,
+            "confidence": self.confidence,
+            "retrieved": self.retrieved,
+            "map_version": self.map_version,
+        }
+
+
+def confidence_from(num_inliers: int, inlier_ratio: float) -> float:
+    """Heuristic in [0, 1]: saturates with the inlier count (≈0.86 at 100) and scales with the ratio."""
+    return float((1.0 - np.exp(-num_inliers / 50.0)) * min(1.0, inlier_ratio / 0.5))
+
+
+class Localizer:
+    """A map version loaded for repeated localization."""
+
+    def __init__(self, map_dir: Path, config: LocalizeConfig | None = None) -> None:
+        self.config = config or LocalizeConfig()
+        self.version_dir = mapstore.resolve(Path(map_dir))
+        self.version = mapstore.version_name(self.version_dir)
+        manifest = mapstore.read_manifest(self.version_dir)
+        fc = manifest.get("config", {}).get("features")
+        self.features_config = self.config.features or (FeatureConfig(**fc) if fc else FeatureConfig())
+        rec = pycolmap.Reconstruction(str(self.version_dir / "sparse"))
+        cam = next(iter(rec.cameras.values()))
+        self.map_camera = cam
+        self.map_intrinsics = intrinsics_from_colmap(cam)
+        path = self.version_dir / INDEX_FILE
+        try:
+            with np.load(path) as z:
+                self.names = [str(n) for n in z["names"]]
+                obs_image = z["obs_image"]
+                self.obs_xy = z["obs_xy"]
+                self.obs_point = z["obs_point"]
+                self.obs_desc = z["obs_desc"]
+                self.points = z["points"]
+                self.poses = z["poses"]
+        except (OSError, KeyError, ValueError) as e:
+            raise InputFileError(f"{path}: unreadable localization index ({e})") from e
+        order = np.argsort(obs_image, kind="stable")
+        self.obs_xy, self.obs_point, self.obs_desc = self.obs_xy[order], self.obs_point[order], self.obs_desc[order]
+        bounds = np.searchsorted(obs_image[order], np.arange(len(self.names) + 1))
+        self._slices = {n: slice(int(bounds[i]), int(bounds[i + 1])) for i, n in enumerate(self.names)}
+        self.retrieval = RetrievalIndex.load(self.version_dir / RETRIEVAL_FILE)
+        centres = np.array([-P[:3, :3].T @ P[:3, 3] for P in self.poses])
+        allp = np.concatenate([centres, self.points])
+        self._centre = np.median(allp, axis=0)
+        self._radius = float(np.percentile(np.linalg.norm(allp - self._centre, axis=1), 95))
+        logger.info("localizer: map %s, %d images, %d points", self.version_dir, len(self.names), len(self.points))
+
+    def _camera_for(self, image_rgb: np.ndarray, K: Intrinsics | None) -> pycolmap.Camera:
+        h, w = image_rgb.shape[:2]
+        if K is not None:
+            if (K.width, K.height) != (w, h):
+                raise InputFileError(f"query intrinsics are {K.width}×{K.height} but the image is {w}×{h}")
+            return colmap_camera(K)
+        if (self.map_camera.width, self.map_camera.height) != (w, h):
+            raise InputFileError(
+                f"query image is {w}×{h} but the map camera is {self.map_camera.width}×{self.map_camera.height}: "
+                "a different camera; pass its intrinsics"
+            )
+        return self.map_camera
+
+    def localize(self, image_rgb: np.ndarray, K: Intrinsics | None = None) -> LocalizationResult:
+        """Pose of an H×W×3 uint8 RGB photo in the map. ``K`` None: the map's own camera."""
+        t0 = time.monotonic()
+        c = self.config
+        camera = self._camera_for(image_rgb, K)
+        f = extract(image_rgb, self.features_config)
+        if len(f) < c.min_inliers:
+            raise LocalizationFailed(f"only {len(f)} features in the query image")
+        qd = root_sift(f.descriptors)
+        retrieved = [n for n, _ in self.retrieval.query(f.descriptors, c.top_k)]
+        pairs = []
+        for n in retrieved:
+            sl = self._slices.get(n)
+            if sl is None or sl.stop - sl.start < 2:
+                continue
+            m = match_descriptors(qd, root_sift(self.obs_desc[sl]), c.match)
+            if len(m):
+                pairs.append(np.stack([m[:, 0], self.obs_point[sl][m[:, 1]]], axis=1))
+        if not pairs:
+            raise LocalizationFailed(f"no matches to the retrieved map images {retrieved}")
+        pm = np.unique(np.concatenate(pairs), axis=0)
+        if len(pm) < c.min_inliers:
+            raise LocalizationFailed(f"only {len(pm)} 2D–3D matches (< {c.min_inliers})")
+        p2d = f.keypoints[pm[:, 0], :2].astype(np.float64)
+        p3d = self.points[pm[:, 1]]
+        est = pycolmap.AbsolutePoseEstimationOptions()
+        est.ransac.max_error = c.ransac_max_error_px
+        est.ransac.confidence = c.ransac_confidence
+        est.ransac.random_seed = c.seed
+        ref = pycolmap.AbsolutePoseRefinementOptions()
+        ref.refine_focal_length = False
+        ref.refine_extra_params = False
+        ans = pycolmap.estimate_and_refine_absolute_pose(p2d, p3d, camera, est, ref)
+        if ans is None:
+            raise LocalizationFailed(f"RANSAC found no pose from {len(pm)} 2D–3D matches")
+        T = ans["cam_from_world"]
+        pose = Pose(np.asarray(T.rotation.matrix()), np.asarray(T.translation))
+        mask = np.asarray(ans["inlier_mask"], dtype=bool)
+        # one query keypoint may match several 3D points: count distinct keypoints
+        n_in = len(np.unique(pm[mask, 0]))
+        ratio = n_in / max(len(np.unique(pm[:, 0])), 1)
+        if n_in < c.min_inliers:
+            raise LocalizationFailed(f"only {n_in} inliers (< {c.min_inliers}) of {len(pm)} matches")
+        if ratio < c.min_inlier_ratio:
+            raise LocalizationFailed(f"inlier ratio {ratio:.2f} (< {c.min_inlier_ratio}) with {n_in} inliers")
+        dist = float(np.linalg.norm(pose.center - self._centre))
+        if dist > c.max_centre_extent * self._radius:
+            raise LocalizationFailed(
+                f"implausible pose: centre {dist:.1f} from the map centre, map radius {self._radius:.1f}"
+            )
+        return LocalizationResult(
+            pose, n_in, len(pm), ratio, confidence_from(n_in, ratio), retrieved, time.monotonic() - t0, self.version
+        )
+
+    def localize_path(self, path: Path, K: Intrinsics | None = None) -> LocalizationResult:
+        """``localize`` on an image file; errors name the file."""
+        path = Path(path)
+        img = read_image_rgb(path)
+        try:
+            return self.localize(img, K)
+        except LocalizationFailed as e:
+            raise LocalizationFailed(f"{path}: {e}") from e
+        except InputFileError as e:
+            raise InputFileError(f"{path}: {e}") from e
+
+
+def localize_files(map_dir: Path, images: list[Path], json_out: Path | None = None,
+                   config: LocalizeConfig | None = None) -> list[dict]:
+    """Localize image files; write (if ``json_out``) and return one dict per image:
+    {"image", "success", "R" (3×3 world→camera), "t" [3], "num_inliers", ...}.
+
+    Unreadable images or ones from a different camera raise InputFileError naming the file before any
+    work; an image that does not localize gets ``success: false`` and an ``error`` message.
+    """
+    images = [Path(p) for p in images]
+    if not images:
+        raise InputFileError("no query images given")
+    loc = Localizer(map_dir, config)
+    cam = loc.map_camera
+    for p in images:  # fail fast on bad input
+        im = read_image_rgb(p)
+        if (im.shape[1], im.shape[0]) != (cam.width, cam.height):
+            raise InputFileError(
+                f"{p}: image is {im.shape[1]}×{im.shape[0]} but the map camera is {cam.width}×{cam.height} "
+                "(a query from a different camera)"
+            )
+    out = []
+    for p in images:
+        try:
+            r = loc.localize_path(p)
+            out.append({"image": str(p), **r.to_json()})
+        except LocalizationFailed as e:
+            logger.warning("%s", e)
+            out.append({"image": str(p), "success": False, "R": None, "t": None, "num_inliers": 0, "error": str(e)})
+    if json_out is not None:
+        json_out = Path(json_out)
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(out, indent=2))
+    return out

@@ -1,0 +1,512 @@
+"""Map building, quality gate, map updates (register new images) and target registration.
+
+``build_map(images_dir, out_dir, config) -> Path`` builds a new version of the map rooted at
+``out_dir`` (see ``mapstore`` for the layout) and returns the version folder. The pipeline:
+read every image (a corrupt one raises InputFileError naming it) -> CLAHE + SIFT (``features``) written
+into a COLMAP database -> pairs (exhaustive for small sets, else sequential + retrieval) matched and
+verified by pycolmap -> incremental mapping with the known intrinsics held fixed -> final global BA ->
+quality gate -> localization and retrieval indices -> publish. A failed build leaves the current
+version untouched.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from rephoto.errors import ConfigError, InputFileError, RephotoError
+from rephoto.geometry import Intrinsics
+from rephoto.stage1 import mapstore
+from rephoto.stage1.features import FeatureConfig, extract, list_images, read_image_rgb
+from rephoto.stage1.retrieval import RetrievalConfig, RetrievalIndex
+
+logger = logging.getLogger(__name__)
+
+INDEX_FILE = "index.npz"
+RETRIEVAL_FILE = "retrieval.npz"
+TARGETS_FILE = "targets.json"
+
+
+class MapQualityError(RephotoError):
+    """The reconstruction failed the quality gate (defined here: errors.py is shared and frozen)."""
+
+
+class MapNeedsRebuild(MapQualityError):
+    """Too few new images registered into the existing map: the site changed too much."""
+
+
+@dataclass(frozen=True)
+class QualityGate:
+    min_registered_ratio: float = 0.8
+    max_mean_reprojection_px: float = 1.5
+    min_mean_track_length: float = 2.3
+    min_points: int = 300
+    min_registered: int = 3
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+    gate: QualityGate = field(default_factory=QualityGate)
+    intrinsics: Intrinsics | None = None  # known camera: fixed PINHOLE, not refined
+    camera_model: str = "SIMPLE_RADIAL"  # used only when intrinsics is None (then refined)
+    exhaustive_max_images: int = 60  # above this: sequential + retrieval pairs
+    sequential_overlap: int = 8
+    retrieval_pairs: int = 12
+    min_images: int = 3
+    two_view_max_error_px: float = 2.0  # verification RANSAC threshold (COLMAP default 4)
+    abs_pose_max_error_px: float = 6.0  # mapper registration threshold (COLMAP default 12)
+    filter_max_reproj_error_px: float = 2.0  # mapper observation filter (COLMAP default 4)
+    final_ba: bool = True
+    final_ba_iterations: int = 200
+    num_threads: int = 2
+    seed: int = 0
+    register_min_ratio: float = 0.5  # map updates: below this fraction of new images -> rebuild
+
+
+def colmap_defaults(intrinsics: Intrinsics | None = None) -> MapConfig:
+    """Plain COLMAP defaults, for comparison: no contrast normalization, estimated SIMPLE_RADIAL
+    intrinsics, COLMAP's thresholds (4 px verification, 12 px registration, 4 px filter), no extra BA.
+    ``intrinsics`` only checks image sizes here; they are not used as a camera."""
+    return MapConfig(
+        features=FeatureConfig(clahe_clip=0.0),
+        intrinsics=None,
+        camera_model="SIMPLE_RADIAL",
+        two_view_max_error_px=4.0,
+        abs_pose_max_error_px=12.0,
+        filter_max_reproj_error_px=4.0,
+        final_ba=False,
+        gate=QualityGate(max_mean_reprojection_px=4.0, min_mean_track_length=2.0),
+    )
+
+
+MAP_PRESETS: dict[str, MapConfig] = {"default": MapConfig(), "colmap_defaults": colmap_defaults()}
+
+
+# ---- helpers --------------------------------------------------------------------------------
+
+
+def _check_images(images_dir: Path, names: list[str], config: MapConfig) -> dict[str, tuple[int, int]]:
+    if len(names) < config.min_images:
+        raise InputFileError(
+            f"{images_dir}: found {len(names)} images, a map needs at least {config.min_images}"
+        )
+    sizes = {}
+    for n in names:
+        im = read_image_rgb(images_dir / n)
+        sizes[n] = (im.shape[1], im.shape[0])
+        K = config.intrinsics
+        if K is not None and sizes[n] != (K.width, K.height):
+            raise InputFileError(
+                f"{images_dir / n}: image is {sizes[n][0]}×{sizes[n][1]} but the camera intrinsics are "
+                f"{K.width}×{K.height} (a different camera?)"
+            )
+    return sizes
+
+
+def _reader_options(config: MapConfig, existing_camera_id: int = -1) -> pycolmap.ImageReaderOptions:
+    o = pycolmap.ImageReaderOptions()
+    K = config.intrinsics
+    if existing_camera_id > 0:
+        o.existing_camera_id = existing_camera_id
+    elif K is not None:
+        o.camera_model = "PINHOLE"
+        o.camera_params = f"{K.fx},{K.fy},{K.cx + 0.5},{K.cy + 0.5}"
+    else:
+        o.camera_model = config.camera_model
+    return o
+
+
+def _extract_into_db(db_path: Path, images_dir: Path, names: list[str], config: MapConfig) -> dict[str, np.ndarray]:
+    """Write keypoints/descriptors of ``names`` (already imported) into the database. Returns descriptors."""
+    out: dict[str, np.ndarray] = {}
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        by_name = {im.name: im.image_id for im in db.read_all_images()}
+        for n in tqdm(names, desc="features", unit="img", leave=False):
+            f = extract(read_image_rgb(images_dir / n), config.features)
+            if len(f) < 20:
+                raise InputFileError(f"{images_dir / n}: only {len(f)} features (blank or blurred image?)")
+            iid = by_name[n]
+            db.write_keypoints(iid, f.keypoints)
+            db.write_descriptors(iid, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, f.descriptors))
+            out[n] = f.descriptors
+    finally:
+        db.close()
+    return out
+
+
+def _matching_options(config: MapConfig) -> tuple[pycolmap.FeatureMatchingOptions, pycolmap.TwoViewGeometryOptions]:
+    m = pycolmap.FeatureMatchingOptions()
+    m.num_threads = config.num_threads
+    m.use_gpu = False
+    v = pycolmap.TwoViewGeometryOptions()
+    v.ransac.max_error = config.two_view_max_error_px
+    v.ransac.random_seed = config.seed
+    return m, v
+
+
+def _match_pairs(db_path: Path, pairs: list[tuple[str, str]], work: Path, config: MapConfig) -> None:
+    pairs_file = work / "pairs.txt"
+    pairs_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    m, v = _matching_options(config)
+    p = pycolmap.ImportedPairingOptions()
+    p.match_list_path = str(pairs_file)
+    pycolmap.match_image_pairs(str(db_path), m, p, v, device=pycolmap.Device.cpu)
+
+
+def _pairs_for(names: list[str], descriptors: dict[str, np.ndarray], config: MapConfig) -> list[tuple[str, str]]:
+    """Sequential neighbours plus retrieval neighbours (for sets too large to match exhaustively)."""
+    pairs: set[tuple[str, str]] = set()
+    for i, a in enumerate(names):
+        for b in names[i + 1 : i + 1 + config.sequential_overlap]:
+            pairs.add((a, b))
+    index = RetrievalIndex.build(descriptors, config.retrieval)
+    for a in names:
+        for b, _ in index.query(descriptors[a], config.retrieval_pairs + 1):
+            if b != a:
+                pairs.add(tuple(sorted((a, b))))
+    return sorted(pairs)
+
+
+def _mapper_options(config: MapConfig) -> pycolmap.IncrementalPipelineOptions:
+    o = pycolmap.IncrementalPipelineOptions()
+    o.num_threads = config.num_threads
+    o.random_seed = config.seed
+    o.multiple_models = False
+    o.min_model_size = config.gate.min_registered
+    fixed = config.intrinsics is not None
+    o.ba_refine_focal_length = not fixed
+    o.ba_refine_extra_params = not fixed
+    o.ba_refine_principal_point = False
+    o.mapper.abs_pose_refine_focal_length = not fixed
+    o.mapper.abs_pose_refine_extra_params = not fixed
+    o.mapper.abs_pose_max_error = config.abs_pose_max_error_px
+    o.mapper.filter_max_reproj_error = config.filter_max_reproj_error_px
+    o.mapper.random_seed = config.seed
+    o.mapper.num_threads = config.num_threads
+    o.triangulation.random_seed = config.seed
+    o.triangulation.merge_max_reproj_error = config.filter_max_reproj_error_px
+    o.triangulation.complete_max_reproj_error = config.filter_max_reproj_error_px
+    return o
+
+
+def _final_ba(rec: pycolmap.Reconstruction, config: MapConfig) -> None:
+    o = pycolmap.BundleAdjustmentOptions()
+    fixed = config.intrinsics is not None
+    o.refine_focal_length = not fixed
+    o.refine_extra_params = not fixed
+    o.refine_principal_point = False
+    o.print_summary = False
+    o.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    o.ceres.solver_options.max_num_iterations = config.final_ba_iterations
+    o.ceres.solver_options.num_threads = config.num_threads
+    pycolmap.bundle_adjustment(rec, o)
+
+
+def quality(rec: pycolmap.Reconstruction, num_images: int) -> dict[str, float]:
+    return {
+        "num_images": num_images,
+        "num_registered": rec.num_reg_images(),
+        "registered_ratio": rec.num_reg_images() / max(num_images, 1),
+        "mean_reprojection_px": float(rec.compute_mean_reprojection_error()),
+        "mean_track_length": float(rec.compute_mean_track_length()),
+        "num_points": rec.num_points3D(),
+    }
+
+
+def check_quality(stats: dict[str, float], gate: QualityGate, where: Path) -> None:
+    """Raise MapQualityError with every failed criterion in one line."""
+    bad = []
+    if stats["num_registered"] < gate.min_registered:
+        bad.append(f"{stats['num_registered']} images registered (< {gate.min_registered})")
+    if stats["registered_ratio"] < gate.min_registered_ratio:
+        bad.append(f"registered ratio {stats['registered_ratio']:.2f} (< {gate.min_registered_ratio})")
+    if stats["mean_reprojection_px"] > gate.max_mean_reprojection_px:
+        bad.append(f"mean reprojection error {stats['mean_reprojection_px']:.2f} px "
+                   f"(> {gate.max_mean_reprojection_px})")
+    if stats["mean_track_length"] < gate.min_mean_track_length:
+        bad.append(f"mean track length {stats['mean_track_length']:.2f} (< {gate.min_mean_track_length})")
+    if stats["num_points"] < gate.min_points:
+        bad.append(f"{stats['num_points']} 3D points (< {gate.min_points})")
+    if bad:
+        raise MapQualityError(f"{where}: map refused by the quality gate: " + "; ".join(bad))
+
+
+def _largest(recs: dict[int, pycolmap.Reconstruction], where: Path) -> pycolmap.Reconstruction:
+    if not recs:
+        raise MapQualityError(
+            f"{where}: no reconstruction: too few overlapping images (or images of different sites)"
+        )
+    return max(recs.values(), key=lambda r: r.num_reg_images())
+
+
+def write_index(rec: pycolmap.Reconstruction, db_path: Path, out_dir: Path, config: MapConfig) -> None:
+    """Write ``index.npz`` (2D–3D observations with descriptors) and ``retrieval.npz``."""
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        reg = sorted(rec.reg_image_ids())
+        names, poses = [], []
+        obs_img, obs_xy, obs_pid, obs_desc = [], [], [], []
+        all_desc: dict[str, np.ndarray] = {}
+        for k, iid in enumerate(reg):
+            im = rec.image(iid)
+            desc = np.asarray(db.read_descriptors(iid).data, dtype=np.uint8)
+            all_desc[im.name] = desc
+            idx = np.asarray(im.get_observation_point2D_idxs(), dtype=np.int64)
+            pts = im.get_observation_points2D()
+            xy = np.array([p.xy for p in pts], dtype=np.float64).reshape(-1, 2)
+            pid = np.array([p.point3D_id for p in pts], dtype=np.int64)
+            names.append(im.name)
+            poses.append(np.asarray(im.cam_from_world().matrix()))
+            obs_img.append(np.full(len(idx), k, dtype=np.int32))
+            obs_xy.append(xy)
+            obs_pid.append(pid)
+            obs_desc.append(desc[idx])
+    finally:
+        db.close()
+    pids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
+    xyz = np.array([rec.point3D(int(p)).xyz for p in pids], dtype=np.float64).reshape(-1, 3)
+    pid_all = np.concatenate(obs_pid)
+    np.savez(
+        out_dir / INDEX_FILE,
+        names=np.array(names),
+        poses=np.stack(poses),
+        obs_image=np.concatenate(obs_img),
+        obs_xy=np.concatenate(obs_xy),
+        obs_point=np.searchsorted(pids, pid_all),
+        obs_desc=np.concatenate(obs_desc),
+        point_ids=pids,
+        points=xyz,
+    )
+    RetrievalIndex.build(all_desc, config.retrieval).save(out_dir / RETRIEVAL_FILE)
+
+
+def _config_json(config: MapConfig) -> dict:
+    d = asdict(config)
+    return d
+
+
+def _write_model(rec: pycolmap.Reconstruction, version: Path) -> None:
+    sparse = version / "sparse"
+    sparse.mkdir(parents=True, exist_ok=True)
+    rec.write(str(sparse))
+
+
+def load_config_intrinsics(manifest: dict) -> Intrinsics | None:
+    k = manifest.get("config", {}).get("intrinsics")
+    return Intrinsics(**k) if k else None
+
+
+# ---- public API -----------------------------------------------------------------------------
+
+
+def build_map(images_dir: Path, out_dir: Path, config: MapConfig | None = None) -> Path:
+    """Build a new map version from every image in ``images_dir``; return the published version folder.
+
+    Raises InputFileError (empty folder, corrupt image, wrong size) or MapQualityError (too few
+    overlapping images, gate failed); the previous current version is untouched in both cases.
+    """
+    config = config or MapConfig()
+    images_dir, out_dir = Path(images_dir), Path(out_dir)
+    t0 = time.monotonic()
+    names = list_images(images_dir)
+    _check_images(images_dir, names, config)
+    pycolmap.set_random_seed(config.seed)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with mapstore.staging(out_dir) as st:
+        img_dir = st / "images"
+        for n in names:
+            mapstore.link_or_copy(images_dir / n, img_dir / n)
+        db_path = st / "database.db"
+        logger.info("map build: %d images from %s", len(names), images_dir)
+        pycolmap.Database.open(str(db_path)).close()  # import_images needs the file to exist
+        pycolmap.import_images(str(db_path), str(img_dir), pycolmap.CameraMode.SINGLE, names,
+                               _reader_options(config))
+        descriptors = _extract_into_db(db_path, img_dir, names, config)
+        if len(names) <= config.exhaustive_max_images:
+            pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+        else:
+            pairs = _pairs_for(names, descriptors, config)
+        logger.info("map build: matching %d pairs", len(pairs))
+        _match_pairs(db_path, pairs, st, config)
+        logger.info("map build: incremental mapping")
+        work = st / "mapper"
+        work.mkdir()
+        recs = pycolmap.incremental_mapping(str(db_path), str(img_dir), str(work), _mapper_options(config))
+        rec = _largest(recs, images_dir)
+        if config.final_ba:
+            _final_ba(rec, config)
+        shutil.rmtree(work, ignore_errors=True)
+        stats = quality(rec, len(names))
+        logger.info("map build: %s", stats)
+        check_quality(stats, config.gate, images_dir)
+        _write_model(rec, st)
+        write_index(rec, db_path, st, config)
+        registered = {rec.image(i).name for i in rec.reg_image_ids()}
+        mapstore.write_json(st / mapstore.MANIFEST, {
+            "kind": "build",
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "source": str(images_dir),
+            "parent": mapstore.current_name(out_dir),
+            "images": names,
+            "unregistered": sorted(set(names) - registered),
+            "quality": stats,
+            "config": _config_json(config),
+            "build_s": time.monotonic() - t0,
+        })
+        return mapstore.publish(out_dir, st)
+
+
+def register_images(map_dir: Path, images: list[Path], config: MapConfig | None = None) -> Path:
+    """Register new images into the current map without a rebuild; publish and return the new version.
+
+    Existing camera poses stay fixed; new images are matched to each other and to their retrieval
+    neighbours in the map, then registered and triangulated by pycolmap's incremental mapper seeded
+    with the existing model. Raises MapNeedsRebuild when fewer than ``register_min_ratio`` of them
+    register (the site changed too much); the current version is untouched then.
+    """
+    config = config or MapConfig()
+    root = Path(map_dir)
+    cur = mapstore.resolve(root)
+    manifest = mapstore.read_manifest(cur)
+    if config.intrinsics is None:
+        config = _with_intrinsics(config, load_config_intrinsics(manifest))
+    images = [Path(p) for p in images]
+    if not images:
+        raise InputFileError(f"{root}: no new images given to register")
+    existing = set(manifest["images"])
+    for p in images:
+        if p.name in existing:
+            raise InputFileError(f"{p}: an image named {p.name} is already in map {cur}")
+        im = read_image_rgb(p)
+        K = config.intrinsics
+        if K is not None and (im.shape[1], im.shape[0]) != (K.width, K.height):
+            raise InputFileError(f"{p}: image is {im.shape[1]}×{im.shape[0]}, the map camera is "
+                                 f"{K.width}×{K.height} (a different camera?)")
+    pycolmap.set_random_seed(config.seed)
+    t0 = time.monotonic()
+    with mapstore.staging(root) as st:
+        mapstore.clone_version(cur, st)
+        for f in (mapstore.MANIFEST, INDEX_FILE, RETRIEVAL_FILE):
+            (st / f).unlink(missing_ok=True)
+        img_dir = st / "images"
+        new = [p.name for p in images]
+        for p in images:
+            mapstore.link_or_copy(p, img_dir / p.name)
+        db_path = st / "database.db"
+        db = pycolmap.Database.open(str(db_path))
+        cam_id = next(iter(db.read_all_cameras())).camera_id
+        db.close()
+        pycolmap.import_images(str(db_path), str(img_dir), pycolmap.CameraMode.SINGLE, new,
+                               _reader_options(config, existing_camera_id=cam_id))
+        descriptors = _extract_into_db(db_path, img_dir, new, config)
+        index = RetrievalIndex.load(cur / RETRIEVAL_FILE)
+        pairs: set[tuple[str, str]] = {(a, b) for i, a in enumerate(new) for b in new[i + 1 :]}
+        for a in new:
+            for b, _ in index.query(descriptors[a], config.retrieval_pairs):
+                pairs.add((a, b))
+        _match_pairs(db_path, sorted(pairs), st, config)
+        opts = _mapper_options(config)
+        opts.fix_existing_frames = True
+        opts.mapper.fix_existing_frames = True
+        work = st / "mapper"
+        work.mkdir()
+        recs = pycolmap.incremental_mapping(str(db_path), str(img_dir), str(work), opts,
+                                            input_path=str(st / "sparse"))
+        rec = _largest(recs, root)
+        shutil.rmtree(work, ignore_errors=True)
+        registered = {rec.image(i).name for i in rec.reg_image_ids()}
+        ok_new = [n for n in new if n in registered]
+        ratio = len(ok_new) / len(new)
+        logger.info("map update: registered %d of %d new images", len(ok_new), len(new))
+        if ratio < config.register_min_ratio:
+            raise MapNeedsRebuild(
+                f"{root}: only {len(ok_new)} of {len(new)} new images registered into {cur.name} "
+                f"(< {config.register_min_ratio:.0%}); the site changed too much, rebuild the map"
+            )
+        all_names = list(manifest["images"]) + new
+        stats = quality(rec, len(all_names))
+        check_quality(stats, config.gate, root)
+        shutil.rmtree(st / "sparse")
+        _write_model(rec, st)
+        write_index(rec, db_path, st, config)
+        mapstore.write_json(st / mapstore.MANIFEST, {
+            **manifest,
+            "kind": "register",
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "parent": cur.name,
+            "images": all_names,
+            "new_images": new,
+            "unregistered": sorted(set(all_names) - registered),
+            "quality": stats,
+            "build_s": time.monotonic() - t0,
+        })
+        return mapstore.publish(root, st)
+
+
+def update_map(
+    map_dir: Path, images: list[Path], config: MapConfig | None = None, rebuild_from: str = "new"
+) -> tuple[Path, str]:
+    """Register ``images`` into the map; when too few register (the site changed), rebuild.
+
+    ``rebuild_from``: "new" rebuilds from ``images`` alone (a fresh survey of the changed site), "all"
+    from the current map's images plus ``images``. A failed rebuild raises and leaves the current
+    version in place. Returns (published version folder, "registered" | "rebuilt").
+    """
+    if rebuild_from not in ("new", "all"):
+        raise ConfigError(f"rebuild_from must be 'new' or 'all', got {rebuild_from!r}")
+    root = Path(map_dir)
+    try:
+        return register_images(root, images, config), "registered"
+    except MapNeedsRebuild as e:
+        logger.warning("%s; rebuilding", e)
+    cur = mapstore.resolve(root)
+    config = config or MapConfig()
+    if config.intrinsics is None:
+        config = _with_intrinsics(config, load_config_intrinsics(mapstore.read_manifest(cur)))
+    src = root / "staging" / f"rebuild-src-{time.time_ns()}"
+    try:
+        for p in images:
+            mapstore.link_or_copy(Path(p), src / Path(p).name)
+        if rebuild_from == "all":
+            for p in (cur / "images").iterdir():
+                if not (src / p.name).exists():
+                    mapstore.link_or_copy(p, src / p.name)
+        return build_map(src, root, config), "rebuilt"
+    finally:
+        shutil.rmtree(src, ignore_errors=True)
+
+
+def _with_intrinsics(config: MapConfig, K: Intrinsics | None) -> MapConfig:
+    from dataclasses import replace
+
+    return replace(config, intrinsics=K)
+
+
+def register_targets(map_dir: Path, targets: dict[str, Path], localizer=None) -> Path:
+    """Localize target photos in the current map version and store their poses in ``targets.json``.
+
+    Every target must localize (LocalizationFailed otherwise, naming the file); returns the JSON path.
+    """
+    from rephoto.stage1.localize import Localizer
+
+    version = mapstore.resolve(Path(map_dir))
+    loc = localizer or Localizer(version)
+    if not targets:
+        raise ConfigError("register_targets: no targets given")
+    path = version / TARGETS_FILE
+    existing = mapstore.read_json(path) if path.is_file() else {}
+    for tid, img_path in targets.items():
+        res = loc.localize_path(Path(img_path))
+        existing[str(tid)] = {**res.to_json(), "image": str(img_path)}
+    mapstore.write_json(path, existing)
+    return path
