@@ -112,6 +112,59 @@ def cmd_drone_land(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- stage 1 --------------------------------------------------------------------------------
+
+
+def _known_intrinsics(text: str | None, images_dir: Path):
+    """``--intrinsics fx,fy,cx,cy``, with the image size read from the first image."""
+    if not text:
+        return None
+    from rephoto.geometry import Intrinsics
+    from rephoto.stage1.features import list_images, read_image_rgb
+
+    fx, fy, cx, cy = parse_floats(text, 4, "--intrinsics")
+    names = list_images(images_dir)
+    if not names:
+        raise ConfigError(f"no images in {images_dir}")
+    h, w = read_image_rgb(images_dir / names[0]).shape[:2]
+    return Intrinsics(fx, fy, cx, cy, w, h)
+
+
+def cmd_map_build(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from rephoto.stage1.mapping import MAP_PRESETS, build_map
+
+    config = MAP_PRESETS[args.preset]
+    known = _known_intrinsics(args.intrinsics, Path(args.images))
+    if known is not None:
+        config = dataclasses.replace(config, intrinsics=known)
+    version = build_map(Path(args.images), Path(args.out), config)
+    print(f"map version {version.name} is current in {args.out}")
+    return 0
+
+
+def cmd_localize(args: argparse.Namespace) -> int:
+    from rephoto.stage1.localize import localize_files
+
+    rows = localize_files(Path(args.map), [Path(p) for p in args.images], Path(args.json) if args.json else None)
+    ok = sum(r["success"] for r in rows)
+    print(f"localized {ok}/{len(rows)} images" + (f"; wrote {args.json}" if args.json else ""))
+    return 0 if ok == len(rows) else 1
+
+
+def cmd_bench_localize(args: argparse.Namespace) -> int:
+    from rephoto.bench import localize
+    from rephoto.bench.common import markdown_table
+
+    if not args.real:
+        raise ConfigError("only --real is implemented so far (the simulator half needs the survey flight)")
+    rows = localize.run_real(Path(args.out), args.scenes, scale=args.scale)
+    print(markdown_table(rows))
+    print(f"results in {args.out}/localize_real.json and .md")
+    return 0
+
+
 # ---- stage 2 --------------------------------------------------------------------------------
 
 
@@ -236,6 +289,17 @@ def build_parser() -> argparse.ArgumentParser:
             sp.add_argument("--offset", required=True, help="forward,right,down in metres")
             sp.add_argument("--yaw-deg", type=float, default=0.0)
 
+    mp = sub.add_parser("map", help="site maps (pycolmap)").add_subparsers(dest="map_command", required=True)
+    mb = add(mp, "build", cmd_map_build, "build a new map version from a folder of photos")
+    mb.add_argument("--images", required=True)
+    mb.add_argument("--out", required=True, help="map folder (versions are kept; CURRENT moves only on success)")
+    mb.add_argument("--intrinsics", default=None, help="known camera fx,fy,cx,cy in pixels (held fixed)")
+    mb.add_argument("--preset", default="default", choices=["default", "colmap_defaults"])
+    lc = add(sub, "localize", cmd_localize, "localize images in a map; JSON with R, t, inliers per image")
+    lc.add_argument("--map", required=True)
+    lc.add_argument("images", nargs="+")
+    lc.add_argument("--json", default=None)
+
     al = add(sub, "align", cmd_align, "dense flow, key flow and E_kpa between a target photo and a current view")
     al.add_argument("target")
     al.add_argument("current")
@@ -269,6 +333,12 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--frames", type=int, default=30)
     br.add_argument("--width", type=int, default=640)
     br.add_argument("--height", type=int, default=480)
+
+    bl = add(bench, "localize", cmd_bench_localize, "localization accuracy against ground truth")
+    bl.add_argument("--real", action="store_true", help="the Strecha scenes in ../shared/data/real")
+    bl.add_argument("--scenes", nargs="*", default=None)
+    bl.add_argument("--scale", type=float, default=1.0, help="image scale for the real scenes")
+    bl.add_argument("--out", default="reports/bench")
 
     demo = add(sub, "demo", cmd_demo, "the demo on the simulator (what `make demo` runs)")
     demo.add_argument("--out", default="reports/demo")
