@@ -66,3 +66,24 @@ def test_json_schema_is_valid_json_and_forbids_unknown_keys():
     text = json.dumps(schema)
     assert "targets" in schema["properties"] and schema["additionalProperties"] is False
     assert json.loads(text)["title"] == "rephoto mission"
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "missions").glob("*.yaml")), ids=lambda p: p.name)
+def test_every_example_mission_validates_with_its_references(path):
+    m = load_mission(path)
+    assert m.targets
+
+
+def test_published_schema_is_current():
+    published = json.loads((REPO / "missions" / "mission.schema.json").read_text())
+    fix = "run: rephoto mission schema --out missions/mission.schema.json"
+    assert published == json.loads(json.dumps(mission_json_schema())), fix
+
+
+def test_changes_with_unknown_names_are_refused_before_flight(tmp_path):
+    text = GOOD.replace("  lighting: dusk\n", "  lighting: dusk\n  changes: [remove:no_such_thing]\n")
+    with pytest.raises(MissionError, match=r"sim.changes: .*no_such_thing"):
+        load_mission(write(tmp_path, text))
