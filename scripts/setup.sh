@@ -3,7 +3,7 @@
 # first, then rephoto itself. Safe to re-run; each step is skipped when already done.
 set -euo pipefail
 VENV=${VENV:-.venv}
-APT_PKGS=(libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri)
+APT_PKGS=(libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri chromium)
 
 missing=()
 for p in "${APT_PKGS[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
