@@ -1,0 +1,55 @@
+"""Ground-truth dense flow between two simulator views, with an occlusion check.
+
+For scoring and benchmarks only: the pipeline never sees simulator ground truth.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rephoto import geometry
+from rephoto.geometry import Intrinsics, Pose
+from rephoto.sim.render import Renderer
+
+# A point counts as visible in b when the depth b sees at its pixel agrees within this tolerance.
+REL_TOL = 0.01
+ABS_TOL_M = 0.02
+
+
+def _slope_slack(depth: np.ndarray) -> np.ndarray:
+    """Depth change over half a pixel on slanted surfaces, capped so jumps at silhouettes don't count."""
+    d = np.where(np.isfinite(depth), depth, 0.0).astype(np.float64)
+    gy, gx = np.gradient(d)
+    g = np.maximum(np.abs(gx), np.abs(gy))
+    return np.where(np.isfinite(depth), 0.6 * np.minimum(g, 0.1 * d), 0.0)
+
+
+def gt_flow(
+    renderer: Renderer, pose_a: Pose, K_a: Intrinsics, pose_b: Pose, K_b: Intrinsics
+) -> tuple[np.ndarray, np.ndarray]:
+    """Flow from view a to view b on a's grid: ``x_b = x_a + flow[y, x]``.
+
+    Returns (flow float32 H_a×W_a×2, valid bool H_a×W_a). A pixel is valid where a sees a surface,
+    the point lands inside image b in front of camera b, and b sees that same point: b's rendered
+    depth at the nearest pixel centre matches the point's depth within 1 % + 2 cm + the surface's
+    depth change over half a pixel. Points hidden in b are invalid.
+    """
+    depth_a, _ = renderer.render_geometry(pose_a, K_a)
+    depth_b, _ = renderer.render_geometry(pose_b, K_b)
+    flow, valid = geometry.flow_from_depth(depth_a, pose_a, K_a, pose_b, K_b)
+    h, w = depth_a.shape
+    ys, xs = np.nonzero(valid)
+    uv_b = np.stack([xs, ys], axis=1) + flow[ys, xs].astype(np.float64)
+    X = geometry.backproject(np.stack([xs, ys], axis=1).astype(np.float64), depth_a[ys, xs], pose_a, K_a)
+    z_b = pose_b.transform(X)[:, 2]
+    u, v = uv_b[:, 0], uv_b[:, 1]
+    inside = (u > -0.5) & (u < K_b.width - 0.5) & (v > -0.5) & (v < K_b.height - 0.5)
+    xb = np.clip(np.rint(uv_b[:, 0]).astype(np.int64), 0, K_b.width - 1)
+    yb = np.clip(np.rint(uv_b[:, 1]).astype(np.int64), 0, K_b.height - 1)
+    d_b = depth_b[yb, xb]
+    tol = REL_TOL * z_b + ABS_TOL_M + _slope_slack(depth_b)[yb, xb]
+    seen = np.abs(d_b - z_b) <= tol  # inf depth never matches
+    ok = np.zeros((h, w), dtype=bool)
+    ok[ys, xs] = inside & seen
+    flow[~ok] = 0.0
+    return flow, ok
