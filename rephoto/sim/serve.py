@@ -258,7 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         serve(config_from_args(args), stop, ready)
     except RephotoError as e:
-        sys.stderr.write(f"error: {e}\n")
+        sys.stderr.write(f"rephoto: error: {e}\n")
         return 2
     return 0
 
