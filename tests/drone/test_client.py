@@ -98,5 +98,5 @@ def test_serve_bad_input_prints_one_line_and_exits_2(args, message):
     )
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], out.stderr
+    assert len(lines) == 1 and lines[0].startswith("rephoto: error:") and message in lines[0], out.stderr
     assert "Traceback" not in out.stderr and "READY" not in out.stdout
