@@ -72,18 +72,7 @@ def _ground(b: SiteBuilder) -> None:
             Material(f"paint:{333 + k % 3}", tile_m=1.0),
             cast_shadow=False,
         )
-    for k, (x, y) in enumerate(((-18.0, -9.0), (2.0, -8.2), (-16.0, 2.0))):
-        b.add_face(
-            f"manhole_{k + 1}",
-            (x, y, -0.005),
-            E,
-            N,
-            (0.9, 0.9),
-            b.mat("manhole"),
-            fit=True,
-            cast_shadow=False,
-            surface=True,
-        )
+    b.manholes([(-18.0, -9.0), (2.0, -8.2), (-16.0, 2.0)])
 
 
 def _hall_a(b: SiteBuilder) -> None:

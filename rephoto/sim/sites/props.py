@@ -286,6 +286,14 @@ class SiteBuilder:
         q = p + np.array([0.0, 0.0, size[2] / 2 + 0.05])
         self.fixtures.append(LightFixture(name, tuple(float(v) for v in q), color, intensity, radius_m))
 
+    def manholes(self, positions: list[tuple[float, float]]) -> None:
+        """Manhole covers flush with the ground, each a named surface (``manhole_1``, ...)."""
+        for k, (x, y) in enumerate(positions):
+            self.add_face(
+                f"manhole_{k + 1}", (x, y, -0.005), E, N, (0.9, 0.9), self.mat("manhole"),
+                fit=True, cast_shadow=False, surface=True,
+            )
+
     def view(self, name: str, description: str, eye, target) -> None:
         self.viewpoints[name] = aim(name, description, eye, target)
 

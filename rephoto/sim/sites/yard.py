@@ -51,18 +51,7 @@ def build() -> Site:
         Material(b.tex("paint"), tile_m=1.0),
         cast_shadow=False,
     )
-    for k, (x, y) in enumerate(((-16.0, 0.5), (-3.0, -2.0), (9.0, 1.0))):
-        b.add_face(
-            f"manhole_{k + 1}",
-            (x, y, -0.005),
-            E,
-            N,
-            (0.9, 0.9),
-            b.mat("manhole"),
-            fit=True,
-            cast_shadow=False,
-            surface=True,
-        )
+    b.manholes([(-16.0, 0.5), (-3.0, -2.0), (9.0, 1.0)])
 
     # ---- the building: body, roof, façade bands cut into panels (each its own texture)
     props.building(
