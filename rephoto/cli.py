@@ -237,6 +237,33 @@ def cmd_bench_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_align(args: argparse.Namespace) -> int:
+    from rephoto.bench import align
+
+    checkpoints = {}
+    for item in args.checkpoint or []:
+        name, sep, path = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--checkpoint: expected NAME=PATH, got {item!r}")
+        checkpoints[name] = Path(path)
+    methods = tuple(args.methods.split(",")) if args.methods else align.DEFAULT_METHODS
+    align.run(Path(args.out), methods=methods, checkpoints=checkpoints, quick=args.quick,
+              real_dir=Path(args.real_dir) if args.real_dir else align.REAL_DIR)
+    print((Path(args.out) / "align.md").read_text())
+    return 0
+
+
+def cmd_sim_pairs(args: argparse.Namespace) -> int:
+    from rephoto.stage2.kadfp.simpairs import SimPairConfig, generate_sim_pairs
+
+    w, h = (int(v) for v in parse_floats(args.size.replace("x", ","), 2, "--size"))
+    cfg = SimPairConfig(sites=tuple(args.sites), max_viewpoints=args.viewpoints,
+                        pairs_per_viewpoint=args.pairs_per_viewpoint, width=w, height=h, seed=args.seed)
+    out = generate_sim_pairs(Path(args.out), cfg, progress=True)
+    print(f"simulator pairs in {out} (train with: rephoto train kadfp --data {out} ...)")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from rephoto import demo
 
@@ -270,6 +297,14 @@ def build_parser() -> argparse.ArgumentParser:
     snap.add_argument("--hfov-deg", type=float, default=70.0)
     snap.add_argument("--zoom", type=float, default=1.0, help="focal length multiplier")
     snap.add_argument("--seed", type=int, default=None, help="sensor-noise seed (none: noise-free)")
+
+    sp = add(sim, "pairs", cmd_sim_pairs, "render posed training pairs (lighting and scene changes) for KADFP")
+    sp.add_argument("--out", required=True)
+    sp.add_argument("--sites", nargs="+", default=["indoor", "yard", "campus"])
+    sp.add_argument("--viewpoints", type=int, default=None, help="first N viewpoints per site (default all)")
+    sp.add_argument("--pairs-per-viewpoint", type=int, default=4)
+    sp.add_argument("--size", default="640x480")
+    sp.add_argument("--seed", type=int, default=0)
 
     drone = sub.add_parser("drone", help="talk to a running vehicle over MAVLink").add_subparsers(
         dest="drone_command", required=True
@@ -339,6 +374,13 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--scenes", nargs="*", default=None)
     bl.add_argument("--scale", type=float, default=1.0, help="image scale for the real scenes")
     bl.add_argument("--out", default="reports/bench")
+
+    ba = add(bench, "align", cmd_bench_align, "dense flow and key flow against ground truth (sim + real photos)")
+    ba.add_argument("--quick", action="store_true")
+    ba.add_argument("--out", default="reports/bench")
+    ba.add_argument("--methods", default=None, help="comma-separated, e.g. dis,sift,kadfp")
+    ba.add_argument("--checkpoint", action="append", help="NAME=PATH for kadfp, kadfp_cnn, kadfp_nokp")
+    ba.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
 
     demo = add(sub, "demo", cmd_demo, "the demo on the simulator (what `make demo` runs)")
     demo.add_argument("--out", default="reports/demo")

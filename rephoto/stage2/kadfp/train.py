@@ -37,6 +37,7 @@ from rephoto.stage2.kadfp.data import (
 )
 from rephoto.stage2.kadfp.losses import LossConfig, total_loss
 from rephoto.stage2.kadfp.model import KADFP, count_parameters
+from rephoto.stage2.kadfp.simpairs import find_sim_pair_dirs, sim_posed_pairs
 from rephoto.stage2.kadfp.warps import WarpConfig
 from rephoto.stage2.keypoints import SiftConfig
 
@@ -155,13 +156,17 @@ def build_datasets(
 ) -> MixedDataset:
     """Photos under ``data_dirs`` (warps), plus posed pairs found there and those given.
 
-    Recognised inside a folder: Strecha-style scenes (``images/`` + ``gt_cameras/``) and MegaDepth
-    ``scene_info/*.npz`` (image paths relative to that folder).
+    Recognised inside a folder: Strecha-style scenes (``images/`` + ``gt_cameras/``), MegaDepth
+    ``scene_info/*.npz`` (image paths relative to that folder) and simulator pair folders
+    (``simpairs.json``, see ``simpairs.generate_sim_pairs``).
     """
     photos = list_images(data_dirs) if data_dirs else []
     pairs = list(posed_pairs)
     for d in data_dirs:
         d = Path(d)
+        for sim in find_sim_pair_dirs(d):  # simulator pairs: posed pairs only, not also photo warps
+            pairs += sim_posed_pairs(sim)
+            photos = [p for p in photos if not p.is_relative_to(sim)]
         for cams in sorted(d.rglob("gt_cameras")):
             if (cams.parent / "images").is_dir():
                 pairs += strecha_pairs(cams.parent)

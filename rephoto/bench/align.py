@@ -1,0 +1,472 @@
+"""`rephoto bench align`: dense flow and key flow accuracy of the Stage 2 methods, and their speed.
+
+Suites (one table row per suite × condition × method; ``align.json`` / ``align.md``):
+
+- ``sim``: simulator pairs (``simpairs.benchmark_config``: noon targets, every lighting preset as the
+  current view, poses ±0.5 m / ±5°, random scene changes) scored against the simulator's
+  ground-truth flow (occlusions and changed regions excluded). Dense: EPE and the fraction of
+  pixels with error > 1 / 3 / 5 px. Key flow: error = distance between the key flow's current end
+  and the ground-truth flow's end at its target start; median and mean over all key flows of the
+  condition, the median key-flow count per pair (``kf_count``) and the median count per pair within
+  1 px of the ground truth (``kf_good``: random flows also land near keypoints, so the raw count
+  alone says little).
+- ``real_synth``: real photos (``../shared/data/real``) with a small synthetic viewpoint change (a
+  mild random affine / thin-plate warp, exact ground-truth flow) and a synthetic lighting change
+  (``none``, ``exposure``: gamma/exposure/colour, ``night``: dark, tinted, a local lamp, noise).
+- ``strecha``: real pairs with ground-truth poses (Strecha fountain-P11, Herz-Jesus-P8, entry-P10,
+  neighbouring images): Sampson error of the key flow under the true F.
+- ``curve``: accuracy against time over the work resolution (DIS, KADFP) and GRU iterations
+  (KADFP) on the simulator's dusk and night pairs.
+
+Methods: ``zero`` (identity flow, a reference), ``dis``, ``sift``, and KADFP checkpoints:
+``kadfp`` (the shipped configuration), ``kadfp_cnn`` (CNN feature encoder), ``kadfp_nokp`` (trained
+without the keypoint loss). A KADFP method without a checkpoint is reported as one "skipped" row.
+``seconds`` is the median wall-clock time of ``align_images`` per pair (flow both ways, SIFT
+keypoints in both images, key-flow selection). A method that raises ``AlignmentFailed`` on a pair
+counts in ``failed`` and adds no dense error and zero key flows for that pair.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from rephoto import geometry
+from rephoto.bench.common import markdown_table, write_results
+from rephoto.errors import ConfigError, RephotoError
+from rephoto.stage2.align import KeyFlowResult, align_images
+from rephoto.stage2.flowops import sample_flow
+from rephoto.stage2.imageio import read_rgb
+from rephoto.stage2.kadfp.checkpoint import TRAIN_HINT
+from rephoto.stage2.kadfp.data import strecha_pairs
+from rephoto.stage2.kadfp.simpairs import (
+    SimPairConfig,
+    benchmark_config,
+    generate_sim_pairs,
+    load_gt_flow,
+    load_sim_pairs,
+)
+from rephoto.stage2.kadfp.warps import WarpConfig, dense_flows, random_warp, warp_image
+from rephoto.stage2.keyflow import KeyFlowConfig
+from rephoto.stage2.methods import (
+    AlignmentFailed,
+    DISConfig,
+    DISMethod,
+    FlowMethod,
+    KADFPInferenceConfig,
+    KADFPMethod,
+    make_method,
+)
+
+log = logging.getLogger(__name__)
+
+COMMAND = "rephoto bench align"
+REAL_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
+KADFP_VARIANTS = {
+    "kadfp": "Twins encoder, all losses (shipped)",
+    "kadfp_cnn": "CNN feature encoder",
+    "kadfp_nokp": "no keypoint loss",
+}
+DEFAULT_METHODS = ("dis", "sift", "kadfp", "kadfp_cnn", "kadfp_nokp")
+COLUMNS = (
+    "suite", "condition", "method", "config", "pairs", "failed", "epe_px", "out1", "out3", "out5",
+    "kf_median_px", "kf_mean_px", "kf_count", "kf_good", "sampson_median_px", "seconds", "note",
+)
+REAL_LIGHTINGS = ("none", "exposure", "night")
+# Targets from the issue.
+TARGET_KF_MEDIAN_PX = 0.5
+TARGET_KF_COUNT = 200
+TARGET_SECONDS = 0.5
+GOOD_KF_PX = 1.0  # kf_good: key flows per pair within this of the ground truth
+# A small synthetic viewpoint change: ±3° rotation, ±7 % scale, ±4 % shift, mild bending.
+SMALL_VIEW_CHANGE = WarpConfig(
+    p_tps=0.5, max_rotation=0.05, scale_range=(0.93, 1.07), max_aniso=0.02, max_shear=0.02, max_shift=0.04,
+    tps_grid=3, tps_jitter=0.01,
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class AlignBenchConfig:
+    sim: SimPairConfig = field(default_factory=lambda: benchmark_config(quick=False))
+    real_photos: int = 13  # real photos for the synthetic suite (0: skip the suite)
+    real_long_side: int = 640
+    real_lightings: tuple[str, ...] = REAL_LIGHTINGS
+    real_warp: WarpConfig = field(default_factory=lambda: SMALL_VIEW_CHANGE)
+    strecha_pairs_per_scene: int = 9  # neighbouring pairs per Strecha scene (0: skip the suite)
+    strecha_long_side: int = 640
+    curve_long_sides: tuple[int, ...] = (160, 320, 480, 640)
+    curve_iters: tuple[int, ...] = (4, 8, 12)  # KADFP GRU iterations for the curve
+    keyflow: KeyFlowConfig = field(default_factory=KeyFlowConfig)
+    seed: int = 0
+
+
+BENCH_PRESETS: dict[str, AlignBenchConfig] = {
+    "full": AlignBenchConfig(),
+    # about 3 minutes on 2 shared CPU cores (first run; the simulator pairs are cached after it)
+    "quick": AlignBenchConfig(
+        sim=benchmark_config(quick=True),
+        real_photos=4,
+        real_long_side=480,
+        strecha_pairs_per_scene=1,
+        strecha_long_side=512,
+        curve_long_sides=(160, 320),
+        curve_iters=(4, 8),
+    ),
+}
+
+
+# ---- methods ----------------------------------------------------------------------------------
+
+
+class ZeroFlow:
+    """The identity flow: what alignment scores when nothing is estimated (a reference row)."""
+
+    name = "zero"
+
+    def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (
+            np.zeros((*target.shape[:2], 2), np.float32),
+            np.zeros((*current.shape[:2], 2), np.float32),
+        )
+
+
+def _make(
+    name: str, checkpoints: dict[str, Path], kadfp_cfg: KADFPInferenceConfig | None = None
+) -> FlowMethod | str:
+    """The method, or a one-line reason it is skipped."""
+    if name == "zero":
+        return ZeroFlow()
+    if name in KADFP_VARIANTS:
+        ckpt = checkpoints.get(name)
+        if ckpt is None or not Path(ckpt).is_file():
+            return f"skipped: no checkpoint (train with `{TRAIN_HINT}`)"
+        try:
+            return KADFPMethod.from_checkpoint(ckpt, kadfp_cfg or KADFPInferenceConfig())
+        except RephotoError as e:
+            return f"skipped: {e}"
+    return make_method(name)  # ConfigError on an unknown name
+
+
+# ---- scoring ----------------------------------------------------------------------------------
+
+
+def dense_errors(flow: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict[str, float]:
+    """EPE and 1/3/5 px outlier fractions of ``flow`` (H×W×2) against ``gt`` over ``valid`` (H×W)."""
+    e = np.linalg.norm(flow[valid].astype(np.float64) - gt[valid], axis=1)
+    if len(e) == 0:
+        return {"epe_px": math.nan, "out1": math.nan, "out3": math.nan, "out5": math.nan}
+    return {"epe_px": float(e.mean()), "out1": float((e > 1).mean()), "out3": float((e > 3).mean()),
+            "out5": float((e > 5).mean())}
+
+
+def keyflow_errors(keyflow: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per key flow (N×4): ‖current end − (target start + GT flow at the start)‖, for the key flows
+    whose four neighbouring GT pixels are all valid (bilinear GT). Returns M ≤ N errors (px)."""
+    kf = np.asarray(keyflow, np.float64).reshape(-1, 4)
+    if len(kf) == 0:
+        return np.zeros(0)
+    h, w = valid.shape
+    x0 = np.clip(np.floor(kf[:, 0]).astype(int), 0, w - 1)
+    y0 = np.clip(np.floor(kf[:, 1]).astype(int), 0, h - 1)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    ok = valid[y0, x0] & valid[y0, x1] & valid[y1, x0] & valid[y1, x1]
+    ends = kf[ok, :2] + sample_flow(gt, kf[ok, :2])
+    return np.linalg.norm(kf[ok, 2:4] - ends, axis=1)
+
+
+def _align(
+    method: FlowMethod, target: np.ndarray, current: np.ndarray, cfg: KeyFlowConfig
+) -> tuple[KeyFlowResult | None, float]:
+    """(result or None on AlignmentFailed, wall-clock seconds either way)."""
+    t0 = time.perf_counter()
+    try:
+        res = align_images(target, current, method, cfg)
+    except AlignmentFailed as e:
+        log.debug("%s failed on a pair: %s", method.name, e)
+        return None, time.perf_counter() - t0
+    return res, res.seconds
+
+
+@dataclass
+class _Tally:
+    """Accumulates one row."""
+
+    dense: list[dict[str, float]] = field(default_factory=list)
+    kf_err: list[np.ndarray] = field(default_factory=list)
+    sampson: list[np.ndarray] = field(default_factory=list)
+    counts: list[int] = field(default_factory=list)
+    good: list[int] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)
+    failed: int = 0
+
+    def add(self, result: tuple[KeyFlowResult | None, float], gt: np.ndarray | None = None,
+            valid: np.ndarray | None = None, F: np.ndarray | None = None) -> None:
+        res, seconds = result
+        self.seconds.append(seconds)
+        has_gt = gt is not None and valid is not None
+        if res is None:
+            self.failed += 1
+            self.counts.append(0)
+            if has_gt:
+                self.good.append(0)
+            return
+        self.counts.append(res.n_keyflow)
+        if has_gt:
+            self.dense.append(dense_errors(res.flow, gt, valid))
+            self.kf_err.append(keyflow_errors(res.keyflow, gt, valid))
+            self.good.append(int((self.kf_err[-1] <= GOOD_KF_PX).sum()))
+        if F is not None and res.n_keyflow:
+            self.sampson.append(geometry.sampson_error(F, res.keyflow[:, :2], res.keyflow[:, 2:4]))
+
+    def row(self, suite: str, condition: str, method: str, config: str = "") -> dict[str, Any]:
+        def mean(k: str) -> float:
+            v = [d[k] for d in self.dense if np.isfinite(d[k])]
+            return float(np.mean(v)) if v else math.nan
+
+        kf = np.concatenate(self.kf_err) if self.kf_err else np.zeros(0)
+        sa = np.concatenate(self.sampson) if self.sampson else np.zeros(0)
+        return {
+            "suite": suite,
+            "condition": condition,
+            "method": method,
+            "config": config,
+            "pairs": len(self.counts),
+            "failed": self.failed,
+            **{k: mean(k) for k in ("epe_px", "out1", "out3", "out5")},
+            "kf_median_px": float(np.median(kf)) if len(kf) else math.nan,
+            "kf_mean_px": float(np.mean(kf)) if len(kf) else math.nan,
+            "kf_count": float(np.median(self.counts)) if self.counts else math.nan,
+            "kf_good": float(np.median(self.good)) if self.good else math.nan,
+            "sampson_median_px": float(np.median(sa)) if len(sa) else math.nan,
+            "seconds": float(np.median(self.seconds)) if self.seconds else math.nan,
+            "note": "",
+        }
+
+
+# ---- suites -----------------------------------------------------------------------------------
+
+Case = tuple[str, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]
+# (condition, target, current, gt flow, gt valid, F)
+
+
+def sim_cases(sim_dir: Path) -> list[Case]:
+    """Simulator pairs (condition = current lighting) with their evaluation-only GT flow."""
+    cases: list[Case] = []
+    for r in load_sim_pairs(sim_dir):
+        gt, valid = load_gt_flow(r)
+        cases.append((r.lighting_current, read_rgb(r.target), read_rgb(r.current), gt, valid, None))
+    return cases
+
+
+def _resize_long(img: np.ndarray, long_side: int) -> np.ndarray:
+    s = long_side / max(img.shape[:2])
+    if s >= 1:
+        return img
+    return cv2.resize(img, (round(img.shape[1] * s), round(img.shape[0] * s)), interpolation=cv2.INTER_AREA)
+
+
+def relight(img: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
+    """A synthetic lighting change (``none``, ``exposure``, ``night``): uint8 H×W×3 -> uint8 H×W×3."""
+    if kind == "none":
+        return img.copy()
+    x = img.astype(np.float32) / 255.0
+    h, w = x.shape[:2]
+    if kind == "exposure":
+        x = (x**1.5) * 0.65 * np.array([1.1, 1.0, 0.85], np.float32)
+        noise = 0.01
+    elif kind == "night":
+        cx, cy = rng.uniform(0.2, 0.8) * w, rng.uniform(0.2, 0.8) * h
+        ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+        lamp = 1.0 / (1.0 + ((xs - cx) ** 2 + (ys - cy) ** 2) / (0.3 * max(h, w)) ** 2)
+        x = (x**1.4) * (0.06 + 0.3 * lamp)[..., None] * np.array([1.2, 0.95, 0.7], np.float32) + 0.015
+        noise = 0.02
+    else:
+        raise ConfigError(f"AlignBenchConfig.real_lightings: unknown kind {kind!r}; choose from {REAL_LIGHTINGS}")
+    x = x + rng.normal(0.0, noise, x.shape).astype(np.float32)
+    return (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def real_photo_paths(real_dir: Path, n: int) -> list[Path]:
+    """Up to ``n`` real photos: one per Strecha scene first, then the Sacré-Cœur mapping photos."""
+    first = [sorted((s / "images").glob("*.jpg"))[:1] for s in sorted((real_dir / "strecha").glob("*"))]
+    paths = [p for ps in first for p in ps] + sorted((real_dir / "sacre_coeur" / "mapping").glob("*.jpg"))
+    return paths[:n]
+
+
+def real_synth_cases(real_dir: Path, cfg: AlignBenchConfig) -> list[Case]:
+    cases: list[Case] = []
+    for i, p in enumerate(real_photo_paths(real_dir, cfg.real_photos)):
+        img = _resize_long(read_rgb(p), cfg.real_long_side)
+        h, w = img.shape[:2]
+        rng = np.random.default_rng([cfg.seed, 11, i])
+        T = random_warp(rng, h, w, cfg.real_warp)
+        warped, _ = warp_image(img, T, (h, w))
+        fw, vfw, _, _ = dense_flows(T, (h, w), (h, w))
+        for kind in cfg.real_lightings:
+            cases.append((kind, img, relight(warped, kind, rng), fw, vfw, None))
+    return cases
+
+
+def strecha_cases(real_dir: Path, cfg: AlignBenchConfig) -> list[Case]:
+    cases: list[Case] = []
+    for scene in sorted((real_dir / "strecha").glob("*")):
+        if not (scene / "gt_cameras").is_dir():
+            continue
+        for pair in strecha_pairs(scene, max_gap=1)[: cfg.strecha_pairs_per_scene]:
+            a, b = read_rgb(pair.img_a), read_rgb(pair.img_b)
+            sa = cfg.strecha_long_side / max(a.shape[:2])
+            sb = cfg.strecha_long_side / max(b.shape[:2])
+            a, b = _resize_long(a, cfg.strecha_long_side), _resize_long(b, cfg.strecha_long_side)
+            Ka, Kb = pair.K_a.scaled(min(sa, 1.0)), pair.K_b.scaled(min(sb, 1.0))
+            F = geometry.fundamental_from_poses(Ka, pair.pose_a, Kb, pair.pose_b)
+            cases.append(("neighbours", a, b, None, None, F))
+    return cases
+
+
+def _score(
+    suite: str, cases: Sequence[Case], methods: dict[str, FlowMethod], kcfg: KeyFlowConfig,
+    config: str = "", condition: Callable[[str], str] = str,
+) -> list[dict[str, Any]]:
+    tallies: dict[tuple[str, str], _Tally] = defaultdict(_Tally)
+    for name, m in methods.items():
+        for cond, target, current, gt, valid, F in cases:
+            tallies[(condition(cond), name)].add(_align(m, target, current, kcfg), gt, valid, F)
+    order = list(dict.fromkeys(condition(c[0]) for c in cases))
+    return [tallies[(c, name)].row(suite, c, name, config) for c in order for name in methods]
+
+
+def _curve(
+    cases: Sequence[Case], cfg: AlignBenchConfig, checkpoints: dict[str, Path], names: Sequence[str]
+) -> list[dict[str, Any]]:
+    hard = [c for c in cases if c[0] in ("dusk", "night")]
+    if not hard:
+        return []
+    rows = []
+    for L in cfg.curve_long_sides:
+        if "dis" in names:
+            rows += _score("curve", hard, {"dis": DISMethod(DISConfig(long_side=L))}, cfg.keyflow,
+                           f"long_side={L}", lambda _: "sim dusk+night")
+        for v in (n for n in names if n in KADFP_VARIANTS):
+            for it in cfg.curve_iters:
+                m = _make(v, checkpoints, KADFPInferenceConfig(long_side=L, iters=it))
+                if isinstance(m, str):
+                    break
+                rows += _score("curve", hard, {v: m}, cfg.keyflow, f"long_side={L} iters={it}",
+                               lambda _: "sim dusk+night")
+    return rows
+
+
+# ---- targets ----------------------------------------------------------------------------------
+
+
+def check_targets(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The issue's targets, per KADFP method (and, for reference, DIS and SIFT), from the rows."""
+
+    def get(suite: str, cond: str, method: str, key: str) -> float:
+        for r in rows:
+            if (r["suite"], r["condition"], r["method"], r["config"]) == (suite, cond, method, ""):
+                return float(r[key])
+        return math.nan
+
+    out = []
+    measured = {r["method"] for r in rows if r["suite"] == "sim" and not r["note"]}
+    for m in sorted(measured - {"zero"}):
+        for cond in ("dusk", "night"):
+            med, n = get("sim", cond, m, "kf_median_px"), get("sim", cond, m, "kf_count")
+            ok = med <= TARGET_KF_MEDIAN_PX and n >= TARGET_KF_COUNT
+            if m in KADFP_VARIANTS:
+                ok = ok and all(med < get("sim", cond, b, "kf_median_px") for b in ("dis", "sift") if b in measured)
+            out.append({"target": f"sim {cond}: key-flow median <= {TARGET_KF_MEDIAN_PX} px and >= "
+                        f"{TARGET_KF_COUNT} per pair" + (", beating DIS and SIFT" if m in KADFP_VARIANTS else ""),
+                        "method": m, "value": f"{med:.3g} px, {n:.0f}", "met": bool(ok)})
+        if m in KADFP_VARIANTS:
+            for cond in ("exposure", "night"):
+                e, d = get("real_synth", cond, m, "epe_px"), get("real_synth", cond, "dis", "epe_px")
+                out.append({"target": f"real photos, {cond} lighting: dense EPE below DIS", "method": m,
+                            "value": f"{e:.3g} vs {d:.3g} px", "met": bool(e < d)})
+        s = float(np.median([r["seconds"] for r in rows if (r["suite"], r["method"], r["config"]) == ("sim", m, "")]))
+        out.append({"target": f"<= {TARGET_SECONDS} s per pair", "method": m, "value": f"{s:.3g} s",
+                    "met": bool(s <= TARGET_SECONDS)})
+    for t in out:  # a target on a condition that was not measured is open, not failed
+        if "nan" in t["value"]:
+            t["met"] = None
+    return out
+
+
+# ---- entry point ------------------------------------------------------------------------------
+
+
+def run(
+    out_dir: str | Path,
+    *,
+    methods: Sequence[str] = DEFAULT_METHODS,
+    checkpoints: dict[str, Path] | None = None,
+    quick: bool = False,
+    config: AlignBenchConfig | None = None,
+    real_dir: str | Path | None = REAL_DIR,
+    reference: bool = True,
+) -> list[dict[str, Any]]:
+    """Run the benchmark; writes ``align.json`` and ``align.md`` into ``out_dir`` and returns the rows.
+
+    ``checkpoints`` maps KADFP method names (``kadfp``, ``kadfp_cnn``, ``kadfp_nokp``) to checkpoint
+    files; ``config`` overrides the ``quick`` / full preset; ``real_dir`` None (or missing) skips
+    the real-photo suites; ``reference`` adds the zero-flow rows. Simulator pairs are rendered into
+    ``out_dir/simpairs_<quick|full>`` once and reused.
+    """
+    t_start = time.perf_counter()
+    cfg = config or BENCH_PRESETS["quick" if quick else "full"]
+    out = Path(out_dir)
+    ckpts = {k: Path(v) for k, v in (checkpoints or {}).items()}
+    names = (["zero"] if reference else []) + [m for m in dict.fromkeys(methods) if m != "zero"]
+    built: dict[str, FlowMethod] = {}
+    rows: list[dict[str, Any]] = []
+    for n in names:
+        m = _make(n, ckpts)
+        if isinstance(m, str):
+            rows.append({**_Tally().row("all", "-", n), "pairs": 0, "note": m})
+        else:
+            built[n] = m
+    log.info("bench align: methods %s; skipped %s", list(built), [r["method"] for r in rows])
+
+    sim_dir = generate_sim_pairs(out / f"simpairs_{'quick' if quick else 'full'}", cfg.sim)
+    sim = sim_cases(sim_dir)
+    rows += _score("sim", sim, built, cfg.keyflow)
+    real = Path(real_dir) if real_dir is not None else None
+    if real is not None and real.is_dir():
+        if cfg.real_photos > 0:
+            rows += _score("real_synth", real_synth_cases(real, cfg), built, cfg.keyflow)
+        if cfg.strecha_pairs_per_scene > 0:
+            rows += _score("strecha", strecha_cases(real, cfg), built, cfg.keyflow)
+    elif cfg.real_photos > 0 or cfg.strecha_pairs_per_scene > 0:
+        log.warning("real photos not found at %s: real_synth and strecha suites skipped", real_dir)
+        rows.append({**_Tally().row("real", "-", "-"), "pairs": 0, "note": f"skipped: no real photos at {real_dir}"})
+    rows += _curve(sim, cfg, ckpts, list(built))
+    targets = check_targets(rows)
+    command = COMMAND + (" --quick" if quick else "")
+    extra = {"targets": targets, "seconds_total": round(time.perf_counter() - t_start, 1),
+             "sim_pairs": len(sim), "kadfp_variants": KADFP_VARIANTS}
+    _, md = write_results("align", command, rows, out, columns=COLUMNS, extra=extra)
+    with md.open("a") as f:
+        f.write("\n#### Targets\n\n" + markdown_table(targets, ("target", "method", "value", "met")))
+    log.info("bench align done in %.0f s: %s", extra["seconds_total"], md)
+    return rows
+
+
+def tiny_config(sim: SimPairConfig | None = None) -> AlignBenchConfig:
+    """A seconds-long configuration for tests: a few small simulator pairs, no real photos."""
+    return replace(
+        BENCH_PRESETS["quick"],
+        sim=sim or replace(benchmark_config(quick=True), sites=("yard",), max_viewpoints=1, width=160, height=120),
+        real_photos=0,
+        strecha_pairs_per_scene=0,
+        curve_long_sides=(160,),
+    )

@@ -1,0 +1,110 @@
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from skimage import data
+
+from rephoto.bench import align as bench
+from rephoto.stage2.kadfp.checkpoint import save_checkpoint
+from rephoto.stage2.kadfp.config import MODEL_PRESETS
+from rephoto.stage2.kadfp.model import KADFP
+from rephoto.stage2.kadfp.simpairs import benchmark_config
+
+SIM = replace(
+    benchmark_config(quick=True),
+    sites=("yard",),
+    max_viewpoints=1,
+    width=160,
+    height=120,
+    current_lightings=("noon", "night"),
+    p_change=0.0,
+    max_offset_m=0.2,  # small motions at 160×120 px: DIS is reliable there, so the test is stable
+    max_angle_deg=2.0,
+)
+
+
+def _row(rows, suite, cond, method, config=""):
+    (r,) = [r for r in rows if (r["suite"], r["condition"], r["method"], r["config"]) == (suite, cond, method, config)]
+    return r
+
+
+@pytest.fixture
+def tiny_checkpoint(tmp_path: Path) -> Path:
+    """An untrained tiny KADFP checkpoint: exercises the KADFP path, not its accuracy."""
+    torch.manual_seed(0)
+    cfg = MODEL_PRESETS["tiny"]
+    return save_checkpoint(tmp_path / "ckpt" / "checkpoint.pt", KADFP(cfg), cfg, step=0)
+
+
+def test_bench_on_two_tiny_pairs(tmp_path: Path, tiny_checkpoint: Path) -> None:
+    cfg = bench.tiny_config(SIM)
+    rows = bench.run(
+        tmp_path / "bench",
+        methods=("dis", "kadfp", "kadfp_cnn"),
+        checkpoints={"kadfp": tiny_checkpoint},
+        config=cfg,
+        quick=True,
+    )
+    assert all(set(bench.COLUMNS) <= set(r) for r in rows)
+    skipped = _row(rows, "all", "-", "kadfp_cnn")
+    assert skipped["note"].startswith("skipped: no checkpoint") and "rephoto train kadfp" in skipped["note"]
+    for cond in ("noon", "night"):
+        zero, dis = _row(rows, "sim", cond, "zero"), _row(rows, "sim", cond, "dis")
+        assert zero["pairs"] == dis["pairs"] == 1
+        assert zero["epe_px"] > 2.0  # the poses differ: doing nothing is measurably wrong
+        assert dis["epe_px"] < 0.6 * zero["epe_px"], (cond, dis["epe_px"], zero["epe_px"])
+    noon_dis = _row(rows, "sim", "noon", "dis")
+    assert noon_dis["kf_count"] > 20 and noon_dis["kf_median_px"] < 1.0
+    noon_zero = _row(rows, "sim", "noon", "zero")
+    assert noon_dis["kf_median_px"] < noon_zero["kf_median_px"]
+    assert noon_dis["kf_good"] > 20 > noon_zero["kf_good"]  # zero flow's "key flows" are wrong ones
+    # the (untrained) KADFP checkpoint runs through the same scoring, and in the curve
+    k = _row(rows, "sim", "noon", "kadfp")
+    assert k["note"] == "" and np.isfinite(k["epe_px"]) and k["seconds"] > 0
+    assert _row(rows, "curve", "sim dusk+night", "dis", "long_side=160")["pairs"] == 1
+    assert any(r["suite"] == "curve" and r["method"] == "kadfp" for r in rows)
+    out = json.loads((tmp_path / "bench" / "align.json").read_text())
+    assert out["command"] == "rephoto bench align --quick" and len(out["rows"]) == len(rows)
+    assert any(t["method"] == "kadfp" and t["met"] is False for t in out["targets"])
+    md = (tmp_path / "bench" / "align.md").read_text()
+    assert "| sim | night | dis |" in md and "#### Targets" in md
+
+
+def test_dense_and_keyflow_errors() -> None:
+    gt = np.zeros((20, 30, 2), np.float32)
+    gt[..., 0] = 4.0
+    valid = np.ones((20, 30), bool)
+    valid[:, :5] = False
+    flow = gt + np.array([2.0, 0.0], np.float32)  # 2 px off everywhere
+    e = bench.dense_errors(flow, gt, valid)
+    assert e["epe_px"] == pytest.approx(2.0) and e["out1"] == 1.0 and e["out3"] == 0.0
+    kf = np.array([[10.0, 10.0, 14.5, 10.0], [20.2, 5.5, 24.2, 5.5], [2.0, 3.0, 6.0, 3.0]], np.float32)
+    err = bench.keyflow_errors(kf, gt, valid)
+    np.testing.assert_allclose(err, [0.5, 0.0], atol=1e-5)  # the third starts on invalid GT
+
+
+def test_real_synth_cases_have_exact_gt(tmp_path: Path) -> None:
+    real = tmp_path / "real"
+    (real / "sacre_coeur" / "mapping").mkdir(parents=True)
+    cv2.imwrite(str(real / "sacre_coeur" / "mapping" / "x.jpg"), cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR))
+    cfg = replace(bench.tiny_config(SIM), real_photos=1, real_long_side=256)
+    cases = bench.real_synth_cases(real, cfg)
+    assert [c[0] for c in cases] == list(bench.REAL_LIGHTINGS)
+    _, target, current, gt, valid, _ = cases[0]  # "none": geometry only
+    assert target.shape == current.shape == (256, 256, 3) and valid.mean() > 0.8
+    ys, xs = np.mgrid[0:256, 0:256].astype(np.float32)
+    back = cv2.remap(current, xs + gt[..., 0], ys + gt[..., 1], cv2.INTER_LINEAR).astype(float)
+    inner = np.zeros_like(valid)
+    inner[8:-8, 8:-8] = True
+    m = valid & inner
+    err_gt = np.abs(back[m] - target[m]).mean()
+    err_zero = np.abs(current[m].astype(float) - target[m]).mean()
+    assert err_gt < 0.3 * err_zero
+    night = cases[2][2]
+    assert night.mean() < 0.4 * current.mean()
