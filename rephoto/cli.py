@@ -264,6 +264,22 @@ def cmd_sim_pairs(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_change(args: argparse.Namespace) -> int:
+    from rephoto.bench import change
+
+    change.run(Path(args.out), quick=args.quick)
+    print((Path(args.out) / "change.md").read_text())
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from rephoto.report.html import build_for
+
+    page = build_for(args.run, Path(args.archive), Path(args.out))
+    print(f"report: {page}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from rephoto import demo
 
@@ -381,6 +397,15 @@ def build_parser() -> argparse.ArgumentParser:
     ba.add_argument("--methods", default=None, help="comma-separated, e.g. dis,sift,kadfp")
     ba.add_argument("--checkpoint", action="append", help="NAME=PATH for kadfp, kadfp_cnn, kadfp_nokp")
     ba.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
+
+    bc = add(bench, "change", cmd_bench_change, "change detection against ground-truth masks, vs plain differencing")
+    bc.add_argument("--quick", action="store_true")
+    bc.add_argument("--out", default="reports/bench")
+
+    rp = add(sub, "report", cmd_report, "HTML + CSV report of a patrol (RUN: patrol id, latest or all) and the index")
+    rp.add_argument("run")
+    rp.add_argument("--archive", default="data/archive")
+    rp.add_argument("--out", default="reports")
 
     demo = add(sub, "demo", cmd_demo, "the demo on the simulator (what `make demo` runs)")
     demo.add_argument("--out", default="reports/demo")

@@ -1,0 +1,484 @@
+"""The patrol archive: every target's result per patrol, and one index table across all patrols.
+
+Layout under the archive root::
+
+    index.csv                                   one row per target per patrol (pandas)
+    patrols/<patrol_id>/patrol.json             mission, site, planned targets, start/finish, status
+    patrols/<patrol_id>/targets/<target_id>/    one entry per target:
+        target.png current.png aligned.png valid.png change_mask.png   (uint8 RGB / 0-255 masks)
+        flow.npy (H×W×2 float32)  change_score.npy (H×W float16)  keyflow.csv (N×4)
+        e_kpa.json (history)  poses.json (4×4 world->camera matrices)  meta.json (written last)
+
+Writes are atomic: a target entry is written into a hidden temporary folder beside its final place,
+every file is fsynced, and the folder is renamed into place in one step; JSON and the index are
+written to a temporary file and ``os.replace``d. A patrol killed halfway therefore leaves only whole
+entries; a half-written one stays a ``.tmp-*`` folder that readers ignore and ``cleanup`` removes.
+If a kill lands between the rename and the index update, ``index()`` repairs the table from the
+entries on disk, so nothing archived is lost.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import logging
+import os
+import re
+import shutil
+import time
+import uuid
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from rephoto.errors import ConfigError, InputFileError
+from rephoto.geometry import Pose
+
+log = logging.getLogger(__name__)
+
+INDEX_COLUMNS = (
+    "patrol_id",
+    "mission",
+    "site",
+    "target_id",
+    "name",
+    "status",
+    "e_kpa_stage1",
+    "e_kpa_final",
+    "change_score",
+    "n_regions",
+    "archived_utc",
+    "path",
+)
+STATUSES = ("ok", "failed", "skipped")
+_SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+_LOCK_TIMEOUT_S = 30.0
+
+
+@dataclass(frozen=True)
+class TargetRecord:
+    """One target's result in one patrol. Images uint8 H×W×3; masks bool H×W; flow H×W×2 float32 on
+    the target grid; keyflow N×4; e_kpa_history a list of {"stage": str, "e_kpa": float, ...} dicts;
+    poses name -> world->camera Pose (e.g. "target", "stage1", "final", "final_true")."""
+
+    target_id: str
+    target_rgb: np.ndarray | None = None
+    current_rgb: np.ndarray | None = None
+    name: str = ""
+    status: str = "ok"
+    message: str = ""
+    aligned_rgb: np.ndarray | None = None
+    valid_mask: np.ndarray | None = None
+    flow: np.ndarray | None = None
+    keyflow: np.ndarray | None = None
+    e_kpa_history: Sequence[dict[str, Any]] = ()
+    e_kpa_stage1: float | None = None
+    e_kpa_final: float | None = None
+    poses: dict[str, Pose] = field(default_factory=dict)
+    change_mask: np.ndarray | None = None
+    change_score_map: np.ndarray | None = None
+    change_score: float | None = None
+    regions: Sequence[dict[str, Any]] = ()  # {"bbox": [x, y, w, h], "area": px, "score": 0..1}
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not _SAFE.match(self.target_id):
+            raise ConfigError(f"archive: target id {self.target_id!r} is not a safe name (letters, digits, _ . -)")
+        if self.status not in STATUSES:
+            raise ConfigError(f"archive: status {self.status!r} of target {self.target_id!r} not in {STATUSES}")
+
+
+# ---- atomic file helpers ----------------------------------------------------------------------
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_bytes_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    _write_bytes_atomic(path, json.dumps(obj, indent=2, default=_json_default).encode())
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.floating):
+        return float(v)
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, Path):
+        return str(v)
+    raise TypeError(f"not JSON serialisable: {type(v)}")
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _png(img: np.ndarray) -> bytes:
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise ConfigError(f"archive: cannot encode an image of shape {img.shape}")
+    return buf.tobytes()
+
+
+def _npy(a: np.ndarray) -> bytes:
+    import io
+
+    b = io.BytesIO()
+    np.save(b, a)
+    return b.getvalue()
+
+
+def _finite_or_none(v: float | None) -> float | None:
+    return None if v is None or not np.isfinite(v) else float(v)
+
+
+def _check_image(name: str, img: np.ndarray | None, target_id: str) -> None:
+    if img is not None and (img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3):
+        raise ConfigError(f"archive: {name} of target {target_id!r} must be uint8 H×W×3, got {img.dtype} {img.shape}")
+
+
+# ---- the archive -------------------------------------------------------------------------------
+
+
+class Archive:
+    """A patrol archive rooted at ``root`` (created on first write)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    # paths
+    @property
+    def index_path(self) -> Path:
+        return self.root / "index.csv"
+
+    def patrol_dir(self, patrol_id: str) -> Path:
+        if not _SAFE.match(patrol_id):
+            raise ConfigError(f"archive: bad patrol id {patrol_id!r}")
+        return self.root / "patrols" / patrol_id
+
+    def target_dir(self, patrol_id: str, target_id: str) -> Path:
+        if not _SAFE.match(target_id):
+            raise ConfigError(f"archive: bad target id {target_id!r}")
+        return self.patrol_dir(patrol_id) / "targets" / target_id
+
+    @contextlib.contextmanager
+    def _lock(self) -> Iterator[None]:
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / ".lock", "a") as f:
+            deadline = time.monotonic() + _LOCK_TIMEOUT_S
+            while True:
+                try:
+                    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        msg = f"archive {self.root}: index lock held for over {_LOCK_TIMEOUT_S} s"
+                        raise InputFileError(msg) from None
+                    time.sleep(0.05)
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+    # patrols
+    def new_patrol(
+        self,
+        mission_name: str,
+        *,
+        site: str = "",
+        targets: Sequence[str] = (),
+        meta: dict[str, Any] | None = None,
+        patrol_id: str | None = None,
+    ) -> str:
+        """Start a patrol; returns its id (``<UTC time>-<mission slug>-<4 hex>`` unless given)."""
+        if patrol_id is None:
+            slug = re.sub(r"[^A-Za-z0-9_.-]+", "-", mission_name).strip("-.")[:40] or "patrol"
+            patrol_id = f"{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{slug}-{uuid.uuid4().hex[:4]}"
+        d = self.patrol_dir(patrol_id)
+        if (d / "patrol.json").exists():
+            raise ConfigError(f"archive: patrol {patrol_id!r} already exists in {self.root}")
+        (d / "targets").mkdir(parents=True, exist_ok=True)
+        info = {
+            "patrol_id": patrol_id,
+            "mission": mission_name,
+            "site": site,
+            "targets": list(targets),
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "finished_utc": None,
+            "status": "running",
+            **(meta or {}),
+        }
+        _write_json_atomic(d / "patrol.json", info)
+        _fsync_dir(d.parent)
+        log.info("archive: patrol %s started in %s", patrol_id, d)
+        return patrol_id
+
+    def patrol_info(self, patrol_id: str) -> dict[str, Any]:
+        p = self.patrol_dir(patrol_id) / "patrol.json"
+        try:
+            return json.loads(p.read_text())
+        except FileNotFoundError:
+            raise InputFileError(f"archive: no patrol {patrol_id!r} ({p} missing)") from None
+        except json.JSONDecodeError as e:
+            raise InputFileError(f"archive: {p} is not valid JSON: {e}") from None
+
+    def patrols(self) -> list[str]:
+        """Patrol ids, oldest first."""
+        base = self.root / "patrols"
+        if not base.is_dir():
+            return []
+        return sorted(p.name for p in base.iterdir() if (p / "patrol.json").is_file())
+
+    def finish_patrol(self, patrol_id: str, status: str = "complete", **meta: Any) -> dict[str, Any]:
+        """Mark a patrol finished ("complete", "partial", "aborted"); returns its updated info."""
+        info = self.patrol_info(patrol_id)
+        info.update(meta)
+        info["finished_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        info["status"] = status
+        _write_json_atomic(self.patrol_dir(patrol_id) / "patrol.json", info)
+        return info
+
+    def archived_targets(self, patrol_id: str) -> set[str]:
+        """Ids of the targets with a complete entry in this patrol (to resume a patrol)."""
+        base = self.patrol_dir(patrol_id) / "targets"
+        if not base.is_dir():
+            return set()
+        return {p.name for p in base.iterdir() if not p.name.startswith(".") and (p / "meta.json").is_file()}
+
+    # targets
+    def save_target(self, patrol_id: str, rec: TargetRecord) -> Path:
+        """Archive one target atomically; returns its folder. Replaces an earlier entry of the same id."""
+        info = self.patrol_info(patrol_id)
+        for nm in ("target_rgb", "current_rgb", "aligned_rgb"):
+            _check_image(nm, getattr(rec, nm), rec.target_id)
+        final = self.target_dir(patrol_id, rec.target_id)
+        tmp = final.parent / f".tmp-{rec.target_id}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir(parents=True)
+        files: dict[str, str] = {}
+
+        def put(name: str, data: bytes) -> None:
+            _write_file(tmp / name, data)
+            files[name.split(".")[0]] = name
+
+        if rec.target_rgb is not None:
+            put("target.png", _png(rec.target_rgb))
+        if rec.current_rgb is not None:
+            put("current.png", _png(rec.current_rgb))
+        if rec.aligned_rgb is not None:
+            put("aligned.png", _png(rec.aligned_rgb))
+        if rec.valid_mask is not None:
+            put("valid.png", _png(np.asarray(rec.valid_mask, bool).astype(np.uint8) * 255))
+        if rec.flow is not None:
+            put("flow.npy", _npy(np.asarray(rec.flow, np.float32)))
+        if rec.keyflow is not None:
+            kf = np.asarray(rec.keyflow, np.float64).reshape(-1, 4)
+            lines = ["x_target,y_target,x_current,y_current", *(",".join(f"{v:.3f}" for v in r) for r in kf)]
+            put("keyflow.csv", ("\n".join(lines) + "\n").encode())
+        if rec.change_mask is not None:
+            put("change_mask.png", _png(np.asarray(rec.change_mask, bool).astype(np.uint8) * 255))
+        if rec.change_score_map is not None:
+            put("change_score.npy", _npy(np.asarray(rec.change_score_map, np.float16)))
+        history = [
+            {"stage": "", "e_kpa": float(h)} if isinstance(h, int | float | np.floating) else dict(h)
+            for h in rec.e_kpa_history
+        ]
+        put("e_kpa.json", json.dumps(history, default=_json_default).encode())
+        poses = {k: p.matrix.tolist() for k, p in rec.poses.items()}
+        put("poses.json", json.dumps(poses).encode())
+        meta = {
+            "patrol_id": patrol_id,
+            "mission": info.get("mission", ""),
+            "site": info.get("site", ""),
+            "target_id": rec.target_id,
+            "name": rec.name,
+            "status": rec.status,
+            "message": rec.message,
+            "e_kpa_stage1": _finite_or_none(rec.e_kpa_stage1),
+            "e_kpa_final": _finite_or_none(rec.e_kpa_final),
+            "change_score": _finite_or_none(rec.change_score),
+            "regions": [dict(r) for r in rec.regions],
+            "n_regions": len(rec.regions),
+            "archived_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "files": files,
+            "extra": rec.extra,
+        }
+        _write_file(tmp / "meta.json", json.dumps(meta, indent=2, default=_json_default).encode())
+        _fsync_dir(tmp)
+        old = None
+        if final.exists():
+            old = final.parent / f".old-{rec.target_id}-{uuid.uuid4().hex[:8]}"
+            os.rename(final, old)
+        os.rename(tmp, final)
+        _fsync_dir(final.parent)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        with self._lock():
+            df = self._read_index()
+            df = df[~((df.patrol_id == patrol_id) & (df.target_id == rec.target_id))]
+            new = pd.DataFrame([self._row(meta, final)], columns=list(INDEX_COLUMNS))
+            df = pd.concat([df, new], ignore_index=True) if len(df) else new
+            self._write_index(df)
+        log.info("archive: %s/%s saved (%s)", patrol_id, rec.target_id, rec.status)
+        return final
+
+    def load_meta(self, patrol_id: str, target_id: str) -> dict[str, Any]:
+        p = self.target_dir(patrol_id, target_id) / "meta.json"
+        try:
+            return json.loads(p.read_text())
+        except FileNotFoundError:
+            raise InputFileError(f"archive: target {target_id!r} not archived in patrol {patrol_id!r}") from None
+        except json.JSONDecodeError as e:
+            raise InputFileError(f"archive: {p} is not valid JSON: {e}") from None
+
+    def load_target(self, patrol_id: str, target_id: str) -> TargetRecord:
+        """Read an archived entry back (missing optional parts come back as None / empty)."""
+        meta = self.load_meta(patrol_id, target_id)
+        d = self.target_dir(patrol_id, target_id)
+
+        def img(name: str) -> np.ndarray | None:
+            p = d / name
+            if not p.is_file():
+                return None
+            a = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if a is None:
+                raise InputFileError(f"archive: cannot read image {p}")
+            return cv2.cvtColor(a, cv2.COLOR_BGR2RGB) if a.ndim == 3 else a
+
+        def mask(name: str) -> np.ndarray | None:
+            a = img(name)
+            return None if a is None else a > 127
+
+        def npy(name: str) -> np.ndarray | None:
+            p = d / name
+            return np.load(p) if p.is_file() else None
+
+        kf = None
+        if (d / "keyflow.csv").is_file():
+            kf = np.loadtxt(d / "keyflow.csv", delimiter=",", skiprows=1, ndmin=2, dtype=np.float32).reshape(-1, 4)
+        score_map = npy("change_score.npy")
+        poses_raw = json.loads((d / "poses.json").read_text()) if (d / "poses.json").is_file() else {}
+        return TargetRecord(
+            target_id=meta["target_id"],
+            target_rgb=img("target.png"),
+            current_rgb=img("current.png"),
+            name=meta.get("name", ""),
+            status=meta.get("status", "ok"),
+            message=meta.get("message", ""),
+            aligned_rgb=img("aligned.png"),
+            valid_mask=mask("valid.png"),
+            flow=npy("flow.npy"),
+            keyflow=kf,
+            e_kpa_history=json.loads((d / "e_kpa.json").read_text()) if (d / "e_kpa.json").is_file() else [],
+            e_kpa_stage1=meta.get("e_kpa_stage1"),
+            e_kpa_final=meta.get("e_kpa_final"),
+            poses={k: Pose.from_matrix(np.array(v)) for k, v in poses_raw.items()},
+            change_mask=mask("change_mask.png"),
+            change_score_map=None if score_map is None else score_map.astype(np.float32),
+            change_score=meta.get("change_score"),
+            regions=meta.get("regions", []),
+            extra=meta.get("extra", {}),
+        )
+
+    # the index
+    def _row(self, meta: dict[str, Any], folder: Path) -> dict[str, Any]:
+        row = {c: meta.get(c) for c in INDEX_COLUMNS}
+        row["path"] = str(folder.relative_to(self.root))
+        return row
+
+    def _read_index(self) -> pd.DataFrame:
+        if not self.index_path.is_file():
+            return pd.DataFrame(columns=list(INDEX_COLUMNS))
+        try:
+            df = pd.read_csv(self.index_path, dtype={"patrol_id": str, "target_id": str, "name": str})
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
+            raise InputFileError(f"archive: index {self.index_path} unreadable: {e}") from None
+        missing = [c for c in INDEX_COLUMNS if c not in df.columns]
+        if missing:
+            raise InputFileError(f"archive: index {self.index_path} lacks columns {', '.join(missing)}")
+        return df[list(INDEX_COLUMNS)]
+
+    def _write_index(self, df: pd.DataFrame) -> None:
+        df = df.sort_values(["patrol_id", "target_id"]).reset_index(drop=True)
+        _write_bytes_atomic(self.index_path, df.to_csv(index=False).encode())
+
+    def _entries_on_disk(self) -> list[tuple[str, str]]:
+        return [(pid, tid) for pid in self.patrols() for tid in sorted(self.archived_targets(pid))]
+
+    def index(self) -> pd.DataFrame:
+        """The index table (columns ``INDEX_COLUMNS``), one row per archived target per patrol.
+
+        Entries on disk that the table lacks (a kill between rename and index write) are added, and
+        rows without an entry are dropped; the repaired table is written back.
+        """
+        with self._lock():
+            df = self._read_index()
+            have = set(zip(df.patrol_id.astype(str), df.target_id.astype(str), strict=True))
+            disk = self._entries_on_disk()
+            add = [(p, t) for p, t in disk if (p, t) not in have]
+            stale = have - set(disk)
+            if add or stale:
+                if stale:
+                    keys = list(zip(df.patrol_id.astype(str), df.target_id.astype(str), strict=True))
+                    df = df[[k not in stale for k in keys]]
+                rows = [self._row(self.load_meta(p, t), self.target_dir(p, t)) for p, t in add]
+                if rows:
+                    df = pd.concat([df, pd.DataFrame(rows)], ignore_index=True) if len(df) else pd.DataFrame(rows)
+                log.warning("archive: index repaired (%d added, %d stale dropped)", len(add), len(stale))
+                if self.root.is_dir():
+                    self._write_index(df)
+            return df.sort_values(["patrol_id", "target_id"]).reset_index(drop=True)
+
+    def target_history(self, target_id: str) -> pd.DataFrame:
+        """Index rows of one target across patrols, oldest first."""
+        df = self.index()
+        return df[df.target_id.astype(str) == target_id].sort_values("patrol_id").reset_index(drop=True)
+
+    def cleanup(self) -> int:
+        """Remove leftover temporary folders of interrupted writes; returns how many.
+
+        An earlier entry set aside for a replacement that never landed (``.old-<id>-*`` with no
+        ``<id>``) is put back instead.
+        """
+        n = 0
+        for pid in self.patrols():
+            base = self.patrol_dir(pid) / "targets"
+            for p in sorted(base.iterdir()) if base.is_dir() else ():
+                if not p.is_dir():
+                    continue
+                if p.name.startswith(".old-"):
+                    tid = p.name[len(".old-") :].rsplit("-", 1)[0]
+                    if not (base / tid).exists() and (p / "meta.json").is_file():
+                        os.rename(p, base / tid)
+                        log.warning("archive: restored %s/%s from an interrupted replacement", pid, tid)
+                        continue
+                if p.name.startswith((".tmp-", ".old-")):
+                    shutil.rmtree(p, ignore_errors=True)
+                    n += 1
+        return n
