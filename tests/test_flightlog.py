@@ -45,5 +45,5 @@ def test_flight_log_round_trip_with_foxglove_schemas(tmp_path):
 def test_summarize_rejects_a_file_that_is_not_mcap(tmp_path):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"not an mcap file at all")
-    with pytest.raises(InputFileError, match="bad.mcap"):
+    with pytest.raises(InputFileError, match=r"bad\.mcap"):
         summarize(bad)
