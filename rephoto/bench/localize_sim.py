@@ -1,0 +1,445 @@
+"""``rephoto bench localize --sim``: Stage 1 localization and Stage-1-only rephotography in the simulator.
+
+Per site:
+
+1. **Map.** The survey plan (``stage1.survey.plan_waypoints``) is shot under the map lighting by the
+   simulator's camera service in-process (the same renderer, auto-exposure, sensor noise and JPEG as
+   the vehicle's stills) at the planned survey poses: the MAVLink flight itself is skipped for speed,
+   and each still's true pose comes from the camera's truth record. ``build_map`` makes the SfM map.
+2. **Alignment** (scoring only): the SfM frame is mapped to the simulator's NED world by a similarity
+   (``geometry.umeyama``) on the map images' camera centres against their true centres.
+3. **Queries.** Random camera poses near the site's viewpoints (offset laterally, in height and
+   backwards by fractions of the subject distance, aimed at the subject with a heading/pitch jitter)
+   are shot under every query lighting and localized; camera-centre error (cm) and rotation error
+   (degrees) against the truth, fraction localized and seconds per query are reported per lighting.
+   Night is its own line; "changed" pools the non-map lightings except night.
+4. **Stage-1-only rephotography** (``flights`` > 0): a vehicle process under a changed lighting,
+   the drone flown over MAVLink near a viewpoint, the four-shot drone-frame calibration, a target
+   photo from the viewpoint localized as the target pose, then ``fly_coarse`` from an offset start.
+   Scored with the truth channel: final position / orientation error to the viewpoint and the
+   median pixel displacement of the target's map points between the target and the final camera.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import shutil
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rephoto import geometry
+from rephoto.bench.common import write_results
+from rephoto.errors import ConfigError, LocalizationFailed, RephotoError
+from rephoto.geometry import Intrinsics, Pose, Similarity
+from rephoto.stage1.features import FeatureConfig
+from rephoto.stage1.localize import LOCALIZE_PRESETS, LocalizeConfig, Localizer
+from rephoto.stage1.mapping import MapConfig, QualityGate, build_map
+from rephoto.stage1.survey import (
+    SURVEY_PRESETS,
+    SurveyConfig,
+    Waypoint,
+    aim,
+    plan_waypoints,
+    positions_ok,
+    site_triangles,
+    subject_point,
+)
+
+logger = logging.getLogger(__name__)
+
+COLUMNS = ("site", "lighting", "queries", "localized_pct", "median_cm", "p90_cm", "median_deg", "p90_deg",
+           "s_per_query", "map_images", "map_registered", "map_viewpoints", "map_align_cm", "note")
+FLIGHT_COLUMNS = ("site", "viewpoint", "lighting", "success", "reason", "iterations", "final_cm", "final_deg",
+                  "target_points_px", "calib_residual_cm", "flight_s")
+SITES = ("indoor", "yard", "campus")
+_SOURCES = {"render": "camera-service stills rendered in-process at the survey plan's poses (no MAVLink flight)",
+            "survey": "survey flown over MAVLink (stage1.survey), true poses from the truth channel"}
+
+
+@dataclass(frozen=True)
+class SimBenchConfig:
+    map_lighting: str = "noon"
+    # "render": the camera service shoots the survey plan in-process (fast); "survey": a real survey
+    # flight over MAVLink (``stage1.survey.survey``), true poses from the truth channel
+    map_source: str = "render"
+    query_lightings: tuple[str, ...] = ("noon", "morning", "overcast", "dusk", "night")
+    survey: SurveyConfig = field(default_factory=lambda: SURVEY_PRESETS["default"])
+    max_map_images: int | None = None  # keep every k-th planned shot to stay under this
+    # the map may fall apart into pieces between distant viewpoints: the largest is kept if it holds
+    # this fraction of the images, and queries go only near the viewpoints it covers
+    min_registered_ratio: float = 0.5
+    queries_per_lighting: int = 40
+    query_lateral_frac: float = 0.3
+    query_height_frac: float = 0.2
+    query_back_frac: tuple[float, float] = (0.0, 0.5)
+    query_yaw_jitter: float = math.radians(4.0)
+    query_pitch_jitter: float = math.radians(3.0)
+    map_features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_num_features=4096))
+    localize: LocalizeConfig = field(default_factory=lambda: LOCALIZE_PRESETS["accurate"])
+    flights: int = 1  # Stage-1-only rephotography flights per site
+    flight_lighting: str = "overcast"
+    # pycolmap holds the GIL for ~1 s per localization, which delays the client's heartbeat thread: at a
+    # high speedup that trips the vehicle's 5 s (vehicle time) GCS failsafe. Real time is safe.
+    flight_speedup: float = 1.0
+    seed: int = 0
+
+
+QUICK = SimBenchConfig(
+    survey=replace(SURVEY_PRESETS["default"], viewpoints=None, max_viewpoints=4),
+    max_map_images=60,
+    queries_per_lighting=20,
+    # no 2× upsampling in SIFT for map and queries ("fast" localization): ~4× quicker extraction
+    map_features=FeatureConfig(max_num_features=2048, first_octave=0),
+    localize=LOCALIZE_PRESETS["fast"],
+    flights=1,
+)
+
+
+# ---- shooting with the simulator's camera ------------------------------------------------------
+
+
+class _Shooter:
+    """The simulator's camera service in-process, posed by hand: stills as the vehicle takes them."""
+
+    def __init__(self, site: str, lighting: str, seed: int) -> None:
+        from rephoto.sim.camera_service import CameraConfig, CameraService
+
+        self._pose = Pose.identity()
+        self.service = CameraService(CameraConfig(site=site, lighting=lighting, seed=seed), lambda: self._pose)
+        self.service.start()
+
+    @property
+    def K(self) -> Intrinsics:
+        return self.service.intrinsics
+
+    def shoot(self, pose: Pose) -> tuple[np.ndarray, Pose]:
+        """(uint8 RGB H×W×3 still, the pose it was rendered at)."""
+        from rephoto.sim.camera_model import decode_jpeg
+
+        self._pose = pose
+        index, _ = self.service.capture_still(timeout_s=60.0)
+        jpeg = self.service.still_jpeg(index)
+        truth = self.service.truth_for_still(index)
+        assert jpeg is not None
+        return decode_jpeg(jpeg), truth.pose
+
+    def close(self) -> None:
+        self.service.stop()
+
+
+def _save_rgb(rgb: np.ndarray, path: Path) -> None:
+    from PIL import Image
+
+    Image.fromarray(rgb).save(path, quality=95)
+
+
+# ---- poses -------------------------------------------------------------------------------------
+
+
+def query_poses(site_name: str, n: int, config: SimBenchConfig, rng: np.random.Generator,
+                viewpoints: Sequence[str] | None = None) -> list[tuple[str, Pose]]:
+    """``n`` random (viewpoint name, camera pose) near the viewpoints, clear of the site's meshes."""
+    from rephoto.sim.sites import get_site
+
+    site = get_site(site_name)
+    tris = site_triangles(site)
+    names = list(viewpoints) if viewpoints else sorted(site.viewpoints)
+    out: list[tuple[str, Pose]] = []
+    for _ in range(50 * n):
+        if len(out) == n:
+            break
+        name = names[int(rng.integers(len(names)))]
+        vp = site.viewpoints[name]
+        c = np.asarray(vp.position_ned, dtype=np.float64)
+        target = subject_point(c, vp.camera_pose(), tris, config.survey)
+        d = float(np.linalg.norm(target - c))
+        right = np.array([-math.sin(vp.yaw), math.cos(vp.yaw), 0.0])
+        fwd = np.array([math.cos(vp.yaw), math.sin(vp.yaw), 0.0])
+        p = c + d * (rng.uniform(-1, 1) * config.query_lateral_frac * right
+                     + rng.uniform(-1, 1) * config.query_height_frac * np.array([0.0, 0.0, -1.0])
+                     - rng.uniform(*config.query_back_frac) * fwd)
+        if not positions_ok(p, site, tris, config.survey)[0]:
+            continue
+        yaw, pitch = aim(p, target)
+        yaw += rng.uniform(-1, 1) * config.query_yaw_jitter
+        pitch += rng.uniform(-1, 1) * config.query_pitch_jitter
+        out.append((name, geometry.camera_pose_from_vehicle(p, yaw, pitch)))
+    return out
+
+
+def _thin(plan: list[Waypoint], limit: int | None) -> list[Waypoint]:
+    shots = [w for w in plan if w.capture]
+    if limit is None or len(shots) <= limit:
+        return shots
+    keep = np.unique(np.linspace(0, len(shots) - 1, limit).round().astype(int))
+    return [shots[i] for i in keep]
+
+
+def _align(loc: Localizer, truth: dict[str, Pose]) -> tuple[Similarity, float]:
+    """Similarity SfM -> NED from the map images' centres, and its RMS residual (m)."""
+    names = [n for n in loc.names if n in truth]
+    sfm = np.array([-P[:3, :3].T @ P[:3, 3] for n, P in zip(loc.names, loc.poses, strict=True) if n in truth])
+    ned = np.array([truth[n].center for n in names])
+    sim = geometry.umeyama(sfm, ned)
+    rms = float(np.sqrt(np.mean(np.sum((sim.apply(sfm) - ned) ** 2, axis=1))))
+    return sim, rms
+
+
+def _errors(est: Pose, true: Pose, sim: Similarity) -> tuple[float, float]:
+    """(centre error m, rotation error rad) of a map-frame estimate against a NED truth."""
+    return geometry.pose_error(sim.apply_pose(est), true)
+
+
+def _summary(site: str, lighting: str, errs: list[tuple[float, float] | None], times: list[float],
+             extra: dict[str, Any], note: str = "") -> dict[str, Any]:
+    ok = np.array([e for e in errs if e is not None]).reshape(-1, 2)
+    row: dict[str, Any] = {"site": site, "lighting": lighting, "queries": len(errs),
+                           "localized_pct": 100.0 * len(ok) / max(len(errs), 1)}
+    if len(ok):
+        row.update(median_cm=float(np.median(ok[:, 0]) * 100), p90_cm=float(np.percentile(ok[:, 0], 90) * 100),
+                   median_deg=float(np.degrees(np.median(ok[:, 1]))),
+                   p90_deg=float(np.degrees(np.percentile(ok[:, 1], 90))))
+    else:
+        row.update(median_cm=math.nan, p90_cm=math.nan, median_deg=math.nan, p90_deg=math.nan)
+    row["s_per_query"] = float(np.mean(times)) if times else math.nan
+    row.update(extra)
+    row["note"] = note
+    return row
+
+
+# ---- one site ------------------------------------------------------------------------------------
+
+
+def _rendered(site: Any, work: Path, config: SimBenchConfig) -> tuple[Path, Intrinsics, dict[str, Pose], list]:
+    plan = _thin(plan_waypoints(site, config.survey), config.max_map_images)
+    images = work / site.name / "images"
+    images.mkdir(parents=True, exist_ok=True)
+    truth: dict[str, Pose] = {}
+    shooter = _Shooter(site.name, config.map_lighting, config.seed)
+    try:
+        K = shooter.K
+        for k, wp in enumerate(plan):
+            rgb, pose = shooter.shoot(wp.camera_pose())
+            name = f"{k:04d}.jpg"
+            _save_rgb(rgb, images / name)
+            truth[name] = pose
+    finally:
+        shooter.close()
+    return images, K, truth, plan
+
+
+def _surveyed(site_name: str, work: Path, config: SimBenchConfig) -> tuple[Path, Intrinsics, dict[str, Pose], list]:
+    import json
+
+    from rephoto.sim.truth import pose_from_json
+    from rephoto.stage1.survey import read_camera_json, survey
+
+    out = work / site_name / "survey"
+    survey(site_name, out, replace(config.survey, lighting=config.map_lighting, seed=config.seed),
+           truth_out=out / "truth.json")
+    truth = {k: pose_from_json(v) for k, v in json.loads((out / "truth.json").read_text()).items()}
+    plan = [SimpleWaypoint(r["viewpoint"]) for r in json.loads((out / "survey.json").read_text())["images"]]
+    return out / "images", read_camera_json(out / "camera.json"), truth, plan
+
+
+@dataclass(frozen=True)
+class SimpleWaypoint:
+    """What the rest of the benchmark needs of a flown shot: its viewpoint."""
+
+    viewpoint: str
+
+
+def bench_site(site_name: str, work: Path, config: SimBenchConfig) -> tuple[list[dict], list[dict]]:
+    """Map, queries and flights for one site: (localization rows, flight rows)."""
+    # (the map stills' true poses are used for the alignment only)
+    from rephoto.sim.sites import get_site
+
+    site = get_site(site_name)
+    rng = np.random.default_rng(config.seed)
+    t0 = time.monotonic()
+    if config.map_source == "survey":
+        images, K, truth, plan = _surveyed(site_name, work, config)
+    elif config.map_source == "render":
+        images, K, truth, plan = _rendered(site, work, config)
+    else:
+        raise ConfigError(f"SimBenchConfig.map_source: 'render' or 'survey', got {config.map_source!r}")
+    logger.info("bench %s: %d map stills in %.0f s", site_name, len(plan), time.monotonic() - t0)
+    t0 = time.monotonic()
+    gate = replace(QualityGate(), min_registered_ratio=config.min_registered_ratio)
+    version = build_map(images, work / site_name / "map",
+                        MapConfig(intrinsics=K, features=config.map_features, gate=gate))
+    build_s = time.monotonic() - t0
+    loc = Localizer(version, config.localize)
+    sim, align_rms = _align(loc, truth)
+    map_info = {"map_images": len(plan), "map_registered": len(loc.names), "map_align_cm": align_rms * 100}
+    logger.info("bench %s: map built in %.0f s, %d/%d registered, alignment %.1f cm", site_name, build_s,
+                len(loc.names), len(plan), align_rms * 100)
+    # query only around viewpoints the map covers (most of their survey shots registered)
+    shot_vp = [w.viewpoint for w in plan]
+    registered = set(loc.names)
+    viewpoints = sorted(v for v in set(shot_vp) & set(site.viewpoints) if sum(
+        f"{k:04d}.jpg" in registered for k, sv in enumerate(shot_vp) if sv == v) >= 0.5 * shot_vp.count(v))
+    map_info["map_viewpoints"] = f"{len(viewpoints)}/{len(set(shot_vp) & set(site.viewpoints))}"
+    bad_map = align_rms > 0.10  # pieces joined wrongly (repeated structure): every error below is that
+    queries = query_poses(site_name, config.queries_per_lighting, config, rng, viewpoints)
+    rows: list[dict] = []
+    pooled: list[tuple[float, float] | None] = []
+    pooled_t: list[float] = []
+    for lighting in config.query_lightings:
+        errs: list[tuple[float, float] | None] = []
+        times: list[float] = []
+        shooter = _Shooter(site_name, lighting, config.seed + 1)
+        try:
+            for _vp, pose in queries:
+                rgb, true_pose = shooter.shoot(pose)
+                t = time.monotonic()
+                try:
+                    res = loc.localize(rgb, K)
+                    errs.append(_errors(res.pose, true_pose, sim))
+                except LocalizationFailed as e:
+                    logger.debug("query failed: %s", e)
+                    errs.append(None)
+                times.append(time.monotonic() - t)
+        finally:
+            shooter.close()
+        note = "map lighting" if lighting == config.map_lighting else ""
+        if bad_map:
+            note = (note + "; " if note else "") + f"map misaligned ({align_rms:.2f} m rms): SfM joined parts wrongly"
+        rows.append(_summary(site_name, lighting, errs, times, map_info, note))
+        logger.info("bench %s/%s: %s", site_name, lighting, rows[-1])
+        if lighting not in (config.map_lighting, "night"):
+            pooled += errs
+            pooled_t += times
+    if pooled:
+        rows.append(_summary(site_name, "changed (no night)", pooled, pooled_t, map_info,
+                             "target: ≥95% localized, ≤5 cm, ≤0.5°"))
+    flights = [fly_one(site_name, version, loc, sim, K, viewpoints[i % len(viewpoints)], config, rng)
+               for i in range(config.flights)]
+    return rows, flights
+
+
+# ---- Stage-1-only rephotography ------------------------------------------------------------------
+
+
+def _target_points_px(loc: Localizer, sim: Similarity, target: Pose, final: Pose, K: Intrinsics) -> float:
+    """Median pixel displacement of the map points seen in the target view, target -> final camera."""
+    pts = sim.apply(loc.points)
+    uv_t, z_t = geometry.project(pts, target, K)
+    inside = (z_t > 0.1) & (uv_t[:, 0] >= 0) & (uv_t[:, 0] < K.width) & (uv_t[:, 1] >= 0) & (uv_t[:, 1] < K.height)
+    # (every map point in the target's frustum, occluded ones included: a slight overcount of far points)
+    if not inside.any():
+        return math.nan
+    uv_f, z_f = geometry.project(pts[inside], final, K)
+    d = np.linalg.norm(uv_f - uv_t[inside], axis=1)
+    return float(np.median(d[z_f > 0.1])) if np.any(z_f > 0.1) else math.nan
+
+
+def fly_one(site_name: str, version: Path, loc: Localizer, sim: Similarity, K: Intrinsics, viewpoint: str,
+            config: SimBenchConfig, rng: np.random.Generator) -> dict[str, Any]:
+    """One Stage-1-only rephotography flight over MAVLink; scored with the truth channel."""
+    from rephoto.drone.client import Drone
+    from rephoto.sim.serve import ServeConfig, vehicle_process
+    from rephoto.sim.sites import get_site
+    from rephoto.sim.truth import TruthClient
+    from rephoto.stage1.calibrate_flight import calibrate_in_flight
+    from rephoto.stage1.coarse import CoarseConfig, fly_coarse, still_source
+
+    site = get_site(site_name)
+    tris = site_triangles(site)
+    vp = site.viewpoints[viewpoint]
+    vp_pos = np.asarray(vp.position_ned, dtype=np.float64)
+    row: dict[str, Any] = {"site": site_name, "viewpoint": viewpoint, "lighting": config.flight_lighting}
+    # a start 0.5–0.9 m off the viewpoint, turned by up to 12°, with room for the calibration moves
+    start = vp_pos
+    for _ in range(200):
+        off = rng.normal(size=3) * np.array([1.0, 1.0, 0.4])
+        cand = vp_pos + off / np.linalg.norm(off) * rng.uniform(0.5, 0.9)
+        yaw0 = vp.yaw + rng.uniform(-1, 1) * math.radians(12)
+        moves = [cand + geometry.frd_to_ned(np.array(m, float), yaw0) for m in ([0, 1, 0], [0, 0, -1], [1, 0, 0])]
+        if np.all(positions_ok(np.array([cand, *moves]), site, tris, config.survey)):
+            start = cand
+            break
+    else:
+        row.update(success=False, reason="no clear start near the viewpoint")
+        return row
+    t0 = time.monotonic()
+    cfg = ServeConfig(site=site_name, lighting=config.flight_lighting, mavlink="udpin:127.0.0.1:0",
+                      speedup=config.flight_speedup, seed=config.seed + 7)
+    try:
+        with vehicle_process(cfg, timeout_s=180) as (_proc, info), Drone.connect(info.connect, timeout_s=30) as drone:
+            try:
+                truth = TruthClient(info.truth)
+                drone.set_mode("GUIDED")
+                drone.arm()
+                drone.takeoff(1.5, wait=True, timeout_s=60)
+                source = still_source(drone)
+                # the target photo, taken at the viewpoint (as the original inspection photo was)
+                drone.goto_ned(vp_pos, vp.yaw, timeout_s=60)
+                drone.set_gimbal_pitch(vp.gimbal_pitch)
+                target_true = truth.camera_pose()
+                target_map = loc.localize(source(), K).pose
+                drone.goto_ned(start, yaw0, timeout_s=60)
+                drone.set_gimbal_pitch(vp.gimbal_pitch + rng.uniform(-1, 1) * math.radians(5))
+                calib = calibrate_in_flight(drone, loc, K, version, camera_source=source)
+                res = fly_coarse(drone, source, loc, calib, target_map, K, CoarseConfig(budget_wall_s=240))
+                final = truth.camera_pose()
+                drone.land()
+            except RephotoError as e:
+                said = "; ".join(drone.statustexts()[-2:])
+                raise type(e)(f"{e} [mode {drone.telemetry().mode}; vehicle said: {said}]") from e
+    except RephotoError as e:
+        row.update(success=False, reason=f"{type(e).__name__}: {e}", flight_s=time.monotonic() - t0)
+        logger.warning("bench flight %s/%s failed: %s", site_name, viewpoint, row["reason"])
+        return row
+    dist, ang = geometry.pose_error(final, target_true)
+    row.update(success=res.success, reason=res.reason, iterations=res.iterations, final_cm=dist * 100,
+               final_deg=math.degrees(ang), target_points_px=_target_points_px(loc, sim, target_true, final, K),
+               calib_residual_cm=calib.residual_m * 100, flight_s=time.monotonic() - t0)
+    logger.info("bench flight %s/%s: %s", site_name, viewpoint, row)
+    return row
+
+
+# ---- entry point ---------------------------------------------------------------------------------
+
+
+def run_sim(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = False,
+            config: SimBenchConfig | None = None, work_dir: Path | None = None) -> list[dict]:
+    """Run the simulator half of ``bench localize``; write ``localize_sim.{json,md}`` into ``out_dir``.
+
+    ``quick``: one site (indoor unless ``sites`` names one), ~60-image map, 20 queries per lighting,
+    one flight. Returns the localization rows (flight rows are in the JSON's ``flights``).
+    """
+    config = config or (QUICK if quick else SimBenchConfig())
+    sites = list(sites) if sites else (["indoor"] if quick else list(SITES))
+    if quick:
+        sites = sites[:1]
+    tmp = Path(tempfile.mkdtemp(prefix="rephoto-bench-sim-")) if work_dir is None else Path(work_dir)
+    rows: list[dict] = []
+    flights: list[dict] = []
+    t0 = time.monotonic()
+    try:
+        for s in sites:
+            r, f = bench_site(s, tmp, config)
+            rows += r
+            flights += f
+    finally:
+        if work_dir is None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    command = "rephoto bench localize --sim" + (" --quick" if quick else "")
+    write_results("localize_sim", command, rows, out_dir, columns=COLUMNS,
+                  extra={"flights": flights, "total_s": time.monotonic() - t0,
+                         "map_source": _SOURCES[config.map_source]})
+    if flights:
+        from rephoto.bench.common import markdown_table
+
+        md = Path(out_dir) / "localize_sim.md"
+        table = markdown_table(flights, FLIGHT_COLUMNS)
+        md.write_text(md.read_text() + "\n#### Stage-1-only rephotography\n\n" + table)
+    return rows
