@@ -41,7 +41,8 @@ class Lighting:
     sky_zenith: Vec3 = (0.25, 0.45, 0.85)  # background colour straight up ...
     sky_horizon: Vec3 = (0.7, 0.8, 0.92)  # ... and at the horizon
     fixtures_on: bool = False  # light the site's LightFixtures (always lit on indoor sites)
-    fixture_gain: float = 1.0  # scales outdoor fixtures' intensity (indoor lights keep theirs)
+    fixture_gain: float = 1.0  # scales outdoor fixtures' intensity
+    indoor_fixture_gain: float = 1.0  # scales indoor fixtures (night: the hall on its night lighting)
     exposure: float = 1.0
     white_balance: Vec3 = (1.0, 1.0, 1.0)
     gamma: float = 2.2
@@ -115,6 +116,7 @@ PRESETS: dict[str, Lighting] = {
         sky_horizon=(0.015, 0.018, 0.03),
         fixtures_on=True,
         fixture_gain=0.12,
+        indoor_fixture_gain=0.3,
         exposure=0.5,
         white_balance=(1.0, 1.0, 1.0),
         noise_read=0.004,

@@ -750,7 +750,7 @@ class Renderer:
             pos = np.zeros((MAX_FIXTURES, 3), np.float32)
             rad = np.zeros((MAX_FIXTURES, 3), np.float32)
             r2 = np.zeros(MAX_FIXTURES, np.float32)
-            gain = 1.0 if self.site.indoor else L.fixture_gain
+            gain = L.indoor_fixture_gain if self.site.indoor else L.fixture_gain
             for i, f in enumerate(fixtures):
                 pos[i] = f.position_ned
                 rad[i] = np.asarray(f.color) * f.intensity * gain

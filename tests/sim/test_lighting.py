@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -83,3 +85,22 @@ def test_presets_render_differently():
     assert means["night"].mean() < 0.4 * means["noon"].mean()
     assert means["dusk"][0] > means["dusk"][2]  # warm low sun
     assert len({tuple(np.round(m, 1)) for m in means.values()}) == len(means)
+
+
+def test_indoor_night_dims_the_hall_lights():
+    """Indoors the lamps are on in every preset; at night the hall runs on dimmed night lighting."""
+    import numpy as np
+
+    from rephoto.geometry import Intrinsics
+    from rephoto.sim.lighting import get_lighting
+    from rephoto.sim.render import Renderer
+    from rephoto.sim.sites import get_site
+
+    site = get_site("indoor")
+    K = Intrinsics.from_hfov(96, 72, np.deg2rad(70))
+    pose = site.viewpoints["gauge_1"].camera_pose()
+    with Renderer(site, get_lighting("night")) as r:
+        dim = r.render(pose, K).rgb.mean()
+        r.set_lighting(dataclasses.replace(get_lighting("night"), indoor_fixture_gain=1.0))
+        full = r.render(pose, K).rgb.mean()
+    assert dim < 0.8 * full
