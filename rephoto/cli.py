@@ -144,6 +144,21 @@ def cmd_map_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_map_survey(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from rephoto.stage1.survey import SURVEY_PRESETS, survey
+
+    config = SURVEY_PRESETS[args.preset]
+    changes: dict = {"lighting": args.lighting, "speedup": args.speedup}
+    if args.viewpoints:
+        changes["viewpoints"] = tuple(args.viewpoints.split(","))
+    out = survey(args.site, Path(args.out), dataclasses.replace(config, **changes))
+    n = len(list((out / "images").glob("*.jpg")))
+    print(f"{n} survey images in {out}/images (map them with: rephoto map build --images {out}/images --out MAP)")
+    return 0
+
+
 def cmd_localize(args: argparse.Namespace) -> int:
     from rephoto.stage1.localize import localize_files
 
@@ -157,11 +172,16 @@ def cmd_bench_localize(args: argparse.Namespace) -> int:
     from rephoto.bench import localize
     from rephoto.bench.common import markdown_table
 
-    if not args.real:
-        raise ConfigError("only --real is implemented so far (the simulator half needs the survey flight)")
-    rows = localize.run_real(Path(args.out), args.scenes, scale=args.scale)
-    print(markdown_table(rows))
-    print(f"results in {args.out}/localize_real.json and .md")
+    if not (args.real or args.sim):
+        raise ConfigError("bench localize: give --sim, --real or both")
+    if args.sim:
+        from rephoto.bench import localize_sim
+
+        print(markdown_table(localize_sim.run_sim(Path(args.out), args.sites, quick=args.quick)))
+        print(f"results in {args.out}/localize_sim.json and .md")
+    if args.real:
+        print(markdown_table(localize.run_real(Path(args.out), args.scenes, scale=args.scale)))
+        print(f"results in {args.out}/localize_real.json and .md")
     return 0
 
 
@@ -346,6 +366,13 @@ def build_parser() -> argparse.ArgumentParser:
     mb.add_argument("--out", required=True, help="map folder (versions are kept; CURRENT moves only on success)")
     mb.add_argument("--intrinsics", default=None, help="known camera fx,fy,cx,cy in pixels (held fixed)")
     mb.add_argument("--preset", default="default", choices=["default", "colmap_defaults"])
+    sv = add(mp, "survey", cmd_map_survey, "fly an automatic survey in the simulator over MAVLink, save the stills")
+    sv.add_argument("--site", required=True)
+    sv.add_argument("--out", required=True)
+    sv.add_argument("--preset", default="default", choices=["tiny", "default"])
+    sv.add_argument("--lighting", default="noon")
+    sv.add_argument("--speedup", type=float, default=8.0)
+    sv.add_argument("--viewpoints", default=None, help="comma-separated viewpoint names (default: all)")
     lc = add(sub, "localize", cmd_localize, "localize images in a map; JSON with R, t, inliers per image")
     lc.add_argument("--map", required=True)
     lc.add_argument("images", nargs="+")
@@ -387,6 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     bl = add(bench, "localize", cmd_bench_localize, "localization accuracy against ground truth")
     bl.add_argument("--real", action="store_true", help="the Strecha scenes in ../shared/data/real")
+    bl.add_argument("--sim", action="store_true", help="the simulator sites: map under one lighting, queries under all")
+    bl.add_argument("--quick", action="store_true", help="--sim on one site with a small map (≤ 10 min)")
+    bl.add_argument("--sites", nargs="*", default=None)
     bl.add_argument("--scenes", nargs="*", default=None)
     bl.add_argument("--scale", type=float, default=1.0, help="image scale for the real scenes")
     bl.add_argument("--out", default="reports/bench")
