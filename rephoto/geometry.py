@@ -202,6 +202,31 @@ def flow_from_depth(
     return flow, valid.reshape(h, w)
 
 
+def ray_triangles(origin: np.ndarray, direction: np.ndarray, triangles: np.ndarray) -> tuple[float, int]:
+    """First hit of a ray (origin (3,), direction (3,)) on T×3×3 triangles (Möller–Trumbore).
+
+    Returns (distance along ``direction`` in its own units, triangle index), or (inf, -1) on a miss.
+    """
+    o = np.asarray(origin, dtype=np.float64)
+    d = np.asarray(direction, dtype=np.float64)
+    tris = np.asarray(triangles, dtype=np.float64)
+    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+    p = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    ok = np.abs(det) > 1e-12
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = o - v0
+    u = np.einsum("ij,ij->i", s, p) * inv
+    q = np.cross(s, e1)
+    v = (q @ d) * inv
+    t = np.einsum("ij,ij->i", e2, q) * inv
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-6)
+    if not hit.any():
+        return float("inf"), -1
+    i = int(np.argmin(np.where(hit, t, np.inf)))
+    return float(t[i]), i
+
+
 # ---- rotations and frames -------------------------------------------------------------------
 
 

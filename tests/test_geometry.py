@@ -137,3 +137,16 @@ def test_nearest_rotation_and_wrap():
     assert g.rotation_angle(R, g.rot_z(0.4)) < 0.01
     assert g.wrap_angle(3 * np.pi) == pytest.approx(-np.pi)
     assert np.allclose(g.wrap_angle(np.array([0.5, 2 * np.pi + 0.5])), [0.5, 0.5])
+
+
+def test_ray_triangles_first_hit_and_miss():
+    # Two parallel squares (2 triangles each) at x = 2 and x = 5, facing the ray.
+    def square(x):
+        a, b, c, d = [x, -1, -1], [x, 1, -1], [x, 1, 1], [x, -1, 1]
+        return [[a, b, c], [a, c, d]]
+
+    tris = np.array(square(5.0) + square(2.0))
+    t, i = g.ray_triangles(np.zeros(3), np.array([1.0, 0.1, 0.0]), tris)
+    assert t == pytest.approx(2.0) and i in (2, 3)
+    t, i = g.ray_triangles(np.zeros(3), np.array([-1.0, 0.0, 0.0]), tris)
+    assert np.isinf(t) and i == -1

@@ -7,21 +7,9 @@ from typing import Any
 
 import pandas as pd
 
-from rephoto.archive import Archive
+from rephoto.archive import INDEX_COLUMNS, Archive
 
-SUMMARY_COLUMNS = (
-    "patrol_id",
-    "mission",
-    "site",
-    "target_id",
-    "name",
-    "status",
-    "e_kpa_stage1",
-    "e_kpa_final",
-    "change_score",
-    "n_regions",
-    "message",
-)
+SUMMARY_COLUMNS = (*(c for c in INDEX_COLUMNS if c not in ("archived_utc", "path")), "message")
 
 
 def summary_rows(archive: Archive, patrol_id: str) -> list[dict[str, Any]]:

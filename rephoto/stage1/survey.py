@@ -126,20 +126,7 @@ def site_triangles(site: Site) -> np.ndarray:
 
 def ray_distance(origin: np.ndarray, direction: np.ndarray, tris: np.ndarray) -> float:
     """Distance along a ray (origin (3,), unit direction (3,)) to the nearest of T×3×3 triangles; inf if none."""
-    o = np.asarray(origin, dtype=np.float64)
-    d = np.asarray(direction, dtype=np.float64)
-    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
-    p = np.cross(d, e2)
-    det = np.einsum("ij,ij->i", e1, p)
-    ok = np.abs(det) > 1e-12
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-    s = o - v0
-    u = np.einsum("ij,ij->i", s, p) * inv
-    q = np.cross(s, e1)
-    v = (q @ d) * inv
-    t = np.einsum("ij,ij->i", e2, q) * inv
-    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-6)
-    return float(t[hit].min()) if hit.any() else math.inf
+    return geometry.ray_triangles(origin, direction, tris)[0]
 
 
 def _closest_on_segments(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -29,22 +29,8 @@ def _triangles(site: Site) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _cast(tris: np.ndarray, origin: np.ndarray, d: np.ndarray) -> tuple[float, int]:
-    """Möller–Trumbore: distance to the first triangle hit along the ray (inf if none) and its index."""
-    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
-    p = np.cross(d, e2)
-    det = np.einsum("ij,ij->i", e1, p)
-    ok = np.abs(det) > 1e-12
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-    s = origin - v0
-    u = np.einsum("ij,ij->i", s, p) * inv
-    q = np.cross(s, e1)
-    v = (q @ d) * inv
-    t = np.einsum("ij,ij->i", e2, q) * inv
-    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-6)
-    if not hit.any():
-        return np.inf, -1
-    i = int(np.argmin(np.where(hit, t, np.inf)))
-    return float(t[i]), i
+    """Distance to the first triangle hit along the ray (inf if none) and its index."""
+    return geometry.ray_triangles(origin, d, tris)
 
 
 _DIRS = np.array(
