@@ -131,6 +131,7 @@ def _known_intrinsics(text: str | None, images_dir: Path):
 
 
 def cmd_map_build(args: argparse.Namespace) -> int:
+    _quiet_colmap(args)
     import dataclasses
 
     from rephoto.stage1.mapping import MAP_PRESETS, build_map
@@ -144,7 +145,14 @@ def cmd_map_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _quiet_colmap(args: argparse.Namespace) -> None:
+    from rephoto.stage1.features import set_colmap_verbosity
+
+    set_colmap_verbosity(args.verbose >= 2)
+
+
 def cmd_map_survey(args: argparse.Namespace) -> int:
+    _quiet_colmap(args)
     import dataclasses
 
     from rephoto.stage1.survey import SURVEY_PRESETS, survey
@@ -160,6 +168,7 @@ def cmd_map_survey(args: argparse.Namespace) -> int:
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
+    _quiet_colmap(args)
     from rephoto.stage1.localize import localize_files
 
     rows = localize_files(Path(args.map), [Path(p) for p in args.images], Path(args.json) if args.json else None)
@@ -169,6 +178,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_localize(args: argparse.Namespace) -> int:
+    _quiet_colmap(args)
     from rephoto.bench import localize
     from rephoto.bench.common import markdown_table
 

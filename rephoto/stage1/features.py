@@ -151,3 +151,10 @@ def root_sift(descriptors: np.ndarray) -> np.ndarray:
     d = descriptors.astype(np.float32)
     n = np.linalg.norm(d, axis=1, keepdims=True)
     return d / np.maximum(n, 1e-6)
+
+
+def set_colmap_verbosity(verbose: bool) -> None:
+    """COLMAP logs every step at INFO on stderr; keep warnings and errors unless ``verbose``."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = pycolmap.logging.INFO if verbose else pycolmap.logging.WARNING
