@@ -129,7 +129,7 @@ def stream_source(stream: Any, timeout_s: float = 10.0) -> CameraSource:
     return take
 
 
-def _hold(drone: Any, v_body: np.ndarray, yaw_rate: float, duration_s: float, config: CoarseConfig) -> None:
+def hold_velocity(drone: Any, v_body: np.ndarray, yaw_rate: float, duration_s: float, config: CoarseConfig) -> None:
     """Send a body velocity / yaw rate for ``duration_s`` vehicle seconds (bounded in wall time)."""
     t0 = drone.telemetry().time_s
     wall_end = time.monotonic() + config.command_timeout_s
@@ -231,9 +231,9 @@ def fly_coarse(
             tel_pitch = drone.telemetry().gimbal_pitch
             base = tel_pitch if math.isfinite(tel_pitch) else state["pitch"]
             drone.set_gimbal_pitch(base + e_pitch, wait=False)
-        _hold(drone, v_body, cmd["yaw"], config.step_s, config)
+        hold_velocity(drone, v_body, cmd["yaw"], config.step_s, config)
         drone.hover()
-        _hold(drone, np.zeros(3), 0.0, config.settle_s, config)
+        hold_velocity(drone, np.zeros(3), 0.0, config.settle_s, config)
         prev_time = now
     return result(False, f"iteration budget of {config.max_iterations} spent (last error {err[0] * 100:.1f} cm, "
                          f"{math.degrees(err[1]):.2f}°)", config.max_iterations)

@@ -1,0 +1,282 @@
+"""rephotograph() against a kinematic fake drone whose key flow comes from projecting 3D points."""
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from rephoto import geometry as g
+from rephoto.errors import ConfigError, LinkError, LocalizationFailed
+from rephoto.rephotograph import RephotoConfig, RephotoResult, TargetSpec, rephotograph
+from rephoto.stage1.calibration import calibrate_from_poses
+from rephoto.stage1.coarse import CoarseConfig
+from rephoto.stage2.interleaved import InterleavedConfig
+
+DT = 0.05  # vehicle seconds per telemetry read
+BIAS = (0.05, 0.12, 0.06)  # m, NED: a localization bias that Stage 1 cannot see
+K = g.Intrinsics(500.0, 500.0, 319.5, 239.5, 640, 480)
+
+
+class FakeDrone:
+    """Level quadrotor: body velocity follows the setpoint with a first-order lag; pitch gimbal."""
+
+    def __init__(self, p, yaw, gimbal=0.0, lag_s=0.2):
+        self.p = np.array(p, float)
+        self.yaw, self.gimbal, self.t = float(yaw), float(gimbal), 0.0
+        self.v_ned = np.zeros(3)
+        self.cmd_body, self.cmd_rate = np.zeros(3), 0.0
+        self.lag = lag_s
+        self.wind = np.zeros(3)
+        self.hovers = self.setpoints = self.hover_attempts = 0
+        self.mode = "GUIDED"
+        self.fail_link = False
+
+    def _advance(self):
+        want = g.frd_to_ned(self.cmd_body, self.yaw)
+        self.v_ned += (want - self.v_ned) * min(1.0, DT / self.lag)
+        self.p += (self.v_ned + self.wind) * DT
+        self.yaw = float(g.wrap_angle(self.yaw + self.cmd_rate * DT))
+        self.t += DT
+
+    def telemetry(self):
+        self._advance()
+        return SimpleNamespace(time_s=self.t, position_ned=self.p.copy(), yaw=self.yaw, gimbal_pitch=self.gimbal,
+                               mode=self.mode)
+
+    def send_velocity_body(self, vx, vy, vz, yaw_rate=0.0):
+        if self.fail_link:
+            raise LinkError("no heartbeat from udp:127.0.0.1:14550 for 3 s (fake)")
+        self.cmd_body, self.cmd_rate = np.array([vx, vy, vz]), yaw_rate
+        self.setpoints += 1
+
+    def hover(self):
+        self.hover_attempts += 1
+        if self.fail_link:
+            raise LinkError("link down (fake)")
+        self.cmd_body, self.cmd_rate = np.zeros(3), 0.0
+        self.hovers += 1
+
+    def move_body(self, dx, dy, dz, dyaw=0.0, timeout_s=30.0):
+        self.p += g.frd_to_ned(np.array([dx, dy, dz], float), self.yaw)
+        self.v_ned[:] = 0.0
+
+    def set_gimbal_pitch(self, pitch, wait=True, timeout_s=5.0):
+        self.gimbal = float(np.clip(pitch, -math.pi / 2, math.radians(30)))
+
+    def camera_pose(self):
+        return g.camera_pose_from_vehicle(self.p, self.yaw, self.gimbal)
+
+
+class FakeLocalizer:
+    """Map frame = NED; ``yaw_bias`` turns every estimate; ``fail()`` decides per call to fail."""
+
+    def __init__(self, drone, yaw_bias=0.0, bias_m=(0.0, 0.0, 0.0), fail=lambda: False):
+        self.drone, self.yaw_bias, self.fail, self.calls = drone, yaw_bias, fail, 0
+        self.bias = np.array(bias_m, float)
+
+    def localize(self, rgb, K):
+        self.calls += 1
+        if self.fail():
+            raise LocalizationFailed("only 4 inliers (fake)")
+        d = self.drone
+        pose = g.camera_pose_from_vehicle(d.p + self.bias, d.yaw + self.yaw_bias, d.gimbal)
+        return SimpleNamespace(pose=pose, confidence=0.9, num_inliers=300)
+
+
+class PointAligner:
+    """Key flow from projecting fixed 3D points into the target and the drone's current camera."""
+
+    def __init__(self, drone, target_pose, seed=0, noise_px=0.3, empty=lambda: False):
+        rng = np.random.default_rng(seed)
+        c = target_pose.center
+        fwd = target_pose.R.T @ np.array([0.0, 0.0, 1.0])
+        right = target_pose.R.T @ np.array([1.0, 0.0, 0.0])
+        down = target_pose.R.T @ np.array([0.0, 1.0, 0.0])
+        n = 150
+        depth = rng.uniform(3.0, 7.0, n)
+        self.X = (c + depth[:, None] * fwd + rng.uniform(-0.6, 0.6, (n, 1)) * depth[:, None] * right
+                  + rng.uniform(-0.45, 0.45, (n, 1)) * depth[:, None] * down)
+        self.drone, self.target, self.rng, self.noise, self.empty = drone, target_pose, rng, noise_px, empty
+        self.calls = 0
+
+    def __call__(self, target_rgb, current_rgb):
+        self.calls += 1
+        if self.empty():
+            return SimpleNamespace(keyflow=np.zeros((0, 4), np.float32), e_kpa=math.nan)
+        uv_t, z_t = g.project(self.X, self.target, K)
+        uv_c, z_c = g.project(self.X, self.drone.camera_pose(), K)
+        ok = (z_t > 0.1) & (z_c > 0.1)
+        for uv in (uv_t, uv_c):
+            ok &= (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)
+        cur = uv_c[ok] + self.rng.normal(0, self.noise, (ok.sum(), 2))
+        kf = np.c_[uv_t[ok], cur].astype(np.float32)
+        err = float(np.linalg.norm(kf[:, 2:] - kf[:, :2], axis=1).mean()) if len(kf) else math.nan
+        return SimpleNamespace(keyflow=kf, e_kpa=err)
+
+
+def frame():
+    return np.zeros((480, 640, 3), np.uint8)
+
+
+def _calibration(drone):
+    shots = []
+    for m in ([0, 0, 0], [0, 1, 0], [0, 0, -1], [1, 0, 0]):
+        c = drone.p + g.frd_to_ned(np.array(m, float), drone.yaw)
+        shots.append(g.camera_pose_from_vehicle(c, drone.yaw, drone.gimbal))
+    return calibrate_from_poses(*shots)
+
+
+def _config(**kw):
+    base = dict(coarse=CoarseConfig(poll_wall_s=0.0, max_iterations=30),
+                interleaved=InterleavedConfig(theta_px=3.0), settle_s=0.3)
+    base.update(kw)
+    return RephotoConfig(**base)
+
+
+def _setup(offset=(0.35, -0.3, 0.15), dyaw=0.08, seed=0, **loc_kw):
+    target_p = np.array([2.0, 1.0, -1.5])
+    target_pose = g.camera_pose_from_vehicle(target_p, 0.3, -0.1)
+    drone = FakeDrone(target_p + np.array(offset), 0.3 + dyaw, gimbal=-0.05)
+    calib = _calibration(drone)
+    loc = FakeLocalizer(drone, **loc_kw)
+    aligner = PointAligner(drone, target_pose, seed=seed)
+    target = TargetSpec("gauge_1", np.full((480, 640, 3), 7, np.uint8), target_pose)
+    return drone, loc, calib, aligner, target
+
+
+def run(drone, loc, calib, aligner, target, config=None, **kw):
+    return rephotograph(drone, frame, loc, calib, target, K, config or _config(), capture=frame, aligner=aligner, **kw)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_converges_below_theta_after_stage1(seed):
+    # the localizer is biased by 12 cm, so Stage 1 alone stops pixels off and Stage 2 must finish
+    drone, loc, calib, aligner, target = _setup(seed=seed, bias_m=BIAS)
+    res = run(drone, loc, calib, aligner, target)
+    assert isinstance(res, RephotoResult)
+    assert res.success, res.reason
+    assert res.decisions[-1] == "done" and res.iterations == len(res.decisions) == len(res.e_kpa_history)
+    assert res.e_kpa_history[-1] < 3.0 <= res.e_kpa_stage1
+    assert res.e_kpa_final < 3.0 + 1.0 and res.final_key_flow.shape[1] == 4 and len(res.final_key_flow) > 20
+    assert res.final_image is not None and res.target_image is target.image
+    assert res.poses and res.poses[0][0] == "stage1"
+    assert res.coarse is not None and res.coarse.iterations >= 1
+    assert res.flight_s > 0 and len(res.compute_s_per_iter) == res.iterations
+    assert set(res.timings) == {"stage1_s", "stage2_s", "total_s"}
+    dist, ang = g.pose_error(drone.camera_pose(), target.pose)
+    # Stage 1 leaves the 14 cm bias; Stage 2 trades some of it for the leftover yaw (the paper's Fig. 11)
+    assert dist < 0.12 and ang < math.radians(1.0), (dist, math.degrees(ang))
+    assert "translate" in res.decisions and res.e_kpa_history[-1] < 0.6 * res.e_kpa_stage1
+
+
+def test_no_key_flow_fails_with_the_reason_and_hovers():
+    drone, loc, calib, aligner, target = _setup()
+    aligner.empty = lambda: True
+    res = run(drone, loc, calib, aligner, target, _config(max_no_flow=3))
+    assert not res.success and res.reason.startswith("no key flow")
+    assert res.decisions == ["no_flow"] * 3 and all(math.isnan(e) for e in res.e_kpa_history)
+    assert math.isnan(res.e_kpa_stage1) and res.final_image is None
+    assert drone.hovers > 0 and np.linalg.norm(drone.v_ned) < 0.05
+
+
+def test_link_error_fails_cleanly_and_tries_to_hover():
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+
+    def aligner_then_drop(t, c):
+        drone.fail_link = True  # the link drops once Stage 2 starts
+        return aligner(t, c)
+
+    res = run(drone, loc, calib, aligner_then_drop, target)
+    assert not res.success and res.reason.startswith("link lost") and "fake" in res.reason
+    assert drone.hover_attempts > drone.hovers  # a hover was attempted after the link dropped
+    assert res.iterations == 1 and res.coarse is not None
+
+
+def test_iteration_budget_is_reported():
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+    res = run(drone, loc, calib, aligner, target, _config(max_iterations=2))
+    assert not res.success and "iteration budget of 2 spent" in res.reason
+    assert res.iterations == 2 and len(res.e_kpa_history) == 2
+
+
+def test_time_budget_is_reported():
+    drone, loc, calib, aligner, target = _setup()
+    res = run(drone, loc, calib, aligner, target, _config(budget_wall_s=1e-6))
+    assert not res.success and "time budget" in res.reason
+    assert drone.hovers > 0
+
+
+def test_localization_lost_during_rotation_steps():
+    # a biased localizer leaves a yaw offset that the key flow reads as a rotation; then it stops localizing
+    drone, loc, calib, aligner, target = _setup(yaw_bias=math.radians(3.0))
+    stage2 = {"on": False}
+    loc.fail = lambda: stage2["on"]
+
+    def aligner_mark(t, c):
+        stage2["on"] = True
+        return aligner(t, c)
+
+    cfg = _config(coarse=CoarseConfig(poll_wall_s=0.0, max_iterations=30,
+                                      controller=CoarseConfig().controller))
+    res = run(drone, loc, calib, aligner_mark, target, cfg)
+    assert not res.success and res.reason.startswith("localization lost"), res.reason
+    assert "rotate" in res.decisions
+
+
+def test_strong_wind_ends_the_loop_with_a_reason():
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+
+    def windy(t, c):
+        drone.wind = np.array([0.0, 0.8, 0.0])  # gusts once Stage 2 starts
+        return aligner(t, c)
+
+    res = run(drone, loc, calib, windy, target, _config(max_iterations=25))
+    assert not res.success
+    assert res.reason.startswith(("pushed off", "iteration budget", "no key flow", "stuck")), res.reason
+    assert res.iterations <= 25
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ConfigError, match="method"):
+        RephotoConfig(method="raft")
+    with pytest.raises(ConfigError, match="max_iterations"):
+        RephotoConfig(max_iterations=0)
+
+
+def test_rotate_steps_fix_a_yaw_offset_that_stage1_left():
+    # a loose Stage 1 (5° tolerance) leaves a pure yaw error; the key flow's rotation check turns it away
+    from dataclasses import replace
+
+    drone, loc, calib, aligner, target = _setup(offset=(0.0, 0.0, 0.0), dyaw=math.radians(4.0))
+    ctrl = replace(CoarseConfig().controller, tol_angle=math.radians(5.0))
+    cfg = _config(coarse=CoarseConfig(poll_wall_s=0.0, controller=ctrl))
+    res = run(drone, loc, calib, aligner, target, cfg)
+    assert res.success, res.reason
+    assert res.decisions[0] == "rotate" and res.e_kpa_stage1 > 20.0
+    assert any(label.startswith("rotate@") for label, _ in res.poses)
+    assert abs(g.wrap_angle(drone.yaw - 0.3)) < math.radians(1.2)  # from 4°
+    assert res.decisions.count("rotate") <= 3 and res.iterations <= 10
+
+
+def test_writes_the_flight_log(tmp_path):
+    from rephoto.flightlog import FlightLog, summarize
+
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+    with FlightLog(tmp_path / "t.mcap") as log:
+        res = run(drone, loc, calib, aligner, target, log=log)
+    assert res.success, res.reason
+    topics = summarize(tmp_path / "t.mcap")["topics"]
+    assert topics["/e_kpa"]["messages"] == res.iterations + 1  # every look and the final still
+    assert topics["/camera/image"]["messages"] == res.iterations + 1
+    assert topics["/command"]["messages"] >= res.decisions.count("translate")
+    assert "/pose/estimated" in topics and "/log" in topics
+
+
+def test_kadfp_without_a_checkpoint_fails_before_flying():
+    from rephoto.errors import RephotoError
+
+    drone, loc, calib, _aligner, target = _setup()
+    with pytest.raises(RephotoError, match="checkpoint"):
+        rephotograph(drone, frame, loc, calib, target, K, _config(method="kadfp"), capture=frame)
+    assert drone.setpoints == 0 and loc.calls == 0
