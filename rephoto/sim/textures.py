@@ -949,8 +949,12 @@ def cache_dir() -> Path | None:
     if root.lower() == "off":
         return None
     base = Path(root) if root else Path.home() / ".cache" / "rephoto"
-    version = f"{zlib.crc32(Path(__file__).read_bytes()):08x}"
-    return base / "textures" / version
+    return base / "textures" / _generator_version()
+
+
+@cache
+def _generator_version() -> str:
+    return f"{zlib.crc32(Path(__file__).read_bytes()):08x}"
 
 
 def _cached_procedural(key: str) -> np.ndarray:
