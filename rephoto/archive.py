@@ -416,7 +416,8 @@ class Archive:
         if not self.index_path.is_file():
             return pd.DataFrame(columns=list(INDEX_COLUMNS))
         try:
-            df = pd.read_csv(self.index_path, dtype={"patrol_id": str, "target_id": str, "name": str})
+            df = pd.read_csv(self.index_path, dtype={"patrol_id": str, "target_id": str, "name": str},
+                             keep_default_na=False, na_values=[""])
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
             raise InputFileError(f"archive: index {self.index_path} unreadable: {e}") from None
         missing = [c for c in INDEX_COLUMNS if c not in df.columns]

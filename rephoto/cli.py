@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -27,10 +28,23 @@ def parse_floats(text: str, n: int | tuple[int, ...], field: str) -> list[float]
         values = [float(v) for v in text.split(",")]
     except ValueError:
         values = []
+    if not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"{field}: numbers must be finite, got {text!r}")
     if len(values) not in counts:
         want = " or ".join(str(c) for c in counts)
         raise ConfigError(f"{field}: expected {want} comma-separated numbers, got {text!r}")
     return values
+
+
+def positive(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return v
 
 
 # ---- sim ------------------------------------------------------------------------------------
@@ -363,9 +377,9 @@ def build_parser() -> argparse.ArgumentParser:
     ):
         sp = add(drone, name, fn, help)
         sp.add_argument("--url", default="udpout:127.0.0.1:14550", help="MAVLink URL (pymavlink syntax)")
-        sp.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the vehicle")
+        sp.add_argument("--timeout", type=positive, default=10.0, help="seconds to wait for the vehicle")
         if name == "takeoff":
-            sp.add_argument("--alt", type=float, default=2.0, help="metres above home")
+            sp.add_argument("--alt", type=positive, default=2.0, help="metres above home")
         if name == "move":
             sp.add_argument("--offset", required=True, help="forward,right,down in metres")
             sp.add_argument("--yaw-deg", type=float, default=0.0)
@@ -454,14 +468,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:2] == ["sim", "serve"]:  # its options belong to the vehicle process's own parser
-        argv = ["sim", "serve", "--", *argv[2:]]
+    for i in range(len(argv) - 1):  # `sim serve` options belong to the vehicle process's own parser
+        if argv[i : i + 2] == ["sim", "serve"]:
+            argv = [*argv[: i + 2], "--", *argv[i + 2 :]]
+            break
     args = build_parser().parse_args(argv)
-    level = logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO
+    level = logging.DEBUG if args.verbose else logging.INFO
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
     except RephotoError as e:
+        print(f"rephoto: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a bad --out or input path the command did not check itself
         print(f"rephoto: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

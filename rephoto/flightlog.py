@@ -56,8 +56,12 @@ class FlightLog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = self.path.with_suffix(self.path.suffix + ".part")
         self._file = open(self._tmp, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library="rephoto")
+        try:
+            self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+            self._writer.start(profile="", library="rephoto")
+        except BaseException:
+            self._file.close()
+            raise
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._closed = False
@@ -134,8 +138,10 @@ class FlightLog:
         if self._closed:
             return
         self._closed = True
-        self._writer.finish()
-        self._file.close()
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
         self._tmp.replace(self.path)
 
     def __enter__(self) -> FlightLog:

@@ -154,3 +154,14 @@ def test_patrol_killed_halfway_loses_nothing(tmp_path):
     assert ar.cleanup() == 1  # ... which cleanup removes
     assert sorted(p.name for p in targets.iterdir()) == ["t1", "t2"]
     assert ar.patrol_info(pid)["status"] == "running"  # never finished: a partial patrol
+
+
+def test_ids_that_look_like_missing_values_stay_strings(tmp_path):
+    ar = Archive(tmp_path / "arch")
+    pid = ar.new_patrol("m", site="yard", targets=["NA", "null"])
+    for _ in range(2):
+        ar.save_target(pid, _record("NA", 1))
+    ar.save_target(pid, _record("null", 2))
+    lines = ar.index_path.read_text().splitlines()
+    assert len(lines) == 3, lines  # header + one row per target: re-saving "NA" replaced its row
+    assert sorted(ar.index()["target_id"]) == ["NA", "null"]

@@ -70,3 +70,19 @@ def test_drone_commands_against_a_running_vehicle():
         assert move.returncode == 0, move.stderr
         land = rephoto("drone", "land", *url)
         assert land.returncode == 0, land.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "needles"),
+    [
+        (["mission", "schema", "--out", "/nonexistent/dir/x.json"], ["/nonexistent/dir/x.json"]),
+        (["sim", "pairs", "--out", "/tmp/x", "--size", "nanxnan"], ["--size", "finite"]),
+    ],
+)
+def test_bad_paths_and_numbers_get_one_line_too(args, needles):
+    assert_one_line_error(rephoto(*args), *needles)
+
+
+def test_bad_takeoff_altitude_is_refused_before_connecting():
+    out = rephoto("drone", "takeoff", "--url", "udpout:127.0.0.1:9", "--alt", "-1", "--timeout", "1")
+    assert out.returncode == 2 and "--alt" in out.stderr and "Traceback" not in out.stderr

@@ -87,3 +87,9 @@ def test_changes_with_unknown_names_are_refused_before_flight(tmp_path):
     text = GOOD.replace("  lighting: dusk\n", "  lighting: dusk\n  changes: [remove:no_such_thing]\n")
     with pytest.raises(MissionError, match=r"sim.changes: .*no_such_thing"):
         load_mission(write(tmp_path, text))
+
+
+def test_nan_and_inf_are_refused(tmp_path):
+    text = GOOD.replace("sim_pose: {x: 1, y: 2", "sim_pose: {x: .nan, y: .inf")
+    with pytest.raises(MissionError, match=r"targets.1.sim_pose.x"):
+        load_mission(write(tmp_path, text), check_files=False)

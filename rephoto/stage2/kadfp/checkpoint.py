@@ -68,7 +68,8 @@ def read_checkpoint(path: str | Path | None) -> dict[str, Any]:
         raise CheckpointError(f"KADFP checkpoint {p} does not exist; train one with `{TRAIN_HINT}`")
     try:
         blob = torch.load(p, map_location="cpu", weights_only=True)
-    except (RuntimeError, pickle.UnpicklingError, EOFError, OSError, ValueError, zipfile.BadZipFile) as e:
+    except (RuntimeError, pickle.UnpicklingError, EOFError, OSError, ValueError, zipfile.BadZipFile, IndexError,
+            KeyError, AttributeError, TypeError) as e:
         raise CheckpointError(
             f"KADFP checkpoint {p} is corrupt or not a checkpoint ({type(e).__name__}); retrain with `{TRAIN_HINT}`"
         ) from e
