@@ -135,7 +135,8 @@ class Drone:
         self._landed_state: int | None = None
         self._acks: list[tuple[int, int, int]] = []  # (serial, command, result)
         self._ack_serial = 0
-        self._captured: list[Any] = []
+        self._captured: list[tuple[int, Any]] = []  # (serial, CAMERA_IMAGE_CAPTURED), the last 64
+        self._capture_serial = 0
         self._latest: dict[str, tuple[int, Any]] = {}  # message type -> (serial, message)
         self._msg_serial = 0
         self._statustexts: collections.deque[tuple[float, int, str]] = collections.deque(
@@ -307,7 +308,9 @@ class Drone:
                 self._acks.append((self._ack_serial, msg.command, msg.result))
                 del self._acks[:-64]
             elif t == "CAMERA_IMAGE_CAPTURED":
-                self._captured.append(msg)
+                self._capture_serial += 1
+                self._captured.append((self._capture_serial, msg))
+                del self._captured[:-64]
             elif t == "STATUSTEXT":
                 text = link.text_field(msg.text)
                 self._statustexts.append((now, msg.severity, text))
@@ -645,14 +648,20 @@ class Drone:
         """MAV_CMD_IMAGE_START_CAPTURE (one image); waits for CAMERA_IMAGE_CAPTURED, returns file_url."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            mark = len(self._captured)
+            mark = self._capture_serial
+        # A capture that timed out earlier may still answer late: only take one shot after this request.
+        sent_ms = 1000.0 * (self.telemetry().time_s - 0.5)
+
+        def fresh() -> Any:
+            return next((m for n, m in self._captured if n > mark and not m.time_boot_ms < sent_ms), None)
+
         self._capture_seq += 1
         self.command_long(self._d.MAV_CMD_IMAGE_START_CAPTURE, (0, 0, 1, self._capture_seq),
                           min(timeout_s, 5.0), self._camera_target())
         with self._cond:
-            if not self._cond.wait_for(lambda: len(self._captured) > mark, max(0.0, deadline - time.monotonic())):
+            if not self._cond.wait_for(lambda: fresh() is not None, max(0.0, deadline - time.monotonic())):
                 raise LinkTimeout(f"no CAMERA_IMAGE_CAPTURED from {self.url} within {timeout_s:g} s")
-            msg = self._captured[mark]
+            msg = fresh()
         if msg.capture_result != 1:
             raise CameraError(f"capture failed on the vehicle (image {msg.image_index}); see its STATUSTEXT")
         url = link.text_field(msg.file_url)
