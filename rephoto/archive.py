@@ -243,11 +243,14 @@ class Archive:
     def patrol_info(self, patrol_id: str) -> dict[str, Any]:
         p = self.patrol_dir(patrol_id) / "patrol.json"
         try:
-            return json.loads(p.read_text())
+            info = json.loads(p.read_text())
         except FileNotFoundError:
             raise InputFileError(f"archive: no patrol {patrol_id!r} ({p} missing)") from None
         except json.JSONDecodeError as e:
             raise InputFileError(f"archive: {p} is not valid JSON: {e}") from None
+        if not isinstance(info, dict):
+            raise InputFileError(f"archive: {p} must hold a JSON object, got {type(info).__name__}")
+        return info
 
     def patrols(self) -> list[str]:
         """Patrol ids, oldest first."""

@@ -165,3 +165,11 @@ def test_ids_that_look_like_missing_values_stay_strings(tmp_path):
     lines = ar.index_path.read_text().splitlines()
     assert len(lines) == 3, lines  # header + one row per target: re-saving "NA" replaced its row
     assert sorted(ar.index()["target_id"]) == ["NA", "null"]
+
+
+def test_a_patrol_file_that_is_not_an_object_is_named(tmp_path):
+    ar = Archive(tmp_path / "arch")
+    pid = ar.new_patrol("m", site="yard", targets=["a"])
+    (ar.patrol_dir(pid) / "patrol.json").write_text("[1, 2]")
+    with pytest.raises(InputFileError, match=r"patrol\.json must hold a JSON object"):
+        ar.patrol_info(pid)
