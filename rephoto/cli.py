@@ -261,7 +261,8 @@ def cmd_log_summary(args: argparse.Namespace) -> int:
     from rephoto.flightlog import summarize
 
     s = summarize(args.file)
-    print(f"{s['file']}: {s['duration_s']:.1f} s")
+    cut = " (cut short: read up to where it ends)" if s["truncated"] else ""
+    print(f"{s['file']}: {s['duration_s']:.1f} s{cut}")
     for topic, info in s["topics"].items():
         print(f"  {topic:<20} {info['schema']:<28} {info['messages']:>6} messages")
     return 0

@@ -49,7 +49,8 @@ def _pose_msg(pose: geometry.Pose, t_ns: int):
 class FlightLog:
     """Write one MCAP file; a context manager. Timestamps are nanoseconds (default: now)."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, chunk_size: int = 256 * 1024) -> None:
+        """``chunk_size``: bytes per compressed chunk; a crash loses at most the chunk being filled."""
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -57,7 +58,7 @@ class FlightLog:
         self._tmp = self.path.with_suffix(self.path.suffix + ".part")
         self._file = open(self._tmp, "wb")  # noqa: SIM115 - closed in close()
         try:
-            self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
             self._writer.start(profile="", library="rephoto")
         except BaseException:
             self._file.close()
@@ -152,26 +153,59 @@ class FlightLog:
 
 
 def summarize(path: str | Path) -> dict[str, Any]:
-    """Topics, schemas, message counts and time span of an MCAP file."""
+    """Topics, schemas, message counts and time span of an MCAP file.
+
+    A file cut short (the ``.part`` a crashed flight leaves) is read up to where it ends, and
+    ``truncated`` says so.
+    """
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     path = Path(path)
+    counts: Counter[str] = Counter()
+    schemas: dict[str, str] = {}
+    times: list[int] = []
+
+    def read_stream(p: Path) -> None:
+        """Record by record, for a file without its summary and footer."""
+        from mcap.records import Channel, Message, Schema
+        from mcap.stream_reader import StreamReader
+
+        schema_names: dict[int, str] = {}
+        topics: dict[int, str] = {}
+        with open(p, "rb") as f:
+            for r in StreamReader(f).records:
+                if isinstance(r, Schema):
+                    schema_names[r.id] = r.name
+                elif isinstance(r, Channel):
+                    topics[r.id] = r.topic
+                    schemas[r.topic] = schema_names.get(r.schema_id, "")
+                elif isinstance(r, Message) and r.channel_id in topics:
+                    counts[topics[r.channel_id]] += 1
+                    times.append(r.log_time)
+
+    truncated = False
     try:
         with open(path, "rb") as f:
-            reader = make_reader(f)
-            counts: Counter[str] = Counter()
-            schemas: dict[str, str] = {}
-            t0, t1 = None, None
-            for schema, channel, message in reader.iter_messages():
+            for schema, channel, message in make_reader(f).iter_messages():
                 counts[channel.topic] += 1
                 schemas[channel.topic] = schema.name if schema else ""
-                t0 = message.log_time if t0 is None else min(t0, message.log_time)
-                t1 = message.log_time if t1 is None else max(t1, message.log_time)
-    except (OSError, McapError, ValueError) as e:
-        raise InputFileError(f"cannot read MCAP {path}: {e}") from None
+                times.append(message.log_time)
+    except (OSError, McapError, ValueError, EOFError) as e:
+        if isinstance(e, FileNotFoundError | IsADirectoryError | PermissionError):
+            raise InputFileError(f"cannot read MCAP {path}: {e}") from None
+        counts.clear()
+        schemas.clear()
+        times.clear()
+        try:
+            read_stream(path)
+        except (OSError, McapError, ValueError, EOFError) as e2:
+            if not counts:
+                raise InputFileError(f"cannot read MCAP {path}: {e2 or e}") from None
+        truncated = True
     return {
         "file": str(path),
         "topics": {t: {"schema": schemas[t], "messages": n} for t, n in sorted(counts.items())},
-        "duration_s": (t1 - t0) / 1e9 if t0 is not None else 0.0,
+        "duration_s": (max(times) - min(times)) / 1e9 if times else 0.0,
+        "truncated": truncated,
     }

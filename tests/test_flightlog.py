@@ -47,3 +47,18 @@ def test_summarize_rejects_a_file_that_is_not_mcap(tmp_path):
     bad.write_bytes(b"not an mcap file at all")
     with pytest.raises(InputFileError, match=r"bad\.mcap"):
         summarize(bad)
+
+
+def test_summarize_reads_a_log_cut_short_by_a_crash(tmp_path):
+    path = tmp_path / "t.mcap"
+    rng = np.random.default_rng(1)
+    with FlightLog(path, chunk_size=8 * 1024) as log:
+        for i in range(20):
+            log.image_rgb(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8), t_ns=10**9 * (i + 1))
+    data = path.read_bytes()
+    cut = tmp_path / "t.mcap.part"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    s = summarize(cut)
+    assert s["truncated"] is True
+    assert 0 < s["topics"]["/camera/image"]["messages"] < 20
+    assert summarize(path)["truncated"] is False
