@@ -22,7 +22,7 @@ import numpy as np
 
 from rephoto.stage2.imageio import check_rgb, read_rgb, write_rgb
 from rephoto.stage2.keyflow import KeyFlowConfig, e_kpa, select_key_flow
-from rephoto.stage2.keypoints import detect_keypoints
+from rephoto.stage2.keypoints import detect_and_describe
 from rephoto.stage2.methods import FlowMethod, make_method
 from rephoto.stage2.normalize import normalize_gray
 
@@ -68,9 +68,9 @@ def align_images(
     target, current = check_rgb(target, "target"), check_rgb(current, "current")
     t0 = time.perf_counter()
     fw, bw = method.flow_pair(target, current)
-    kp_t = detect_keypoints(target, cfg.sift)
-    kp_c = detect_keypoints(current, cfg.sift)
-    kf = select_key_flow(fw, kp_t, kp_c, cfg, flow_bw=bw)
+    kp_t, desc_t = detect_and_describe(target, cfg.sift)
+    kp_c, desc_c = detect_and_describe(current, cfg.sift)
+    kf = select_key_flow(fw, kp_t, kp_c, cfg, flow_bw=bw, desc_target=desc_t, desc_current=desc_c)
     err = e_kpa(kf)
     dt = time.perf_counter() - t0
     log.info("%s: %d key flows, E_kpa %.2f px, %.3f s", method.name, len(kf), err, dt)

@@ -2,7 +2,12 @@
 
 A dense flow target->current is trusted at a target SIFT keypoint p when its end p + f(p) lies
 within ``radius`` px of a current SIFT keypoint c and, if a backward flow is given, the backward
-flow at p + f(p) leads back to within ``fb_threshold`` px of p. The key flow
+flow at p + f(p) leads back to within ``fb_threshold`` px of p. Beyond the paper, when SIFT
+descriptors are given, the target keypoint and the current keypoint it lands on must also look alike
+(RootSIFT distance ≤ ``max_descriptor_distance``): without it a flow that is simply wrong (even zero
+flow) still collects ~100 "key flows" per 640×480 pair, ends that happen to land within r px of some
+keypoint, and their E_kpa is ~1.4 px, a false "aligned". With it, zero flow keeps ~7 per pair and DIS
+keeps 80 % of its key flows (simulator dusk pairs). ``None`` is the paper's rule. The key flow
 row is (x_target, y_target, x_current, y_current) with the current end the matched keypoint c
 (``endpoint="keypoint"``, the paper's definition) or the flow end p + f(p) (``"flow"``). Each
 current keypoint is used at most once (the nearest flow end wins).
@@ -18,7 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from rephoto.stage2.flowops import check_flow, sample_flow
-from rephoto.stage2.keypoints import SiftConfig
+from rephoto.stage2.keypoints import SiftConfig, root_sift
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -26,11 +31,16 @@ class KeyFlowConfig:
     radius: float = 2.0  # r: flow end within r px of a current keypoint
     fb_threshold: float = 1.5  # forward-backward round trip error allowed (px); None-like if <= 0
     endpoint: str = "keypoint"  # "keypoint" (paper) or "flow"
+    # RootSIFT L2 distance allowed between the two keypoints of a key flow (0..√2); None: no check
+    max_descriptor_distance: float | None = 0.6
     sift: SiftConfig = field(default_factory=SiftConfig)
 
     def __post_init__(self) -> None:
         if self.endpoint not in ("keypoint", "flow"):
             raise ValueError(f"KeyFlowConfig.endpoint must be 'keypoint' or 'flow', got {self.endpoint!r}")
+        d = self.max_descriptor_distance
+        if d is not None and not 0 < d <= 2:
+            raise ValueError(f"KeyFlowConfig.max_descriptor_distance must be in (0, 2] or None, got {d!r}")
 
 
 def select_key_flow(
@@ -39,11 +49,14 @@ def select_key_flow(
     kp_current: np.ndarray,
     cfg: KeyFlowConfig = KeyFlowConfig(),
     flow_bw: np.ndarray | None = None,
+    desc_target: np.ndarray | None = None,
+    desc_current: np.ndarray | None = None,
 ) -> np.ndarray:
     """The key flow: N×4 float32 (x_target, y_target, x_current, y_current).
 
     ``flow_fw`` H×W×2 on the target grid; ``flow_bw`` H'×W'×2 on the current grid (optional);
-    keypoints N×2 (x, y) in each image's own pixels. Target keypoints outside the flow grid and
+    keypoints N×2 (x, y) in each image's own pixels; ``desc_*`` their N×128 SIFT descriptors
+    (optional; both or neither: the descriptor check). Target keypoints outside the flow grid and
     flow ends outside the current image are dropped.
     """
     flow_fw = check_flow(flow_fw, "flow_fw")
@@ -55,6 +68,12 @@ def select_key_flow(
     H, W = flow_fw.shape[:2]
     inside = (kp_t[:, 0] >= 0) & (kp_t[:, 0] <= W - 1) & (kp_t[:, 1] >= 0) & (kp_t[:, 1] <= H - 1)
     kp_t = kp_t[inside]
+    use_desc = desc_target is not None and desc_current is not None and cfg.max_descriptor_distance is not None
+    if use_desc:
+        d_t = root_sift(np.asarray(desc_target).reshape(-1, 128)[inside])
+        d_c = root_sift(np.asarray(desc_current).reshape(-1, 128))
+        if len(d_t) != len(kp_t) or len(d_c) != len(kp_c):
+            raise ValueError("select_key_flow: one descriptor per keypoint expected")
     ends = kp_t + sample_flow(flow_fw, kp_t)
     dist, nn = cKDTree(kp_c).query(ends, k=1)
     ok = dist <= cfg.radius
@@ -64,6 +83,8 @@ def select_key_flow(
         in_cur = (ends[:, 0] >= 0) & (ends[:, 0] <= w2 - 1) & (ends[:, 1] >= 0) & (ends[:, 1] <= h2 - 1)
         back = ends + sample_flow(flow_bw, ends)
         ok &= in_cur & (np.linalg.norm(back - kp_t, axis=1) <= cfg.fb_threshold)
+    if use_desc:
+        ok &= np.linalg.norm(d_t - d_c[nn], axis=1) <= cfg.max_descriptor_distance
     idx = np.flatnonzero(ok)
     if len(idx) == 0:
         return empty

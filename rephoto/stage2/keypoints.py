@@ -43,6 +43,12 @@ def detect_and_describe(img: np.ndarray, cfg: SiftConfig = SiftConfig()) -> tupl
     return pts[keep], desc[keep].astype(np.float32)
 
 
+def root_sift(descriptors: np.ndarray) -> np.ndarray:
+    """N×128 OpenCV SIFT descriptors -> RootSIFT (L1-normalised, square-rooted: unit L2 norm)."""
+    d = np.maximum(np.asarray(descriptors, np.float32), 0)
+    return np.sqrt(d / np.maximum(d.sum(axis=1, keepdims=True), 1e-6))
+
+
 def detect_keypoints(img: np.ndarray, cfg: SiftConfig = SiftConfig()) -> np.ndarray:
     """uint8 RGB H×W×3 (or grey) -> N×2 float32 SIFT keypoint positions (x, y)."""
     gray = normalize_gray(img, cfg.normalize)

@@ -19,7 +19,7 @@ import torch
 from rephoto.errors import ConfigError, RephotoError
 from rephoto.stage2.flowops import resize_flow
 from rephoto.stage2.imageio import check_rgb
-from rephoto.stage2.kadfp.checkpoint import load_model
+from rephoto.stage2.kadfp.checkpoint import default_checkpoint, load_model
 from rephoto.stage2.kadfp.model import KADFP
 from rephoto.stage2.kadfp.padder import InputPadder
 from rephoto.stage2.keypoints import SiftConfig, detect_and_describe
@@ -210,9 +210,10 @@ class KADFPMethod:
 def make_method(
     name: str, checkpoint: str | Path | None = None, kadfp: KADFPInferenceConfig | None = None
 ) -> FlowMethod:
-    """``kadfp`` needs a checkpoint (CheckpointError naming the training command otherwise)."""
+    """``kadfp`` uses ``checkpoint``, else the shipped one (CheckpointError naming the training command
+    when there is neither)."""
     if name == "kadfp":
-        return KADFPMethod.from_checkpoint(checkpoint, kadfp or KADFPInferenceConfig())
+        return KADFPMethod.from_checkpoint(checkpoint or default_checkpoint(), kadfp or KADFPInferenceConfig())
     if name == "dis":
         return DISMethod()
     if name == "sift":

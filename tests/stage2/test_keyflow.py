@@ -72,3 +72,38 @@ def test_contrast_normalisation_recovers_keypoints_at_night(photo: np.ndarray) -
 def test_real_night_view_yields_keypoints(real_dir: Path) -> None:
     night = read_rgb(real_dir / "sacre_coeur" / "day_night" / "night.jpg")
     assert len(detect_keypoints(night)) > 200
+
+
+def test_descriptor_check_drops_flow_ends_on_unlike_keypoints() -> None:
+    kp_t = np.array([[10.0, 10.0], [20.0, 30.0]])
+    kp_c = kp_t + SHIFT
+    rng = np.random.default_rng(0)
+    desc_t = (rng.exponential(20, (2, 128)) * (rng.random((2, 128)) < 0.3)).astype(np.float32)  # sparse, SIFT-like
+    desc_c = desc_t.copy()
+    desc_c[1] = np.roll(desc_t[1], 17)  # the second landing keypoint is some other feature
+    cfg = KeyFlowConfig(radius=1.0, fb_threshold=0.0)
+    kf = select_key_flow(_flow(), kp_t, kp_c, cfg, desc_target=desc_t, desc_current=desc_c)
+    np.testing.assert_allclose(kf[:, :2], kp_t[:1])
+    paper = KeyFlowConfig(radius=1.0, fb_threshold=0.0, max_descriptor_distance=None)
+    assert len(select_key_flow(_flow(), kp_t, kp_c, paper, desc_target=desc_t, desc_current=desc_c)) == 2
+    with pytest.raises(ValueError, match="max_descriptor_distance"):
+        KeyFlowConfig(max_descriptor_distance=3.0)
+
+
+def test_wrong_flow_gets_no_false_alignment(photo: np.ndarray) -> None:
+    """Zero flow on a pair shifted by 9 px: the paper's rule still finds 'key flows' with a small E_kpa."""
+    from rephoto.stage2.keypoints import detect_and_describe
+
+    big = cv2.resize(photo, (512, 512))
+    target, current = big[40:440, 40:440], big[46:446, 33:433]  # content moves by (+7, -6) px
+    kp_t, d_t = detect_and_describe(target)
+    kp_c, d_c = detect_and_describe(current)
+    zero = np.zeros((*target.shape[:2], 2), np.float32)
+    paper = select_key_flow(zero, kp_t, kp_c, KeyFlowConfig(max_descriptor_distance=None), zero, d_t, d_c)
+    checked = select_key_flow(zero, kp_t, kp_c, KeyFlowConfig(), zero, d_t, d_c)
+    true = np.zeros_like(zero)
+    true[...] = (7.0, -6.0)
+    right = select_key_flow(true, kp_t, kp_c, KeyFlowConfig(), -true, d_t, d_c)
+    assert len(paper) > 20 and e_kpa(paper) < 2.5  # the false "aligned"
+    assert len(checked) < 0.25 * len(paper)
+    assert len(right) > 3 * len(checked) and e_kpa(right) > 8.0

@@ -74,7 +74,10 @@ def test_kadfp_method_with_tiny_random_model(photo: np.ndarray) -> None:
     assert np.isfinite(fw).all() and np.isfinite(bw).all()
 
 
-def test_kadfp_without_checkpoint_names_training_command(tmp_path: Path) -> None:
+def test_kadfp_without_checkpoint_names_training_command(tmp_path: Path, monkeypatch) -> None:
+    from rephoto.stage2.kadfp import checkpoint
+
+    monkeypatch.setattr(checkpoint, "SHIPPED", tmp_path / "none" / "kadfp.pt")  # a checkout without weights
     with pytest.raises(CheckpointError, match="rephoto train kadfp"):
         make_method("kadfp", None)
     with pytest.raises(CheckpointError, match=r"missing\.pt.*rephoto train kadfp"):

@@ -35,6 +35,16 @@ def test_tiny_training_and_exact_resume(tmp_path: Path, photo_dir: Path) -> None
         assert torch.equal(blob_a["model"][k], blob_b["model"][k]), k
     log_a = [json.loads(x)["step"] for x in (tmp_path / "a" / "loss_log.jsonl").read_text().splitlines()]
     assert log_a == [1, 2]
+    # exported for inference: the same weights, no optimizer, the record kept
+    from rephoto.stage2.kadfp.checkpoint import export_weights
+
+    out = export_weights(b, tmp_path / "ship" / "kadfp.pt", command="rephoto train kadfp --preset tiny")
+    shipped = read_checkpoint(out)
+    assert shipped["optimizer"] is None and shipped["step"] == 2
+    assert shipped["extra"]["command"].startswith("rephoto train kadfp")
+    assert out.stat().st_size < b.stat().st_size
+    for k in blob_b["model"]:
+        assert torch.equal(shipped["model"][k], blob_b["model"][k]), k
     # a different config in the same folder is refused, not silently mixed
     other = dataclasses.replace(PRESETS["tiny"], lr=1e-3)
     with pytest.raises(ConfigError, match="different config"):

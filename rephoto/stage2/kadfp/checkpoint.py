@@ -25,6 +25,8 @@ log = logging.getLogger(__name__)
 
 FORMAT = "rephoto-kadfp-1"
 TRAIN_HINT = "rephoto train kadfp --preset small --out DIR"
+# The shipped weights (trained here by `rephoto train kadfp`; how, in weights/TRAINING.md beside them).
+SHIPPED = Path(__file__).resolve().parent / "weights" / "kadfp.pt"
 
 
 class CheckpointError(InputFileError):
@@ -102,3 +104,20 @@ def load_model(
     model.to(device).eval()
     log.info("loaded KADFP checkpoint %s (step %d)", path, blob.get("step", -1))
     return model, blob
+
+
+def default_checkpoint() -> Path | None:
+    """The shipped checkpoint, or None when this checkout has none."""
+    return SHIPPED if SHIPPED.is_file() else None
+
+
+def export_weights(src: str | Path, dst: str | Path, **record: Any) -> Path:
+    """Write ``src``'s model for inference only: no optimizer state, ``record`` kept under ``extra``.
+
+    The result loads like any checkpoint (``load_model``); returns ``dst``.
+    """
+    blob = read_checkpoint(src)
+    model, _ = load_model(src)
+    extra = {k: v for k, v in (blob.get("extra") or {}).items() if k != "torch_rng"}
+    return save_checkpoint(dst, model, model.cfg, step=int(blob.get("step", 0)),
+                           train_config=blob.get("train_config"), extra={**extra, **record})

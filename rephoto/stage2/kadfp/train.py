@@ -93,6 +93,16 @@ PRESETS: dict[str, TrainConfig] = {
     ),
     # The shipped CPU-inference model; train it on a GPU (one CPU thread does ~23 s per step).
     "small": TrainConfig(),
+    # The same model trained where no GPU is lent: 160×224 crops, batch 2, ~1.5–2.5 s per step on one
+    # CPU thread, checkpoints every 50 steps so a run cut short resumes in the next session.
+    "cpu": TrainConfig(
+        data=DataConfig(crop_hw=(160, 224), max_keypoints=128, sift=SiftConfig(max_keypoints=256)),
+        steps=1000,
+        batch_size=2,
+        warmup=100,
+        ckpt_every=50,
+        amp=False,
+    ),
     # Paper-like sizes (RAFT widths, 12 iterations); needs a GPU.
     "paper": TrainConfig(
         model=MODEL_PRESETS["paper"],
