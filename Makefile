@@ -3,7 +3,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.rephoto-installed
 
-.PHONY: setup test lint demo bench clean
+.PHONY: setup test lint demo bench clean serve
 
 setup: $(STAMP)
 
@@ -20,6 +20,13 @@ lint: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/rephoto demo --out reports/demo
+
+# A local Prefect server (SQLite under data/prefect), the deployments of prefect.yaml and a process worker.
+PREFECT_PORT ?= 4200
+serve: $(STAMP)
+	PREFECT_HOME=$(CURDIR)/data/prefect PREFECT_API_URL=http://127.0.0.1:$(PREFECT_PORT)/api \
+	PREFECT_SERVER_ANALYTICS_ENABLED=false DO_NOT_TRACK=1 REPHOTO_REPO=$(CURDIR) \
+	$(BIN)/python -m flows.serve
 
 bench: $(STAMP)
 	$(BIN)/rephoto bench render --out reports/bench

@@ -199,9 +199,18 @@ def cmd_bench_localize(args: argparse.Namespace) -> int:
     if not (args.real or args.sim):
         raise ConfigError("bench localize: give --sim, --real or both")
     if args.sim:
+        from dataclasses import replace
+
         from rephoto.bench import localize_sim
 
-        print(markdown_table(localize_sim.run_sim(Path(args.out), args.sites, quick=args.quick)))
+        work = Path(args.work) if args.work else None
+        sim_cfg = localize_sim.QUICK if args.quick else localize_sim.SimBenchConfig()
+        if args.queries:
+            sim_cfg = replace(sim_cfg, queries_per_lighting=args.queries)
+        if args.flight_speedup:
+            sim_cfg = replace(sim_cfg, flight_speedup=args.flight_speedup)
+        print(markdown_table(localize_sim.run_sim(Path(args.out), args.sites, quick=args.quick, work_dir=work,
+                                                  config=sim_cfg)))
         print(f"results in {args.out}/localize_sim.json and .md")
     if args.real:
         print(markdown_table(localize.run_real(Path(args.out), args.scenes, scale=args.scale)))
@@ -226,11 +235,23 @@ def cmd_align(args: argparse.Namespace) -> int:
 def cmd_train_kadfp(args: argparse.Namespace) -> int:
     from rephoto.stage2.kadfp import train
 
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
     ckpt = train.train(
         args.preset, Path(args.out), data_dirs=[Path(d) for d in args.data], resume=not args.no_resume,
         max_steps=args.max_steps,
     )
     print(f"checkpoint: {ckpt}")
+    return 0
+
+
+def cmd_train_export(args: argparse.Namespace) -> int:
+    from rephoto.stage2.kadfp.checkpoint import export_weights
+
+    out = export_weights(Path(args.checkpoint), Path(args.out), command=args.command or "")
+    print(f"inference weights: {out} ({out.stat().st_size / 1e6:.1f} MB)")
     return 0
 
 
@@ -298,6 +319,31 @@ def cmd_bench_align(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_rephoto(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from rephoto.bench import rephoto as bench_rephoto
+
+    config = bench_rephoto.QUICK if args.quick else bench_rephoto.RephotoBenchConfig()
+    checkpoints = {}
+    for item in args.checkpoint or []:
+        name, sep, path = item.partition("=")
+        if not sep or name not in ("kadfp", "kadfp_cnn", "kadfp_nokp"):
+            raise ConfigError(f"--checkpoint: expected kadfp|kadfp_cnn|kadfp_nokp=PATH, got {item!r}")
+        checkpoints[name] = path
+    changes: dict = {"checkpoints": checkpoints, "method": args.method}
+    if args.modes:
+        changes["modes"] = tuple(m.strip() for m in args.modes.split(",") if m.strip())
+    if args.trials is not None:
+        changes["trials"] = dict.fromkeys(bench_rephoto.SITES, args.trials)
+    config = replace(config, **changes)
+    bench_rephoto.run(Path(args.out), sites=args.sites, quick=args.quick, config=config,
+                      json_out=Path(args.json) if args.json else None,
+                      work_dir=Path(args.work) if args.work else None)
+    print((Path(args.out) / "rephoto.md").read_text())
+    return 0
+
+
 def cmd_sim_pairs(args: argparse.Namespace) -> int:
     from rephoto.stage2.kadfp.simpairs import SimPairConfig, generate_sim_pairs
 
@@ -325,7 +371,57 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_patrol(res) -> None:
+    print(f"patrol {res.patrol_id}: {res.status}; archive {res.archive_root}/patrols/{res.patrol_id}")
+    for r in res.rows:
+        print(f"  {r['target_id']}: {r['status']} E_kpa stage1 {r.get('e_kpa_stage1')} final {r.get('e_kpa_final')} "
+              f"change {r.get('change_score')}")
+    if res.report is not None:
+        print(f"report: {res.report}")
+
+
+def cmd_patrol(args: argparse.Namespace) -> int:
+    _quiet_colmap(args)
+    from rephoto.patrol import resolve_patrol, run_patrol
+
+    resume = resolve_patrol(args.data, args.resume) if args.resume else None
+    res = run_patrol(args.mission, root=args.data, reports=args.reports, resume=resume, vehicle_url=args.vehicle)
+    _print_patrol(res)
+    return 0 if res.status == "complete" else 1
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    _quiet_colmap(args)
+    from rephoto.mission import RealSite, load_mission
+    from rephoto.patrol import run_patrol, running_vehicle
+
+    mission = load_mission(args.mission)
+    mission.target(args.target)
+    url = args.vehicle
+    if url is None and not isinstance(mission.site, RealSite) and running_vehicle(mission.link.mavlink):
+        url = mission.link.mavlink
+    print(f"flying {args.target} on " + (url or "the mission's own simulated vehicle (none answered at "
+                                               f"{mission.link.mavlink})"))
+    res = run_patrol(args.mission, root=args.data, reports=args.reports, vehicle_url=url, only=[args.target])
+    _print_patrol(res)
+    return 0 if res.rows and res.rows[0]["status"] == "ok" else 1
+
+
+def cmd_map_update(args: argparse.Namespace) -> int:
+    _quiet_colmap(args)
+    from rephoto.mission import load_mission
+    from rephoto.sitemap import map_status, update_map
+
+    mission = load_mission(args.mission)
+    before = map_status(mission, args.data)
+    sm = update_map(mission, args.data, force=args.force)
+    what = "kept" if before.fresh and not args.force else "built"
+    print(f"map {what}: {sm.version} ({before.reason}); {len(sm.targets)} targets registered")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
+    _quiet_colmap(args)
     from rephoto import demo
 
     return demo.main(Path(args.out))
@@ -391,6 +487,10 @@ def build_parser() -> argparse.ArgumentParser:
     mb.add_argument("--out", required=True, help="map folder (versions are kept; CURRENT moves only on success)")
     mb.add_argument("--intrinsics", default=None, help="known camera fx,fy,cx,cy in pixels (held fixed)")
     mb.add_argument("--preset", default="default", choices=["default", "colmap_defaults"])
+    mu = add(mp, "update", cmd_map_update, "make a mission's patrol map current (survey, SfM, calibration, targets)")
+    mu.add_argument("--mission", required=True)
+    mu.add_argument("--data", default=None, help="data folder (default $REPHOTO_DATA or data/)")
+    mu.add_argument("--force", action="store_true", help="rebuild even when the map is fresh")
     sv = add(mp, "survey", cmd_map_survey, "fly an automatic survey in the simulator over MAVLink, save the stills")
     sv.add_argument("--site", required=True)
     sv.add_argument("--out", required=True)
@@ -416,7 +516,12 @@ def build_parser() -> argparse.ArgumentParser:
     tk.add_argument("--out", required=True)
     tk.add_argument("--data", nargs="*", default=[], help="folders of photos for the synthetic-warp losses")
     tk.add_argument("--max-steps", type=int, default=None)
+    tk.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     tk.add_argument("--no-resume", action="store_true")
+    te = add(train, "export", cmd_train_export, "strip a training checkpoint to inference weights")
+    te.add_argument("checkpoint")
+    te.add_argument("--out", required=True)
+    te.add_argument("--command", default=None, help="the training command, recorded in the weights")
 
     mission = sub.add_parser("mission", help="patrol missions").add_subparsers(dest="mission_command", required=True)
     mv = add(mission, "validate", cmd_mission_validate, "check mission files (schema, names, files)")
@@ -444,6 +549,10 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--sites", nargs="*", default=None)
     bl.add_argument("--scenes", nargs="*", default=None)
     bl.add_argument("--scale", type=float, default=1.0, help="image scale for the real scenes")
+    bl.add_argument("--work", default=None,
+                    help="--sim work folder, kept: a rerun reuses the site maps built there")
+    bl.add_argument("--queries", type=int, default=None, help="--sim queries per lighting")
+    bl.add_argument("--flight-speedup", type=float, default=None, help="--sim flights' simulator speedup")
     bl.add_argument("--out", default="reports/bench")
 
     ba = add(bench, "align", cmd_bench_align, "dense flow and key flow against ground truth (sim + real photos)")
@@ -457,10 +566,35 @@ def build_parser() -> argparse.ArgumentParser:
     bc.add_argument("--quick", action="store_true")
     bc.add_argument("--out", default="reports/bench")
 
+    bp = add(bench, "rephoto", cmd_bench_rephoto, "closed-loop rephotography in the simulator: Tables I and II")
+    bp.add_argument("--quick", action="store_true", help="stage1 and full, 3 trials per site (≤ 10 min)")
+    bp.add_argument("--json", default=None, help="also write {trials, tables} here")
+    bp.add_argument("--out", default="reports/bench/rephoto")
+    bp.add_argument("--sites", nargs="*", default=None)
+    bp.add_argument("--modes", default=None, help="comma-separated, of stage1,full,cnn_encoder,no_kp_loss,"
+                    "no_interleave,6dof")
+    bp.add_argument("--trials", type=int, default=None, help="trials per site (default 12/7/5, quick 3)")
+    bp.add_argument("--method", default="dis", choices=("dis", "sift", "kadfp"), help="flow method without KADFP")
+    bp.add_argument("--checkpoint", action="append", help="kadfp=PATH (full), kadfp_cnn=PATH, kadfp_nokp=PATH")
+    bp.add_argument("--work", default=None, help="keep maps here and reuse them (default: a temporary folder)")
+
     rp = add(sub, "report", cmd_report, "HTML + CSV report of a patrol (RUN: patrol id, latest or all) and the index")
     rp.add_argument("run")
     rp.add_argument("--archive", default="data/archive")
     rp.add_argument("--out", default="reports")
+
+    pt = add(sub, "patrol", cmd_patrol, "run a patrol of a mission: map if stale, every target, archive, report")
+    pt.add_argument("--mission", required=True)
+    pt.add_argument("--resume", default=None, metavar="PATROL_ID", help="resume a patrol (or 'latest')")
+    pt.add_argument("--vehicle", default=None, help="MAVLink URL of a running vehicle (default: the mission's sim)")
+    pt.add_argument("--data", default=None, help="data folder (default $REPHOTO_DATA or data/)")
+    pt.add_argument("--reports", default=None, help="report folder (default $REPHOTO_REPORTS or DATA/reports)")
+    fl = add(sub, "fly", cmd_fly, "rephotograph one target of a mission (a running vehicle at its link, else its sim)")
+    fl.add_argument("--mission", required=True)
+    fl.add_argument("--target", required=True)
+    fl.add_argument("--vehicle", default=None, help="MAVLink URL of a running vehicle")
+    fl.add_argument("--data", default=None)
+    fl.add_argument("--reports", default=None)
 
     demo = add(sub, "demo", cmd_demo, "the demo on the simulator (what `make demo` runs)")
     demo.add_argument("--out", default="reports/demo")

@@ -1,10 +1,11 @@
-"""`make demo`: the simulator end to end, as far as the pipeline exists today.
+"""`make demo`: a patrol of missions/demo-indoor.yaml on the simulator, end to end, and its report.
 
-1. Renders a gallery of every site's viewpoints under two lightings.
-2. Starts the simulated vehicle (a separate process speaking MAVLink) on the indoor site at dusk,
-   with an injected scene change, and flies a scripted sequence through the drone client: take off,
-   visit three inspection viewpoints, point the gimbal, capture a still at each, land.
-3. Logs the flight as MCAP (Foxglove opens it) and writes a summary JSON.
+The mission has three targets photographed at noon and re-captured at dusk after two injected scene
+changes (graffiti on a wall, a workbench removed). The first run builds the site's patrol map (a
+survey flight, SfM, the drone-frame calibration flight, the target photos registered) into the data
+folder (``data/`` or ``$REPHOTO_DATA``); later runs reuse it while it is fresh. Then the patrol flies
+every target (Stage 1 + Stage 2), archives each aligned pair with its E_kpa and change mask, and
+writes the HTML/CSV report.
 """
 
 from __future__ import annotations
@@ -14,88 +15,45 @@ import logging
 import time
 from pathlib import Path
 
-import numpy as np
-
 log = logging.getLogger(__name__)
 
-DEMO_SITE = "indoor"
-DEMO_LIGHTING = "dusk"
-DEMO_CHANGES = ("damage:wall_east_lower_1:graffiti", "remove:workbench")
-DEMO_VIEWPOINTS = 3
+DEMO_MISSION = Path(__file__).resolve().parents[1] / "missions" / "demo-indoor.yaml"
 
 
-def _save_rgb(path: Path, rgb: np.ndarray) -> None:
-    import cv2
+def main(out: Path, *, mission: Path | None = None, data: Path | None = None) -> int:
+    """Run the demo patrol; the report goes under ``out``. Returns 0 when every target was flown."""
+    from rephoto.mission import load_mission
+    from rephoto.patrol import run_patrol
+    from rephoto.sitemap import data_root, map_status
 
-    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])
-
-
-def fly_viewpoints(out: Path, *, site: str, lighting: str, changes: tuple[str, ...], n: int) -> dict:
-    """Start a vehicle, visit ``n`` viewpoints of ``site`` and capture a still at each."""
-    from rephoto.drone.camera import fetch_still
-    from rephoto.drone.client import Drone
-    from rephoto.flightlog import FlightLog
-    from rephoto.sim.serve import ServeConfig, vehicle_process
-    from rephoto.sim.sites import get_site
-    from rephoto.sim.truth import TruthClient
-
-    viewpoints = list(get_site(site).viewpoints.values())[:n]
-    cfg = ServeConfig(site=site, lighting=lighting, changes=changes, mavlink="udpin:127.0.0.1:0", seed=7)
-    captures = []
-    t_start = time.monotonic()
-    with (
-        vehicle_process(cfg, timeout_s=240) as (_proc, info),
-        Drone.connect(info.connect, timeout_s=30) as drone,
-        FlightLog(out / "flight.mcap") as flog,
-    ):
-        truth = TruthClient(info.truth)  # scoring only: how far the commanded pose is from the true one
-        print(f"vehicle up: {info.mavlink}, camera {info.camera}")
-        drone.set_mode("GUIDED")
-        drone.arm()
-        drone.takeoff(1.5, wait=True, timeout_s=60)
-        flog.log("airborne")
-        for vp in viewpoints:
-            print(f"  flying to {vp.name}: {vp.description}")
-            flog.command("goto_ned", position=list(vp.position_ned), yaw=vp.yaw)
-            drone.goto_ned(np.array(vp.position_ned), vp.yaw, timeout_s=120)
-            drone.set_gimbal_pitch(vp.gimbal_pitch, wait=True, timeout_s=10)
-            url = drone.capture_still(timeout_s=60)
-            rgb = fetch_still(url, timeout_s=30)
-            path = out / f"still_{vp.name}.jpg"
-            _save_rgb(path, rgb)
-            flog.image_rgb(rgb)
-            true_pose = truth.camera_pose()
-            flog.pose(true_pose, truth=True)
-            err = float(np.linalg.norm(true_pose.center - np.asarray(vp.camera_pose().center)))
-            captures.append({"viewpoint": vp.name, "still": str(path), "position_error_m": err})
-            print(f"    captured {path.name} ({err * 100:.1f} cm from the viewpoint)")
-        drone.land(wait=True, timeout_s=120)
-        flog.log("landed")
-        final = drone.telemetry()
-    return {
-        "site": site,
-        "lighting": lighting,
-        "changes": list(changes),
-        "captures": captures,
-        "battery_remaining_pct": final.battery_remaining_pct,
-        "wall_s": time.monotonic() - t_start,
-        "flight_log": str(out / "flight.mcap"),
-    }
-
-
-def main(out: Path) -> int:
-    from rephoto.bench.render import save_gallery
-
+    mission = Path(mission or DEMO_MISSION)
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    print("rendering the sites (noon and night) ...")
-    gallery = save_gallery(out / "sites.jpg")
-    print(f"  gallery: {gallery}")
-    print(f"flying a scripted patrol on '{DEMO_SITE}' at {DEMO_LIGHTING} with {', '.join(DEMO_CHANGES)} ...")
-    summary = fly_viewpoints(out, site=DEMO_SITE, lighting=DEMO_LIGHTING, changes=DEMO_CHANGES, n=DEMO_VIEWPOINTS)
-    summary["gallery"] = str(gallery)
-    summary["total_s"] = time.monotonic() - t0
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"done in {summary['total_s']:.0f} s. Results in {out}/: sites.jpg, still_*.jpg, flight.mcap, summary.json")
-    print(f"  open the flight log in Foxglove, or: rephoto log summary {out}/flight.mcap")
-    return 0
+    m = load_mission(mission)
+    status = map_status(m, data)
+    print(f"demo: mission {m.name} ({len(m.targets)} targets, {m.sim.target_lighting if m.sim else 'noon'} target "
+          f"photos, patrol at {m.sim.lighting if m.sim else 'noon'}, changes: "
+          f"{', '.join(m.sim.changes) if m.sim else 'none'})")
+    print(f"demo: map: {status.reason}" + ("" if status.fresh else " -> building it (survey, SfM, calibration)"))
+    res = run_patrol(mission, root=data, reports=out)
+    total = time.monotonic() - t0
+    summary = {"patrol_id": res.patrol_id, "status": res.status, "report": str(res.report), "index": str(res.index),
+               "archive": str(res.archive_root), "data": str(data_root(data)), "rows": res.rows, "total_s": total}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    for r in res.rows:
+        print(f"  {r['target_id']:<10} {r['status']:<8} E_kpa stage1 {_f(r.get('e_kpa_stage1'))} -> final "
+              f"{_f(r.get('e_kpa_final'))} px; change {_f(r.get('change_score'), 3)} in {r.get('n_regions') or 0} "
+              f"regions")
+    print(f"demo: patrol {res.patrol_id} {res.status} in {total:.0f} s")
+    print(f"demo: report: {res.report}")
+    print(f"demo: index of all patrols: {res.index}; archive: {res.archive_root}")
+    return 0 if all(r["status"] in ("ok", "failed") for r in res.rows) else 1
+
+
+def _f(v: object, digits: int = 2) -> str:
+    try:
+        x = float(v)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return "-"
+    return "-" if x != x else f"{x:.{digits}f}"

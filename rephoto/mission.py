@@ -87,7 +87,8 @@ class SimConditions(_Strict):
     target_lighting: str = Field("noon", description="lighting when the target photos were taken")
     lighting: str = Field("overcast", description="lighting during this patrol")
     changes: tuple[str, ...] = Field((), description="scene changes, e.g. remove:crate_1, damage:wall_east:crack")
-    wind: str | None = Field(None, description="e.g. '2,0.5' = 2 m/s mean, 0.5 m/s gusts")
+    wind: str | None = Field(None, description="SPEED[@FROM_DEG][~GUST], e.g. '2@270~0.5' = 2 m/s from the west, "
+                                               "0.5 m/s gusts")
     speedup: float = Field(1.0, gt=0, le=100)
 
 
@@ -252,6 +253,12 @@ def check_references(m: Mission, path: Path) -> None:
         except ConfigError as e:
             raise MissionError(f"{path}: sim.{field}: {e}") from None
     from rephoto.sim.changes import apply_changes
+    from rephoto.sim.vehicle import WindConfig
+
+    try:
+        WindConfig.parse(sim.wind)
+    except ConfigError as e:
+        raise MissionError(f"{path}: sim.wind: {e}") from None
 
     try:
         apply_changes(site, [parse_change(c) for c in sim.changes])

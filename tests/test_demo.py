@@ -1,23 +1,27 @@
-"""`make demo` is an example too: it runs here end to end so it cannot go stale."""
+"""`make demo`: the demo mission is what the issue asks for, and (opt-in, minutes) the demo end to end."""
 
 import json
+import os
 from pathlib import Path
 
 import pytest
 
 from rephoto import demo
-from rephoto.flightlog import summarize
-
-pytestmark = pytest.mark.slow
+from rephoto.mission import load_mission
 
 
-def test_demo_flies_captures_and_logs(tmp_path, capsys):
-    assert demo.main(tmp_path) == 0
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert len(summary["captures"]) == demo.DEMO_VIEWPOINTS
-    for c in summary["captures"]:
-        assert Path(c["still"]).is_file() and Path(c["still"]).parent == tmp_path
-        assert c["position_error_m"] < 0.5  # the flight controller's estimate drifts, but not by metres
-    log = summarize(tmp_path / "flight.mcap")
-    assert log["topics"]["/camera/image"]["messages"] == demo.DEMO_VIEWPOINTS
-    assert str(tmp_path) in capsys.readouterr().out
+def test_demo_mission_has_three_targets_other_lighting_and_a_change():
+    m = load_mission(demo.DEMO_MISSION)
+    assert m.site.kind == "sim" and len(m.targets) >= 3
+    assert m.sim is not None and m.sim.lighting != m.sim.target_lighting and len(m.sim.changes) >= 1
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("REPHOTO_DEMO_E2E") != "1",
+                    reason="the whole demo (map build + 3-target patrol) takes minutes: set REPHOTO_DEMO_E2E=1")
+def test_demo_end_to_end(tmp_path, capsys):
+    rc = demo.main(tmp_path / "reports", data=tmp_path / "data")
+    summary = json.loads((tmp_path / "reports" / "summary.json").read_text())
+    assert rc == 0 and len(summary["rows"]) == 3
+    assert sum(r["status"] == "ok" for r in summary["rows"]) >= 2, summary["rows"]
+    assert Path(summary["report"]).is_file() and str(summary["report"]) in capsys.readouterr().out

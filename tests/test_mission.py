@@ -93,3 +93,10 @@ def test_nan_and_inf_are_refused(tmp_path):
     text = GOOD.replace("sim_pose: {x: 1, y: 2", "sim_pose: {x: .nan, y: .inf")
     with pytest.raises(MissionError, match=r"targets.1.sim_pose.x"):
         load_mission(write(tmp_path, text), check_files=False)
+
+
+def test_wind_spec_is_checked_before_flight(tmp_path):
+    ok = load_mission(write(tmp_path, GOOD.replace("lighting: dusk", "lighting: dusk\n  wind: '2@270~0.5'")))
+    assert ok.sim.wind == "2@270~0.5"
+    with pytest.raises(MissionError, match=r"sim.wind: .*SPEED\[@FROM_DEG\]"):
+        load_mission(write(tmp_path, GOOD.replace("lighting: dusk", "lighting: dusk\n  wind: 'strong'")))

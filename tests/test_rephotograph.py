@@ -280,3 +280,174 @@ def test_kadfp_without_a_checkpoint_fails_before_flying():
     with pytest.raises(RephotoError, match="checkpoint"):
         rephotograph(drone, frame, loc, calib, target, K, _config(method="kadfp"), capture=frame)
     assert drone.setpoints == 0 and loc.calls == 0
+
+
+# ---- the 6-DoF controller, zoom, safety limits ---------------------------------------------------
+
+
+def test_6dof_controller_converges_and_removes_the_localization_bias():
+    results = {}
+    for controller in ("interleaved", "6dof"):
+        drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+        res = run(drone, loc, calib, aligner, target, _config(controller=controller), map_points=aligner.X)
+        assert res.success, (controller, res.reason)
+        results[controller] = (res, g.pose_error(drone.camera_pose(), target.pose))
+    res, (dist, ang) = results["6dof"]
+    assert res.controller == "6dof" and "move" in res.decisions and res.decisions[-1] == "done"
+    assert any(label.startswith("pnp@") for label, _ in res.poses)
+    # PnP on the key flow sees the image, not the biased localizer: centimetre-level, below the interleaved
+    assert dist < 0.03 and ang < math.radians(0.3), (dist, math.degrees(ang))
+    assert dist < results["interleaved"][1][0]
+    assert res.e_kpa_history[-1] < 0.4 * 3.0
+    assert res.iterations <= 8
+
+
+def test_6dof_needs_map_points_before_flying():
+    drone, loc, calib, aligner, target = _setup()
+    with pytest.raises(ConfigError, match="6dof"):
+        run(drone, loc, calib, aligner, target, _config(controller="6dof"))
+    assert drone.setpoints == 0 and loc.calls == 0
+
+
+def test_6dof_falls_back_on_the_interleaved_step_without_structure():
+    # map points far from anything the key flow sees: no PnP pose, each look takes the paper's step
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+    res = run(drone, loc, calib, aligner, target, _config(controller="6dof", max_pnp_failures=50),
+              map_points=aligner.X[:5])
+    assert res.success, res.reason
+    assert "move" not in res.decisions and not any(label.startswith("pnp@") for label, _ in res.poses)
+
+
+def test_frames_are_resampled_onto_the_target_intrinsics():
+    from rephoto.rephotograph import _resampler
+
+    K_t = K.zoomed(1.5)
+    img = np.zeros((480, 640, 3), np.uint8)
+    img[300:304, 420:424] = 255  # a dot at (421.5, 301.5) in the drone camera
+    warp = _resampler(K, K_t)
+    out = warp(img)
+    ys, xs = np.nonzero(out[..., 0] > 128)
+    ray = (np.array([421.5, 301.5]) - [K.cx, K.cy]) / K.fx
+    expect = ray * K_t.fx + [K_t.cx, K_t.cy]
+    assert abs(xs.mean() - expect[0]) < 1.0 and abs(ys.mean() - expect[1]) < 1.0
+    assert _resampler(K, K)(img) is img
+
+
+def test_zoomed_target_photo_is_reached_through_the_resampled_frames():
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+    K_t = K.zoomed(1.3)
+    seen = []
+
+    def aligner_on_target_grid(t, c):
+        seen.append(c.shape)
+        res = aligner(t, c)  # key flow as if both were at K: map it onto the zoomed grid
+        kf = np.asarray(res.keyflow, np.float64).copy()
+        for cols in ((0, 1), (2, 3)):
+            kf[:, cols[0]] = (kf[:, cols[0]] - K.cx) * 1.3 + K_t.cx
+            kf[:, cols[1]] = (kf[:, cols[1]] - K.cy) * 1.3 + K_t.cy
+        inside = (kf[:, [0, 2]].min(1) >= 0) & (kf[:, [0, 2]].max(1) < 640) & (kf[:, [1, 3]].min(1) >= 0) & (
+            kf[:, [1, 3]].max(1) < 480)
+        kf = kf[inside]
+        return SimpleNamespace(keyflow=kf, e_kpa=float(np.linalg.norm(kf[:, 2:] - kf[:, :2], axis=1).mean()))
+
+    zoomed = TargetSpec(target.id, target.image, target.pose, K=K_t)
+    res = run(drone, loc, calib, aligner_on_target_grid, zoomed)
+    assert res.success, res.reason
+    assert seen and all(s == (480, 640, 3) for s in seen)
+
+
+class RecordingDrone(FakeDrone):
+    """Records every velocity setpoint actually sent and every position it flew through."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.sent, self.track = [], []
+
+    def send_velocity_body(self, vx, vy, vz, yaw_rate=0.0):
+        self.sent.append((np.array([vx, vy, vz]), yaw_rate))
+        super().send_velocity_body(vx, vy, vz, yaw_rate)
+
+    def send_velocity_ned(self, vn, ve, vd, yaw_rate=0.0):
+        self.sent.append((g.ned_to_frd(np.array([vn, ve, vd]), self.yaw), yaw_rate))
+        self.cmd_body, self.cmd_rate = g.ned_to_frd(np.array([vn, ve, vd]), self.yaw), yaw_rate
+
+    def _advance(self):
+        super()._advance()
+        self.track.append(self.p.copy())
+
+
+@pytest.mark.parametrize("controller", ["interleaved", "6dof"])
+def test_speed_cap_and_fence_hold_in_both_stages(controller):
+    from rephoto.drone.safety import SafetyLimits
+
+    target_p = np.array([2.0, 1.0, -1.5])
+    target_pose = g.camera_pose_from_vehicle(target_p, 0.3, -0.1)
+    drone = RecordingDrone(target_p + np.array([-0.35, -0.3, 0.15]), 0.38, gimbal=-0.05)
+    calib, loc = _calibration(drone), FakeLocalizer(drone, bias_m=BIAS)
+    aligner = PointAligner(drone, target_pose)
+    target = TargetSpec("gauge_1", np.full((480, 640, 3), 7, np.uint8), target_pose)
+    # the fence's north face (with its margin) lies between the start and the target; speeds capped
+    lo, hi = (-10.0, -10.0, -5.0), (1.9, 10.0, 0.0)
+    limits = SafetyLimits(max_speed_m_s=0.15, max_yaw_rate=0.2, fence_min_ned=lo, fence_max_ned=hi, margin_m=0.1)
+    res = run(drone, loc, calib, aligner, target, _config(controller=controller, safety=limits, max_iterations=15),
+              map_points=aligner.X)
+    speeds = [np.linalg.norm(v) for v, _ in drone.sent]
+    assert drone.sent and max(speeds) <= 0.15 + 1e-9 and max(abs(r) for _, r in drone.sent) <= 0.2 + 1e-9
+    north = max(p[0] for p in drone.track)
+    assert north <= hi[0] - 0.1 + 0.03, north  # the lag lets it coast a little into the margin, no further
+    assert not res.success and res.iterations <= 15  # the target is out of reach: it ends with a reason
+    assert res.safety_clamps.get("fence", 0) > 0 and res.safety_clamps.get("speed", 0) > 0
+
+
+def test_auto_controller_takes_6dof_only_with_map_points():
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+    assert run(drone, loc, calib, aligner, target).controller == "interleaved"  # the fake localizer has no points
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+    loc.points = aligner.X
+    res = run(drone, loc, calib, aligner, target)
+    assert res.success and res.controller == "6dof" and "move" in res.decisions
+
+
+def test_telemetry_that_stops_ends_the_loop_as_link_lost():
+    import time
+
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+    frozen = {"on": False}
+    advance = drone._advance
+
+    def maybe_advance():
+        if not frozen["on"]:
+            advance()
+
+    drone._advance = maybe_advance
+
+    def aligner_then_silence(t, c):
+        frozen["on"] = True  # the vehicle stops sending once Stage 2 starts: its clock stands still
+        return aligner(t, c)
+
+    cfg = _config(coarse=CoarseConfig(poll_wall_s=0.001, max_iterations=30, link_timeout_s=0.3))
+    t0 = time.monotonic()
+    res = run(drone, loc, calib, aligner_then_silence, target, cfg)
+    assert not res.success and res.reason.startswith("link lost") and "no telemetry" in res.reason
+    assert time.monotonic() - t0 < 5.0 and drone.hover_attempts > 0
+
+
+def test_stage2_settles_with_a_position_hold_when_the_drone_has_one():
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+    holds = []
+
+    def send_position_ned(position, yaw=None):
+        holds.append((np.asarray(position, float).copy(), yaw))
+        drone.cmd_body, drone.cmd_rate = np.zeros(3), 0.0  # the fake brakes and stays
+
+    drone.send_position_ned = send_position_ned
+    res = run(drone, loc, calib, aligner, target)
+    assert res.success, res.reason
+    n_steps = sum(d in ("translate", "rotate", "move", "no_flow") for d in res.decisions)
+    assert len(holds) == n_steps > 0
+    assert all(np.linalg.norm(p - drone.p) < 0.5 for p, _ in holds)
+    drone2, loc2, calib2, aligner2, target2 = _setup(bias_m=BIAS)
+    drone2.send_position_ned = send_position_ned
+    n = len(holds)
+    assert run(drone2, loc2, calib2, aligner2, target2, _config(hold_position=False)).success
+    assert len(holds) == n  # off: zero-velocity hover as before

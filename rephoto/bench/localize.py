@@ -161,11 +161,13 @@ def run_real(
     write: bool = True,
     localize_config: LocalizeConfig | None = None,
     ablation: bool = True,
+    extra_localizers: dict[str, LocalizeConfig] | None = None,
 ) -> list[dict]:
     """Benchmark on Strecha scenes; returns the rows (and writes localize_real.json/.md unless write=False).
 
     ``scale`` < 1 resizes images and intrinsics (for quick tests). ``ablation`` adds COLMAP defaults
     with the known intrinsics held fixed, to show how much of the baseline's error the camera model makes.
+    ``extra_localizers`` (name -> config): more localizers on rephoto's own map, as methods "rephoto[name]".
     """
     root = Path(root) if root else DEFAULT_ROOT
     if not root.is_dir():
@@ -195,9 +197,13 @@ def run_real(
                                  "localized": 0, "note": f"map failed: {e}"})
                     continue
                 build_s = time.monotonic() - t0
-                for r in _evaluate(method, scene, map_dir, lc, gt, imgs, queries):
-                    r["build_s"] = build_s
-                    rows.append(r)
+                runs = [(method, lc)]
+                if method == "rephoto":
+                    runs += [(f"rephoto[{k}]", c) for k, c in (extra_localizers or {}).items()]
+                for name, c in runs:
+                    for r in _evaluate(name, scene, map_dir, c, gt, imgs, queries):
+                        r["build_s"] = build_s
+                        rows.append(r)
         finally:
             shutil.rmtree(work, ignore_errors=True)
     _add_ratios(rows)

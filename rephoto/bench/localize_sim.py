@@ -28,7 +28,8 @@ import shutil
 import tempfile
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +56,7 @@ from rephoto.stage1.survey import (
 logger = logging.getLogger(__name__)
 
 COLUMNS = ("site", "lighting", "queries", "localized_pct", "median_cm", "p90_cm", "median_deg", "p90_deg",
-           "s_per_query", "map_images", "map_registered", "map_viewpoints", "map_align_cm", "note")
+           "s_per_query", "map_images", "map_registered", "map_viewpoints", "map_align_cm", "map_build_s", "note")
 FLIGHT_COLUMNS = ("site", "viewpoint", "lighting", "success", "reason", "iterations", "final_cm", "final_deg",
                   "target_points_px", "calib_residual_cm", "flight_s")
 SITES = ("indoor", "yard", "campus")
@@ -81,13 +82,19 @@ class SimBenchConfig:
     query_back_frac: tuple[float, float] = (0.0, 0.5)
     query_yaw_jitter: float = math.radians(4.0)
     query_pitch_jitter: float = math.radians(3.0)
-    map_features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_num_features=4096))
-    localize: LocalizeConfig = field(default_factory=lambda: LOCALIZE_PRESETS["accurate"])
+    # SIFT from the first octave (no 2× upsampling), 2048 at most, and ~10 match pairs per image: on 2
+    # CPU cores a 4096-feature, 20-pair map of 165 images took > 2 h to match on a loaded machine
+    map_features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_num_features=2048, first_octave=0))
+    map_sequential_overlap: int = 5
+    map_retrieval_pairs: int = 5
+    localize: LocalizeConfig = field(default_factory=lambda: LOCALIZE_PRESETS["default"])
     flights: int = 1  # Stage-1-only rephotography flights per site
     flight_lighting: str = "overcast"
-    # pycolmap holds the GIL for ~1 s per localization, which delays the client's heartbeat thread: at a
-    # high speedup that trips the vehicle's 5 s (vehicle time) GCS failsafe. Real time is safe.
+    # pycolmap holds the GIL while it extracts SIFT, which delays the client's heartbeat thread: at a
+    # high speedup that trips the vehicle's 5 s (vehicle time) GCS failsafe. Flights therefore localize
+    # in a worker process (``flight_worker``); in-process, only real time is safe.
     flight_speedup: float = 1.0
+    flight_worker: bool = True
     seed: int = 0
 
 
@@ -95,9 +102,7 @@ QUICK = SimBenchConfig(
     survey=replace(SURVEY_PRESETS["default"], viewpoints=None, max_viewpoints=4),
     max_map_images=60,
     queries_per_lighting=20,
-    # no 2× upsampling in SIFT for map and queries ("fast" localization): ~4× quicker extraction
-    map_features=FeatureConfig(max_num_features=2048, first_octave=0),
-    localize=LOCALIZE_PRESETS["fast"],
+    localize=LOCALIZE_PRESETS["default"],
     flights=1,
 )
 
@@ -256,6 +261,50 @@ class SimpleWaypoint:
     viewpoint: str
 
 
+def _map_key(config: SimBenchConfig) -> str:
+    """What a site's map depends on: a cached map is reused only when this is unchanged."""
+    return repr((config.map_lighting, config.map_source, config.survey, config.max_map_images,
+                 config.min_registered_ratio, config.map_features, config.map_sequential_overlap,
+                 config.map_retrieval_pairs, config.seed))
+
+
+def _site_map(site: Any, work: Path, config: SimBenchConfig) -> tuple[Path, Intrinsics, dict[str, Pose], list[str],
+                                                                      float]:
+    """Shoot and build the site's map in ``work``, or reuse the one a previous run left there with the same
+    map settings: (map version, intrinsics, map stills' true poses, each still's viewpoint, build seconds)."""
+    import json
+
+    from rephoto.sim.truth import pose_from_json, pose_to_json
+    from rephoto.stage1 import mapstore
+
+    record = work / site.name / "map_shots.json"
+    map_root = work / site.name / "map"
+    if record.is_file() and mapstore.current_name(map_root) is not None:
+        d = json.loads(record.read_text())
+        if d.get("key") == _map_key(config):
+            logger.info("bench %s: reusing the map in %s", site.name, map_root)
+            truth = {n: pose_from_json(v) for n, v in d["truth"].items()}
+            return mapstore.resolve(map_root), Intrinsics(**d["K"]), truth, d["viewpoints"], d["build_s"]
+    t0 = time.monotonic()
+    if config.map_source == "survey":
+        images, K, truth, plan = _surveyed(site.name, work, config)
+    elif config.map_source == "render":
+        images, K, truth, plan = _rendered(site, work, config)
+    else:
+        raise ConfigError(f"SimBenchConfig.map_source: 'render' or 'survey', got {config.map_source!r}")
+    logger.info("bench %s: %d map stills in %.0f s", site.name, len(plan), time.monotonic() - t0)
+    t0 = time.monotonic()
+    gate = replace(QualityGate(), min_registered_ratio=config.min_registered_ratio)
+    version = build_map(images, map_root, MapConfig(
+        intrinsics=K, features=config.map_features, gate=gate, sequential_overlap=config.map_sequential_overlap,
+        retrieval_pairs=config.map_retrieval_pairs))
+    build_s = time.monotonic() - t0
+    viewpoints = [w.viewpoint for w in plan]
+    record.write_text(json.dumps({"key": _map_key(config), "K": asdict(K), "viewpoints": viewpoints,
+                                  "build_s": build_s, "truth": {n: pose_to_json(p) for n, p in truth.items()}}))
+    return version, K, truth, viewpoints, build_s
+
+
 def bench_site(site_name: str, work: Path, config: SimBenchConfig) -> tuple[list[dict], list[dict]]:
     """Map, queries and flights for one site: (localization rows, flight rows)."""
     # (the map stills' true poses are used for the alignment only)
@@ -263,26 +312,14 @@ def bench_site(site_name: str, work: Path, config: SimBenchConfig) -> tuple[list
 
     site = get_site(site_name)
     rng = np.random.default_rng(config.seed)
-    t0 = time.monotonic()
-    if config.map_source == "survey":
-        images, K, truth, plan = _surveyed(site_name, work, config)
-    elif config.map_source == "render":
-        images, K, truth, plan = _rendered(site, work, config)
-    else:
-        raise ConfigError(f"SimBenchConfig.map_source: 'render' or 'survey', got {config.map_source!r}")
-    logger.info("bench %s: %d map stills in %.0f s", site_name, len(plan), time.monotonic() - t0)
-    t0 = time.monotonic()
-    gate = replace(QualityGate(), min_registered_ratio=config.min_registered_ratio)
-    version = build_map(images, work / site_name / "map",
-                        MapConfig(intrinsics=K, features=config.map_features, gate=gate))
-    build_s = time.monotonic() - t0
+    version, K, truth, shot_vp, build_s = _site_map(site, work, config)
     loc = Localizer(version, config.localize)
     sim, align_rms = _align(loc, truth)
-    map_info = {"map_images": len(plan), "map_registered": len(loc.names), "map_align_cm": align_rms * 100}
+    map_info = {"map_images": len(shot_vp), "map_registered": len(loc.names), "map_align_cm": align_rms * 100,
+                "map_build_s": build_s}
     logger.info("bench %s: map built in %.0f s, %d/%d registered, alignment %.1f cm", site_name, build_s,
-                len(loc.names), len(plan), align_rms * 100)
+                len(loc.names), len(shot_vp), align_rms * 100)
     # query only around viewpoints the map covers (most of their survey shots registered)
-    shot_vp = [w.viewpoint for w in plan]
     registered = set(loc.names)
     viewpoints = sorted(v for v in set(shot_vp) & set(site.viewpoints) if sum(
         f"{k:04d}.jpg" in registered for k, sv in enumerate(shot_vp) if sv == v) >= 0.5 * shot_vp.count(v))
@@ -320,8 +357,14 @@ def bench_site(site_name: str, work: Path, config: SimBenchConfig) -> tuple[list
     if pooled:
         rows.append(_summary(site_name, "changed (no night)", pooled, pooled_t, map_info,
                              "target: ≥95% localized, ≤5 cm, ≤0.5°"))
-    flights = [fly_one(site_name, version, loc, sim, K, viewpoints[i % len(viewpoints)], config, rng)
-               for i in range(config.flights)]
+    flights: list[dict] = []
+    if config.flights > 0:
+        from rephoto.stage1.localize_worker import LocalizerProcess
+
+        # in flight the localizer runs in a worker process: the drone client's threads keep running
+        with LocalizerProcess(version, config.localize) if config.flight_worker else nullcontext(loc) as fl:
+            flights = [fly_one(site_name, version, fl, sim, K, viewpoints[i % len(viewpoints)], config, rng)
+                       for i in range(config.flights)]
     return rows, flights
 
 
@@ -341,7 +384,7 @@ def _target_points_px(loc: Localizer, sim: Similarity, target: Pose, final: Pose
     return float(np.median(d[z_f > 0.1])) if np.any(z_f > 0.1) else math.nan
 
 
-def fly_one(site_name: str, version: Path, loc: Localizer, sim: Similarity, K: Intrinsics, viewpoint: str,
+def fly_one(site_name: str, version: Path, loc: Any, sim: Similarity, K: Intrinsics, viewpoint: str,
             config: SimBenchConfig, rng: np.random.Generator) -> dict[str, Any]:
     """One Stage-1-only rephotography flight over MAVLink; scored with the truth channel."""
     from rephoto.drone.client import Drone
@@ -432,7 +475,12 @@ def run_sim(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = 
     finally:
         if work_dir is None:
             shutil.rmtree(tmp, ignore_errors=True)
-    command = "rephoto bench localize --sim" + (" --quick" if quick else "")
+    command = "rephoto bench localize --sim" + (" --quick" if quick else "") + " --sites " + " ".join(sites)
+    base = QUICK if quick else SimBenchConfig()
+    if config.queries_per_lighting != base.queries_per_lighting:
+        command += f" --queries {config.queries_per_lighting}"
+    if config.flight_speedup != base.flight_speedup:
+        command += f" --flight-speedup {config.flight_speedup:g}"
     write_results("localize_sim", command, rows, out_dir, columns=COLUMNS,
                   extra={"flights": flights, "total_s": time.monotonic() - t0,
                          "map_source": _SOURCES[config.map_source]})

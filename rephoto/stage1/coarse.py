@@ -63,6 +63,7 @@ class CoarseConfig:
     min_confidence: float = 0.0
     command_timeout_s: float = 30.0  # wall-clock bound on one hold / nudge
     poll_wall_s: float = 0.01  # wall-clock sleep between telemetry reads while holding a setpoint
+    link_timeout_s: float = 3.0  # wall seconds without new telemetry while holding a setpoint: link lost
 
     def __post_init__(self) -> None:
         if self.step_s <= 0 or self.resend_s <= 0 or self.settle_s < 0:
@@ -130,14 +131,24 @@ def stream_source(stream: Any, timeout_s: float = 10.0) -> CameraSource:
 
 
 def hold_velocity(drone: Any, v_body: np.ndarray, yaw_rate: float, duration_s: float, config: CoarseConfig) -> None:
-    """Send a body velocity / yaw rate for ``duration_s`` vehicle seconds (bounded in wall time)."""
+    """Send a body velocity / yaw rate for ``duration_s`` vehicle seconds (bounded in wall time).
+
+    Raises LinkError when the vehicle's clock stops advancing for ``link_timeout_s`` wall seconds
+    (the link dropped or the vehicle stopped sending): the caller hovers and gives up.
+    """
     t0 = drone.telemetry().time_s
     wall_end = time.monotonic() + config.command_timeout_s
     next_send = -math.inf
+    last_t, last_change = t0, time.monotonic()
     while True:
         now = drone.telemetry().time_s
         if not math.isfinite(now) or now - t0 >= duration_s:
             return
+        wall = time.monotonic()
+        if now != last_t:
+            last_t, last_change = now, wall
+        elif wall - last_change > config.link_timeout_s:
+            raise LinkError(f"no telemetry for {wall - last_change:.1f} s while holding a setpoint (link lost?)")
         if now >= next_send:
             drone.send_velocity_body(float(v_body[0]), float(v_body[1]), float(v_body[2]), float(yaw_rate))
             next_send = now + config.resend_s

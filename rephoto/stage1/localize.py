@@ -3,6 +3,11 @@
 ``Localizer(map_dir)`` loads the map once. ``localize(image_rgb, K)`` returns a ``LocalizationResult``
 or raises ``LocalizationFailed`` (too few inliers, low inlier ratio, implausible pose) rather than
 returning a wrong pose. ``localize_files`` is what ``rephoto localize`` calls.
+
+Speed: SIFT extraction is most of a query's time, and 2× upsampling (``first_octave=-1``) makes it
+~3.5× slower. The default extracts the query from octave 0 and falls back to the upsampled settings
+only when that fails. ``localize_worker.LocalizerProcess`` runs a Localizer in its own process, for
+callers with threads that must keep running (pycolmap holds the GIL while it extracts).
 """
 
 from __future__ import annotations
@@ -10,13 +15,13 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
-from rephoto.errors import InputFileError, LocalizationFailed
+from rephoto.errors import ConfigError, InputFileError, LocalizationFailed
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1 import mapstore
 from rephoto.stage1.features import (
@@ -43,17 +48,35 @@ class LocalizeConfig:
     min_inliers: int = 30
     min_inlier_ratio: float = 0.12
     max_centre_extent: float = 3.0  # centre within this many map radii of the map's centre
-    features: FeatureConfig | None = None  # None: the map's own feature settings
+    features: FeatureConfig | None = None  # None: the map's own feature settings, with the query overrides below
+    # Query SIFT from the first octave up (no 2× upsampling): ~3.5× quicker extraction and a quarter of
+    # the features, still matching the map's descriptors (same SIFT and CLAHE); None keeps the map's value.
+    query_first_octave: int | None = 0
+    query_peak_threshold: float | None = 0.004
+    # images with a shorter side below this keep the map's settings (too few features otherwise; cheap anyway)
+    quick_min_side_px: int = 400
+    # a query that fails with the quick features is tried once more with the map's own settings, 2× upsampled
+    fallback: bool = True
     num_threads: int = 2
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if self.top_k < 1:
+            raise ConfigError(f"LocalizeConfig.top_k must be ≥ 1, got {self.top_k}")
+        if self.min_inliers < 4:
+            raise ConfigError(f"LocalizeConfig.min_inliers must be ≥ 4, got {self.min_inliers}")
+        if not 0.0 <= self.min_inlier_ratio < 1.0:
+            raise ConfigError(f"LocalizeConfig.min_inlier_ratio must be in [0, 1), got {self.min_inlier_ratio}")
+        if self.ransac_max_error_px <= 0 or not 0.0 < self.ransac_confidence < 1.0:
+            raise ConfigError("LocalizeConfig: ransac_max_error_px must be > 0 and ransac_confidence in (0, 1)")
 
-# "fast": query SIFT from the first octave up (no 2× upsampling): ~4× quicker extraction, still
-# compatible with map descriptors (same SIFT, fewer small-scale features), a lower peak threshold
-# to keep the count up.
+
+# "default": quick query features, the map's own as a fallback (≈0.3–0.5 s per 640×480 query);
+# "fast": the quick features only; "accurate": always the map's own settings (2× upsampled SIFT, 2–4 s).
 LOCALIZE_PRESETS: dict[str, LocalizeConfig] = {
-    "accurate": LocalizeConfig(),
-    "fast": LocalizeConfig(features=FeatureConfig(first_octave=0, peak_threshold=0.004)),
+    "default": LocalizeConfig(),
+    "fast": LocalizeConfig(fallback=False),
+    "accurate": LocalizeConfig(query_first_octave=None, query_peak_threshold=None, fallback=False),
 }
 
 
@@ -69,6 +92,8 @@ class LocalizationResult:
     retrieved: list[str]
     time_s: float
     map_version: str
+    stage_s: dict[str, float] = field(default_factory=dict)  # seconds per stage of the last attempt
+    passes: int = 1  # 2 when the fallback features were needed
 
     def to_json(self) -> dict:
         return {
@@ -99,7 +124,8 @@ class Localizer:
         self.version = mapstore.version_name(self.version_dir)
         manifest = mapstore.read_manifest(self.version_dir)
         fc = manifest.get("config", {}).get("features")
-        self.features_config = self.config.features or (FeatureConfig(**fc) if fc else FeatureConfig())
+        self.map_features = FeatureConfig(**fc) if fc else FeatureConfig()
+        self.features_config, self.fallback_features = self._query_features()
         rec = pycolmap.Reconstruction(str(self.version_dir / "sparse"))
         cam = next(iter(rec.cameras.values()))
         self.map_camera = cam
@@ -140,16 +166,53 @@ class Localizer:
             )
         return self.map_camera
 
+    def _query_features(self) -> tuple[FeatureConfig, FeatureConfig | None]:
+        """(first-pass query features, fallback features or None)."""
+        c = self.config
+        if c.features is not None:
+            self._own_features = c.features
+            return c.features, None
+        own = self._own_features = replace(self.map_features, num_threads=c.num_threads)
+        quick = own
+        if c.query_first_octave is not None:
+            quick = replace(quick, first_octave=c.query_first_octave)
+        if c.query_peak_threshold is not None:
+            quick = replace(quick, peak_threshold=c.query_peak_threshold)
+        # the fallback: the map's settings with the 2× upsampling (more, finer features for a hard query)
+        full = replace(own, first_octave=min(own.first_octave, -1))
+        return quick, (full if c.fallback and quick != full else None)
+
     def localize(self, image_rgb: np.ndarray, K: Intrinsics | None = None) -> LocalizationResult:
         """Pose of an H×W×3 uint8 RGB photo in the map. ``K`` None: the map's own camera."""
         t0 = time.monotonic()
-        c = self.config
         camera = self._camera_for(image_rgb, K)
-        f = extract(image_rgb, self.features_config)
+        if min(image_rgb.shape[:2]) < self.config.quick_min_side_px:
+            return self._attempt(image_rgb, camera, self._own_features, t0, 1)
+        try:
+            return self._attempt(image_rgb, camera, self.features_config, t0, 1)
+        except LocalizationFailed as first:
+            if self.fallback_features is None:
+                raise
+            logger.debug("quick features failed (%s); trying the map's own", first)
+            try:
+                return self._attempt(image_rgb, camera, self.fallback_features, t0, 2)
+            except LocalizationFailed as e:
+                raise LocalizationFailed(f"{e} (first pass with quicker features: {first})") from e
+
+    def _attempt(self, image_rgb: np.ndarray, camera: pycolmap.Camera, features: FeatureConfig, t0: float,
+                 passes: int) -> LocalizationResult:
+        c = self.config
+        stage: dict[str, float] = {}
+        t = time.monotonic()
+        f = extract(image_rgb, features)
+        stage["extract"] = time.monotonic() - t
         if len(f) < c.min_inliers:
             raise LocalizationFailed(f"only {len(f)} features in the query image")
-        qd = root_sift(f.descriptors)
+        t = time.monotonic()
         retrieved = [n for n, _ in self.retrieval.query(f.descriptors, c.top_k)]
+        stage["retrieve"] = time.monotonic() - t
+        t = time.monotonic()
+        qd = root_sift(f.descriptors)
         pairs = []
         for n in retrieved:
             sl = self._slices.get(n)
@@ -158,11 +221,13 @@ class Localizer:
             m = match_descriptors(qd, root_sift(self.obs_desc[sl]), c.match)
             if len(m):
                 pairs.append(np.stack([m[:, 0], self.obs_point[sl][m[:, 1]]], axis=1))
+        stage["match"] = time.monotonic() - t
         if not pairs:
             raise LocalizationFailed(f"no matches to the retrieved map images {retrieved}")
         pm = np.unique(np.concatenate(pairs), axis=0)
         if len(pm) < c.min_inliers:
             raise LocalizationFailed(f"only {len(pm)} 2D–3D matches (< {c.min_inliers})")
+        t = time.monotonic()
         p2d = f.keypoints[pm[:, 0], :2].astype(np.float64)
         p3d = self.points[pm[:, 1]]
         est = pycolmap.AbsolutePoseEstimationOptions()
@@ -173,6 +238,7 @@ class Localizer:
         ref.refine_focal_length = False
         ref.refine_extra_params = False
         ans = pycolmap.estimate_and_refine_absolute_pose(p2d, p3d, camera, est, ref)
+        stage["pose"] = time.monotonic() - t
         if ans is None:
             raise LocalizationFailed(f"RANSAC found no pose from {len(pm)} 2D–3D matches")
         T = ans["cam_from_world"]
@@ -190,9 +256,8 @@ class Localizer:
             raise LocalizationFailed(
                 f"implausible pose: centre {dist:.1f} from the map centre, map radius {self._radius:.1f}"
             )
-        return LocalizationResult(
-            pose, n_in, len(pm), ratio, confidence_from(n_in, ratio), retrieved, time.monotonic() - t0, self.version
-        )
+        return LocalizationResult(pose, n_in, len(pm), ratio, confidence_from(n_in, ratio), retrieved,
+                                  time.monotonic() - t0, self.version, stage, passes)
 
     def localize_path(self, path: Path, K: Intrinsics | None = None) -> LocalizationResult:
         """``localize`` on an image file; errors name the file."""

@@ -429,9 +429,12 @@ def register_images(map_dir: Path, images: list[Path], config: MapConfig | None 
         ratio = len(ok_new) / len(new)
         logger.info("map update: registered %d of %d new images", len(ok_new), len(new))
         if ratio < config.register_min_ratio:
+            missed = [n for n in new if n not in registered]
+            listed = ", ".join(missed[:5]) + (f" and {len(missed) - 5} more" if len(missed) > 5 else "")
             raise MapNeedsRebuild(
                 f"{root}: only {len(ok_new)} of {len(new)} new images registered into {cur.name} "
-                f"(< {config.register_min_ratio:.0%}); the site changed too much, rebuild the map"
+                f"(< {config.register_min_ratio:.0%}; not registered: {listed}); the site changed too much "
+                "or the images show another site: rebuild the map"
             )
         all_names = list(manifest["images"]) + new
         stats = quality(rec, len(all_names))

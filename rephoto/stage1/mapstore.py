@@ -10,8 +10,8 @@ Layout of a map root ``MAP``::
         index.npz               what localization needs (per-image 2D–3D observations + descriptors)
         retrieval.npz           global-descriptor retrieval index
         manifest.json           config, quality stats, parent version, image list
-        calibration.json        drone-frame calibration, targets.json target poses: both optional and
-                                the only files added to a version after it was published
+        calibration.json        drone-frame calibration, targets.json target poses, sitemap.json (what
+                                a patrol map was built from): optional, the only files added after publishing
     MAP/staging/<name>/         a build in progress; removed when it fails
 
 A version is built in ``staging/`` and moved into ``versions/`` only after the quality gate passed;
@@ -111,6 +111,24 @@ def publish(root: Path, staged: Path) -> Path:
     write_json(dest / MANIFEST, manifest)
     write_text_atomic(root / CURRENT, name + "\n")
     logger.info("map %s: version %s is now current", root, name)
+    return dest
+
+
+def adopt(root: Path, version_dir: Path) -> Path:
+    """Move a complete version built elsewhere (e.g. a candidate map root on the same disk) into
+    ``root``'s versions/ and make it current. The previous version stays; nothing moves on a failure."""
+    root, version_dir = Path(root), Path(version_dir)
+    if not (version_dir / MANIFEST).is_file():
+        raise InputFileError(f"{version_dir}: refusing to adopt a version without {MANIFEST}")
+    name = next_version_name(root)
+    dest = root / "versions" / name
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    version_dir.rename(dest)
+    manifest = read_manifest(dest)
+    manifest["version"] = name
+    write_json(dest / MANIFEST, manifest)
+    write_text_atomic(root / CURRENT, name + "\n")
+    logger.info("map %s: version %s (from %s) is now current", root, name, version_dir)
     return dest
 
 

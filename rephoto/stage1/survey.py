@@ -270,6 +270,17 @@ def _route(a: np.ndarray, b: np.ndarray, hub: np.ndarray, site: Site, tris: np.n
     return None
 
 
+def transit_route(a: np.ndarray, b: np.ndarray, site: Site, config: SurveyConfig,
+                  hub: np.ndarray | None = None) -> list[np.ndarray] | None:
+    """Points to fly through from a to b (b included) keeping the clearance; None when none is found.
+
+    Tries the straight leg, a climb-over, then a detour through ``hub`` (default: b itself, i.e. none).
+    """
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    via = _route(a, b, b if hub is None else np.asarray(hub, dtype=np.float64), site, site_triangles(site), config)
+    return None if via is None else [*via, b]
+
+
 def _links(a: Waypoint, b: Waypoint, site: Site, tris: np.ndarray, config: SurveyConfig) -> list[Waypoint]:
     """Shots every ``link_spacing_m`` on the straight leg a→b, heading and pitch interpolated."""
     pa, pb = np.asarray(a.position_ned), np.asarray(b.position_ned)
@@ -391,18 +402,19 @@ def fly_plan(drone, plan: list[Waypoint], images_dir: Path, config: SurveyConfig
 
 
 def survey(site_name: str, out_dir: Path, config: SurveyConfig | None = None,
-           truth_out: Path | None = None) -> Path:
+           truth_out: Path | None = None, site: Site | None = None) -> Path:
     """Fly an automatic survey of ``site_name`` in the simulator; return ``out_dir`` (see module doc).
 
     ``truth_out`` (benchmarks and scoring only): also start the simulator's truth channel and write
     each image's true camera pose there as JSON {image: {"R", "t"}}. The flight never reads it.
+    ``site``: plan on this site plan instead (e.g. the named site with a mission's own viewpoints added).
     """
     from rephoto.drone.client import Drone
     from rephoto.sim.serve import ServeConfig, vehicle_process
     from rephoto.sim.sites import get_site
 
     config = config or SurveyConfig()
-    site = get_site(site_name)
+    site = site or get_site(site_name)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     start = np.asarray(site.home_ned, dtype=np.float64) + np.array([0.0, 0.0, -config.takeoff_alt_m])
@@ -451,5 +463,5 @@ def survey(site_name: str, out_dir: Path, config: SurveyConfig | None = None,
 __all__ = [
     "SURVEY_PRESETS", "SurveyConfig", "Waypoint", "aim", "fly_plan", "leg_clear", "plan_viewpoint", "plan_waypoints",
     "point_clearance", "position_ok", "ray_distance", "read_camera_json", "site_triangles", "subject_point", "survey",
-    "write_camera_json",
+    "transit_route", "write_camera_json",
 ]

@@ -104,16 +104,55 @@ def test_bad_folders_name_the_file(map_copy, survey, tmp_path):
     assert mapstore.current_name(map_copy) == "v0001"
 
 
-def test_too_few_overlapping_images_refused(tmp_path):
+def test_too_few_overlapping_images_refused(map_copy, tmp_path):
     planes_a, planes_b = site_a(), site_b()
     poses = survey_poses(12)
     folder = tmp_path / "mixed"
     write_images(planes_a, [poses[0]], folder, "a")
     write_images(planes_b, [poses[6]], folder, "b")
     write_images(planes_a, [poses[11]], folder, "c")
-    with pytest.raises(MapQualityError):
-        build_map(folder, tmp_path / "map", make_config())
-    assert mapstore.current_name(tmp_path / "map") is None
+    with pytest.raises(MapQualityError, match=r"mixed"):
+        build_map(folder, tmp_path / "fresh", make_config())
+    assert mapstore.current_name(tmp_path / "fresh") is None
+    with pytest.raises(MapQualityError, match=r"mixed"):  # over an existing map: the good version stays
+        build_map(folder, map_copy, make_config())
+    assert mapstore.versions(map_copy) == ["v0001"] and mapstore.current_name(map_copy) == "v0001"
+
+
+def test_images_of_another_site_fail_per_file(built_map, tmp_path):
+    other = write_images(site_b(), [survey_poses(12)[4]], tmp_path / "b", "other_site")
+    ours = sorted(p for p in built_map[1].joinpath("images").iterdir())[:1]
+    rows = localize_files(built_map[0], ours + other, None)
+    assert rows[0]["success"] and not rows[1]["success"]
+    assert "other_site000.jpg" in rows[1]["error"] and rows[1]["R"] is None
+    with pytest.raises(LocalizationFailed, match=r"other_site000\.jpg"):
+        Localizer(built_map[0]).localize_path(other[0])
+
+
+def test_register_refuses_corrupt_and_other_camera_images_naming_them(map_copy, survey, tmp_path):
+    from rephoto.stage1.mapping import register_images
+
+    good = sorted(survey[0].iterdir())[0]
+    bad = tmp_path / "new_corrupt.jpg"
+    bad.write_bytes(good.read_bytes()[:2000])
+    with pytest.raises(InputFileError, match=r"new_corrupt\.jpg"):
+        register_images(map_copy, [bad], make_config())
+    import cv2
+
+    small = tmp_path / "new_other_camera.jpg"
+    cv2.imwrite(str(small), cv2.resize(cv2.imread(str(good)), (160, 120)))
+    with pytest.raises(InputFileError, match=r"new_other_camera\.jpg.*different camera"):
+        register_images(map_copy, [small], make_config())
+    with pytest.raises(InputFileError, match="no new images"):
+        register_images(map_copy, [], make_config())
+    assert mapstore.versions(map_copy) == ["v0001"]
+
+
+def test_localize_with_intrinsics_of_another_size_names_the_file(built_map, survey):
+    p = sorted(survey[0].iterdir())[0]
+    K_other = g.Intrinsics.from_hfov(640, 480, np.radians(70.0))
+    with pytest.raises(InputFileError, match=rf"{p.name}.*640×480"):
+        Localizer(built_map[0]).localize_path(p, K_other)
 
 
 def test_register_targets_stores_poses(map_copy, survey, tmp_path):
@@ -128,3 +167,25 @@ def test_register_targets_stores_poses(map_copy, survey, tmp_path):
     loc = Localizer(map_copy)
     r = loc.localize(read_image_rgb(p))
     assert np.allclose(d["door"]["R"], r.pose.R, atol=1e-6)
+
+
+def test_quick_features_fall_back_to_the_maps_own(built_map):
+    from rephoto.errors import ConfigError
+    from rephoto.stage1.localize import LOCALIZE_PRESETS, LocalizeConfig
+
+    img = render(site_a(), survey_poses(6, offset=0.4)[2])
+    quick = Localizer(built_map[0], LocalizeConfig(quick_min_side_px=0))  # (these test images are small)
+    assert quick.features_config.first_octave == 0 and quick.fallback_features.first_octave == -1
+    r = quick.localize(img)
+    assert r.passes == 1 and set(r.stage_s) == {"extract", "retrieve", "match", "pose"}
+    assert r.num_inliers >= 30
+    # a first pass that cannot work (no features survive the peak threshold): the fallback localizes
+    starved = Localizer(built_map[0], LocalizeConfig(query_peak_threshold=0.5, quick_min_side_px=0))
+    r2 = starved.localize(img)
+    assert r2.passes == 2 and np.allclose(r2.pose.center, r.pose.center, atol=0.05 * quick._radius)
+    with pytest.raises(LocalizationFailed, match="features"):
+        Localizer(built_map[0], LocalizeConfig(query_peak_threshold=0.5, fallback=False,
+                                               quick_min_side_px=0)).localize(img)
+    assert Localizer(built_map[0], LOCALIZE_PRESETS["accurate"]).fallback_features is None
+    with pytest.raises(ConfigError, match="top_k"):
+        LocalizeConfig(top_k=0)

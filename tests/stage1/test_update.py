@@ -29,7 +29,7 @@ def test_register_new_images_keeps_old_poses(map_copy, tmp_path):
 
 def test_images_of_another_site_need_a_rebuild(map_copy, tmp_path):
     new = write_images(site_b(), survey_poses(12)[2:5], tmp_path / "b", "b")
-    with pytest.raises(MapNeedsRebuild, match="rebuild"):
+    with pytest.raises(MapNeedsRebuild, match=r"not registered: b000\.jpg.*rebuild"):
         register_images(map_copy, new, make_config())
     assert mapstore.current_name(map_copy) == "v0001"
     assert mapstore.versions(map_copy) == ["v0001"]

@@ -1,0 +1,540 @@
+"""``rephoto bench rephoto``: the paper's Tables I and II in closed loop on the simulator, plus ground truth.
+
+Per site (``indoor``, ``yard``, ``campus``):
+
+1. **Map**: the survey plan around the chosen viewpoints, shot in-process under the map lighting
+   (``bench.localize_sim._rendered``), SfM (``build_map``), and a similarity SfM -> NED from the map
+   images' true centres, for scoring only.
+2. **Target photos**: for each trial, a still at a viewpoint under a *target* lighting, shot by the
+   camera service in-process, and registered in the map (its localized pose is the target pose).
+3. **Flights**: one vehicle process per *current* lighting (e.g. ``dusk``, ``night``); the drone-frame
+   calibration is flown once per site (four MAVLink moves, ``calibrate_in_flight``). Each trial starts
+   from a random pose near its viewpoint (put there with the truth channel's teleport; that is set-up,
+   not pipeline) and runs ``rephotograph()`` once per flying mode from the same start.
+4. **Scoring** with the truth channel: the true camera pose at the Stage 1 -> Stage 2 handover
+   (``on_stage1``) and at the end, against the target still's true pose.
+
+Modes: ``stage1`` (Stage 1 alone: the numbers at the handover of the ``full`` flight, or of the first
+flying mode run; E_kpa is the first Stage 2 look, taken there), ``full`` (the paper's method: the
+interleaved controller on the key flow of the configured flow method, KADFP when a checkpoint is
+given), ``no_interleave`` (translation only), ``6dof`` (the metric 6-DoF controller), ``cnn_encoder``
+and ``no_kp_loss`` (KADFP ablations: need their checkpoints, else skipped).
+
+``e_kpa_final``: the final still's E_kpa when the run captured one, else the last look's (a run that
+failed is scored where it stopped). ``success``: the run reached θ (Stage 1 alone: its first look is
+below θ). Writes ``rephoto.{json,md}`` into the output folder and, with ``json_out``,
+``{"trials": [...], "tables": {...}}``; target and final images under ``<out>/images``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import shutil
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rephoto import geometry
+from rephoto.bench.common import markdown_table, write_results
+from rephoto.errors import ConfigError, LocalizationFailed, RephotoError
+from rephoto.geometry import Intrinsics, Pose
+
+logger = logging.getLogger(__name__)
+
+SITES = ("indoor", "yard", "campus")
+MODES = ("stage1", "full", "cnn_encoder", "no_kp_loss", "no_interleave", "6dof")
+FLYING = tuple(m for m in MODES if m != "stage1")
+CHECKPOINT_MODES = {"cnn_encoder": "kadfp_cnn", "no_kp_loss": "kadfp_nokp"}  # mode -> checkpoint name
+PAPER_TRIALS = {"indoor": 12, "yard": 7, "campus": 5}
+TABLE_COLUMNS = ("site", "mode", "trials", "mean_e_kpa", "median_e_kpa", "success_pct", "median_pos_cm",
+                 "median_rot_deg", "median_iterations", "median_flight_s", "compute_s_per_iter", "method",
+                 "controller", "note")
+TRIAL_FIELDS = ("site", "mode", "trial", "viewpoint", "lighting_target", "lighting_current", "e_kpa_stage1",
+                "e_kpa_final", "success", "reason", "pos_err_m", "rot_err_deg", "iterations", "flight_s",
+                "compute_s_per_iter", "method", "controller", "target_image", "final_image")
+
+
+@dataclass(frozen=True)
+class RephotoBenchConfig:
+    trials: dict[str, int] = field(default_factory=lambda: dict(PAPER_TRIALS))
+    modes: tuple[str, ...] = ("stage1", "full", "no_interleave", "6dof", "cnn_encoder", "no_kp_loss")
+    viewpoints: dict[str, tuple[str, ...]] = field(default_factory=lambda: {
+        "indoor": ("gauge_1", "panel_1"), "yard": ("door_1", "meter_1"), "campus": ("door_main", "sign_1")})
+    map_lighting: str = "noon"
+    target_lightings: tuple[str, ...] = ("noon", "morning", "overcast")
+    current_lightings: dict[str, tuple[str, ...]] = field(default_factory=lambda: {
+        "indoor": ("dusk", "night"), "yard": ("dusk", "night"), "campus": ("dusk", "night")})
+    method: str = "dis"  # the flow method of ``full`` / ``no_interleave`` / ``6dof`` without a KADFP checkpoint
+    checkpoints: dict[str, str] = field(default_factory=dict)  # kadfp | kadfp_cnn | kadfp_nokp -> path
+    start_offset_m: tuple[float, float] = (0.3, 0.7)
+    start_yaw_deg: float = 8.0
+    start_pitch_deg: float = 4.0
+    max_iterations: int = 40
+    budget_wall_s: float = 180.0
+    coarse_iterations: int = 12
+    takeoff_m: float = 1.2
+    # position-estimate wander of the vehicle (m, std; None: the site's default, 0.05 indoors, 0.3 outdoors).
+    # Outdoors the bench flies an RTK-grade estimate: with 0.3 m (GNSS without RTK, 30 s time constant) the
+    # true position wanders ~15 cm during one 4 s control step while the estimate holds still, and the
+    # 1 m calibration moves are off by ~30 cm.
+    nav_drift_m: dict[str, float | None] = field(default_factory=lambda: {"indoor": None, "yard": 0.05,
+                                                                           "campus": 0.05})
+    speedup: float = 1.0  # see localize_sim.SimBenchConfig.flight_speedup
+    max_map_images: int | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        bad = [m for m in self.modes if m not in MODES]
+        if bad:
+            raise ConfigError(f"bench rephoto: unknown modes {bad} (known: {', '.join(MODES)})")
+        if any(n < 1 for n in self.trials.values()):
+            raise ConfigError(f"bench rephoto: trials per site must be ≥ 1, got {self.trials}")
+
+
+QUICK = RephotoBenchConfig(
+    trials={"indoor": 3, "yard": 3, "campus": 3},
+    modes=("stage1", "full"),
+    viewpoints={"indoor": ("gauge_1",), "yard": ("door_1",), "campus": ("door_main",)},
+    target_lightings=("noon", "overcast"),
+    current_lightings={"indoor": ("night",), "yard": ("dusk",), "campus": ("dusk",)},
+    max_iterations=30,
+    budget_wall_s=120.0,
+    coarse_iterations=10,
+)
+
+
+# ---- set-up --------------------------------------------------------------------------------------
+
+
+def _survey_config(viewpoints: Sequence[str]) -> Any:
+    from rephoto.stage1.survey import SURVEY_PRESETS
+
+    return replace(SURVEY_PRESETS["default"], viewpoints=tuple(viewpoints), max_viewpoints=len(viewpoints))
+
+
+def _start_pose(site: Any, viewpoint: str, rng: np.random.Generator, config: RephotoBenchConfig, survey_cfg: Any,
+                tris: np.ndarray, room_for_calibration: bool = False) -> tuple[np.ndarray, float, float]:
+    """A clear (position NED, yaw, gimbal pitch) near the viewpoint."""
+    from rephoto.stage1.survey import positions_ok
+
+    vp = site.viewpoints[viewpoint]
+    c = np.asarray(vp.position_ned, float)
+    lo, hi = config.start_offset_m
+    for _ in range(300):
+        off = rng.normal(size=3) * np.array([1.0, 1.0, 0.5])
+        p = c + off / np.linalg.norm(off) * rng.uniform(lo, hi)
+        yaw = vp.yaw + math.radians(rng.uniform(-1, 1) * config.start_yaw_deg)
+        pitch = vp.gimbal_pitch + math.radians(rng.uniform(-1, 1) * config.start_pitch_deg)
+        pts = [p]
+        if room_for_calibration:
+            pts += [p + geometry.frd_to_ned(np.array(m, float), yaw) for m in ([0, 1, 0], [0, 0, -1], [1, 0, 0])]
+        if np.all(positions_ok(np.array(pts), site, tris, survey_cfg)):
+            return p, yaw, pitch
+    raise RephotoError(f"bench rephoto: no clear start near {site.name}/{viewpoint}")
+
+
+def _mode_config(mode: str, site_indoor: bool, config: RephotoBenchConfig) -> tuple[Any, str] | None:
+    """(RephotoConfig, method) for a flying mode, or None when it needs a checkpoint not given."""
+    from rephoto.rephotograph import RephotoConfig
+    from rephoto.stage1.coarse import CoarseConfig
+    from rephoto.stage2.interleaved import InterleavedConfig
+
+    if mode in CHECKPOINT_MODES:
+        ckpt = config.checkpoints.get(CHECKPOINT_MODES[mode])
+        if ckpt is None:
+            return None
+        method, checkpoint = "kadfp", ckpt
+    elif "kadfp" in config.checkpoints:
+        method, checkpoint = "kadfp", config.checkpoints["kadfp"]
+    else:
+        method, checkpoint = config.method, None
+    icfg = InterleavedConfig(indoor=site_indoor, interleave=mode != "no_interleave")
+    rc = RephotoConfig(coarse=CoarseConfig(max_iterations=config.coarse_iterations,
+                                           budget_wall_s=config.budget_wall_s / 2),
+                       interleaved=icfg, method=method, checkpoint=checkpoint,
+                       controller="6dof" if mode == "6dof" else "interleaved",
+                       max_iterations=config.max_iterations, budget_wall_s=config.budget_wall_s, settle_s=0.3)
+    return rc, method
+
+
+def _save(rgb: np.ndarray, path: Path) -> str:
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(rgb).save(path, quality=92)
+    return str(path)
+
+
+def _last_finite(values: Sequence[float]) -> float:
+    for v in reversed(values):
+        if math.isfinite(v):
+            return float(v)
+    return math.nan
+
+
+# ---- one site ------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Target:
+    trial: int
+    viewpoint: str
+    lighting: str
+    rgb: np.ndarray
+    true_pose: Pose
+    map_pose: Pose
+    image_path: str
+
+
+def _cached_map(site_work: Path, key: str) -> tuple[Path, dict[str, Pose]] | None:
+    from rephoto.sim.truth import pose_from_json
+    from rephoto.stage1 import mapstore
+
+    record = site_work / "map_shots.json"
+    try:
+        d = json.loads(record.read_text())
+        if d.get("key") != key:
+            return None
+        version = mapstore.resolve(site_work / "map")
+    except (OSError, ValueError, RephotoError):
+        return None
+    logger.info("bench rephoto: reusing the map in %s", version)
+    return version, {n: pose_from_json(v) for n, v in d["truth"].items()}
+
+
+def _store_map(site_work: Path, key: str, truth: dict[str, Pose]) -> None:
+    from rephoto.sim.truth import pose_to_json
+
+    (site_work / "map_shots.json").write_text(json.dumps({"key": key, "truth": {n: pose_to_json(p)
+                                                                              for n, p in truth.items()}}))
+
+
+class _Shooter:
+    """The simulator's camera service in-process, posed by hand (as ``localize_sim._Shooter``, with a
+    start-up timeout that survives a loaded machine and one retry)."""
+
+    def __init__(self, site: str, lighting: str, seed: int, start_timeout_s: float = 400.0) -> None:
+        from rephoto.sim.camera_service import CameraConfig, CameraService
+
+        self._pose = Pose.identity()
+        cfg = CameraConfig(site=site, lighting=lighting, seed=seed, start_timeout_s=start_timeout_s)
+        for attempt in (1, 2):
+            self.service = CameraService(cfg, lambda: self._pose)
+            try:
+                self.service.start()
+                break
+            except RephotoError as e:
+                if attempt == 2:
+                    raise
+                logger.warning("bench rephoto: camera for %s/%s did not start (%s); once more", site, lighting, e)
+
+    @property
+    def K(self) -> Intrinsics:
+        return self.service.intrinsics
+
+    def shoot(self, pose: Pose) -> tuple[np.ndarray, Pose]:
+        from rephoto.sim.camera_model import decode_jpeg
+
+        self._pose = pose
+        index, _ = self.service.capture_still(timeout_s=300.0)
+        jpeg = self.service.still_jpeg(index)
+        assert jpeg is not None
+        return decode_jpeg(jpeg), self.service.truth_for_still(index).pose
+
+    def close(self) -> None:
+        self.service.stop(timeout_s=30.0)
+
+
+def _shoot_targets(shooter: _Shooter, site: Any, idx: list[int], viewpoints: Sequence[str], lighting: str,
+                   loc: Any, K: Intrinsics, out_dir: Path) -> list[_Target]:
+    out = []
+    for i in idx:
+        vp_name = viewpoints[i % len(viewpoints)]
+        rgb, true_pose = shooter.shoot(site.viewpoints[vp_name].camera_pose())
+        try:
+            map_pose = loc.localize(rgb, K).pose
+        except LocalizationFailed as e:
+            logger.warning("bench rephoto %s: target %d did not register: %s", site.name, i, e)
+            continue
+        path = _save(rgb, out_dir / "images" / site.name / f"{i:02d}_target.jpg")
+        out.append(_Target(i, vp_name, lighting, rgb, true_pose, map_pose, path))
+    return out
+
+
+def bench_site(site_name: str, work: Path, out_dir: Path, config: RephotoBenchConfig) -> list[dict[str, Any]]:
+    """All trials of one site: one dict per (trial, mode)."""
+    from rephoto.bench.localize_sim import _align, _thin
+    from rephoto.sim.sites import get_site
+    from rephoto.stage1.features import FeatureConfig
+    from rephoto.stage1.localize import LOCALIZE_PRESETS, Localizer
+    from rephoto.stage1.mapping import MapConfig, QualityGate, build_map
+    from rephoto.stage1.survey import plan_waypoints, site_triangles
+
+    site = get_site(site_name)
+    rng = np.random.default_rng(config.seed + sum(map(ord, site_name)))
+    viewpoints = config.viewpoints.get(site_name) or tuple(sorted(site.viewpoints))[:1]
+    survey_cfg = _survey_config(viewpoints)
+    n = config.trials.get(site_name, 1)
+    by_lighting: dict[str, list[int]] = {}
+    for i in range(n):
+        by_lighting.setdefault(config.target_lightings[i % len(config.target_lightings)], []).append(i)
+    t0 = time.monotonic()
+    # the map stills (and the target photos under the map's lighting) from one camera; a map left in
+    # ``work`` by an earlier run with the same settings is reused
+    shooter = _Shooter(site_name, config.map_lighting, config.seed)
+    try:
+        K = shooter.K
+        key = repr((viewpoints, config.map_lighting, config.max_map_images, config.seed, K))
+        cached = _cached_map(work / site_name, key)
+        if cached is not None:
+            version, truth = cached
+        else:
+            plan = _thin(plan_waypoints(site, survey_cfg), config.max_map_images)
+            images = work / site_name / "images"
+            images.mkdir(parents=True, exist_ok=True)
+            truth = {}
+            for k, wp in enumerate(plan):
+                rgb, pose = shooter.shoot(wp.camera_pose())
+                _save(rgb, images / f"{k:04d}.jpg")
+                truth[f"{k:04d}.jpg"] = pose
+            version = build_map(images, work / site_name / "map",
+                                MapConfig(intrinsics=K, features=FeatureConfig(max_num_features=2048, first_octave=0),
+                                          gate=replace(QualityGate(), min_registered_ratio=0.5)))
+            _store_map(work / site_name, key, truth)
+        preset = LOCALIZE_PRESETS.get("fast", next(iter(LOCALIZE_PRESETS.values())))
+        loc = Localizer(version, preset)
+        _sim, align_rms = _align(loc, truth)  # (logged: a bad map explains bad trials)
+        logger.info("bench rephoto %s: map of %d images in %.0f s, alignment %.1f cm", site_name, len(truth),
+                    time.monotonic() - t0, align_rms * 100)
+        targets = _shoot_targets(shooter, site, by_lighting.pop(config.map_lighting, []), viewpoints,
+                                 config.map_lighting, loc, K, out_dir)
+    finally:
+        shooter.close()
+    for lighting, idx in by_lighting.items():  # target photos under the other lightings
+        shooter = _Shooter(site_name, lighting, config.seed + 11)
+        try:
+            targets += _shoot_targets(shooter, site, idx, viewpoints, lighting, loc, K, out_dir)
+        finally:
+            shooter.close()
+    targets.sort(key=lambda t: t.trial)
+    tris = site_triangles(site)
+    lightings = config.current_lightings.get(site_name, ("dusk",))
+    rows: list[dict[str, Any]] = []
+    calib = None
+    with _flight_localizer(version, preset, loc) as floc:
+        for k, lighting in enumerate(lightings):
+            mine = [t for j, t in enumerate(targets) if j % len(lightings) == k]
+            if not mine:
+                continue
+            r, calib = _fly_trials(site, lighting, mine, floc, version, K, calib, tris, survey_cfg, rng, out_dir,
+                                   config)
+            rows += r
+    logger.info("bench rephoto %s: %d rows in %.0f s", site_name, len(rows), time.monotonic() - t0)
+    return rows
+
+
+def _flight_localizer(version: Path, preset: Any, loc: Any) -> Any:
+    """In flight the localizer runs in a worker process when there is one (the client's threads keep
+    their heartbeat while SIFT holds the GIL); else the in-process one."""
+    from contextlib import nullcontext
+
+    try:
+        from rephoto.stage1.localize_worker import LocalizerProcess
+    except ImportError:
+        return nullcontext(loc)
+    return LocalizerProcess(version, preset)
+
+
+def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, version: Path, K: Intrinsics,
+                calib: Any, tris: np.ndarray, survey_cfg: Any, rng: np.random.Generator, out_dir: Path,
+                config: RephotoBenchConfig) -> tuple[list[dict[str, Any]], Any]:
+    from rephoto.drone.client import Drone
+    from rephoto.rephotograph import TargetSpec, make_aligner, rephotograph
+    from rephoto.sim.serve import ServeConfig, vehicle_process
+    from rephoto.sim.truth import TruthClient
+    from rephoto.stage1.calibrate_flight import calibrate_in_flight
+    from rephoto.stage1.coarse import still_source
+
+    indoor = site.name == "indoor"
+    modes = [m for m in config.modes if m != "stage1"] or ["full"]
+    plans = {m: _mode_config(m, indoor, config) for m in modes}
+    aligners = {m: make_aligner(p[0]) for m, p in plans.items() if p is not None}
+    rows: list[dict[str, Any]] = []
+    serve = ServeConfig(site=site.name, lighting=lighting, mavlink="udpin:127.0.0.1:0", speedup=config.speedup,
+                        seed=config.seed + 5, nav_drift_m=config.nav_drift_m.get(site.name))
+    with vehicle_process(serve, timeout_s=180) as (_proc, info), Drone.connect(info.connect, timeout_s=30) as drone:
+        truth = TruthClient(info.truth)
+        drone.set_mode("GUIDED")
+        drone.arm()
+        drone.takeoff(config.takeoff_m, wait=True, timeout_s=60)
+        source = still_source(drone)
+        if calib is None:
+            p, yaw, pitch = _start_pose(site, targets[0].viewpoint, rng, config, survey_cfg, tris, True)
+            truth.teleport(p, yaw, pitch)
+            drone.hover()
+            time.sleep(0.5)
+            calib = calibrate_in_flight(drone, loc, K, version, camera_source=source)
+            logger.info("bench rephoto %s: calibration s=%.3f, residual %.1f cm", site.name, calib.s,
+                        calib.residual_m * 100)
+        for tg in targets:
+            start = _start_pose(site, tg.viewpoint, rng, config, survey_cfg, tris)
+            spec = TargetSpec(tg.viewpoint, tg.rgb, tg.map_pose)
+            stage1_row: dict[str, Any] | None = None
+            for mode in modes:
+                base = {"site": site.name, "mode": mode, "trial": tg.trial, "viewpoint": tg.viewpoint,
+                        "lighting_target": tg.lighting, "lighting_current": lighting, "target_image": tg.image_path}
+                plan = plans[mode]
+                if plan is None:
+                    rows.append({**base, "skipped": True,
+                                 "reason": f"needs --checkpoint {CHECKPOINT_MODES[mode]}=PATH"})
+                    continue
+                rc, method = plan
+                truth.teleport(start[0], start[1], start[2])
+                drone.hover()
+                time.sleep(0.3)
+                handover: dict[str, Any] = {}
+                t_veh0 = drone.telemetry().time_s
+
+                def at_handover(coarse: Any, _h: dict[str, Any] = handover, _t0: float = t_veh0) -> None:
+                    _h["pose"] = truth.camera_pose()
+                    _h["flight_s"] = drone.telemetry().time_s - _t0
+                    _h["coarse"] = coarse
+
+                res = rephotograph(drone, source, loc, calib, spec, K, rc, aligner=aligners[mode],
+                                   on_stage1=at_handover)
+                final_true = truth.camera_pose()
+                d, a = geometry.pose_error(final_true, tg.true_pose)
+                e_final = res.e_kpa_final if math.isfinite(res.e_kpa_final) else _last_finite(res.e_kpa_history)
+                final_path = ""
+                if res.final_image is not None:
+                    final_path = _save(res.final_image, out_dir / "images" / site.name / f"{tg.trial:02d}_{mode}.jpg")
+                rows.append({**base, "e_kpa_stage1": res.e_kpa_stage1, "e_kpa_final": e_final,
+                             "success": bool(res.success), "reason": res.reason, "pos_err_m": d,
+                             "rot_err_deg": math.degrees(a), "iterations": res.iterations, "flight_s": res.flight_s,
+                             "compute_s_per_iter": float(np.mean(res.compute_s_per_iter))
+                             if res.compute_s_per_iter else math.nan,
+                             "method": method, "controller": res.controller, "final_image": final_path,
+                             "stage1_iterations": res.coarse.iterations if res.coarse else 0,
+                             "safety_clamps": res.safety_clamps})
+                logger.info("bench rephoto %s/%d %s: %s, E_kpa %.2f -> %.2f, %.1f cm %.2f°, %d it", site.name,
+                            tg.trial, mode, res.reason, res.e_kpa_stage1, e_final, d * 100, math.degrees(a),
+                            res.iterations)
+                if stage1_row is None and "pose" in handover and (mode == "full" or "full" not in modes):
+                    d1, a1 = geometry.pose_error(handover["pose"], tg.true_pose)
+                    coarse = handover["coarse"]
+                    theta = rc.interleaved.theta
+                    stage1_row = {**base, "mode": "stage1", "e_kpa_stage1": res.e_kpa_stage1,
+                                  "e_kpa_final": res.e_kpa_stage1,
+                                  "success": bool(math.isfinite(res.e_kpa_stage1) and res.e_kpa_stage1 < theta),
+                                  "reason": coarse.reason, "pos_err_m": d1, "rot_err_deg": math.degrees(a1),
+                                  "iterations": coarse.iterations, "flight_s": handover["flight_s"],
+                                  "compute_s_per_iter": coarse.elapsed_s / max(coarse.iterations, 1),
+                                  "method": "sfm", "controller": "pid", "final_image": "",
+                                  "note": f"scored at the handover of the {mode} flight"}
+            if "stage1" in config.modes and stage1_row is not None:
+                rows.append(stage1_row)
+        drone.land()
+    return rows, calib
+
+
+# ---- tables --------------------------------------------------------------------------------------
+
+
+def _median(values: Sequence[float]) -> float:
+    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    return float(np.median(v)) if v else math.nan
+
+
+def _mean(values: Sequence[float]) -> float:
+    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    return float(np.mean(v)) if v else math.nan
+
+
+def summarize(trials: Sequence[dict[str, Any]], site: str | None, mode: str) -> dict[str, Any]:
+    """One table row over the trials of ``site`` (None: all sites) and ``mode``."""
+    rows = [t for t in trials if t["mode"] == mode and (site is None or t["site"] == site)]
+    flown = [t for t in rows if not t.get("skipped")]
+    out: dict[str, Any] = {"site": site or "all", "mode": mode, "trials": len(flown)}
+    if not flown:
+        out["note"] = rows[0]["reason"] if rows else "not run"
+        return out
+    out.update(
+        mean_e_kpa=_mean([t["e_kpa_final"] for t in flown]),
+        median_e_kpa=_median([t["e_kpa_final"] for t in flown]),
+        success_pct=100.0 * sum(bool(t["success"]) for t in flown) / len(flown),
+        median_pos_cm=100.0 * _median([t["pos_err_m"] for t in flown]),
+        median_rot_deg=_median([t["rot_err_deg"] for t in flown]),
+        median_iterations=_median([t["iterations"] for t in flown]),
+        median_flight_s=_median([t["flight_s"] for t in flown]),
+        compute_s_per_iter=_median([t["compute_s_per_iter"] for t in flown]),
+        method=",".join(sorted({str(t["method"]) for t in flown})),
+        controller=",".join(sorted({str(t["controller"]) for t in flown})),
+        note="at the Stage 1 handover of the same flight" if mode == "stage1" else "",
+    )
+    return out
+
+
+def tables(trials: Sequence[dict[str, Any]], sites: Sequence[str], modes: Sequence[str]) -> dict[str, list[dict]]:
+    """Table I (stage1 vs full per site), Table II (every mode per site and over all sites)."""
+    table1 = [summarize(trials, s, m) for s in sites for m in ("stage1", "full") if m in modes]
+    table2 = [summarize(trials, s, m) for m in modes for s in (*sites, None) if m != "stage1"]
+    return {"table1": table1, "table2": table2}
+
+
+TARGETS = ("targets: full mean E_kpa ≤ 2 px indoor, ≤ 4 px outdoor; ≥ 95% success; ≤ 5 cm, ≤ 0.5°; "
+           "median ≤ 40 iterations")
+
+
+def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = False,
+        config: RephotoBenchConfig | None = None, json_out: Path | None = None,
+        work_dir: Path | None = None) -> dict[str, Any]:
+    """Run the benchmark; write ``rephoto.{json,md}`` into ``out_dir`` (and ``json_out``); return the result."""
+    config = config or (QUICK if quick else RephotoBenchConfig())
+    sites = list(sites) if sites else list(SITES)
+    bad = [s for s in sites if s not in SITES]
+    if bad:
+        raise ConfigError(f"bench rephoto: unknown sites {bad} (known: {', '.join(SITES)})")
+    out_dir = Path(out_dir)
+    tmp = Path(tempfile.mkdtemp(prefix="rephoto-bench-rephoto-")) if work_dir is None else Path(work_dir)
+    trials: list[dict[str, Any]] = []
+    t0 = time.monotonic()
+    try:
+        for s in sites:
+            try:
+                trials += bench_site(s, tmp, out_dir, config)
+            except RephotoError as e:
+                logger.warning("bench rephoto %s: %s", s, e, exc_info=True)
+                trials.append({"site": s, "mode": "full", "skipped": True, "reason": f"{type(e).__name__}: {e}"})
+    finally:
+        if work_dir is None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    tabs = tables(trials, sites, config.modes)
+    total = time.monotonic() - t0
+    command = "rephoto bench rephoto" + (" --quick" if quick else "")
+    result = {"trials": trials, "tables": tabs, "total_s": total, "targets": TARGETS}
+    write_results("rephoto", command, tabs["table1"], out_dir, columns=TABLE_COLUMNS,
+                  extra={"trials": trials, "tables": tabs, "total_s": total, "targets": TARGETS})
+    md = out_dir / "rephoto.md"
+    md.write_text(md.read_text().replace("### rephoto\n", "### rephoto: Table I (Stage 1 alone vs full)\n", 1)
+                  + "\n#### Table II (modes)\n\n" + markdown_table(tabs["table2"], TABLE_COLUMNS)
+                  + f"\n{TARGETS}. Total {total:.0f} s.\n")
+    if json_out is not None:
+        json_out = Path(json_out)
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(result, indent=2, default=_json_default))
+    return result
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

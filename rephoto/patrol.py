@@ -1,0 +1,568 @@
+"""One patrol of a mission: validate, map if stale, then per target rephotograph -> archive -> change; report.
+
+``run_patrol(mission_path, root=..., resume=...) -> PatrolResult``:
+
+1. **Validate** the mission (``mission.load_mission``: schema, names, files). Nothing flies on an
+   invalid mission.
+2. **Lock** the drone: one patrol per drone at a time (an ``fcntl`` lock under ``<root>/locks``; the
+   kernel drops it when the process dies, so a crash never leaves a stale lock).
+3. **Map**: ``sitemap.update_map`` (skipped when fresh).
+4. **Vehicle and pre-flight**: the mission's own simulated vehicle (``sim`` section: lighting,
+   changes, wind, speedup), or a running one (``vehicle_url``, or ``link.mavlink`` for real sites).
+   The drone must answer its HEARTBEAT, CAMERA_INFORMATION and one still, else a clear error and
+   nothing takes off.
+5. **Targets**, in mission order: fly to the target's calibrated position (clear legs on simulator
+   sites), ``rephotograph`` (Stage 1, Stage 2, capture; an MCAP flight log per target), dense flow of
+   the final photo -> warped pair -> ``change.detect_changes`` with the target's sensitivity, then one
+   atomic ``Archive.save_target``. A failed target is archived as failed and the patrol goes on; a
+   battery below the floor or a lost link skips the rest (archived as ``skipped``).
+6. **Land**, finish the patrol record, write the HTML/CSV report and the index.
+
+Resume (``resume=PATROL_ID``) re-flies only the targets with no archived entry (or a ``skipped``
+one); whatever was archived before the crash stays as it is.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import logging
+import math
+import os
+import re
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rephoto.archive import Archive, TargetRecord
+from rephoto.change import ChangeConfig, compare_pair, detect_changes
+from rephoto.errors import CameraError, ConfigError, LinkError, RephotoError
+from rephoto.mission import Mission, RealSite, SimConditions, Target, load_mission
+from rephoto.rephotograph import RephotoConfig, RephotoResult, TargetSpec
+from rephoto.sitemap import SiteMap, SiteMapConfig, data_root
+
+logger = logging.getLogger(__name__)
+
+ENV_REPORTS = "REPHOTO_REPORTS"
+_SLUG = re.compile(r"[^A-Za-z0-9_.-]+")
+
+
+class PatrolBusy(ConfigError):
+    """Another patrol holds the drone."""
+
+
+class PreflightError(RephotoError):
+    """The drone or its camera did not answer before take-off: nothing flew."""
+
+
+def _default_rephoto() -> RephotoConfig:
+    from rephoto.stage1.coarse import CoarseConfig
+
+    return RephotoConfig(coarse=CoarseConfig(max_iterations=15, budget_wall_s=60.0), max_iterations=25,
+                         budget_wall_s=150.0, settle_s=0.3, capture_timeout_s=60.0)
+
+
+@dataclass(frozen=True)
+class PatrolConfig:
+    """Budgets and parts of a patrol (the per-target flight settings are ``rephoto``'s)."""
+
+    rephoto: RephotoConfig = field(default_factory=_default_rephoto)
+    sitemap: SiteMapConfig = field(default_factory=SiteMapConfig)
+    change: ChangeConfig = field(default_factory=ChangeConfig)
+    localize_preset: str = "fast"
+    takeoff_alt_m: float = 1.5
+    connect_timeout_s: float = 30.0
+    vehicle_timeout_s: float = 180.0
+    camera_timeout_s: float = 60.0  # a still on a loaded machine's software renderer can take long
+    transit_timeout_s: float = 90.0
+    land_timeout_s: float = 90.0
+    lock_timeout_s: float = 2.0
+    # the simulated vehicle's GCS failsafe (RTL when no heartbeat): longer than its 5 s default, since
+    # a loaded 2-core machine can starve the heartbeat thread for seconds
+    sim_gcs_failsafe_s: float = 20.0
+    flight_logs: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if min(self.connect_timeout_s, self.vehicle_timeout_s, self.camera_timeout_s, self.transit_timeout_s,
+               self.land_timeout_s) <= 0 or self.lock_timeout_s < 0 or self.takeoff_alt_m <= 0:
+            raise ConfigError("PatrolConfig: timeouts and takeoff_alt_m must be positive")
+
+
+@dataclass(frozen=True)
+class PatrolResult:
+    patrol_id: str
+    status: str  # complete | partial
+    archive_root: Path
+    report: Path | None
+    index: Path | None
+    rows: list[dict[str, Any]]
+    flown: list[str]  # target ids flown in this run (resume: only the missing ones)
+
+
+@dataclass
+class Vehicle:
+    """What a patrol flies with: a connected drone (``drone.client.Drone`` or a fake with its methods),
+    a camera source for the control loop, the capture of the final photo, and (simulator sites) a
+    route planner ``(a, b) -> [points]`` for the transit between targets."""
+
+    drone: Any
+    camera_source: Callable[[], np.ndarray]
+    capture: Callable[[], np.ndarray]
+    route: Callable[[np.ndarray, np.ndarray], list[np.ndarray]] | None = None
+    own_process: bool = False
+
+
+@dataclass(frozen=True)
+class PatrolDeps:
+    """The parts a patrol calls (tests put fakes here): the map, the vehicle, one target's flight."""
+
+    site_map: Callable[[Mission, Path, SiteMapConfig], SiteMap] | None = None
+    vehicle: Callable[[Mission, str | None, PatrolConfig], Any] | None = None  # -> context manager of Vehicle
+    rephotograph: Callable[..., RephotoResult] | None = None
+    localizer: Callable[[SiteMap, str], Any] | None = None
+    aligner: Callable[[np.ndarray, np.ndarray], Any] | None = None
+
+
+# ---- paths and the drone lock ----------------------------------------------------------------------
+
+
+def archive_root(root: str | Path | None = None) -> Path:
+    return data_root(root) / "archive"
+
+
+def reports_root(root: str | Path | None = None, reports: str | Path | None = None) -> Path:
+    """``reports``, else ``$REPHOTO_REPORTS``, else ``<data root>/reports``."""
+    if reports is not None:
+        return Path(reports)
+    env = os.environ.get(ENV_REPORTS)
+    return Path(env) if env else data_root(root) / "reports"
+
+
+def drone_key(mission: Mission, vehicle_url: str | None = None) -> str:
+    """Which drone a patrol flies: the simulator site for a mission's own vehicle, else the link URL."""
+    if vehicle_url is None and not isinstance(mission.site, RealSite):
+        return _SLUG.sub("-", f"sim-{mission.site.name}")
+    return _SLUG.sub("-", vehicle_url or mission.link.mavlink).strip("-")
+
+
+@contextlib.contextmanager
+def drone_lock(root: str | Path | None, key: str, timeout_s: float = 2.0, note: str = "") -> Iterator[Path]:
+    """Hold the patrol lock of drone ``key``; PatrolBusy when another process holds it."""
+    path = data_root(root) / "locks" / f"{key}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as f:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    f.seek(0)
+                    holder = f.read().strip() or "another process"
+                    raise PatrolBusy(f"drone {key!r} is flying another patrol ({holder}); one patrol per drone "
+                                     "at a time") from None
+                time.sleep(0.1)
+        try:
+            f.seek(0)
+            f.truncate()
+            f.write(f"pid {os.getpid()} {note}".strip())
+            f.flush()
+            yield path
+        finally:
+            f.seek(0)
+            f.truncate()
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+# ---- the vehicle -------------------------------------------------------------------------------------
+
+
+def _preflight(drone: Any, config: PatrolConfig) -> Callable[[], np.ndarray]:
+    """CAMERA_INFORMATION and one still must come back; returns the still source."""
+    from rephoto.stage1.coarse import still_source
+
+    try:
+        drone.camera_info(timeout_s=config.camera_timeout_s)
+    except LinkError as e:
+        raise PreflightError(f"pre-flight: the camera did not answer CAMERA_INFORMATION ({e}); nothing flew") from None
+    source = still_source(drone, config.camera_timeout_s)
+    try:
+        rgb = source()
+    except (LinkError, CameraError) as e:
+        raise PreflightError(f"pre-flight: the camera did not deliver a still ({e}); nothing flew") from None
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise PreflightError(f"pre-flight: the camera's still has shape {rgb.shape}, not H×W×3")
+    return source
+
+
+def _connect(url: str, timeout_s: float) -> Any:
+    from rephoto.drone.client import Drone
+
+    try:
+        return Drone.connect(url, timeout_s=timeout_s)
+    except LinkError as e:
+        raise PreflightError(f"pre-flight: the drone at {url} did not answer ({e}); nothing flew") from None
+
+
+@contextlib.contextmanager
+def open_vehicle(mission: Mission, vehicle_url: str | None, config: PatrolConfig) -> Iterator[Vehicle]:
+    """Connect (starting the mission's simulated vehicle unless ``vehicle_url`` or a real site) and run
+    the pre-flight checks. Yields a Vehicle; stops a vehicle process it started."""
+    with contextlib.ExitStack() as stack:
+        route = None
+        own = False
+        if vehicle_url is None and not isinstance(mission.site, RealSite):
+            from rephoto.sim.autopilot import AutopilotConfig
+            from rephoto.sim.serve import ServeConfig, vehicle_process
+            from rephoto.sim.vehicle import Fence, VehicleConfig, WindConfig
+            from rephoto.sitemap import _sim_route, _survey_site
+
+            sim = mission.sim or SimConditions()
+            fence = None
+            if mission.safety.geofence is not None:
+                fence = Fence(tuple(mission.safety.geofence.min_ned), tuple(mission.safety.geofence.max_ned))
+            serve = ServeConfig(site=mission.site.name, lighting=sim.lighting, changes=tuple(sim.changes),
+                                wind=WindConfig.parse(sim.wind), speedup=sim.speedup, fence=fence,
+                                mavlink="udpin:127.0.0.1:0", truth=False, seed=config.seed + 17,
+                                autopilot=AutopilotConfig(capture_timeout_s=config.camera_timeout_s),
+                                vehicle=VehicleConfig(gcs_failsafe_timeout_s=config.sim_gcs_failsafe_s))
+            _proc, info = stack.enter_context(vehicle_process(serve, timeout_s=config.vehicle_timeout_s))
+            url = info.connect
+            route = _sim_route(_survey_site(mission)[0], config.sitemap)
+            own = True
+        else:
+            url = vehicle_url or mission.link.mavlink
+        timeout = config.connect_timeout_s if own else mission.link.timeout_s
+        drone = stack.enter_context(_connect(url, timeout))
+        source = _preflight(drone, config)
+        if route is None and not isinstance(mission.site, RealSite):  # a running simulator
+            from rephoto.sitemap import _sim_route, _survey_site
+
+            route = _sim_route(_survey_site(mission)[0], config.sitemap)
+        yield Vehicle(drone, source, source, route, own)
+
+
+# ---- one target --------------------------------------------------------------------------------------
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    from rephoto.stage1.features import read_image_rgb
+
+    return read_image_rgb(Path(path))
+
+
+def _transit(veh: Vehicle, site_map: SiteMap, t: Target, mission: Mission, config: PatrolConfig) -> str | None:
+    """Fly to the target's calibrated spot; returns a reason when the target must not be flown."""
+    where = site_map.target_ned(t.id)
+    if where is None:
+        return None  # no anchor (real site calibrated in place): Stage 1 flies from where it is
+    p, yaw, pitch = where
+    if -p[2] > mission.safety.max_altitude_m:
+        return f"target at {-p[2]:.1f} m is above safety.max_altitude_m {mission.safety.max_altitude_m:g}"
+    fence = mission.safety.geofence
+    if fence is not None and not (np.all(p >= fence.min_ned) and np.all(p <= fence.max_ned)):
+        return f"target position {np.round(p, 2).tolist()} lies outside the geofence"
+    here = np.asarray(veh.drone.telemetry().position_ned, float)
+    points = veh.route(here, p) if veh.route is not None else [p]
+    for q in points:
+        veh.drone.goto_ned(np.asarray(q), yaw, timeout_s=config.transit_timeout_s)
+    veh.drone.set_gimbal_pitch(pitch, wait=True, timeout_s=10.0)
+    return None
+
+
+def _history(res: RephotoResult) -> list[dict[str, Any]]:
+    out = []
+    for i, e in enumerate(res.e_kpa_history):
+        out.append({"stage": "stage1" if i == 0 else "stage2", "iteration": i,
+                    "e_kpa": float(e) if math.isfinite(e) else None,
+                    "decision": res.decisions[i - 1] if 0 < i <= len(res.decisions) else ""})
+    if math.isfinite(res.e_kpa_final):
+        out.append({"stage": "final", "iteration": len(out), "e_kpa": float(res.e_kpa_final), "decision": "capture"})
+    return out
+
+
+def _analyse(target_rgb: np.ndarray, current: np.ndarray, aligner: Any, t: Target,
+             config: PatrolConfig) -> dict[str, Any]:
+    """Dense flow target -> new photo, the warped pair and the change detection."""
+    out: dict[str, Any] = {}
+    try:
+        ar = aligner(target_rgb, current)
+        flow = getattr(ar, "flow", None)
+        out["keyflow"] = np.asarray(ar.keyflow, np.float32).reshape(-1, 4)
+    except RephotoError as e:
+        logger.warning("target %s: no alignment of the new photo (%s)", t.id, e)
+        flow = None
+    if flow is not None and flow.shape[:2] == target_rgb.shape[:2]:
+        aligned, valid, ch = compare_pair(target_rgb, current, flow, config.change, t.change_sensitivity)
+        out.update(flow=np.asarray(flow, np.float32), aligned=aligned, valid=valid)
+    elif current.shape == target_rgb.shape:
+        ch = detect_changes(target_rgb, current, None, config.change, t.change_sensitivity)
+        out.update(aligned=current)
+    else:
+        return out
+    out["change"] = ch
+    return out
+
+
+def fly_target(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, mission: Mission, config: PatrolConfig,
+               rephotograph_fn: Callable[..., RephotoResult], aligner: Any, log_path: Path | None) -> TargetRecord:
+    """Transit, rephotograph, analyse one target; never raises for a flight failure (a failed record)."""
+    entry = site_map.targets[t.id]
+    target_rgb = _read_rgb(entry.photo)
+    base = {"target_id": t.id, "name": t.name, "target_rgb": target_rgb}
+    extra: dict[str, Any] = {"theta_px": t.theta_px or config.rephoto.interleaved.theta_px,
+                             "map_version": site_map.version.name, "photo": str(entry.photo), "notes": t.notes}
+    t0 = time.monotonic()
+    try:
+        why = _transit(veh, site_map, t, mission, config)
+    except (LinkError, ConfigError) as e:
+        why = f"transit failed: {e}"
+    if why is not None:
+        return TargetRecord(**base, status="failed", message=why, poses={"target": entry.pose}, extra=extra)
+    theta = t.theta_px
+    spec = TargetSpec(t.id, target_rgb, entry.pose, theta)
+    flog = None
+    if log_path is not None:
+        from rephoto.flightlog import FlightLog
+
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        flog = FlightLog(log_path)
+        extra["flight_log"] = str(log_path)
+    try:
+        res = rephotograph_fn(veh.drone, veh.camera_source, localizer, site_map.calibration, spec, site_map.K,
+                              config.rephoto, flog, capture=veh.capture, aligner=aligner)
+    finally:
+        if flog is not None:
+            flog.close()
+    current = res.final_image
+    if current is None:  # a failed flight: what the drone sees where it gave up
+        with contextlib.suppress(LinkError, CameraError):
+            current = veh.capture()
+    poses = {"target": entry.pose, **{label: p for label, p in res.poses}}
+    extra.update(success=res.success, reason=res.reason, iterations=res.iterations, flight_s=res.flight_s,
+                 timings=res.timings, decisions=res.decisions, wall_s=time.monotonic() - t0,
+                 localized=None if res.coarse is None else res.coarse.final_pose is not None)
+    analysis = _analyse(target_rgb, current, aligner, t, config) if current is not None else {}
+    ch = analysis.get("change")
+    keyflow = res.final_key_flow if len(res.final_key_flow) else analysis.get("keyflow")
+    return TargetRecord(
+        **base, status="ok" if res.success else "failed", message=res.reason, current_rgb=current,
+        aligned_rgb=analysis.get("aligned"), valid_mask=analysis.get("valid"), flow=analysis.get("flow"),
+        keyflow=keyflow, e_kpa_history=_history(res),
+        e_kpa_stage1=res.e_kpa_stage1, e_kpa_final=res.e_kpa_final, poses=poses,
+        change_mask=None if ch is None else ch.mask, change_score_map=None if ch is None else ch.score_map,
+        change_score=None if ch is None else ch.score, regions=[] if ch is None else [r.to_dict() for r in ch.regions],
+        extra=extra,
+    )
+
+
+# ---- the patrol --------------------------------------------------------------------------------------
+
+
+def with_safety(config: PatrolConfig, mission: Mission) -> PatrolConfig:
+    """The flight settings capped by the mission's ``safety.max_speed_m_s`` (Stage 1 PID and Stage 2 steps)."""
+    v = mission.safety.max_speed_m_s
+    rc = config.rephoto
+    ctrl = rc.coarse.controller
+    xyz = replace(ctrl.xyz, output_limit=min(ctrl.xyz.output_limit, v))
+    coarse = replace(rc.coarse, controller=replace(ctrl, xyz=xyz))
+    inter = replace(rc.interleaved, max_speed_m_s=min(rc.interleaved.max_speed_m_s, v))
+    changes: dict[str, Any] = {"coarse": coarse, "interleaved": inter}
+    limits = getattr(rc, "safety", None)  # client-side limits (drone.safety.SafetyLimits) where they exist
+    if limits is not None:
+        fence = mission.safety.geofence
+        box = {} if fence is None else {"fence_min_ned": tuple(fence.min_ned), "fence_max_ned": tuple(fence.max_ned)}
+        changes["safety"] = replace(limits, max_speed_m_s=min(limits.max_speed_m_s, v), **box)
+    return replace(config, rephoto=replace(rc, **changes))
+
+
+def _todo(archive: Archive, patrol_id: str, mission: Mission) -> list[Target]:
+    done = archive.archived_targets(patrol_id)
+    keep = []
+    for t in mission.targets:
+        if t.id in done and archive.load_meta(patrol_id, t.id).get("status") != "skipped":
+            continue
+        keep.append(t)
+    return keep
+
+
+def _link_alive(drone: Any, max_age_s: float = 5.0) -> bool:
+    try:
+        return float(getattr(drone.telemetry(), "heartbeat_age_s", 0.0)) < max_age_s
+    except RephotoError:
+        return False
+
+
+def _not_ready(drone: Any, floor_pct: float) -> str | None:
+    """Why the next target must not be flown (a failsafe took over, the battery is low), or None."""
+    tel = drone.telemetry()
+    mode = getattr(tel, "mode", "GUIDED")
+    if mode != "GUIDED":
+        return f"vehicle in {mode}, not GUIDED (a failsafe or the pilot took over)"
+    pct = float(getattr(tel, "battery_remaining_pct", -1.0))
+    if 0 <= pct < floor_pct:
+        return f"battery at {pct:.0f} % is below the floor of {floor_pct:g} %"
+    return None
+
+
+def run_patrol(
+    mission_path: str | Path,
+    *,
+    root: str | Path | None = None,
+    reports: str | Path | None = None,
+    resume: str | None = None,
+    vehicle_url: str | None = None,
+    config: PatrolConfig | None = None,
+    deps: PatrolDeps | None = None,
+    report: bool = True,
+    on_target: Callable[[str, TargetRecord], None] | None = None,
+    only: list[str] | None = None,
+) -> PatrolResult:
+    """Run (or resume) a patrol of the mission at ``mission_path``; see the module doc.
+
+    ``root``: data folder (maps, archive, locks; default ``$REPHOTO_DATA`` or ``data/``);
+    ``reports``: where the HTML/CSV go; ``vehicle_url``: fly a running vehicle instead of starting the
+    mission's own simulator; ``only``: fly just these target ids (``rephoto fly``). Raises
+    MissionError, PatrolBusy or PreflightError before anything flies.
+    """
+    from rephoto import sitemap
+    from rephoto.rephotograph import make_aligner, rephotograph
+
+    config = config or PatrolConfig()
+    deps = deps or PatrolDeps()
+    mission = load_mission(mission_path)
+    if only:
+        mission = mission.model_copy(update={"targets": tuple(mission.target(i) for i in only)})
+    config = with_safety(config, mission)
+    root = data_root(root)
+    archive = Archive(archive_root(root))
+    key = drone_key(mission, vehicle_url)
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(drone_lock(root, key, config.lock_timeout_s, note=f"mission {mission.name}"))
+        if resume is not None:
+            info = archive.patrol_info(resume)
+            if info.get("mission") != mission.name:
+                raise ConfigError(f"patrol {resume!r} belongs to mission {info.get('mission')!r}, not {mission.name!r}")
+            archive.cleanup()
+        site_map = (deps.site_map or sitemap.update_map)(mission, root, config.sitemap)
+        localizer = (deps.localizer or (lambda sm, preset: sm.localizer(preset)))(site_map, config.localize_preset)
+        stack.callback(getattr(localizer, "close", lambda: None))
+        aligner = deps.aligner or make_aligner(config.rephoto)
+        fly = deps.rephotograph or rephotograph
+        open_v = deps.vehicle or open_vehicle
+        flown: list[str] = []
+        with open_v(mission, vehicle_url, config) as veh:
+            if resume is None:
+                sim = mission.sim or SimConditions()
+                meta = {"map_version": site_map.version.name, "mission_file": str(Path(mission_path).resolve()),
+                        "drone": key, "lighting": None if isinstance(mission.site, RealSite) else sim.lighting,
+                        "changes": [] if isinstance(mission.site, RealSite) else list(sim.changes)}
+                patrol_id = archive.new_patrol(mission.name, site=mission.site.name,
+                                               targets=[t.id for t in mission.targets], meta=meta)
+            else:
+                patrol_id = resume
+                info = archive.patrol_info(patrol_id)
+                archive.finish_patrol(patrol_id, "running", resumed_utc=[*info.get("resumed_utc", []),
+                                                                         time.strftime("%Y-%m-%dT%H:%M:%SZ",
+                                                                                       time.gmtime())])
+            todo = _todo(archive, patrol_id, mission)
+            logger.info("patrol %s: %d targets to fly (%s)", patrol_id, len(todo), ", ".join(t.id for t in todo))
+            localized: list[bool] = []  # per target where Stage 1 ran: did it localize?
+            stop_reason: str | None = None
+            try:
+                if todo:
+                    veh.drone.set_mode("GUIDED")
+                    veh.drone.arm()
+                    veh.drone.takeoff(config.takeoff_alt_m, wait=True, timeout_s=config.transit_timeout_s)
+                for t in todo:
+                    if stop_reason is None:
+                        stop_reason = _not_ready(veh.drone, mission.safety.battery_floor_pct)
+                    if stop_reason is not None:
+                        rec = TargetRecord(t.id, name=t.name, status="skipped", message=stop_reason)
+                    else:
+                        log_path = (archive.patrol_dir(patrol_id) / "logs" / f"{t.id}.mcap"
+                                    if config.flight_logs else None)
+                        try:
+                            rec = fly_target(veh, site_map, localizer, t, mission, config, fly, aligner, log_path)
+                        except Exception as e:  # one target's failure must not end the patrol
+                            logger.exception("patrol %s: target %s raised", patrol_id, t.id)
+                            rec = TargetRecord(t.id, name=t.name, status="failed",
+                                               message=f"{type(e).__name__}: {e}")
+                        flown.append(t.id)
+                        if rec.extra.get("localized") is not None:
+                            localized.append(bool(rec.extra["localized"]))
+                        if rec.message.startswith("link lost") and not _link_alive(veh.drone):
+                            stop_reason = f"skipped after the link was lost at {t.id}"
+                    archive.save_target(patrol_id, rec)
+                    logger.info("patrol %s: %s %s (%s)", patrol_id, t.id, rec.status, rec.message)
+                    if on_target is not None:
+                        on_target(patrol_id, rec)
+            finally:
+                _land(veh, config)
+        if localized:
+            sitemap.record_health(mission, site_map.version, sum(localized) / len(localized), root)
+        rows_done = archive.archived_targets(patrol_id)
+        statuses = [archive.load_meta(patrol_id, t.id).get("status") for t in mission.targets if t.id in rows_done]
+        complete = len(rows_done) >= len(mission.targets) and all(s != "skipped" for s in statuses)
+        info = archive.finish_patrol(patrol_id, "complete" if complete else "partial")
+    report_path = index_path = None
+    if report:
+        report_path, index_path = write_report(archive.root, patrol_id, reports_root(root, reports))
+    from rephoto.report.csv import summary_rows
+
+    return PatrolResult(patrol_id, info["status"], archive.root, report_path, index_path,
+                        summary_rows(archive, patrol_id), flown)
+
+
+def running_vehicle(url: str, timeout_s: float = 3.0) -> bool:
+    """Whether a vehicle answers at ``url`` (a HEARTBEAT within ``timeout_s``)."""
+    from rephoto.drone.client import Drone
+
+    try:
+        Drone.connect(url, timeout_s=timeout_s).close()
+    except (LinkError, OSError):
+        return False
+    return True
+
+
+def write_report(archive_dir: str | Path, patrol_id: str, out_dir: str | Path) -> tuple[Path, Path]:
+    """The patrol's HTML + CSV report and the index across patrols: (report.html, index.html)."""
+    from rephoto.report.html import build_index, build_report
+
+    page = build_report(archive_dir, patrol_id, out_dir)
+    return page, build_index(archive_dir, out_dir)
+
+
+def _land(veh: Vehicle, config: PatrolConfig) -> None:
+    try:
+        if getattr(veh.drone.telemetry(), "armed", True):
+            veh.drone.land(wait=True, timeout_s=config.land_timeout_s)
+    except RephotoError as e:  # the vehicle's own failsafe takes over on a dead link
+        logger.warning("patrol: landing failed (%s)", e)
+
+
+def resolve_patrol(root: str | Path | None, patrol_id: str) -> str:
+    """``latest`` -> the newest patrol id of the archive; other ids are checked."""
+    archive = Archive(archive_root(root))
+    pids = archive.patrols()
+    if patrol_id == "latest":
+        if not pids:
+            raise ConfigError(f"no patrols in {archive.root}")
+        return pids[-1]
+    if patrol_id not in pids:
+        raise ConfigError(f"no patrol {patrol_id!r} in {archive.root}; latest: {', '.join(pids[-3:]) or '(none)'}")
+    return patrol_id
+
+
+__all__ = [
+    "PatrolBusy", "PatrolConfig", "PatrolDeps", "PatrolResult", "PreflightError", "Vehicle", "archive_root",
+    "drone_key", "drone_lock", "fly_target", "open_vehicle", "reports_root", "resolve_patrol", "run_patrol",
+    "running_vehicle", "with_safety",
+    "write_report",
+]

@@ -1,0 +1,185 @@
+"""A ``Localizer`` in its own process, so that SIFT extraction does not stall the caller's threads.
+
+pycolmap holds the GIL while it extracts features (≈0.3–1 s per query), which delays every other
+thread of the calling process, the drone client's heartbeat among them. ``LocalizerProcess`` runs the
+same ``Localizer`` in a spawned worker: the map loads once there, each ``localize(rgb, K)`` is one
+request over a pipe, and the caller's threads keep running meanwhile.
+
+Same API and errors as ``Localizer``: ``LocalizationFailed`` and ``InputFileError`` raised in the
+worker are raised again in the caller. Every wait has a timeout; a call that runs past it, or a worker
+that dies, raises ``LocalizerWorkerError`` and the worker is stopped (create a new one to go on).
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import pickle
+import time
+import weakref
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rephoto.errors import InputFileError, LocalizationFailed, RephotoError
+from rephoto.geometry import Intrinsics
+
+logger = logging.getLogger(__name__)
+
+_POLL_S = 0.05
+
+
+class LocalizerWorkerError(RephotoError):
+    """The localizer worker process timed out, died or could not start (defined here: errors.py is shared)."""
+
+
+def _serve(conn: Connection, version_dir: str, config: Any) -> None:
+    """Worker main: load the map, then answer ("localize", rgb, K) requests until ("stop",) or EOF."""
+    from rephoto.stage1.features import set_colmap_verbosity
+    from rephoto.stage1.localize import Localizer
+
+    set_colmap_verbosity(False)
+    try:
+        loc = Localizer(Path(version_dir), config)
+    except Exception as e:  # every start failure goes back to the caller as its error
+        conn.send(("error", _portable(e)))
+        return
+    conn.send(("ready", {"names": loc.names, "points": loc.points, "poses": loc.poses, "version": loc.version,
+                         "version_dir": str(loc.version_dir), "map_intrinsics": loc.map_intrinsics,
+                         "config": loc.config}))
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg[0] == "stop":
+            return
+        _, rgb, K = msg
+        try:
+            conn.send(("ok", loc.localize(rgb, K)))
+        except Exception as e:  # sent back and raised again in the caller
+            conn.send(("error", _portable(e)))
+
+
+def _portable(e: BaseException) -> BaseException:
+    """``e`` if it pickles, else a RephotoError with its text."""
+    try:
+        pickle.dumps(e)
+        return e
+    except Exception:
+        return RephotoError(f"{type(e).__name__}: {e}")
+
+
+def _stop(proc: mp.process.BaseProcess, conn: Connection, timeout_s: float) -> None:
+    """Ask the worker to stop, then terminate and kill it if it does not (also run at garbage collection)."""
+    try:
+        conn.send(("stop",))
+    except (OSError, ValueError):
+        pass
+    proc.join(timeout_s)
+    if proc.is_alive():
+        proc.terminate()
+        proc.join(timeout_s)
+    if proc.is_alive():
+        proc.kill()
+        proc.join(timeout_s)
+    conn.close()
+
+
+class LocalizerProcess:
+    """``Localizer(version_dir, config)`` served by a worker process. Use as a context manager or ``close()``."""
+
+    def __init__(self, map_dir: Path, config: Any = None, *, start_timeout_s: float = 120.0,
+                 call_timeout_s: float = 30.0, stop_timeout_s: float = 5.0) -> None:
+        self.call_timeout_s = call_timeout_s
+        self._closed_reason: str | None = None
+        ctx = mp.get_context("spawn")  # never fork: the caller may hold a GL context or threads
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, str(map_dir), config), name="rephoto-localizer",
+                                 daemon=True)
+        self._proc.start()
+        child.close()
+        self._finalizer = weakref.finalize(self, _stop, self._proc, self._conn, stop_timeout_s)
+        kind, payload = self._receive(start_timeout_s, "starting")
+        if kind == "error":
+            self.close(f"failed to start: {payload}")
+            raise payload
+        self.names: list[str] = payload["names"]
+        self.points: np.ndarray = payload["points"]
+        self.poses: np.ndarray = payload["poses"]
+        self.version: str = payload["version"]
+        self.version_dir = Path(payload["version_dir"])
+        self.map_intrinsics: Intrinsics = payload["map_intrinsics"]
+        self.config = payload["config"]
+        logger.info("localizer worker %d: map %s", self._proc.pid, self.version_dir)
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def _receive(self, timeout_s: float, doing: str) -> tuple[str, Any]:
+        """The worker's next answer; a timeout or a dead worker stops it and raises LocalizerWorkerError."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                if self._conn.poll(min(_POLL_S, max(deadline - time.monotonic(), 0.0))):
+                    return self._conn.recv()
+            except (EOFError, OSError) as e:
+                code = self._proc.exitcode
+                self.close(f"worker died while {doing} (exit code {code})")
+                raise LocalizerWorkerError(f"localizer worker died while {doing} (exit code {code})") from e
+            if not self._proc.is_alive():
+                code = self._proc.exitcode
+                self.close(f"worker died while {doing} (exit code {code})")
+                raise LocalizerWorkerError(f"localizer worker died while {doing} (exit code {code})")
+            if time.monotonic() >= deadline:
+                self.close(f"worker stopped after {doing} took more than {timeout_s:.0f} s")
+                raise LocalizerWorkerError(f"localizer worker: {doing} took more than {timeout_s:.0f} s; stopped it")
+
+    def localize(self, image_rgb: np.ndarray, K: Intrinsics | None = None):
+        """``Localizer.localize`` in the worker: a LocalizationResult, or its LocalizationFailed/InputFileError."""
+        if self._closed_reason is not None:
+            raise LocalizerWorkerError(f"localizer worker is closed ({self._closed_reason})")
+        if not (isinstance(image_rgb, np.ndarray) and image_rgb.ndim == 3 and image_rgb.shape[2] == 3
+                and image_rgb.dtype == np.uint8):
+            raise InputFileError(f"query must be an H×W×3 uint8 RGB array, got {getattr(image_rgb, 'shape', None)}")
+        try:
+            self._conn.send(("localize", np.ascontiguousarray(image_rgb), K))
+        except (OSError, ValueError) as e:
+            self.close("worker pipe broken")
+            raise LocalizerWorkerError(f"localizer worker died (exit code {self._proc.exitcode})") from e
+        kind, payload = self._receive(self.call_timeout_s, "localizing")
+        if kind == "error":
+            raise payload
+        return payload
+
+    def localize_path(self, path: Path, K: Intrinsics | None = None):
+        """``localize`` on an image file; errors name the file."""
+        from rephoto.stage1.features import read_image_rgb
+
+        path = Path(path)
+        img = read_image_rgb(path)
+        try:
+            return self.localize(img, K)
+        except LocalizationFailed as e:
+            raise LocalizationFailed(f"{path}: {e}") from e
+        except InputFileError as e:
+            raise InputFileError(f"{path}: {e}") from e
+
+    def close(self, reason: str = "closed") -> None:
+        """Stop the worker (idempotent)."""
+        if self._closed_reason is None:
+            self._closed_reason = reason
+        self._finalizer()
+
+    @property
+    def alive(self) -> bool:
+        return self._closed_reason is None and self._proc.is_alive()
+
+    def __enter__(self) -> LocalizerProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

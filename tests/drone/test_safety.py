@@ -1,0 +1,90 @@
+"""Client-side speed cap and geofence: GuardedDrone against a fake that records what is sent."""
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from rephoto import geometry as g
+from rephoto.drone.safety import FenceViolation, GuardedDrone, SafetyLimits
+from rephoto.errors import ConfigError
+
+
+class Recorder:
+    def __init__(self, p=(0.0, 0.0, -1.0), yaw=0.0):
+        self.p, self.yaw, self.sent = np.array(p, float), yaw, []
+
+    def telemetry(self):
+        return SimpleNamespace(position_ned=self.p.copy(), yaw=self.yaw, time_s=0.0, mode="GUIDED")
+
+    def send_velocity_body(self, vx, vy, vz, yaw_rate=0.0):
+        self.sent.append(("body", np.array([vx, vy, vz]), yaw_rate))
+
+    def send_velocity_ned(self, vn, ve, vd, yaw_rate=0.0):
+        self.sent.append(("ned", np.array([vn, ve, vd]), yaw_rate))
+
+    def send_position_ned(self, position, yaw=None):
+        self.sent.append(("pos", np.asarray(position, float), yaw))
+
+    def goto_ned(self, position, yaw=None, timeout_s=30.0, tolerance_m=None):
+        self.sent.append(("goto", np.asarray(position, float), yaw))
+
+    def move_body(self, dx, dy, dz, dyaw=0.0, timeout_s=30.0):
+        self.sent.append(("move", np.array([dx, dy, dz]), dyaw))
+
+    def capture_still(self):
+        return "http://x/1.jpg"
+
+
+FENCE = dict(fence_min_ned=(-5.0, -5.0, -4.0), fence_max_ned=(5.0, 5.0, 0.0), margin_m=0.5)
+
+
+def test_speed_and_yaw_rate_are_capped_keeping_the_direction():
+    d = GuardedDrone(Recorder(yaw=0.7), SafetyLimits(max_speed_m_s=0.5, max_yaw_rate=0.2))
+    d.send_velocity_body(3.0, 4.0, 0.0, 1.0)
+    _, v, rate = d.inner.sent[-1]
+    assert np.linalg.norm(v) == pytest.approx(0.5) and v[1] / v[0] == pytest.approx(4 / 3)
+    assert rate == pytest.approx(0.2)
+    d.send_velocity_body(0.1, 0.0, 0.05, -0.1)  # within the limits: untouched
+    np.testing.assert_allclose(d.inner.sent[-1][1], [0.1, 0.0, 0.05], atol=1e-12)
+    assert d.clamps["speed"] == 1 and d.clamps["yaw_rate"] == 1
+    assert d.capture_still() == "http://x/1.jpg"  # everything else passes through
+
+
+def test_velocity_out_of_the_fence_is_stopped_inwards_kept():
+    rec = Recorder(p=(4.3, 0.0, -1.0), yaw=math.pi / 2)  # 0.2 m from the north face's margin, facing east
+    d = GuardedDrone(rec, SafetyLimits(max_speed_m_s=1.0, lookahead_s=1.0, **FENCE))
+    d.send_velocity_body(0.0, -0.4, 0.0)  # body left = north: out of the box
+    v_ned = g.frd_to_ned(rec.sent[-1][1], rec.yaw)
+    assert abs(v_ned[0]) < 1e-9
+    d.send_velocity_body(0.3, 0.4, 0.0)  # east and south: both fine
+    np.testing.assert_allclose(g.frd_to_ned(rec.sent[-1][1], rec.yaw), [-0.4, 0.3, 0.0], atol=1e-9)
+    d.send_velocity_ned(0.5, 0.2, -0.1)  # north component dropped, east and up kept
+    np.testing.assert_allclose(rec.sent[-1][1], [0.0, 0.2, -0.1], atol=1e-9)
+    assert d.clamps["fence"] == 2
+
+
+def test_position_targets_are_clipped_or_refused():
+    rec = Recorder(p=(4.0, 0.0, -1.0))
+    d = GuardedDrone(rec, SafetyLimits(**FENCE))
+    d.goto_ned(np.array([9.0, -1.0, -6.0]), 0.0)
+    np.testing.assert_allclose(rec.sent[-1][1], [4.5, -1.0, -3.5])
+    d.move_body(2.0, 0.0, 0.0)  # facing north from x=4: only 0.5 m is left
+    np.testing.assert_allclose(rec.sent[-1][1], [0.5, 0.0, 0.0], atol=1e-9)
+    d.send_position_ned(np.array([0.0, 0.0, -2.0]))
+    np.testing.assert_allclose(rec.sent[-1][1], [0.0, 0.0, -2.0])
+    strict = GuardedDrone(rec, SafetyLimits(refuse_outside=True, **FENCE))
+    n = len(rec.sent)
+    with pytest.raises(FenceViolation, match="outside the fence"):
+        strict.goto_ned(np.array([0.0, 9.0, -1.0]))
+    assert len(rec.sent) == n
+
+
+def test_limits_reject_bad_values():
+    with pytest.raises(ConfigError, match="max_speed"):
+        SafetyLimits(max_speed_m_s=0.0)
+    with pytest.raises(ConfigError, match="both"):
+        SafetyLimits(fence_min_ned=(0.0, 0.0, 0.0))
+    with pytest.raises(ConfigError, match="empty"):
+        SafetyLimits(fence_min_ned=(0.0, 0.0, -1.0), fence_max_ned=(0.5, 5.0, 0.0), margin_m=0.3)

@@ -1,0 +1,83 @@
+"""``rephoto bench rephoto``: configuration, mode plans, tables and output files (no simulator here)."""
+
+import json
+import math
+
+import pytest
+
+from rephoto.bench import rephoto as bench
+from rephoto.errors import ConfigError
+
+
+def _trial(site, mode, e, ok, pos=0.03, rot=0.1, it=5, **kw):
+    return {"site": site, "mode": mode, "trial": 0, "e_kpa_stage1": 9.0, "e_kpa_final": e, "success": ok,
+            "pos_err_m": pos, "rot_err_deg": rot, "iterations": it, "flight_s": 20.0, "compute_s_per_iter": 0.5,
+            "method": "dis", "controller": "interleaved", **kw}
+
+
+def test_config_rejects_unknown_modes_and_empty_trials():
+    with pytest.raises(ConfigError, match="unknown modes"):
+        bench.RephotoBenchConfig(modes=("full", "raft"))
+    with pytest.raises(ConfigError, match="trials"):
+        bench.RephotoBenchConfig(trials={"indoor": 0})
+    assert bench.QUICK.modes == ("stage1", "full") and min(bench.QUICK.trials.values()) >= 3
+    assert bench.RephotoBenchConfig().trials == {"indoor": 12, "yard": 7, "campus": 5}
+
+
+def test_mode_plans_follow_the_checkpoints_given():
+    cfg = bench.RephotoBenchConfig()
+    assert bench._mode_config("cnn_encoder", True, cfg) is None and bench._mode_config("no_kp_loss", True, cfg) is None
+    rc, method = bench._mode_config("full", True, cfg)
+    assert method == "dis" and rc.controller == "interleaved" and rc.interleaved.interleave
+    assert rc.interleaved.theta == 5.0
+    rc, _ = bench._mode_config("no_interleave", False, cfg)
+    assert not rc.interleaved.interleave and rc.interleaved.theta == 10.0
+    assert bench._mode_config("6dof", True, cfg)[0].controller == "6dof"
+    with_ckpt = bench.RephotoBenchConfig(checkpoints={"kadfp": "a.pt", "kadfp_cnn": "b.pt"})
+    rc, method = bench._mode_config("full", True, with_ckpt)
+    assert method == "kadfp" and str(rc.checkpoint) == "a.pt"
+    rc, method = bench._mode_config("cnn_encoder", True, with_ckpt)
+    assert method == "kadfp" and str(rc.checkpoint) == "b.pt"
+
+
+def test_tables_average_per_site_and_mode_and_mark_skipped_rows():
+    trials = [_trial("indoor", "full", 2.0, True), _trial("indoor", "full", 4.0, False, pos=0.09),
+              _trial("indoor", "stage1", 8.0, False), _trial("yard", "full", math.nan, False),
+              {"site": "indoor", "mode": "cnn_encoder", "skipped": True, "reason": "needs --checkpoint kadfp_cnn=PATH"}]
+    t = bench.tables(trials, ["indoor", "yard"], ("stage1", "full", "cnn_encoder"))
+    rows = {(r["site"], r["mode"]): r for r in t["table1"]}
+    full = rows[("indoor", "full")]
+    assert full["trials"] == 2 and full["mean_e_kpa"] == pytest.approx(3.0) and full["success_pct"] == 50.0
+    assert full["median_pos_cm"] == pytest.approx(6.0)
+    assert rows[("indoor", "stage1")]["mean_e_kpa"] == 8.0
+    assert math.isnan(rows[("yard", "full")]["mean_e_kpa"]) and rows[("yard", "full")]["trials"] == 1
+    t2 = {(r["site"], r["mode"]): r for r in t["table2"]}
+    assert t2[("all", "full")]["trials"] == 3
+    assert t2[("indoor", "cnn_encoder")]["trials"] == 0 and "checkpoint" in t2[("indoor", "cnn_encoder")]["note"]
+    assert ("indoor", "stage1") not in t2
+
+
+def test_run_writes_trials_tables_and_markdown(tmp_path, monkeypatch):
+    def fake_site(site, work, out_dir, config):
+        return [_trial(site, "full", 1.5, True), _trial(site, "stage1", 6.0, False)]
+
+    monkeypatch.setattr(bench, "bench_site", fake_site)
+    out = tmp_path / "out"
+    res = bench.run(out, sites=["indoor"], quick=True, json_out=tmp_path / "r.json", work_dir=tmp_path / "w")
+    d = json.loads((tmp_path / "r.json").read_text())
+    assert set(d) >= {"trials", "tables"} and len(d["trials"]) == 2 and res["tables"] == d["tables"]
+    assert set(d["tables"]) == {"table1", "table2"}
+    md = (out / "rephoto.md").read_text()
+    assert "Table I" in md and "Table II" in md and "| indoor | full | 1 | 1.5 |" in md
+    assert json.loads((out / "rephoto.json").read_text())["trials"][0]["site"] == "indoor"
+    with pytest.raises(ConfigError, match="unknown sites"):
+        bench.run(out, sites=["moon"], quick=True)
+
+
+def test_cli_refuses_a_bad_checkpoint_name_in_one_line(capsys):
+    from rephoto.cli import main
+
+    assert main(["bench", "rephoto", "--quick", "--checkpoint", "raft=x.pt", "--out", "/nonexistent/x"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rephoto: error: --checkpoint") and err.count("\n") == 1
+    assert main(["bench", "rephoto", "--quick", "--modes", "full,raft", "--out", "/nonexistent/x"]) == 2
