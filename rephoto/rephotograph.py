@@ -12,14 +12,18 @@
 
    **"interleaved"** (the paper's, ``stage2.interleaved.decide``):
    - ``translate``: hold ``velocity_frd`` in the body frame for ``interleaved.step_s`` vehicle seconds,
-     then hover ``settle_s``;
+     then settle ``settle_s`` (a position hold at the reported position when ``hold_position`` and
+     the drone takes position setpoints, else a zero-velocity hover);
    - ``rotate``: localize, and correct yaw (a yaw-rate hold) and gimbal pitch only (no translation);
    - ``done``: capture a still as the final image;
 
    **"6dof"** (``stage2.pose_control``): the dense flow carries the map points seen in the target
    view into the current frame, PnP gives the current camera's map pose, and x, y, z, yaw and gimbal
-   pitch are commanded at once (metres from the drone-frame calibration). Done below θ once the
-   estimated error is within tolerance, E_kpa is below ``fine_frac``·θ, or E_kpa stops improving.
+   pitch are commanded at once (metres from the drone-frame calibration): one position setpoint
+   (reported position + the step, heading + the yaw step) held ``pose_control.step_s``, or a body
+   velocity + yaw rate when the drone takes no position setpoints. Done below θ once the estimated
+   error is within tolerance, E_kpa is below ``fine_frac``·θ, or E_kpa stops improving for
+   ``patience`` looks.
    A look whose PnP fails falls back on the interleaved decision for that look.
 
    Both:
@@ -472,7 +476,10 @@ def rephotograph(
             if d.kind == "move":
                 assert cmd is not None
                 rot_row = 0
-                _move_6dof(drone, cmd, pcfg, config, log, err)
+                if _move_6dof(drone, cmd, pcfg, config, log, err):  # a position step: let it finish, no new hold
+                    prev_kind = d.kind
+                    _wait_vehicle(drone, config.settle_s, config.coarse)
+                    continue
             elif d.kind == "translate":
                 rot_row = 0
                 v = np.asarray(d.velocity_frd, np.float64)
@@ -507,16 +514,30 @@ def rephotograph(
 
 
 def _move_6dof(drone: Any, cmd: Any, pcfg: PoseControlConfig, config: RephotoConfig, log: Any | None,
-               err: float) -> None:
-    """One all-axes step: gimbal pitch as an angle command, then body velocity + yaw rate held."""
+               err: float) -> bool:
+    """One all-axes step: gimbal pitch as an angle command, then the move, as a position setpoint held
+    for the step (True) or a body velocity + yaw rate held (False)."""
     if abs(cmd.e_pitch) > pcfg.min_pitch_rad:
         tel_pitch = drone.telemetry().gimbal_pitch
         if math.isfinite(tel_pitch):
             drone.set_gimbal_pitch(tel_pitch + cmd.e_pitch, wait=False)
+    inner = drone.inner if isinstance(drone, GuardedDrone) else drone
+    tel = drone.telemetry()
+    p = np.asarray(getattr(tel, "position_ned", np.full(3, math.nan)), np.float64)
+    yaw = float(getattr(tel, "yaw", math.nan))
+    if pcfg.position_steps and hasattr(inner, "send_position_ned") and np.all(np.isfinite(p)) and math.isfinite(yaw):
+        goal = p + geometry.frd_to_ned(np.asarray(cmd.d_body, np.float64), yaw)
+        if log is not None:
+            log.command("position_6dof", position_ned=goal.tolist(), yaw=yaw + cmd.d_yaw, hold_s=cmd.hold_s,
+                        e_kpa=err, error_m=cmd.error_m, e_yaw=cmd.error_yaw, e_pitch=cmd.e_pitch)
+        drone.send_position_ned(goal, float(geometry.wrap_angle(yaw + cmd.d_yaw)))
+        _wait_vehicle(drone, cmd.hold_s, config.coarse)
+        return True
     if log is not None:
         log.command("velocity_body_6dof", v_body=np.asarray(cmd.v_body).tolist(), yaw_rate=cmd.yaw_rate,
                     hold_s=cmd.hold_s, e_kpa=err, error_m=cmd.error_m, e_yaw=cmd.error_yaw, e_pitch=cmd.e_pitch)
     hold_velocity(drone, np.asarray(cmd.v_body, np.float64), cmd.yaw_rate, cmd.hold_s, config.coarse)
+    return False
 
 
 def _hold_here(drone: Any) -> bool:

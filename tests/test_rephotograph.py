@@ -451,3 +451,50 @@ def test_stage2_settles_with_a_position_hold_when_the_drone_has_one():
     n = len(holds)
     assert run(drone2, loc2, calib2, aligner2, target2, _config(hold_position=False)).success
     assert len(holds) == n  # off: zero-velocity hover as before
+
+
+class PositionDrone(FakeDrone):
+    """FakeDrone that also flies position setpoints (first order towards the target, heading too)."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.goal, self.goal_yaw, self.goals = None, None, 0
+
+    def send_position_ned(self, position, yaw=None):
+        self.goal, self.goal_yaw = np.asarray(position, float).copy(), yaw
+        self.goals += 1
+
+    def send_velocity_body(self, vx, vy, vz, yaw_rate=0.0):
+        self.goal = None
+        super().send_velocity_body(vx, vy, vz, yaw_rate)
+
+    def send_velocity_ned(self, vn, ve, vd, yaw_rate=0.0):
+        self.goal = None
+        self.cmd_body, self.cmd_rate = g.ned_to_frd(np.array([vn, ve, vd]), self.yaw), yaw_rate
+
+    def hover(self):
+        self.goal = None
+        super().hover()
+
+    def _advance(self):
+        if self.goal is None:
+            return super()._advance()
+        self.p += (self.goal - self.p) * min(1.0, DT / 0.25)
+        if self.goal_yaw is not None:
+            self.yaw = float(g.wrap_angle(self.yaw + g.wrap_angle(self.goal_yaw - self.yaw) * min(1.0, DT / 0.25)))
+        self.t += DT
+
+
+def test_6dof_flies_position_steps_when_the_drone_takes_them():
+    target_p = np.array([2.0, 1.0, -1.5])
+    target_pose = g.camera_pose_from_vehicle(target_p, 0.3, -0.1)
+    drone = PositionDrone(target_p + np.array([0.35, -0.3, 0.15]), 0.38, gimbal=-0.05)
+    calib, loc = _calibration(drone), FakeLocalizer(drone, bias_m=BIAS)
+    aligner = PointAligner(drone, target_pose)
+    target = TargetSpec("gauge_1", np.full((480, 640, 3), 7, np.uint8), target_pose)
+    res = run(drone, loc, calib, aligner, target, _config(controller="6dof"), map_points=aligner.X)
+    assert res.success and "move" in res.decisions, res.reason
+    dist, ang = g.pose_error(drone.camera_pose(), target.pose)
+    assert dist < 0.04 and ang < math.radians(0.3), (dist, math.degrees(ang))  # from 49 cm, 4.6°
+    assert res.e_kpa_history[-1] <= 0.4 * 3.0 + 1e-9  # below fine_frac·θ
+    assert drone.goals >= res.decisions.count("move") and res.iterations <= 6

@@ -27,7 +27,10 @@ class CalibrationFlightConfig:
     step_m: float = 1.0
     tries_per_shot: int = 3  # localization attempts per shot (a fresh frame each)
     move_timeout_s: float = 60.0
-    max_residual_m: float = 0.25  # refuse a calibration whose fit residual is larger
+    # refuse a calibration whose largest fit residual is larger: outdoors the position estimate wanders
+    # (GNSS without RTK, 0.3 m std in the simulator) by ~0.2 m over one 1 m move, so 0.25 m refused good
+    # campus calibrations (0.258 m measured); 0.4 m still refuses a shot that localized wrongly
+    max_residual_m: float = 0.4
 
     def __post_init__(self) -> None:
         if self.step_m <= 0 or self.tries_per_shot < 1:

@@ -69,6 +69,8 @@ class CoarseConfig:
         if self.step_s <= 0 or self.resend_s <= 0 or self.settle_s < 0:
             raise ConfigError(f"CoarseConfig: step_s, resend_s > 0 and settle_s ≥ 0, got {self.step_s}, "
                               f"{self.resend_s}, {self.settle_s}")
+        if not self.link_timeout_s > 0:
+            raise ConfigError(f"CoarseConfig: link_timeout_s > 0, got {self.link_timeout_s}")
         if self.max_iterations < 1 or self.max_failures < 1:
             raise ConfigError(f"CoarseConfig: max_iterations and max_failures ≥ 1, got {self.max_iterations}, "
                               f"{self.max_failures}")

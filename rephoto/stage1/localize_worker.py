@@ -12,6 +12,7 @@ that dies, raises ``LocalizerWorkerError`` and the worker is stopped (create a n
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing as mp
 import pickle
@@ -74,10 +75,8 @@ def _portable(e: BaseException) -> BaseException:
 
 def _stop(proc: mp.process.BaseProcess, conn: Connection, timeout_s: float) -> None:
     """Ask the worker to stop, then terminate and kill it if it does not (also run at garbage collection)."""
-    try:
+    with contextlib.suppress(OSError, ValueError):  # the worker may be gone already
         conn.send(("stop",))
-    except (OSError, ValueError):
-        pass
     proc.join(timeout_s)
     if proc.is_alive():
         proc.terminate()

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 
 @dataclass(frozen=True)
@@ -13,6 +14,9 @@ class MatchConfig:
     max_distance: float = 0.7  # on unit descriptors (COLMAP's default)
     mutual: bool = True
     chunk: int = 4096
+    # BLAS threads for the similarity products; one is ~2× quicker next to other work on a small CPU
+    # (None: the library's default)
+    blas_threads: int | None = 1
 
 
 def match_descriptors(a: np.ndarray, b: np.ndarray, config: MatchConfig | None = None) -> np.ndarray:
@@ -25,23 +29,31 @@ def match_descriptors(a: np.ndarray, b: np.ndarray, config: MatchConfig | None =
     d2 = np.empty(len(a), dtype=np.float32)
     best_a_sim = np.full(len(b), -np.inf, dtype=np.float32)
     best_a = np.full(len(b), -1, dtype=np.int64)
-    for s in range(0, len(a), config.chunk):
-        sims = a[s : s + config.chunk] @ b.T  # chunk×M
-        top2 = np.argpartition(-sims, 1, axis=1)[:, :2]
-        r = np.arange(len(sims))
-        s0, s1 = sims[r, top2[:, 0]], sims[r, top2[:, 1]]
-        swap = s1 > s0
-        first = np.where(swap, top2[:, 1], top2[:, 0])
-        best_b[s : s + len(sims)] = first
-        d1[s : s + len(sims)] = np.sqrt(np.maximum(2 - 2 * np.maximum(s0, s1), 0))
-        d2[s : s + len(sims)] = np.sqrt(np.maximum(2 - 2 * np.minimum(s0, s1), 0))
-        col_best = np.argmax(sims, axis=0)
-        col_sim = sims[col_best, np.arange(sims.shape[1])]
-        upd = col_sim > best_a_sim
-        best_a_sim[upd] = col_sim[upd]
-        best_a[upd] = col_best[upd] + s
+    cols = np.arange(len(b))
+    with threadpool_limits(limits=config.blas_threads, user_api="blas"):
+        _best_pairs(a, b, config.chunk, best_b, d1, d2, best_a_sim, best_a, cols)
     ok = (d1 <= config.max_ratio * d2) & (d1 <= config.max_distance)
     if config.mutual:
         ok &= best_a[best_b] == np.arange(len(a))
     ia = np.nonzero(ok)[0]
     return np.stack([ia, best_b[ia]], axis=1)
+
+
+def _best_pairs(a: np.ndarray, b: np.ndarray, chunk: int, best_b: np.ndarray, d1: np.ndarray, d2: np.ndarray,
+                best_a_sim: np.ndarray, best_a: np.ndarray, cols: np.ndarray) -> None:
+    """Fill the nearest/second-nearest distances per row of ``a`` and the best row per column of ``b``."""
+    for s in range(0, len(a), chunk):
+        sims = a[s : s + chunk] @ b.T  # chunk×M
+        r = np.arange(len(sims))
+        first = np.argmax(sims, axis=1)
+        s0 = sims[r, first]
+        col_best = np.argmax(sims, axis=0)
+        col_sim = sims[col_best, cols]
+        sims[r, first] = -np.inf  # (argmax and max: ~3× quicker than argpartition for the top two)
+        s1 = np.max(sims, axis=1)
+        best_b[s : s + len(sims)] = first
+        d1[s : s + len(sims)] = np.sqrt(np.maximum(2 - 2 * s0, 0))
+        d2[s : s + len(sims)] = np.sqrt(np.maximum(2 - 2 * s1, 0))
+        upd = col_sim > best_a_sim
+        best_a_sim[upd] = col_sim[upd]
+        best_a[upd] = col_best[upd] + s

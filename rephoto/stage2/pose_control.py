@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -56,6 +56,10 @@ class PoseControlConfig:
     tol_angle: float = math.radians(0.1)
     fine_frac: float = 0.4
     patience: int = 3
+    # fly each step as a position setpoint (reported position + the body-frame step, heading + the yaw
+    # step) held for ``step_s``, when the drone takes position setpoints: exact for small steps, where a
+    # velocity held for one second covers only part of the way (acceleration limits, braking)
+    position_steps: bool = True
     # structure and PnP
     cell_px: int = 8
     depth_slack: float = 0.1  # keep points within this fraction of the cell's nearest depth
@@ -129,6 +133,8 @@ class PoseCommand:
     error_m: float
     error_yaw: float
     error_frd: np.ndarray
+    d_body: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the same step as a move (m, FRD)
+    d_yaw: float = 0.0  # and as a turn (rad)
 
     def converged(self, cfg: PoseControlConfig) -> bool:
         return (self.error_m <= cfg.tol_m and abs(self.error_yaw) <= cfg.tol_angle
@@ -235,4 +241,5 @@ def pose_command(calibration: DroneFrameCalibration, target_pose: Pose, current_
     rate = float(np.clip(cfg.yaw_gain * e_yaw / cfg.step_s, -cfg.max_yaw_rate, cfg.max_yaw_rate))
     # yaw turns during the step: the velocity is given in the body frame at the step's mid-heading
     v_body = body_velocity(v, cur["yaw"] + 0.5 * rate * cfg.step_s)
-    return PoseCommand(v_body, rate, cfg.step_s, e_pitch, dist, e_yaw, e)
+    d_body = body_velocity(v * cfg.step_s, cur["yaw"])  # (v already capped: at most max_speed·step_s)
+    return PoseCommand(v_body, rate, cfg.step_s, e_pitch, dist, e_yaw, e, d_body, rate * cfg.step_s)
