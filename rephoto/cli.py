@@ -335,11 +335,14 @@ def cmd_bench_rephoto(args: argparse.Namespace) -> int:
     if args.modes:
         changes["modes"] = tuple(m.strip() for m in args.modes.split(",") if m.strip())
     if args.trials is not None:
-        changes["trials"] = dict.fromkeys(bench_rephoto.SITES, args.trials)
+        counts = [int(v) for v in parse_floats(args.trials, (1, len(bench_rephoto.SITES)), "--trials")]
+        changes["trials"] = dict(zip(bench_rephoto.SITES, counts * (len(bench_rephoto.SITES) // len(counts)),
+                                     strict=True))
     config = replace(config, **changes)
     bench_rephoto.run(Path(args.out), sites=args.sites, quick=args.quick, config=config,
                       json_out=Path(args.json) if args.json else None,
-                      work_dir=Path(args.work) if args.work else None)
+                      work_dir=Path(args.work) if args.work else None,
+                      command="rephoto " + " ".join(sys.argv[1:]))
     print((Path(args.out) / "rephoto.md").read_text())
     return 0
 
@@ -573,7 +576,8 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--sites", nargs="*", default=None)
     bp.add_argument("--modes", default=None, help="comma-separated, of stage1,full,cnn_encoder,no_kp_loss,"
                     "no_interleave,6dof")
-    bp.add_argument("--trials", type=int, default=None, help="trials per site (default 12/7/5, quick 3)")
+    bp.add_argument("--trials", default=None, help="trials per site: N, or N,N,N for indoor,yard,campus "
+                    "(default 12,7,5; quick 3)")
     bp.add_argument("--method", default="dis", choices=("dis", "sift", "kadfp"), help="flow method without KADFP")
     bp.add_argument("--checkpoint", action="append", help="kadfp=PATH (full), kadfp_cnn=PATH, kadfp_nokp=PATH")
     bp.add_argument("--work", default=None, help="keep maps here and reuse them (default: a temporary folder)")

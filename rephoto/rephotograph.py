@@ -114,6 +114,9 @@ class RephotoConfig:
     stall_gain: float = 0.05
     max_stalls: int = 3
     capture_timeout_s: float = 30.0
+    # the final photo is judged too: when its own E_kpa is not below θ (the drone drifted between the
+    # last look and the shot), the loop goes on, at most this many times, before it fails
+    max_recaptures: int = 2
     max_pnp_failures: int = 5  # 6dof: looks in a row without a PnP pose before giving up
     # Stage 2 settles with a position setpoint at the reported position (brake and hold there) instead of
     # a zero velocity, which lets turbulence and the velocity loop's integrator walk the vehicle off by
@@ -136,6 +139,7 @@ class RephotoConfig:
             "stall_iterations": self.stall_iterations >= 2,
             "stall_gain": 0 <= self.stall_gain < 1,
             "max_stalls": self.max_stalls >= 1,
+            "max_recaptures": self.max_recaptures >= 0,
             "max_pnp_failures": self.max_pnp_failures >= 1,
         }
         for name, ok in checks.items():
@@ -369,7 +373,7 @@ def rephotograph(
         start_mode = getattr(drone.telemetry(), "mode", None)
 
         # ---- Stage 2 ----
-        no_flow = loc_fail = rot_row = stalls = pnp_fail = 0
+        no_flow = loc_fail = rot_row = stalls = pnp_fail = recaptures = 0
         prev_kind: str | None = None
         best = math.inf
         best_at = 0  # the look that set the best E_kpa (or the last stall)
@@ -468,7 +472,17 @@ def rephotograph(
                     e_final = float(fres.e_kpa) if len(final_kf) else math.nan
                 if log is not None and math.isfinite(e_final):
                     log.e_kpa(e_final, it, "final")
-                return finish(True, d.reason)
+                if math.isfinite(e_final) and e_final < icfg.theta:
+                    return finish(True, d.reason)
+                recaptures += 1
+                if recaptures > config.max_recaptures:
+                    return finish(False, f"final photo not aligned: E_kpa {e_final:.2f} px ≥ θ {icfg.theta:g} "
+                                         f"in {recaptures} captures (last look {err:.2f} px)")
+                logger.info("rephotograph %s: final photo at E_kpa %.2f px ≥ θ %g; going on (%d/%d)", target.id,
+                            e_final, icfg.theta, recaptures, config.max_recaptures)
+                decisions[-1] = "recapture"
+                prev_kind = d.kind
+                continue
             if err > config.drift_factor * best and err > config.drift_min_px:
                 return finish(False, f"pushed off: E_kpa grew to {err:.1f} px from its best {best:.1f} px (wind?)")
             if d.kind == "stuck":

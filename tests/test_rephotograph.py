@@ -498,3 +498,31 @@ def test_6dof_flies_position_steps_when_the_drone_takes_them():
     assert dist < 0.04 and ang < math.radians(0.3), (dist, math.degrees(ang))  # from 49 cm, 4.6°
     assert res.e_kpa_history[-1] <= 0.4 * 3.0 + 1e-9  # below fine_frac·θ
     assert drone.goals >= res.decisions.count("move") and res.iterations <= 6
+
+
+def test_a_final_photo_off_target_is_not_a_success():
+    """The drone drifts between the last look and the shot: the loop goes on and captures again."""
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+    shots = []
+
+    def drifting_capture():
+        if not shots:
+            drone.p = drone.p + np.array([0.0, 0.2, 0.0])  # a gust during the first shot only
+        shots.append(drone.p.copy())
+        return frame()
+
+    res = rephotograph(drone, frame, loc, calib, target, K, _config(), capture=drifting_capture, aligner=aligner)
+    assert res.success, res.reason
+    assert len(shots) == 2 and "recapture" in res.decisions and res.decisions[-1] == "done"
+    assert res.e_kpa_final < 3.0
+
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+
+    def always_drifting():
+        drone.p = drone.p + np.array([0.0, 0.2, 0.0])
+        return frame()
+
+    res = rephotograph(drone, frame, loc, calib, target, K, _config(max_recaptures=1), capture=always_drifting,
+                       aligner=aligner)
+    assert not res.success and res.reason.startswith("final photo not aligned")
+    assert res.decisions.count("recapture") == 1 and res.final_image is not None  # the last shot is kept

@@ -494,8 +494,11 @@ TARGETS = ("targets: full mean E_kpa ≤ 2 px indoor, ≤ 4 px outdoor; ≥ 95% 
 
 def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = False,
         config: RephotoBenchConfig | None = None, json_out: Path | None = None,
-        work_dir: Path | None = None) -> dict[str, Any]:
-    """Run the benchmark; write ``rephoto.{json,md}`` into ``out_dir`` (and ``json_out``); return the result."""
+        work_dir: Path | None = None, command: str | None = None) -> dict[str, Any]:
+    """Run the benchmark; write ``rephoto.{json,md}`` into ``out_dir`` (and ``json_out``); return the result.
+
+    ``command``: the command line recorded with the tables (default: the plain bench command).
+    """
     config = config or (QUICK if quick else RephotoBenchConfig())
     sites = list(sites) if sites else list(SITES)
     bad = [s for s in sites if s not in SITES]
@@ -517,7 +520,7 @@ def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = Fals
             shutil.rmtree(tmp, ignore_errors=True)
     tabs = tables(trials, sites, config.modes)
     total = time.monotonic() - t0
-    command = "rephoto bench rephoto" + (" --quick" if quick else "")
+    command = command or ("rephoto bench rephoto" + (" --quick" if quick else ""))
     result = {"trials": trials, "tables": tabs, "total_s": total, "targets": TARGETS}
     write_results("rephoto", command, tabs["table1"], out_dir, columns=TABLE_COLUMNS,
                   extra={"trials": trials, "tables": tabs, "total_s": total, "targets": TARGETS})
