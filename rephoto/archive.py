@@ -20,7 +20,6 @@ entries on disk, so nothing archived is lost.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import logging
 import os
@@ -28,7 +27,7 @@ import re
 import shutil
 import time
 import uuid
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,6 +38,7 @@ import pandas as pd
 
 from rephoto.errors import ConfigError, InputFileError
 from rephoto.geometry import Pose
+from rephoto.locks import exclusive_lock
 
 log = logging.getLogger(__name__)
 
@@ -188,24 +188,11 @@ class Archive:
             raise ConfigError(f"archive: bad target id {target_id!r}")
         return self.patrol_dir(patrol_id) / "targets" / target_id
 
-    @contextlib.contextmanager
-    def _lock(self) -> Iterator[None]:
-        self.root.mkdir(parents=True, exist_ok=True)
-        with open(self.root / ".lock", "a") as f:
-            deadline = time.monotonic() + _LOCK_TIMEOUT_S
-            while True:
-                try:
-                    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                    break
-                except BlockingIOError:
-                    if time.monotonic() > deadline:
-                        msg = f"archive {self.root}: index lock held for over {_LOCK_TIMEOUT_S} s"
-                        raise InputFileError(msg) from None
-                    time.sleep(0.05)
-            try:
-                yield
-            finally:
-                fcntl.flock(f, fcntl.LOCK_UN)
+    def _lock(self) -> contextlib.AbstractContextManager:
+        def busy(_f: object) -> InputFileError:
+            return InputFileError(f"archive {self.root}: index lock held for over {_LOCK_TIMEOUT_S} s")
+
+        return exclusive_lock(self.root / ".lock", _LOCK_TIMEOUT_S, busy, poll_s=0.05)
 
     # patrols
     def new_patrol(

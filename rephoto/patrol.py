@@ -25,7 +25,6 @@ one); whatever was archived before the crash stays as it is.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import logging
 import math
 import os
@@ -41,6 +40,7 @@ import numpy as np
 from rephoto.archive import Archive, TargetRecord
 from rephoto.change import ChangeConfig, compare_pair, detect_changes
 from rephoto.errors import CameraError, ConfigError, LinkError, RephotoError
+from rephoto.locks import exclusive_lock
 from rephoto.mission import Mission, RealSite, SimConditions, Target, load_mission
 from rephoto.rephotograph import RephotoConfig, RephotoResult, TargetSpec
 from rephoto.sitemap import SiteMap, SiteMapConfig, data_root
@@ -154,30 +154,22 @@ def drone_key(mission: Mission, vehicle_url: str | None = None) -> str:
 def drone_lock(root: str | Path | None, key: str, timeout_s: float = 2.0, note: str = "") -> Iterator[Path]:
     """Hold the patrol lock of drone ``key``; PatrolBusy when another process holds it."""
     path = data_root(root) / "locks" / f"{key}.lock"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a+") as f:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() >= deadline:
-                    f.seek(0)
-                    holder = f.read().strip() or "another process"
-                    raise PatrolBusy(f"drone {key!r} is flying another patrol ({holder}); one patrol per drone "
-                                     "at a time") from None
-                time.sleep(0.1)
+
+    def busy(f: Any) -> PatrolBusy:
+        f.seek(0)
+        holder = f.read().strip() or "another process"
+        return PatrolBusy(f"drone {key!r} is flying another patrol ({holder}); one patrol per drone at a time")
+
+    with exclusive_lock(path, timeout_s, busy) as f:
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()} {note}".strip())
+        f.flush()
         try:
-            f.seek(0)
-            f.truncate()
-            f.write(f"pid {os.getpid()} {note}".strip())
-            f.flush()
             yield path
         finally:
             f.seek(0)
             f.truncate()
-            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 # ---- the vehicle -------------------------------------------------------------------------------------

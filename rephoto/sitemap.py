@@ -25,7 +25,6 @@ folder of the mission (``rephoto map build``) and fly the calibration over the m
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import json
 import logging
@@ -34,7 +33,6 @@ import os
 import re
 import shutil
 import time
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -44,6 +42,7 @@ import numpy as np
 from rephoto import geometry
 from rephoto.errors import ConfigError, InputFileError, LocalizationFailed
 from rephoto.geometry import Intrinsics, Pose
+from rephoto.locks import exclusive_lock
 from rephoto.mission import Mission, RealSite, SimConditions, Target
 from rephoto.stage1 import mapstore
 from rephoto.stage1.calibrate_flight import CalibrationFlightConfig
@@ -159,24 +158,11 @@ def _json_hash(obj: Any) -> str:
     return _sha(json.dumps(obj, sort_keys=True, default=str).encode())[:16]
 
 
-@contextlib.contextmanager
-def _file_lock(path: Path, timeout_s: float, what: str) -> Iterator[None]:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a+") as f:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() > deadline:
-                    msg = f"{what}: still locked by another process after {timeout_s:g} s ({path})"
-                    raise ConfigError(msg) from None
-                time.sleep(0.2)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+def _file_lock(path: Path, timeout_s: float, what: str) -> contextlib.AbstractContextManager:
+    def busy(_f: object) -> ConfigError:
+        return ConfigError(f"{what}: still locked by another process after {timeout_s:g} s ({path})")
+
+    return exclusive_lock(path, timeout_s, busy, poll_s=0.2)
 
 
 def _sim(mission: Mission) -> SimConditions:

@@ -17,6 +17,7 @@ import logging
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pycolmap
@@ -261,14 +262,19 @@ class Localizer:
 
     def localize_path(self, path: Path, K: Intrinsics | None = None) -> LocalizationResult:
         """``localize`` on an image file; errors name the file."""
-        path = Path(path)
-        img = read_image_rgb(path)
-        try:
-            return self.localize(img, K)
-        except LocalizationFailed as e:
-            raise LocalizationFailed(f"{path}: {e}") from e
-        except InputFileError as e:
-            raise InputFileError(f"{path}: {e}") from e
+        return localize_file(self, path, K)
+
+
+def localize_file(localizer: Any, path: Path, K: Intrinsics | None = None) -> LocalizationResult:
+    """``localizer.localize`` on an image file (any localizer with that method); errors name the file."""
+    path = Path(path)
+    img = read_image_rgb(path)
+    try:
+        return localizer.localize(img, K)
+    except LocalizationFailed as e:
+        raise LocalizationFailed(f"{path}: {e}") from e
+    except InputFileError as e:
+        raise InputFileError(f"{path}: {e}") from e
 
 
 def localize_files(map_dir: Path, images: list[Path], json_out: Path | None = None,

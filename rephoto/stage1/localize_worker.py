@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from rephoto.errors import InputFileError, LocalizationFailed, RephotoError
+from rephoto.errors import InputFileError, RephotoError
 from rephoto.geometry import Intrinsics
 
 logger = logging.getLogger(__name__)
@@ -156,16 +156,9 @@ class LocalizerProcess:
 
     def localize_path(self, path: Path, K: Intrinsics | None = None):
         """``localize`` on an image file; errors name the file."""
-        from rephoto.stage1.features import read_image_rgb
+        from rephoto.stage1.localize import localize_file
 
-        path = Path(path)
-        img = read_image_rgb(path)
-        try:
-            return self.localize(img, K)
-        except LocalizationFailed as e:
-            raise LocalizationFailed(f"{path}: {e}") from e
-        except InputFileError as e:
-            raise InputFileError(f"{path}: {e}") from e
+        return localize_file(self, path, K)
 
     def close(self, reason: str = "closed") -> None:
         """Stop the worker (idempotent)."""
