@@ -99,36 +99,28 @@ def staging(root: Path) -> Iterator[Path]:
 
 def publish(root: Path, staged: Path) -> Path:
     """Move a complete staged version into versions/ and make it current (atomic switch)."""
-    root = Path(root)
-    if not (staged / MANIFEST).is_file():
-        raise InputFileError(f"{staged}: refusing to publish a version without {MANIFEST}")
-    name = next_version_name(root)
-    dest = root / "versions" / name
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    staged.rename(dest)
-    manifest = read_manifest(dest)
-    manifest["version"] = name
-    write_json(dest / MANIFEST, manifest)
-    write_text_atomic(root / CURRENT, name + "\n")
-    logger.info("map %s: version %s is now current", root, name)
-    return dest
+    return _make_current(Path(root), Path(staged), "publish", "")
 
 
 def adopt(root: Path, version_dir: Path) -> Path:
     """Move a complete version built elsewhere (e.g. a candidate map root on the same disk) into
     ``root``'s versions/ and make it current. The previous version stays; nothing moves on a failure."""
-    root, version_dir = Path(root), Path(version_dir)
-    if not (version_dir / MANIFEST).is_file():
-        raise InputFileError(f"{version_dir}: refusing to adopt a version without {MANIFEST}")
+    return _make_current(Path(root), Path(version_dir), "adopt", f" (from {version_dir})")
+
+
+def _make_current(root: Path, src: Path, verb: str, note: str) -> Path:
+    """Rename ``src`` to the next version of ``root``, stamp its manifest, then switch CURRENT to it."""
+    if not (src / MANIFEST).is_file():
+        raise InputFileError(f"{src}: refusing to {verb} a version without {MANIFEST}")
     name = next_version_name(root)
     dest = root / "versions" / name
     dest.parent.mkdir(parents=True, exist_ok=True)
-    version_dir.rename(dest)
+    src.rename(dest)
     manifest = read_manifest(dest)
     manifest["version"] = name
     write_json(dest / MANIFEST, manifest)
     write_text_atomic(root / CURRENT, name + "\n")
-    logger.info("map %s: version %s (from %s) is now current", root, name, version_dir)
+    logger.info("map %s: version %s%s is now current", root, name, note)
     return dest
 
 
