@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from rephoto import geometry
-from rephoto.errors import ConfigError, InputFileError, LocalizationFailed
+from rephoto.errors import CameraError, ConfigError, InputFileError, LocalizationFailed
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.locks import exclusive_lock
 from rephoto.mission import Mission, RealSite, SimConditions, Target
@@ -232,27 +232,22 @@ def _render_stills(site: str, lighting: str, todo: list[tuple[Target, Pose, Path
     """Shoot stills with the simulator's camera (renderer, exposure, noise, JPEG) posed by hand."""
     import cv2
 
-    from rephoto.sim.camera_model import decode_jpeg
-    from rephoto.sim.camera_service import CameraConfig, CameraService
+    from rephoto.sim.posed_camera import PosedCamera
 
-    pose_box = [todo[0][1]]
-    service = CameraService(CameraConfig(site=site, lighting=lighting, seed=seed), lambda: pose_box[0])
-    service.start()
+    camera = PosedCamera(site, lighting, seed)
     try:
         for t, pose, path in todo:
-            pose_box[0] = pose
-            index, _ = service.capture_still(timeout_s=60.0)
-            jpeg = service.still_jpeg(index)
-            if jpeg is None:
-                raise InputFileError(f"target {t.id!r}: the simulator camera returned no still")
-            rgb = decode_jpeg(jpeg)
+            try:
+                rgb, _ = camera.shoot(pose)
+            except CameraError as e:
+                raise InputFileError(f"target {t.id!r}: {e}") from e
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.name}.tmp.png")
             cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             tmp.replace(path)
             logger.info("target photo %s: rendered at %s under %s", t.id, t.viewpoint or "its sim_pose", lighting)
     finally:
-        service.stop()
+        camera.close()
 
 
 # ---- status --------------------------------------------------------------------------------------

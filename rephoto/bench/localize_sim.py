@@ -39,6 +39,7 @@ from rephoto import geometry
 from rephoto.bench.common import write_results
 from rephoto.errors import ConfigError, LocalizationFailed, RephotoError
 from rephoto.geometry import Intrinsics, Pose, Similarity
+from rephoto.sim.posed_camera import PosedCamera
 from rephoto.stage1.features import FeatureConfig
 from rephoto.stage1.localize import LOCALIZE_PRESETS, LocalizeConfig, Localizer
 from rephoto.stage1.mapping import MapConfig, QualityGate, build_map
@@ -110,33 +111,7 @@ QUICK = SimBenchConfig(
 # ---- shooting with the simulator's camera ------------------------------------------------------
 
 
-class _Shooter:
-    """The simulator's camera service in-process, posed by hand: stills as the vehicle takes them."""
-
-    def __init__(self, site: str, lighting: str, seed: int) -> None:
-        from rephoto.sim.camera_service import CameraConfig, CameraService
-
-        self._pose = Pose.identity()
-        self.service = CameraService(CameraConfig(site=site, lighting=lighting, seed=seed), lambda: self._pose)
-        self.service.start()
-
-    @property
-    def K(self) -> Intrinsics:
-        return self.service.intrinsics
-
-    def shoot(self, pose: Pose) -> tuple[np.ndarray, Pose]:
-        """(uint8 RGB H×W×3 still, the pose it was rendered at)."""
-        from rephoto.sim.camera_model import decode_jpeg
-
-        self._pose = pose
-        index, _ = self.service.capture_still(timeout_s=60.0)
-        jpeg = self.service.still_jpeg(index)
-        truth = self.service.truth_for_still(index)
-        assert jpeg is not None
-        return decode_jpeg(jpeg), truth.pose
-
-    def close(self) -> None:
-        self.service.stop()
+_Shooter = PosedCamera  # (the name other benchmarks and tests import)
 
 
 def _save_rgb(rgb: np.ndarray, path: Path) -> None:

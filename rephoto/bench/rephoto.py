@@ -45,6 +45,7 @@ from rephoto import geometry
 from rephoto.bench.common import markdown_table, write_results
 from rephoto.errors import ConfigError, LocalizationFailed, RephotoError
 from rephoto.geometry import Intrinsics, Pose
+from rephoto.sim.posed_camera import PosedCamera
 
 logger = logging.getLogger(__name__)
 
@@ -216,43 +217,12 @@ def _store_map(site_work: Path, key: str, truth: dict[str, Pose]) -> None:
                                                                               for n, p in truth.items()}}))
 
 
-class _Shooter:
-    """The simulator's camera service in-process, posed by hand (as ``localize_sim._Shooter``, with a
-    start-up timeout that survives a loaded machine and one retry)."""
-
-    def __init__(self, site: str, lighting: str, seed: int, start_timeout_s: float = 400.0) -> None:
-        from rephoto.sim.camera_service import CameraConfig, CameraService
-
-        self._pose = Pose.identity()
-        cfg = CameraConfig(site=site, lighting=lighting, seed=seed, start_timeout_s=start_timeout_s)
-        for attempt in (1, 2):
-            self.service = CameraService(cfg, lambda: self._pose)
-            try:
-                self.service.start()
-                break
-            except RephotoError as e:
-                if attempt == 2:
-                    raise
-                logger.warning("bench rephoto: camera for %s/%s did not start (%s); once more", site, lighting, e)
-
-    @property
-    def K(self) -> Intrinsics:
-        return self.service.intrinsics
-
-    def shoot(self, pose: Pose) -> tuple[np.ndarray, Pose]:
-        from rephoto.sim.camera_model import decode_jpeg
-
-        self._pose = pose
-        index, _ = self.service.capture_still(timeout_s=300.0)
-        jpeg = self.service.still_jpeg(index)
-        assert jpeg is not None
-        return decode_jpeg(jpeg), self.service.truth_for_still(index).pose
-
-    def close(self) -> None:
-        self.service.stop(timeout_s=30.0)
+def _shooter(site: str, lighting: str, seed: int) -> PosedCamera:
+    """The posed camera with a start-up timeout that survives a loaded machine, and one retry."""
+    return PosedCamera(site, lighting, seed, start_timeout_s=400.0, start_attempts=2, capture_timeout_s=300.0)
 
 
-def _shoot_targets(shooter: _Shooter, site: Any, idx: list[int], viewpoints: Sequence[str], lighting: str,
+def _shoot_targets(shooter: PosedCamera, site: Any, idx: list[int], viewpoints: Sequence[str], lighting: str,
                    loc: Any, K: Intrinsics, out_dir: Path) -> list[_Target]:
     out = []
     for i in idx:
@@ -288,7 +258,7 @@ def bench_site(site_name: str, work: Path, out_dir: Path, config: RephotoBenchCo
     t0 = time.monotonic()
     # the map stills (and the target photos under the map's lighting) from one camera; a map left in
     # ``work`` by an earlier run with the same settings is reused
-    shooter = _Shooter(site_name, config.map_lighting, config.seed)
+    shooter = _shooter(site_name, config.map_lighting, config.seed)
     try:
         K = shooter.K
         key = repr((viewpoints, config.map_lighting, config.max_map_images, config.seed, K))
@@ -318,7 +288,7 @@ def bench_site(site_name: str, work: Path, out_dir: Path, config: RephotoBenchCo
     finally:
         shooter.close()
     for lighting, idx in by_lighting.items():  # target photos under the other lightings
-        shooter = _Shooter(site_name, lighting, config.seed + 11)
+        shooter = _shooter(site_name, lighting, config.seed + 11)
         try:
             targets += _shoot_targets(shooter, site, idx, viewpoints, lighting, loc, K, out_dir)
         finally:
