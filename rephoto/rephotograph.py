@@ -13,7 +13,8 @@
    **"interleaved"** (the paper's, ``stage2.interleaved.decide``):
    - ``translate``: hold ``velocity_frd`` in the body frame for ``interleaved.step_s`` vehicle seconds,
      then settle ``settle_s`` (a position hold at the reported position when ``hold_position`` and
-     the drone takes position setpoints, else a zero-velocity hover);
+     the drone takes position setpoints, else a zero-velocity hover), then wait until the drone is at
+     rest (``still_speed_m_s``, at most ``still_timeout_s``) so that looks and the still see it still;
    - ``rotate``: localize, and correct yaw (a yaw-rate hold) and gimbal pitch only (no translation);
    - ``done``: capture a still as the final image;
 
@@ -99,6 +100,10 @@ class RephotoConfig:
     max_iterations: int = 60  # Stage 2 control steps
     budget_wall_s: float = 600.0  # both stages together
     settle_s: float = 0.5  # hover after each step before the next look
+    # then wait (at most still_timeout_s more) until the reported speed is below still_speed_m_s, so a
+    # look, its PnP pose and the final still all see a drone at rest rather than one still braking
+    still_speed_m_s: float = 0.02
+    still_timeout_s: float = 2.0
     rotation_check: bool = True  # pass K to decide(): rotate at once when a pure rotation explains the flow
     yaw_gain: float = 0.8  # fraction of the measured yaw error turned per rotate step
     max_yaw_rate: float = 0.3  # rad/s
@@ -128,6 +133,8 @@ class RephotoConfig:
             "max_iterations": self.max_iterations >= 1,
             "budget_wall_s": self.budget_wall_s > 0,
             "settle_s": self.settle_s >= 0,
+            "still_speed_m_s": self.still_speed_m_s > 0,
+            "still_timeout_s": self.still_timeout_s >= 0,
             "yaw_gain": 0 < self.yaw_gain <= 1.5,
             "max_yaw_rate": self.max_yaw_rate > 0,
             "rotate_s": self.rotate_s > 0,
@@ -347,9 +354,10 @@ def rephotograph(
     def settle() -> None:
         if config.hold_position and _hold_here(drone):
             _wait_vehicle(drone, config.settle_s, config.coarse)
-            return
-        drone.hover()
-        hold_velocity(drone, np.zeros(3), 0.0, config.settle_s, config.coarse)
+        else:
+            drone.hover()
+            hold_velocity(drone, np.zeros(3), 0.0, config.settle_s, config.coarse)
+        _wait_still(drone, config)
 
     try:
         # ---- Stage 1 ----
@@ -463,6 +471,7 @@ def rephotograph(
                 d = replace(d, kind="rotate", reason=f"no progress in {config.stall_iterations} looks")
                 decisions[-1] = "rotate"
             if d.kind == "done":
+                _wait_still(drone, config)
                 final_image = resample(raw_capture())
                 if log is not None:
                     log.image_rgb(final_image)
@@ -493,6 +502,7 @@ def rephotograph(
                 if _move_6dof(drone, cmd, pcfg, config, log, err):  # a position step: let it finish, no new hold
                     prev_kind = d.kind
                     _wait_vehicle(drone, config.settle_s, config.coarse)
+                    _wait_still(drone, config)
                     continue
             elif d.kind == "translate":
                 rot_row = 0
@@ -584,6 +594,20 @@ def _wait_vehicle(drone: Any, duration_s: float, cfg: CoarseConfig) -> None:
             raise LinkError(f"no telemetry for {wall - last_change:.1f} s while settling (link lost?)")
         if cfg.poll_wall_s > 0:
             time.sleep(cfg.poll_wall_s)
+
+
+def _wait_still(drone: Any, config: RephotoConfig) -> bool:
+    """Wait until the reported speed is below ``still_speed_m_s``, at most ``still_timeout_s`` vehicle
+    seconds; True when it is (also when the drone reports no velocity: nothing to wait for)."""
+    t0 = drone.telemetry().time_s
+    while True:
+        tel = drone.telemetry()
+        v = np.asarray(getattr(tel, "velocity_ned", np.full(3, math.nan)), np.float64)
+        if not np.all(np.isfinite(v)) or float(np.linalg.norm(v)) < config.still_speed_m_s:
+            return True
+        if not math.isfinite(tel.time_s) or tel.time_s - t0 >= config.still_timeout_s:
+            return False
+        _wait_vehicle(drone, min(0.1, config.still_timeout_s), config.coarse)
 
 
 def _resampler(K: Intrinsics | None, K_target: Intrinsics | None) -> Callable[[np.ndarray], np.ndarray]:

@@ -6,5 +6,5 @@ cd "$(dirname "$0")/.."
 OUT=${OUT:-data/train/kadfp_cpu}
 [ -f data/train/sim/simpairs.json ] || .venv/bin/rephoto sim pairs --out data/train/sim --pairs-per-viewpoint 6
 mkdir -p "$OUT"
-exec nice -n 19 .venv/bin/rephoto train kadfp --preset cpu --out "$OUT" \
-  --data data/train/sim ../shared/data/real/sacre_coeur --threads 1
+exec nice -n 10 .venv/bin/rephoto train kadfp --preset cpu --out "$OUT" \
+  --data data/train/sim ../shared/data/real/sacre_coeur --threads 2

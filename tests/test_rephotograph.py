@@ -5,67 +5,22 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from fake_drone import DT, KinematicDrone
 
 from rephoto import geometry as g
-from rephoto.errors import ConfigError, LinkError, LocalizationFailed
+from rephoto.errors import ConfigError, LocalizationFailed
 from rephoto.rephotograph import RephotoConfig, RephotoResult, TargetSpec, rephotograph
 from rephoto.stage1.calibration import calibrate_from_poses
 from rephoto.stage1.coarse import CoarseConfig
 from rephoto.stage2.interleaved import InterleavedConfig
 
-DT = 0.05  # vehicle seconds per telemetry read
 BIAS = (0.05, 0.12, 0.06)  # m, NED: a localization bias that Stage 1 cannot see
 K = g.Intrinsics(500.0, 500.0, 319.5, 239.5, 640, 480)
 
 
-class FakeDrone:
-    """Level quadrotor: body velocity follows the setpoint with a first-order lag; pitch gimbal."""
-
+class FakeDrone(KinematicDrone):
     def __init__(self, p, yaw, gimbal=0.0, lag_s=0.2):
-        self.p = np.array(p, float)
-        self.yaw, self.gimbal, self.t = float(yaw), float(gimbal), 0.0
-        self.v_ned = np.zeros(3)
-        self.cmd_body, self.cmd_rate = np.zeros(3), 0.0
-        self.lag = lag_s
-        self.wind = np.zeros(3)
-        self.hovers = self.setpoints = self.hover_attempts = 0
-        self.mode = "GUIDED"
-        self.fail_link = False
-
-    def _advance(self):
-        want = g.frd_to_ned(self.cmd_body, self.yaw)
-        self.v_ned += (want - self.v_ned) * min(1.0, DT / self.lag)
-        self.p += (self.v_ned + self.wind) * DT
-        self.yaw = float(g.wrap_angle(self.yaw + self.cmd_rate * DT))
-        self.t += DT
-
-    def telemetry(self):
-        self._advance()
-        return SimpleNamespace(time_s=self.t, position_ned=self.p.copy(), yaw=self.yaw, gimbal_pitch=self.gimbal,
-                               mode=self.mode)
-
-    def send_velocity_body(self, vx, vy, vz, yaw_rate=0.0):
-        if self.fail_link:
-            raise LinkError("no heartbeat from udp:127.0.0.1:14550 for 3 s (fake)")
-        self.cmd_body, self.cmd_rate = np.array([vx, vy, vz]), yaw_rate
-        self.setpoints += 1
-
-    def hover(self):
-        self.hover_attempts += 1
-        if self.fail_link:
-            raise LinkError("link down (fake)")
-        self.cmd_body, self.cmd_rate = np.zeros(3), 0.0
-        self.hovers += 1
-
-    def move_body(self, dx, dy, dz, dyaw=0.0, timeout_s=30.0):
-        self.p += g.frd_to_ned(np.array([dx, dy, dz], float), self.yaw)
-        self.v_ned[:] = 0.0
-
-    def set_gimbal_pitch(self, pitch, wait=True, timeout_s=5.0):
-        self.gimbal = float(np.clip(pitch, -math.pi / 2, math.radians(30)))
-
-    def camera_pose(self):
-        return g.camera_pose_from_vehicle(self.p, self.yaw, self.gimbal)
+        super().__init__(p, yaw, gimbal, lag_s)
 
 
 class FakeLocalizer:
@@ -134,10 +89,10 @@ def _config(**kw):
     return RephotoConfig(**base)
 
 
-def _setup(offset=(0.35, -0.3, 0.15), dyaw=0.08, seed=0, **loc_kw):
+def _setup(offset=(0.35, -0.3, 0.15), dyaw=0.08, seed=0, drone_cls=None, **loc_kw):
     target_p = np.array([2.0, 1.0, -1.5])
     target_pose = g.camera_pose_from_vehicle(target_p, 0.3, -0.1)
-    drone = FakeDrone(target_p + np.array(offset), 0.3 + dyaw, gimbal=-0.05)
+    drone = (drone_cls or FakeDrone)(target_p + np.array(offset), 0.3 + dyaw, gimbal=-0.05)
     calib = _calibration(drone)
     loc = FakeLocalizer(drone, **loc_kw)
     aligner = PointAligner(drone, target_pose, seed=seed)
@@ -273,8 +228,11 @@ def test_writes_the_flight_log(tmp_path):
     assert "/pose/estimated" in topics and "/log" in topics
 
 
-def test_kadfp_without_a_checkpoint_fails_before_flying():
+def test_kadfp_without_a_checkpoint_fails_before_flying(tmp_path, monkeypatch):
     from rephoto.errors import RephotoError
+    from rephoto.stage2.kadfp import checkpoint
+
+    monkeypatch.setattr(checkpoint, "SHIPPED", tmp_path / "none" / "kadfp.pt")  # a checkout without weights
 
     drone, loc, calib, _aligner, target = _setup()
     with pytest.raises(RephotoError, match="checkpoint"):
@@ -526,3 +484,42 @@ def test_a_final_photo_off_target_is_not_a_success():
                        aligner=aligner)
     assert not res.success and res.reason.startswith("final photo not aligned")
     assert res.decisions.count("recapture") == 1 and res.final_image is not None  # the last shot is kept
+
+
+class CoastingDrone(FakeDrone):
+    """Reports its velocity, which decays with the lag after a hover."""
+
+    def telemetry(self):
+        tel = super().telemetry()
+        tel.velocity_ned = self.v_ned.copy()
+        return tel
+
+
+def test_looks_and_the_final_still_wait_for_the_drone_to_come_to_rest():
+    from rephoto.rephotograph import _wait_still
+
+    cfg = RephotoConfig(still_speed_m_s=0.02, still_timeout_s=2.0)
+    drone = CoastingDrone((0, 0, -2), 0.0, lag_s=0.2)
+    drone.v_ned[:] = (0.3, 0.0, 0.0)
+    t0 = drone.t
+    assert _wait_still(drone, cfg)
+    assert np.linalg.norm(drone.v_ned) < 0.02 and 0.3 < drone.t - t0 < 2.0  # it waited, but not for the cap
+
+    slow = CoastingDrone((0, 0, -2), 0.0, lag_s=50.0)  # still coasting when the wait ends
+    slow.v_ned[:] = (0.3, 0.0, 0.0)
+    t0 = slow.t
+    assert not _wait_still(slow, cfg)
+    assert 2.0 <= slow.t - t0 < 2.5
+
+
+def test_the_final_photo_is_taken_at_rest():
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS, drone_cls=CoastingDrone)
+    speeds = []
+
+    def capture():
+        speeds.append(float(np.linalg.norm(drone.v_ned)))
+        return frame()
+
+    res = rephotograph(drone, frame, loc, calib, target, K, _config(), capture=capture, aligner=aligner)
+    assert res.success, res.reason
+    assert speeds and max(speeds) < RephotoConfig().still_speed_m_s

@@ -46,7 +46,7 @@ from rephoto.errors import ConfigError, RephotoError
 from rephoto.stage2.align import KeyFlowResult, align_images
 from rephoto.stage2.flowops import sample_flow
 from rephoto.stage2.imageio import read_rgb
-from rephoto.stage2.kadfp.checkpoint import TRAIN_HINT
+from rephoto.stage2.kadfp.checkpoint import TRAIN_HINT, default_checkpoint
 from rephoto.stage2.kadfp.data import strecha_pairs
 from rephoto.stage2.kadfp.simpairs import (
     SimPairConfig,
@@ -146,7 +146,7 @@ def _make(
     if name == "zero":
         return ZeroFlow()
     if name in KADFP_VARIANTS:
-        ckpt = checkpoints.get(name)
+        ckpt = checkpoints.get(name) or (default_checkpoint() if name == "kadfp" else None)
         if ckpt is None or not Path(ckpt).is_file():
             return f"skipped: no checkpoint (train with `{TRAIN_HINT}`)"
         try:

@@ -146,7 +146,7 @@ def intrinsics_from_colmap(camera: pycolmap.Camera) -> Intrinsics:
                       int(camera.width), int(camera.height))
 
 
-def root_sift(descriptors: np.ndarray) -> np.ndarray:
+def unit_descriptors(descriptors: np.ndarray) -> np.ndarray:
     """N×128 uint8 COLMAP descriptors -> N×128 float32 unit vectors (already L1-root in COLMAP)."""
     d = descriptors.astype(np.float32)
     n = np.linalg.norm(d, axis=1, keepdims=True)

@@ -31,7 +31,7 @@ from rephoto.stage1.features import (
     extract,
     intrinsics_from_colmap,
     read_image_rgb,
-    root_sift,
+    unit_descriptors,
 )
 from rephoto.stage1.mapping import INDEX_FILE, RETRIEVAL_FILE
 from rephoto.stage1.matching import MatchConfig, match_descriptors
@@ -213,13 +213,13 @@ class Localizer:
         retrieved = [n for n, _ in self.retrieval.query(f.descriptors, c.top_k)]
         stage["retrieve"] = time.monotonic() - t
         t = time.monotonic()
-        qd = root_sift(f.descriptors)
+        qd = unit_descriptors(f.descriptors)
         pairs = []
         for n in retrieved:
             sl = self._slices.get(n)
             if sl is None or sl.stop - sl.start < 2:
                 continue
-            m = match_descriptors(qd, root_sift(self.obs_desc[sl]), c.match)
+            m = match_descriptors(qd, unit_descriptors(self.obs_desc[sl]), c.match)
             if len(m):
                 pairs.append(np.stack([m[:, 0], self.obs_point[sl][m[:, 1]]], axis=1))
         stage["match"] = time.monotonic() - t

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from rephoto.errors import InputFileError
-from rephoto.stage1.features import root_sift
+from rephoto.stage1.features import unit_descriptors
 
 logger = logging.getLogger(__name__)
 
@@ -94,7 +94,7 @@ class RetrievalIndex:
             d = descriptors[n]
             if len(d) > config.sample_per_image:
                 d = d[rng.choice(len(d), config.sample_per_image, replace=False)]
-            samples.append(root_sift(d))
+            samples.append(unit_descriptors(d))
         X = np.concatenate(samples) if samples else np.zeros((0, 128), np.float32)
         if len(X) > config.max_samples:
             X = X[rng.choice(len(X), config.max_samples, replace=False)]
@@ -102,14 +102,14 @@ class RetrievalIndex:
         if len(X) < k:
             raise InputFileError("retrieval index: the map images have too few features to learn a vocabulary")
         words = kmeans(X, k, config.kmeans_iters, config.seed)
-        vectors = np.stack([_vlad(root_sift(descriptors[n]), words) for n in names]) if names else \
+        vectors = np.stack([_vlad(unit_descriptors(descriptors[n]), words) for n in names]) if names else \
             np.zeros((0, words.size), np.float32)
         logger.info("retrieval index: %d images, %d visual words", len(names), k)
         return cls(words, vectors, names)
 
     def describe(self, descriptors: np.ndarray) -> np.ndarray:
         """N×128 uint8 descriptors of one image -> its global VLAD vector."""
-        return _vlad(root_sift(descriptors), self.words)
+        return _vlad(unit_descriptors(descriptors), self.words)
 
     def query(self, descriptors: np.ndarray, k: int) -> list[tuple[str, float]]:
         """Top-k map images (name, cosine similarity), best first."""

@@ -54,7 +54,7 @@ class PoseControlConfig:
     # ``patience`` looks below θ without a new best E_kpa
     tol_m: float = 0.01
     tol_angle: float = math.radians(0.1)
-    fine_frac: float = 0.4
+    fine_frac: float = 0.2
     patience: int = 3
     # fly each step as a position setpoint (reported position + the body-frame step, heading + the yaw
     # step) held for ``step_s``, when the drone takes position setpoints: exact for small steps, where a

@@ -5,6 +5,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from fake_drone import KinematicDrone as FakeDrone
 from scipy.spatial.transform import Rotation
 
 from rephoto import geometry as g
@@ -12,54 +13,6 @@ from rephoto.errors import ConfigError, LocalizationFailed
 from rephoto.stage1.calibrate_flight import calibrate_in_flight
 from rephoto.stage1.calibration import calibrate_from_poses, load_calibration
 from rephoto.stage1.coarse import CoarseConfig, body_velocity, drone_state, fly_coarse
-
-DT = 0.05  # vehicle seconds per telemetry read
-
-
-class FakeDrone:
-    """Level quadrotor: body velocity follows the setpoint with a first-order lag; pitch gimbal."""
-
-    def __init__(self, p, yaw, gimbal=0.0, lag_s=0.3, wind_ned=(0.0, 0.0, 0.0)):
-        self.p = np.array(p, float)
-        self.yaw, self.gimbal, self.t = float(yaw), float(gimbal), 0.0
-        self.v_ned = np.zeros(3)
-        self.cmd_body, self.cmd_rate = np.zeros(3), 0.0
-        self.lag, self.wind = lag_s, np.array(wind_ned, float)
-        self.moves, self.hovers, self.setpoints = [], 0, 0
-        self.mode, self.rtl_at = "GUIDED", math.inf
-
-    def _advance(self):
-        want = g.frd_to_ned(self.cmd_body, self.yaw)
-        self.v_ned += (want - self.v_ned) * min(1.0, DT / self.lag)
-        self.p += (self.v_ned + self.wind) * DT
-        self.yaw = float(g.wrap_angle(self.yaw + self.cmd_rate * DT))
-        self.t += DT
-
-    def telemetry(self):
-        self._advance()
-        if self.t >= self.rtl_at:
-            self.mode = "RTL"
-        return SimpleNamespace(time_s=self.t, position_ned=self.p.copy(), yaw=self.yaw, gimbal_pitch=self.gimbal,
-                               mode=self.mode)
-
-    def send_velocity_body(self, vx, vy, vz, yaw_rate=0.0):
-        self.cmd_body, self.cmd_rate = np.array([vx, vy, vz]), yaw_rate
-        self.setpoints += 1
-
-    def hover(self):
-        self.cmd_body, self.cmd_rate = np.zeros(3), 0.0
-        self.hovers += 1
-
-    def move_body(self, dx, dy, dz, dyaw=0.0, timeout_s=30.0):
-        self.moves.append((dx, dy, dz))
-        self.p += g.frd_to_ned(np.array([dx, dy, dz], float), self.yaw)
-        self.v_ned[:] = 0.0
-
-    def set_gimbal_pitch(self, pitch, wait=True, timeout_s=5.0):
-        self.gimbal = float(np.clip(pitch, -math.pi / 2, math.radians(30)))
-
-    def camera_pose_ned(self):
-        return g.camera_pose_from_vehicle(self.p, self.yaw, self.gimbal)
 
 
 class FakeLocalizer:
@@ -81,7 +34,7 @@ class FakeLocalizer:
         self.calls += 1
         if self.fail(self.calls):
             raise LocalizationFailed("only 3 inliers (fake)")
-        pose = self.drone.camera_pose_ned()
+        pose = self.drone.camera_pose()
         if self.noise:
             pose = g.Pose.from_center(pose.R, pose.center + self.rng.normal(0, self.noise, 3))
         return SimpleNamespace(pose=self.to_sfm(pose), confidence=0.9, num_inliers=200)
@@ -119,7 +72,7 @@ def test_body_velocity_turns_frame_velocity_into_the_body():
 
 def test_drone_state_of_the_calibration_origin_is_zero():
     drone, loc, calib, _ = _setup()
-    s = drone_state(calib, loc.to_sfm(drone.camera_pose_ned()))
+    s = drone_state(calib, loc.to_sfm(drone.camera_pose()))
     assert max(abs(s["x"]), abs(s["y"]), abs(s["z"]), abs(s["yaw"])) < 1e-9
     assert s["pitch"] == pytest.approx(-0.05, abs=1e-9)
 
@@ -130,7 +83,7 @@ def test_converges_to_the_target_on_a_kinematic_model(seed):
     res = fly(drone, loc, calib, target_ned, max_iterations=40, poll_wall_s=0)
     assert res.success, res.reason
     assert "within tolerance" in res.reason
-    dist, ang = g.pose_error(drone.camera_pose_ned(), target_ned)
+    dist, ang = g.pose_error(drone.camera_pose(), target_ned)
     assert dist < 0.15 and ang < math.radians(2.5), (dist, math.degrees(ang))
     assert res.iterations < 40 and len(res.history) == res.iterations
     assert drone.setpoints > 0 and drone.hovers > 0

@@ -48,7 +48,10 @@ def test_overlay_colours(photo: np.ndarray) -> None:
     assert not (ov[20, 130:140] == (0, 255, 0)).all()
 
 
-def test_bad_inputs(tmp_path: Path, photo: np.ndarray) -> None:
+def test_bad_inputs(tmp_path: Path, photo: np.ndarray, monkeypatch) -> None:
+    from rephoto.stage2.kadfp import checkpoint
+
+    monkeypatch.setattr(checkpoint, "SHIPPED", tmp_path / "none" / "kadfp.pt")  # a checkout without weights
     t = _write(tmp_path / "t.png", photo)
     (tmp_path / "empty.png").write_bytes(b"")
     (tmp_path / "junk.png").write_bytes(b"this is not an image")

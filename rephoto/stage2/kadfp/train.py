@@ -93,11 +93,19 @@ PRESETS: dict[str, TrainConfig] = {
     ),
     # The shipped CPU-inference model; train it on a GPU (one CPU thread does ~23 s per step).
     "small": TrainConfig(),
-    # The same model trained where no GPU is lent: 160×224 crops, batch 2, ~1.5–2.5 s per step on one
-    # CPU thread, checkpoints every 50 steps so a run cut short resumes in the next session.
+    # The same model trained where no GPU is lent. Sized to what fits a session on 2 cores: 144×192
+    # crops, batch 2, ~1.5 s per step on two threads. The warps are the motion Stage 2 sees after
+    # Stage 1 (≤ ~10 px at the 320-px inference size), not RAFT's large chairs-like motion, which
+    # 2500 CPU steps cannot learn (a 1000-step run of the default warps ended at zero flow's EPE).
     "cpu": TrainConfig(
-        data=DataConfig(crop_hw=(160, 224), max_keypoints=128, sift=SiftConfig(max_keypoints=256)),
-        steps=1000,
+        data=DataConfig(
+            crop_hw=(144, 192),
+            max_keypoints=128,
+            warp=WarpConfig(max_rotation=0.08, scale_range=(0.92, 1.08), max_aniso=0.04, max_shear=0.04,
+                            max_shift=0.05, tps_jitter=0.03),
+            sift=SiftConfig(max_keypoints=256),
+        ),
+        steps=2500,
         batch_size=2,
         warmup=100,
         ckpt_every=50,
