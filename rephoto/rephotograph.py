@@ -33,7 +33,8 @@
    - ``stuck``, too many looks without key flow, localization lost, E_kpa growing far past its best
      (wind pushing the drone off), a LinkError / CameraError, the vehicle leaving its flight mode, or
      a spent budget: hover and return ``success=False`` with the reason.
-3. The final image (a fresh still) is aligned once more: ``final_key_flow`` and ``e_kpa_final``.
+3. The final image: the look that stopped the loop (``look_is_final``, looks being stills), or a fresh
+   still aligned once more: ``final_key_flow`` and ``e_kpa_final``.
 
 **Zoom (paper Fig. 8).** When the target photo was taken with other intrinsics (``TargetSpec.K``)
 than the drone camera's ``K``, every frame is resampled onto the target's intrinsics (a pure-intrinsics
@@ -119,8 +120,11 @@ class RephotoConfig:
     stall_gain: float = 0.05
     max_stalls: int = 3
     capture_timeout_s: float = 30.0
-    # the final photo is judged too: when its own E_kpa is not below θ (the drone drifted between the
-    # last look and the shot), the loop goes on, at most this many times, before it fails
+    # looks are stills (the default camera source): the look that meets the stop rule is the final photo,
+    # so no drift comes between the judged view and the archived one. False: capture a fresh still
+    # (``capture``) when the loop stops, e.g. when looks come from a video stream; that photo is judged
+    # too, and when its own E_kpa is not below θ the loop goes on, at most ``max_recaptures`` times
+    look_is_final: bool = True
     max_recaptures: int = 2
     max_pnp_failures: int = 5  # 6dof: looks in a row without a PnP pose before giving up
     # Stage 2 settles with a position setpoint at the reported position (brake and hold there) instead of
@@ -470,6 +474,11 @@ def rephotograph(
                             config.stall_iterations)
                 d = replace(d, kind="rotate", reason=f"no progress in {config.stall_iterations} looks")
                 decisions[-1] = "rotate"
+            if d.kind == "done" and config.look_is_final:
+                final_image, final_kf, e_final = frame, kf.astype(np.float32), err
+                if log is not None:
+                    log.e_kpa(e_final, it, "final")
+                return finish(True, d.reason)
             if d.kind == "done":
                 _wait_still(drone, config)
                 final_image = resample(raw_capture())

@@ -222,8 +222,8 @@ def test_writes_the_flight_log(tmp_path):
         res = run(drone, loc, calib, aligner, target, log=log)
     assert res.success, res.reason
     topics = summarize(tmp_path / "t.mcap")["topics"]
-    assert topics["/e_kpa"]["messages"] == res.iterations + 1  # every look and the final still
-    assert topics["/camera/image"]["messages"] == res.iterations + 1
+    assert topics["/e_kpa"]["messages"] == res.iterations + 1  # every look, and the final photo's
+    assert topics["/camera/image"]["messages"] == res.iterations  # the final photo is the last look
     assert topics["/command"]["messages"] >= res.decisions.count("translate")
     assert "/pose/estimated" in topics and "/log" in topics
 
@@ -469,7 +469,8 @@ def test_a_final_photo_off_target_is_not_a_success():
         shots.append(drone.p.copy())
         return frame()
 
-    res = rephotograph(drone, frame, loc, calib, target, K, _config(), capture=drifting_capture, aligner=aligner)
+    res = rephotograph(drone, frame, loc, calib, target, K, _config(look_is_final=False), capture=drifting_capture,
+                       aligner=aligner)
     assert res.success, res.reason
     assert len(shots) == 2 and "recapture" in res.decisions and res.decisions[-1] == "done"
     assert res.e_kpa_final < 3.0
@@ -480,7 +481,8 @@ def test_a_final_photo_off_target_is_not_a_success():
         drone.p = drone.p + np.array([0.0, 0.2, 0.0])
         return frame()
 
-    res = rephotograph(drone, frame, loc, calib, target, K, _config(max_recaptures=1), capture=always_drifting,
+    res = rephotograph(drone, frame, loc, calib, target, K, _config(max_recaptures=1, look_is_final=False),
+                       capture=always_drifting,
                        aligner=aligner)
     assert not res.success and res.reason.startswith("final photo not aligned")
     assert res.decisions.count("recapture") == 1 and res.final_image is not None  # the last shot is kept
@@ -520,6 +522,24 @@ def test_the_final_photo_is_taken_at_rest():
         speeds.append(float(np.linalg.norm(drone.v_ned)))
         return frame()
 
-    res = rephotograph(drone, frame, loc, calib, target, K, _config(), capture=capture, aligner=aligner)
+    res = rephotograph(drone, frame, loc, calib, target, K, _config(look_is_final=False), capture=capture,
+                       aligner=aligner)
     assert res.success, res.reason
     assert speeds and max(speeds) < RephotoConfig().still_speed_m_s
+
+
+def test_the_look_that_stops_the_loop_is_the_final_photo():
+    drone, loc, calib, aligner, target = _setup(bias_m=BIAS)
+    looks = []
+
+    def look():
+        looks.append(np.full((480, 640, 3), len(looks), np.uint8))  # each still tells which it was
+        return looks[-1]
+
+    def never():
+        raise AssertionError("no second capture when the look is the final photo")
+
+    res = rephotograph(drone, look, loc, calib, target, K, _config(), capture=never, aligner=aligner)
+    assert res.success, res.reason
+    assert res.final_image is looks[-1]
+    assert res.e_kpa_final == res.e_kpa_history[-1] and len(res.final_key_flow) > 0

@@ -12,7 +12,8 @@ Per site (``indoor``, ``yard``, ``campus``):
    from a random pose near its viewpoint (put there with the truth channel's teleport; that is set-up,
    not pipeline) and runs ``rephotograph()`` once per flying mode from the same start.
 4. **Scoring** with the truth channel: the true camera pose at the Stage 1 -> Stage 2 handover
-   (``on_stage1``) and at the end, against the target still's true pose.
+   (``on_stage1``) and where the final photo was taken (the true pose read as each still arrives),
+   against the target still's true pose.
 
 Modes: ``stage1`` (Stage 1 alone: the numbers at the handover of the ``full`` flight, or of the first
 flying mode run; E_kpa is the first Stage 2 look, taken there), ``full`` (the paper's method: the
@@ -344,7 +345,14 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
         drone.set_mode("GUIDED")
         drone.arm()
         drone.takeoff(config.takeoff_m, wait=True, timeout_s=60)
-        source = still_source(drone)
+        still = still_source(drone)
+        shot_poses: list[Any] = []
+
+        def source() -> np.ndarray:  # every still, with the true camera pose it was taken from
+            rgb = still()
+            shot_poses.append(truth.camera_pose())
+            return rgb
+
         if calib is None:
             p, yaw, pitch = _start_pose(site, targets[0].viewpoint, rng, config, survey_cfg, tris, True)
             truth.teleport(p, yaw, pitch)
@@ -377,9 +385,11 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                     _h["flight_s"] = drone.telemetry().time_s - _t0
                     _h["coarse"] = coarse
 
+                shot_poses.clear()
                 res = rephotograph(drone, source, loc, calib, spec, K, rc, aligner=aligners[mode],
-                                   on_stage1=at_handover)
-                final_true = truth.camera_pose()
+                                   on_stage1=at_handover, capture=source)
+                # scored where the final photo was taken (the last still), else where the drone ended
+                final_true = shot_poses[-1] if res.final_image is not None and shot_poses else truth.camera_pose()
                 d, a = geometry.pose_error(final_true, tg.true_pose)
                 e_final = res.e_kpa_final if math.isfinite(res.e_kpa_final) else _last_finite(res.e_kpa_history)
                 final_path = ""

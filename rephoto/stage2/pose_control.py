@@ -54,8 +54,8 @@ class PoseControlConfig:
     # ``patience`` looks below θ without a new best E_kpa
     tol_m: float = 0.01
     tol_angle: float = math.radians(0.1)
-    fine_frac: float = 0.2
-    patience: int = 3
+    fine_frac: float = 0.3
+    patience: int = 5
     # fly each step as a position setpoint (reported position + the body-frame step, heading + the yaw
     # step) held for ``step_s``, when the drone takes position setpoints: exact for small steps, where a
     # velocity held for one second covers only part of the way (acceleration limits, braking)
