@@ -248,10 +248,20 @@ def cmd_train_kadfp(args: argparse.Namespace) -> int:
 
 
 def cmd_train_export(args: argparse.Namespace) -> int:
-    from rephoto.stage2.kadfp.checkpoint import export_weights
+    from rephoto.stage2.kadfp.checkpoint import export_weights, load_model
+    from rephoto.stage2.kadfp.model import count_parameters
+    from rephoto.stage2.kadfp.provenance import loss_summary, training_markdown
 
-    out = export_weights(Path(args.checkpoint), Path(args.out), command=args.command or "")
-    print(f"inference weights: {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    src = Path(args.checkpoint)
+    model, blob = load_model(src)
+    record = {"command": args.command or "", "data": list(args.data), "preset": args.preset or "",
+              "wall": args.wall or "", "machine": args.machine or "", "note": args.note or "",
+              "parameters": count_parameters(model), "loss": loss_summary(src.parent / "loss_log.jsonl")}
+    out = export_weights(src, Path(args.out), training=record)
+    record["size_mb"] = round(out.stat().st_size / 1e6, 2)
+    md = out.with_name("TRAINING.md")
+    md.write_text(training_markdown(record))
+    print(f"inference weights: {out} ({record['size_mb']} MB, step {blob.get('step')}); how: {md}")
     return 0
 
 
@@ -525,6 +535,11 @@ def build_parser() -> argparse.ArgumentParser:
     te.add_argument("checkpoint")
     te.add_argument("--out", required=True)
     te.add_argument("--command", default=None, help="the training command, recorded in the weights")
+    te.add_argument("--data", nargs="*", default=[], help="the training data folders, recorded")
+    te.add_argument("--preset", default=None, help="the training preset, recorded")
+    te.add_argument("--wall", default=None, help="the wall-clock time of the training, recorded")
+    te.add_argument("--machine", default=None, help="where it was trained, recorded")
+    te.add_argument("--note", default=None, help="a remark for TRAINING.md")
 
     mission = sub.add_parser("mission", help="patrol missions").add_subparsers(dest="mission_command", required=True)
     mv = add(mission, "validate", cmd_mission_validate, "check mission files (schema, names, files)")

@@ -45,6 +45,16 @@ def test_tiny_training_and_exact_resume(tmp_path: Path, photo_dir: Path) -> None
     assert out.stat().st_size < b.stat().st_size
     for k in blob_b["model"]:
         assert torch.equal(shipped["model"][k], blob_b["model"][k]), k
+    # the CLI export also writes TRAINING.md from the loss log beside the checkpoint
+    from rephoto.cli import main
+
+    cmd = "rephoto train kadfp --preset tiny --out b"
+    assert main(["train", "export", str(b), "--out", str(tmp_path / "cli" / "kadfp.pt"), "--command", cmd,
+                 "--data", str(photo_dir), "--preset", "tiny", "--wall", "3 s"]) == 0
+    md = (tmp_path / "cli" / "TRAINING.md").read_text()
+    assert f"`{cmd}`" in md and "**Steps:** 2" in md and "3 s" in md and str(photo_dir) in md
+    rec = read_checkpoint(tmp_path / "cli" / "kadfp.pt")["extra"]["training"]
+    assert rec["loss"]["steps"] == 2 and rec["loss"]["last"]["bit"] > 0 and rec["parameters"] > 1000
     # a different config in the same folder is refused, not silently mixed
     other = dataclasses.replace(PRESETS["tiny"], lr=1e-3)
     with pytest.raises(ConfigError, match="different config"):
