@@ -241,7 +241,7 @@ def cmd_train_kadfp(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     ckpt = train.train(
         args.preset, Path(args.out), data_dirs=[Path(d) for d in args.data], resume=not args.no_resume,
-        max_steps=args.max_steps,
+        max_steps=args.max_steps, init=Path(args.init) if args.init else None,
     )
     print(f"checkpoint: {ckpt}")
     return 0
@@ -531,6 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
     tk.add_argument("--max-steps", type=int, default=None)
     tk.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     tk.add_argument("--no-resume", action="store_true")
+    tk.add_argument("--init", default=None, help="start from this checkpoint's weights (a new run; same model)")
     te = add(train, "export", cmd_train_export, "strip a training checkpoint to inference weights")
     te.add_argument("checkpoint")
     te.add_argument("--out", required=True)

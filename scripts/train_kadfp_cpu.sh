@@ -1,10 +1,14 @@
 #!/bin/bash
-# Train the KADFP `cpu` preset where no GPU is lent; rerun to resume from the last checkpoint (every 50 steps).
-# Data: simulator pairs (rendered once) plus the Sacre Coeur photos (Strecha is kept out: it is a benchmark).
+# Train the shipped KADFP where no GPU is lent, in two runs (see the `cpu-warmup` and `cpu` presets);
+# rerun to resume either from its last checkpoint (every 50 steps).
+# Data: simulator renders and pairs (made once) plus the Sacre Coeur photos (Strecha is kept out: it is a benchmark).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-data/train/kadfp_cpu}
+THREADS=${THREADS:-2}
 [ -f data/train/sim/simpairs.json ] || .venv/bin/rephoto sim pairs --out data/train/sim --pairs-per-viewpoint 6
 mkdir -p "$OUT"
-exec nice -n 10 .venv/bin/rephoto train kadfp --preset cpu --out "$OUT" \
-  --data data/train/sim ../shared/data/real/sacre_coeur --threads 2
+nice -n 10 .venv/bin/rephoto train kadfp --preset cpu-warmup --out "$OUT/warmup" \
+  --data data/train/sim/images ../shared/data/real/sacre_coeur --threads "$THREADS"
+nice -n 10 .venv/bin/rephoto train kadfp --preset cpu --out "$OUT/main" --init "$OUT/warmup/checkpoint.pt" \
+  --data data/train/sim ../shared/data/real/sacre_coeur --threads "$THREADS"

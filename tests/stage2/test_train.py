@@ -121,3 +121,18 @@ def test_tiny_model_fits_one_batch(photo_dir: Path) -> None:
         opt.step()
         losses.append(parts["total"])
     assert losses[-1] < 0.75 * losses[0]
+
+
+def test_a_new_run_can_start_from_another_checkpoint(tmp_path: Path, photo_dir: Path) -> None:
+    from rephoto.stage2.kadfp.checkpoint import CheckpointError
+
+    a = train("tiny", tmp_path / "a", data_dirs=[photo_dir], progress=False)
+    b = train("tiny", tmp_path / "b", data_dirs=[photo_dir], progress=False, init=a)
+    c = train("tiny", tmp_path / "c", data_dirs=[photo_dir], progress=False)  # the same run from scratch
+    wa, wb, wc = (read_checkpoint(p) for p in (a, b, c))
+    assert wb["step"] == 2 and wb["extra"]["init"] == str(a)
+    assert any(not torch.equal(wb["model"][k], wc["model"][k]) for k in wb["model"])  # it did start elsewhere
+    assert any(not torch.equal(wb["model"][k], wa["model"][k]) for k in wb["model"])  # and trained on
+    bigger = dataclasses.replace(PRESETS["tiny"], model=PRESETS["cpu"].model)
+    with pytest.raises(CheckpointError, match="different model config"):
+        train(bigger, tmp_path / "d", data_dirs=[photo_dir], progress=False, init=a)

@@ -23,7 +23,8 @@ from torch.utils.data import DataLoader, Dataset, default_collate
 from tqdm import tqdm
 
 from rephoto.errors import ConfigError
-from rephoto.stage2.kadfp.checkpoint import read_checkpoint, save_checkpoint
+from rephoto.stage2.kadfp.augment import PhotometricConfig
+from rephoto.stage2.kadfp.checkpoint import load_model, read_checkpoint, save_checkpoint
 from rephoto.stage2.kadfp.config import MODEL_PRESETS, ModelConfig, config_from_dict
 from rephoto.stage2.kadfp.data import (
     DataConfig,
@@ -75,6 +76,10 @@ class TrainConfig:
         return config_from_dict(cls, d, "TrainConfig")
 
 
+# Stage 2's residual motion after Stage 1: small rotations, scales and shifts.
+_STAGE2_MOTION = WarpConfig(max_rotation=0.08, scale_range=(0.92, 1.08), max_aniso=0.04, max_shear=0.04,
+                            max_shift=0.05, tps_jitter=0.03)
+
 PRESETS: dict[str, TrainConfig] = {
     # The smoke test: CPU, 2 steps, 64×64 crops, a model of ~0.2 M parameters.
     "tiny": TrainConfig(
@@ -93,21 +98,28 @@ PRESETS: dict[str, TrainConfig] = {
     ),
     # The shipped CPU-inference model; train it on a GPU (one CPU thread does ~23 s per step).
     "small": TrainConfig(),
-    # The same model trained where no GPU is lent. Sized to what fits a session on 2 cores: 144×192
-    # crops, batch 2, ~1.5 s per step on two threads. The warps are the motion Stage 2 sees after
-    # Stage 1 (≤ ~10 px at the 320-px inference size), not RAFT's large chairs-like motion, which
-    # 2500 CPU steps cannot learn (a 1000-step run of the default warps ended at zero flow's EPE).
-    "cpu": TrainConfig(
-        data=DataConfig(
-            crop_hw=(144, 192),
-            max_keypoints=128,
-            warp=WarpConfig(max_rotation=0.08, scale_range=(0.92, 1.08), max_aniso=0.04, max_shear=0.04,
-                            max_shift=0.05, tps_jitter=0.03),
-            sift=SiftConfig(max_keypoints=256),
-        ),
-        steps=2500,
+    # The same model trained where no GPU is lent, in two runs sized to a session on 2 cores. The
+    # warps are the motion Stage 2 sees after Stage 1 (≤ ~10 px at the 320-px inference size), not
+    # RAFT's large chairs-like motion. From scratch, photometric changes and the SED term together
+    # kept a CPU run at zero flow's EPE for 300 steps, so ``cpu-warmup`` first learns plain warps
+    # (no lighting change, no SED; ~1 s per step) and ``cpu`` goes on from it (``--init``) with
+    # everything: lighting changes, posed pairs and SED (~2 s per step).
+    "cpu-warmup": TrainConfig(
+        data=DataConfig(crop_hw=(128, 160), max_keypoints=128, warp=_STAGE2_MOTION,
+                        photometric=PhotometricConfig(p_apply=0.0), sift=SiftConfig(max_keypoints=256)),
+        loss=LossConfig(w_sed=0.0),
+        steps=600,
         batch_size=2,
-        warmup=100,
+        warmup=50,
+        ckpt_every=50,
+        amp=False,
+    ),
+    "cpu": TrainConfig(
+        data=DataConfig(crop_hw=(144, 192), max_keypoints=128, warp=_STAGE2_MOTION,
+                        sift=SiftConfig(max_keypoints=256)),
+        steps=1200,
+        batch_size=2,
+        warmup=50,
         ckpt_every=50,
         amp=False,
     ),
@@ -255,10 +267,13 @@ def train(
     resume: bool = True,
     max_steps: int | None = None,
     progress: bool = True,
+    init: str | Path | None = None,
 ) -> Path:
     """Train (or resume training) KADFP; returns the path of the latest checkpoint.
 
     ``max_steps`` stops early at that global step (the LR schedule still follows ``cfg.steps``).
+    ``init``: start a new run from that checkpoint's weights (same model config; a fresh optimizer
+    and step 0); ignored when resuming.
     """
     cfg = resolve_config(preset_or_config)
     out = Path(out_dir)
@@ -282,8 +297,13 @@ def train(
             torch.set_rng_state(blob["extra"]["torch_rng"])
         _truncate_log(log_path, step)
         log.info("resuming %s at step %d", ckpt_path, step)
-    elif log_path.exists():
-        log_path.unlink()
+    else:
+        if log_path.exists():
+            log_path.unlink()
+        if init is not None:
+            start, _ = load_model(init, cfg.model)
+            model.load_state_dict(start.state_dict())
+            log.info("starting from the weights of %s", init)
     (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     log.info("KADFP %s encoder, %d parameters, on %s", cfg.model.encoder.value, count_parameters(model), device)
     if step >= end:
@@ -302,7 +322,7 @@ def train(
     )
 
     def save(at: int) -> None:
-        extra = {"torch_rng": torch.get_rng_state()}
+        extra = {"torch_rng": torch.get_rng_state(), "init": str(init) if init is not None else None}
         save_checkpoint(ckpt_path, model, cfg.model, step=at, optimizer=opt, train_config=cfg.to_dict(), extra=extra)
 
     model.train()
