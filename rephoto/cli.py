@@ -209,6 +209,11 @@ def cmd_bench_localize(args: argparse.Namespace) -> int:
             sim_cfg = replace(sim_cfg, queries_per_lighting=args.queries)
         if args.flight_speedup:
             sim_cfg = replace(sim_cfg, flight_speedup=args.flight_speedup)
+        if args.survey:
+            from rephoto.stage1.survey import SURVEY_PRESETS
+
+            sim_cfg = replace(sim_cfg, survey=replace(SURVEY_PRESETS[args.survey], viewpoints=sim_cfg.survey.viewpoints,
+                                                      max_viewpoints=sim_cfg.survey.max_viewpoints))
         print(markdown_table(localize_sim.run_sim(Path(args.out), args.sites, quick=args.quick, work_dir=work,
                                                   config=sim_cfg)))
         print(f"results in {args.out}/localize_sim.json and .md")
@@ -571,6 +576,8 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--work", default=None,
                     help="--sim work folder, kept: a rerun reuses the site maps built there")
     bl.add_argument("--queries", type=int, default=None, help="--sim queries per lighting")
+    bl.add_argument("--survey", choices=("default", "dense"), default=None,
+                    help="--sim map survey plan (dense: ~1.5× the images of default)")
     bl.add_argument("--flight-speedup", type=float, default=None, help="--sim flights' simulator speedup")
     bl.add_argument("--out", default="reports/bench")
 

@@ -456,6 +456,10 @@ def run_sim(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = 
         command += f" --queries {config.queries_per_lighting}"
     if config.flight_speedup != base.flight_speedup:
         command += f" --flight-speedup {config.flight_speedup:g}"
+    for name, plan in SURVEY_PRESETS.items():
+        if name != "default" and replace(plan, viewpoints=base.survey.viewpoints,
+                                         max_viewpoints=base.survey.max_viewpoints) == config.survey:
+            command += f" --survey {name}"
     write_results("localize_sim", command, rows, out_dir, columns=COLUMNS,
                   extra={"flights": flights, "total_s": time.monotonic() - t0,
                          "map_source": _SOURCES[config.map_source]})

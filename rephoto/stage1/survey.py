@@ -95,6 +95,9 @@ SURVEY_PRESETS: dict[str, SurveyConfig] = {
     "tiny": SurveyConfig(max_viewpoints=1),
     # every viewpoint, 4 × 3 × 2 = 24 shots each: ~150–190 stills after the clearance checks
     "default": SurveyConfig(height_frac=(-0.3, 0.0, 0.3), standoff_frac=(0.0, 0.6)),
+    # 6 × 3 × 2 = 36 shots each: ~1.5× the default (the ~300-image maps of the localization timing target)
+    "dense": SurveyConfig(lateral_frac=(-0.45, -0.27, -0.09, 0.09, 0.27, 0.45), height_frac=(-0.3, 0.0, 0.3),
+                          standoff_frac=(0.0, 0.6)),
 }
 
 
