@@ -244,8 +244,17 @@ def cmd_train_kadfp(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    from dataclasses import replace
+
+    from rephoto.stage2.kadfp.config import EncoderKind
+
+    cfg = train.resolve_config(args.preset)
+    if args.encoder:  # the Table II ablations: RAFT's CNN encoder, no keypoints loss
+        cfg = replace(cfg, model=replace(cfg.model, encoder=EncoderKind(args.encoder)))
+    if args.no_kp_loss:
+        cfg = replace(cfg, loss=replace(cfg.loss, alpha_kp=0.0))
     ckpt = train.train(
-        args.preset, Path(args.out), data_dirs=[Path(d) for d in args.data], resume=not args.no_resume,
+        cfg, Path(args.out), data_dirs=[Path(d) for d in args.data], resume=not args.no_resume,
         max_steps=args.max_steps, init=Path(args.init) if args.init else None,
     )
     print(f"checkpoint: {ckpt}")
@@ -536,6 +545,8 @@ def build_parser() -> argparse.ArgumentParser:
     tk.add_argument("--max-steps", type=int, default=None)
     tk.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     tk.add_argument("--no-resume", action="store_true")
+    tk.add_argument("--encoder", choices=("twins", "cnn"), default=None, help="override the preset's feature encoder")
+    tk.add_argument("--no-kp-loss", action="store_true", help="train without the keypoints loss (α = 0)")
     tk.add_argument("--init", default=None, help="start from this checkpoint's weights (a new run; same model)")
     te = add(train, "export", cmd_train_export, "strip a training checkpoint to inference weights")
     te.add_argument("checkpoint")

@@ -136,3 +136,16 @@ def test_a_new_run_can_start_from_another_checkpoint(tmp_path: Path, photo_dir: 
     bigger = dataclasses.replace(PRESETS["tiny"], model=PRESETS["cpu"].model)
     with pytest.raises(CheckpointError, match="different model config"):
         train(bigger, tmp_path / "d", data_dirs=[photo_dir], progress=False, init=a)
+
+
+def test_cli_trains_the_table_ii_ablations(tmp_path: Path, photo_dir: Path) -> None:
+    from rephoto.cli import main
+
+    for flags, name in ((["--encoder", "cnn"], "cnn"), (["--no-kp-loss"], "nokp")):
+        assert main(["train", "kadfp", "--preset", "tiny", "--out", str(tmp_path / name), "--data", str(photo_dir),
+                     *flags]) == 0
+    cnn, nokp = (TrainConfig.from_dict(read_checkpoint(tmp_path / n / "checkpoint.pt")["train_config"])
+                 for n in ("cnn", "nokp"))
+    assert cnn.model.encoder == "cnn" and cnn.loss.alpha_kp == PRESETS["tiny"].loss.alpha_kp
+    assert nokp.loss.alpha_kp == 0.0 and nokp.model.encoder == PRESETS["tiny"].model.encoder
+    assert all(json.loads(ln)["kp"] >= 0 for ln in (tmp_path / "nokp" / "loss_log.jsonl").read_text().splitlines())
