@@ -117,7 +117,7 @@ PRESETS: dict[str, TrainConfig] = {
     "cpu": TrainConfig(
         data=DataConfig(crop_hw=(144, 192), max_keypoints=128, warp=_STAGE2_MOTION,
                         sift=SiftConfig(max_keypoints=256)),
-        steps=1200,
+        steps=800,
         batch_size=2,
         warmup=50,
         ckpt_every=50,
