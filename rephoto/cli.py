@@ -327,15 +327,21 @@ def cmd_bench_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _named_checkpoints(items: list[str] | None) -> dict[str, Path]:
+    """``--checkpoint NAME=PATH`` (repeated) for the KADFP variants kadfp, kadfp_cnn, kadfp_nokp."""
+    out = {}
+    for item in items or []:
+        name, sep, path = item.partition("=")
+        if not sep or name not in ("kadfp", "kadfp_cnn", "kadfp_nokp"):
+            raise ConfigError(f"--checkpoint: expected kadfp|kadfp_cnn|kadfp_nokp=PATH, got {item!r}")
+        out[name] = Path(path)
+    return out
+
+
 def cmd_bench_align(args: argparse.Namespace) -> int:
     from rephoto.bench import align
 
-    checkpoints = {}
-    for item in args.checkpoint or []:
-        name, sep, path = item.partition("=")
-        if not sep:
-            raise ConfigError(f"--checkpoint: expected NAME=PATH, got {item!r}")
-        checkpoints[name] = Path(path)
+    checkpoints = _named_checkpoints(args.checkpoint)
     methods = tuple(args.methods.split(",")) if args.methods else align.DEFAULT_METHODS
     align.run(Path(args.out), methods=methods, checkpoints=checkpoints, quick=args.quick,
               real_dir=Path(args.real_dir) if args.real_dir else align.REAL_DIR)
@@ -349,13 +355,7 @@ def cmd_bench_rephoto(args: argparse.Namespace) -> int:
     from rephoto.bench import rephoto as bench_rephoto
 
     config = bench_rephoto.QUICK if args.quick else bench_rephoto.RephotoBenchConfig()
-    checkpoints = {}
-    for item in args.checkpoint or []:
-        name, sep, path = item.partition("=")
-        if not sep or name not in ("kadfp", "kadfp_cnn", "kadfp_nokp"):
-            raise ConfigError(f"--checkpoint: expected kadfp|kadfp_cnn|kadfp_nokp=PATH, got {item!r}")
-        checkpoints[name] = path
-    changes: dict = {"checkpoints": checkpoints, "method": args.method}
+    changes: dict = {"checkpoints": _named_checkpoints(args.checkpoint), "method": args.method}
     if args.modes:
         changes["modes"] = tuple(m.strip() for m in args.modes.split(",") if m.strip())
     if args.trials is not None:
