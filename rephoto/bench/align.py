@@ -452,6 +452,9 @@ def run(
     rows += _curve(sim, cfg, ckpts, list(built))
     targets = check_targets(rows)
     command = COMMAND + (" --quick" if quick else "")
+    if tuple(methods) != DEFAULT_METHODS:
+        command += " --methods " + ",".join(methods)
+    command += "".join(f" --checkpoint {k}={v}" for k, v in sorted(ckpts.items()))
     extra = {"targets": targets, "seconds_total": round(time.perf_counter() - t_start, 1),
              "sim_pairs": len(sim), "kadfp_variants": KADFP_VARIANTS}
     _, md = write_results("align", command, rows, out, columns=COLUMNS, extra=extra)
