@@ -16,7 +16,7 @@
      the drone takes position setpoints, else a zero-velocity hover), then wait until the drone is at
      rest (``still_speed_m_s``, at most ``still_timeout_s``) so that looks and the still see it still;
    - ``rotate``: localize, and correct yaw (a yaw-rate hold) and gimbal pitch only (no translation);
-   - ``done``: capture a still as the final image;
+   - ``done``: that look is the final image (``look_is_final``), or a fresh still is captured;
 
    **"6dof"** (``stage2.pose_control``): the dense flow carries the map points seen in the target
    view into the current frame, PnP gives the current camera's map pose, and x, y, z, yaw and gimbal

@@ -96,7 +96,7 @@ PRESETS: dict[str, TrainConfig] = {
         ckpt_every=1,
         amp=False,
     ),
-    # The shipped CPU-inference model; train it on a GPU (one CPU thread does ~23 s per step).
+    # The model of the shipped weights at full training size; for a GPU (one CPU thread does ~23 s per step).
     "small": TrainConfig(),
     # The same model trained where no GPU is lent, in two runs sized to a session on 2 cores. The
     # warps are the motion Stage 2 sees after Stage 1 (≤ ~10 px at the 320-px inference size), not
