@@ -70,7 +70,9 @@ def test_bench_on_two_tiny_pairs(tmp_path: Path, tiny_checkpoint: Path) -> None:
     assert _row(rows, "curve", "sim dusk+night", "dis", "long_side=160")["pairs"] == 1
     assert any(r["suite"] == "curve" and r["method"] == "kadfp" for r in rows)
     out = json.loads((tmp_path / "bench" / "align.json").read_text())
-    assert out["command"] == "rephoto bench align --quick" and len(out["rows"]) == len(rows)
+    # the command names what ran, so it reproduces the table
+    want = f"rephoto bench align --quick --methods dis,kadfp,kadfp_cnn --checkpoint kadfp={tiny_checkpoint}"
+    assert out["command"] == want and len(out["rows"]) == len(rows)
     assert any(t["method"] == "kadfp" and t["met"] is False for t in out["targets"])
     md = (tmp_path / "bench" / "align.md").read_text()
     assert "| sim | night | dis |" in md and "#### Targets" in md
