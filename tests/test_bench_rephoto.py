@@ -10,6 +10,7 @@ from rephoto.errors import ConfigError
 
 
 def _trial(site, mode, e, ok, pos=0.03, rot=0.1, it=5, **kw):
+    kw.setdefault("e_kpa_ref", e + 0.5)  # the reference method's reading of the same photo
     return {"site": site, "mode": mode, "trial": 0, "e_kpa_stage1": 9.0, "e_kpa_final": e, "success": ok,
             "pos_err_m": pos, "rot_err_deg": rot, "iterations": it, "flight_s": 20.0, "compute_s_per_iter": 0.5,
             "method": "dis", "controller": "interleaved", **kw}
@@ -68,7 +69,7 @@ def test_run_writes_trials_tables_and_markdown(tmp_path, monkeypatch):
     assert set(d) >= {"trials", "tables"} and len(d["trials"]) == 2 and res["tables"] == d["tables"]
     assert set(d["tables"]) == {"table1", "table2"}
     md = (out / "rephoto.md").read_text()
-    assert "Table I" in md and "Table II" in md and "| indoor | full | 1 | 1.5 |" in md
+    assert "Table I" in md and "Table II" in md and "| indoor | full | 1 | 1.5 | 1.5 | 2 |" in md
     assert json.loads((out / "rephoto.json").read_text())["trials"][0]["site"] == "indoor"
     with pytest.raises(ConfigError, match="unknown sites"):
         bench.run(out, sites=["moon"], quick=True)
@@ -81,3 +82,23 @@ def test_cli_refuses_a_bad_checkpoint_name_in_one_line(capsys):
     err = capsys.readouterr().err
     assert err.startswith("rephoto: error: --checkpoint") and err.count("\n") == 1
     assert main(["bench", "rephoto", "--quick", "--modes", "full,raft", "--out", "/nonexistent/x"]) == 2
+
+
+def test_the_reference_method_scores_every_final_photo():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from rephoto.errors import RephotoError
+
+    img = np.zeros((8, 8, 3), np.uint8)
+    two = SimpleNamespace(keyflow=np.array([[0, 0, 3, 4], [1, 1, 1, 1]], np.float32), e_kpa=2.5)
+
+    def fails(t, c):
+        raise RephotoError("no flow")
+
+    assert bench._reference_e_kpa(lambda t, c: two, img, img) == 2.5
+    assert math.isnan(bench._reference_e_kpa(lambda t, c: two, img, None))  # no photo: nothing to score
+    assert math.isnan(bench._reference_e_kpa(fails, img, img))
+    none = SimpleNamespace(keyflow=np.zeros((0, 4), np.float32), e_kpa=0.0)
+    assert math.isnan(bench._reference_e_kpa(lambda t, c: none, img, img))  # no key flow is not 0 px

@@ -22,8 +22,10 @@ given), ``no_interleave`` (translation only), ``6dof`` (the metric 6-DoF control
 and ``no_kp_loss`` (KADFP ablations: need their checkpoints, else skipped).
 
 ``e_kpa_final``: the final still's E_kpa when the run captured one, else the last look's (a run that
-failed is scored where it stopped). ``success``: the run reached θ (Stage 1 alone: its first look is
-below θ). Writes ``rephoto.{json,md}`` into the output folder and, with ``json_out``,
+failed is scored where it stopped), by the mode's own flow method. ``e_kpa_ref``: that photo's E_kpa by
+one fixed reference method (``reference_method``, DIS) for every mode, since a weak flow model's own key
+flow can report a small E_kpa for a photo that is far off. ``success``: the run reached θ (Stage 1
+alone: its first look is below θ). Writes ``rephoto.{json,md}`` into the output folder and, with ``json_out``,
 ``{"trials": [...], "tables": {...}}``; target and final images under ``<out>/images``.
 """
 
@@ -55,11 +57,12 @@ MODES = ("stage1", "full", "cnn_encoder", "no_kp_loss", "no_interleave", "6dof")
 FLYING = tuple(m for m in MODES if m != "stage1")
 CHECKPOINT_MODES = {"cnn_encoder": "kadfp_cnn", "no_kp_loss": "kadfp_nokp"}  # mode -> checkpoint name
 PAPER_TRIALS = {"indoor": 12, "yard": 7, "campus": 5}
-TABLE_COLUMNS = ("site", "mode", "trials", "mean_e_kpa", "median_e_kpa", "success_pct", "median_pos_cm",
+TABLE_COLUMNS = ("site", "mode", "trials", "mean_e_kpa", "median_e_kpa", "mean_e_kpa_ref", "success_pct",
+                 "median_pos_cm",
                  "median_rot_deg", "median_iterations", "median_flight_s", "compute_s_per_iter", "method",
                  "controller", "note")
 TRIAL_FIELDS = ("site", "mode", "trial", "viewpoint", "lighting_target", "lighting_current", "e_kpa_stage1",
-                "e_kpa_final", "success", "reason", "pos_err_m", "rot_err_deg", "iterations", "flight_s",
+                "e_kpa_final", "e_kpa_ref", "success", "reason", "pos_err_m", "rot_err_deg", "iterations", "flight_s",
                 "compute_s_per_iter", "method", "controller", "target_image", "final_image")
 
 
@@ -74,6 +77,7 @@ class RephotoBenchConfig:
     current_lightings: dict[str, tuple[str, ...]] = field(default_factory=lambda: {
         "indoor": ("dusk", "night"), "yard": ("dusk", "night"), "campus": ("dusk", "night")})
     method: str = "dis"  # the flow method of ``full`` / ``no_interleave`` / ``6dof`` without a KADFP checkpoint
+    reference_method: str = "dis"  # scores every mode's final photo (``e_kpa_ref``)
     checkpoints: dict[str, str] = field(default_factory=dict)  # kadfp | kadfp_cnn | kadfp_nokp -> path
     start_offset_m: tuple[float, float] = (0.3, 0.7)
     start_yaw_deg: float = 8.0
@@ -172,6 +176,17 @@ def _save(rgb: np.ndarray, path: Path) -> str:
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(rgb).save(path, quality=92)
     return str(path)
+
+
+def _reference_e_kpa(align: Any, target_rgb: np.ndarray, final_rgb: np.ndarray | None) -> float:
+    """The final photo's E_kpa by the reference method; NaN without a photo or key flow."""
+    if final_rgb is None:
+        return math.nan
+    try:
+        res = align(target_rgb, final_rgb)
+    except RephotoError:
+        return math.nan
+    return float(res.e_kpa) if len(res.keyflow) else math.nan
 
 
 def _last_finite(values: Sequence[float]) -> float:
@@ -327,7 +342,7 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                 calib: Any, tris: np.ndarray, survey_cfg: Any, rng: np.random.Generator, out_dir: Path,
                 config: RephotoBenchConfig) -> tuple[list[dict[str, Any]], Any]:
     from rephoto.drone.client import Drone
-    from rephoto.rephotograph import TargetSpec, make_aligner, rephotograph
+    from rephoto.rephotograph import RephotoConfig, TargetSpec, make_aligner, rephotograph
     from rephoto.sim.serve import ServeConfig, vehicle_process
     from rephoto.sim.truth import TruthClient
     from rephoto.stage1.calibrate_flight import calibrate_in_flight
@@ -337,6 +352,7 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
     modes = [m for m in config.modes if m != "stage1"] or ["full"]
     plans = {m: _mode_config(m, indoor, config) for m in modes}
     aligners = {m: make_aligner(p[0]) for m, p in plans.items() if p is not None}
+    reference = make_aligner(RephotoConfig(method=config.reference_method))
     rows: list[dict[str, Any]] = []
     serve = ServeConfig(site=site.name, lighting=lighting, mavlink="udpin:127.0.0.1:0", speedup=config.speedup,
                         seed=config.seed + 5, nav_drift_m=config.nav_drift_m.get(site.name))
@@ -395,7 +411,8 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                 final_path = ""
                 if res.final_image is not None:
                     final_path = _save(res.final_image, out_dir / "images" / site.name / f"{tg.trial:02d}_{mode}.jpg")
-                rows.append({**base, "e_kpa_stage1": res.e_kpa_stage1, "e_kpa_final": e_final,
+                e_ref = _reference_e_kpa(reference, tg.rgb, res.final_image)
+                rows.append({**base, "e_kpa_stage1": res.e_kpa_stage1, "e_kpa_final": e_final, "e_kpa_ref": e_ref,
                              "success": bool(res.success), "reason": res.reason, "pos_err_m": d,
                              "rot_err_deg": math.degrees(a), "iterations": res.iterations, "flight_s": res.flight_s,
                              "compute_s_per_iter": float(np.mean(res.compute_s_per_iter))
@@ -412,6 +429,7 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                     theta = rc.interleaved.theta
                     stage1_row = {**base, "mode": "stage1", "e_kpa_stage1": res.e_kpa_stage1,
                                   "e_kpa_final": res.e_kpa_stage1,
+                                  "e_kpa_ref": res.e_kpa_stage1 if method == config.reference_method else math.nan,
                                   "success": bool(math.isfinite(res.e_kpa_stage1) and res.e_kpa_stage1 < theta),
                                   "reason": coarse.reason, "pos_err_m": d1, "rot_err_deg": math.degrees(a1),
                                   "iterations": coarse.iterations, "flight_s": handover["flight_s"],
@@ -448,6 +466,7 @@ def summarize(trials: Sequence[dict[str, Any]], site: str | None, mode: str) -> 
     out.update(
         mean_e_kpa=_mean([t["e_kpa_final"] for t in flown]),
         median_e_kpa=_median([t["e_kpa_final"] for t in flown]),
+        mean_e_kpa_ref=_mean([t.get("e_kpa_ref", math.nan) for t in flown]),
         success_pct=100.0 * sum(bool(t["success"]) for t in flown) / len(flown),
         median_pos_cm=100.0 * _median([t["pos_err_m"] for t in flown]),
         median_rot_deg=_median([t["rot_err_deg"] for t in flown]),
