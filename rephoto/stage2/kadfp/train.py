@@ -80,6 +80,17 @@ class TrainConfig:
 _STAGE2_MOTION = WarpConfig(max_rotation=0.08, scale_range=(0.92, 1.08), max_aniso=0.04, max_shear=0.04,
                             max_shift=0.05, tps_jitter=0.03)
 
+
+
+def _cpu_run(crop_hw: tuple[int, int], *, steps: int, loss: LossConfig | None = None,
+             photometric: PhotometricConfig | None = None) -> TrainConfig:
+    """A CPU run of the shipped model: batch 2 on Stage 2's motion, checkpoints every 50 steps."""
+    data = DataConfig(crop_hw=crop_hw, max_keypoints=128, warp=_STAGE2_MOTION, sift=SiftConfig(max_keypoints=256),
+                      **({"photometric": photometric} if photometric is not None else {}))
+    return TrainConfig(data=data, loss=loss or LossConfig(), steps=steps, batch_size=2, warmup=50, ckpt_every=50,
+                       amp=False)
+
+
 PRESETS: dict[str, TrainConfig] = {
     # The smoke test: CPU, 2 steps, 64×64 crops, a model of ~0.2 M parameters.
     "tiny": TrainConfig(
@@ -104,25 +115,10 @@ PRESETS: dict[str, TrainConfig] = {
     # kept a CPU run at zero flow's EPE for 300 steps, so ``cpu-warmup`` first learns plain warps
     # (no lighting change, no SED; ~1 s per step) and ``cpu`` goes on from it (``--init``) with
     # everything: lighting changes, posed pairs and SED (~2 s per step).
-    "cpu-warmup": TrainConfig(
-        data=DataConfig(crop_hw=(128, 160), max_keypoints=128, warp=_STAGE2_MOTION,
-                        photometric=PhotometricConfig(p_apply=0.0), sift=SiftConfig(max_keypoints=256)),
-        loss=LossConfig(w_sed=0.0),
-        steps=600,
-        batch_size=2,
-        warmup=50,
-        ckpt_every=50,
-        amp=False,
+    "cpu-warmup": _cpu_run(
+        (128, 160), steps=600, loss=LossConfig(w_sed=0.0), photometric=PhotometricConfig(p_apply=0.0)
     ),
-    "cpu": TrainConfig(
-        data=DataConfig(crop_hw=(144, 192), max_keypoints=128, warp=_STAGE2_MOTION,
-                        sift=SiftConfig(max_keypoints=256)),
-        steps=800,
-        batch_size=2,
-        warmup=50,
-        ckpt_every=50,
-        amp=False,
-    ),
+    "cpu": _cpu_run((144, 192), steps=800),
     # Paper-like sizes (RAFT widths, 12 iterations); needs a GPU.
     "paper": TrainConfig(
         model=MODEL_PRESETS["paper"],
