@@ -81,12 +81,11 @@ _STAGE2_MOTION = WarpConfig(max_rotation=0.08, scale_range=(0.92, 1.08), max_ani
                             max_shift=0.05, tps_jitter=0.03)
 
 
-
 def _cpu_run(crop_hw: tuple[int, int], *, steps: int, loss: LossConfig | None = None,
              photometric: PhotometricConfig | None = None) -> TrainConfig:
     """A CPU run of the shipped model: batch 2 on Stage 2's motion, checkpoints every 50 steps."""
-    data = DataConfig(crop_hw=crop_hw, max_keypoints=128, warp=_STAGE2_MOTION, sift=SiftConfig(max_keypoints=256),
-                      **({"photometric": photometric} if photometric is not None else {}))
+    data = DataConfig(crop_hw=crop_hw, max_keypoints=128, warp=_STAGE2_MOTION,
+                      photometric=photometric or PhotometricConfig(), sift=SiftConfig(max_keypoints=256))
     return TrainConfig(data=data, loss=loss or LossConfig(), steps=steps, batch_size=2, warmup=50, ckpt_every=50,
                        amp=False)
 
