@@ -411,7 +411,9 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                 final_path = ""
                 if res.final_image is not None:
                     final_path = _save(res.final_image, out_dir / "images" / site.name / f"{tg.trial:02d}_{mode}.jpg")
-                e_ref = _reference_e_kpa(reference, tg.rgb, res.final_image)
+                # the reference's reading; a mode that flew on the reference method has it already
+                e_ref = (res.e_kpa_final if method == config.reference_method and res.final_image is not None
+                         else _reference_e_kpa(reference, tg.rgb, res.final_image))
                 rows.append({**base, "e_kpa_stage1": res.e_kpa_stage1, "e_kpa_final": e_final, "e_kpa_ref": e_ref,
                              "success": bool(res.success), "reason": res.reason, "pos_err_m": d,
                              "rot_err_deg": math.degrees(a), "iterations": res.iterations, "flight_s": res.flight_s,
