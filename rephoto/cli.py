@@ -271,7 +271,7 @@ def cmd_train_export(args: argparse.Namespace) -> int:
     record = {"command": args.command or "", "data": list(args.data), "preset": args.preset or "",
               "wall": args.wall or "", "machine": args.machine or "", "note": args.note or "",
               "parameters": count_parameters(model), "loss": loss_summary(src.parent / "loss_log.jsonl")}
-    out = export_weights(src, Path(args.out), training=record)
+    out = export_weights(model, blob, Path(args.out), training=record)
     record["size_mb"] = round(out.stat().st_size / 1e6, 2)
     md = out.with_name("TRAINING.md")
     md.write_text(training_markdown(record))

@@ -1,5 +1,5 @@
 #!/bin/bash
-# Train the shipped KADFP where no GPU is lent, in two runs (see the `cpu-warmup` and `cpu` presets);
+# Train the shipped KADFP where no GPU is lent, in three runs (the `cpu-warmup`, `cpu` and `cpu-long` presets);
 # rerun to resume either from its last checkpoint (every 50 steps).
 # Data: simulator renders and pairs (made once) plus the Sacre Coeur photos (Strecha is kept out: it is a benchmark).
 set -euo pipefail
@@ -11,4 +11,6 @@ mkdir -p "$OUT"
 nice -n 10 .venv/bin/rephoto train kadfp --preset cpu-warmup --out "$OUT/warmup" \
   --data data/train/sim/images ../shared/data/real/sacre_coeur --threads "$THREADS"
 nice -n 10 .venv/bin/rephoto train kadfp --preset cpu --out "$OUT/main" --init "$OUT/warmup/checkpoint.pt" \
+  --data data/train/sim ../shared/data/real/sacre_coeur --threads "$THREADS"
+nice -n 10 .venv/bin/rephoto train kadfp --preset cpu-long --out "$OUT/long" --init "$OUT/main/checkpoint.pt" \
   --data data/train/sim ../shared/data/real/sacre_coeur --threads "$THREADS"

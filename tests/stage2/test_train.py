@@ -38,7 +38,7 @@ def test_tiny_training_and_exact_resume(tmp_path: Path, photo_dir: Path) -> None
     # exported for inference: the same weights, no optimizer, the record kept
     from rephoto.stage2.kadfp.checkpoint import export_weights
 
-    out = export_weights(b, tmp_path / "ship" / "kadfp.pt", command="rephoto train kadfp --preset tiny")
+    out = export_weights(*load_model(b), tmp_path / "ship" / "kadfp.pt", command="rephoto train kadfp --preset tiny")
     shipped = read_checkpoint(out)
     assert shipped["optimizer"] is None and shipped["step"] == 2
     assert shipped["extra"]["command"].startswith("rephoto train kadfp")

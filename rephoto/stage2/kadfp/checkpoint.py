@@ -111,13 +111,10 @@ def default_checkpoint() -> Path | None:
     return SHIPPED if SHIPPED.is_file() else None
 
 
-def export_weights(src: str | Path, dst: str | Path, **record: Any) -> Path:
-    """Write ``src``'s model for inference only: no optimizer state, ``record`` kept under ``extra``.
-
-    The result loads like any checkpoint (``load_model``); returns ``dst``.
+def export_weights(model: KADFP, blob: dict[str, Any], dst: str | Path, **record: Any) -> Path:
+    """Write a loaded checkpoint (``load_model``'s pair) for inference only: no optimizer state,
+    ``record`` kept under ``extra``. The result loads like any checkpoint; returns ``dst``.
     """
-    blob = read_checkpoint(src)
-    model, _ = load_model(src)
     extra = {k: v for k, v in (blob.get("extra") or {}).items() if k != "torch_rng"}
     return save_checkpoint(dst, model, model.cfg, step=int(blob.get("step", 0)),
                            train_config=blob.get("train_config"), extra={**extra, **record})

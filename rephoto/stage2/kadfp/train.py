@@ -118,6 +118,8 @@ PRESETS: dict[str, TrainConfig] = {
         (128, 160), steps=600, loss=LossConfig(w_sed=0.0), photometric=PhotometricConfig(p_apply=0.0)
     ),
     "cpu": _cpu_run((144, 192), steps=800),
+    # A third run that goes on from ``cpu`` (``--init``) with the same data and a fresh schedule.
+    "cpu-long": _cpu_run((144, 192), steps=3000),
     # Paper-like sizes (RAFT widths, 12 iterations); needs a GPU.
     "paper": TrainConfig(
         model=MODEL_PRESETS["paper"],
