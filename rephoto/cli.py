@@ -169,9 +169,9 @@ def cmd_map_survey(args: argparse.Namespace) -> int:
     _quiet_colmap(args)
     import dataclasses
 
-    from rephoto.stage1.survey import SURVEY_PRESETS, survey
+    from rephoto.stage1.survey import survey, survey_preset
 
-    config = SURVEY_PRESETS[args.preset]
+    config = survey_preset(args.preset)
     changes: dict = {"lighting": args.lighting, "speedup": args.speedup}
     if args.viewpoints:
         changes["viewpoints"] = tuple(args.viewpoints.split(","))
@@ -210,9 +210,9 @@ def cmd_bench_localize(args: argparse.Namespace) -> int:
         if args.flight_speedup:
             sim_cfg = replace(sim_cfg, flight_speedup=args.flight_speedup)
         if args.survey:
-            from rephoto.stage1.survey import SURVEY_PRESETS
+            from rephoto.stage1.survey import survey_preset
 
-            sim_cfg = replace(sim_cfg, survey=replace(SURVEY_PRESETS[args.survey], viewpoints=sim_cfg.survey.viewpoints,
+            sim_cfg = replace(sim_cfg, survey=replace(survey_preset(args.survey), viewpoints=sim_cfg.survey.viewpoints,
                                                       max_viewpoints=sim_cfg.survey.max_viewpoints))
         print(markdown_table(localize_sim.run_sim(Path(args.out), args.sites, quick=args.quick, work_dir=work,
                                                   config=sim_cfg)))
@@ -328,12 +328,14 @@ def cmd_bench_render(args: argparse.Namespace) -> int:
 
 
 def _named_checkpoints(items: list[str] | None) -> dict[str, Path]:
-    """``--checkpoint NAME=PATH`` (repeated) for the KADFP variants kadfp, kadfp_cnn, kadfp_nokp."""
+    """``--checkpoint NAME=PATH`` (repeated) for the KADFP variants (``bench.align.KADFP_VARIANTS``)."""
+    from rephoto.bench.align import KADFP_VARIANTS
+
     out = {}
     for item in items or []:
         name, sep, path = item.partition("=")
-        if not sep or name not in ("kadfp", "kadfp_cnn", "kadfp_nokp"):
-            raise ConfigError(f"--checkpoint: expected kadfp|kadfp_cnn|kadfp_nokp=PATH, got {item!r}")
+        if not sep or name not in KADFP_VARIANTS:
+            raise ConfigError(f"--checkpoint: expected {'|'.join(KADFP_VARIANTS)}=PATH, got {item!r}")
         out[name] = Path(path)
     return out
 
@@ -521,7 +523,7 @@ def build_parser() -> argparse.ArgumentParser:
     sv = add(mp, "survey", cmd_map_survey, "fly an automatic survey in the simulator over MAVLink, save the stills")
     sv.add_argument("--site", required=True)
     sv.add_argument("--out", required=True)
-    sv.add_argument("--preset", default="default", choices=["tiny", "default"])
+    sv.add_argument("--preset", default="default", help="survey plan: tiny, default or dense")
     sv.add_argument("--lighting", default="noon")
     sv.add_argument("--speedup", type=float, default=8.0)
     sv.add_argument("--viewpoints", default=None, help="comma-separated viewpoint names (default: all)")
@@ -587,7 +589,7 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--work", default=None,
                     help="--sim work folder, kept: a rerun reuses the site maps built there")
     bl.add_argument("--queries", type=int, default=None, help="--sim queries per lighting")
-    bl.add_argument("--survey", choices=("default", "dense"), default=None,
+    bl.add_argument("--survey", default=None,
                     help="--sim map survey plan (dense: ~1.5× the images of default)")
     bl.add_argument("--flight-speedup", type=float, default=None, help="--sim flights' simulator speedup")
     bl.add_argument("--out", default="reports/bench")

@@ -101,6 +101,14 @@ SURVEY_PRESETS: dict[str, SurveyConfig] = {
 }
 
 
+def survey_preset(name: str) -> SurveyConfig:
+    """A named survey plan; ConfigError listing the names for an unknown one."""
+    try:
+        return SURVEY_PRESETS[name]
+    except KeyError as e:
+        raise ConfigError(f"unknown survey preset {name!r}; choose one of {sorted(SURVEY_PRESETS)}") from e
+
+
 @dataclass(frozen=True)
 class Waypoint:
     """One planned shot: vehicle position (NED, m), heading and gimbal pitch (rad, positive up).
@@ -466,5 +474,5 @@ def survey(site_name: str, out_dir: Path, config: SurveyConfig | None = None,
 __all__ = [
     "SURVEY_PRESETS", "SurveyConfig", "Waypoint", "aim", "fly_plan", "leg_clear", "plan_viewpoint", "plan_waypoints",
     "point_clearance", "position_ok", "ray_distance", "read_camera_json", "site_triangles", "subject_point", "survey",
-    "transit_route", "write_camera_json",
+    "survey_preset", "transit_route", "write_camera_json",
 ]

@@ -85,6 +85,15 @@ def test_plan_rejects_unknown_viewpoints_and_too_much_clearance():
         plan_waypoints(site, SurveyConfig(clearance_m=9.0))
 
 
+def test_cli_refuses_an_unknown_survey_preset_in_one_line(tmp_path, capsys):
+    from rephoto.cli import main
+
+    assert main(["map", "survey", "--site", "indoor", "--out", str(tmp_path), "--preset", "huge"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown survey preset 'huge'" in err and "dense" in err and err.count("\n") == 1
+    assert not any(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize("name", ["indoor", "yard"])
 def test_default_plan_of_a_real_site_is_large_and_clear(name):
     site = get_site(name)
