@@ -296,10 +296,12 @@ def relight(img: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
 
 
 def real_photo_paths(real_dir: Path, n: int) -> list[Path]:
-    """Up to ``n`` real photos: one per Strecha scene first, then the Sacré-Cœur mapping photos."""
-    first = [sorted((s / "images").glob("*.jpg"))[:1] for s in sorted((real_dir / "strecha").glob("*"))]
-    paths = [p for ps in first for p in ps] + sorted((real_dir / "sacre_coeur" / "mapping").glob("*.jpg"))
-    return paths[:n]
+    """Up to ``n`` real photos kept out of training: the Strecha scenes' images, taking the scenes in
+    turn (first image of each, then the next, ...); the Sacré-Cœur photos (which the shipped weights
+    were trained on) only when Strecha has too few."""
+    scenes = [sorted((s / "images").glob("*.jpg")) for s in sorted((real_dir / "strecha").glob("*"))]
+    turns = [ps[i] for i in range(max(map(len, scenes), default=0)) for ps in scenes if i < len(ps)]
+    return (turns + sorted((real_dir / "sacre_coeur" / "mapping").glob("*.jpg")))[:n]
 
 
 def real_synth_cases(real_dir: Path, cfg: AlignBenchConfig) -> list[Case]:

@@ -110,3 +110,17 @@ def test_real_synth_cases_have_exact_gt(tmp_path: Path) -> None:
     assert err_gt < 0.3 * err_zero
     night = cases[2][2]
     assert night.mean() < 0.4 * current.mean()
+
+
+def test_real_photos_are_the_held_out_strecha_scenes_in_turn(tmp_path: Path) -> None:
+    real = tmp_path / "real"
+    for scene, n in (("a", 3), ("b", 1)):
+        (real / "strecha" / scene / "images").mkdir(parents=True)
+        for i in range(n):
+            (real / "strecha" / scene / "images" / f"{i}.jpg").touch()
+    (real / "sacre_coeur" / "mapping").mkdir(parents=True)
+    (real / "sacre_coeur" / "mapping" / "trained_on.jpg").touch()
+    names = [p.relative_to(real).as_posix() for p in bench.real_photo_paths(real, 5)]
+    assert names == ["strecha/a/images/0.jpg", "strecha/b/images/0.jpg", "strecha/a/images/1.jpg",
+                     "strecha/a/images/2.jpg", "sacre_coeur/mapping/trained_on.jpg"]
+    assert len(bench.real_photo_paths(real, 2)) == 2
