@@ -1,5 +1,5 @@
 #!/bin/bash
-# Train the shipped KADFP where no GPU is lent, in three runs (the `cpu-warmup`, `cpu` and `cpu-long` presets);
+# Train the shipped KADFP where no GPU is lent, in four runs (the `cpu-warmup`, `cpu`, `cpu-long` and `cpu-extra` presets);
 # rerun to resume either from its last checkpoint (every 50 steps).
 # Data: simulator renders and pairs (made once) plus the Sacre Coeur photos (Strecha is kept out: it is a benchmark).
 set -euo pipefail
@@ -13,4 +13,6 @@ nice -n 10 .venv/bin/rephoto train kadfp --preset cpu-warmup --out "$OUT/warmup"
 nice -n 10 .venv/bin/rephoto train kadfp --preset cpu --out "$OUT/main" --init "$OUT/warmup/checkpoint.pt" \
   --data data/train/sim ../shared/data/real/sacre_coeur --threads "$THREADS"
 nice -n 10 .venv/bin/rephoto train kadfp --preset cpu-long --out "$OUT/long" --init "$OUT/main/checkpoint.pt" \
+  --data data/train/sim ../shared/data/real/sacre_coeur --threads "$THREADS"
+nice -n 10 .venv/bin/rephoto train kadfp --preset cpu-extra --out "$OUT/extra" --init "$OUT/long/checkpoint.pt" \
   --data data/train/sim ../shared/data/real/sacre_coeur --threads "$THREADS"

@@ -82,12 +82,12 @@ _STAGE2_MOTION = WarpConfig(max_rotation=0.08, scale_range=(0.92, 1.08), max_ani
 
 
 def _cpu_run(crop_hw: tuple[int, int], *, steps: int, loss: LossConfig | None = None,
-             photometric: PhotometricConfig | None = None) -> TrainConfig:
+             photometric: PhotometricConfig | None = None, lr: float = 4e-4, seed: int = 0) -> TrainConfig:
     """A CPU run of the shipped model: batch 2 on Stage 2's motion, checkpoints every 50 steps."""
     data = DataConfig(crop_hw=crop_hw, max_keypoints=128, warp=_STAGE2_MOTION,
                       photometric=photometric or PhotometricConfig(), sift=SiftConfig(max_keypoints=256))
-    return TrainConfig(data=data, loss=loss or LossConfig(), steps=steps, batch_size=2, warmup=50, ckpt_every=50,
-                       amp=False)
+    return TrainConfig(data=data, loss=loss or LossConfig(), steps=steps, batch_size=2, lr=lr, warmup=50,
+                       ckpt_every=50, seed=seed, amp=False)
 
 
 PRESETS: dict[str, TrainConfig] = {
@@ -118,8 +118,11 @@ PRESETS: dict[str, TrainConfig] = {
         (128, 160), steps=600, loss=LossConfig(w_sed=0.0), photometric=PhotometricConfig(p_apply=0.0)
     ),
     "cpu": _cpu_run((144, 192), steps=800),
-    # A third run that goes on from ``cpu`` (``--init``) with the same data and a fresh schedule.
+    # Two more runs, each going on from the one before (``--init``) with the same data and a fresh
+    # schedule: ``cpu-long`` (same seed as ``cpu``, so its first 800 batches repeat), then
+    # ``cpu-extra`` at half the peak learning rate on new batches (seed 1).
     "cpu-long": _cpu_run((144, 192), steps=3000),
+    "cpu-extra": _cpu_run((144, 192), steps=1000, lr=2e-4, seed=1),
     # Paper-like sizes (RAFT widths, 12 iterations); needs a GPU.
     "paper": TrainConfig(
         model=MODEL_PRESETS["paper"],
