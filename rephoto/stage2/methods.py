@@ -155,7 +155,9 @@ class SIFTMethod:
 @dataclass(frozen=True, kw_only=True)
 class KADFPInferenceConfig:
     long_side: int = 320  # the network runs at this long side; flow is upsampled to full size
-    iters: int | None = None  # GRU iterations (None: the model config's)
+    # GRU iterations (None: the model config's, 6). 5 is the shipped configuration: on the quick
+    # align bench it keeps 97–100 % of 6's key flows at ~0.1 s less per pair (see docs/BENCHMARKS.md).
+    iters: int | None = 5
     device: str = "cpu"
     # torch intra-op threads while running (None: leave as is). One by default: next to the
     # simulator and other work on a small shared CPU, more threads spin and run several times slower.

@@ -108,12 +108,12 @@ PRESETS: dict[str, TrainConfig] = {
     ),
     # The model of the shipped weights at full training size; for a GPU (one CPU thread does ~23 s per step).
     "small": TrainConfig(),
-    # The same model trained where no GPU is lent, in two runs sized to a session on 2 cores. The
+    # The same model trained where no GPU is lent, in runs sized to a session on 2 cores. The
     # warps are the motion Stage 2 sees after Stage 1 (≤ ~10 px at the 320-px inference size), not
     # RAFT's large chairs-like motion. From scratch, photometric changes and the SED term together
     # kept a CPU run at zero flow's EPE for 300 steps, so ``cpu-warmup`` first learns plain warps
     # (no lighting change, no SED; ~1 s per step) and ``cpu`` goes on from it (``--init``) with
-    # everything: lighting changes, posed pairs and SED (~2 s per step).
+    # everything: lighting changes, posed pairs and SED (~1.5 s per step).
     "cpu-warmup": _cpu_run(
         (128, 160), steps=600, loss=LossConfig(w_sed=0.0), photometric=PhotometricConfig(p_apply=0.0)
     ),
