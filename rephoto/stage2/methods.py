@@ -155,8 +155,8 @@ class SIFTMethod:
 @dataclass(frozen=True, kw_only=True)
 class KADFPInferenceConfig:
     long_side: int = 320  # the network runs at this long side; flow is upsampled to full size
-    # GRU iterations (None: the model config's, 6). 5 is the shipped configuration: on the quick
-    # align bench it keeps 97–100 % of 6's key flows at ~0.1 s less per pair (see docs/BENCHMARKS.md).
+    # GRU iterations (None: the model config's, 6). 5 is the shipped configuration: it keeps 95–100 %
+    # of 6's key flows, and each iteration costs ~0.035 s at 320 px (the curve in docs/BENCHMARKS.md).
     iters: int | None = 5
     device: str = "cpu"
     # torch intra-op threads while running (None: leave as is). One by default: next to the

@@ -38,3 +38,12 @@ def test_default_kadfp_recovers_a_small_warp_on_cpu(photo: np.ndarray, shift: tu
     epe = np.linalg.norm(res.flow - truth, axis=-1)[inner]
     zero = np.linalg.norm(truth, axis=-1)[inner]
     assert np.median(epe) < 0.5 * np.median(zero), (np.median(epe), np.median(zero))
+
+
+def test_default_kadfp_sees_no_motion_between_identical_photos(photo: np.ndarray) -> None:
+    method = make_method("kadfp")
+    fw, _ = method.flow_pair(photo, photo)
+    # measured 0.25 px (the 1,400-step weights shipped before: 0.63)
+    assert np.median(np.linalg.norm(fw, axis=-1)) < 0.4
+    res = align_images(photo, photo, method)
+    assert res.n_keyflow >= 450 and res.e_kpa < 0.1  # measured 549 key flows (before: 423)
