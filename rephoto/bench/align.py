@@ -370,14 +370,21 @@ def _curve(
 # ---- targets ----------------------------------------------------------------------------------
 
 
-def check_targets(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The issue's targets, per KADFP method (and, for reference, DIS and SIFT), from the rows."""
+def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int] = (640, 480)) -> list[dict[str, Any]]:
+    """The issue's targets, per KADFP method (and, for reference, DIS and SIFT), from the rows.
+
+    ``met`` is None for a target whose condition was not measured; no key flow at all is a miss.
+    ``sim_size`` (width, height) of the simulator pairs names what the seconds were timed on.
+    """
 
     def get(suite: str, cond: str, method: str, key: str) -> float:
         for r in rows:
             if (r["suite"], r["condition"], r["method"], r["config"]) == (suite, cond, method, ""):
                 return float(r[key])
         return math.nan
+
+    def verdict(ok: bool, *inputs: float) -> bool | None:
+        return None if any(math.isnan(x) for x in inputs) else bool(ok)
 
     out = []
     measured = {r["method"] for r in rows if r["suite"] == "sim" and not r["note"]}
@@ -389,18 +396,16 @@ def check_targets(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 ok = ok and all(med < get("sim", cond, b, "kf_median_px") for b in ("dis", "sift") if b in measured)
             out.append({"target": f"sim {cond}: key-flow median <= {TARGET_KF_MEDIAN_PX} px and >= "
                         f"{TARGET_KF_COUNT} per pair" + (", beating DIS and SIFT" if m in KADFP_VARIANTS else ""),
-                        "method": m, "value": f"{med:.3g} px, {n:.0f}", "met": bool(ok)})
+                        "method": m, "value": f"{med:.3g} px, {n:.0f}", "met": verdict(ok, n)})
         if m in KADFP_VARIANTS:
             for cond in ("exposure", "night"):
                 e, d = get("real_synth", cond, m, "epe_px"), get("real_synth", cond, "dis", "epe_px")
                 out.append({"target": f"real photos, {cond} lighting: dense EPE below DIS", "method": m,
-                            "value": f"{e:.3g} vs {d:.3g} px", "met": bool(e < d)})
-        s = float(np.median([r["seconds"] for r in rows if (r["suite"], r["method"], r["config"]) == ("sim", m, "")]))
-        out.append({"target": f"<= {TARGET_SECONDS} s per pair", "method": m, "value": f"{s:.3g} s",
-                    "met": bool(s <= TARGET_SECONDS)})
-    for t in out:  # a target on a condition that was not measured is open, not failed
-        if "nan" in t["value"]:
-            t["met"] = None
+                            "value": f"{e:.3g} vs {d:.3g} px", "met": verdict(e < d, e, d)})
+        secs = [r["seconds"] for r in rows if (r["suite"], r["method"], r["config"]) == ("sim", m, "")]
+        s = float(np.median(secs)) if secs else math.nan
+        out.append({"target": f"<= {TARGET_SECONDS} s per {sim_size[0]}×{sim_size[1]} sim pair", "method": m,
+                    "value": f"{s:.3g} s", "met": verdict(s <= TARGET_SECONDS, s)})
     return out
 
 
@@ -452,7 +457,7 @@ def run(
         log.warning("real photos not found at %s: real_synth and strecha suites skipped", real_dir)
         rows.append({**_Tally().row("real", "-", "-"), "pairs": 0, "note": f"skipped: no real photos at {real_dir}"})
     rows += _curve(sim, cfg, ckpts, list(built))
-    targets = check_targets(rows)
+    targets = check_targets(rows, (cfg.sim.width, cfg.sim.height))
     command = COMMAND + (" --quick" if quick else "")
     if tuple(methods) != DEFAULT_METHODS:
         command += " --methods " + ",".join(methods)

@@ -124,3 +124,18 @@ def test_real_photos_are_the_held_out_strecha_scenes_in_turn(tmp_path: Path) -> 
     assert names == ["strecha/a/images/0.jpg", "strecha/b/images/0.jpg", "strecha/a/images/1.jpg",
                      "strecha/a/images/2.jpg", "sacre_coeur/mapping/trained_on.jpg"]
     assert len(bench.real_photo_paths(real, 2)) == 2
+
+
+def test_targets_no_key_flow_is_a_miss_and_an_unmeasured_condition_is_open() -> None:
+    def row(cond: str, method: str, median: float, count: float) -> dict:
+        return {"suite": "sim", "condition": cond, "method": method, "config": "", "note": "",
+                "kf_median_px": median, "kf_count": count, "seconds": 0.2}
+
+    rows = [row("night", "dis", 0.4, 250), row("night", "kadfp", float("nan"), 0)]
+    targets = {(t["target"].split(":")[0], t["method"]): t for t in bench.check_targets(rows, (320, 240))}
+    assert targets[("sim night", "dis")]["met"] is True
+    assert targets[("sim night", "kadfp")]["met"] is False  # measured, and no key flow survived
+    assert targets[("sim dusk", "kadfp")]["met"] is None  # no dusk pairs at all
+    assert targets[("real photos, exposure lighting", "kadfp")]["met"] is None
+    speed = targets[("<= 0.5 s per 320×240 sim pair", "kadfp")]
+    assert speed["met"] is True and speed["value"] == "0.2 s"
