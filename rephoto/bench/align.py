@@ -370,7 +370,7 @@ def _curve(
 # ---- targets ----------------------------------------------------------------------------------
 
 
-def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int] = (640, 480)) -> list[dict[str, Any]]:
+def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int]) -> list[dict[str, Any]]:
     """The issue's targets, per KADFP method (and, for reference, DIS and SIFT), from the rows.
 
     ``met`` is None for a target whose condition was not measured; no key flow at all is a miss.

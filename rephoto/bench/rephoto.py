@@ -58,9 +58,8 @@ FLYING = tuple(m for m in MODES if m != "stage1")
 CHECKPOINT_MODES = {"cnn_encoder": "kadfp_cnn", "no_kp_loss": "kadfp_nokp"}  # mode -> checkpoint name
 PAPER_TRIALS = {"indoor": 12, "yard": 7, "campus": 5}
 TABLE_COLUMNS = ("site", "mode", "trials", "mean_e_kpa", "median_e_kpa", "mean_e_kpa_ref", "success_pct",
-                 "median_pos_cm",
-                 "median_rot_deg", "median_iterations", "median_flight_s", "compute_s_per_iter", "method",
-                 "controller", "note")
+                 "median_pos_cm", "median_rot_deg", "median_iterations", "median_flight_s", "compute_s_per_iter",
+                 "method", "controller", "note")
 TRIAL_FIELDS = ("site", "mode", "trial", "viewpoint", "lighting_target", "lighting_current", "e_kpa_stage1",
                 "e_kpa_final", "e_kpa_ref", "success", "reason", "pos_err_m", "rot_err_deg", "iterations", "flight_s",
                 "compute_s_per_iter", "method", "controller", "target_image", "final_image")
