@@ -21,6 +21,10 @@ Suites (one table row per suite × condition × method; ``align.json`` / ``align
 Methods: ``zero`` (identity flow, a reference), ``dis``, ``sift``, and KADFP checkpoints:
 ``kadfp`` (the shipped configuration), ``kadfp_cnn`` (CNN feature encoder), ``kadfp_nokp`` (trained
 without the keypoint loss). A KADFP method without a checkpoint is reported as one "skipped" row.
+Each method is scored with its own key-flow rule (``method.keyflow``): the KADFP methods refine
+their flow ends at keypoints by Lucas–Kanade (``stage2.refine``), DIS and SIFT use the paper's rule.
+The ablations of that refinement (``REFINE_VARIANTS``): ``kadfp_raw`` (the shipped weights, the
+paper's rule on the raw flow), ``dis_lk`` and ``sift_lk`` (the baselines with the same refinement).
 ``seconds`` is the median wall-clock time of ``align_images`` per pair (flow both ways, SIFT
 keypoints in both images, key-flow selection). A method that raises ``AlignmentFailed`` on a pair
 counts in ``failed`` and adds no dense error and zero key flows for that pair.
@@ -66,6 +70,7 @@ from rephoto.stage2.methods import (
     KADFPMethod,
     make_method,
 )
+from rephoto.stage2.refine import KeypointRefineConfig
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +81,13 @@ KADFP_VARIANTS = {
     "kadfp_cnn": "CNN feature encoder",
     "kadfp_nokp": "no keypoint loss",
 }
-DEFAULT_METHODS = ("dis", "sift", "kadfp", "kadfp_cnn", "kadfp_nokp")
+REFINE_VARIANTS = {
+    "kadfp_raw": "shipped KADFP, paper's key-flow rule (no LK refinement)",
+    "dis_lk": "DIS + LK key-flow refinement",
+    "sift_lk": "SIFT + LK key-flow refinement",
+}
+KADFP_METHODS = (*KADFP_VARIANTS, "kadfp_raw")  # scored against the KADFP targets
+DEFAULT_METHODS = ("dis", "sift", "kadfp", "kadfp_cnn", "kadfp_nokp", *REFINE_VARIANTS)
 COLUMNS = (
     "suite", "condition", "method", "config", "pairs", "failed", "epe_px", "out1", "out3", "out5",
     "kf_median_px", "kf_mean_px", "kf_count", "kf_good", "sampson_median_px", "seconds", "note",
@@ -105,7 +116,7 @@ class AlignBenchConfig:
     strecha_long_side: int = 640
     curve_long_sides: tuple[int, ...] = (160, 320, 480, 640)
     curve_iters: tuple[int, ...] = (4, 8, 12)  # KADFP GRU iterations for the curve
-    keyflow: KeyFlowConfig = field(default_factory=KeyFlowConfig)
+    keyflow: KeyFlowConfig | None = None  # None: each method's own rule (``method.keyflow``)
     seed: int = 0
 
 
@@ -127,10 +138,21 @@ BENCH_PRESETS: dict[str, AlignBenchConfig] = {
 # ---- methods ----------------------------------------------------------------------------------
 
 
+class WithKeyFlow:
+    """A flow method scored with another key-flow rule (the refinement ablations)."""
+
+    def __init__(self, method: FlowMethod, name: str, keyflow: KeyFlowConfig) -> None:
+        self.method, self.name, self.keyflow = method, name, keyflow
+
+    def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.method.flow_pair(target, current)
+
+
 class ZeroFlow:
     """The identity flow: what alignment scores when nothing is estimated (a reference row)."""
 
     name = "zero"
+    keyflow = KeyFlowConfig()
 
     def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return (
@@ -145,6 +167,12 @@ def _make(
     """The method, or a one-line reason it is skipped."""
     if name == "zero":
         return ZeroFlow()
+    if name == "kadfp_raw":
+        raw = replace(kadfp_cfg or KADFPInferenceConfig(), refine=None)
+        m = _make("kadfp", checkpoints, raw)
+        return m if isinstance(m, str) else WithKeyFlow(m, name, m.keyflow)
+    if name in ("dis_lk", "sift_lk"):
+        return WithKeyFlow(make_method(name[:-3]), name, KeyFlowConfig(refine=KeypointRefineConfig()))
     if name in KADFP_VARIANTS:
         ckpt = checkpoints.get(name) or (default_checkpoint() if name == "kadfp" else None)
         if ckpt is None or not Path(ckpt).is_file():
@@ -335,7 +363,7 @@ def strecha_cases(real_dir: Path, cfg: AlignBenchConfig) -> list[Case]:
 
 
 def _score(
-    suite: str, cases: Sequence[Case], methods: dict[str, FlowMethod], kcfg: KeyFlowConfig,
+    suite: str, cases: Sequence[Case], methods: dict[str, FlowMethod], kcfg: KeyFlowConfig | None,
     config: str = "", condition: Callable[[str], str] = str,
 ) -> list[dict[str, Any]]:
     tallies: dict[tuple[str, str], _Tally] = defaultdict(_Tally)
@@ -374,7 +402,9 @@ def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int]) -> 
     """The issue's targets, per KADFP method (and, for reference, DIS and SIFT), from the rows.
 
     ``met`` is None for a target whose condition was not measured; no key flow at all is a miss.
-    ``sim_size`` (width, height) of the simulator pairs names what the seconds were timed on.
+    Beating DIS and SIFT: a lower key-flow median error than each, and at least as many key flows
+    per pair within ``GOOD_KF_PX`` of the truth (``kf_good``). ``sim_size`` (width, height) of the
+    simulator pairs names what the seconds were timed on.
     """
 
     def get(suite: str, cond: str, method: str, key: str) -> float:
@@ -391,13 +421,16 @@ def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int]) -> 
     for m in sorted(measured - {"zero"}):
         for cond in ("dusk", "night"):
             med, n = get("sim", cond, m, "kf_median_px"), get("sim", cond, m, "kf_count")
+            good = get("sim", cond, m, "kf_good")
             ok = med <= TARGET_KF_MEDIAN_PX and n >= TARGET_KF_COUNT
-            if m in KADFP_VARIANTS:
-                ok = ok and all(med < get("sim", cond, b, "kf_median_px") for b in ("dis", "sift") if b in measured)
+            if m in KADFP_METHODS:
+                ok = ok and all(med < get("sim", cond, b, "kf_median_px") and good >= get("sim", cond, b, "kf_good")
+                                for b in ("dis", "sift") if b in measured)
             out.append({"target": f"sim {cond}: key-flow median <= {TARGET_KF_MEDIAN_PX} px and >= "
-                        f"{TARGET_KF_COUNT} per pair" + (", beating DIS and SIFT" if m in KADFP_VARIANTS else ""),
-                        "method": m, "value": f"{med:.3g} px, {n:.0f}", "met": verdict(ok, n)})
-        if m in KADFP_VARIANTS:
+                        f"{TARGET_KF_COUNT} per pair" + (", beating DIS and SIFT" if m in KADFP_METHODS else ""),
+                        "method": m, "value": f"{med:.3g} px, {n:.0f} ({good:.0f} within {GOOD_KF_PX:g} px)",
+                        "met": verdict(ok, n)})
+        if m in KADFP_METHODS:
             for cond in ("exposure", "night"):
                 e, d = get("real_synth", cond, m, "epe_px"), get("real_synth", cond, "dis", "epe_px")
                 out.append({"target": f"real photos, {cond} lighting: dense EPE below DIS", "method": m,
@@ -463,7 +496,7 @@ def run(
         command += " --methods " + ",".join(methods)
     command += "".join(f" --checkpoint {k}={v}" for k, v in sorted(ckpts.items()))
     extra = {"targets": targets, "seconds_total": round(time.perf_counter() - t_start, 1),
-             "sim_pairs": len(sim), "kadfp_variants": KADFP_VARIANTS}
+             "sim_pairs": len(sim), "kadfp_variants": KADFP_VARIANTS, "refine_variants": REFINE_VARIANTS}
     _, md = write_results("align", command, rows, out, columns=COLUMNS, extra=extra)
     with md.open("a") as f:
         f.write("\n#### Targets\n\n" + markdown_table(targets, ("target", "method", "value", "met")))

@@ -14,6 +14,7 @@ import json
 import logging
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +23,7 @@ import numpy as np
 
 from rephoto.stage2.imageio import check_rgb, read_rgb, write_rgb
 from rephoto.stage2.keyflow import KeyFlowConfig, e_kpa, select_key_flow
-from rephoto.stage2.keypoints import detect_and_describe
+from rephoto.stage2.keypoints import describe_normalized
 from rephoto.stage2.methods import FlowMethod, make_method
 from rephoto.stage2.normalize import normalize_gray
 
@@ -63,18 +64,30 @@ class AlignResult:
 def align_images(
     target: np.ndarray, current: np.ndarray, method: FlowMethod, cfg: KeyFlowConfig | None = None
 ) -> KeyFlowResult:
-    """Dense flow target->current, key flow and E_kpa for two uint8 RGB images (sizes may differ)."""
-    cfg = cfg or KeyFlowConfig()
+    """Dense flow target->current, key flow and E_kpa for two uint8 RGB images (sizes may differ).
+
+    ``cfg`` None: the method's own key-flow rule (``method.keyflow``). The SIFT keypoints are found
+    on a second thread while the flow runs (OpenCV and torch both release the GIL).
+    """
+    cfg = cfg or method.keyflow
     target, current = check_rgb(target, "target"), check_rgb(current, "current")
     t0 = time.perf_counter()
-    fw, bw = method.flow_pair(target, current)
-    kp_t, desc_t = detect_and_describe(target, cfg.sift)
-    kp_c, desc_c = detect_and_describe(current, cfg.sift)
-    kf = select_key_flow(fw, kp_t, kp_c, cfg, flow_bw=bw, desc_target=desc_t, desc_current=desc_c)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        found = pool.submit(lambda: [_keypoints(img, cfg) for img in (target, current)])
+        fw, bw = method.flow_pair(target, current)
+        (gray_t, kp_t, desc_t), (gray_c, kp_c, desc_c) = found.result()
+    kf = select_key_flow(fw, kp_t, kp_c, cfg, flow_bw=bw, desc_target=desc_t, desc_current=desc_c,
+                         gray_target=gray_t, gray_current=gray_c)
     err = e_kpa(kf)
     dt = time.perf_counter() - t0
     log.info("%s: %d key flows, E_kpa %.2f px, %.3f s", method.name, len(kf), err, dt)
     return KeyFlowResult(fw, bw, kf, kp_t, kp_c, err, method.name, dt)
+
+
+def _keypoints(img: np.ndarray, cfg: KeyFlowConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(contrast-normalised grey, SIFT keypoints N×2, descriptors N×128)."""
+    gray = normalize_gray(img, cfg.sift.normalize)
+    return (gray, *describe_normalized(gray, cfg.sift))
 
 
 def _edges(img: np.ndarray) -> np.ndarray:

@@ -10,7 +10,10 @@ keypoint, and their E_kpa is ~1.4 px, a false "aligned". With it, zero flow keep
 keeps 80 % of its key flows (simulator dusk pairs). ``None`` is the paper's rule. The key flow
 row is (x_target, y_target, x_current, y_current) with the current end the matched keypoint c
 (``endpoint="keypoint"``, the paper's definition) or the flow end p + f(p) (``"flow"``). Each
-current keypoint is used at most once (the nearest flow end wins).
+current keypoint is used at most once (the nearest flow end wins). With ``refine`` (and the two
+contrast-normalised grey images), each flow end, and each backward end of the round trip, is first
+refined by Lucas–Kanade from where the dense flow put it (``stage2.refine``); ``None`` is the paper's
+rule on the raw flow.
 E_kpa = mean ‖X_current − X_target‖ over the key flow: 0 when the two views are aligned.
 """
 
@@ -24,6 +27,7 @@ from scipy.spatial import cKDTree
 
 from rephoto.stage2.flowops import check_flow, sample_flow
 from rephoto.stage2.keypoints import SiftConfig, root_sift
+from rephoto.stage2.refine import KeypointRefineConfig, refine_ends
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -34,6 +38,7 @@ class KeyFlowConfig:
     # RootSIFT L2 distance allowed between the two keypoints of a key flow (0..√2); None: no check
     max_descriptor_distance: float | None = 0.6
     sift: SiftConfig = field(default_factory=SiftConfig)
+    refine: KeypointRefineConfig | None = None  # LK refinement of the flow ends; None: the raw flow
 
     def __post_init__(self) -> None:
         if self.endpoint not in ("keypoint", "flow"):
@@ -51,13 +56,16 @@ def select_key_flow(
     flow_bw: np.ndarray | None = None,
     desc_target: np.ndarray | None = None,
     desc_current: np.ndarray | None = None,
+    gray_target: np.ndarray | None = None,
+    gray_current: np.ndarray | None = None,
 ) -> np.ndarray:
     """The key flow: N×4 float32 (x_target, y_target, x_current, y_current).
 
     ``flow_fw`` H×W×2 on the target grid; ``flow_bw`` H'×W'×2 on the current grid (optional);
     keypoints N×2 (x, y) in each image's own pixels; ``desc_*`` their N×128 SIFT descriptors
-    (optional; both or neither: the descriptor check). Target keypoints outside the flow grid and
-    flow ends outside the current image are dropped.
+    (optional; both or neither: the descriptor check); ``gray_*`` the contrast-normalised uint8
+    grey images, needed when ``cfg.refine`` is set. Target keypoints outside the flow grid and flow
+    ends outside the current image are dropped.
     """
     flow_fw = check_flow(flow_fw, "flow_fw")
     kp_t = np.asarray(kp_target, np.float64).reshape(-1, 2)
@@ -74,14 +82,23 @@ def select_key_flow(
         d_c = root_sift(np.asarray(desc_current).reshape(-1, 128))
         if len(d_t) != len(kp_t) or len(d_c) != len(kp_c):
             raise ValueError("select_key_flow: one descriptor per keypoint expected")
+    refine = cfg.refine
+    if refine is not None and (gray_target is None or gray_current is None):
+        raise ValueError("select_key_flow: KeyFlowConfig.refine needs gray_target and gray_current")
     ends = kp_t + sample_flow(flow_fw, kp_t)
+    tracked = np.ones(len(kp_t), bool)
+    if refine is not None:
+        ends, tracked = refine_ends(gray_target, gray_current, kp_t, ends, refine)
     dist, nn = cKDTree(kp_c).query(ends, k=1)
-    ok = dist <= cfg.radius
+    ok = tracked & (dist <= cfg.radius)
     if flow_bw is not None and cfg.fb_threshold > 0:
         flow_bw = check_flow(flow_bw, "flow_bw")
         h2, w2 = flow_bw.shape[:2]
         in_cur = (ends[:, 0] >= 0) & (ends[:, 0] <= w2 - 1) & (ends[:, 1] >= 0) & (ends[:, 1] <= h2 - 1)
         back = ends + sample_flow(flow_bw, ends)
+        if refine is not None:
+            back, back_tracked = refine_ends(gray_current, gray_target, ends, back, refine)
+            ok &= back_tracked
         ok &= in_cur & (np.linalg.norm(back - kp_t, axis=1) <= cfg.fb_threshold)
     if use_desc:
         ok &= np.linalg.norm(d_t - d_c[nn], axis=1) <= cfg.max_descriptor_distance

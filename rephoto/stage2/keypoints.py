@@ -33,7 +33,11 @@ def detect_and_describe(img: np.ndarray, cfg: SiftConfig = SiftConfig()) -> tupl
 
     Keypoints at the same location with different orientations are merged (first kept).
     """
-    gray = normalize_gray(img, cfg.normalize)
+    return describe_normalized(normalize_gray(img, cfg.normalize), cfg)
+
+
+def describe_normalized(gray: np.ndarray, cfg: SiftConfig = SiftConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """``detect_and_describe`` on an image already contrast-normalised (``normalize_gray``)."""
     kps, desc = _sift(cfg).detectAndCompute(gray, None)
     if not kps:
         return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)

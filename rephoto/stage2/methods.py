@@ -22,8 +22,10 @@ from rephoto.stage2.imageio import check_rgb
 from rephoto.stage2.kadfp.checkpoint import default_checkpoint, load_model
 from rephoto.stage2.kadfp.model import KADFP
 from rephoto.stage2.kadfp.padder import InputPadder
+from rephoto.stage2.keyflow import KeyFlowConfig
 from rephoto.stage2.keypoints import SiftConfig, detect_and_describe
 from rephoto.stage2.normalize import NormalizeConfig, normalize_gray
+from rephoto.stage2.refine import KeypointRefineConfig
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +38,7 @@ class AlignmentFailed(RephotoError):
 
 class FlowMethod(Protocol):
     name: str
+    keyflow: KeyFlowConfig  # the key-flow rule ``align_images`` uses with this method by default
 
     def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flow_fw on target grid H×W×2, flow_bw on current grid H'×W'×2), float32."""
@@ -71,6 +74,7 @@ class DISMethod:
     """OpenCV DIS optical flow on contrast-normalised grey images, both directions."""
 
     name = "dis"
+    keyflow = KeyFlowConfig()
 
     def __init__(self, cfg: DISConfig = DISConfig()) -> None:
         presets = {
@@ -111,6 +115,7 @@ class SIFTMethod:
     """SIFT matches, RANSAC homography, and the homography's dense flow in both directions."""
 
     name = "sift"
+    keyflow = KeyFlowConfig()
 
     def __init__(self, cfg: SIFTMatchConfig = SIFTMatchConfig()) -> None:
         self.cfg = cfg
@@ -162,6 +167,9 @@ class KADFPInferenceConfig:
     # torch intra-op threads while running (None: leave as is). One by default: next to the
     # simulator and other work on a small shared CPU, more threads spin and run several times slower.
     threads: int | None = 1
+    # Lucas–Kanade refinement of the flow ends at keypoints (the network's 320 px flow is a few px
+    # off at 640×480); None: the paper's key-flow rule on the raw flow.
+    refine: KeypointRefineConfig | None = field(default_factory=KeypointRefineConfig)
 
 
 class KADFPMethod:
@@ -173,6 +181,7 @@ class KADFPMethod:
         self.model, self.cfg = model.eval(), cfg
         self.device = torch.device(cfg.device)
         self.model.to(self.device)
+        self.keyflow = KeyFlowConfig(refine=cfg.refine)
 
     @classmethod
     def from_checkpoint(

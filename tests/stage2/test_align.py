@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 
 from rephoto.errors import InputFileError
-from rephoto.stage2.align import align_files, overlay_image, read_keyflow_csv
+from rephoto.stage2.align import align_files, align_images, overlay_image, read_keyflow_csv
 from rephoto.stage2.kadfp.checkpoint import CheckpointError
 from rephoto.stage2.kadfp.warps import AffineWarp, warp_image
+from rephoto.stage2.keyflow import KeyFlowConfig
+from rephoto.stage2.refine import KeypointRefineConfig
 
 
 def _write(path: Path, img: np.ndarray) -> Path:
@@ -63,3 +65,29 @@ def test_bad_inputs(tmp_path: Path, photo: np.ndarray, monkeypatch) -> None:
         align_files(t, tmp_path / "nope.png", tmp_path / "o", method="sift")
     with pytest.raises(CheckpointError, match="rephoto train kadfp"):
         align_files(t, t, tmp_path / "o")  # default method kadfp, no checkpoint
+
+
+class _CoarseShift:
+    """A flow method that knows the shift only to ~2.6 px (as KADFP's 320 px flow at 640 px)."""
+
+    name = "coarse"
+
+    def __init__(self, shift: tuple[float, float], keyflow: KeyFlowConfig) -> None:
+        self.shift, self.keyflow = np.array(shift, np.float32), keyflow
+
+    def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        fw = np.zeros((*target.shape[:2], 2), np.float32)
+        fw[...] = self.shift + (2.4, 1.0)
+        return fw, -fw
+
+
+def test_align_images_uses_the_methods_own_key_flow_rule(photo: np.ndarray) -> None:
+    T = AffineWarp(np.array([[1.0, 0.0, 3.0], [0.0, 1.0, 2.0]]))
+    cur, _ = warp_image(photo, T, photo.shape[:2])
+    paper = align_images(photo, cur, _CoarseShift((3.0, 2.0), KeyFlowConfig()))
+    refined = align_images(photo, cur, _CoarseShift((3.0, 2.0), KeyFlowConfig(refine=KeypointRefineConfig())))
+    assert refined.n_keyflow > 50 and refined.n_keyflow > 4 * max(paper.n_keyflow, 1)
+    assert refined.e_kpa == pytest.approx(np.hypot(3.0, 2.0), abs=0.3)
+    # an explicit rule overrides the method's
+    explicit = KeyFlowConfig(refine=KeypointRefineConfig())
+    assert align_images(photo, cur, _CoarseShift((3.0, 2.0), KeyFlowConfig()), explicit).n_keyflow == refined.n_keyflow

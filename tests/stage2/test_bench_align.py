@@ -126,16 +126,41 @@ def test_real_photos_are_the_held_out_strecha_scenes_in_turn(tmp_path: Path) -> 
     assert len(bench.real_photo_paths(real, 2)) == 2
 
 
-def test_targets_no_key_flow_is_a_miss_and_an_unmeasured_condition_is_open() -> None:
-    def row(cond: str, method: str, median: float, count: float) -> dict:
-        return {"suite": "sim", "condition": cond, "method": method, "config": "", "note": "",
-                "kf_median_px": median, "kf_count": count, "seconds": 0.2}
+def _target_row(cond: str, method: str, median: float, count: float, good: float | None = None) -> dict:
+    return {
+        "suite": "sim",
+        "condition": cond,
+        "method": method,
+        "config": "",
+        "note": "",
+        "kf_median_px": median,
+        "kf_count": count,
+        "kf_good": count if good is None else good,
+        "seconds": 0.2,
+    }
 
-    rows = [row("night", "dis", 0.4, 250), row("night", "kadfp", float("nan"), 0)]
-    targets = {(t["target"].split(":")[0], t["method"]): t for t in bench.check_targets(rows, (320, 240))}
+
+def _targets(rows: list[dict]) -> dict:
+    return {(t["target"].split(":")[0], t["method"]): t for t in bench.check_targets(rows, (320, 240))}
+
+
+def test_targets_no_key_flow_is_a_miss_and_an_unmeasured_condition_is_open() -> None:
+    targets = _targets([_target_row("night", "dis", 0.4, 250), _target_row("night", "kadfp", float("nan"), 0)])
     assert targets[("sim night", "dis")]["met"] is True
     assert targets[("sim night", "kadfp")]["met"] is False  # measured, and no key flow survived
     assert targets[("sim dusk", "kadfp")]["met"] is None  # no dusk pairs at all
     assert targets[("real photos, exposure lighting", "kadfp")]["met"] is None
     speed = targets[("<= 0.5 s per 320×240 sim pair", "kadfp")]
     assert speed["met"] is True and speed["value"] == "0.2 s"
+
+
+def test_beating_the_baselines_needs_a_lower_median_and_as_many_good_key_flows() -> None:
+    base = [_target_row("dusk", "dis", 0.30, 400, 380), _target_row("dusk", "sift", 0.25, 500, 480)]
+    fewer = _targets([*base, _target_row("dusk", "kadfp", 0.20, 450, 440)])
+    assert fewer[("sim dusk", "kadfp")]["met"] is False  # more precise, but fewer good key flows than SIFT
+    assert fewer[("sim dusk", "dis")]["met"] is True  # the baselines only need the absolute target
+    worse = _targets([*base, _target_row("dusk", "kadfp_raw", 0.26, 600, 580)])
+    assert worse[("sim dusk", "kadfp_raw")]["met"] is False  # more, but a higher median than SIFT
+    both = _targets([*base, _target_row("dusk", "kadfp", 0.24, 520, 500)])
+    assert both[("sim dusk", "kadfp")]["met"] is True
+    assert both[("sim dusk", "kadfp")]["value"] == "0.24 px, 520 (500 within 1 px)"

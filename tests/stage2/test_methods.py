@@ -14,7 +14,14 @@ from rephoto.stage2.kadfp.checkpoint import CheckpointError, load_model, save_ch
 from rephoto.stage2.kadfp.config import MODEL_PRESETS
 from rephoto.stage2.kadfp.model import KADFP
 from rephoto.stage2.kadfp.warps import AffineWarp, warp_image
-from rephoto.stage2.methods import AlignmentFailed, DISMethod, KADFPMethod, SIFTMethod, make_method
+from rephoto.stage2.methods import (
+    AlignmentFailed,
+    DISMethod,
+    KADFPInferenceConfig,
+    KADFPMethod,
+    SIFTMethod,
+    make_method,
+)
 
 WARPS = {
     "translation": np.array([[1.0, 0.0, 6.3], [0.0, 1.0, -4.7]]),
@@ -72,6 +79,9 @@ def test_kadfp_method_with_tiny_random_model(photo: np.ndarray) -> None:
     fw, bw = m.flow_pair(photo, small)
     assert fw.shape == (256, 256, 2) and bw.shape == (90, 100, 2)
     assert np.isfinite(fw).all() and np.isfinite(bw).all()
+    assert m.keyflow.refine is not None  # KADFP's key flow is LK-refined by default...
+    assert KADFPMethod(m.model, KADFPInferenceConfig(refine=None)).keyflow.refine is None  # ...or the paper's rule
+    assert DISMethod.keyflow.refine is None and SIFTMethod.keyflow.refine is None
 
 
 def test_kadfp_without_checkpoint_names_training_command(tmp_path: Path, monkeypatch) -> None:
