@@ -4,7 +4,8 @@
 two image files and writes, into ``out_dir``:
   flow.npy     H×W×2 float32 on the target's full-resolution grid, x_current = x_target + flow
   keyflow.csv  x_target,y_target,x_current,y_current, one key flow per row
-  result.json  e_kpa (null when no key flow), n_keyflow, method, seconds (flow + key flow), ...
+  result.json  e_kpa (null when no key flow), n_keyflow, method, seconds (flow + key flow),
+               keyflow_refine (the LK refinement's settings; null: the raw flow ends), ...
   overlay.png  blend; target edges red, current edges blue, key flow green
 """
 
@@ -15,7 +16,7 @@ import logging
 import math
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -137,6 +138,7 @@ def align_files(
 ) -> AlignResult:
     """The ``rephoto align`` command. Raises RephotoError subclasses on bad input (exit 2)."""
     flow_method = make_method(method, checkpoint)  # fail fast on a bad method / checkpoint
+    cfg = cfg or flow_method.keyflow
     target, current = read_rgb(target_path), read_rgb(current_path)
     res = align_images(target, current, flow_method, cfg)
     out = Path(out_dir)
@@ -157,6 +159,7 @@ def align_files(
         "n_keypoints_target": len(res.kp_target),
         "n_keypoints_current": len(res.kp_current),
         "checkpoint": None if checkpoint is None else str(checkpoint),
+        "keyflow_refine": None if cfg.refine is None else asdict(cfg.refine),
     }
     result_path.write_text(json.dumps(summary, indent=2) + "\n")
     write_rgb(overlay_path, overlay_image(target, current, res.keyflow))

@@ -91,3 +91,23 @@ def test_align_images_uses_the_methods_own_key_flow_rule(photo: np.ndarray) -> N
     # an explicit rule overrides the method's
     explicit = KeyFlowConfig(refine=KeypointRefineConfig())
     assert align_images(photo, cur, _CoarseShift((3.0, 2.0), KeyFlowConfig()), explicit).n_keyflow == refined.n_keyflow
+
+
+def test_align_cli_records_the_key_flow_rule(tmp_path: Path, photo: np.ndarray) -> None:
+    import torch
+
+    from rephoto.cli import main
+    from rephoto.stage2.kadfp.checkpoint import save_checkpoint
+    from rephoto.stage2.kadfp.config import MODEL_PRESETS
+    from rephoto.stage2.kadfp.model import KADFP
+
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(tmp_path / "ckpt.pt", KADFP(MODEL_PRESETS["tiny"]), MODEL_PRESETS["tiny"], step=0)
+    t, c = _write(tmp_path / "t.png", photo), _write(tmp_path / "c.png", photo)
+    runs = {"refined": [], "raw": ["--no-refine"]}
+    for name, extra in runs.items():
+        argv = ["align", str(t), str(c), "--out", str(tmp_path / name), "--checkpoint", str(ckpt), *extra]
+        assert main(argv) == 0
+    refined = json.loads((tmp_path / "refined" / "result.json").read_text())
+    raw = json.loads((tmp_path / "raw" / "result.json").read_text())
+    assert refined["keyflow_refine"]["window"] == KeypointRefineConfig().window and raw["keyflow_refine"] is None
