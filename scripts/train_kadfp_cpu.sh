@@ -1,6 +1,7 @@
 #!/bin/bash
-# Train the shipped KADFP where no GPU is lent, in four runs (the `cpu-warmup`, `cpu`, `cpu-long` and `cpu-extra` presets);
-# rerun to resume either from its last checkpoint (every 50 steps).
+# Train the shipped KADFP where no GPU is lent, in four runs (the `cpu-warmup`, `cpu`, `cpu-long` and `cpu-extra` presets),
+# then a fifth (`cpu-more`, 4,000 steps) that goes on over several sessions and is not shipped yet;
+# rerun to resume any of them from its last checkpoint (every 50 steps).
 # Data: simulator renders and pairs (made once) plus the Sacre Coeur photos (Strecha is kept out: it is a benchmark).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -15,4 +16,6 @@ nice -n 10 .venv/bin/rephoto train kadfp --preset cpu --out "$OUT/main" --init "
 nice -n 10 .venv/bin/rephoto train kadfp --preset cpu-long --out "$OUT/long" --init "$OUT/main/checkpoint.pt" \
   --data data/train/sim ../shared/data/real/sacre_coeur --threads "$THREADS"
 nice -n 10 .venv/bin/rephoto train kadfp --preset cpu-extra --out "$OUT/extra" --init "$OUT/long/checkpoint.pt" \
+  --data data/train/sim ../shared/data/real/sacre_coeur --threads "$THREADS"
+nice -n 10 .venv/bin/rephoto train kadfp --preset cpu-more --out "$OUT/more" --init "$OUT/extra/checkpoint.pt" \
   --data data/train/sim ../shared/data/real/sacre_coeur --threads "$THREADS"
