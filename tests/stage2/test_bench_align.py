@@ -46,7 +46,7 @@ def test_bench_on_two_tiny_pairs(tmp_path: Path, tiny_checkpoint: Path) -> None:
     cfg = bench.tiny_config(SIM)
     rows = bench.run(
         tmp_path / "bench",
-        methods=("dis", "kadfp", "kadfp_cnn"),
+        methods=("dis", "kadfp", "kadfp_cnn", "dis_lk"),
         checkpoints={"kadfp": tiny_checkpoint},
         config=cfg,
         quick=True,
@@ -71,9 +71,12 @@ def test_bench_on_two_tiny_pairs(tmp_path: Path, tiny_checkpoint: Path) -> None:
     assert any(r["suite"] == "curve" and r["method"] == "kadfp" for r in rows)
     out = json.loads((tmp_path / "bench" / "align.json").read_text())
     # the command names what ran, so it reproduces the table
-    want = f"rephoto bench align --quick --methods dis,kadfp,kadfp_cnn --checkpoint kadfp={tiny_checkpoint}"
+    want = f"rephoto bench align --quick --methods dis,kadfp,kadfp_cnn,dis_lk --checkpoint kadfp={tiny_checkpoint}"
     assert out["command"] == want and len(out["rows"]) == len(rows)
     assert any(t["method"] == "kadfp" and t["met"] is False for t in out["targets"])
+    # the refinement ablation: same dense flow as DIS, key flow under the refined rule
+    lk = _row(rows, "sim", "noon", "dis_lk")
+    assert lk["epe_px"] == noon_dis["epe_px"] and lk["kf_count"] > 20
     md = (tmp_path / "bench" / "align.md").read_text()
     assert "| sim | night | dis |" in md and "#### Targets" in md
 
