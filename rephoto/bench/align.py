@@ -403,8 +403,9 @@ def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int]) -> 
 
     ``met`` is None for a target whose condition was not measured; no key flow at all is a miss.
     Beating DIS and SIFT: a lower key-flow median error than each, and at least as many key flows
-    per pair within ``GOOD_KF_PX`` of the truth (``kf_good``). ``sim_size`` (width, height) of the
-    simulator pairs names what the seconds were timed on.
+    per pair within ``GOOD_KF_PX`` of the truth (``kf_good``); open when the absolute part is met but
+    a baseline was not measured. ``sim_size`` (width, height) of the simulator pairs names what the
+    seconds were timed on.
     """
 
     def get(suite: str, cond: str, method: str, key: str) -> float:
@@ -423,13 +424,15 @@ def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int]) -> 
             med, n = get("sim", cond, m, "kf_median_px"), get("sim", cond, m, "kf_count")
             good = get("sim", cond, m, "kf_good")
             ok = med <= TARGET_KF_MEDIAN_PX and n >= TARGET_KF_COUNT
-            if m in KADFP_METHODS:
-                ok = ok and all(med < get("sim", cond, b, "kf_median_px") and good >= get("sim", cond, b, "kf_good")
-                                for b in ("dis", "sift") if b in measured)
+            inputs = [n]
+            if m in KADFP_METHODS and ok:  # then a baseline that was not measured leaves it open
+                base = [(get("sim", cond, b, "kf_median_px"), get("sim", cond, b, "kf_good")) for b in ("dis", "sift")]
+                ok = all(med < b_med and good >= b_good for b_med, b_good in base)
+                inputs += [v for pair in base for v in pair]
             out.append({"target": f"sim {cond}: key-flow median <= {TARGET_KF_MEDIAN_PX} px and >= "
                         f"{TARGET_KF_COUNT} per pair" + (", beating DIS and SIFT" if m in KADFP_METHODS else ""),
                         "method": m, "value": f"{med:.3g} px, {n:.0f} ({good:.0f} within {GOOD_KF_PX:g} px)",
-                        "met": verdict(ok, n)})
+                        "met": verdict(ok, *inputs)})
         if m in KADFP_METHODS:
             for cond in ("exposure", "night"):
                 e, d = get("real_synth", cond, m, "epe_px"), get("real_synth", cond, "dis", "epe_px")

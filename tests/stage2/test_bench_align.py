@@ -164,6 +164,8 @@ def test_beating_the_baselines_needs_a_lower_median_and_as_many_good_key_flows()
     assert fewer[("sim dusk", "dis")]["met"] is True  # the baselines only need the absolute target
     worse = _targets([*base, _target_row("dusk", "kadfp_raw", 0.26, 600, 580)])
     assert worse[("sim dusk", "kadfp_raw")]["met"] is False  # more, but a higher median than SIFT
+    alone = _targets([_target_row("dusk", "kadfp", 0.20, 600, 590)])
+    assert alone[("sim dusk", "kadfp")]["met"] is None  # no baselines measured: not "beating" them
     both = _targets([*base, _target_row("dusk", "kadfp", 0.24, 520, 500)])
     assert both[("sim dusk", "kadfp")]["met"] is True
     assert both[("sim dusk", "kadfp")]["value"] == "0.24 px, 520 (500 within 1 px)"
