@@ -172,7 +172,7 @@ def _make(
         m = _make("kadfp", checkpoints, raw)
         return m if isinstance(m, str) else WithKeyFlow(m, name, m.keyflow)
     if name in ("dis_lk", "sift_lk"):
-        return WithKeyFlow(make_method(name[:-3]), name, KeyFlowConfig(refine=KeypointRefineConfig()))
+        return WithKeyFlow(make_method(name.removesuffix("_lk")), name, KeyFlowConfig(refine=KeypointRefineConfig()))
     if name in KADFP_VARIANTS:
         ckpt = checkpoints.get(name) or (default_checkpoint() if name == "kadfp" else None)
         if ckpt is None or not Path(ckpt).is_file():
