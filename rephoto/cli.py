@@ -229,11 +229,13 @@ def cmd_bench_localize(args: argparse.Namespace) -> int:
 def cmd_align(args: argparse.Namespace) -> int:
     from rephoto.stage2 import align
     from rephoto.stage2.keyflow import KeyFlowConfig
+    from rephoto.stage2.methods import KADFPInferenceConfig
 
     result = align.align_files(
         Path(args.target), Path(args.current), Path(args.out), method=args.method,
         checkpoint=Path(args.checkpoint) if args.checkpoint else None,
         cfg=KeyFlowConfig() if args.no_refine else None,
+        kadfp=KADFPInferenceConfig(fuse=None) if args.no_fuse else None,
     )
     print(f"E_kpa {result.e_kpa:.2f} px over {result.n_keyflow} key flows ({args.method}); wrote {args.out}")
     return 0
@@ -543,6 +545,8 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--no-refine", action="store_true",
                     help="key flow on the raw flow ends (the paper's rule), without the Lucas–Kanade "
                          "refinement at keypoints that KADFP uses by default")
+    al.add_argument("--no-fuse", action="store_true",
+                    help="KADFP's dense flow as the network gives it, without the per-pixel fusion with DIS")
 
     train = sub.add_parser("train", help="train models").add_subparsers(dest="train_command", required=True)
     tk = add(train, "kadfp", cmd_train_kadfp, "train KADFP (resumes from the checkpoint in --out)")

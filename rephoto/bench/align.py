@@ -168,7 +168,7 @@ def _make(
     if name == "zero":
         return ZeroFlow()
     if name == "kadfp_raw":
-        raw = replace(kadfp_cfg or KADFPInferenceConfig(), refine=None)
+        raw = replace(kadfp_cfg or KADFPInferenceConfig(), refine=None, fuse=None)
         m = _make("kadfp", checkpoints, raw)
         return m if isinstance(m, str) else WithKeyFlow(m, name, m.keyflow)
     if name in ("dis_lk", "sift_lk"):

@@ -5,7 +5,8 @@ two image files and writes, into ``out_dir``:
   flow.npy     H×W×2 float32 on the target's full-resolution grid, x_current = x_target + flow
   keyflow.csv  x_target,y_target,x_current,y_current, one key flow per row
   result.json  e_kpa (null when no key flow), n_keyflow, method, seconds (flow + key flow),
-               keyflow_refine (the LK refinement's settings; null: the raw flow ends), ...
+               keyflow_refine (the LK refinement's settings; null: the raw flow ends),
+               dense_fusion (KADFP's fusion with DIS; null: none), ...
   overlay.png  blend; target edges red, current edges blue, key flow green
 """
 
@@ -25,7 +26,7 @@ import numpy as np
 from rephoto.stage2.imageio import check_rgb, read_rgb, write_rgb
 from rephoto.stage2.keyflow import KeyFlowConfig, e_kpa, select_key_flow
 from rephoto.stage2.keypoints import describe_normalized
-from rephoto.stage2.methods import FlowMethod, make_method
+from rephoto.stage2.methods import FlowMethod, KADFPInferenceConfig, KADFPMethod, make_method
 from rephoto.stage2.normalize import normalize_gray
 
 log = logging.getLogger(__name__)
@@ -135,9 +136,12 @@ def align_files(
     method: str = "kadfp",
     checkpoint: str | Path | None = None,
     cfg: KeyFlowConfig | None = None,
+    kadfp: KADFPInferenceConfig | None = None,
 ) -> AlignResult:
-    """The ``rephoto align`` command. Raises RephotoError subclasses on bad input (exit 2)."""
-    flow_method = make_method(method, checkpoint)  # fail fast on a bad method / checkpoint
+    """The ``rephoto align`` command (``kadfp``: KADFP's inference settings, default the shipped
+    ones). Raises RephotoError subclasses on bad input (exit 2)."""
+    flow_method = make_method(method, checkpoint, kadfp)  # fail fast on a bad method / checkpoint
+    fuse = flow_method.cfg.fuse if isinstance(flow_method, KADFPMethod) else None
     cfg = cfg or flow_method.keyflow
     target, current = read_rgb(target_path), read_rgb(current_path)
     res = align_images(target, current, flow_method, cfg)
@@ -160,6 +164,7 @@ def align_files(
         "n_keypoints_current": len(res.kp_current),
         "checkpoint": None if checkpoint is None else str(checkpoint),
         "keyflow_refine": None if cfg.refine is None else asdict(cfg.refine),
+        "dense_fusion": None if fuse is None else asdict(fuse),
     }
     result_path.write_text(json.dumps(summary, indent=2) + "\n")
     write_rgb(overlay_path, overlay_image(target, current, res.keyflow))

@@ -8,6 +8,7 @@ flow_bw H'×W'×2 on the current grid back into the target's pixels.
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -18,6 +19,7 @@ import torch
 
 from rephoto.errors import ConfigError, RephotoError
 from rephoto.stage2.flowops import resize_flow
+from rephoto.stage2.fusion import DIS_PRESETS, DenseFusionConfig, dis_flow, fuse_with_dis
 from rephoto.stage2.imageio import check_rgb
 from rephoto.stage2.kadfp.checkpoint import default_checkpoint, load_model
 from rephoto.stage2.kadfp.model import KADFP
@@ -52,6 +54,16 @@ def _resize_to(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return cv2.resize(img, (hw[1], hw[0]), interpolation=interp)
 
 
+def _lift(
+    fw: np.ndarray, bw: np.ndarray, hw: tuple[int, int], target: np.ndarray, current: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Both flows computed between the two images resized to ``hw``, on the full-size grids."""
+    return (
+        resize_flow(fw, target.shape[:2], hw, current.shape[:2]),
+        resize_flow(bw, current.shape[:2], hw, target.shape[:2]),
+    )
+
+
 def _work_size(hw: tuple[int, int], long_side: int | None) -> tuple[int, int]:
     h, w = hw
     if long_side is None or max(h, w) <= long_side:
@@ -77,27 +89,16 @@ class DISMethod:
     keyflow = KeyFlowConfig()
 
     def __init__(self, cfg: DISConfig = DISConfig()) -> None:
-        presets = {
-            "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
-            "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-            "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
-        }
-        if cfg.preset not in presets:
-            raise ConfigError(f"DISConfig.preset: unknown preset {cfg.preset!r}; choose one of {sorted(presets)}")
-        self.cfg, self._preset = cfg, presets[cfg.preset]
+        if cfg.preset not in DIS_PRESETS:
+            raise ConfigError(f"DISConfig.preset: unknown preset {cfg.preset!r}; choose one of {sorted(DIS_PRESETS)}")
+        self.cfg = cfg
 
     def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         target, current = check_rgb(target, "target"), check_rgb(current, "current")
         hw = _work_size(target.shape[:2], self.cfg.long_side)
         a = normalize_gray(_resize_to(target, hw), self.cfg.normalize)
         b = normalize_gray(_resize_to(current, hw), self.cfg.normalize)
-        dis = cv2.DISOpticalFlow_create(self._preset)
-        fw = dis.calc(a, b, None)
-        bw = dis.calc(b, a, None)
-        return (
-            resize_flow(fw, target.shape[:2], hw, current.shape[:2]),
-            resize_flow(bw, current.shape[:2], hw, target.shape[:2]),
-        )
+        return _lift(dis_flow(a, b, self.cfg.preset), dis_flow(b, a, self.cfg.preset), hw, target, current)
 
 
 # ---- SIFT + RANSAC ----------------------------------------------------------------------------
@@ -170,6 +171,9 @@ class KADFPInferenceConfig:
     # Lucas–Kanade refinement of the flow ends at keypoints (the network's 320 px flow is a few px
     # off at 640×480); None: the paper's key-flow rule on the raw flow.
     refine: KeypointRefineConfig | None = field(default_factory=KeypointRefineConfig)
+    # Dense refinement: per-pixel fusion of the network's flow with DIS (``stage2.fusion``) at
+    # 640 px; None: the network's flow, upsampled.
+    fuse: DenseFusionConfig | None = field(default_factory=DenseFusionConfig)
 
 
 class KADFPMethod:
@@ -211,11 +215,21 @@ class KADFPMethod:
     def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         target, current = check_rgb(target, "target"), check_rgb(current, "current")
         hw = _work_size(target.shape[:2], self.cfg.long_side)
-        fw, bw = self.flow_small(_resize_to(target, hw), _resize_to(current, hw))
-        return (
-            resize_flow(fw, target.shape[:2], hw, current.shape[:2]),
-            resize_flow(bw, current.shape[:2], hw, target.shape[:2]),
-        )
+        fuse = self.cfg.fuse
+        if fuse is None:
+            fw, bw = self.flow_small(_resize_to(target, hw), _resize_to(current, hw))
+            return _lift(fw, bw, hw, target, current)
+        hw_f = _work_size(target.shape[:2], fuse.long_side)
+        a = normalize_gray(_resize_to(target, hw_f))
+        b = normalize_gray(_resize_to(current, hw_f))
+        with ThreadPoolExecutor(max_workers=1) as pool:  # DIS beside the network, then the two fusions side by side
+            dis = pool.submit(lambda: (dis_flow(a, b, fuse.dis_preset), dis_flow(b, a, fuse.dis_preset)))
+            fw, bw = self.flow_small(_resize_to(target, hw), _resize_to(current, hw))
+            dis_fw, dis_bw = dis.result()
+            back = pool.submit(fuse_with_dis, b, a, resize_flow(bw, hw_f, hw, hw_f), dis_bw, fuse)
+            fw = fuse_with_dis(a, b, resize_flow(fw, hw_f, hw, hw_f), dis_fw, fuse)
+            bw = back.result()
+        return _lift(fw, bw, hw_f, target, current)
 
 
 def make_method(

@@ -9,6 +9,7 @@ import pytest
 
 from rephoto.errors import InputFileError
 from rephoto.stage2.align import align_files, align_images, overlay_image, read_keyflow_csv
+from rephoto.stage2.fusion import DenseFusionConfig
 from rephoto.stage2.kadfp.checkpoint import CheckpointError
 from rephoto.stage2.kadfp.warps import AffineWarp, warp_image
 from rephoto.stage2.keyflow import KeyFlowConfig
@@ -104,10 +105,11 @@ def test_align_cli_records_the_key_flow_rule(tmp_path: Path, photo: np.ndarray) 
     torch.manual_seed(0)
     ckpt = save_checkpoint(tmp_path / "ckpt.pt", KADFP(MODEL_PRESETS["tiny"]), MODEL_PRESETS["tiny"], step=0)
     t, c = _write(tmp_path / "t.png", photo), _write(tmp_path / "c.png", photo)
-    runs = {"refined": [], "raw": ["--no-refine"]}
+    runs = {"refined": [], "raw": ["--no-refine", "--no-fuse"]}
     for name, extra in runs.items():
         argv = ["align", str(t), str(c), "--out", str(tmp_path / name), "--checkpoint", str(ckpt), *extra]
         assert main(argv) == 0
     refined = json.loads((tmp_path / "refined" / "result.json").read_text())
     raw = json.loads((tmp_path / "raw" / "result.json").read_text())
     assert refined["keyflow_refine"]["window"] == KeypointRefineConfig().window and raw["keyflow_refine"] is None
+    assert refined["dense_fusion"]["window"] == DenseFusionConfig().window and raw["dense_fusion"] is None

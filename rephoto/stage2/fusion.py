@@ -1,0 +1,125 @@
+"""Per-pixel fusion of candidate dense flows by an illumination-robust matching cost.
+
+KADFP runs at 320 px (its speed budget), so its dense flow is a pixel or two off at 640 px even
+where it has the right displacement; DIS is sub-pixel where it converges but fails under strong
+lighting change. ``fuse_flows`` keeps, at each pixel, the candidate whose warp makes the current
+image look most like the target there: the Hamming distance between census transforms
+(unaffected by any monotonic brightness change), summed over a ``window`` × ``window`` box. The
+candidates are the network's flow, the network's flow plus a DIS residual (DIS between the target
+and the current image warped by the network's flow), and DIS alone where it agrees with the network
+to within a gate (``fuse_with_dis``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from rephoto.errors import ConfigError
+
+DIS_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+# A sparse census: the 8 neighbours 2 px away (as good as the full 5×5 here, and a third of the work).
+_CENSUS_OFFSETS = ((-2, -2), (-2, 0), (-2, 2), (0, -2), (0, 2), (2, -2), (2, 0), (2, 2))
+
+
+def dis_flow(a: np.ndarray, b: np.ndarray, preset: str) -> np.ndarray:
+    """OpenCV DIS flow a->b between two same-size uint8 grey images (H×W×2 float32)."""
+    if preset not in DIS_PRESETS:
+        raise ConfigError(f"DIS preset: unknown preset {preset!r}; choose one of {sorted(DIS_PRESETS)}")
+    return cv2.DISOpticalFlow_create(DIS_PRESETS[preset]).calc(a, b, None)
+
+
+@dataclass(frozen=True, kw_only=True)
+class DenseFusionConfig:
+    long_side: int = 640  # fusion (and its DIS) work resolution, long side px
+    window: int = 31  # box (px, odd) over which the census cost is summed
+    dis_preset: str = "medium"  # DIS alone, a candidate
+    residual_preset: str = "fast"  # DIS on the residual after warping by the network's flow
+    # DIS is a candidate only within this of the network's flow (px at ``long_side``): where DIS
+    # fails (large motion) its flow is tens of px off, and would still win the census in flat areas.
+    dis_gate: float = 16.0
+
+    def __post_init__(self) -> None:
+        if self.window < 1 or self.window % 2 == 0:
+            raise ValueError(f"DenseFusionConfig.window must be odd and >= 1, got {self.window}")
+        if not self.dis_gate > 0:
+            raise ValueError(f"DenseFusionConfig.dis_gate must be > 0, got {self.dis_gate}")
+        if self.long_side < 16:
+            raise ValueError(f"DenseFusionConfig.long_side must be >= 16, got {self.long_side}")
+        for name in (self.dis_preset, self.residual_preset):
+            if name not in DIS_PRESETS:
+                raise ValueError(f"DenseFusionConfig: unknown DIS preset {name!r}; choose one of {sorted(DIS_PRESETS)}")
+
+
+def _grid(hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    ys, xs = np.mgrid[0 : hw[0], 0 : hw[1]].astype(np.float32)
+    return xs, ys
+
+
+def warp_by_flow(img: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """``img`` (the current image) sampled at x + flow(x) on the flow's grid; borders replicated."""
+    xs, ys = _grid(flow.shape[:2])
+    return cv2.remap(img, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def residual_flow(a: np.ndarray, b: np.ndarray, flow: np.ndarray, preset: str) -> np.ndarray:
+    """``flow`` (a->b) corrected by DIS between a and b warped by it: f'(x) = r(x) + f(x + r(x))."""
+    r = dis_flow(a, warp_by_flow(b, flow), preset)
+    return r + warp_by_flow(flow, r)
+
+
+def census(gray: np.ndarray) -> np.ndarray:
+    """The sparse census transform of a uint8 grey image: H×W uint8, bit i set where neighbour i
+    (``_CENSUS_OFFSETS``) is brighter than the centre."""
+    h, w = gray.shape
+    p = cv2.copyMakeBorder(gray, 2, 2, 2, 2, cv2.BORDER_REPLICATE)
+    code = np.zeros((h, w), np.uint8)
+    for i, (dy, dx) in enumerate(_CENSUS_OFFSETS):
+        code |= (p[2 + dy : 2 + dy + h, 2 + dx : 2 + dx + w] > gray).view(np.uint8) << np.uint8(i)
+    return code
+
+
+def census_cost(census_a: np.ndarray, b: np.ndarray, flow: np.ndarray, window: int) -> np.ndarray:
+    """Per-pixel census Hamming distance between a and b warped by ``flow``, box-summed (H×W)."""
+    cost = np.bitwise_count(census_a ^ census(warp_by_flow(b, flow))).astype(np.float32)
+    return cv2.boxFilter(cost, -1, (window, window), normalize=False)
+
+
+def fuse_flows(
+    a: np.ndarray, b: np.ndarray, candidates: list[np.ndarray], cfg: DenseFusionConfig = DenseFusionConfig()
+) -> tuple[np.ndarray, np.ndarray]:
+    """(fused flow H×W×2, index of the candidate kept per pixel H×W uint8) for flows a->b on a's grid.
+
+    ``a``, ``b`` are same-size contrast-normalised uint8 grey images; ties keep the earlier candidate.
+    """
+    if not candidates:
+        raise ValueError("fuse_flows: no candidate flow")
+    census_a = census(a)
+    fused = np.array(candidates[0], np.float32)
+    best = census_cost(census_a, b, fused, cfg.window)
+    choice = np.zeros(best.shape, np.uint8)
+    for i, flow in enumerate(candidates[1:], start=1):
+        cost = census_cost(census_a, b, flow, cfg.window)
+        better = cost < best
+        fused[better] = flow[better]
+        choice[better] = i
+        np.minimum(best, cost, out=best)
+    return fused, choice
+
+
+def fuse_with_dis(
+    a: np.ndarray, b: np.ndarray, network: np.ndarray, dis: np.ndarray, cfg: DenseFusionConfig = DenseFusionConfig()
+) -> np.ndarray:
+    """The fused flow a->b from the network's flow and DIS's (both on a's grid, a and b same size):
+    candidates the network, the network plus a DIS residual, and DIS where it is within
+    ``cfg.dis_gate`` px of the network (ties keep the earlier)."""
+    residual = residual_flow(a, b, network, cfg.residual_preset)
+    far = np.linalg.norm(dis - network, axis=-1) > cfg.dis_gate
+    fused, _ = fuse_flows(a, b, [network, residual, np.where(far[..., None], network, dis)], cfg)
+    return fused

@@ -1,0 +1,93 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rephoto.stage2.fusion import (
+    DenseFusionConfig,
+    census,
+    census_cost,
+    fuse_flows,
+    residual_flow,
+    warp_by_flow,
+)
+from rephoto.stage2.kadfp.config import MODEL_PRESETS
+from rephoto.stage2.kadfp.model import KADFP
+from rephoto.stage2.kadfp.warps import AffineWarp, warp_image
+from rephoto.stage2.methods import KADFPInferenceConfig, KADFPMethod
+from rephoto.stage2.normalize import normalize_gray
+
+SHIFT = (3.0, -2.0)  # current = target shifted by this: x_current = x_target + SHIFT
+
+
+def _pair(photo: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normalised grey target and current (target shifted by SHIFT), and the true flow."""
+    T = AffineWarp(np.array([[1.0, 0.0, SHIFT[0]], [0.0, 1.0, SHIFT[1]]]))
+    current, _ = warp_image(photo, T, photo.shape[:2])
+    true = np.broadcast_to(np.array(SHIFT, np.float32), (*photo.shape[:2], 2)).copy()
+    return normalize_gray(photo), normalize_gray(current), true
+
+
+def test_census_ignores_a_monotonic_brightness_change() -> None:
+    rng = np.random.default_rng(0)
+    g = rng.integers(0, 200, (40, 50)).astype(np.uint8)
+    brighter = (g.astype(np.int32) * 5 // 4 + 3).astype(np.uint8)  # strictly increasing on 0..199
+    np.testing.assert_array_equal(census(g), census(brighter))
+    assert census(255 - g).any() and not np.array_equal(census(g), census(255 - g))  # an inversion is not ignored
+
+
+def test_census_cost_is_lowest_at_the_true_flow(photo: np.ndarray) -> None:
+    a, b, true = _pair(photo)
+    ca = census(a)
+    inner = (slice(20, -20), slice(20, -20))
+    right = census_cost(ca, b, true, 15)[inner].mean()
+    for off in ((1.0, 0.0), (0.0, 2.0), (-3.0, -3.0)):
+        assert census_cost(ca, b, true + np.array(off, np.float32), 15)[inner].mean() > 1.3 * right
+
+
+def test_fuse_flows_keeps_the_right_candidate_in_each_half(photo: np.ndarray) -> None:
+    a, b, true = _pair(photo)
+    wrong = true + np.array((2.5, 1.5), np.float32)
+    left = np.zeros(a.shape, bool)
+    left[:, : a.shape[1] // 2] = True
+    right_on_left = np.where(left[..., None], true, wrong)
+    right_on_right = np.where(left[..., None], wrong, true)
+    fused, choice = fuse_flows(a, b, [right_on_left, right_on_right], DenseFusionConfig(window=15))
+    err = np.linalg.norm(fused - true, axis=-1)[10:-10, 10:-10]
+    assert (err < 1e-6).mean() > 0.9
+    assert (choice[:, :100] == 0).mean() > 0.9 and (choice[:, -100:] == 1).mean() > 0.9
+
+
+def test_residual_flow_corrects_an_offset_flow(photo: np.ndarray) -> None:
+    a, b, true = _pair(photo)
+    off = true + np.array((1.6, -1.2), np.float32)
+    fixed = residual_flow(a, b, off, "medium")
+    inner = (slice(16, -16), slice(16, -16))
+    assert np.median(np.linalg.norm(fixed - true, axis=-1)[inner]) < 0.3
+    # the warp the residual is measured on: b sampled at x + true flow is a, away from the borders
+    assert np.abs(warp_by_flow(b, true).astype(int) - a.astype(int))[inner].mean() < 4
+
+
+def test_kadfp_fusion_recovers_a_shift_a_random_network_misses(photo: np.ndarray) -> None:
+    torch.manual_seed(0)
+    model = KADFP(MODEL_PRESETS["tiny"])
+    T = AffineWarp(np.array([[1.0, 0.0, SHIFT[0]], [0.0, 1.0, SHIFT[1]]]))
+    current, _ = warp_image(photo, T, photo.shape[:2])
+    inner = (slice(16, -16), slice(16, -16))
+
+    def epe(cfg: KADFPInferenceConfig) -> float:
+        fw, bw = KADFPMethod(model, cfg).flow_pair(photo, current)
+        assert fw.shape == bw.shape == (*photo.shape[:2], 2)
+        return float(np.linalg.norm(fw - np.array(SHIFT), axis=-1)[inner].mean())
+
+    assert epe(KADFPInferenceConfig(fuse=None)) > 1.5  # an untrained network's flow is far off
+    assert epe(KADFPInferenceConfig()) < 0.5  # the fused flow is not
+
+
+@pytest.mark.parametrize(
+    "kw", [{"window": 4}, {"long_side": 8}, {"dis_preset": "slow"}, {"residual_preset": ""}, {"dis_gate": 0}]
+)
+def test_fusion_config_rejects_bad_values(kw: dict) -> None:
+    with pytest.raises(ValueError, match="DenseFusionConfig"):
+        DenseFusionConfig(**kw)
