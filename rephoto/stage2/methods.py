@@ -2,7 +2,9 @@
 
 A ``FlowMethod`` maps (target, current) uint8 RGB images (sizes may differ) to
 ``(flow_fw, flow_bw)``: flow_fw H×W×2 on the target grid into the current image's own pixels,
-flow_bw H'×W'×2 on the current grid back into the target's pixels.
+flow_bw H'×W'×2 on the current grid back into the target's pixels. KADFP's shipped configuration
+runs the network at 320 px and fuses its flow per pixel with DIS at 640 px (``stage2.fusion``);
+``KADFPInferenceConfig(fuse=None)`` gives the network's flow alone.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ import pytest
 from rephoto.stage2.align import align_images
 from rephoto.stage2.kadfp.checkpoint import SHIPPED, read_checkpoint
 from rephoto.stage2.kadfp.warps import AffineWarp, warp_image
-from rephoto.stage2.methods import KADFPMethod, make_method
+from rephoto.stage2.methods import KADFPInferenceConfig, KADFPMethod, make_method
 
 
 def test_weights_are_shipped_with_their_record() -> None:
@@ -23,8 +23,10 @@ def test_weights_are_shipped_with_their_record() -> None:
 
 
 @pytest.mark.parametrize("shift", [(4.2, -2.7), (-6.5, 3.1)])
-def test_default_kadfp_recovers_a_small_warp_on_cpu(photo: np.ndarray, shift: tuple[float, float]) -> None:
-    method = make_method("kadfp")  # no checkpoint given: the shipped one
+@pytest.mark.parametrize("fused", [False, True])
+def test_default_kadfp_recovers_a_small_warp_on_cpu(photo: np.ndarray, shift: tuple[float, float], fused: bool) -> None:
+    # no checkpoint given: the shipped one; the network's own flow, and the shipped fused flow
+    method = make_method("kadfp", kadfp=None if fused else KADFPInferenceConfig(fuse=None))
     assert isinstance(method, KADFPMethod)
     a = 0.02
     T = AffineWarp(np.array([[np.cos(a), -np.sin(a), shift[0]], [np.sin(a), np.cos(a), shift[1]]]))
@@ -37,11 +39,11 @@ def test_default_kadfp_recovers_a_small_warp_on_cpu(photo: np.ndarray, shift: tu
     inner[24:-24, 24:-24] = True
     epe = np.linalg.norm(res.flow - truth, axis=-1)[inner]
     zero = np.linalg.norm(truth, axis=-1)[inner]
-    assert np.median(epe) < 0.5 * np.median(zero), (np.median(epe), np.median(zero))
+    assert np.median(epe) < (0.1 if fused else 0.5) * np.median(zero), (np.median(epe), np.median(zero))
 
 
 def test_default_kadfp_sees_no_motion_between_identical_photos(photo: np.ndarray) -> None:
-    method = make_method("kadfp")
+    method = make_method("kadfp", kadfp=KADFPInferenceConfig(fuse=None))  # the network alone
     fw, _ = method.flow_pair(photo, photo)
     # measured 0.25 px (the 1,400-step weights shipped before: 0.63)
     assert np.median(np.linalg.norm(fw, axis=-1)) < 0.4
