@@ -1,7 +1,7 @@
 #!/bin/bash
-# Train the shipped KADFP where no GPU is lent, in four runs (the `cpu-warmup`, `cpu`, `cpu-long` and `cpu-extra` presets),
-# then a fifth (`cpu-more`, 4,000 steps) that goes on over several sessions and is not shipped yet;
-# rerun to resume any of them from its last checkpoint (every 50 steps).
+# Train the shipped KADFP where no GPU is lent, in five runs (the `cpu-warmup`, `cpu`, `cpu-long`, `cpu-extra` and
+# `cpu-more` presets, 9,400 steps in all; the last spans sessions); rerun to resume any of them from its last
+# checkpoint (every 50 steps). The shipped weights are `rephoto train export data/train/kadfp_cpu/more/checkpoint.pt`.
 # Data: simulator renders and pairs (made once) plus the Sacre Coeur photos (Strecha is kept out: it is a benchmark).
 set -euo pipefail
 cd "$(dirname "$0")/.."
