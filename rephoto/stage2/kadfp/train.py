@@ -124,7 +124,7 @@ PRESETS: dict[str, TrainConfig] = {
     "cpu-long": _cpu_run((144, 192), steps=3000),
     "cpu-extra": _cpu_run((144, 192), steps=1000, lr=2e-4, seed=1),
     # A fifth run, from ``cpu-extra`` on new batches (seed 2), longer than a session: it resumes
-    # from its checkpoint each time. Not in the shipped weights until exported (weights/TRAINING.md).
+    # from its checkpoint each time. The shipped weights are its export (weights/TRAINING.md).
     "cpu-more": _cpu_run((144, 192), steps=4000, lr=2e-4, seed=2),
     # Paper-like sizes (RAFT widths, 12 iterations); needs a GPU.
     "paper": TrainConfig(
