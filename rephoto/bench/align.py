@@ -114,7 +114,7 @@ class AlignBenchConfig:
     real_warp: WarpConfig = field(default_factory=lambda: SMALL_VIEW_CHANGE)
     strecha_pairs_per_scene: int = 9  # neighbouring pairs per Strecha scene (0: skip the suite)
     strecha_long_side: int = 640
-    curve_long_sides: tuple[int, ...] = (160, 320, 480, 640)
+    curve_long_sides: tuple[int, ...] = (160, 224, 320, 480)
     curve_iters: tuple[int, ...] = (4, 8, 12)  # KADFP GRU iterations for the curve
     keyflow: KeyFlowConfig | None = None  # None: each method's own rule (``method.keyflow``)
     seed: int = 0
@@ -129,7 +129,7 @@ BENCH_PRESETS: dict[str, AlignBenchConfig] = {
         real_long_side=480,
         strecha_pairs_per_scene=1,
         strecha_long_side=512,
-        curve_long_sides=(160, 320),
+        curve_long_sides=(160, 224),
         curve_iters=(4, 8),
     ),
 }

@@ -1,6 +1,6 @@
 """Per-pixel fusion of candidate dense flows by an illumination-robust matching cost.
 
-KADFP runs at 320 px (its speed budget), so its dense flow is a pixel or two off at 640 px even
+KADFP's network runs at 224 px (its speed budget), so its dense flow is a pixel or two off at 640 px even
 where it has the right displacement; DIS is sub-pixel where it converges but fails under strong
 lighting change. ``fuse_flows`` keeps, at each pixel, the candidate whose warp makes the current
 image look most like the target there: the Hamming distance between census transforms

@@ -3,7 +3,7 @@
 A ``FlowMethod`` maps (target, current) uint8 RGB images (sizes may differ) to
 ``(flow_fw, flow_bw)``: flow_fw H×W×2 on the target grid into the current image's own pixels,
 flow_bw H'×W'×2 on the current grid back into the target's pixels. KADFP's shipped configuration
-runs the network at 320 px and fuses its flow per pixel with DIS at 640 px (``stage2.fusion``);
+runs the network at 224 px and fuses its flow per pixel with DIS at 640 px (``stage2.fusion``);
 ``KADFPInferenceConfig(fuse=None)`` gives the network's flow alone.
 """
 
@@ -162,15 +162,17 @@ class SIFTMethod:
 
 @dataclass(frozen=True, kw_only=True)
 class KADFPInferenceConfig:
-    long_side: int = 320  # the network runs at this long side; flow is upsampled to full size
-    # GRU iterations (None: the model config's, 6). 5 is the shipped configuration: it keeps 95–100 %
-    # of 6's key flows, and each iteration costs ~0.035 s at 320 px (the curve in docs/BENCHMARKS.md).
-    iters: int | None = 5
+    # The network runs at this long side; its flow is upsampled (and fused with DIS at 640 px). The
+    # shipped 224 px and 4 GRU iterations (None: the model config's, 6) beat 320 px and 5 on dense EPE
+    # on the training pairs and on the benchmark, in ~15 % less time (the curve in docs/BENCHMARKS.md):
+    # the network was trained on 144×192 crops.
+    long_side: int = 224
+    iters: int | None = 4
     device: str = "cpu"
     # torch intra-op threads while running (None: leave as is). One by default: next to the
     # simulator and other work on a small shared CPU, more threads spin and run several times slower.
     threads: int | None = 1
-    # Lucas–Kanade refinement of the flow ends at keypoints (the network's 320 px flow is a few px
+    # Lucas–Kanade refinement of the flow ends at keypoints (the network's 224 px flow is a few px
     # off at 640×480); None: the paper's key-flow rule on the raw flow.
     refine: KeypointRefineConfig | None = field(default_factory=KeypointRefineConfig)
     # Dense refinement: per-pixel fusion of the network's flow with DIS (``stage2.fusion``) at

@@ -1,6 +1,6 @@
 """Sub-pixel refinement of flow ends at keypoints: pyramidal Lucas–Kanade seeded by a dense flow.
 
-KADFP runs at 320 px (its speed budget), so at 640×480 its flow ends are a few pixels off; at the
+KADFP's network runs at 224 px (its speed budget), so at 640×480 its flow ends are a few pixels off; at the
 keypoints the key-flow rule looks at, a short Lucas–Kanade track on the contrast-normalised images,
 started from the network's end, brings them to sub-pixel. The network still does what LK cannot:
 the large, lighting-changed displacement that puts each start inside LK's basin.
