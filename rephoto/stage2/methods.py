@@ -162,10 +162,10 @@ class SIFTMethod:
 
 @dataclass(frozen=True, kw_only=True)
 class KADFPInferenceConfig:
-    # The network runs at this long side; its flow is upsampled (and fused with DIS at 640 px). The
-    # shipped 224 px and 4 GRU iterations (None: the model config's, 6) beat 320 px and 5 on dense EPE
-    # on the training pairs and on the benchmark, in ~15 % less time (the curve in docs/BENCHMARKS.md):
-    # the network was trained on 144×192 crops.
+    # The network runs at this long side; its flow is upsampled (and fused with DIS at 640 px). With
+    # the fusion, the shipped 224 px and 4 GRU iterations (None: the model config's, 6) beat 320 px
+    # and 5 on dense EPE on the training pairs and on the benchmark, in ~15 % less time (the curve in
+    # docs/BENCHMARKS.md); the network alone is coarser at 224 px. It was trained on 144×192 crops.
     long_side: int = 224
     iters: int | None = 4
     device: str = "cpu"
