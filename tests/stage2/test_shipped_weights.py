@@ -45,7 +45,7 @@ def test_default_kadfp_recovers_a_small_warp_on_cpu(photo: np.ndarray, shift: tu
 def test_default_kadfp_sees_no_motion_between_identical_photos(photo: np.ndarray) -> None:
     method = make_method("kadfp", kadfp=KADFPInferenceConfig(fuse=None))  # the network alone
     fw, _ = method.flow_pair(photo, photo)
-    # measured 0.25 px (the 1,400-step weights shipped before: 0.63)
+    # measured 0.24 px (the 1,400-step weights shipped at first: 0.63)
     assert np.median(np.linalg.norm(fw, axis=-1)) < 0.4
     res = align_images(photo, photo, method)
-    assert res.n_keyflow >= 450 and res.e_kpa < 0.1  # measured 549 key flows (before: 423)
+    assert res.n_keyflow >= 450 and res.e_kpa < 0.1  # measured 631 key flows (the first weights: 423)

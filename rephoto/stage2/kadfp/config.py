@@ -140,7 +140,7 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
         cnn=CnnConfig(dims=(16, 24, 32)),
         context=CnnConfig(dims=(16, 24, 32)),
     ),
-    # The shipped CPU config (run at 224 px long side, both directions, fused with DIS: ~0.45 s per 640×480 pair).
+    # The shipped CPU config, run at 224 px long side, both directions, fused with DIS (docs/BENCHMARKS.md).
     "small": ModelConfig(),
     # Closer to the paper's RAFT sizes (needs a GPU to train in reasonable time).
     "paper": ModelConfig(
