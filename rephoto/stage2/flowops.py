@@ -2,8 +2,18 @@
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
+
+
+@functools.lru_cache(maxsize=8)
+def pixel_grid(hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(xs, ys): the H×W float32 pixel coordinates, read-only and cached (every warp needs them)."""
+    ys, xs = np.mgrid[0 : hw[0], 0 : hw[1]].astype(np.float32)
+    xs.flags.writeable = ys.flags.writeable = False
+    return xs, ys
 
 
 def check_flow(flow: np.ndarray, name: str = "flow") -> np.ndarray:
@@ -37,9 +47,11 @@ def resize_flow(
     flow_small = check_flow(flow_small, "flow_small")
     h, w = flow_small.shape[:2]
     H, W = src_hw
+    if (h, w) == (H, W) and tuple(dst_small_hw) == tuple(dst_hw):
+        return flow_small.copy()  # nothing was resized
     sx, sy = w / W, h / H
     f = cv2.resize(flow_small, (W, H), interpolation=cv2.INTER_LINEAR)  # samples at (x+0.5)s-0.5
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    xs, ys = pixel_grid((H, W))
     x_small = (xs + 0.5) * sx - 0.5 + f[..., 0]
     y_small = (ys + 0.5) * sy - 0.5 + f[..., 1]
     dsx = dst_small_hw[1] / dst_hw[1]

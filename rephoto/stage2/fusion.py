@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from rephoto.errors import ConfigError
+from rephoto.stage2.flowops import pixel_grid
 
 DIS_PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -57,14 +58,9 @@ class DenseFusionConfig:
                 raise ValueError(f"DenseFusionConfig: unknown DIS preset {name!r}; choose one of {sorted(DIS_PRESETS)}")
 
 
-def _grid(hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    ys, xs = np.mgrid[0 : hw[0], 0 : hw[1]].astype(np.float32)
-    return xs, ys
-
-
 def warp_by_flow(img: np.ndarray, flow: np.ndarray) -> np.ndarray:
     """``img`` (the current image) sampled at x + flow(x) on the flow's grid; borders replicated."""
-    xs, ys = _grid(flow.shape[:2])
+    xs, ys = pixel_grid(flow.shape[:2])
     return cv2.remap(img, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
@@ -87,8 +83,8 @@ def census(gray: np.ndarray) -> np.ndarray:
 
 def census_cost(census_a: np.ndarray, b: np.ndarray, flow: np.ndarray, window: int) -> np.ndarray:
     """Per-pixel census Hamming distance between a and b warped by ``flow``, box-summed (H×W)."""
-    cost = np.bitwise_count(census_a ^ census(warp_by_flow(b, flow))).astype(np.float32)
-    return cv2.boxFilter(cost, -1, (window, window), normalize=False)
+    bits = np.bitwise_count(census_a ^ census(warp_by_flow(b, flow)))
+    return cv2.boxFilter(bits, cv2.CV_32F, (window, window), normalize=False)
 
 
 def fuse_flows(
@@ -107,7 +103,7 @@ def fuse_flows(
     for i, flow in enumerate(candidates[1:], start=1):
         cost = census_cost(census_a, b, flow, cfg.window)
         better = cost < best
-        fused[better] = flow[better]
+        np.copyto(fused, flow, where=better[..., None])
         choice[better] = i
         np.minimum(best, cost, out=best)
     return fused, choice
@@ -120,6 +116,7 @@ def fuse_with_dis(
     candidates the network, the network plus a DIS residual, and DIS where it is within
     ``cfg.dis_gate`` px of the network (ties keep the earlier)."""
     residual = residual_flow(a, b, network, cfg.residual_preset)
-    far = np.linalg.norm(dis - network, axis=-1) > cfg.dis_gate
+    d = dis - network
+    far = d[..., 0] ** 2 + d[..., 1] ** 2 > cfg.dis_gate**2
     fused, _ = fuse_flows(a, b, [network, residual, np.where(far[..., None], network, dis)], cfg)
     return fused
