@@ -59,7 +59,7 @@ class DenseFusionConfig:
 
 
 def warp_by_flow(img: np.ndarray, flow: np.ndarray) -> np.ndarray:
-    """``img`` (the current image) sampled at x + flow(x) on the flow's grid; borders replicated."""
+    """``img`` (an image, or a flow field) sampled at x + flow(x) on the flow's grid; borders replicated."""
     xs, ys = pixel_grid(flow.shape[:2])
     return cv2.remap(img, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
