@@ -212,14 +212,16 @@ class RephotoResult:
 
 
 def make_aligner(config: RephotoConfig) -> Aligner:
-    """``align_images`` with the configured flow method (built once; fails fast on a bad checkpoint)."""
-    from rephoto.stage2.align import align_images
+    """``align_images`` with the configured flow method (built once; fails fast on a bad checkpoint)
+    and the target's features cached across looks."""
+    from rephoto.stage2.align import TargetFeatureCache, align_images
     from rephoto.stage2.methods import make_method
 
     method = make_method(config.method, config.checkpoint)
+    target_features = TargetFeatureCache(method.keyflow)  # the target's SIFT, once per target
 
     def align(target_rgb: np.ndarray, current_rgb: np.ndarray) -> Any:
-        return align_images(target_rgb, current_rgb, method)
+        return align_images(target_rgb, current_rgb, method, target_features=target_features(target_rgb))
 
     return align
 

@@ -12,6 +12,7 @@ two image files and writes, into ``out_dir``:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -63,33 +64,67 @@ class AlignResult:
     overlay_path: Path
 
 
+@dataclass(frozen=True)
+class ImageFeatures:
+    """What the key-flow rule needs of one image: its contrast-normalised grey image, SIFT
+    keypoints N×2 and descriptors N×128 (``image_features``)."""
+
+    gray: np.ndarray
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+
+
+def image_features(img: np.ndarray, cfg: KeyFlowConfig) -> ImageFeatures:
+    gray = normalize_gray(img, cfg.sift.normalize)
+    return ImageFeatures(gray, *describe_normalized(gray, cfg.sift))
+
+
 def align_images(
-    target: np.ndarray, current: np.ndarray, method: FlowMethod, cfg: KeyFlowConfig | None = None
+    target: np.ndarray,
+    current: np.ndarray,
+    method: FlowMethod,
+    cfg: KeyFlowConfig | None = None,
+    target_features: ImageFeatures | None = None,
 ) -> KeyFlowResult:
     """Dense flow target->current, key flow and E_kpa for two uint8 RGB images (sizes may differ).
 
     ``cfg`` None: the method's own key-flow rule (``method.keyflow``). The SIFT keypoints are found
-    on a second thread while the flow runs (OpenCV and torch both release the GIL).
+    on a second thread while the flow runs (OpenCV and torch both release the GIL);
+    ``target_features`` (``image_features(target, cfg)``) skips the target's, for a target aligned
+    against many views.
     """
     cfg = cfg or method.keyflow
     target, current = check_rgb(target, "target"), check_rgb(current, "current")
     t0 = time.perf_counter()
     with ThreadPoolExecutor(max_workers=1) as pool:
-        found = pool.submit(lambda: [_keypoints(img, cfg) for img in (target, current)])
+        found_t = None if target_features is not None else pool.submit(image_features, target, cfg)
+        found_c = pool.submit(image_features, current, cfg)
         fw, bw = method.flow_pair(target, current)
-        (gray_t, kp_t, desc_t), (gray_c, kp_c, desc_c) = found.result()
-    kf = select_key_flow(fw, kp_t, kp_c, cfg, flow_bw=bw, desc_target=desc_t, desc_current=desc_c,
-                         gray_target=gray_t, gray_current=gray_c)
+        ft = target_features if found_t is None else found_t.result()
+        fc = found_c.result()
+    kf = select_key_flow(fw, ft.keypoints, fc.keypoints, cfg, flow_bw=bw, desc_target=ft.descriptors,
+                         desc_current=fc.descriptors, gray_target=ft.gray, gray_current=fc.gray)
     err = e_kpa(kf)
     dt = time.perf_counter() - t0
     log.info("%s: %d key flows, E_kpa %.2f px, %.3f s", method.name, len(kf), err, dt)
-    return KeyFlowResult(fw, bw, kf, kp_t, kp_c, err, method.name, dt)
+    return KeyFlowResult(fw, bw, kf, ft.keypoints, fc.keypoints, err, method.name, dt)
 
 
-def _keypoints(img: np.ndarray, cfg: KeyFlowConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(contrast-normalised grey, SIFT keypoints N×2, descriptors N×128)."""
-    gray = normalize_gray(img, cfg.sift.normalize)
-    return (gray, *describe_normalized(gray, cfg.sift))
+class TargetFeatureCache:
+    """``image_features`` of the last target seen, reused while the same target (same pixels)
+    comes back: a rephotograph aligns one target photo against every look."""
+
+    def __init__(self, cfg: KeyFlowConfig) -> None:
+        self.cfg = cfg
+        self._key: tuple | None = None
+        self._features: ImageFeatures | None = None
+
+    def __call__(self, target: np.ndarray) -> ImageFeatures:
+        target = np.ascontiguousarray(target)
+        key = (target.shape, target.dtype.str, hashlib.blake2b(target.data, digest_size=16).digest())
+        if key != self._key or self._features is None:
+            self._key, self._features = key, image_features(target, self.cfg)
+        return self._features
 
 
 def _edges(img: np.ndarray) -> np.ndarray:

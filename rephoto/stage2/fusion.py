@@ -45,6 +45,10 @@ class DenseFusionConfig:
     # DIS is a candidate only within this of the network's flow (px at ``long_side``): where DIS
     # fails (large motion) its flow is tens of px off, and would still win the census in flat areas.
     dis_gate: float = 16.0
+    # DIS alone is a candidate in the backward flow too (a second DIS run). Off: the backward flow
+    # (the forward-backward checks' only use of it) fuses the network and its DIS residual; the
+    # key flow is unchanged to within 1 key flow per pair and flow_pair is ~10 % faster.
+    dis_backward: bool = False
 
     def __post_init__(self) -> None:
         if self.window < 1 or self.window % 2 == 0:
@@ -110,13 +114,18 @@ def fuse_flows(
 
 
 def fuse_with_dis(
-    a: np.ndarray, b: np.ndarray, network: np.ndarray, dis: np.ndarray, cfg: DenseFusionConfig = DenseFusionConfig()
+    a: np.ndarray,
+    b: np.ndarray,
+    network: np.ndarray,
+    dis: np.ndarray | None,
+    cfg: DenseFusionConfig = DenseFusionConfig(),
 ) -> np.ndarray:
     """The fused flow a->b from the network's flow and DIS's (both on a's grid, a and b same size):
-    candidates the network, the network plus a DIS residual, and DIS where it is within
-    ``cfg.dis_gate`` px of the network (ties keep the earlier)."""
-    residual = residual_flow(a, b, network, cfg.residual_preset)
-    d = dis - network
-    far = d[..., 0] ** 2 + d[..., 1] ** 2 > cfg.dis_gate**2
-    fused, _ = fuse_flows(a, b, [network, residual, np.where(far[..., None], network, dis)], cfg)
-    return fused
+    candidates the network, the network plus a DIS residual, and DIS (``None``: not a candidate)
+    where it is within ``cfg.dis_gate`` px of the network (ties keep the earlier)."""
+    candidates = [network, residual_flow(a, b, network, cfg.residual_preset)]
+    if dis is not None:
+        d = dis - network
+        far = d[..., 0] ** 2 + d[..., 1] ** 2 > cfg.dis_gate**2
+        candidates.append(np.where(far[..., None], network, dis))
+    return fuse_flows(a, b, candidates, cfg)[0]

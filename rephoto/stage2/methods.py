@@ -227,11 +227,12 @@ class KADFPMethod:
         a = normalize_gray(_resize_to(target, hw_f))
         b = normalize_gray(_resize_to(current, hw_f))
         with ThreadPoolExecutor(max_workers=1) as pool:  # DIS beside the network, then the two fusions side by side
-            dis = pool.submit(lambda: (dis_flow(a, b, fuse.dis_preset), dis_flow(b, a, fuse.dis_preset)))
+            dis_fw = pool.submit(dis_flow, a, b, fuse.dis_preset)
+            dis_bw = pool.submit(dis_flow, b, a, fuse.dis_preset) if fuse.dis_backward else None
             fw, bw = self.flow_small(_resize_to(target, hw), _resize_to(current, hw))
-            dis_fw, dis_bw = dis.result()
-            back = pool.submit(fuse_with_dis, b, a, resize_flow(bw, hw_f, hw, hw_f), dis_bw, fuse)
-            fw = fuse_with_dis(a, b, resize_flow(fw, hw_f, hw, hw_f), dis_fw, fuse)
+            back_dis = None if dis_bw is None else dis_bw.result()
+            back = pool.submit(fuse_with_dis, b, a, resize_flow(bw, hw_f, hw, hw_f), back_dis, fuse)
+            fw = fuse_with_dis(a, b, resize_flow(fw, hw_f, hw, hw_f), dis_fw.result(), fuse)
             bw = back.result()
         return _lift(fw, bw, hw_f, target, current)
 

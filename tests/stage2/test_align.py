@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from rephoto.errors import InputFileError
-from rephoto.stage2.align import align_files, align_images, overlay_image, read_keyflow_csv
+from rephoto.stage2.align import (
+    TargetFeatureCache,
+    align_files,
+    align_images,
+    image_features,
+    overlay_image,
+    read_keyflow_csv,
+)
 from rephoto.stage2.fusion import DenseFusionConfig
 from rephoto.stage2.kadfp.checkpoint import CheckpointError
 from rephoto.stage2.kadfp.warps import AffineWarp, warp_image
@@ -92,6 +99,21 @@ def test_align_images_uses_the_methods_own_key_flow_rule(photo: np.ndarray) -> N
     # an explicit rule overrides the method's
     explicit = KeyFlowConfig(refine=KeypointRefineConfig())
     assert align_images(photo, cur, _CoarseShift((3.0, 2.0), KeyFlowConfig()), explicit).n_keyflow == refined.n_keyflow
+
+
+def test_cached_target_features_give_the_same_key_flow(photo: np.ndarray) -> None:
+    T = AffineWarp(np.array([[1.0, 0.0, 3.0], [0.0, 1.0, 2.0]]))
+    cur, _ = warp_image(photo, T, photo.shape[:2])
+    method = _CoarseShift((3.0, 2.0), KeyFlowConfig(refine=KeypointRefineConfig()))
+    cache = TargetFeatureCache(method.keyflow)
+    first = cache(photo)
+    assert cache(photo.copy()) is first  # same pixels: reused
+    assert cache(cur) is not first  # another target: recomputed
+    fresh = align_images(photo, cur, method)
+    cached = align_images(photo, cur, method, target_features=cache(photo))
+    assert cached.n_keyflow == fresh.n_keyflow > 50
+    np.testing.assert_array_equal(cached.keyflow, fresh.keyflow)
+    np.testing.assert_array_equal(image_features(photo, method.keyflow).keypoints, cached.kp_target)
 
 
 def test_align_cli_records_the_key_flow_rule(tmp_path: Path, photo: np.ndarray) -> None:

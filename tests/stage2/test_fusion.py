@@ -76,13 +76,18 @@ def test_kadfp_fusion_recovers_a_shift_a_random_network_misses(photo: np.ndarray
     current, _ = warp_image(photo, T, photo.shape[:2])
     inner = (slice(16, -16), slice(16, -16))
 
-    def epe(cfg: KADFPInferenceConfig) -> float:
+    def epe(cfg: KADFPInferenceConfig) -> tuple[float, float]:
         fw, bw = KADFPMethod(model, cfg).flow_pair(photo, current)
         assert fw.shape == bw.shape == (*photo.shape[:2], 2)
-        return float(np.linalg.norm(fw - np.array(SHIFT), axis=-1)[inner].mean())
+        shift = np.array(SHIFT)
+        errors = (np.linalg.norm(f - s, axis=-1)[inner].mean() for f, s in ((fw, shift), (bw, -shift)))
+        return tuple(map(float, errors))
 
-    assert epe(KADFPInferenceConfig(fuse=None)) > 1.5  # an untrained network's flow is far off
-    assert epe(KADFPInferenceConfig()) < 0.5  # the fused flow is not
+    assert min(epe(KADFPInferenceConfig(fuse=None))) > 1.5  # an untrained network's flows are far off
+    assert max(epe(KADFPInferenceConfig())) < 0.5  # the fused flows, both ways, are not
+    # the backward flow without DIS alone as a candidate: the network's DIS residual still fixes it
+    with_dis_backward = KADFPInferenceConfig(fuse=DenseFusionConfig(dis_backward=True))
+    assert max(epe(with_dis_backward)) < 0.5
 
 
 @pytest.mark.parametrize(
