@@ -18,7 +18,9 @@ Suites (one table row per suite × condition × method; ``align.json`` / ``align
 - ``curve``: accuracy against time over the work resolution (DIS, KADFP) and GRU iterations
   (KADFP) on the simulator's dusk and night pairs.
 
-Methods: ``zero`` (identity flow, a reference), ``dis``, ``sift``, and KADFP checkpoints:
+Methods: ``zero`` (identity flow) and ``gt`` (the ground-truth flow under the paper's key-flow rule,
+without the forward-backward check: the floor that keypoint-ended key flow sets, on the suites with
+ground truth), two references; ``dis``, ``sift``, and KADFP checkpoints:
 ``kadfp`` (the shipped configuration), ``kadfp_cnn`` (CNN feature encoder), ``kadfp_nokp`` (trained
 without the keypoint loss). A KADFP method without a checkpoint is reported as one "skipped" row.
 Each method is scored with its own key-flow rule (``method.keyflow``): the KADFP methods refine
@@ -86,6 +88,7 @@ REFINE_VARIANTS = {
     "dis_lk": "DIS + LK key-flow refinement",
     "sift_lk": "SIFT + LK key-flow refinement",
 }
+REFERENCE_METHODS = ("zero", "gt")  # the identity flow and the ground-truth flow (where there is one)
 KADFP_METHODS = (*KADFP_VARIANTS, "kadfp_raw")  # scored against the KADFP targets
 DEFAULT_METHODS = ("dis", "sift", "kadfp", "kadfp_cnn", "kadfp_nokp", *REFINE_VARIANTS)
 COLUMNS = (
@@ -161,12 +164,41 @@ class ZeroFlow:
         )
 
 
+class GroundTruthFlow:
+    """The evaluation-only ground-truth flow of the pair being scored (``set_truth``): the key-flow
+    rule's floor. No backward truth, so no forward-backward check; occluded / changed pixels get a
+    flow far outside the image, so no key flow starts there. Its key flow still ends at the nearest
+    current keypoint, so its key-flow error is the keypoints' own: a keypoint found again under
+    another light, a pixel or so from where the truth puts it."""
+
+    name = "gt"
+    keyflow = KeyFlowConfig(fb_threshold=0.0)
+
+    def __init__(self) -> None:
+        self._truth: tuple[np.ndarray, np.ndarray] | None = None
+
+    def set_truth(self, gt: np.ndarray, valid: np.ndarray) -> None:
+        self._truth = (gt, valid)
+
+    def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._truth is None or self._truth[0].shape[:2] != target.shape[:2]:
+            raise ValueError("GroundTruthFlow: set_truth(gt, valid) for this pair first")
+        gt, valid = self._truth
+        far = np.float32(10 * max(target.shape[:2]))
+        return (
+            np.where(valid[..., None], gt, far).astype(np.float32),
+            np.zeros((*current.shape[:2], 2), np.float32),
+        )
+
+
 def _make(
     name: str, checkpoints: dict[str, Path], kadfp_cfg: KADFPInferenceConfig | None = None
 ) -> FlowMethod | str:
     """The method, or a one-line reason it is skipped."""
     if name == "zero":
         return ZeroFlow()
+    if name == "gt":
+        return GroundTruthFlow()
     if name == "kadfp_raw":
         raw = replace(kadfp_cfg or KADFPInferenceConfig(), refine=None, fuse=None)
         m = _make("kadfp", checkpoints, raw)
@@ -369,9 +401,13 @@ def _score(
     tallies: dict[tuple[str, str], _Tally] = defaultdict(_Tally)
     for name, m in methods.items():
         for cond, target, current, gt, valid, F in cases:
+            if isinstance(m, GroundTruthFlow):
+                if gt is None:
+                    continue
+                m.set_truth(gt, valid)
             tallies[(condition(cond), name)].add(_align(m, target, current, kcfg), gt, valid, F)
     order = list(dict.fromkeys(condition(c[0]) for c in cases))
-    return [tallies[(c, name)].row(suite, c, name, config) for c in order for name in methods]
+    return [tallies[(c, name)].row(suite, c, name, config) for c in order for name in methods if (c, name) in tallies]
 
 
 def _curve(
@@ -419,7 +455,7 @@ def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int]) -> 
 
     out = []
     measured = {r["method"] for r in rows if r["suite"] == "sim" and not r["note"]}
-    for m in sorted(measured - {"zero"}):
+    for m in sorted(measured - set(REFERENCE_METHODS)) + (["gt"] if "gt" in measured else []):
         for cond in ("dusk", "night"):
             med, n = get("sim", cond, m, "kf_median_px"), get("sim", cond, m, "kf_count")
             good = get("sim", cond, m, "kf_good")
@@ -429,10 +465,13 @@ def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int]) -> 
                 base = [(get("sim", cond, b, "kf_median_px"), get("sim", cond, b, "kf_good")) for b in ("dis", "sift")]
                 ok = all(med < b_med and good >= b_good for b_med, b_good in base)
                 inputs += [v for pair in base for v in pair]
+            what = {"gt": " (the key-flow rule's floor)"}.get(m, ", beating DIS and SIFT" if m in KADFP_METHODS else "")
             out.append({"target": f"sim {cond}: key-flow median <= {TARGET_KF_MEDIAN_PX} px and >= "
-                        f"{TARGET_KF_COUNT} per pair" + (", beating DIS and SIFT" if m in KADFP_METHODS else ""),
+                        f"{TARGET_KF_COUNT} per pair" + what,
                         "method": m, "value": f"{med:.3g} px, {n:.0f} ({good:.0f} within {GOOD_KF_PX:g} px)",
                         "met": verdict(ok, *inputs)})
+        if m == "gt":
+            continue
         if m in KADFP_METHODS:
             for cond in ("exposure", "night"):
                 e, d = get("real_synth", cond, m, "epe_px"), get("real_synth", cond, "dis", "epe_px")
@@ -462,14 +501,15 @@ def run(
 
     ``checkpoints`` maps KADFP method names (``kadfp``, ``kadfp_cnn``, ``kadfp_nokp``) to checkpoint
     files; ``config`` overrides the ``quick`` / full preset; ``real_dir`` None (or missing) skips
-    the real-photo suites; ``reference`` adds the zero-flow rows. Simulator pairs are rendered into
-    ``out_dir/simpairs_<quick|full>`` once and reused.
+    the real-photo suites; ``reference`` adds the zero-flow and ground-truth-flow rows. Simulator
+    pairs are rendered into ``out_dir/simpairs_<quick|full>`` once and reused.
     """
     t_start = time.perf_counter()
     cfg = config or BENCH_PRESETS["quick" if quick else "full"]
     out = Path(out_dir)
     ckpts = {k: Path(v) for k, v in (checkpoints or {}).items()}
-    names = (["zero"] if reference else []) + [m for m in dict.fromkeys(methods) if m != "zero"]
+    refs = list(REFERENCE_METHODS) if reference else []
+    names = refs + [m for m in dict.fromkeys(methods) if m not in refs]
     built: dict[str, FlowMethod] = {}
     rows: list[dict[str, Any]] = []
     for n in names:

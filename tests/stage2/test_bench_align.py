@@ -64,6 +64,11 @@ def test_bench_on_two_tiny_pairs(tmp_path: Path, tiny_checkpoint: Path) -> None:
     noon_zero = _row(rows, "sim", "noon", "zero")
     assert noon_dis["kf_median_px"] < noon_zero["kf_median_px"]
     assert noon_dis["kf_good"] > 20 > noon_zero["kf_good"]  # zero flow's "key flows" are wrong ones
+    # the ground-truth flow: no dense error, and its key flow's error is the keypoints' own
+    truth = _row(rows, "sim", "noon", "gt")
+    assert truth["epe_px"] < 1e-4 and truth["kf_count"] >= noon_dis["kf_count"] * 0.8
+    assert 0 < truth["kf_median_px"] < 1.0
+    assert any(t["method"] == "gt" and "floor" in t["target"] for t in out_targets(tmp_path))
     # the (untrained) KADFP checkpoint runs through the same scoring, and in the curve
     k = _row(rows, "sim", "noon", "kadfp")
     assert k["note"] == "" and np.isfinite(k["epe_px"]) and k["seconds"] > 0
@@ -79,6 +84,23 @@ def test_bench_on_two_tiny_pairs(tmp_path: Path, tiny_checkpoint: Path) -> None:
     assert lk["epe_px"] == noon_dis["epe_px"] and lk["kf_count"] > 20
     md = (tmp_path / "bench" / "align.md").read_text()
     assert "| sim | night | dis |" in md and "#### Targets" in md
+
+
+def out_targets(tmp_path: Path) -> list[dict]:
+    return json.loads((tmp_path / "bench" / "align.json").read_text())["targets"]
+
+
+def test_ground_truth_flow_needs_its_pair() -> None:
+    oracle = bench.GroundTruthFlow()
+    img = np.zeros((12, 16, 3), np.uint8)
+    with pytest.raises(ValueError, match="set_truth"):
+        oracle.flow_pair(img, img)
+    gt = np.full((12, 16, 2), 1.5, np.float32)
+    valid = np.ones((12, 16), bool)
+    valid[0] = False
+    oracle.set_truth(gt, valid)
+    fw, bw = oracle.flow_pair(img, img)
+    assert np.all(fw[1:] == 1.5) and np.all(fw[0] > 16) and not bw.any()
 
 
 def test_dense_and_keyflow_errors() -> None:
