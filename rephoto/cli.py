@@ -345,11 +345,17 @@ def _named_checkpoints(items: list[str] | None) -> dict[str, Path]:
 
 
 def cmd_bench_align(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from rephoto.bench import align
 
     checkpoints = _named_checkpoints(args.checkpoint)
     methods = tuple(args.methods.split(",")) if args.methods else align.DEFAULT_METHODS
-    align.run(Path(args.out), methods=methods, checkpoints=checkpoints, quick=args.quick,
+    config = None
+    if args.keyflow_radius is not None:
+        preset = align.BENCH_PRESETS["quick" if args.quick else "full"]
+        config = replace(preset, keyflow_radius=args.keyflow_radius)
+    align.run(Path(args.out), methods=methods, checkpoints=checkpoints, quick=args.quick, config=config,
               real_dir=Path(args.real_dir) if args.real_dir else align.REAL_DIR)
     print((Path(args.out) / "align.md").read_text())
     return 0
@@ -609,6 +615,8 @@ def build_parser() -> argparse.ArgumentParser:
     ba.add_argument("--methods", default=None, help="comma-separated, e.g. dis,sift,kadfp")
     ba.add_argument("--checkpoint", action="append", help="NAME=PATH for kadfp, kadfp_cnn, kadfp_nokp")
     ba.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
+    ba.add_argument("--keyflow-radius", type=float, default=None,
+                    help="score every method with this key-flow radius r (px) instead of its own (2)")
 
     bc = add(bench, "change", cmd_bench_change, "change detection against ground-truth masks, vs plain differencing")
     bc.add_argument("--quick", action="store_true")

@@ -120,6 +120,11 @@ class AlignBenchConfig:
     curve_long_sides: tuple[int, ...] = (160, 224, 320, 480)
     curve_iters: tuple[int, ...] = (4, 8, 12)  # KADFP GRU iterations for the curve
     keyflow: KeyFlowConfig | None = None  # None: each method's own rule (``method.keyflow``)
+    keyflow_radius: float | None = None  # every rule's radius r instead of its own (px); None: own
+
+    def __post_init__(self) -> None:
+        if self.keyflow_radius is not None and not self.keyflow_radius > 0:
+            raise ConfigError(f"--keyflow-radius: must be > 0 px, got {self.keyflow_radius}")
     seed: int = 0
 
 
@@ -189,6 +194,13 @@ class GroundTruthFlow:
             np.where(valid[..., None], gt, far).astype(np.float32),
             np.zeros((*current.shape[:2], 2), np.float32),
         )
+
+
+def _with_radius(method: FlowMethod, radius: float | None) -> FlowMethod:
+    """``method`` scored with key-flow radius ``radius`` (None: unchanged)."""
+    if radius is not None:
+        method.keyflow = replace(method.keyflow, radius=radius)
+    return method
 
 
 def _make(
@@ -419,15 +431,16 @@ def _curve(
     rows = []
     for L in cfg.curve_long_sides:
         if "dis" in names:
-            rows += _score("curve", hard, {"dis": DISMethod(DISConfig(long_side=L))}, cfg.keyflow,
+            dis = _with_radius(DISMethod(DISConfig(long_side=L)), cfg.keyflow_radius)
+            rows += _score("curve", hard, {"dis": dis}, cfg.keyflow,
                            f"long_side={L}", lambda _: "sim dusk+night")
         for v in (n for n in names if n in KADFP_VARIANTS):
             for it in cfg.curve_iters:
                 m = _make(v, checkpoints, KADFPInferenceConfig(long_side=L, iters=it))
                 if isinstance(m, str):
                     break
-                rows += _score("curve", hard, {v: m}, cfg.keyflow, f"long_side={L} iters={it}",
-                               lambda _: "sim dusk+night")
+                rows += _score("curve", hard, {v: _with_radius(m, cfg.keyflow_radius)}, cfg.keyflow,
+                               f"long_side={L} iters={it}", lambda _: "sim dusk+night")
     return rows
 
 
@@ -517,7 +530,7 @@ def run(
         if isinstance(m, str):
             rows.append({**_Tally().row("all", "-", n), "pairs": 0, "note": m})
         else:
-            built[n] = m
+            built[n] = _with_radius(m, cfg.keyflow_radius)
     log.info("bench align: methods %s; skipped %s", list(built), [r["method"] for r in rows])
 
     sim_dir = generate_sim_pairs(out / f"simpairs_{'quick' if quick else 'full'}", cfg.sim)
@@ -538,6 +551,8 @@ def run(
     if tuple(methods) != DEFAULT_METHODS:
         command += " --methods " + ",".join(methods)
     command += "".join(f" --checkpoint {k}={v}" for k, v in sorted(ckpts.items()))
+    if cfg.keyflow_radius is not None:
+        command += f" --keyflow-radius {cfg.keyflow_radius:g}"
     extra = {"targets": targets, "seconds_total": round(time.perf_counter() - t_start, 1),
              "sim_pairs": len(sim), "kadfp_variants": KADFP_VARIANTS, "refine_variants": REFINE_VARIANTS}
     _, md = write_results("align", command, rows, out, columns=COLUMNS, extra=extra)

@@ -11,6 +11,7 @@ import torch
 from skimage import data
 
 from rephoto.bench import align as bench
+from rephoto.errors import ConfigError
 from rephoto.stage2.kadfp.checkpoint import save_checkpoint
 from rephoto.stage2.kadfp.config import MODEL_PRESETS
 from rephoto.stage2.kadfp.model import KADFP
@@ -88,6 +89,19 @@ def test_bench_on_two_tiny_pairs(tmp_path: Path, tiny_checkpoint: Path) -> None:
 
 def out_targets(tmp_path: Path) -> list[dict]:
     return json.loads((tmp_path / "bench" / "align.json").read_text())["targets"]
+
+
+def test_keyflow_radius_override_tightens_every_rule(tmp_path: Path) -> None:
+    cfg = replace(bench.tiny_config(SIM), curve_long_sides=())
+    own = bench.run(tmp_path / "own", methods=("dis",), config=cfg, quick=True)
+    tight = bench.run(tmp_path / "tight", methods=("dis",), config=replace(cfg, keyflow_radius=0.5), quick=True)
+    for m in ("dis", "gt"):
+        a, b = _row(own, "sim", "noon", m), _row(tight, "sim", "noon", m)
+        assert b["kf_count"] < a["kf_count"] and b["kf_median_px"] < a["kf_median_px"], (m, a, b)
+    command = json.loads((tmp_path / "tight" / "align.json").read_text())["command"]
+    assert command.endswith("--keyflow-radius 0.5")
+    with pytest.raises(ConfigError, match="--keyflow-radius"):
+        replace(cfg, keyflow_radius=0.0)
 
 
 def test_ground_truth_flow_needs_its_pair() -> None:
