@@ -36,6 +36,7 @@ def assert_one_line_error(out: subprocess.CompletedProcess, *needles: str) -> No
         (["sim", "serve", "--site", "moon"], ["moon"]),
         (["drone", "status", "--url", "udpout:127.0.0.1:9", "--timeout", "1"], ["udpout:127.0.0.1:9"]),
         (["log", "summary", "no_such.mcap"], ["no_such.mcap"]),
+        (["bench", "align", "--keyflow-radius", "0", "--out", "x"], ["--keyflow-radius", "> 0"]),
     ],
 )
 def test_bad_input_gets_one_line_and_exit_2(args, needles):

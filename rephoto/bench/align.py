@@ -30,6 +30,8 @@ paper's rule on the raw flow), ``dis_lk`` and ``sift_lk`` (the baselines with th
 ``seconds`` is the median wall-clock time of ``align_images`` per pair (flow both ways, SIFT
 keypoints in both images, key-flow selection). A method that raises ``AlignmentFailed`` on a pair
 counts in ``failed`` and adds no dense error and zero key flows for that pair.
+``keyflow_radius`` (``--keyflow-radius``) scores every method, the references included, with one
+key-flow radius instead of its rule's own 2 px.
 """
 
 from __future__ import annotations
@@ -121,11 +123,12 @@ class AlignBenchConfig:
     curve_iters: tuple[int, ...] = (4, 8, 12)  # KADFP GRU iterations for the curve
     keyflow: KeyFlowConfig | None = None  # None: each method's own rule (``method.keyflow``)
     keyflow_radius: float | None = None  # every rule's radius r instead of its own (px); None: own
+    seed: int = 0
 
     def __post_init__(self) -> None:
         if self.keyflow_radius is not None and not self.keyflow_radius > 0:
-            raise ConfigError(f"--keyflow-radius: must be > 0 px, got {self.keyflow_radius}")
-    seed: int = 0
+            raise ConfigError(f"--keyflow-radius (AlignBenchConfig.keyflow_radius): must be > 0 px, "
+                              f"got {self.keyflow_radius:g}")
 
 
 BENCH_PRESETS: dict[str, AlignBenchConfig] = {
