@@ -47,7 +47,7 @@ class DenseFusionConfig:
     dis_gate: float = 16.0
     # DIS alone is a candidate in the backward flow too (a second DIS run). Off: the backward flow
     # (the forward-backward checks' only use of it) fuses the network and its DIS residual; the
-    # key flow moves by at most 2 per pair (align bench) and flow_pair is ~10 % faster.
+    # align bench's median key-flow counts move by 1-2 per pair and flow_pair is ~10 % faster.
     dis_backward: bool = False
 
     def __post_init__(self) -> None:
