@@ -13,10 +13,12 @@ $(STAMP): pyproject.toml scripts/setup.sh
 
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 	$(BIN)/pytest -q
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 
 demo: $(STAMP)
 	$(BIN)/rephoto demo --out reports/demo

@@ -2,7 +2,8 @@
 
 - ``validate``: pure, retried.
 - ``map_update``: cached by its inputs (a fresh map is kept; a failed build never replaces the good one),
-  so a retry repeats or skips the same work: retried once.
+  but it flies (the survey, the calibration flight on a real drone): never retried. Nothing that flies is
+  retried blindly; run the flow again once the cause is known.
 - ``fly``: takes off and flies; never retried (a retry could double-fly). A crashed run is resumed with
   the ``resume`` parameter, which re-flies only the targets not yet archived.
 - ``report``: rebuilds pages from the archive, idempotent: retried.
@@ -28,7 +29,7 @@ def validate(mission: str) -> dict[str, Any]:
     return {"name": m.name, "site": m.site.name, "targets": [t.id for t in m.targets]}
 
 
-@task(retries=1, retry_delay_seconds=10)
+@task
 def map_update(mission: str, data: str | None = None, force: bool = False) -> str:
     from rephoto.mission import load_mission
     from rephoto.sitemap import update_map

@@ -156,6 +156,13 @@ def cmd_map_build(args: argparse.Namespace) -> int:
         config = dataclasses.replace(config, intrinsics=known)
     version = build_map(Path(args.images), Path(args.out), config)
     print(f"map version {version.name} is current in {args.out}")
+    if known is None:
+        from rephoto.stage1.mapping import map_camera
+
+        cam = map_camera(version)
+        k = cam.intrinsics
+        print(f"self-calibrated camera: {cam.model} {k.width}×{k.height}, f {k.fx:.1f} px, principal point "
+              f"({k.cx:.1f}, {k.cy:.1f}), distortion {', '.join(f'{d:.4g}' for d in cam.distortion) or 'none'}")
     return 0
 
 
@@ -169,15 +176,27 @@ def cmd_map_survey(args: argparse.Namespace) -> int:
     _quiet_colmap(args)
     import dataclasses
 
+    from rephoto.sim.world import SimWorld
     from rephoto.stage1.survey import survey, survey_preset
 
     config = survey_preset(args.preset)
-    changes: dict = {"lighting": args.lighting, "speedup": args.speedup}
+    changes: dict = {"speedup": args.speedup}
     if args.viewpoints:
         changes["viewpoints"] = tuple(args.viewpoints.split(","))
-    out = survey(args.site, Path(args.out), dataclasses.replace(config, **changes))
+    out = survey(SimWorld.for_site(args.site, args.lighting), Path(args.out), dataclasses.replace(config, **changes))
     n = len(list((out / "images").glob("*.jpg")))
     print(f"{n} survey images in {out}/images (map them with: rephoto map build --images {out}/images --out MAP)")
+    return 0
+
+
+def cmd_map_capture(args: argparse.Namespace) -> int:
+    from rephoto.mission import load_mission
+    from rephoto.stage1.capture import capture, load_waypoints
+
+    mission = load_mission(args.mission, check_files=False)
+    out = capture(mission, load_waypoints(args.waypoints), Path(args.out))
+    n = len(list((out / "images").glob("*.jpg")))
+    print(f"{n} stills in {out}/images (map them with: rephoto map build --images {out}/images --out MAP)")
     return 0
 
 
@@ -218,7 +237,12 @@ def cmd_bench_localize(args: argparse.Namespace) -> int:
                                                   config=sim_cfg)))
         print(f"results in {args.out}/localize_sim.json and .md")
     if args.real:
-        print(markdown_table(localize.run_real(Path(args.out), args.scenes, scale=args.scale)))
+        scenes, scale, baseline = args.scenes, args.scale, not args.no_baseline
+        if args.quick:  # one scene at half resolution, no COLMAP baselines
+            scenes, scale, baseline = scenes or ["Herz-Jesus-P8"], 0.5 if args.scale == 1.0 else args.scale, False
+        rows = localize.run_real(Path(args.out), scenes, scale=scale, with_baseline=baseline,
+                                 selfcal=not args.no_selfcal)
+        print(markdown_table(rows, localize.COLUMNS))
         print(f"results in {args.out}/localize_real.json and .md")
     return 0
 
@@ -231,12 +255,24 @@ def cmd_align(args: argparse.Namespace) -> int:
     from rephoto.stage2.keyflow import KeyFlowConfig
     from rephoto.stage2.methods import KADFPInferenceConfig
 
+    Ks = []  # 3×3 K per photo from 'fx,fy,cx,cy' (its own pixels, centres at integers), or None
+    for who, text in (("target", args.target_intrinsics), ("current", args.current_intrinsics)):
+        fx, fy, cx, cy = parse_floats(text, 4, f"--{who}-intrinsics") if text is not None else (1, 1, 0, 0)
+        if fx <= 0 or fy <= 0:
+            raise ConfigError(f"--{who}-intrinsics: focal lengths must be > 0, got {text!r}")
+        Ks.append(None if text is None else [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    if (Ks[0] is None) != (Ks[1] is None):
+        raise ConfigError("--target-intrinsics and --current-intrinsics: give both or neither")
     result = align.align_files(
         Path(args.target), Path(args.current), Path(args.out), method=args.method,
         checkpoint=Path(args.checkpoint) if args.checkpoint else None,
         cfg=KeyFlowConfig() if args.no_refine else None,
         kadfp=KADFPInferenceConfig(fuse=None) if args.no_fuse else None,
+        K_target=Ks[0], K_current=Ks[1],
     )
+    if not result.aligned:
+        print(f"not aligned ({args.method}): {result.reason}; wrote {args.out}", file=sys.stderr)
+        return 3
     print(f"E_kpa {result.e_kpa:.2f} px over {result.n_keyflow} key flows ({args.method}); wrote {args.out}")
     return 0
 
@@ -361,6 +397,21 @@ def cmd_bench_align(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_cameras(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from rephoto.bench import cameras
+
+    config = None
+    if args.methods:
+        config = replace(cameras.BENCH_PRESETS["quick" if args.quick else "full"],
+                         methods=tuple(args.methods.split(",")))
+    cameras.run(Path(args.out), quick=args.quick, config=config,
+                real_dir=Path(args.real_dir) if args.real_dir else cameras.REAL_DIR)
+    print((Path(args.out) / "cameras.md").read_text())
+    return 0
+
+
 def cmd_bench_rephoto(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
@@ -384,7 +435,7 @@ def cmd_bench_rephoto(args: argparse.Namespace) -> int:
 
 
 def cmd_sim_pairs(args: argparse.Namespace) -> int:
-    from rephoto.stage2.kadfp.simpairs import SimPairConfig, generate_sim_pairs
+    from rephoto.sim.pairs import SimPairConfig, generate_sim_pairs
 
     w, h = (int(v) for v in parse_floats(args.size.replace("x", ","), 2, "--size"))
     cfg = SimPairConfig(sites=tuple(args.sites), max_viewpoints=args.viewpoints,
@@ -530,6 +581,10 @@ def build_parser() -> argparse.ArgumentParser:
     mu.add_argument("--mission", required=True)
     mu.add_argument("--data", default=None, help="data folder (default $REPHOTO_DATA or data/)")
     mu.add_argument("--force", action="store_true", help="rebuild even when the map is fresh")
+    cp = add(mp, "capture", cmd_map_capture, "fly a waypoint file over the mission's link and save stills for a map")
+    cp.add_argument("--mission", required=True, help="mission YAML (link, safety; its map need not exist yet)")
+    cp.add_argument("--waypoints", required=True, help="YAML/JSON: waypoints: [{x, y, z, yaw_deg, pitch_deg}] NED")
+    cp.add_argument("--out", required=True, help="folder; stills go to OUT/images (numbered after any there)")
     sv = add(mp, "survey", cmd_map_survey, "fly an automatic survey in the simulator over MAVLink, save the stills")
     sv.add_argument("--site", required=True)
     sv.add_argument("--out", required=True)
@@ -553,6 +608,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "refinement at keypoints that KADFP uses by default")
     al.add_argument("--no-fuse", action="store_true",
                     help="KADFP's dense flow as the network gives it, without the per-pixel fusion with DIS")
+    for who in ("target", "current"):
+        al.add_argument(f"--{who}-intrinsics", default=None, metavar="FX,FY,CX,CY",
+                        help=f"the {who} camera's intrinsics in its photo's pixels (give both: the current photo "
+                             "is put on the target's grid by K_t K_c^-1; else, for photos of different sizes, "
+                             "by a similarity fitted to SIFT matches)")
 
     train = sub.add_parser("train", help="train models").add_subparsers(dest="train_command", required=True)
     tk = add(train, "kadfp", cmd_train_kadfp, "train KADFP (resumes from the checkpoint in --out)")
@@ -597,7 +657,11 @@ def build_parser() -> argparse.ArgumentParser:
     bl = add(bench, "localize", cmd_bench_localize, "localization accuracy against ground truth")
     bl.add_argument("--real", action="store_true", help="the Strecha scenes in ../shared/data/real")
     bl.add_argument("--sim", action="store_true", help="the simulator sites: map under one lighting, queries under all")
-    bl.add_argument("--quick", action="store_true", help="--sim on one site with a small map (≤ 10 min)")
+    bl.add_argument("--quick", action="store_true",
+                    help="--sim on one site with a small map (≤ 10 min); --real: Herz-Jesus-P8 at half scale, "
+                         "no baselines")
+    bl.add_argument("--no-baseline", action="store_true", help="--real without the COLMAP-defaults maps")
+    bl.add_argument("--no-selfcal", action="store_true", help="--real without the self-calibrated map")
     bl.add_argument("--sites", nargs="*", default=None)
     bl.add_argument("--scenes", nargs="*", default=None)
     bl.add_argument("--scale", type=float, default=1.0, help="image scale for the real scenes")
@@ -617,6 +681,12 @@ def build_parser() -> argparse.ArgumentParser:
     ba.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
     ba.add_argument("--keyflow-radius", type=float, default=None,
                     help="score every method with this key-flow radius r (px) instead of its own (2)")
+    bm = add(bench, "cameras", cmd_bench_cameras,
+             "align real pairs whose current photo comes from another camera (size, zoom, crop, EXIF rotation)")
+    bm.add_argument("--quick", action="store_true", help="one Strecha pair at 480 px (< 1 min)")
+    bm.add_argument("--out", default="reports/bench")
+    bm.add_argument("--methods", default=None, help="comma-separated (default kadfp,dis)")
+    bm.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
 
     bc = add(bench, "change", cmd_bench_change, "change detection against ground-truth masks, vs plain differencing")
     bc.add_argument("--quick", action="store_true")

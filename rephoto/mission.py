@@ -68,6 +68,14 @@ class Target(_Strict):
     change_sensitivity: float = Field(0.5, ge=0, le=1)
     notes: str = ""
 
+    @property
+    def viewpoint_name(self) -> str | None:
+        """The site-plan viewpoint a simulator target is photographed from (``target:<id>`` for a
+        ``sim_pose``); None for a target given by its photo."""
+        if self.viewpoint is not None:
+            return self.viewpoint
+        return f"target:{self.id}" if self.sim_pose is not None else None
+
     @field_validator("id")
     @classmethod
     def _id_ok(cls, v: str) -> str:
@@ -104,7 +112,8 @@ class Geofence(_Strict):
 
 
 class Safety(_Strict):
-    geofence: Geofence | None = Field(None, description="default: the site's flyable box")
+    geofence: Geofence | None = Field(None, description="simulator: default the site's flyable box; "
+                                                        "real sites: required")
     max_speed_m_s: float = Field(2.0, gt=0, le=15)
     max_altitude_m: float = Field(30.0, gt=0, le=120)
     link_loss_action: Literal["RTL", "LAND", "HOLD"] = "RTL"
@@ -230,41 +239,11 @@ def _resolve_paths(m: Mission, base: Path) -> Mission:
 
 
 def check_references(m: Mission, path: Path) -> None:
-    """Names and files a mission refers to exist (simulator site, lighting, changes, photos, map)."""
+    """Names and files a mission refers to exist: target photos here, the rest by the site's World
+    (simulator names, or a real site's map folder and geofence)."""
+    from rephoto.world import world_for
+
     for i, t in enumerate(m.targets):
         if t.photo is not None and not t.photo.is_file():
             raise MissionError(f"{path}: targets.{i}.photo: target photo not found: {t.photo}")
-    if isinstance(m.site, RealSite):
-        if not m.site.map_dir.is_dir():
-            raise MissionError(f"{path}: site.map_dir: map folder not found: {m.site.map_dir}")
-        return
-    from rephoto.sim.changes import parse_change
-    from rephoto.sim.lighting import get_lighting
-    from rephoto.sim.sites import get_site
-
-    try:
-        site = get_site(m.site.name)
-    except ConfigError as e:
-        raise MissionError(f"{path}: site.name: {e}") from None
-    sim = m.sim or SimConditions()
-    for field in ("target_lighting", "lighting"):
-        try:
-            get_lighting(getattr(sim, field))
-        except ConfigError as e:
-            raise MissionError(f"{path}: sim.{field}: {e}") from None
-    from rephoto.sim.changes import apply_changes
-    from rephoto.sim.vehicle import WindConfig
-
-    try:
-        WindConfig.parse(sim.wind)
-    except ConfigError as e:
-        raise MissionError(f"{path}: sim.wind: {e}") from None
-
-    try:
-        apply_changes(site, [parse_change(c) for c in sim.changes])
-    except ConfigError as e:
-        raise MissionError(f"{path}: sim.changes: {e}") from None
-    for i, t in enumerate(m.targets):
-        if t.viewpoint is not None and t.viewpoint not in site.viewpoints:
-            known = ", ".join(sorted(site.viewpoints))
-            raise MissionError(f"{path}: targets.{i}.viewpoint: unknown viewpoint {t.viewpoint!r}; known: {known}")
+    world_for(m).check(path)

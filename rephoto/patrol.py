@@ -39,11 +39,13 @@ import numpy as np
 
 from rephoto.archive import Archive, TargetRecord
 from rephoto.change import ChangeConfig, compare_pair, detect_changes
-from rephoto.errors import CameraError, ConfigError, LinkError, RephotoError
+from rephoto.errors import CameraError, ConfigError, InputFileError, LinkError, RephotoError
+from rephoto.flightsafety import take_off
 from rephoto.locks import exclusive_lock
-from rephoto.mission import Mission, RealSite, SimConditions, Target, load_mission
+from rephoto.mission import Mission, RealSite, Target, load_mission
 from rephoto.rephotograph import RephotoConfig, RephotoResult, TargetSpec
 from rephoto.sitemap import SiteMap, SiteMapConfig, data_root
+from rephoto.world import VehicleEndpoint, VehicleRequest, world_for
 
 logger = logging.getLogger(__name__)
 
@@ -202,42 +204,45 @@ def _connect(url: str, timeout_s: float) -> Any:
         raise PreflightError(f"pre-flight: the drone at {url} did not answer ({e}); nothing flew") from None
 
 
+def _check_camera_url(url: str, timeout_s: float) -> None:
+    """The mission's camera URL must answer (its camera.json) before anything takes off."""
+    from rephoto.drone.camera import fetch_camera_info
+
+    try:
+        fetch_camera_info(url, timeout_s=timeout_s)
+    except (CameraError, InputFileError) as e:
+        raise PreflightError(f"pre-flight: link.camera {url} did not answer ({e}); nothing flew") from None
+
+
 @contextlib.contextmanager
 def open_vehicle(mission: Mission, vehicle_url: str | None, config: PatrolConfig) -> Iterator[Vehicle]:
-    """Connect (starting the mission's simulated vehicle unless ``vehicle_url`` or a real site) and run
-    the pre-flight checks. Yields a Vehicle; stops a vehicle process it started."""
+    """The vehicle from the site's World (the simulator starts one; a real site names it), or the running
+    one at ``vehicle_url``; connected, behind the mission's safety limits, with the pre-flight checks
+    passed. Transit is planned on the World's site plan where it has one."""
+    from rephoto.flightsafety import configure_vehicle, guard
+    from rephoto.sitemap import plan_route
+
+    world = world_for(mission)
+    request = VehicleRequest("patrol", timeout_s=config.vehicle_timeout_s, gcs_failsafe_s=config.sim_gcs_failsafe_s,
+                             capture_timeout_s=config.camera_timeout_s, seed=config.seed + 17)
     with contextlib.ExitStack() as stack:
-        route = None
-        own = False
-        if vehicle_url is None and not isinstance(mission.site, RealSite):
-            from rephoto.sim.autopilot import AutopilotConfig
-            from rephoto.sim.serve import ServeConfig, vehicle_process
-            from rephoto.sim.vehicle import Fence, VehicleConfig, WindConfig
-            from rephoto.sitemap import _sim_route, _survey_site
-
-            sim = mission.sim or SimConditions()
-            fence = None
-            if mission.safety.geofence is not None:
-                fence = Fence(tuple(mission.safety.geofence.min_ned), tuple(mission.safety.geofence.max_ned))
-            serve = ServeConfig(site=mission.site.name, lighting=sim.lighting, changes=tuple(sim.changes),
-                                wind=WindConfig.parse(sim.wind), speedup=sim.speedup, fence=fence,
-                                mavlink="udpin:127.0.0.1:0", truth=False, seed=config.seed + 17,
-                                autopilot=AutopilotConfig(capture_timeout_s=config.camera_timeout_s),
-                                vehicle=VehicleConfig(gcs_failsafe_timeout_s=config.sim_gcs_failsafe_s))
-            _proc, info = stack.enter_context(vehicle_process(serve, timeout_s=config.vehicle_timeout_s))
-            url = info.connect
-            route = _sim_route(_survey_site(mission)[0], config.sitemap)
-            own = True
+        if vehicle_url is not None:
+            endpoint = VehicleEndpoint(vehicle_url, mission.link.camera)
         else:
-            url = vehicle_url or mission.link.mavlink
-        timeout = config.connect_timeout_s if own else mission.link.timeout_s
-        drone = stack.enter_context(_connect(url, timeout))
+            endpoint = stack.enter_context(world.vehicle(request))
+        if endpoint.camera_url and not endpoint.own_process:
+            _check_camera_url(endpoint.camera_url, mission.link.timeout_s)
+        timeout = config.connect_timeout_s if endpoint.own_process else mission.link.timeout_s
+        drone = guard(stack.enter_context(_connect(endpoint.url, timeout)), mission, config.rephoto.safety)
         source = _preflight(drone, config)
-        if route is None and not isinstance(mission.site, RealSite):  # a running simulator
-            from rephoto.sitemap import _sim_route, _survey_site
-
-            route = _sim_route(_survey_site(mission)[0], config.sitemap)
-        yield Vehicle(drone, source, source, route, own)
+        try:
+            configure_vehicle(drone, mission)
+        except LinkError as e:
+            raise PreflightError(f"pre-flight: the vehicle refused the mission's safety settings ({e}); "
+                                 "nothing flew") from None
+        plan = world.plan()
+        route = plan_route(plan, config.sitemap) if plan is not None else None
+        yield Vehicle(drone, source, source, route, endpoint.own_process)
 
 
 # ---- one target --------------------------------------------------------------------------------------
@@ -318,7 +323,7 @@ def fly_target(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, missi
     if why is not None:
         return TargetRecord(**base, status="failed", message=why, poses={"target": entry.pose}, extra=extra)
     theta = t.theta_px
-    spec = TargetSpec(t.id, target_rgb, entry.pose, theta)
+    spec = TargetSpec(t.id, target_rgb, entry.pose, theta, entry.K)
     flog = None
     if log_path is not None:
         from rephoto.flightlog import FlightLog
@@ -451,10 +456,8 @@ def run_patrol(
         flown: list[str] = []
         with open_v(mission, vehicle_url, config) as veh:
             if resume is None:
-                sim = mission.sim or SimConditions()
                 meta = {"map_version": site_map.version.name, "mission_file": str(Path(mission_path).resolve()),
-                        "drone": key, "lighting": None if isinstance(mission.site, RealSite) else sim.lighting,
-                        "changes": [] if isinstance(mission.site, RealSite) else list(sim.changes)}
+                        "drone": key, **world_for(mission).conditions()}
                 patrol_id = archive.new_patrol(mission.name, site=mission.site.name,
                                                targets=[t.id for t in mission.targets], meta=meta)
             else:
@@ -469,9 +472,7 @@ def run_patrol(
             stop_reason: str | None = None
             try:
                 if todo:
-                    veh.drone.set_mode("GUIDED")
-                    veh.drone.arm()
-                    veh.drone.takeoff(config.takeoff_alt_m, wait=True, timeout_s=config.transit_timeout_s)
+                    take_off(veh.drone, mission, config.takeoff_alt_m, config.transit_timeout_s)
                 for t in todo:
                     if stop_reason is None:
                         stop_reason = _not_ready(veh.drone, mission.safety.battery_floor_pct)

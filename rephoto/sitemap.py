@@ -40,15 +40,16 @@ from typing import Any
 import numpy as np
 
 from rephoto import geometry
-from rephoto.errors import CameraError, ConfigError, InputFileError, LocalizationFailed
+from rephoto.errors import ConfigError, InputFileError, LocalizationFailed
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.locks import exclusive_lock
-from rephoto.mission import Mission, RealSite, SimConditions, Target
+from rephoto.mission import Mission, RealSite
 from rephoto.stage1 import mapstore
 from rephoto.stage1.calibrate_flight import CalibrationFlightConfig
 from rephoto.stage1.calibration import CALIBRATION_FILE, DroneFrameCalibration, load_calibration
 from rephoto.stage1.features import FeatureConfig
 from rephoto.stage1.survey import SURVEY_PRESETS, SurveyConfig
+from rephoto.world import SitePlan, VehicleRequest, world_for
 
 logger = logging.getLogger(__name__)
 
@@ -108,6 +109,7 @@ class TargetEntry:
     photo: Path
     pose: Pose
     photo_sha: str
+    K: Intrinsics | None = None  # the photo's own camera where it is not the map's (another size or focal)
 
 
 @dataclass(frozen=True)
@@ -165,112 +167,31 @@ def _file_lock(path: Path, timeout_s: float, what: str) -> contextlib.AbstractCo
     return exclusive_lock(path, timeout_s, busy, poll_s=0.2)
 
 
-def _sim(mission: Mission) -> SimConditions:
-    return mission.sim or SimConditions()
-
-
-def _target_camera_pose(site: Any, t: Target) -> Pose:
-    if t.viewpoint is not None:
-        return site.viewpoints[t.viewpoint].camera_pose()
-    assert t.sim_pose is not None
-    p = t.sim_pose
-    return geometry.camera_pose_from_vehicle(np.array([p.x, p.y, p.z]), math.radians(p.yaw_deg),
-                                             math.radians(p.pitch_deg))
-
-
-def _survey_site(mission: Mission) -> tuple[Any, tuple[str, ...]]:
-    """The named site with the mission's sim_pose targets added as viewpoints; the survey's viewpoints."""
-    from rephoto.sim.scene import Viewpoint
-    from rephoto.sim.sites import get_site
-
-    site = get_site(mission.site.name)
-    extra = {}
-    names = []
-    for t in mission.targets:
-        if t.viewpoint is not None:
-            names.append(t.viewpoint)
-        elif t.sim_pose is not None:
-            p = t.sim_pose
-            extra[f"target:{t.id}"] = Viewpoint(f"target:{t.id}", t.name, (p.x, p.y, p.z), math.radians(p.yaw_deg),
-                                                math.radians(p.pitch_deg))
-            names.append(f"target:{t.id}")
-    if extra:
-        site = replace(site, viewpoints={**site.viewpoints, **extra})
-    return site, tuple(dict.fromkeys(names))
+def survey_viewpoints(mission: Mission) -> tuple[str, ...]:
+    """The site-plan viewpoints of the mission's simulator targets, in mission order."""
+    return tuple(dict.fromkeys(t.viewpoint_name for t in mission.targets if t.viewpoint_name is not None))
 
 
 # ---- target photos -------------------------------------------------------------------------------
 
 
-def target_photos(mission: Mission, root: str | Path | None = None, seed: int = 11) -> dict[str, Path]:
-    """Each target's photo: the mission's file, or (simulator) a still rendered at the target's viewpoint
-    under ``sim.target_lighting`` with no scene changes, cached under the site's data folder."""
-    out: dict[str, Path] = {}
-    todo: list[tuple[Target, Pose, Path]] = []
-    sim = _sim(mission)
-    for t in mission.targets:
-        if t.photo is not None:
-            if not t.photo.is_file():
-                raise InputFileError(f"target {t.id!r}: target photo not found: {t.photo}")
-            out[t.id] = t.photo
-            continue
-        from rephoto.sim.sites import get_site
-
-        pose = _target_camera_pose(get_site(mission.site.name), t)
-        key = _json_hash({"site": mission.site.name, "lighting": sim.target_lighting, "R": pose.R.round(9).tolist(),
-                          "t": pose.t.round(9).tolist(), "seed": seed})
-        path = site_dir(mission, root) / "targets" / f"{t.id}-{key[:10]}.png"
-        out[t.id] = path
-        if not path.is_file():
-            todo.append((t, pose, path))
-    if todo:
-        _render_stills(mission.site.name, sim.target_lighting, todo, seed)
-    return out
-
-
-def _render_stills(site: str, lighting: str, todo: list[tuple[Target, Pose, Path]], seed: int) -> None:
-    """Shoot stills with the simulator's camera (renderer, exposure, noise, JPEG) posed by hand."""
-    import cv2
-
-    from rephoto.sim.posed_camera import PosedCamera
-
-    camera = PosedCamera(site, lighting, seed)
-    try:
-        for t, pose, path in todo:
-            try:
-                rgb, _ = camera.shoot(pose)
-            except CameraError as e:
-                raise InputFileError(f"target {t.id!r}: {e}") from e
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.tmp.png")
-            cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-            tmp.replace(path)
-            logger.info("target photo %s: rendered at %s under %s", t.id, t.viewpoint or "its sim_pose", lighting)
-    finally:
-        camera.close()
+def target_photos(mission: Mission, root: str | Path | None = None) -> dict[str, Path]:
+    """Each target's photo, from the site's World: the mission's file, or (simulator) a still rendered
+    at the target's viewpoint, cached under the site's data folder."""
+    return world_for(mission).target_photos(site_dir(mission, root) / "targets")
 
 
 # ---- status --------------------------------------------------------------------------------------
 
 
 def map_inputs(mission: Mission, config: SiteMapConfig) -> dict[str, Any]:
-    """What a simulator map is built from (its cache key hashes this)."""
+    """What a map is built from (a simulator map's cache key hashes this)."""
+    inputs = world_for(mission).map_inputs()
     if isinstance(mission.site, RealSite):
-        return {"site": "real", "map_dir": str(mission.site.map_dir)}
-    site, viewpoints = _survey_site(mission)
-    vps = {n: [list(site.viewpoints[n].position_ned), site.viewpoints[n].yaw, site.viewpoints[n].gimbal_pitch]
-           for n in viewpoints}
+        return inputs
     survey = {k: v for k, v in asdict(config.survey).items() if k not in ("speedup", "vehicle_timeout_s")}
-    return {
-        "site": mission.site.name,
-        "lighting": _sim(mission).target_lighting,
-        "viewpoints": vps,
-        "survey": survey,
-        "features": asdict(config.features),
-        "min_points": config.min_points,
-        "min_registered_ratio": mission.map_policy.min_registered_ratio,
-        "seed": config.seed,
-    }
+    return {**inputs, "survey": survey, "features": asdict(config.features), "min_points": config.min_points,
+            "min_registered_ratio": mission.map_policy.min_registered_ratio, "seed": config.seed}
 
 
 def _read_json(path: Path) -> Any:
@@ -281,39 +202,45 @@ def _read_json(path: Path) -> Any:
 
 
 def map_status(mission: Mission, root: str | Path | None = None, config: SiteMapConfig | None = None) -> MapStatus:
-    """Whether the mission's current map can be used as it is, and why not."""
+    """Whether the mission's current map can be used as it is, and why not.
+
+    Simulator maps are rebuilt when stale; on a real site the map is the user's, and what goes stale
+    (``map_policy``) is its drone-frame calibration, which is then flown again.
+    """
     config = config or SiteMapConfig()
     mroot = map_root(mission, root)
     try:
         version = mapstore.resolve(mroot)
     except InputFileError:
         return MapStatus(False, f"no map in {mroot}", None)
-    if isinstance(mission.site, RealSite):
-        if not (version / CALIBRATION_FILE).is_file():
-            return MapStatus(False, "no drone-frame calibration in the map", version)
-        return MapStatus(True, "real-site map", version)
     sm = version / SITEMAP_FILE
     if not sm.is_file() or not (version / CALIBRATION_FILE).is_file():
-        return MapStatus(False, f"map {version.name} was not built for a patrol (no {SITEMAP_FILE})", version)
+        what = "no drone-frame calibration" if isinstance(mission.site, RealSite) else "not built for a patrol"
+        return MapStatus(False, f"map {version.name}: {what} (no {SITEMAP_FILE} or {CALIBRATION_FILE})", version)
     info = _read_json(sm)
-    if info.get("key") != _json_hash(map_inputs(mission, config)):
+    if not isinstance(mission.site, RealSite) and info.get("key") != _json_hash(map_inputs(mission, config)):
         return MapStatus(False, "the map's inputs changed (site, lighting, viewpoints or settings)", version)
+    return _policy_status(mission, root, version, info)
+
+
+def _policy_status(mission: Mission, root: str | Path | None, version: Path, info: dict[str, Any]) -> MapStatus:
+    """``map_policy``: the map (its calibration, on a real site) is stale when older than ``max_age_h``
+    or when the last patrol localized fewer than ``min_localized_ratio`` of the targets."""
+    policy = mission.map_policy
     age_h = (time.time() - float(info.get("built_unix", 0))) / 3600.0
-    if age_h > mission.map_policy.max_age_h:
-        return MapStatus(False, f"map is {age_h:.1f} h old (max_age_h {mission.map_policy.max_age_h:g})", version)
+    if age_h > policy.max_age_h:
+        return MapStatus(False, f"map is {age_h:.1f} h old (max_age_h {policy.max_age_h:g})", version)
     health = site_dir(mission, root) / HEALTH_FILE
     if health.is_file():
         h = _read_json(health)
-        if h.get("version") == version.name and h.get("localized_ratio", 1.0) < mission.map_policy.min_localized_ratio:
+        if h.get("version") == version.name and h.get("localized_ratio", 1.0) < policy.min_localized_ratio:
             return MapStatus(False, f"the last patrol localized {h['localized_ratio']:.0%} of the targets "
-                                    f"(min_localized_ratio {mission.map_policy.min_localized_ratio:.0%})", version)
+                                    f"(min_localized_ratio {policy.min_localized_ratio:.0%})", version)
     return MapStatus(True, f"map {version.name} is fresh ({age_h:.1f} h old)", version)
 
 
 def record_health(mission: Mission, version: Path, localized_ratio: float, root: str | Path | None = None) -> None:
     """A patrol reports how many targets Stage 1 localized; a low ratio makes the map stale."""
-    if isinstance(mission.site, RealSite):
-        return
     path = site_dir(mission, root) / HEALTH_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
     mapstore.write_json(path, {"version": Path(version).name, "localized_ratio": float(localized_ratio),
@@ -343,12 +270,22 @@ def load_site_map(mission: Mission, root: str | Path | None = None) -> SiteMap:
             missing.append(t.id)
             continue
         targets[t.id] = TargetEntry(t.id, Path(e["image"]), Pose(np.array(e["R"]), np.array(e["t"])),
-                                    e.get("photo_sha", ""))
+                                    e.get("photo_sha", ""), _photo_camera(e, K))
     if missing:
         raise InputFileError(f"{version}: targets not registered in the map: {', '.join(missing)} "
                              "(run: rephoto map update --mission M)")
     info = _read_json(version / SITEMAP_FILE) if (version / SITEMAP_FILE).is_file() else {}
     return SiteMap(version, K, calib, info.get("anchor"), targets, info)
+
+
+def _photo_camera(entry: dict[str, Any], K: Intrinsics) -> Intrinsics | None:
+    """A target photo's own pinhole camera when it was not taken with the map's: its size and the focal
+    length its registration estimated (principal point at the centre). None: the map camera's."""
+    w, h = entry.get("width"), entry.get("height")
+    if entry.get("camera_source") != "estimated" or w is None or not math.isfinite(entry.get("focal_px", math.nan)):
+        return None
+    f = float(entry["focal_px"])
+    return Intrinsics(f, f, (int(w) - 1) / 2.0, (int(h) - 1) / 2.0, int(w), int(h))
 
 
 def _register_targets(version: Path, photos: dict[str, Path], localizer: Any, K: Intrinsics,
@@ -380,35 +317,38 @@ def _register_targets(version: Path, photos: dict[str, Path], localizer: Any, K:
             known.pop(tid, None)
             changed = True
             continue
-        known[tid] = {**res.to_json(), "image": str(photo), "photo_sha": sha}
+        known[tid] = {**res.to_json(), "image": str(photo), "photo_sha": sha, "width": int(rgb.shape[1]),
+                      "height": int(rgb.shape[0])}
         changed = True
     if changed:
         mapstore.write_json(path, known)
     n_ok = sum(1 for tid in photos if tid in known)
     if n_ok < min_ratio * len(photos) or n_ok == 0:
+        which = ", ".join(f"{tid} ({photos[tid]})" for tid in failed)
         raise LocalizationFailed(f"map {version}: only {n_ok} of {len(photos)} target photos localize "
-                                 f"(failed: {', '.join(failed)}); min_localized_ratio {min_ratio:.0%}")
+                                 f"(failed: {which}); min_localized_ratio {min_ratio:.0%}")
     return n_ok, failed
 
 
 # ---- building ------------------------------------------------------------------------------------
 
 
-def _calibration_spot(site: Any, viewpoints: tuple[str, ...], config: SiteMapConfig) -> tuple[np.ndarray, float, float]:
+def _calibration_spot(plan: SitePlan, viewpoints: tuple[str, ...],
+                      config: SiteMapConfig) -> tuple[np.ndarray, float, float]:
     """A hover spot near a target viewpoint with room for the +1 m right / up / forward moves."""
     from rephoto.stage1.survey import positions_ok, site_triangles
 
-    tris = site_triangles(site)
+    tris = site_triangles(plan)
     d = config.calibration.step_m
     for name in viewpoints:
-        vp = site.viewpoints[name]
+        vp = plan.viewpoints[name]
         c = np.asarray(vp.position_ned, float)
         for back in (0.0, 0.5, 1.0, 1.5):
             for side in (0.0, -0.5, 0.5):
                 p = c + geometry.frd_to_ned(np.array([-back, side, 0.0]), vp.yaw)
                 moves = [p + geometry.frd_to_ned(np.array(m, float), vp.yaw) for m in ([0, d, 0], [0, 0, -d],
                                                                                      [d, 0, 0])]
-                if np.all(positions_ok(np.array([p, *moves]), site, tris, config.survey)):
+                if np.all(positions_ok(np.array([p, *moves]), plan, tris, config.survey)):
                     return p, vp.yaw, vp.gimbal_pitch
     raise ConfigError(f"no spot near the targets' viewpoints has room for the calibration moves ({d:g} m)")
 
@@ -434,24 +374,24 @@ def fly_calibration(drone: Any, localizer: Any, K: Intrinsics, version: Path, co
     return anchor
 
 
-def _sim_route(site: Any, config: SiteMapConfig) -> Any:
-    """(a, b) -> points to fly through on a simulator site: the straight leg or a climb-over, else through
-    one of the site's viewpoints or above home. Transit keeps a smaller margin than the survey (a target
+def plan_route(plan: SitePlan, config: SiteMapConfig) -> Any:
+    """(a, b) -> points to fly through on a site with a plan: the straight leg or a climb-over, else through
+    one of the plan's viewpoints or above home. Transit keeps a smaller margin than the survey (a target
     may sit closer to a wall than survey shots do; the vehicle's own fence still holds)."""
     from rephoto.stage1.survey import transit_route
 
     cfg = replace(config.survey, fence_margin_m=config.transit_fence_margin_m, clearance_m=config.transit_clearance_m)
-    home = np.asarray(site.home_ned, float) + np.array([0.0, 0.0, -config.takeoff_alt_m])
-    hubs = [np.asarray(v.position_ned, float) for v in site.viewpoints.values()] + [home]
+    home = np.asarray(plan.home_ned, float) + np.array([0.0, 0.0, -config.takeoff_alt_m])
+    hubs = [np.asarray(v.position_ned, float) for v in plan.viewpoints.values()] + [home]
 
     def route(a: np.ndarray, b: np.ndarray) -> list[np.ndarray]:
         a, b = np.asarray(a, float), np.asarray(b, float)
-        pts = transit_route(a, b, site, cfg)
+        pts = transit_route(a, b, plan, cfg)
         if pts is not None:
             return pts
         for hub in sorted(hubs, key=lambda h: float(np.linalg.norm(h - a) + np.linalg.norm(h - b))):
-            first = transit_route(a, hub, site, cfg)
-            second = transit_route(hub, b, site, cfg) if first is not None else None
+            first = transit_route(a, hub, plan, cfg)
+            second = transit_route(hub, b, plan, cfg) if first is not None else None
             if second is not None:
                 return [*first, *second]
         raise ConfigError(f"no clear flight path from {np.round(a, 2).tolist()} to {np.round(b, 2).tolist()}")
@@ -459,26 +399,44 @@ def _sim_route(site: Any, config: SiteMapConfig) -> Any:
     return route
 
 
+def _calibration_flight(mission: Mission, request: VehicleRequest, localizer: Any, K: Intrinsics, version: Path,
+                        config: SiteMapConfig, spot: tuple[np.ndarray, float, float] | None,
+                        route: Any = None) -> dict[str, Any]:
+    """Take off from the world's vehicle, fly the calibration behind the mission's limits, land."""
+    from rephoto.drone.client import Drone
+    from rephoto.flightsafety import guard, take_off
+
+    world = world_for(mission)
+    timeout = mission.link.timeout_s if isinstance(mission.site, RealSite) else config.connect_timeout_s
+    with world.vehicle(request) as endpoint, Drone.connect(endpoint.url, timeout_s=timeout) as link:
+        drone = guard(link, mission)
+        take_off(drone, mission, config.takeoff_alt_m, config.goto_timeout_s)
+        try:
+            anchor = fly_calibration(drone, localizer, K, version, config, spot, route)
+        finally:
+            with contextlib.suppress(Exception):
+                drone.land(wait=True, timeout_s=config.goto_timeout_s)
+    return anchor
+
+
 def _build_sim(mission: Mission, root: Path | None, config: SiteMapConfig, photos: dict[str, Path]) -> Path:
     """Survey, SfM, target registration and calibration flight into a candidate; adopt it when all pass."""
-    from rephoto.drone.client import Drone
-    from rephoto.sim.serve import ServeConfig, vehicle_process
-    from rephoto.sim.vehicle import VehicleConfig
     from rephoto.stage1.localize import LOCALIZE_PRESETS, Localizer
     from rephoto.stage1.mapping import MapConfig, QualityGate, build_map
     from rephoto.stage1.survey import read_camera_json, survey
 
     t0 = time.monotonic()
-    sim = _sim(mission)
-    site, viewpoints = _survey_site(mission)
+    world = world_for(mission)
+    plan = world.plan()
+    viewpoints = survey_viewpoints(mission)
     inputs = map_inputs(mission, config)
     work = site_dir(mission, root) / "work" / f"{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{os.getpid()}"
     work.mkdir(parents=True)
     try:
-        scfg = replace(config.survey, viewpoints=viewpoints, max_viewpoints=None, lighting=sim.target_lighting,
-                       seed=config.seed, takeoff_alt_m=config.takeoff_alt_m)
-        logger.info("map %s: surveying %d viewpoints under %s", mission.site.name, len(viewpoints), sim.target_lighting)
-        out = survey(mission.site.name, work / "survey", scfg, site=site)
+        scfg = replace(config.survey, viewpoints=viewpoints, max_viewpoints=None, seed=config.seed,
+                       takeoff_alt_m=config.takeoff_alt_m)
+        logger.info("map %s: surveying %d viewpoints", mission.site.name, len(viewpoints))
+        out = survey(world, work / "survey", scfg)
         K = read_camera_json(out / "camera.json")
         gate = replace(QualityGate(), min_registered_ratio=mission.map_policy.min_registered_ratio,
                        min_points=config.min_points)
@@ -488,25 +446,15 @@ def _build_sim(mission: Mission, root: Path | None, config: SiteMapConfig, photo
         t_sfm = time.monotonic() - t0 - t_survey
         loc = Localizer(version, LOCALIZE_PRESETS[config.localize_preset])
         n_ok, failed = _register_targets(version, photos, loc, K, mission.map_policy.min_localized_ratio)
-        spot = _calibration_spot(site, viewpoints, config)
-        serve = ServeConfig(site=mission.site.name, lighting=sim.target_lighting, mavlink="udpin:127.0.0.1:0",
-                            truth=False, seed=config.seed + 3,
-                            vehicle=VehicleConfig(gcs_failsafe_timeout_s=config.sim_gcs_failsafe_s))
-        with vehicle_process(serve, timeout_s=config.vehicle_timeout_s) as (_proc, info), \
-                Drone.connect(info.connect, timeout_s=config.connect_timeout_s) as drone:
-            drone.set_mode("GUIDED")
-            drone.arm()
-            drone.takeoff(config.takeoff_alt_m, wait=True, timeout_s=config.goto_timeout_s)
-            with contextlib.closing(make_localizer(version, config.localize_preset)) as flying_loc:
-                anchor = fly_calibration(drone, flying_loc, K, version, config, spot, _sim_route(site, config))
-            with contextlib.suppress(Exception):
-                drone.land(wait=False)
-        mapstore.write_json(version / SITEMAP_FILE, {
-            "key": _json_hash(inputs), "inputs": inputs, "mission": mission.name,
-            "built_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "built_unix": time.time(),
-            "anchor": anchor, "targets_registered": n_ok, "targets_failed": failed,
-            "timings_s": {"survey": t_survey, "sfm": t_sfm, "total": time.monotonic() - t0},
-        })
+        spot = _calibration_spot(plan, viewpoints, config)
+        request = VehicleRequest("calibration", timeout_s=config.vehicle_timeout_s,
+                                 gcs_failsafe_s=config.sim_gcs_failsafe_s, seed=config.seed + 3)
+        with contextlib.closing(make_localizer(version, config.localize_preset)) as flying_loc:
+            anchor = _calibration_flight(mission, request, flying_loc, K, version, config, spot,
+                                         plan_route(plan, config))
+        _write_sitemap(version, mission, anchor, key=_json_hash(inputs), inputs=inputs, targets_registered=n_ok,
+                       targets_failed=failed, timings_s={"survey": t_survey, "sfm": t_sfm,
+                                                         "total": time.monotonic() - t0})
         dest = mapstore.adopt(map_root(mission, root), version)
         logger.info("map %s: %s built in %.0f s (survey %.0f s, SfM %.0f s)", mission.site.name, dest.name,
                     time.monotonic() - t0, t_survey, t_sfm)
@@ -515,12 +463,19 @@ def _build_sim(mission: Mission, root: Path | None, config: SiteMapConfig, photo
         shutil.rmtree(work, ignore_errors=True)
 
 
+def _write_sitemap(version: Path, mission: Mission, anchor: dict[str, Any], **info: Any) -> None:
+    mapstore.write_json(version / SITEMAP_FILE, {
+        **info, "mission": mission.name, "anchor": anchor,
+        "built_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "built_unix": time.time()})
+
+
 def update_map(mission: Mission, root: str | Path | None = None, config: SiteMapConfig | None = None,
                *, force: bool = False) -> SiteMap:
     """Make the mission's map current and return it (skips the build when the map is fresh).
 
-    Simulator sites: rebuild when stale (see the module doc). Real sites: the map folder must exist;
-    a missing calibration is flown over ``mission.link`` where the drone hovers after take-off.
+    Simulator sites: rebuild when stale (see the module doc). Real sites: the map folder must hold a
+    whole map (``rephoto map build``); the calibration is flown over ``mission.link`` where the drone
+    hovers when there is none, or when ``map_policy`` finds it stale (``force``: always).
     Target photos are registered into the current version when new or changed.
     """
     config = config or SiteMapConfig()
@@ -529,7 +484,7 @@ def update_map(mission: Mission, root: str | Path | None = None, config: SiteMap
         status = map_status(mission, root, config)
         photos = target_photos(mission, root)
         if isinstance(mission.site, RealSite):
-            return _update_real(mission, status, photos, config)
+            return _update_real(mission, status, photos, config, root, force)
         if force or not status.fresh:
             logger.info("map %s: building (%s)", mission.site.name, "forced" if force else status.reason)
             _build_sim(mission, Path(root) if root is not None else None, config, photos)
@@ -542,6 +497,7 @@ def update_map(mission: Mission, root: str | Path | None = None, config: SiteMap
 
 
 def _intrinsics_of(version: Path) -> Intrinsics:
+    """The map camera's pinhole intrinsics (fixed at build time, or self-calibrated)."""
     from rephoto.stage1.mapping import load_config_intrinsics
 
     K = load_config_intrinsics(mapstore.read_manifest(version))
@@ -570,24 +526,20 @@ def make_localizer(version: Path, preset: str = "fast") -> Any:
     return LocalizerProcess(version, LOCALIZE_PRESETS[preset], call_timeout_s=120.0)
 
 
-def _update_real(mission: Mission, status: MapStatus, photos: dict[str, Path], config: SiteMapConfig) -> SiteMap:
-    if status.version is None:
-        raise InputFileError(f"{status.reason}: build it first (rephoto map build --images DIR --out MAP)")
-    version = status.version
-    K = _intrinsics_of(version)
-    loc = _localizer_for(version, config)
-    _register_targets(version, photos, loc, K, mission.map_policy.min_localized_ratio)
-    if not (version / CALIBRATION_FILE).is_file():
-        from rephoto.drone.client import Drone
+def _update_real(mission: Mission, status: MapStatus, photos: dict[str, Path], config: SiteMapConfig,
+                 root: str | Path | None, force: bool) -> SiteMap:
+    """Register the target photos into the user's map; fly the calibration where the drone hovers when
+    it is missing or stale. The map itself is the user's (``rephoto map build``), never rebuilt here."""
+    from rephoto.realworld import check_map_folder
 
-        logger.info("map %s: flying the drone-frame calibration over %s", version, mission.link.mavlink)
-        with Drone.connect(mission.link.mavlink, timeout_s=mission.link.timeout_s) as drone:
-            drone.set_mode("GUIDED")
-            drone.arm()
-            drone.takeoff(config.takeoff_alt_m, wait=True, timeout_s=config.goto_timeout_s)
-            anchor = fly_calibration(drone, loc, K, version, config, None)
-            drone.land(wait=True, timeout_s=120.0)
-        mapstore.write_json(version / SITEMAP_FILE, {"anchor": anchor, "mission": mission.name,
-                                                     "built_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                                                     "built_unix": time.time()})
-    return load_site_map(mission)
+    version = check_map_folder(mission.site.map_dir, "site.map_dir")
+    K = _intrinsics_of(version)
+    _register_targets(version, photos, _localizer_for(version, config), K, mission.map_policy.min_localized_ratio)
+    if force or not status.fresh:
+        logger.info("map %s: flying the drone-frame calibration over %s (%s)", version, mission.link.mavlink,
+                    "forced" if force else status.reason)
+        request = VehicleRequest("calibration", timeout_s=mission.link.timeout_s)
+        with contextlib.closing(make_localizer(version, config.localize_preset)) as loc:
+            anchor = _calibration_flight(mission, request, loc, K, version, config, None)
+        _write_sitemap(version, mission, anchor, inputs=map_inputs(mission, config))
+    return load_site_map(mission, root)

@@ -133,7 +133,7 @@ def test_register_targets_only_new_or_changed_photos_and_enforces_the_ratio(tmp_
     photos = {}
     for i in range(3):
         p = tmp_path / f"t{i}.png"
-        cv2.imwrite(str(p), np.full((16, 16, 3), i + 1, np.uint8))
+        cv2.imwrite(str(p), np.full((16, 16, 3), 100 + i, np.uint8))
         photos[f"t{i}"] = p
     K = g.Intrinsics(10.0, 10.0, 7.5, 7.5, 16, 16)
     loc = _Loc()
@@ -141,12 +141,12 @@ def test_register_targets_only_new_or_changed_photos_and_enforces_the_ratio(tmp_
     assert loc.calls == 3
     sitemap._register_targets(v, photos, loc, K, 0.9)
     assert loc.calls == 3  # nothing changed: nothing localized again
-    cv2.imwrite(str(photos["t1"]), np.full((16, 16, 3), 9, np.uint8))
+    cv2.imwrite(str(photos["t1"]), np.full((16, 16, 3), 109, np.uint8))
     sitemap._register_targets(v, photos, loc, K, 0.9)
-    assert loc.calls == 4 and json.loads((v / "targets.json").read_text())["t1"]["t"][2] == 9.0
-    cv2.imwrite(str(photos["t2"]), np.full((16, 16, 3), 7, np.uint8))
+    assert loc.calls == 4 and json.loads((v / "targets.json").read_text())["t1"]["t"][2] == 109.0
+    cv2.imwrite(str(photos["t2"]), np.full((16, 16, 3), 107, np.uint8))
     with pytest.raises(LocalizationFailed, match="only 2 of 3 target photos"):
-        sitemap._register_targets(v, photos, _Loc(fail={7}), K, 0.9)
+        sitemap._register_targets(v, photos, _Loc(fail={107}), K, 0.9)
     assert "t2" not in json.loads((v / "targets.json").read_text())
 
 
@@ -175,7 +175,7 @@ def test_transit_routes_between_the_demo_targets_keep_clear():
 
     site = get_site("indoor")
     cfg = sitemap.SiteMapConfig()
-    route = sitemap._sim_route(site, cfg)
+    route = sitemap.plan_route(site, cfg)
     tris = site_triangles(site)
     check = __import__("dataclasses").replace(cfg.survey, fence_margin_m=0.45, clearance_m=0.3)
     stops = [np.array([0.0, 0.0, -1.5])] + [np.array(site.viewpoints[n].position_ned) for n in

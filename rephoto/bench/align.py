@@ -2,7 +2,7 @@
 
 Suites (one table row per suite × condition × method; ``align.json`` / ``align.md``):
 
-- ``sim``: simulator pairs (``simpairs.benchmark_config``: noon targets, every lighting preset as the
+- ``sim``: simulator pairs (``sim.pairs.benchmark_config``: noon targets, every lighting preset as the
   current view, poses ±0.5 m / ±5°, random scene changes) scored against the simulator's
   ground-truth flow (occlusions and changed regions excluded). Dense: EPE and the fraction of
   pixels with error > 1 / 3 / 5 px. Key flow: error = distance between the key flow's current end
@@ -51,18 +51,13 @@ import numpy as np
 from rephoto import geometry
 from rephoto.bench.common import markdown_table, write_results
 from rephoto.errors import ConfigError, RephotoError
+from rephoto.sim.pairs import SimPairConfig, benchmark_config, generate_sim_pairs
 from rephoto.stage2.align import KeyFlowResult, align_images
 from rephoto.stage2.flowops import sample_flow
 from rephoto.stage2.imageio import read_rgb
 from rephoto.stage2.kadfp.checkpoint import TRAIN_HINT, default_checkpoint
 from rephoto.stage2.kadfp.data import strecha_pairs
-from rephoto.stage2.kadfp.simpairs import (
-    SimPairConfig,
-    benchmark_config,
-    generate_sim_pairs,
-    load_gt_flow,
-    load_sim_pairs,
-)
+from rephoto.stage2.kadfp.simpairs import load_gt_flow, load_sim_pairs
 from rephoto.stage2.kadfp.warps import WarpConfig, dense_flows, random_warp, warp_image
 from rephoto.stage2.keyflow import KeyFlowConfig
 from rephoto.stage2.methods import (

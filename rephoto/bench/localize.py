@@ -5,6 +5,12 @@ as taken and under two synthetic lighting changes. The map is aligned to the gro
 similarity (``geometry.umeyama`` on the mapped cameras' centres) and every query's camera-centre and
 rotation error is measured in that frame. The same run does the same with plain COLMAP defaults
 (``mapping.colmap_defaults``) and reports the ratio of their median errors.
+
+``rephoto[selfcal]`` is rephoto's map built without the known intrinsics (self-calibrated: one shared
+camera, focal length, distortion and principal point refined) and localized with the camera it refined;
+its rows give the ratio of its median centre and rotation errors to the known-camera map's
+(``ratio_to_rephoto``, ``ratio_deg_to_rephoto``; target ≤ 1.3) and the refined focal length's error
+against the ground truth (``focal_err_pct``, ``pp_err_px``).
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ from rephoto.errors import InputFileError, LocalizationFailed, RephotoError
 from rephoto.geometry import Intrinsics, Pose, Similarity, umeyama
 from rephoto.stage1.features import read_image_rgb
 from rephoto.stage1.localize import LocalizeConfig, Localizer
-from rephoto.stage1.mapping import MapConfig, build_map, colmap_defaults
+from rephoto.stage1.mapping import MapConfig, build_map, colmap_defaults, map_camera
 
 logger = logging.getLogger(__name__)
 
@@ -34,7 +40,10 @@ DEFAULT_ROOT = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" 
 SCENES = ("fountain-P11", "Herz-Jesus-P8", "entry-P10")
 LIGHTING = ("as_taken", "dark", "evening")
 COLUMNS = ("scene", "method", "lighting", "queries", "localized", "median_cm", "max_cm", "median_deg", "max_deg",
-           "ratio_to_rephoto", "map_align_cm", "s_per_query", "build_s", "note")
+           "ratio_to_rephoto", "ratio_deg_to_rephoto", "focal_err_pct", "pp_err_px", "map_align_cm", "s_per_query",
+           "build_s", "note")
+SELFCAL = "rephoto[selfcal]"
+SELFCAL_TARGET = 1.3  # issue 15: self-calibrated / known-camera median errors, centre and rotation
 
 
 def read_strecha_camera(path: Path) -> tuple[Intrinsics, Pose]:
@@ -162,12 +171,14 @@ def run_real(
     localize_config: LocalizeConfig | None = None,
     ablation: bool = True,
     extra_localizers: dict[str, LocalizeConfig] | None = None,
+    selfcal: bool = True,
 ) -> list[dict]:
     """Benchmark on Strecha scenes; returns the rows (and writes localize_real.json/.md unless write=False).
 
     ``scale`` < 1 resizes images and intrinsics (for quick tests). ``ablation`` adds COLMAP defaults
     with the known intrinsics held fixed, to show how much of the baseline's error the camera model makes.
     ``extra_localizers`` (name -> config): more localizers on rephoto's own map, as methods "rephoto[name]".
+    ``selfcal``: also rephoto's map without the known intrinsics (method "rephoto[selfcal]").
     """
     root = Path(root) if root else DEFAULT_ROOT
     if not root.is_dir():
@@ -182,6 +193,8 @@ def run_real(
             cfg = map_config or MapConfig()
             cfg = replace(cfg, intrinsics=K)
             methods = [("rephoto", cfg, localize_config or LocalizeConfig())]
+            if selfcal:
+                methods.append((SELFCAL, replace(cfg, intrinsics=None), localize_config or LocalizeConfig()))
             if with_baseline:
                 loose = LocalizeConfig(ransac_max_error_px=12.0, min_inlier_ratio=0.1)
                 methods.append(("colmap_defaults", colmap_defaults(), loose))
@@ -200,10 +213,10 @@ def run_real(
                 runs = [(method, lc)]
                 if method == "rephoto":
                     runs += [(f"rephoto[{k}]", c) for k, c in (extra_localizers or {}).items()]
+                cam = _camera_errors(map_dir, K) if method == SELFCAL else {}
                 for name, c in runs:
                     for r in _evaluate(name, scene, map_dir, c, gt, imgs, queries):
-                        r["build_s"] = build_s
-                        rows.append(r)
+                        rows.append({**r, **cam, "build_s": build_s})
         finally:
             shutil.rmtree(work, ignore_errors=True)
     _add_ratios(rows)
@@ -215,16 +228,44 @@ def run_real(
             "all_localized": all(r["localized"] == r["queries"] for r in ours),
             "worst_median_cm": max((r["median_cm"] for r in ours), default=float("nan")),
             "worst_median_deg": max((r["median_deg"] for r in ours), default=float("nan")),
+            **(_selfcal_summary(rows) if selfcal else {}),
         }
         write_results("localize_real", "rephoto bench localize --real", rows, Path(out_dir), columns=COLUMNS,
                       extra=extra)
     return rows
 
 
+def _camera_errors(map_dir: Path, K: Intrinsics) -> dict:
+    """The self-calibrated camera against the ground truth: focal length (%), principal point (px)."""
+    k = map_camera(map_dir).intrinsics
+    f, f_gt = 0.5 * (k.fx + k.fy), 0.5 * (K.fx + K.fy)
+    return {"focal_err_pct": 100.0 * (f / f_gt - 1.0), "pp_err_px": float(np.hypot(k.cx - K.cx, k.cy - K.cy)),
+            "focal_px": f, "focal_gt_px": f_gt}
+
+
+def _selfcal_summary(rows: list[dict]) -> dict:
+    sc = [r for r in rows if r["method"] == SELFCAL]
+    rc = [r.get("ratio_to_rephoto", float("nan")) for r in sc]
+    rd = [r.get("ratio_deg_to_rephoto", float("nan")) for r in sc]
+    ok = bool(sc) and all(np.isfinite(rc + rd)) and max(rc + rd) <= SELFCAL_TARGET
+    return {
+        "selfcal_target": f"self-calibrated / known camera ≤ {SELFCAL_TARGET}× on the median centre and rotation "
+                          "errors, every scene and lighting",
+        "selfcal_worst_ratio_cm": max(rc, default=float("nan")),
+        "selfcal_worst_ratio_deg": max(rd, default=float("nan")),
+        "selfcal_meets_target": ok and all(r["localized"] == r["queries"] for r in sc),
+        "selfcal_focal_err_pct": {r["scene"]: r.get("focal_err_pct") for r in sc},
+    }
+
+
 def _add_ratios(rows: list[dict]) -> None:
-    """On each baseline row: its median centre error divided by rephoto's, same scene and lighting."""
+    """On each other row: its median centre and rotation errors divided by rephoto's, same scene and lighting."""
     ours = {(r["scene"], r["lighting"]): r for r in rows if r["method"] == "rephoto" and "median_cm" in r}
     for r in rows:
         o = ours.get((r["scene"], r["lighting"]))
-        if r["method"] != "rephoto" and o and "median_cm" in r and o["median_cm"] > 0:
+        if r["method"] == "rephoto" or not o or "median_cm" not in r:
+            continue
+        if o["median_cm"] > 0:
             r["ratio_to_rephoto"] = r["median_cm"] / o["median_cm"]
+        if o["median_deg"] > 0:
+            r["ratio_deg_to_rephoto"] = r["median_deg"] / o["median_deg"]

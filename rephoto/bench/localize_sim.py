@@ -219,12 +219,15 @@ def _surveyed(site_name: str, work: Path, config: SimBenchConfig) -> tuple[Path,
     import json
 
     from rephoto.sim.truth import pose_from_json
+    from rephoto.sim.world import SimWorld, truth_recorder
     from rephoto.stage1.survey import read_camera_json, survey
 
     out = work / site_name / "survey"
-    survey(site_name, out, replace(config.survey, lighting=config.map_lighting, seed=config.seed),
-           truth_out=out / "truth.json")
-    truth = {k: pose_from_json(v) for k, v in json.loads((out / "truth.json").read_text()).items()}
+    poses: dict[str, Any] = {}
+    survey(SimWorld.for_site(site_name, config.map_lighting), out, replace(config.survey, seed=config.seed),
+           on_vehicle=truth_recorder(poses))
+    (out / "truth.json").write_text(json.dumps(poses, indent=2))
+    truth = {k: pose_from_json(v) for k, v in poses.items()}
     plan = [SimpleWaypoint(r["viewpoint"]) for r in json.loads((out / "survey.json").read_text())["images"]]
     return out / "images", read_camera_json(out / "camera.json"), truth, plan
 

@@ -38,6 +38,11 @@ logger = logging.getLogger(__name__)
 NAN = float("nan")
 
 
+def _same_value(a: float, b: float) -> bool:
+    """Parameter values equal as a REAL32 carries them."""
+    return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-6)
+
+
 @dataclass(frozen=True)
 class ClientConfig:
     """Identity, rates and tolerances of the ground station."""
@@ -138,6 +143,8 @@ class Drone:
         self._captured: list[tuple[int, Any]] = []  # (serial, CAMERA_IMAGE_CAPTURED), the last 64
         self._capture_serial = 0
         self._latest: dict[str, tuple[int, Any]] = {}  # message type -> (serial, message)
+        self._params: dict[str, tuple[int, Any]] = {}  # param id -> (serial, PARAM_VALUE)
+        self._param_serial = 0
         self._msg_serial = 0
         self._statustexts: collections.deque[tuple[float, int, str]] = collections.deque(
             maxlen=config.statustext_keep
@@ -307,6 +314,9 @@ class Drone:
                 self._ack_serial += 1
                 self._acks.append((self._ack_serial, msg.command, msg.result))
                 del self._acks[:-64]
+            elif t == "PARAM_VALUE":
+                self._param_serial += 1
+                self._params[link.text_field(msg.param_id)] = (self._param_serial, msg)
             elif t == "CAMERA_IMAGE_CAPTURED":
                 self._capture_serial += 1
                 self._captured.append((self._capture_serial, msg))
@@ -461,6 +471,97 @@ class Drone:
             if not ok:
                 raise LinkTimeout(f"{name} requested but not received from {self.url} within {timeout_s:g} s")
             return self._latest[name][1]
+
+    @property
+    def autopilot(self) -> str:
+        """The autopilot its HEARTBEAT names, e.g. ``"MAV_AUTOPILOT_ARDUPILOTMEGA"``."""
+        return link.enum_name("MAV_AUTOPILOT", self._autopilot)
+
+    def _param_echo(self, name: str, mark: int, until: float, want: float | None) -> tuple[Any, float] | None:
+        """The first PARAM_VALUE of ``name`` after ``mark`` (the first equal to ``want`` when one comes before
+        ``until``, else the last one seen), with its decoded value; None if none came."""
+        seen = None
+        with self._cond:
+            while True:
+                serial, msg = self._params.get(name, (0, None))
+                if serial > mark:
+                    mark = serial
+                    seen = (msg, link.param_decode(self._autopilot, float(msg.param_value), int(msg.param_type)))
+                    if want is None or _same_value(seen[1], want):
+                        return seen
+                remaining = until - time.monotonic()
+                if remaining <= 0:
+                    return seen
+                self._cond.wait(min(remaining, 0.1))
+
+    def set_param(self, name: str, value: float, param_type: int | None = None, timeout_s: float = 5.0) -> float:
+        """PARAM_SET ``name`` = ``value`` and wait for the vehicle's PARAM_VALUE echo (re-sent on each of
+        ``command_attempts`` tries). Returns the echoed value. LinkTimeout when no echo comes; CommandRejected
+        when the echo carries another value (the vehicle refused or clamped it)."""
+        d = self._d
+        if len(name.encode()) > 16 or not name:
+            raise ConfigError(f"parameter name must be 1–16 characters, got {name!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"parameter {name}: value must be finite, got {value!r}")
+        ptype = int(d.MAV_PARAM_TYPE_REAL32 if param_type is None else param_type)
+        raw = link.param_encode(self._autopilot, value, ptype)
+        deadline = time.monotonic() + timeout_s
+        per_try = timeout_s / self.config.command_attempts
+        seen = None
+        for _ in range(self.config.command_attempts):
+            with self._cond:
+                mark = self._params.get(name, (0, None))[0]
+            self._send("param_set_send", self.target_system, self.target_component, name.encode(), raw, ptype)
+            seen = self._param_echo(name, mark, min(deadline, time.monotonic() + per_try), value) or seen
+            if seen is not None and _same_value(seen[1], value):
+                return seen[1]
+        if seen is None:
+            raise LinkTimeout(f"no PARAM_VALUE echo for {name} from {self.url} within {timeout_s:g} s")
+        raise CommandRejected(f"parameter {name}: set to {value:g} but {self.url} reports {seen[1]:g}")
+
+    def get_param(self, name: str, timeout_s: float = 3.0) -> float:
+        """PARAM_REQUEST_READ ``name``: its value (LinkTimeout when the vehicle does not answer)."""
+        with self._cond:
+            mark = self._params.get(name, (0, None))[0]
+        self._send("param_request_read_send", self.target_system, self.target_component, name.encode(), -1)
+        seen = self._param_echo(name, mark, time.monotonic() + timeout_s, None)
+        if seen is None:
+            raise LinkTimeout(f"no PARAM_VALUE for {name} from {self.url} within {timeout_s:g} s")
+        return seen[1]
+
+    def set_link_loss_action(self, action: str, timeout_s: float = 5.0) -> None:
+        """What the vehicle does on its own when this ground station's HEARTBEAT stops: ``RTL``, ``LAND`` or
+        ``HOLD``. Sets the autopilot's standard parameter (its type from the HEARTBEAT) and confirms it by the
+        echo: ArduPilot Copter ``FS_GCS_ENABLE`` (RTL 1, LAND 5, HOLD 7 "brake or land": BRAKE holds
+        position); PX4 ``NAV_DLL_ACT`` (Hold 1, Return 2, Land 3). The loss timeout stays the vehicle's
+        (FS_GCS_TIMEOUT, default 5 s; PX4 COM_DL_LOSS_T). ConfigError for another action, LinkError for
+        another autopilot, LinkTimeout / CommandRejected when the vehicle does not confirm it."""
+        name, value, ptype = link.link_loss_param(self._autopilot, action)
+        self.set_param(name, value, ptype, timeout_s)
+        logger.info("link-loss action %s: %s = %d on %s", action.upper(), name, value, self.url)
+
+    def set_speed(self, ground_m_s: float, climb_m_s: float | None = None, descent_m_s: float | None = None,
+                  timeout_s: float | None = None) -> bool:
+        """MAV_CMD_DO_CHANGE_SPEED: the autopilot's speed for position-controlled moves (GUIDED targets): ground
+        speed, and climb / descent speed where given. Climb and descent go first (firmware that ignores the
+        speed type then still ends at the ground speed); a vehicle that refuses them is logged, not an error.
+        ArduPilot resets these to its defaults when GUIDED is entered again. Returns whether the vertical
+        speeds given were accepted; CommandRejected / LinkTimeout when the ground speed is not."""
+        for v in (ground_m_s, climb_m_s, descent_m_s):
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"set_speed: speeds must be positive numbers of m/s, got {v!r}")
+        d = self._d
+        vertical_ok = True
+        for kind, v in ((2, climb_m_s), (3, descent_m_s)):  # SPEED_TYPE_CLIMB_SPEED, SPEED_TYPE_DESCENT_SPEED
+            if v is None:
+                continue
+            try:
+                self.command_long(d.MAV_CMD_DO_CHANGE_SPEED, (kind, v, -1, 0), timeout_s)
+            except CommandRejected as e:
+                vertical_ok = False
+                logger.warning("set_speed: vertical speed not set (%s)", e)
+        self.command_long(d.MAV_CMD_DO_CHANGE_SPEED, (1, ground_m_s, -1, 0), timeout_s)  # SPEED_TYPE_GROUNDSPEED
+        return vertical_ok
 
     def set_mode(self, mode: str, timeout_s: float = 5.0) -> None:
         """Switch flight mode (ArduPilot names: GUIDED, LOITER, RTL, LAND, ...) and wait for it."""

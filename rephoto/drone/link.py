@@ -19,6 +19,7 @@ import logging
 import os
 import select
 import socket
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from types import ModuleType
@@ -55,6 +56,15 @@ COPTER_MODES: dict[str, int] = {
     "BRAKE": 17,
 }
 COPTER_MODE_NAMES: dict[int, str] = {v: k for k, v in COPTER_MODES.items()}
+
+# What the vehicle does when the ground station's HEARTBEAT stops (the link-loss failsafe), per autopilot.
+LINK_LOSS_ACTIONS = ("RTL", "LAND", "HOLD")
+# ArduPilot Copter FS_GCS_ENABLE: 0 off, 1 RTL, 3 SmartRTL or RTL, 4 SmartRTL or Land, 5 Land, 6 DO_LAND_START or
+# RTL, 7 Brake or Land. Copter has no plain "hold" action: 7 enters BRAKE (stops and holds position until a mode
+# change) and lands only where BRAKE is unavailable (no position estimate). Copter's default is 0 (off).
+ARDUPILOT_FS_GCS_ENABLE: dict[str, int] = {"RTL": 1, "LAND": 5, "HOLD": 7}
+# PX4 NAV_DLL_ACT: 0 off, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Lockdown.
+PX4_NAV_DLL_ACT: dict[str, int] = {"HOLD": 1, "RTL": 2, "LAND": 3}
 
 # Component ids used here (MAV_COMPONENT).
 COMP_AUTOPILOT = 1
@@ -194,6 +204,46 @@ def mode_request(autopilot: int, mav_type: int, name: str) -> tuple[tuple[float,
     if name not in mapping:
         raise ConfigError(f"flight mode: {name!r} is not a mode of this vehicle ({', '.join(sorted(mapping))})")
     return (float(d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(mapping[name]), 0.0), name
+
+
+def link_loss_param(autopilot: int, action: str) -> tuple[str, int, int]:
+    """(parameter name, value, MAV_PARAM_TYPE) that makes ``autopilot`` take ``action`` (RTL | LAND | HOLD)
+    when the ground station's HEARTBEAT is lost. ConfigError for another action; LinkError for an autopilot
+    that is neither ArduPilot nor PX4 (its failsafe must be set by hand)."""
+    d = mavlink_dialect()
+    name = str(action).upper()
+    if name not in LINK_LOSS_ACTIONS:
+        raise ConfigError(f"link-loss action: expected one of {', '.join(LINK_LOSS_ACTIONS)}, got {action!r}")
+    if autopilot == d.MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return "FS_GCS_ENABLE", ARDUPILOT_FS_GCS_ENABLE[name], int(d.MAV_PARAM_TYPE_INT8)
+    if autopilot == d.MAV_AUTOPILOT_PX4:
+        return "NAV_DLL_ACT", PX4_NAV_DLL_ACT[name], int(d.MAV_PARAM_TYPE_INT32)
+    raise LinkError(f"link-loss action: the vehicle's autopilot is {enum_name('MAV_AUTOPILOT', autopilot)}, not "
+                    "ArduPilot or PX4; set its GCS-loss failsafe by hand")
+
+
+def _int_format(param_type: int) -> str | None:
+    d = mavlink_dialect()
+    signed = (d.MAV_PARAM_TYPE_INT8, d.MAV_PARAM_TYPE_INT16, d.MAV_PARAM_TYPE_INT32)
+    unsigned = (d.MAV_PARAM_TYPE_UINT8, d.MAV_PARAM_TYPE_UINT16, d.MAV_PARAM_TYPE_UINT32)
+    return "<i" if param_type in signed else ("<I" if param_type in unsigned else None)
+
+
+def param_encode(autopilot: int, value: float, param_type: int) -> float:
+    """PARAM_SET's ``param_value`` for ``value``: ArduPilot casts integers to float; PX4 copies an integer's
+    bytes into the float field (MAVLink's "bytewise" parameter encoding)."""
+    fmt = _int_format(param_type)
+    if autopilot == mavlink_dialect().MAV_AUTOPILOT_PX4 and fmt is not None:
+        return float(struct.unpack("<f", struct.pack(fmt, int(value)))[0])
+    return float(value)
+
+
+def param_decode(autopilot: int, raw: float, param_type: int) -> float:
+    """The value a PARAM_VALUE carries (the inverse of :func:`param_encode`)."""
+    fmt = _int_format(param_type)
+    if autopilot == mavlink_dialect().MAV_AUTOPILOT_PX4 and fmt is not None:
+        return float(struct.unpack(fmt, struct.pack("<f", raw))[0])
+    return float(raw)
 
 
 def enum_name(enum: str, value: int) -> str:

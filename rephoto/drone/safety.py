@@ -8,7 +8,14 @@ passes every call through, except the setpoints, which it limits *before* they a
   the box is removed when the position ``lookahead_s`` ahead (from telemetry) would be closer than
   ``margin_m`` to a face (the component back inwards is kept);
 - ``send_position_ned`` / ``goto_ned`` / ``move_body``: targets outside the shrunk box are clipped
-  onto it (``refuse_outside=True`` raises ``FenceViolation`` instead).
+  onto it (``refuse_outside=True`` raises ``FenceViolation`` instead, and nothing is sent);
+- ``goto_ned`` / ``move_body`` / ``send_position_ned``: before a position move the autopilot is told the
+  cap with ``drone.set_speed`` (MAV_CMD_DO_CHANGE_SPEED: ground, climb and descent speed), as the
+  autopilot, not this wrapper, flies a position move. An autopilot limits horizontal and vertical speed
+  separately, so the cap is split along the move's direction (neither part below about a quarter of
+  the cap), with horizontal² + vertical² ≤ cap². It is sent again only when that split, the cap
+  (``limits`` may be replaced) or the flight mode changes, or after velocity setpoints (ArduPilot goes
+  back to its default speeds when GUIDED is entered, and may when it leaves velocity control).
 
 The autopilot keeps its own fence; this one holds even when the vehicle's is off or different. Every
 limit applied is counted in ``clamps`` (by kind) and logged at debug level.
@@ -111,6 +118,9 @@ class GuardedDrone:
         self._drone = drone
         self.limits = limits
         self.clamps: collections.Counter[str] = collections.Counter()
+        self._speed_sent: tuple[float, float, float, str] | None = None  # (cap, horizontal, vertical, mode)
+        self._warned_no_speed = False
+        self.speed_sets = 0  # DO_CHANGE_SPEED rounds sent (each: climb, descent, ground)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._drone, name)
@@ -131,7 +141,43 @@ class GuardedDrone:
             self._note(["yaw_rate"])
         return r
 
+    def speed_split(self, delta_ned: np.ndarray) -> tuple[float, float]:
+        """(horizontal, vertical) speed limits for a move by ``delta_ned`` (3,): the cap split along it."""
+        d = np.asarray(delta_ned, float).reshape(3)
+        h, v = math.hypot(d[0], d[1]), abs(float(d[2]))
+        n = math.hypot(h, v)
+        a, b = (1.0, 1.0) if not (math.isfinite(n) and n > 1e-9) else (h / n, v / n)
+        a, b = max(a, 0.25), max(b, 0.25)
+        k = self.limits.max_speed_m_s / math.hypot(a, b)
+        return math.floor(a * k * 1000) / 1000, math.floor(b * k * 1000) / 1000
+
+    def _ensure_speed(self, delta_ned: np.ndarray, keep: bool = False) -> None:
+        """Tell the autopilot the cap for a move by ``delta_ned`` unless it already has it (``keep``: any split
+        already sent will do, for streams of setpoints)."""
+        setter = getattr(self._drone, "set_speed", None)
+        if setter is None:
+            if not self._warned_no_speed:
+                self._warned_no_speed = True
+                logger.warning("safety: %s has no set_speed: position moves are not speed-capped",
+                               type(self._drone).__name__)
+            return
+        mode = str(getattr(self._drone.telemetry(), "mode", ""))
+        cap = self.limits.max_speed_m_s
+        sent = self._speed_sent
+        if keep and sent is not None and sent[0] == cap and sent[3] == mode:
+            return
+        xy, z = self.speed_split(delta_ned)
+        if sent == (cap, xy, z, mode):
+            return
+        self._speed_sent = None  # unknown until the vehicle accepts it
+        if setter(xy, z, z) is False:
+            logger.warning("safety: the vehicle refused the vertical speed limit: climbs and descents are not capped")
+        self._speed_sent = (cap, xy, z, mode)
+        self.speed_sets += 1
+        logger.debug("safety: speed limits %.2f m/s horizontal, %.2f m/s vertical (cap %.2f, %s)", xy, z, cap, mode)
+
     def send_velocity_body(self, vx: float, vy: float, vz: float, yaw_rate: float = 0.0) -> None:
+        self._speed_sent = None  # velocity control may leave the autopilot's position speeds at their defaults
         tel = self._drone.telemetry()
         yaw = float(getattr(tel, "yaw", math.nan))
         v_body = np.array([vx, vy, vz], float)
@@ -146,6 +192,7 @@ class GuardedDrone:
         self._drone.send_velocity_body(float(v_body[0]), float(v_body[1]), float(v_body[2]), self._rate(yaw_rate))
 
     def send_velocity_ned(self, vn: float, ve: float, vd: float, yaw_rate: float = 0.0) -> None:
+        self._speed_sent = None
         v = np.array([vn, ve, vd], float)
         if np.any(v != 0):
             v, why = self.limits.limit_velocity_ned(v, self._drone.telemetry().position_ned)
@@ -164,19 +211,28 @@ class GuardedDrone:
         self._note(["fence"])
         return self.limits.clip_position(p)
 
+    def _here(self) -> np.ndarray:
+        return np.asarray(self._drone.telemetry().position_ned, float).reshape(3)
+
     def send_position_ned(self, position: np.ndarray, yaw: float | None = None) -> None:
-        self._drone.send_position_ned(self._target(position), yaw)
+        target = self._target(position)
+        self._ensure_speed(target - self._here(), keep=True)
+        self._drone.send_position_ned(target, yaw)
 
     def goto_ned(self, position: np.ndarray, yaw: float | None = None, timeout_s: float = 30.0,
                  tolerance_m: float | None = None) -> Any:
-        return self._drone.goto_ned(self._target(position), yaw, timeout_s, tolerance_m)
+        target = self._target(position)
+        self._ensure_speed(target - self._here())
+        return self._drone.goto_ned(target, yaw, timeout_s, tolerance_m)
 
     def move_body(self, dx: float, dy: float, dz: float, dyaw: float = 0.0, timeout_s: float = 30.0,
                   tolerance_m: float | None = None) -> Any:
         tel = self._drone.telemetry()
         p, yaw = np.asarray(tel.position_ned, float), float(tel.yaw)
         if not (np.all(np.isfinite(p)) and math.isfinite(yaw)):
+            self._ensure_speed(np.array([dx, dy, dz], float))  # the split only needs the move's shape
             return self._drone.move_body(dx, dy, dz, dyaw, timeout_s=timeout_s)
         target = self._target(p + geometry.frd_to_ned(np.array([dx, dy, dz], float), yaw))
+        self._ensure_speed(target - p)
         d = geometry.ned_to_frd(target - p, yaw)
         return self._drone.move_body(float(d[0]), float(d[1]), float(d[2]), dyaw, timeout_s=timeout_s)

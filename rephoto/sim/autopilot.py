@@ -434,8 +434,15 @@ class Autopilot:
         return self._result(self._set_mode_number(int(p[1])))
 
     def _cmd_change_speed(self, p: list[float]) -> int:
+        """param1 speed type (0 air, 1 ground: horizontal; 2 climb; 3 descent), param2 m/s (-2: the default;
+        otherwise ≤ 0: no change), as Copter handles it in GUIDED."""
+        axis = {0.0: "xy", 1.0: "xy", 2.0: "up", 3.0: "down"}.get(p[0])
+        if axis is None:
+            return self._d.MAV_RESULT_DENIED
+        if p[1] == -2:
+            return self._result(self.vehicle.set_speed(None, axis))
         if p[1] > 0:
-            return self._result(self.vehicle.set_speed(float(p[1])))
+            return self._result(self.vehicle.set_speed(float(p[1]), axis))
         return self._d.MAV_RESULT_ACCEPTED  # -1: no change
 
     def _cmd_condition_yaw(self, p: list[float]) -> int:

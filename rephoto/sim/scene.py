@@ -8,6 +8,7 @@ from each material's ``tile_m`` so textures keep a metric scale across objects.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -120,6 +121,12 @@ class Site:
     indoor: bool
     home_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
     movable: tuple[str, ...] = field(default=())  # mesh names a scene change may move or remove
+
+    @functools.cached_property
+    def triangles(self) -> np.ndarray:
+        """Every triangle of the site: T×3×3 float64 (corner, xyz) in NED (a ``world.SitePlan``'s obstacles)."""
+        tris = [m.vertices[m.faces].astype(np.float64) for m in self.meshes if len(m.faces)]
+        return np.concatenate(tris) if tris else np.zeros((0, 3, 3))
 
     def mesh(self, name: str) -> Mesh:
         for m in self.meshes:

@@ -42,6 +42,11 @@ SEVERITY_INFO = 6
 MODES = ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "RTL", "LAND", "BRAKE")
 ARMABLE_MODES = ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "BRAKE")
 HOLD_MODES = ("STABILIZE", "ALT_HOLD", "LOITER", "BRAKE")  # no pilot here: they hold position
+# FS_GCS_ENABLE value -> the mode entered when the GCS heartbeat is lost (ArduPilot Copter 4.x numbering):
+# 0 off, 1 RTL, 2 RTL (its "continue in AUTO" is FS_OPTIONS now), 3 SmartRTL or RTL, 4 SmartRTL or Land, 5 Land,
+# 6 DO_LAND_START or RTL, 7 Brake or Land. There is no SmartRTL path or mission here, so 3, 4 and 6 take their
+# fallbacks, as Copter does when the first choice is unavailable.
+GCS_FAILSAFE_MODES: dict[int, str] = {0: "", 1: "RTL", 2: "RTL", 3: "RTL", 4: "LAND", 5: "LAND", 6: "RTL", 7: "BRAKE"}
 
 
 @dataclass(frozen=True)
@@ -157,7 +162,7 @@ class VehicleConfig:
     rtl_alt_m: float = 15.0  # RTL_ALT (clamped under the fence ceiling)
     rtl_loiter_s: float = 5.0  # RTL_LOIT_TIME
     velocity_timeout_s: float = 3.0  # GUIDED: stop when no velocity setpoint for this long
-    gcs_failsafe: bool = True  # FS_GCS_ENABLE = 1 (RTL)
+    gcs_failsafe: int = 1  # FS_GCS_ENABLE (see GCS_FAILSAFE_MODES; True/False read as 1/0)
     gcs_failsafe_timeout_s: float = 5.0  # FS_GCS_TIMEOUT
     disarm_delay_s: float = 10.0  # DISARM_DELAY: armed on the ground this long -> disarm
     gimbal_pitch_min_deg: float = -90.0
@@ -201,6 +206,12 @@ class VehicleConfig:
                 raise ConfigError(f"VehicleConfig.{name}: must be a number ≥ 0, got {v!r}")
         if self.dt_s > 0.05:
             raise ConfigError(f"VehicleConfig.dt_s: physics step {self.dt_s} s is too coarse (≤ 0.05 s)")
+        fs = self.gcs_failsafe
+        if not (isinstance(fs, int | float) and math.isfinite(fs) and float(fs).is_integer()
+                and int(fs) in GCS_FAILSAFE_MODES):
+            raise ConfigError(f"VehicleConfig.gcs_failsafe (FS_GCS_ENABLE): one of {sorted(GCS_FAILSAFE_MODES)}, "
+                              f"got {fs!r}")
+        object.__setattr__(self, "gcs_failsafe", int(fs))
 
 
 @dataclass(frozen=True)
@@ -317,7 +328,7 @@ class Vehicle:
         self._yaw_mode = "hold"  # hold | angle | rate
         self._yaw_target = self._est_yaw()
         self._yaw_rate_target = 0.0
-        self._speed_xy = c.speed_xy_mps
+        self._speed_xy, self._speed_up, self._speed_down = c.speed_xy_mps, c.speed_up_mps, c.speed_down_mps
         self._rtl_phase = ""
         self._rtl_alt = 0.0
         self._rtl_loiter_until = 0.0
@@ -423,6 +434,8 @@ class Vehicle:
 
     def _enter_mode(self, mode: str) -> None:
         self._mode = mode
+        if mode == "GUIDED":  # as Copter: entering GUIDED starts from the default speeds (DO_CHANGE_SPEED is undone)
+            self._default_speeds()
         self._yaw_mode = "hold"
         self._yaw_target = self._est_yaw()
         if mode == "RTL":
@@ -492,14 +505,26 @@ class Vehicle:
     def rtl(self) -> Ack:
         return self.set_mode("RTL")
 
-    def set_speed(self, speed_xy_mps: float) -> Ack:
-        """DO_CHANGE_SPEED: horizontal speed limit for position targets (≤ the configured maximum)."""
-        if not math.isfinite(speed_xy_mps) or speed_xy_mps <= 0:
-            return self._reject(f"Speed: bad value {speed_xy_mps!r}", "denied")
-        self._speed_xy = min(speed_xy_mps, self.config.speed_xy_mps)
-        if speed_xy_mps > self.config.speed_xy_mps:
-            self.say(SEVERITY_WARNING, f"Speed clamped to {self._speed_xy:.1f} m/s")
+    def set_speed(self, speed_mps: float | None, axis: str = "xy") -> Ack:
+        """DO_CHANGE_SPEED: the GUIDED speed limit for position targets on ``axis`` ("xy" horizontal, "up"
+        climb, "down" descent), at most the configured maximum; None: back to the default."""
+        c = self.config
+        top = {"xy": c.speed_xy_mps, "up": c.speed_up_mps, "down": c.speed_down_mps}.get(axis)
+        if top is None:
+            return self._reject(f"Speed: unknown axis {axis!r}", "denied")
+        if speed_mps is None:
+            speed_mps = top
+        if not math.isfinite(speed_mps) or speed_mps <= 0:
+            return self._reject(f"Speed: bad value {speed_mps!r}", "denied")
+        value = min(speed_mps, top)
+        setattr(self, f"_speed_{axis}", value)
+        if speed_mps > top:
+            self.say(SEVERITY_WARNING, f"Speed {axis} clamped to {value:.1f} m/s")
         return ACCEPTED
+
+    def _default_speeds(self) -> None:
+        c = self.config
+        self._speed_xy, self._speed_up, self._speed_down = c.speed_xy_mps, c.speed_up_mps, c.speed_down_mps
 
     def _guided_ok(self, what: str) -> bool:
         if self._mode != "GUIDED":
@@ -845,23 +870,28 @@ class Vehicle:
             self._rtl_update()
             if self._rtl_phase == "land":
                 return self._land_velocity(dt)
-        speed_xy = self._speed_xy if mode == "GUIDED" else c.speed_xy_mps
-        return self._position_velocity(self._pos_target, speed_xy, dt) + self._vel_ff
+        if mode == "GUIDED":
+            limits = (self._speed_xy, self._speed_up, self._speed_down)
+        else:
+            limits = (c.speed_xy_mps, c.speed_up_mps, c.speed_down_mps)
+        return self._position_velocity(self._pos_target, limits, dt) + self._vel_ff
 
-    def _position_velocity(self, target: np.ndarray, speed_xy: float, dt: float) -> np.ndarray:
+    def _position_velocity(self, target: np.ndarray, limits: tuple[float, float, float], dt: float) -> np.ndarray:
+        """Desired velocity toward ``target`` under (horizontal, climb, descent) speed ``limits``."""
         c = self.config
+        speed_xy, speed_up, speed_down = limits
         ex, ey, ez = (target - self._p - self._nav_err).tolist()
         d = math.hypot(ex, ey)
         vx = vy = 0.0
         if d > 1e-9:
             s = min(speed_xy, sqrt_controller(d, c.pos_kp_xy, c.accel_xy_mps2, dt))
             vx, vy = ex / d * s, ey / d * s
-        vz = max(-c.speed_up_mps, min(c.speed_down_mps, sqrt_controller(ez, c.pos_kp_z, c.accel_z_mps2, dt)))
+        vz = max(-speed_up, min(speed_down, sqrt_controller(ez, c.pos_kp_z, c.accel_z_mps2, dt)))
         return np.array((vx, vy, vz))
 
     def _land_velocity(self, dt: float) -> np.ndarray:
         c = self.config
-        v = self._position_velocity(self._pos_target, c.speed_xy_mps, dt)
+        v = self._position_velocity(self._pos_target, (c.speed_xy_mps, c.speed_up_mps, c.speed_down_mps), dt)
         alt = -self._p[2]  # a real copter uses its rangefinder or baro near the ground
         v[2] = c.speed_down_mps if alt > c.land_alt_low_m else c.land_speed_mps
         return v
@@ -930,13 +960,7 @@ class Vehicle:
             and self._failsafe != "gcs"
             and self._t - self._gcs_last > c.gcs_failsafe_timeout_s
         ):
-            self._failsafe = "gcs"
-            if self._landed:
-                self.say(SEVERITY_CRITICAL, "GCS Failsafe: disarming")
-                self._armed = False
-            elif self._mode not in ("RTL", "LAND"):
-                self.say(SEVERITY_CRITICAL, "GCS Failsafe: RTL")
-                self._enter_mode("RTL")
+            self._gcs_failsafe()
         pct = 100.0 * self._soc()
         if not self._battery_warned and pct < c.battery_low_pct:
             self._battery_warned = True
@@ -952,6 +976,17 @@ class Vehicle:
             self.say(SEVERITY_CRITICAL, "Battery Failsafe: RTL")
             if self._mode not in ("RTL", "LAND"):
                 self._enter_mode("RTL")
+
+    def _gcs_failsafe(self) -> None:
+        """The GCS heartbeat is lost: disarm on the ground, else take the FS_GCS_ENABLE action (a landing goes on)."""
+        self._failsafe = "gcs"
+        mode = GCS_FAILSAFE_MODES[self.config.gcs_failsafe]
+        if self._landed:
+            self.say(SEVERITY_CRITICAL, "GCS Failsafe: disarming")
+            self._armed = False
+        elif self._mode not in (mode, "LAND"):
+            self.say(SEVERITY_CRITICAL, f"GCS Failsafe: {mode}")
+            self._enter_mode(mode)
 
     def _soc(self) -> float:
         return max(0.0, 1.0 - self._consumed_mah / self.config.battery_capacity_mah)

@@ -1,4 +1,5 @@
-"""Image reading, contrast normalization and SIFT features (pycolmap, CPU).
+"""Contrast normalization and SIFT features (pycolmap, CPU); ``read_image_rgb`` is re-exported from
+``rephoto.imageio`` (the one reader, EXIF orientation applied).
 
 Map images and queries go through the same ``extract`` so their descriptors are comparable. Lighting
 robustness comes from CLAHE on the grey image before SIFT (local contrast normalization).
@@ -17,10 +18,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
-from PIL import Image, UnidentifiedImageError
 
 from rephoto.errors import InputFileError
 from rephoto.geometry import Intrinsics
+from rephoto.imageio import read_image_rgb as read_image_rgb  # re-exported: the one reader
 
 logger = logging.getLogger(__name__)
 
@@ -58,22 +59,6 @@ def list_images(images_dir: Path) -> list[str]:
     if not d.is_dir():
         raise InputFileError(f"{d}: not a folder of images")
     return sorted(p.name for p in d.iterdir() if p.is_file() and p.suffix in IMAGE_SUFFIXES)
-
-
-def read_image_rgb(path: Path) -> np.ndarray:
-    """Read an image file fully as uint8 RGB H×W×3; a truncated or corrupt file raises InputFileError."""
-    path = Path(path)
-    try:
-        with Image.open(path) as im:
-            im.load()
-            arr = np.asarray(im.convert("RGB"))
-    except FileNotFoundError as e:
-        raise InputFileError(f"{path}: no such image") from e
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
-        raise InputFileError(f"{path}: corrupt or unreadable image ({e})") from e
-    if arr.ndim != 3 or arr.shape[0] < 16 or arr.shape[1] < 16:
-        raise InputFileError(f"{path}: image too small or malformed, shape {arr.shape}")
-    return np.ascontiguousarray(arr)
 
 
 def to_gray(image_rgb: np.ndarray, config: FeatureConfig) -> np.ndarray:

@@ -4,6 +4,11 @@
 or raises ``LocalizationFailed`` (too few inliers, low inlier ratio, implausible pose) rather than
 returning a wrong pose. ``localize_files`` is what ``rephoto localize`` calls.
 
+The camera: ``K`` when given (a fixed pinhole); else, for a photo of a map camera's size, that camera as
+the map has it (``mapping.map_camera``: known, or self-calibrated with its distortion); else (another
+camera) InputFileError, or with ``LocalizeConfig.other_camera = "estimate"`` a focal length estimated
+from the photo itself (P4Pf RANSAC, then refined).
+
 Speed: SIFT extraction is most of a query's time, and 2× upsampling (``first_octave=-1``) makes it
 ~3.5× slower. The default extracts the query from octave 0 and falls back to the upsampled settings
 only when that fails. ``localize_worker.LocalizerProcess`` runs a Localizer in its own process, for
@@ -29,11 +34,10 @@ from rephoto.stage1.features import (
     FeatureConfig,
     colmap_camera,
     extract,
-    intrinsics_from_colmap,
     read_image_rgb,
     unit_descriptors,
 )
-from rephoto.stage1.mapping import INDEX_FILE, RETRIEVAL_FILE
+from rephoto.stage1.mapping import INDEX_FILE, RETRIEVAL_FILE, map_camera, map_cameras
 from rephoto.stage1.matching import MatchConfig, match_descriptors
 from rephoto.stage1.retrieval import RetrievalIndex
 
@@ -58,10 +62,15 @@ class LocalizeConfig:
     quick_min_side_px: int = 400
     # a query that fails with the quick features is tried once more with the map's own settings, 2× upsampled
     fallback: bool = True
+    # a photo of another size than the map's cameras, no K given: "refuse" (InputFileError) or "estimate"
+    # its focal length from the photo (a target photo from another camera), starting at 1.2 × the longer side
+    other_camera: str = "refuse"
     num_threads: int = 2
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.other_camera not in ("refuse", "estimate"):
+            raise ConfigError(f"LocalizeConfig.other_camera must be 'refuse' or 'estimate', got {self.other_camera!r}")
         if self.top_k < 1:
             raise ConfigError(f"LocalizeConfig.top_k must be ≥ 1, got {self.top_k}")
         if self.min_inliers < 4:
@@ -95,6 +104,8 @@ class LocalizationResult:
     map_version: str
     stage_s: dict[str, float] = field(default_factory=dict)  # seconds per stage of the last attempt
     passes: int = 1  # 2 when the fallback features were needed
+    camera_source: str = "map"  # "map" (the map's camera), "given" (K) or "estimated" (another camera)
+    focal_px: float = float("nan")  # the (mean) focal length the pose was computed with
 
     def to_json(self) -> dict:
         return {
@@ -108,6 +119,8 @@ class LocalizationResult:
             "confidence": self.confidence,
             "retrieved": self.retrieved,
             "map_version": self.map_version,
+            "camera_source": self.camera_source,
+            "focal_px": self.focal_px,
         }
 
 
@@ -127,10 +140,10 @@ class Localizer:
         fc = manifest.get("config", {}).get("features")
         self.map_features = FeatureConfig(**fc) if fc else FeatureConfig()
         self.features_config, self.fallback_features = self._query_features()
-        rec = pycolmap.Reconstruction(str(self.version_dir / "sparse"))
-        cam = next(iter(rec.cameras.values()))
-        self.map_camera = cam
-        self.map_intrinsics = intrinsics_from_colmap(cam)
+        self.camera = map_camera(self.version_dir)  # known or self-calibrated (mapping.MapCamera)
+        self.map_camera = self.camera.colmap()
+        self.map_intrinsics = self.camera.intrinsics
+        self._cameras = {size: c.colmap() for size, c in map_cameras(self.version_dir).items()}
         path = self.version_dir / INDEX_FILE
         try:
             with np.load(path) as z:
@@ -154,18 +167,24 @@ class Localizer:
         self._radius = float(np.percentile(np.linalg.norm(allp - self._centre, axis=1), 95))
         logger.info("localizer: map %s, %d images, %d points", self.version_dir, len(self.names), len(self.points))
 
-    def _camera_for(self, image_rgb: np.ndarray, K: Intrinsics | None) -> pycolmap.Camera:
+    def _camera_for(self, image_rgb: np.ndarray, K: Intrinsics | None) -> tuple[pycolmap.Camera, str]:
+        """(camera, "given" | "map" | "estimated"); an "estimated" camera is only the starting guess."""
         h, w = image_rgb.shape[:2]
         if K is not None:
             if (K.width, K.height) != (w, h):
                 raise InputFileError(f"query intrinsics are {K.width}×{K.height} but the image is {w}×{h}")
-            return colmap_camera(K)
-        if (self.map_camera.width, self.map_camera.height) != (w, h):
-            raise InputFileError(
-                f"query image is {w}×{h} but the map camera is {self.map_camera.width}×{self.map_camera.height}: "
-                "a different camera; pass its intrinsics"
-            )
-        return self.map_camera
+            return colmap_camera(K), "given"
+        cam = self._cameras.get((w, h))
+        if (self.map_camera.width, self.map_camera.height) == (w, h):
+            cam = self.map_camera
+        if cam is not None:
+            return cam, "map"
+        if self.config.other_camera == "estimate":
+            return pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 1.2 * max(w, h), w, h), "estimated"
+        raise InputFileError(
+            f"query image is {w}×{h} but the map camera is {self.map_camera.width}×{self.map_camera.height}: "
+            "a different camera; pass its intrinsics"
+        )
 
     def _query_features(self) -> tuple[FeatureConfig, FeatureConfig | None]:
         """(first-pass query features, fallback features or None)."""
@@ -200,8 +219,8 @@ class Localizer:
             except LocalizationFailed as e:
                 raise LocalizationFailed(f"{e} (first pass with quicker features: {first})") from e
 
-    def _attempt(self, image_rgb: np.ndarray, camera: pycolmap.Camera, features: FeatureConfig, t0: float,
-                 passes: int) -> LocalizationResult:
+    def _attempt(self, image_rgb: np.ndarray, camera: tuple[pycolmap.Camera, str], features: FeatureConfig,
+                 t0: float, passes: int) -> LocalizationResult:
         c = self.config
         stage: dict[str, float] = {}
         t = time.monotonic()
@@ -231,14 +250,7 @@ class Localizer:
         t = time.monotonic()
         p2d = f.keypoints[pm[:, 0], :2].astype(np.float64)
         p3d = self.points[pm[:, 1]]
-        est = pycolmap.AbsolutePoseEstimationOptions()
-        est.ransac.max_error = c.ransac_max_error_px
-        est.ransac.confidence = c.ransac_confidence
-        est.ransac.random_seed = c.seed
-        ref = pycolmap.AbsolutePoseRefinementOptions()
-        ref.refine_focal_length = False
-        ref.refine_extra_params = False
-        ans = pycolmap.estimate_and_refine_absolute_pose(p2d, p3d, camera, est, ref)
+        ans, cam, source = self._pose(p2d, p3d, camera)
         stage["pose"] = time.monotonic() - t
         if ans is None:
             raise LocalizationFailed(f"RANSAC found no pose from {len(pm)} 2D–3D matches")
@@ -258,7 +270,26 @@ class Localizer:
                 f"implausible pose: centre {dist:.1f} from the map centre, map radius {self._radius:.1f}"
             )
         return LocalizationResult(pose, n_in, len(pm), ratio, confidence_from(n_in, ratio), retrieved,
-                                  time.monotonic() - t0, self.version, stage, passes)
+                                  time.monotonic() - t0, self.version, stage, passes, source,
+                                  float(cam.mean_focal_length()))
+
+    def _pose(self, p2d: np.ndarray, p3d: np.ndarray, camera: tuple[pycolmap.Camera, str]):
+        """RANSAC PnP + refinement: (pycolmap's answer or None, the camera used, its source). The map's
+        camera and a given K stay fixed; an "estimated" one has its focal length estimated and refined."""
+        c = self.config
+        cam, source = camera
+        estimate = source == "estimated"
+        if estimate:
+            cam = pycolmap.Camera(model=cam.model_name, width=cam.width, height=cam.height, params=cam.params)
+        est = pycolmap.AbsolutePoseEstimationOptions()
+        est.estimate_focal_length = estimate
+        est.ransac.max_error = c.ransac_max_error_px
+        est.ransac.confidence = c.ransac_confidence
+        est.ransac.random_seed = c.seed
+        ref = pycolmap.AbsolutePoseRefinementOptions()
+        ref.refine_focal_length = estimate
+        ref.refine_extra_params = False
+        return pycolmap.estimate_and_refine_absolute_pose(p2d, p3d, cam, est, ref), cam, source
 
     def localize_path(self, path: Path, K: Intrinsics | None = None) -> LocalizationResult:
         """``localize`` on an image file; errors name the file."""
@@ -292,7 +323,7 @@ def localize_files(map_dir: Path, images: list[Path], json_out: Path | None = No
     cam = loc.map_camera
     for p in images:  # fail fast on bad input
         im = read_image_rgb(p)
-        if (im.shape[1], im.shape[0]) != (cam.width, cam.height):
+        if (im.shape[1], im.shape[0]) not in loc._cameras and loc.config.other_camera == "refuse":
             raise InputFileError(
                 f"{p}: image is {im.shape[1]}×{im.shape[0]} but the map camera is {cam.width}×{cam.height} "
                 "(a query from a different camera)"

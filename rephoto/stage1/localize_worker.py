@@ -6,8 +6,11 @@ same ``Localizer`` in a spawned worker: the map loads once there, each ``localiz
 request over a pipe, and the caller's threads keep running meanwhile.
 
 Same API and errors as ``Localizer``: ``LocalizationFailed`` and ``InputFileError`` raised in the
-worker are raised again in the caller. Every wait has a timeout; a call that runs past it, or a worker
-that dies, raises ``LocalizerWorkerError`` and the worker is stopped (create a new one to go on).
+worker are raised again in the caller. Every wait has a timeout. A call that runs past
+``call_timeout_s`` kills the worker, starts a fresh one (bounded by ``start_timeout_s``) and raises
+``LocalizationTimeout``, a ``LocalizationFailed``: callers count it as one failed localization of that
+image and the next call is served by the new worker. A worker that dies, or a restart that fails,
+raises ``LocalizerWorkerError`` and the localizer stays closed (create a new one to go on).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from rephoto.errors import InputFileError, RephotoError
+from rephoto.errors import InputFileError, LocalizationFailed, RephotoError
 from rephoto.geometry import Intrinsics
 
 logger = logging.getLogger(__name__)
@@ -33,7 +36,11 @@ _POLL_S = 0.05
 
 
 class LocalizerWorkerError(RephotoError):
-    """The localizer worker process timed out, died or could not start (defined here: errors.py is shared)."""
+    """The localizer worker process died or could not start (defined here: errors.py is shared)."""
+
+
+class LocalizationTimeout(LocalizationFailed):
+    """One localization ran past ``call_timeout_s``: that image failed; the worker was replaced."""
 
 
 def _serve(conn: Connection, version_dir: str, config: Any) -> None:
@@ -87,21 +94,44 @@ def _stop(proc: mp.process.BaseProcess, conn: Connection, timeout_s: float) -> N
     conn.close()
 
 
+def _kill(proc: mp.process.BaseProcess, conn: Connection, timeout_s: float) -> None:
+    """Terminate a worker that is busy (it would not read a stop request), then kill it if it lingers."""
+    proc.terminate()
+    proc.join(timeout_s)
+    if proc.is_alive():
+        proc.kill()
+        proc.join(timeout_s)
+    conn.close()
+
+
 class LocalizerProcess:
     """``Localizer(version_dir, config)`` served by a worker process. Use as a context manager or ``close()``."""
 
     def __init__(self, map_dir: Path, config: Any = None, *, start_timeout_s: float = 120.0,
                  call_timeout_s: float = 30.0, stop_timeout_s: float = 5.0) -> None:
         self.call_timeout_s = call_timeout_s
+        self.start_timeout_s = start_timeout_s
+        self.restarts = 0
+        self._map_dir = Path(map_dir)
+        self._config = config
+        self._stop_timeout_s = stop_timeout_s
         self._closed_reason: str | None = None
+        self._start()
+
+    def _start(self) -> None:
+        """Spawn a worker and wait (bounded) for its map; on failure the localizer is closed and it raises."""
         ctx = mp.get_context("spawn")  # never fork: the caller may hold a GL context or threads
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, str(map_dir), config), name="rephoto-localizer",
-                                 daemon=True)
+        self._proc = ctx.Process(target=_serve, args=(child, str(self._map_dir), self._config),
+                                 name="rephoto-localizer", daemon=True)
         self._proc.start()
         child.close()
-        self._finalizer = weakref.finalize(self, _stop, self._proc, self._conn, stop_timeout_s)
-        kind, payload = self._receive(start_timeout_s, "starting")
+        self._finalizer = weakref.finalize(self, _stop, self._proc, self._conn, self._stop_timeout_s)
+        kind, payload = self._receive(self.start_timeout_s, "starting")
+        if kind == "timeout":
+            self.close(f"worker did not start within {self.start_timeout_s:g} s")
+            raise LocalizerWorkerError(f"localizer worker: starting took more than {self.start_timeout_s:g} s; "
+                                       "stopped it")
         if kind == "error":
             self.close(f"failed to start: {payload}")
             raise payload
@@ -114,12 +144,25 @@ class LocalizerProcess:
         self.config = payload["config"]
         logger.info("localizer worker %d: map %s", self._proc.pid, self.version_dir)
 
+    def _restart(self, why: str) -> None:
+        """Kill the current worker and start a fresh one; LocalizerWorkerError (and closed) if that fails."""
+        self._finalizer.detach()
+        _kill(self._proc, self._conn, self._stop_timeout_s)
+        self.restarts += 1
+        logger.warning("localizer worker %s %s: restarting it (restart %d)", self._proc.pid, why, self.restarts)
+        try:
+            self._start()
+        except LocalizerWorkerError:
+            raise
+        except Exception as e:  # the map failed to load this time: the worker's own error
+            raise LocalizerWorkerError(f"localizer worker could not be restarted after {why}: {e}") from e
+
     @property
     def pid(self) -> int | None:
         return self._proc.pid
 
     def _receive(self, timeout_s: float, doing: str) -> tuple[str, Any]:
-        """The worker's next answer; a timeout or a dead worker stops it and raises LocalizerWorkerError."""
+        """The worker's next answer, or ("timeout", None); a dead worker closes it: LocalizerWorkerError."""
         deadline = time.monotonic() + timeout_s
         while True:
             try:
@@ -134,8 +177,7 @@ class LocalizerProcess:
                 self.close(f"worker died while {doing} (exit code {code})")
                 raise LocalizerWorkerError(f"localizer worker died while {doing} (exit code {code})")
             if time.monotonic() >= deadline:
-                self.close(f"worker stopped after {doing} took more than {timeout_s:.0f} s")
-                raise LocalizerWorkerError(f"localizer worker: {doing} took more than {timeout_s:.0f} s; stopped it")
+                return "timeout", None
 
     def localize(self, image_rgb: np.ndarray, K: Intrinsics | None = None):
         """``Localizer.localize`` in the worker: a LocalizationResult, or its LocalizationFailed/InputFileError."""
@@ -150,6 +192,10 @@ class LocalizerProcess:
             self.close("worker pipe broken")
             raise LocalizerWorkerError(f"localizer worker died (exit code {self._proc.exitcode})") from e
         kind, payload = self._receive(self.call_timeout_s, "localizing")
+        if kind == "timeout":
+            why = f"took more than {self.call_timeout_s:g} s on one image"
+            self._restart(why)
+            raise LocalizationTimeout(f"localization {why}; the localizer worker was restarted")
         if kind == "error":
             raise payload
         return payload

@@ -7,6 +7,13 @@ into a COLMAP database -> pairs (exhaustive for small sets, else sequential + re
 verified by pycolmap -> incremental mapping with the known intrinsics held fixed -> final global BA ->
 quality gate -> localization and retrieval indices -> publish. A failed build leaves the current
 version untouched.
+
+Without known intrinsics the map self-calibrates: one shared camera per image size (``camera_model``,
+radial distortion), its focal length seeded from EXIF where the photos carry it (``exif_focal_px``;
+else COLMAP's 1.2 × the longer side), focal length and distortion refined by every bundle adjustment,
+and the principal point too in the final one (kept at the image centre when it runs off,
+``max_principal_offset``). The refined camera is written into the manifest; ``map_camera`` reads
+the camera of any map, known or self-calibrated.
 """
 
 from __future__ import annotations
@@ -19,12 +26,13 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+from PIL import Image
 from tqdm import tqdm
 
 from rephoto.errors import ConfigError, InputFileError, RephotoError
 from rephoto.geometry import Intrinsics
 from rephoto.stage1 import mapstore
-from rephoto.stage1.features import FeatureConfig, extract, list_images, read_image_rgb
+from rephoto.stage1.features import FeatureConfig, extract, intrinsics_from_colmap, list_images, read_image_rgb
 from rephoto.stage1.retrieval import RetrievalConfig, RetrievalIndex
 
 logger = logging.getLogger(__name__)
@@ -57,7 +65,11 @@ class MapConfig:
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
     gate: QualityGate = field(default_factory=QualityGate)
     intrinsics: Intrinsics | None = None  # known camera: fixed PINHOLE, not refined
-    camera_model: str = "SIMPLE_RADIAL"  # used only when intrinsics is None (then refined)
+    # self-calibration (used only when intrinsics is None): one camera per image size, refined
+    camera_model: str = "SIMPLE_RADIAL"
+    exif_focal_prior: bool = True  # seed the focal length from the photos' EXIF where present
+    refine_principal_point: bool = True  # in the final BA only
+    max_principal_offset: float = 0.05  # of the longer side: a refined principal point farther off is undone
     exhaustive_max_images: int = 60  # above this: sequential + retrieval pairs
     sequential_overlap: int = 8
     retrieval_pairs: int = 12
@@ -83,6 +95,7 @@ def colmap_defaults(intrinsics: Intrinsics | None = None) -> MapConfig:
         two_view_max_error_px=4.0,
         abs_pose_max_error_px=12.0,
         filter_max_reproj_error_px=4.0,
+        refine_principal_point=False,
         final_ba=False,
         gate=QualityGate(max_mean_reprojection_px=4.0, min_mean_track_length=2.0),
     )
@@ -112,7 +125,9 @@ def _check_images(images_dir: Path, names: list[str], config: MapConfig) -> dict
     return sizes
 
 
-def _reader_options(config: MapConfig, existing_camera_id: int = -1) -> pycolmap.ImageReaderOptions:
+def _reader_options(config: MapConfig, existing_camera_id: int = -1,
+                    focal_prior_px: float | None = None, size: tuple[int, int] | None = None
+                    ) -> pycolmap.ImageReaderOptions:
     o = pycolmap.ImageReaderOptions()
     K = config.intrinsics
     if existing_camera_id > 0:
@@ -122,7 +137,84 @@ def _reader_options(config: MapConfig, existing_camera_id: int = -1) -> pycolmap
         o.camera_params = f"{K.fx},{K.fy},{K.cx + 0.5},{K.cy + 0.5}"
     else:
         o.camera_model = config.camera_model
+        if focal_prior_px is not None and size is not None:  # else COLMAP's default, 1.2 × the longer side
+            cam = pycolmap.Camera.create_from_model_name(0, config.camera_model, focal_prior_px, *size)
+            o.camera_params = ",".join(repr(float(v)) for v in cam.params)
     return o
+
+
+# ---- self-calibration: EXIF focal prior, one camera per image size ----------------------------
+
+_EXIF_IFD = 0x8769
+_TAG_FOCAL_MM, _TAG_FOCAL_35MM = 37386, 41989
+_TAG_PLANE_XRES, _TAG_PLANE_UNIT, _TAG_PIXEL_X = 41486, 41488, 40962
+_PLANE_UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}  # FocalPlaneResolutionUnit: inch, cm, mm, µm
+_FULL_FRAME_DIAGONAL_MM = 43.27  # 36 × 24 mm: the 35 mm equivalent is defined on the diagonal (CIPA)
+
+
+def _exif_number(v) -> float | None:
+    try:
+        x = float(v[0]) / float(v[1]) if isinstance(v, tuple) else float(v)
+    except (TypeError, ValueError, ZeroDivisionError, IndexError):
+        return None
+    return x if np.isfinite(x) and x > 0 else None
+
+
+def exif_focal_px(path: Path) -> float | None:
+    """Focal length in pixels from a photo's EXIF, or None where it carries none (or an implausible one).
+
+    FocalLength (mm) × FocalPlaneXResolution (pixels per unit; rescaled when PixelXDimension says the
+    photo was resized) first, else FocalLengthIn35mmFilm on the frame diagonal."""
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            exif = im.getexif()
+            tags = {**dict(exif), **dict(exif.get_ifd(_EXIF_IFD))}
+    except (OSError, ValueError, SyntaxError) as e:
+        raise InputFileError(f"{path}: corrupt or unreadable image ({e})") from e
+    f_mm, xres = _exif_number(tags.get(_TAG_FOCAL_MM)), _exif_number(tags.get(_TAG_PLANE_XRES))
+    unit_mm = _PLANE_UNIT_MM.get(int(_exif_number(tags.get(_TAG_PLANE_UNIT)) or 2))
+    f35 = _exif_number(tags.get(_TAG_FOCAL_35MM))
+    f = None
+    if f_mm and xres and unit_mm:
+        f = f_mm * xres / unit_mm
+        full_w = _exif_number(tags.get(_TAG_PIXEL_X))
+        if full_w and abs(full_w - w) > 1:
+            f *= w / full_w
+    elif f35:
+        f = f35 / _FULL_FRAME_DIAGONAL_MM * float(np.hypot(w, h))
+    return f if f and 0.2 * max(w, h) < f < 20.0 * max(w, h) else None
+
+
+def _focal_prior(images_dir: Path, names: list[str]) -> float | None:
+    """The median EXIF focal length (pixels) of photos of one size; None where none carries one."""
+    fs = [f for f in (exif_focal_px(images_dir / n) for n in names) if f is not None]
+    return float(np.median(fs)) if fs else None
+
+
+def _size_groups(names: list[str], sizes: dict[str, tuple[int, int]]) -> dict[tuple[int, int], list[str]]:
+    groups: dict[tuple[int, int], list[str]] = {}
+    for n in names:
+        groups.setdefault(sizes[n], []).append(n)
+    return groups
+
+
+def _import_images(db_path: Path, img_dir: Path, names: list[str], sizes: dict[str, tuple[int, int]],
+                   config: MapConfig) -> dict[str, dict]:
+    """Import the photos into the database, one shared camera per image size; return each size's prior."""
+    priors = {}
+    for size, group in _size_groups(names, sizes).items():
+        f = _focal_prior(img_dir, group) if config.intrinsics is None and config.exif_focal_prior else None
+        pycolmap.import_images(str(db_path), str(img_dir), pycolmap.CameraMode.SINGLE, group,
+                               _reader_options(config, focal_prior_px=f, size=size))
+        if config.intrinsics is not None:
+            continue
+        default = 1.2 * max(size)
+        priors[f"{size[0]}x{size[1]}"] = {"focal_px": f or default, "source": "exif" if f else "default",
+                                         "images": len(group)}
+        logger.info("map build: camera %d×%d for %d images, focal prior %.1f px (%s)", *size, len(group),
+                    f or default, "EXIF" if f else "1.2 × longer side")
+    return priors
 
 
 def _extract_into_db(db_path: Path, images_dir: Path, names: list[str], config: MapConfig) -> dict[str, np.ndarray]:
@@ -177,13 +269,14 @@ def _pairs_for(names: list[str], descriptors: dict[str, np.ndarray], config: Map
     return sorted(pairs)
 
 
-def _mapper_options(config: MapConfig) -> pycolmap.IncrementalPipelineOptions:
+def _mapper_options(config: MapConfig, fixed_camera: bool = False) -> pycolmap.IncrementalPipelineOptions:
+    """``fixed_camera``: hold a self-calibrated camera as it is (registering into an existing map)."""
     o = pycolmap.IncrementalPipelineOptions()
     o.num_threads = config.num_threads
     o.random_seed = config.seed
     o.multiple_models = False
     o.min_model_size = config.gate.min_registered
-    fixed = config.intrinsics is not None
+    fixed = config.intrinsics is not None or fixed_camera
     o.ba_refine_focal_length = not fixed
     o.ba_refine_extra_params = not fixed
     o.ba_refine_principal_point = False
@@ -199,17 +292,40 @@ def _mapper_options(config: MapConfig) -> pycolmap.IncrementalPipelineOptions:
     return o
 
 
-def _final_ba(rec: pycolmap.Reconstruction, config: MapConfig) -> None:
+def _ba_options(config: MapConfig, principal_point: bool) -> pycolmap.BundleAdjustmentOptions:
     o = pycolmap.BundleAdjustmentOptions()
     fixed = config.intrinsics is not None
     o.refine_focal_length = not fixed
     o.refine_extra_params = not fixed
-    o.refine_principal_point = False
+    o.refine_principal_point = principal_point and not fixed
     o.print_summary = False
     o.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     o.ceres.solver_options.max_num_iterations = config.final_ba_iterations
     o.ceres.solver_options.num_threads = config.num_threads
-    pycolmap.bundle_adjustment(rec, o)
+    return o
+
+
+def _final_ba(rec: pycolmap.Reconstruction, config: MapConfig) -> pycolmap.Reconstruction:
+    """Global BA; a self-calibrating map also refines the principal point here, undone (then BA again
+    without it) where it runs more than ``max_principal_offset`` of the longer side off the centre."""
+    if config.intrinsics is not None or not config.refine_principal_point:
+        pycolmap.bundle_adjustment(rec, _ba_options(config, principal_point=False))
+        return rec
+    backup = pycolmap.Reconstruction(rec)
+    pycolmap.bundle_adjustment(rec, _ba_options(config, principal_point=True))
+    off = {cid: _principal_offset(cam) for cid, cam in rec.cameras.items()}
+    if max(off.values(), default=0.0) <= config.max_principal_offset:
+        return rec
+    logger.warning("map build: refined principal point %.1f %% of the image off the centre (> %.1f %%): kept "
+                   "at the centre", 100 * max(off.values()), 100 * config.max_principal_offset)
+    pycolmap.bundle_adjustment(backup, _ba_options(config, principal_point=False))
+    return backup
+
+
+def _principal_offset(cam: pycolmap.Camera) -> float:
+    """Distance of the principal point from the image centre, as a fraction of the longer side."""
+    d = np.hypot(cam.principal_point_x - cam.width / 2.0, cam.principal_point_y - cam.height / 2.0)
+    return float(d / max(cam.width, cam.height))
 
 
 def quality(rec: pycolmap.Reconstruction, num_images: int) -> dict[str, float]:
@@ -302,8 +418,94 @@ def _write_model(rec: pycolmap.Reconstruction, version: Path) -> None:
 
 
 def load_config_intrinsics(manifest: dict) -> Intrinsics | None:
+    """The known intrinsics a map was built with, or None (self-calibrated: see ``map_camera``)."""
     k = manifest.get("config", {}).get("intrinsics")
     return Intrinsics(**k) if k else None
+
+
+@dataclass(frozen=True)
+class MapCamera:
+    """A map's camera, known or self-calibrated.
+
+    ``intrinsics``: the pinhole part (OpenCV convention, pixel centres at integers); ``model`` and
+    ``params``: the COLMAP camera (COLMAP convention, the top-left pixel's centre at (0.5, 0.5)), with
+    ``distortion`` its distortion parameters (k1[, k2]; () for PINHOLE)."""
+
+    intrinsics: Intrinsics
+    model: str
+    params: tuple[float, ...]
+    distortion: tuple[float, ...] = ()
+    self_calibrated: bool = False
+
+    @classmethod
+    def known(cls, K: Intrinsics) -> MapCamera:
+        return cls(K, "PINHOLE", (K.fx, K.fy, K.cx + 0.5, K.cy + 0.5))
+
+    @classmethod
+    def from_colmap(cls, cam: pycolmap.Camera, self_calibrated: bool = True) -> MapCamera:
+        params = tuple(float(v) for v in np.asarray(cam.params))
+        distortion = tuple(params[i] for i in cam.extra_params_idxs())
+        return cls(intrinsics_from_colmap(cam), cam.model.name, params, distortion, self_calibrated)
+
+    @classmethod
+    def from_json(cls, d: dict) -> MapCamera:
+        return cls(Intrinsics(**d["intrinsics"]), d["model"], tuple(d["params"]), tuple(d.get("distortion", ())),
+                   bool(d.get("self_calibrated", False)))
+
+    def to_json(self) -> dict:
+        return {**asdict(self), "params": list(self.params), "distortion": list(self.distortion)}
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.intrinsics.width, self.intrinsics.height
+
+    def colmap(self, camera_id: int = 1) -> pycolmap.Camera:
+        w, h = self.size
+        return pycolmap.Camera(model=self.model, width=w, height=h, params=list(self.params), camera_id=camera_id)
+
+
+def _main_camera_id(rec: pycolmap.Reconstruction) -> int:
+    """The camera of most registered images."""
+    counts: dict[int, int] = {}
+    for iid in rec.reg_image_ids():
+        cid = rec.image(iid).camera_id
+        counts[cid] = counts.get(cid, 0) + 1
+    return max(counts, key=lambda c: (counts[c], -c))
+
+
+def _cameras_json(rec: pycolmap.Reconstruction, config: MapConfig) -> dict:
+    """Manifest entries: "camera" (the map camera: most registered images) and "cameras" (one per size)."""
+    if config.intrinsics is not None:
+        cam = MapCamera.known(config.intrinsics)
+        return {"camera": cam.to_json(), "cameras": {f"{cam.size[0]}x{cam.size[1]}": cam.to_json()}}
+    cams = {cid: MapCamera.from_colmap(c) for cid, c in rec.cameras.items()}
+    return {"camera": cams[_main_camera_id(rec)].to_json(),
+            "cameras": {f"{c.size[0]}x{c.size[1]}": c.to_json() for c in cams.values()}}
+
+
+def map_cameras(version_dir: Path) -> dict[tuple[int, int], MapCamera]:
+    """Every camera of a map (a map root or a version folder), by image size (width, height)."""
+    version = mapstore.resolve(Path(version_dir))
+    manifest = mapstore.read_manifest(version)
+    if "cameras" in manifest:
+        cams = [MapCamera.from_json(d) for d in manifest["cameras"].values()]
+    elif (K := load_config_intrinsics(manifest)) is not None:  # maps built before the camera entry
+        cams = [MapCamera.known(K)]
+    else:
+        rec = pycolmap.Reconstruction(str(version / "sparse"))
+        main = _main_camera_id(rec)
+        cams = [MapCamera.from_colmap(c) for cid, c in sorted(rec.cameras.items(), key=lambda kv: kv[0] != main)]
+    return {c.size: c for c in cams}
+
+
+def map_camera(version_dir: Path) -> MapCamera:
+    """The camera of a map (a map root or a version folder): the known one it was built with, or the
+    self-calibrated one (of most of its photos, where they came in several sizes)."""
+    version = mapstore.resolve(Path(version_dir))
+    manifest = mapstore.read_manifest(version)
+    if "camera" in manifest:
+        return MapCamera.from_json(manifest["camera"])
+    return next(iter(map_cameras(version).values()))
 
 
 # ---- public API -----------------------------------------------------------------------------
@@ -319,7 +521,7 @@ def build_map(images_dir: Path, out_dir: Path, config: MapConfig | None = None) 
     images_dir, out_dir = Path(images_dir), Path(out_dir)
     t0 = time.monotonic()
     names = list_images(images_dir)
-    _check_images(images_dir, names, config)
+    sizes = _check_images(images_dir, names, config)
     pycolmap.set_random_seed(config.seed)
     out_dir.mkdir(parents=True, exist_ok=True)
     with mapstore.staging(out_dir) as st:
@@ -329,8 +531,7 @@ def build_map(images_dir: Path, out_dir: Path, config: MapConfig | None = None) 
         db_path = st / "database.db"
         logger.info("map build: %d images from %s", len(names), images_dir)
         pycolmap.Database.open(str(db_path)).close()  # import_images needs the file to exist
-        pycolmap.import_images(str(db_path), str(img_dir), pycolmap.CameraMode.SINGLE, names,
-                               _reader_options(config))
+        priors = _import_images(db_path, img_dir, names, sizes, config)
         descriptors = _extract_into_db(db_path, img_dir, names, config)
         if len(names) <= config.exhaustive_max_images:
             pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
@@ -344,7 +545,7 @@ def build_map(images_dir: Path, out_dir: Path, config: MapConfig | None = None) 
         recs = pycolmap.incremental_mapping(str(db_path), str(img_dir), str(work), _mapper_options(config))
         rec = _largest(recs, images_dir)
         if config.final_ba:
-            _final_ba(rec, config)
+            rec = _final_ba(rec, config)
         shutil.rmtree(work, ignore_errors=True)
         stats = quality(rec, len(names))
         logger.info("map build: %s", stats)
@@ -361,6 +562,8 @@ def build_map(images_dir: Path, out_dir: Path, config: MapConfig | None = None) 
             "unregistered": sorted(set(names) - registered),
             "quality": stats,
             "config": _config_json(config),
+            **_cameras_json(rec, config),
+            **({"camera_priors": priors} if priors else {}),
             "build_s": time.monotonic() - t0,
         })
         return mapstore.publish(out_dir, st)
@@ -384,14 +587,15 @@ def register_images(map_dir: Path, images: list[Path], config: MapConfig | None 
     if not images:
         raise InputFileError(f"{root}: no new images given to register")
     existing = set(manifest["images"])
+    K = config.intrinsics
+    cam_w, cam_h = (K.width, K.height) if K is not None else map_camera(cur).size
     for p in images:
         if p.name in existing:
             raise InputFileError(f"{p}: an image named {p.name} is already in map {cur}")
         im = read_image_rgb(p)
-        K = config.intrinsics
-        if K is not None and (im.shape[1], im.shape[0]) != (K.width, K.height):
+        if (im.shape[1], im.shape[0]) != (cam_w, cam_h):
             raise InputFileError(f"{p}: image is {im.shape[1]}×{im.shape[0]}, the map camera is "
-                                 f"{K.width}×{K.height} (a different camera?)")
+                                 f"{cam_w}×{cam_h} (a different camera?)")
     pycolmap.set_random_seed(config.seed)
     t0 = time.monotonic()
     with mapstore.staging(root) as st:
@@ -415,7 +619,7 @@ def register_images(map_dir: Path, images: list[Path], config: MapConfig | None 
             for b, _ in index.query(descriptors[a], config.retrieval_pairs):
                 pairs.add((a, b))
         _match_pairs(db_path, sorted(pairs), st, config)
-        opts = _mapper_options(config)
+        opts = _mapper_options(config, fixed_camera=True)  # a self-calibrated camera stays as the map has it
         opts.fix_existing_frames = True
         opts.mapper.fix_existing_frames = True
         work = st / "mapper"

@@ -13,7 +13,7 @@ MAVLink client (GUIDED, ``goto_ned``, gimbal), captures a still at each waypoint
 
     out_dir/images/NNNN.jpg   the stills, as the camera delivered them
     out_dir/camera.json       intrinsics from CAMERA_INFORMATION
-    out_dir/survey.json       site, lighting, waypoints (planned and as flown, from telemetry)
+    out_dir/survey.json       site, waypoints (planned and as flown, from telemetry)
 
 It reads no ground truth. ``out_dir/images`` is what ``mapping.build_map`` takes; any folder of
 photos serves as well.
@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -35,7 +36,7 @@ from tqdm import tqdm
 from rephoto import geometry
 from rephoto.errors import ConfigError, LinkError
 from rephoto.geometry import Intrinsics, Pose
-from rephoto.sim.scene import Site
+from rephoto.world import SitePlan, VehicleRequest, World
 
 logger = logging.getLogger(__name__)
 
@@ -69,7 +70,6 @@ class SurveyConfig:
     # none). Without them distant viewpoints' shots share no views, and SfM may join them wrongly
     # through repeated structure (identical windows, doors) or not at all.
     link_spacing_m: float | None = 1.5
-    lighting: str = "noon"
     speedup: float = 8.0
     takeoff_alt_m: float = 1.5
     goto_timeout_s: float = 60.0
@@ -129,10 +129,9 @@ class Waypoint:
 # ---- geometry of the site plan ---------------------------------------------------------------
 
 
-def site_triangles(site: Site) -> np.ndarray:
-    """Every triangle of the site: T×3×3 float64 (corner, xyz) in NED."""
-    tris = [m.vertices[m.faces].astype(np.float64) for m in site.meshes if len(m.faces)]
-    return np.concatenate(tris) if tris else np.zeros((0, 3, 3))
+def site_triangles(site: SitePlan) -> np.ndarray:
+    """Every triangle of the site plan: T×3×3 float64 (corner, xyz) in NED."""
+    return np.asarray(site.triangles, dtype=np.float64).reshape(-1, 3, 3)
 
 
 def ray_distance(origin: np.ndarray, direction: np.ndarray, tris: np.ndarray) -> float:
@@ -181,14 +180,14 @@ def point_clearance(point: np.ndarray, tris: np.ndarray) -> float:
     return float(points_clearance(np.asarray(point, dtype=np.float64).reshape(1, 3), tris)[0])
 
 
-def _inside_fence(p: np.ndarray, site: Site, config: SurveyConfig) -> bool:
+def _inside_fence(p: np.ndarray, site: SitePlan, config: SurveyConfig) -> bool:
     lo = np.asarray(site.bounds_min, dtype=np.float64) + config.fence_margin_m
     hi = np.asarray(site.bounds_max, dtype=np.float64) - config.fence_margin_m
     hi[2] = min(hi[2], -config.min_altitude_m)  # z down: at least min_altitude above the ground
     return bool(np.all(p >= lo) and np.all(p <= hi))
 
 
-def positions_ok(points: np.ndarray, site: Site, tris: np.ndarray, config: SurveyConfig) -> np.ndarray:
+def positions_ok(points: np.ndarray, site: SitePlan, tris: np.ndarray, config: SurveyConfig) -> np.ndarray:
     """(P,) bool for P×3 points: inside the fence (margin, minimum altitude) and clear of every triangle."""
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     ok = np.array([_inside_fence(p, site, config) for p in P], dtype=bool)
@@ -198,12 +197,12 @@ def positions_ok(points: np.ndarray, site: Site, tris: np.ndarray, config: Surve
     return ok
 
 
-def position_ok(p: np.ndarray, site: Site, tris: np.ndarray, config: SurveyConfig) -> bool:
+def position_ok(p: np.ndarray, site: SitePlan, tris: np.ndarray, config: SurveyConfig) -> bool:
     """Inside the fence (with margin, above the minimum altitude) and clear of every triangle."""
     return bool(positions_ok(p, site, tris, config)[0])
 
 
-def leg_clear(a: np.ndarray, b: np.ndarray, site: Site, tris: np.ndarray, config: SurveyConfig) -> bool:
+def leg_clear(a: np.ndarray, b: np.ndarray, site: SitePlan, tris: np.ndarray, config: SurveyConfig) -> bool:
     """Whether the straight flight leg a→b keeps the clearance (sampled every ``leg_step_m``)."""
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     n = max(2, math.ceil(np.linalg.norm(b - a) / config.leg_step_m) + 1)
@@ -229,7 +228,7 @@ def _gimbal_clamp(pitch: float) -> float:
     return float(np.clip(pitch, math.radians(-89.0), math.radians(29.0)))
 
 
-def plan_viewpoint(site: Site, name: str, tris: np.ndarray, config: SurveyConfig) -> list[Waypoint]:
+def plan_viewpoint(site: SitePlan, name: str, tris: np.ndarray, config: SurveyConfig) -> list[Waypoint]:
     """The shots around one viewpoint, in a serpentine order (stand-off, then height, then lateral)."""
     vp = site.viewpoints[name]
     pose = vp.camera_pose()
@@ -256,7 +255,8 @@ def plan_viewpoint(site: Site, name: str, tris: np.ndarray, config: SurveyConfig
     return out
 
 
-def _climb(a: np.ndarray, b: np.ndarray, site: Site, tris: np.ndarray, config: SurveyConfig) -> list[np.ndarray] | None:
+def _climb(a: np.ndarray, b: np.ndarray, site: SitePlan, tris: np.ndarray,
+           config: SurveyConfig) -> list[np.ndarray] | None:
     """Transit points for a blocked leg a→b: climb, cross, descend (highest allowed altitudes first)."""
     top = float(site.bounds_min[2]) + config.fence_margin_m
     for z in np.linspace(top, min(a[2], b[2]), 6):
@@ -266,7 +266,7 @@ def _climb(a: np.ndarray, b: np.ndarray, site: Site, tris: np.ndarray, config: S
     return None
 
 
-def _route(a: np.ndarray, b: np.ndarray, hub: np.ndarray, site: Site, tris: np.ndarray,
+def _route(a: np.ndarray, b: np.ndarray, hub: np.ndarray, site: SitePlan, tris: np.ndarray,
            config: SurveyConfig) -> list[np.ndarray] | None:
     """Transit points from a to b: none (direct), a climb-over, or via ``hub`` (the viewpoint itself)."""
     if np.linalg.norm(b - a) < 1e-9 or leg_clear(a, b, site, tris, config):
@@ -281,7 +281,7 @@ def _route(a: np.ndarray, b: np.ndarray, hub: np.ndarray, site: Site, tris: np.n
     return None
 
 
-def transit_route(a: np.ndarray, b: np.ndarray, site: Site, config: SurveyConfig,
+def transit_route(a: np.ndarray, b: np.ndarray, site: SitePlan, config: SurveyConfig,
                   hub: np.ndarray | None = None) -> list[np.ndarray] | None:
     """Points to fly through from a to b (b included) keeping the clearance; None when none is found.
 
@@ -292,7 +292,7 @@ def transit_route(a: np.ndarray, b: np.ndarray, site: Site, config: SurveyConfig
     return None if via is None else [*via, b]
 
 
-def _links(a: Waypoint, b: Waypoint, site: Site, tris: np.ndarray, config: SurveyConfig) -> list[Waypoint]:
+def _links(a: Waypoint, b: Waypoint, site: SitePlan, tris: np.ndarray, config: SurveyConfig) -> list[Waypoint]:
     """Shots every ``link_spacing_m`` on the straight leg a→b, heading and pitch interpolated."""
     pa, pb = np.asarray(a.position_ned), np.asarray(b.position_ned)
     n = int(np.linalg.norm(pb - pa) // config.link_spacing_m)
@@ -307,7 +307,7 @@ def _links(a: Waypoint, b: Waypoint, site: Site, tris: np.ndarray, config: Surve
     return out
 
 
-def plan_waypoints(site: Site, config: SurveyConfig, start_ned: np.ndarray | None = None) -> list[Waypoint]:
+def plan_waypoints(site: SitePlan, config: SurveyConfig, start_ned: np.ndarray | None = None) -> list[Waypoint]:
     """The whole survey: every viewpoint's shots, with transit detours where a straight leg is blocked.
 
     ``start_ned``: where the vehicle is when the plan starts (default: above home at the takeoff
@@ -355,7 +355,9 @@ def _save_jpeg(rgb: np.ndarray, path: Path) -> None:
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
     if not ok:
         raise ConfigError(f"{path}: JPEG encoding failed")
-    path.write_bytes(buf.tobytes())
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(buf.tobytes())
+    tmp.replace(path)
 
 
 def write_camera_json(K: Intrinsics, path: Path) -> Path:
@@ -377,14 +379,15 @@ def fly_plan(drone, plan: list[Waypoint], images_dir: Path, config: SurveyConfig
              on_still: Callable[[str, str], None] | None = None) -> list[dict]:
     """Fly ``plan`` with a connected, airborne ``drone`` (GUIDED); capture and save a still at each shot.
 
-    Returns one record per saved image: planned waypoint and the telemetry at capture.
+    Returns one record per saved image: planned waypoint and the telemetry at capture. Images are
+    numbered after those already in ``images_dir``, so flying into a folder again never overwrites one.
     ``on_still(still_url, image_name)`` is called after each save (benchmarks record truth with it).
     """
     from rephoto.drone.camera import fetch_still
 
     images_dir.mkdir(parents=True, exist_ok=True)
     records: list[dict] = []
-    k = 0
+    k = len(list(images_dir.glob("*.jpg")))
     for wp in tqdm(plan, desc="survey", unit="wp", leave=False):
         try:
             drone.goto_ned(np.array(wp.position_ned), wp.yaw, timeout_s=config.goto_timeout_s,
@@ -412,62 +415,49 @@ def fly_plan(drone, plan: list[Waypoint], images_dir: Path, config: SurveyConfig
     return records
 
 
-def survey(site_name: str, out_dir: Path, config: SurveyConfig | None = None,
-           truth_out: Path | None = None, site: Site | None = None) -> Path:
-    """Fly an automatic survey of ``site_name`` in the simulator; return ``out_dir`` (see module doc).
+def survey(world: World, out_dir: Path, config: SurveyConfig | None = None,
+           on_vehicle: Callable[[Any], Callable[[str, str], None] | None] | None = None) -> Path:
+    """Plan a survey on the world's site plan, fly it over MAVLink and save stills; returns ``out_dir``.
 
-    ``truth_out`` (benchmarks and scoring only): also start the simulator's truth channel and write
-    each image's true camera pose there as JSON {image: {"R", "t"}}. The flight never reads it.
-    ``site``: plan on this site plan instead (e.g. the named site with a mission's own viewpoints added).
+    The vehicle comes from ``world.vehicle`` (the simulator starts one). ``on_vehicle(endpoint)``
+    (benchmarks and scoring only) may return an ``on_still(still_url, image_name)`` callback, e.g. to
+    record the simulator's true poses through the endpoint's truth channel; the flight never reads it.
     """
     from rephoto.drone.client import Drone
-    from rephoto.sim.serve import ServeConfig, vehicle_process
-    from rephoto.sim.sites import get_site
 
     config = config or SurveyConfig()
-    site = site or get_site(site_name)
+    site = world.plan()
+    if site is None:
+        raise ConfigError(f"site {world.name!r} has no site plan to survey from; fly a waypoint file with "
+                          "rephoto map capture instead")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     start = np.asarray(site.home_ned, dtype=np.float64) + np.array([0.0, 0.0, -config.takeoff_alt_m])
     plan = plan_waypoints(site, config, start)
-    logger.info("survey of %s: %d waypoints, %d shots", site_name, len(plan), sum(w.capture for w in plan))
-    serve_cfg = ServeConfig(site=site_name, lighting=config.lighting, mavlink="udpin:127.0.0.1:0",
-                            speedup=config.speedup, seed=config.seed, truth=truth_out is not None)
-    truth_poses: dict[str, dict] = {}
+    logger.info("survey of %s: %d waypoints, %d shots", world.name, len(plan), sum(w.capture for w in plan))
+    request = VehicleRequest("survey", timeout_s=config.vehicle_timeout_s, speedup=config.speedup, seed=config.seed,
+                             truth=on_vehicle is not None)
     t0 = time.monotonic()
-    with vehicle_process(serve_cfg, timeout_s=config.vehicle_timeout_s) as (_proc, info), \
-            Drone.connect(info.connect, timeout_s=30.0) as drone:
+    with world.vehicle(request) as endpoint, Drone.connect(endpoint.url, timeout_s=30.0) as drone:
         K = drone.camera_info(timeout_s=10.0).intrinsics()
         drone.set_mode("GUIDED")
         drone.arm()
         drone.takeoff(config.takeoff_alt_m, wait=True, timeout_s=config.goto_timeout_s)
-        on_still = None
-        if truth_out is not None:
-            from rephoto.sim.truth import TruthClient, pose_to_json
-
-            truth = TruthClient(info.truth)
-
-            def on_still(url: str, name: str) -> None:
-                index = int(url.rstrip("/").rsplit("/", 1)[-1].split(".")[0])
-                truth_poses[name] = pose_to_json(truth.still_truth(index)[0])
-
+        on_still = on_vehicle(endpoint) if on_vehicle is not None else None
         records = fly_plan(drone, plan, out_dir / IMAGES_DIR, config, on_still)
         try:
             drone.land(wait=False)
         except LinkError as e:
             logger.warning("survey: land command failed (%s)", e)
     write_camera_json(K, out_dir / CAMERA_FILE)
-    if truth_out is not None:
-        Path(truth_out).write_text(json.dumps(truth_poses, indent=2))
     (out_dir / SURVEY_FILE).write_text(json.dumps({
-        "site": site_name,
-        "lighting": config.lighting,
+        "site": world.name,
         "config": asdict(config),
         "waypoints": [asdict(w) for w in plan],
         "images": records,
         "flight_s": time.monotonic() - t0,
     }, indent=2))
-    logger.info("survey of %s: %d images in %.0f s", site_name, len(records), time.monotonic() - t0)
+    logger.info("survey of %s: %d images in %.0f s", world.name, len(records), time.monotonic() - t0)
     return out_dir
 
 

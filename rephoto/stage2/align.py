@@ -1,13 +1,22 @@
 """``rephoto align``: flow, key flow and E_kpa between a target photo and a current view.
 
+The two photos may come from different cameras (size, aspect ratio, focal length): the current one is
+first brought onto the target's grid (``stage2.regrid``: from both intrinsics when given, else
+estimated from SIFT matches; no resampling at all when the sizes match and no intrinsics differ), the
+flow and key flow are found there, and mapped back to the current image's own pixels. E_kpa is
+measured on the common grid (in target pixels), as the controller steers by it.
+
 ``align_images`` works in memory (the Stage 2 controller's entry point); ``align_files`` reads
 two image files and writes, into ``out_dir``:
   flow.npy     H×W×2 float32 on the target's full-resolution grid, x_current = x_target + flow
-  keyflow.csv  x_target,y_target,x_current,y_current, one key flow per row
-  result.json  e_kpa (null when no key flow), n_keyflow, method, seconds (flow + key flow),
+               (current pixels); absent when the pair could not be aligned
+  keyflow.csv  x_target,y_target,x_current,y_current, one key flow per row (each in its own image's
+               pixels); keyflow_grid.csv beside it, current ends on the target grid, when the grids differ
+  result.json  aligned (false: see reason), reason, e_kpa (null when no key flow), n_keyflow, method,
+               seconds (flow + key flow), regrid (how the current photo was put on the target's grid),
                keyflow_refine (the LK refinement's settings; null: the raw flow ends),
                dense_fusion (KADFP's fusion with DIS; null: none), ...
-  overlay.png  blend; target edges red, current edges blue, key flow green
+  overlay.png  blend on the target grid; target edges red, current edges blue, key flow green
 """
 
 from __future__ import annotations
@@ -20,22 +29,31 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
+from rephoto.stage2 import regrid
 from rephoto.stage2.imageio import check_rgb, read_rgb, write_rgb
 from rephoto.stage2.keyflow import KeyFlowConfig, e_kpa, select_key_flow
 from rephoto.stage2.keypoints import describe_normalized
-from rephoto.stage2.methods import FlowMethod, KADFPInferenceConfig, KADFPMethod, make_method
+from rephoto.stage2.methods import AlignmentFailed, FlowMethod, KADFPInferenceConfig, KADFPMethod, make_method
 from rephoto.stage2.normalize import normalize_gray
+from rephoto.stage2.regrid import Regrid, RegridConfig
 
 log = logging.getLogger(__name__)
+
+MIN_KEYFLOW = 8  # fewer key flows: the pair is reported as not aligned
 
 
 @dataclass(frozen=True)
 class KeyFlowResult:
-    """flow H×W×2 (target grid), flow_bw H'×W'×2 (current grid), keyflow N×4, keypoints N×2."""
+    """flow H×W×2 (target grid, into current pixels), flow_bw H'×W'×2 (current grid, into target
+    pixels), keyflow N×4 (x_t, y_t in target pixels; x_c, y_c in current pixels), keypoints N×2 (own
+    pixels). ``keyflow_grid`` N×4: the same key flow with the current ends on the target grid (None:
+    the grids are the same, it is ``keyflow``); E_kpa is measured on it. ``regrid``: how the current
+    image was put on the target's grid (None: same grid). ``aligned`` False: see ``reason``."""
 
     flow: np.ndarray
     flow_bw: np.ndarray
@@ -45,23 +63,36 @@ class KeyFlowResult:
     e_kpa: float
     method: str
     seconds: float
+    keyflow_grid: np.ndarray | None = None
+    regrid: Regrid | None = None
+    aligned: bool = True
+    reason: str = ""
 
     @property
     def n_keyflow(self) -> int:
         return len(self.keyflow)
 
+    @property
+    def keyflow_on_grid(self) -> np.ndarray:
+        """N×4 key flow with both ends in target pixels: what E_kpa and the controller steer by."""
+        return self.keyflow if self.keyflow_grid is None else self.keyflow_grid
+
 
 @dataclass(frozen=True)
 class AlignResult:
+    """What ``align_files`` wrote; ``flow_path`` None when the pair could not be aligned (``reason``)."""
+
     out_dir: Path
     e_kpa: float
     n_keyflow: int
     method: str
     seconds: float
-    flow_path: Path
+    flow_path: Path | None
     keyflow_path: Path
     result_path: Path
     overlay_path: Path
+    aligned: bool = True
+    reason: str = ""
 
 
 @dataclass(frozen=True)
@@ -85,8 +116,21 @@ def align_images(
     method: FlowMethod,
     cfg: KeyFlowConfig | None = None,
     target_features: ImageFeatures | None = None,
+    *,
+    K_target: Any = None,
+    K_current: Any = None,
+    regrid_cfg: RegridConfig | None = None,
+    min_keyflow: int = MIN_KEYFLOW,
 ) -> KeyFlowResult:
-    """Dense flow target->current, key flow and E_kpa for two uint8 RGB images (sizes may differ).
+    """Dense flow target->current, key flow and E_kpa for two uint8 RGB images H×W×3, H'×W'×3.
+
+    The images may come from different cameras: with both intrinsics (``K_target``, ``K_current``:
+    ``geometry.Intrinsics`` or 3×3 K, each in its own image's pixels) the current image is put on the
+    target's grid by K_t K_c⁻¹; without, when the sizes differ, by a similarity / homography fitted to
+    SIFT matches (``stage2.regrid``; it absorbs part of any real misalignment, so prefer intrinsics
+    when steering); same size and no intrinsics: no resampling at all. E_kpa is measured on that grid.
+    Raises AlignmentFailed when the grid cannot be estimated; fewer than ``min_keyflow`` key flows
+    give a result with ``aligned`` False and a ``reason``.
 
     ``cfg`` None: the method's own key-flow rule (``method.keyflow``). The SIFT keypoints are found
     on a second thread while the flow runs (OpenCV and torch both release the GIL);
@@ -94,20 +138,46 @@ def align_images(
     against many views.
     """
     cfg = cfg or method.keyflow
+    rcfg = regrid_cfg or RegridConfig()
     target, current = check_rgb(target, "target"), check_rgb(current, "current")
     t0 = time.perf_counter()
+    grid = regrid.choose(target.shape[:2], current.shape[:2], K_target, K_current, rcfg)
     with ThreadPoolExecutor(max_workers=1) as pool:
         found_t = None if target_features is not None else pool.submit(image_features, target, cfg)
         found_c = pool.submit(image_features, current, cfg)
-        fw, bw = method.flow_pair(target, current)
+        if grid is None:  # estimated from the two images' SIFT: wait for them
+            ft = target_features if found_t is None else found_t.result()
+            fc = found_c.result()
+            grid = regrid.estimate(ft.keypoints, ft.descriptors, fc.keypoints, fc.descriptors,
+                                   target.shape[:2], current.shape[:2], rcfg)
+        on_grid = grid.warp(current)
+        fw, bw = method.flow_pair(target, on_grid)
         ft = target_features if found_t is None else found_t.result()
         fc = found_c.result()
-    kf = select_key_flow(fw, ft.keypoints, fc.keypoints, cfg, flow_bw=bw, desc_target=ft.descriptors,
-                         desc_current=fc.descriptors, gray_target=ft.gray, gray_current=fc.gray)
-    err = e_kpa(kf)
+    fg = fc if grid.identity else _features_on_grid(fc, grid, on_grid, cfg)
+    kf_grid = select_key_flow(fw, ft.keypoints, fg.keypoints, cfg, flow_bw=bw, desc_target=ft.descriptors,
+                              desc_current=fg.descriptors, gray_target=ft.gray, gray_current=fg.gray)
+    err = e_kpa(kf_grid)
+    fw, bw = grid.flows_to_current(fw, bw)
+    kf = grid.keyflow_to_current(kf_grid)
     dt = time.perf_counter() - t0
-    log.info("%s: %d key flows, E_kpa %.2f px, %.3f s", method.name, len(kf), err, dt)
-    return KeyFlowResult(fw, bw, kf, ft.keypoints, fc.keypoints, err, method.name, dt)
+    aligned = len(kf) >= min_keyflow
+    reason = "" if aligned else (f"only {len(kf)} key flows (need {min_keyflow}): the flow found too few "
+                                 "consistent correspondences between the photos")
+    log.info("%s: %d key flows, E_kpa %.2f px, %.3f s (grid: %s)", method.name, len(kf), err, dt, grid.source)
+    return KeyFlowResult(fw, bw, kf, ft.keypoints, fc.keypoints, err, method.name, dt,
+                         keyflow_grid=None if grid.identity else kf_grid, regrid=None if grid.identity else grid,
+                         aligned=aligned, reason=reason)
+
+
+def _features_on_grid(fc: ImageFeatures, grid: Regrid, on_grid: np.ndarray, cfg: KeyFlowConfig) -> ImageFeatures:
+    """The current image's SIFT (found in its own pixels, where they are sharpest) moved onto the grid;
+    the grey image for the LK refinement is the warped one."""
+    pts = grid.to_grid(fc.keypoints)
+    H, W = grid.grid_hw
+    inside = (pts[:, 0] >= 0) & (pts[:, 0] <= W - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= H - 1)
+    gray = normalize_gray(on_grid, cfg.sift.normalize)
+    return ImageFeatures(gray, pts[inside].astype(np.float32), fc.descriptors[inside])
 
 
 class TargetFeatureCache:
@@ -172,37 +242,77 @@ def align_files(
     checkpoint: str | Path | None = None,
     cfg: KeyFlowConfig | None = None,
     kadfp: KADFPInferenceConfig | None = None,
+    *,
+    K_target: Any = None,
+    K_current: Any = None,
 ) -> AlignResult:
     """The ``rephoto align`` command (``kadfp``: KADFP's inference settings, default the shipped
-    ones). Raises RephotoError subclasses on bad input (exit 2)."""
+    ones; ``K_target`` / ``K_current``: both cameras' intrinsics, see ``align_images``). Raises
+    RephotoError subclasses on bad input (exit 2); a pair that cannot be aligned returns a result
+    with ``aligned`` False and a ``reason`` (exit 3), written into result.json."""
     flow_method = make_method(method, checkpoint, kadfp)  # fail fast on a bad method / checkpoint
     fuse = flow_method.cfg.fuse if isinstance(flow_method, KADFPMethod) else None
     cfg = cfg or flow_method.keyflow
     target, current = read_rgb(target_path), read_rgb(current_path)
-    res = align_images(target, current, flow_method, cfg)
+    res, failure = _try_align(target, current, flow_method, cfg, K_target, K_current)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     flow_path, kf_path = out / "flow.npy", out / "keyflow.csv"
     result_path, overlay_path = out / "result.json", out / "overlay.png"
-    np.save(flow_path, res.flow.astype(np.float32))
-    write_keyflow_csv(kf_path, res.keyflow)
+    flow_path.unlink(missing_ok=True)
+    (out / "keyflow_grid.csv").unlink(missing_ok=True)
+    if res is not None:
+        np.save(flow_path, res.flow.astype(np.float32))
+        if res.keyflow_grid is not None:
+            write_keyflow_csv(out / "keyflow_grid.csv", res.keyflow_grid)
+    keyflow = res.keyflow if res is not None else np.zeros((0, 4), np.float32)
+    write_keyflow_csv(kf_path, keyflow)
+    aligned, reason = (res.aligned, res.reason) if res is not None else (False, failure)
+    e = res.e_kpa if res is not None else math.nan
     summary = {
-        "e_kpa": None if math.isnan(res.e_kpa) else res.e_kpa,
-        "n_keyflow": res.n_keyflow,
-        "method": res.method,
-        "seconds": res.seconds,
+        "aligned": aligned,
+        "reason": reason,
+        "e_kpa": None if math.isnan(e) else e,
+        "n_keyflow": len(keyflow),
+        "method": flow_method.name,
+        "seconds": res.seconds if res is not None else None,
         "target": str(target_path),
         "current": str(current_path),
         "target_size": [target.shape[1], target.shape[0]],
         "current_size": [current.shape[1], current.shape[0]],
-        "n_keypoints_target": len(res.kp_target),
-        "n_keypoints_current": len(res.kp_current),
+        "regrid": _regrid_summary(res, target, current),
+        "n_keypoints_target": len(res.kp_target) if res is not None else None,
+        "n_keypoints_current": len(res.kp_current) if res is not None else None,
         "checkpoint": None if checkpoint is None else str(checkpoint),
         "keyflow_refine": None if cfg.refine is None else asdict(cfg.refine),
         "dense_fusion": None if fuse is None else asdict(fuse),
     }
     result_path.write_text(json.dumps(summary, indent=2) + "\n")
-    write_rgb(overlay_path, overlay_image(target, current, res.keyflow))
-    return AlignResult(
-        out, res.e_kpa, res.n_keyflow, res.method, res.seconds, flow_path, kf_path, result_path, overlay_path
-    )
+    grid = res.regrid if res is not None and res.regrid is not None else None
+    on_grid = current if grid is None else grid.warp(current)
+    kf_overlay = keyflow if res is None else res.keyflow_on_grid
+    write_rgb(overlay_path, overlay_image(target, on_grid, kf_overlay))
+    if not aligned:
+        log.warning("not aligned: %s", reason)
+    return AlignResult(out, e, len(keyflow), flow_method.name, summary["seconds"] or 0.0,
+                       flow_path if res is not None else None, kf_path, result_path, overlay_path, aligned, reason)
+
+
+def _try_align(
+    target: np.ndarray, current: np.ndarray, method: FlowMethod, cfg: KeyFlowConfig, K_target: Any, K_current: Any
+) -> tuple[KeyFlowResult | None, str]:
+    """(result, "") or (None, one-line reason) when the pair cannot be aligned."""
+    try:
+        return align_images(target, current, method, cfg, K_target=K_target, K_current=K_current), ""
+    except AlignmentFailed as e:
+        return None, str(e)
+    except cv2.error as e:  # an image pair OpenCV cannot process: a result, not a traceback
+        log.debug("OpenCV failed on the pair", exc_info=True)
+        lines = [ln for ln in str(e).splitlines() if ln.strip()]
+        return None, f"OpenCV could not process the pair ({lines[-1].strip() if lines else 'cv2.error'})"
+
+
+def _regrid_summary(res: KeyFlowResult | None, target: np.ndarray, current: np.ndarray) -> dict[str, Any] | None:
+    if res is None:
+        return None
+    return (res.regrid or Regrid.same(target.shape[:2])).summary()

@@ -1,4 +1,8 @@
-"""Reading images as uint8 RGB H×W×3, with a clear error naming the file."""
+"""Reading and writing images as uint8 RGB H×W×3, with a clear error naming the file.
+
+``read_rgb`` is the one reader, ``rephoto.imageio.read_image_rgb`` (EXIF orientation applied; missing,
+undecodable, tiny or black files raise InputFileError).
+"""
 
 from __future__ import annotations
 
@@ -8,19 +12,12 @@ import cv2
 import numpy as np
 
 from rephoto.errors import InputFileError
+from rephoto.imageio import read_image_rgb
 
 
 def read_rgb(path: str | Path) -> np.ndarray:
-    """Read an image file as uint8 RGB H×W×3. Raises InputFileError if missing, unreadable or empty."""
-    p = Path(path)
-    if not p.is_file():
-        raise InputFileError(f"image {p} does not exist or is not a file")
-    if p.stat().st_size == 0:
-        raise InputFileError(f"image {p} is empty (0 bytes)")
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-    if img is None or img.size == 0:
-        raise InputFileError(f"image {p} could not be decoded as an image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    """Read an image file as uint8 RGB H×W×3 (``rephoto.imageio.read_image_rgb``)."""
+    return read_image_rgb(path)
 
 
 def write_rgb(path: str | Path, img: np.ndarray) -> None:

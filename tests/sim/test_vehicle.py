@@ -262,3 +262,54 @@ def test_heading_estimate_wanders_a_little_and_the_controller_flies_the_estimate
         assert s.est_yaw == pytest.approx(1.0, abs=0.01), "holds the commanded heading as it believes it"
         errs.append(abs(s.yaw - s.est_yaw))
     assert math.radians(0.05) < max(errs) < math.radians(6)
+
+
+@pytest.mark.parametrize("fs, mode", [(5, "LAND"), (7, "BRAKE"), (1, "RTL"), (4, "LAND")])
+def test_gcs_failsafe_takes_the_fs_gcs_enable_action(fs, mode):
+    v = flying(config=VehicleConfig(gcs_failsafe=fs, gcs_failsafe_timeout_s=1.0))
+    v.set_position_target(np.array([3.0, 2.0, -2.0]))
+    for _ in range(10):  # heartbeats at 2 Hz while it flies there
+        v.gcs_heartbeat()
+        v.run(0.5)
+    assert v.mode == "GUIDED"
+    v.run(3.0)  # the heartbeat is lost after 1 s
+    assert v.mode == mode and v.state().failsafe == "gcs"
+    assert f"GCS Failsafe: {mode}" in texts(v)
+    v.run(10.0)
+    s = v.state()
+    if mode == "LAND":  # straight down where it was, not home
+        assert s.landed and not s.armed
+        np.testing.assert_allclose(s.est_position_ned[:2], [3.0, 2.0], atol=0.3)
+    elif mode == "BRAKE":  # holds where it stopped
+        assert not s.landed and s.armed
+        np.testing.assert_allclose(s.est_position_ned, [3.0, 2.0, -2.0], atol=0.3)
+    else:
+        assert np.linalg.norm(s.est_position_ned[:2] - s.home_ned[:2]) < 1.0 or s.est_position_ned[2] < -2.5
+
+
+def test_gcs_failsafe_values_are_checked_and_booleans_read_as_on_off():
+    assert VehicleConfig(gcs_failsafe=True).gcs_failsafe == 1
+    assert VehicleConfig(gcs_failsafe=False).gcs_failsafe == 0
+    assert VehicleConfig(gcs_failsafe=7.0).gcs_failsafe == 7
+    for bad in (8, 2.5, -1, math.nan):
+        with pytest.raises(ConfigError, match="FS_GCS_ENABLE"):
+            VehicleConfig(gcs_failsafe=bad)
+
+
+def test_change_speed_caps_position_moves_per_axis_until_guided_is_entered_again():
+    v = flying(alt=2.0)
+    assert v.set_speed(0.5, "xy").ok and v.set_speed(0.3, "up").ok and v.set_speed(0.4, "down").ok
+    assert not v.set_speed(0.0, "xy").ok and not v.set_speed(1.0, "sideways").ok
+    v.set_position_target(np.array([4.0, 0.0, -4.0]))
+    states = record(v, 8.0)
+    assert max(math.hypot(*s.velocity_ned[:2]) for s in states) < 0.5 * 1.1
+    assert max(-s.velocity_ned[2] for s in states) < 0.3 * 1.15
+    assert states[-1].est_position_ned[0] > 3.0  # still on its way at that pace
+    v.set_position_target(np.array([4.0, 0.0, -2.0]))
+    states = record(v, 6.0)
+    assert max(s.velocity_ned[2] for s in states) < 0.4 * 1.15
+    v.set_mode("LOITER")
+    v.set_mode("GUIDED")  # defaults again
+    v.set_position_target(np.array([-4.0, 0.0, -2.0]))
+    states = record(v, 4.0)
+    assert max(math.hypot(*s.velocity_ned[:2]) for s in states) > 2.0

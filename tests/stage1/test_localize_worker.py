@@ -10,7 +10,7 @@ import pytest
 
 from rephoto.errors import InputFileError, LocalizationFailed, RephotoError
 from rephoto.stage1.localize import LOCALIZE_PRESETS, Localizer
-from rephoto.stage1.localize_worker import LocalizerProcess, LocalizerWorkerError
+from rephoto.stage1.localize_worker import LocalizationTimeout, LocalizerProcess, LocalizerWorkerError
 
 from .synthetic import render, site_a, site_b, survey_poses
 
@@ -80,16 +80,37 @@ def test_worker_relays_errors_and_goes_on(built_map):
         assert worker.alive
 
 
-def test_worker_crash_and_timeout_become_clear_errors(built_map):
-    worker = LocalizerProcess(built_map[0], call_timeout_s=0.05)
+def test_a_call_timeout_fails_that_image_restarts_the_worker_and_the_next_call_works(built_map):
+    worker = LocalizerProcess(built_map[0], call_timeout_s=0.05)  # far shorter than one SIFT extraction
     try:
-        with pytest.raises(LocalizerWorkerError, match="took more than"):
+        first_pid = worker.pid
+        t0 = time.monotonic()
+        with pytest.raises(LocalizationTimeout, match="took more than") as info:
             worker.localize(_queries(1)[0])
-        assert not worker.alive
-        with pytest.raises(LocalizerWorkerError, match="closed"):
-            worker.localize(_queries(1)[0])
+        assert isinstance(info.value, LocalizationFailed), "callers count it as one failed localization"
+        assert not isinstance(info.value, LocalizerWorkerError), "not a dead localizer"
+        assert time.monotonic() - t0 < worker.start_timeout_s
+        assert worker.alive and worker.restarts == 1
+        assert worker.pid != first_pid
+        assert not _pid_alive(first_pid), "the hung worker was killed"
+        worker.call_timeout_s = 60.0
+        assert worker.localize(_queries(1)[0]).num_inliers >= 30  # the fresh worker serves the next target
     finally:
         worker.close()
+    assert not worker.alive
+    with pytest.raises(LocalizerWorkerError, match="closed"):
+        worker.localize(_queries(1)[0])
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_a_worker_crash_becomes_a_clear_error(built_map):
     worker = LocalizerProcess(built_map[0])
     try:
         os.kill(worker.pid, signal.SIGKILL)

@@ -12,10 +12,10 @@ from skimage import data
 
 from rephoto.bench import align as bench
 from rephoto.errors import ConfigError
+from rephoto.sim.pairs import benchmark_config
 from rephoto.stage2.kadfp.checkpoint import save_checkpoint
 from rephoto.stage2.kadfp.config import MODEL_PRESETS
 from rephoto.stage2.kadfp.model import KADFP
-from rephoto.stage2.kadfp.simpairs import benchmark_config
 
 SIM = replace(
     benchmark_config(quick=True),

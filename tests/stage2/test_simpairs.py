@@ -8,17 +8,12 @@ import pytest
 
 from rephoto import geometry
 from rephoto.errors import ConfigError, InputFileError
+from rephoto.pairformat import MANIFEST_NAME
+from rephoto.sim.pairs import SimPairConfig, generate_sim_pairs
 from rephoto.stage2.imageio import read_rgb
 from rephoto.stage2.kadfp.augment import PhotometricConfig
 from rephoto.stage2.kadfp.data import DataConfig, PosedPairDataset
-from rephoto.stage2.kadfp.simpairs import (
-    MANIFEST_NAME,
-    SimPairConfig,
-    SimPairDataset,
-    generate_sim_pairs,
-    load_gt_flow,
-    load_sim_pairs,
-)
+from rephoto.stage2.kadfp.simpairs import SimPairDataset, load_gt_flow, load_sim_pairs
 from rephoto.stage2.kadfp.train import PRESETS, build_datasets, train
 
 TINY = SimPairConfig(

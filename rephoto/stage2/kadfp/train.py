@@ -191,7 +191,7 @@ def build_datasets(
 
     Recognised inside a folder: Strecha-style scenes (``images/`` + ``gt_cameras/``), MegaDepth
     ``scene_info/*.npz`` (image paths relative to that folder) and simulator pair folders
-    (``simpairs.json``, see ``simpairs.generate_sim_pairs``).
+    (``simpairs.json``, see ``rephoto.sim.pairs.generate_sim_pairs``).
     """
     photos = list_images(data_dirs) if data_dirs else []
     pairs = list(posed_pairs)
