@@ -453,6 +453,20 @@ def cmd_bench_change(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_realsite(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from rephoto.bench import realsite
+
+    config = dataclasses.replace(realsite.QUICK if args.quick else realsite.RealSiteConfig(), baseline=args.baseline)
+    res = realsite.main(config, Path(args.out))
+    print((Path(args.out) / "realsite.md").read_text())
+    if "ratio_real_to_sim" in res:
+        print(f"mean final E_kpa: real site {res['mean_final_real']:.2f} px, simulator site "
+              f"{res['mean_final_sim']:.2f} px (ratio {res['ratio_real_to_sim']:.2f})")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from rephoto.report.html import build_for
 
@@ -691,6 +705,12 @@ def build_parser() -> argparse.ArgumentParser:
     bc = add(bench, "change", cmd_bench_change, "change detection against ground-truth masks, vs plain differencing")
     bc.add_argument("--quick", action="store_true")
     bc.add_argument("--out", default="reports/bench")
+
+    brs = add(bench, "realsite", cmd_bench_realsite,
+              "a kind: real patrol end to end against a separate vehicle process (capture, map without intrinsics)")
+    brs.add_argument("--quick", action="store_true", help="two targets")
+    brs.add_argument("--baseline", action="store_true", help="also patrol the same targets as a kind: sim mission")
+    brs.add_argument("--out", default="reports/bench/realsite")
 
     bp = add(bench, "rephoto", cmd_bench_rephoto, "closed-loop rephotography in the simulator: Tables I and II")
     bp.add_argument("--quick", action="store_true", help="stage1 and full, 3 trials per site (≤ 10 min)")

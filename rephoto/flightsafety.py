@@ -3,7 +3,7 @@
 ``guard(drone, mission)`` wraps the drone in ``drone.safety.GuardedDrone`` with the mission's speed cap
 and geofence, so that transit, the calibration moves, a capture flight and Stages 1–2 all go through
 the same limits. ``take_off(drone, mission, altitude_m)`` sets the link-loss action on the vehicle, the
-speed cap, GUIDED, arms and climbs (refusing an altitude above ``max_altitude_m``). Nothing here
+GUIDED, the speed cap, arms and climbs (refusing an altitude above ``max_altitude_m``). Nothing here
 retries: a refused command raises, and the caller lands or lets the vehicle's failsafe act.
 """
 
@@ -36,23 +36,26 @@ def guard(drone: Any, mission: Mission, base: SafetyLimits | None = None) -> Gua
 
 
 def configure_vehicle(drone: Any, mission: Mission, timeout_s: float = 10.0) -> None:
-    """Tell the vehicle the mission's link-loss action and speed cap (where the client can)."""
+    """Tell the vehicle the mission's link-loss action (ArduPilot FS_GCS_ENABLE, PX4 NAV_DLL_ACT)."""
     inner = drone.inner if isinstance(drone, GuardedDrone) else drone
     set_action = getattr(inner, "set_link_loss_action", None)
     if set_action is not None:
         set_action(mission.safety.link_loss_action, timeout_s=timeout_s)
-    set_speed = getattr(inner, "set_speed", None)
-    if set_speed is not None:
-        set_speed(mission.safety.max_speed_m_s)
 
 
 def take_off(drone: Any, mission: Mission, altitude_m: float, timeout_s: float) -> None:
-    """Link-loss action and speed cap on the vehicle, GUIDED, arm, climb to ``altitude_m``."""
+    """Link-loss action on the vehicle, GUIDED, the speed cap (after GUIDED, which resets it; it caps the
+    climb too), arm, climb to ``altitude_m``."""
     if altitude_m > mission.safety.max_altitude_m:
         raise ConfigError(f"take-off altitude {altitude_m:g} m is above safety.max_altitude_m "
                           f"{mission.safety.max_altitude_m:g}")
     configure_vehicle(drone, mission)
     drone.set_mode("GUIDED")
+    inner = drone.inner if isinstance(drone, GuardedDrone) else drone
+    set_speed = getattr(inner, "set_speed", None)
+    if set_speed is not None:
+        cap = mission.safety.max_speed_m_s
+        set_speed(cap, climb_m_s=cap, descent_m_s=cap)
     drone.arm()
     drone.takeoff(altitude_m, wait=True, timeout_s=timeout_s)
 

@@ -450,7 +450,9 @@ def _build_sim(mission: Mission, root: Path | None, config: SiteMapConfig, photo
         request = VehicleRequest("calibration", timeout_s=config.vehicle_timeout_s,
                                  gcs_failsafe_s=config.sim_gcs_failsafe_s, seed=config.seed + 3)
         with contextlib.closing(make_localizer(version, config.localize_preset)) as flying_loc:
-            anchor = _calibration_flight(mission, request, flying_loc, K, version, config, spot,
+            # the spot was chosen with room on the site plan: no probe against the map's points
+            planned = replace(config, calibration=replace(config.calibration, room_probe_m=None))
+            anchor = _calibration_flight(mission, request, flying_loc, K, version, planned, spot,
                                          plan_route(plan, config))
         _write_sitemap(version, mission, anchor, key=_json_hash(inputs), inputs=inputs, targets_registered=n_ok,
                        targets_failed=failed, timings_s={"survey": t_survey, "sfm": t_sfm,

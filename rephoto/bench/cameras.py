@@ -13,7 +13,11 @@ entry-P10; the target at ``long_side`` px) and resamples the current photo to an
 Every variant is written as a JPEG (quality ``jpeg_quality``, the ``same`` one too) and read back
 through ``rephoto.imageio.read_image_rgb``. Each is aligned (``stage2.align.align_images``) with the
 grid from both intrinsics (``regrid=intrinsics``) and, where the sizes differ, estimated from SIFT
-matches (``regrid=matches``); ``same`` and ``exif_rot90`` need no regrid (``regrid=same``).
+matches (``regrid=matches``); ``same`` and ``exif_rot90`` need no regrid (``regrid=same``). On a
+resampled grid the key flow ends where Lucas–Kanade tracks each target keypoint into the warped
+current photo (``RegridConfig.track_ends``), not at a current keypoint; the row ``same, tracked ends``
+scores the same-size pair with that end rule too, for a like-for-like reference (``ratio`` is still
+to the plain ``same`` row: what the pipeline does at the same size).
 
 Scores, per variant × regrid × method: ``aligned`` the fraction of pairs that ``align`` reports
 aligned (a failure adds no key flow), ``kf_count`` the median key flows per pair,
@@ -53,6 +57,7 @@ from rephoto.imageio import read_image_rgb
 from rephoto.stage2.align import KeyFlowResult, TargetFeatureCache, align_images
 from rephoto.stage2.kadfp.data import strecha_pairs
 from rephoto.stage2.methods import AlignmentFailed, FlowMethod
+from rephoto.stage2.refine import KeypointRefineConfig
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +70,7 @@ DEFAULT_METHODS = ("kadfp", "dis")  # ``rephoto align``'s default, and DIS
 COLUMNS = ("variant", "regrid", "method", "current_size", "pairs", "aligned", "kf_count", "sampson_median_px",
            "ratio", "sampson_own_px", "e_kpa_px", "grid", "seconds", "note")
 TARGET_RATIO = 1.2
+TRACKED = "same, tracked ends"  # the same-size pair with the key-flow ends a resampled grid uses
 EXIF_ROTATE_CW = 6  # EXIF Orientation: "rotate 90° clockwise to display"
 
 
@@ -162,12 +168,15 @@ class _Cell:
 
 
 def _align_one(method: FlowMethod, target: np.ndarray, cache: TargetFeatureCache, v: Variant,
-               K_target: geometry.Intrinsics | None) -> tuple[KeyFlowResult | None, float, str]:
+               mode: str, K_target: geometry.Intrinsics) -> tuple[KeyFlowResult | None, float, str]:
     """(result, or None when not aligned; seconds; the regrid used or the failure)."""
     t0 = time.perf_counter()
-    Ks = {} if K_target is None else {"K_target": K_target, "K_current": v.K}
+    Ks = {"K_target": K_target, "K_current": v.K} if mode == "intrinsics" else {}
+    # the reference for the tracked ends a resampled grid uses (``RegridConfig.track_ends``), at the same size
+    cfg = replace(method.keyflow, endpoint="flow", refine=method.keyflow.refine or KeypointRefineConfig()) \
+        if mode == TRACKED else None
     try:
-        res = align_images(target, v.image, method, target_features=cache(target), **Ks)
+        res = align_images(target, v.image, method, cfg, target_features=cache(target), **Ks)
     except AlignmentFailed as e:
         log.info("%s on %s: not aligned (%s)", method.name, v.name, e)
         return None, time.perf_counter() - t0, "failed"
@@ -178,14 +187,20 @@ def _align_one(method: FlowMethod, target: np.ndarray, cache: TargetFeatureCache
     return res, res.seconds, grid
 
 
+def _modes(variant: str) -> tuple[str, ...]:
+    if variant == "same":
+        return ("same", TRACKED)
+    return ("same",) if variant in SAME_GRID else ("intrinsics", "matches")
+
+
 def _score_pair(cells: dict, methods: dict[str, FlowMethod], target: np.ndarray, K_t: geometry.Intrinsics,
                 variants: Sequence[Variant], poses: tuple[geometry.Pose, geometry.Pose]) -> None:
     F = geometry.fundamental_from_poses(K_t, poses[0], variants[0].K, poses[1])  # in the same photo's pixels
     for name, m in methods.items():
         cache = TargetFeatureCache(m.keyflow)
         for v in variants:
-            for mode in ("same",) if v.name in SAME_GRID else ("intrinsics", "matches"):
-                res, secs, grid = _align_one(m, target, cache, v, K_t if mode == "intrinsics" else None)
+            for mode in _modes(v.name):
+                res, secs, grid = _align_one(m, target, cache, v, mode, K_t)
                 cell = cells[(v.name, mode, name)]
                 cell.tally.add((None if res is None else _to_same_pixels(res, v.A), secs), F=F)
                 cell.grids[grid] += 1
@@ -201,13 +216,13 @@ def _rows(cells: dict, methods: Sequence[str]) -> list[dict[str, Any]]:
     for name in methods:
         ref = math.nan
         for v in VARIANTS:
-            for mode in ("same",) if v in SAME_GRID else ("intrinsics", "matches"):
+            for mode in _modes(v):
                 c = cells.get((v, mode, name))
                 if c is None:
                     continue
                 t = c.tally.row("strecha", v, name)
                 med = t["sampson_median_px"]
-                ref = med if v == "same" else ref
+                ref = med if (v, mode) == ("same", "same") else ref
                 rows.append({
                     "variant": v, "regrid": mode, "method": name, "current_size": ",".join(sorted(c.sizes)),
                     "pairs": t["pairs"], "aligned": 1.0 - t["failed"] / max(t["pairs"], 1),
@@ -231,7 +246,7 @@ def check_targets(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         out.append({"target": "align succeeds on every variant and pair", "method": m,
                     "value": f"lowest {worst_ok['aligned']:.3g} ({worst_ok['variant']}, {worst_ok['regrid']})",
                     "met": all(r["aligned"] == 1.0 for r in mine)})
-        ratios = [r for r in mine if r["variant"] != "same"]
+        ratios = [r for r in mine if r["variant"] != "same"]  # the tracked-ends reference is no variant
         worst = max(ratios, key=lambda r: -1 if math.isnan(r["ratio"]) else r["ratio"]) if ratios else None
         nan = any(math.isnan(r["ratio"]) for r in ratios)
         out.append({"target": f"key-flow Sampson median <= {TARGET_RATIO}× the same-size pair's", "method": m,

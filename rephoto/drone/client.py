@@ -38,6 +38,9 @@ logger = logging.getLogger(__name__)
 NAN = float("nan")
 
 
+_MODE_FLAGS = 0x7F  # HEARTBEAT.base_mode without MAV_MODE_FLAG_SAFETY_ARMED
+
+
 def _same_value(a: float, b: float) -> bool:
     """Parameter values equal as a REAL32 carries them."""
     return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-6)
@@ -145,6 +148,7 @@ class Drone:
         self._latest: dict[str, tuple[int, Any]] = {}  # message type -> (serial, message)
         self._params: dict[str, tuple[int, Any]] = {}  # param id -> (serial, PARAM_VALUE)
         self._param_serial = 0
+        self._mode_changes = 0  # flight-mode changes seen in HEARTBEATs
         self._msg_serial = 0
         self._statustexts: collections.deque[tuple[float, int, str]] = collections.deque(
             maxlen=config.statustext_keep
@@ -227,6 +231,11 @@ class Drone:
         self._hb_stop.set()
 
     @property
+    def mode_changes(self) -> int:
+        """How many flight-mode changes the vehicle's HEARTBEATs have shown (GUIDED → LOITER → GUIDED: 2)."""
+        return self._mode_changes
+
+    @property
     def time_scale(self) -> float:
         """Measured vehicle-time seconds per wall second (1 on a real vehicle, N under --speedup N)."""
         return self._time_scale
@@ -294,6 +303,11 @@ class Drone:
             self._msg_serial += 1
             self._latest[t] = (self._msg_serial, msg)
             if t == "HEARTBEAT" and msg.get_srcComponent() == self.target_component:
+                old = self._hb_msg
+                if old is not None and (old.custom_mode, old.base_mode & _MODE_FLAGS) != (
+                    msg.custom_mode, msg.base_mode & _MODE_FLAGS
+                ):
+                    self._mode_changes += 1
                 self._hb_msg, self._hb_time = msg, now
                 self._autopilot, self._mav_type = msg.autopilot, msg.type
             elif t == "LOCAL_POSITION_NED":

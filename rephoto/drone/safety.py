@@ -161,7 +161,7 @@ class GuardedDrone:
                 logger.warning("safety: %s has no set_speed: position moves are not speed-capped",
                                type(self._drone).__name__)
             return
-        mode = str(getattr(self._drone.telemetry(), "mode", ""))
+        mode = f"{getattr(self._drone.telemetry(), 'mode', '')}#{getattr(self._drone, 'mode_changes', 0)}"
         cap = self.limits.max_speed_m_s
         sent = self._speed_sent
         if keep and sent is not None and sent[0] == cap and sent[3] == mode:

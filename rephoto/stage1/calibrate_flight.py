@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from rephoto.errors import ConfigError, LocalizationFailed
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1 import mapstore
@@ -31,6 +33,12 @@ class CalibrationFlightConfig:
     # (GNSS without RTK, 0.3 m std in the simulator) by ~0.2 m over one 1 m move, so 0.25 m refused good
     # campus calibrations (0.258 m measured); 0.4 m still refuses a shot that localized wrongly
     max_residual_m: float = 0.4
+    # Room for the moves, checked against the map's points: a short probe move right gives the map's
+    # scale, then every move's swept tube (``room_clearance_m`` around it, 25 % longer) must hold fewer
+    # than ``room_max_points`` map points. None: no check (a map without points is not checked either).
+    room_probe_m: float | None = 0.3
+    room_clearance_m: float = 0.5
+    room_max_points: int = 3
 
     def __post_init__(self) -> None:
         if self.step_m <= 0 or self.tries_per_shot < 1:
@@ -49,6 +57,59 @@ def _localized(source: CameraSource, localizer: Any, K: Intrinsics | None, what:
     raise LocalizationFailed(f"calibration shot '{what}' did not localize in {config.tries_per_shot} tries: {last}")
 
 
+MOVES = (("right", (0.0, 1.0, 0.0)), ("up", (0.0, 0.0, -1.0)), ("forward", (1.0, 0.0, 0.0)))
+# each body move's direction in the camera's axes (x right, y down, z forward), gimbal pitch ignored:
+# the tube's margin covers it
+_CAMERA_AXES = {"right": (1.0, 0.0, 0.0), "up": (0.0, -1.0, 0.0), "forward": (0.0, 0.0, 1.0)}
+
+
+def map_points(map_dir: Path) -> np.ndarray | None:
+    """P×3 points of the map's model (map frame), or None when the version has no model."""
+    import pycolmap
+
+    sparse = mapstore.resolve(Path(map_dir)) / "sparse"
+    if not (sparse / "points3D.bin").is_file() and not (sparse / "points3D.txt").is_file():
+        return None
+    rec = pycolmap.Reconstruction(str(sparse))
+    return np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
+
+
+def blocked_moves(points: np.ndarray, pose0: Pose, scale: float, step_m: float, clearance_m: float,
+                  max_points: int) -> dict[str, int]:
+    """{move: map points in its way} for the moves with ``max_points`` or more points within
+    ``clearance_m`` of the segment it sweeps (25 % longer than ``step_m``); ``scale``: map units per metre."""
+    c0 = pose0.center
+    out = {}
+    for name, axis in _CAMERA_AXES.items():
+        seg = pose0.R.T @ np.array(axis) * (1.25 * step_m * scale)
+        t = np.clip((points - c0) @ seg / float(seg @ seg), 0.0, 1.0)
+        dist = np.linalg.norm(points - (c0 + t[:, None] * seg), axis=1)
+        n = int(np.count_nonzero(dist < clearance_m * scale))
+        if n >= max_points:
+            out[name] = n
+    return out
+
+
+def _check_room(drone: Any, source: CameraSource, localizer: Any, K: Intrinsics | None, map_dir: Path,
+                pose0: Pose, config: CalibrationFlightConfig) -> None:
+    """The probe move and the room check of ``CalibrationFlightConfig``; ConfigError when a move has no room."""
+    points = map_points(map_dir) if config.room_probe_m is not None else None
+    if points is None or not len(points):
+        return
+    probe = float(config.room_probe_m)
+    drone.move_body(0.0, probe, 0.0, timeout_s=config.move_timeout_s)
+    try:
+        pose = _localized(source, localizer, K, "probe", config)
+    finally:
+        drone.move_body(0.0, -probe, 0.0, timeout_s=config.move_timeout_s)
+    scale = float(np.linalg.norm(pose.center - pose0.center)) / probe
+    blocked = blocked_moves(points, pose0, scale, config.step_m, config.room_clearance_m, config.room_max_points)
+    if blocked:
+        what = ", ".join(f"{m} ({n} map points within {config.room_clearance_m:g} m)" for m, n in blocked.items())
+        raise ConfigError(f"no room here for the calibration's {config.step_m:g} m moves: {what}; "
+                          "take off somewhere with free space around")
+
+
 def calibrate_in_flight(
     drone: Any,
     localizer: Any,
@@ -62,13 +123,16 @@ def calibrate_in_flight(
     ``drone``: a connected, airborne ``Drone`` in GUIDED (needs ``move_body``); ``camera_source``:
     () -> uint8 RGB H×W×3, by default stills through MAVLink. Raises LocalizationFailed if a shot
     will not localize, ConfigError if the solution is degenerate or its residual exceeds
-    ``max_residual_m``. Returns the calibration; the drone ends where it started.
+    ``max_residual_m`` or a move has no room (``room_*``). Returns the calibration; the drone ends
+    where it started.
     """
     config = config or CalibrationFlightConfig()
     source = camera_source or still_source(drone)
     d = config.step_m
     poses = {"original": _localized(source, localizer, K, "original", config)}
-    for what, frd in (("right", (0.0, d, 0.0)), ("up", (0.0, 0.0, -d)), ("forward", (d, 0.0, 0.0))):
+    _check_room(drone, source, localizer, K, map_dir, poses["original"], config)
+    for what, unit in MOVES:
+        frd = tuple(d * x for x in unit)
         drone.move_body(*frd, timeout_s=config.move_timeout_s)
         try:
             poses[what] = _localized(source, localizer, K, what, config)

@@ -27,7 +27,7 @@ import logging
 import math
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,11 +40,15 @@ from rephoto.stage2.keyflow import KeyFlowConfig, e_kpa, select_key_flow
 from rephoto.stage2.keypoints import describe_normalized
 from rephoto.stage2.methods import AlignmentFailed, FlowMethod, KADFPInferenceConfig, KADFPMethod, make_method
 from rephoto.stage2.normalize import normalize_gray
+from rephoto.stage2.refine import KeypointRefineConfig
 from rephoto.stage2.regrid import Regrid, RegridConfig
 
 log = logging.getLogger(__name__)
 
-MIN_KEYFLOW = 8  # fewer key flows: the pair is reported as not aligned
+# Fewer key flows: the pair is reported as not aligned. One: E_kpa must be defined. A wrong flow can
+# still collect a few chance key flows (zero flow keeps ~7 on a 640×480 pair, ``stage2.keyflow``), so
+# a caller that steers may ask for more (``align_images(min_keyflow=...)``).
+MIN_KEYFLOW = 1
 
 
 @dataclass(frozen=True)
@@ -129,6 +133,8 @@ def align_images(
     target's grid by K_t K_c⁻¹; without, when the sizes differ, by a similarity / homography fitted to
     SIFT matches (``stage2.regrid``; it absorbs part of any real misalignment, so prefer intrinsics
     when steering); same size and no intrinsics: no resampling at all. E_kpa is measured on that grid.
+    On a resampled grid the key flow ends where LK tracks each target keypoint into the warped current
+    image (``RegridConfig.track_ends``).
     Raises AlignmentFailed when the grid cannot be estimated; fewer than ``min_keyflow`` key flows
     give a result with ``aligned`` False and a ``reason``.
 
@@ -155,6 +161,8 @@ def align_images(
         ft = target_features if found_t is None else found_t.result()
         fc = found_c.result()
     fg = fc if grid.identity else _features_on_grid(fc, grid, on_grid, cfg)
+    if not grid.identity and rcfg.track_ends:
+        cfg = replace(cfg, endpoint="flow", refine=cfg.refine or KeypointRefineConfig())
     kf_grid = select_key_flow(fw, ft.keypoints, fg.keypoints, cfg, flow_bw=bw, desc_target=ft.descriptors,
                               desc_current=fg.descriptors, gray_target=ft.gray, gray_current=fg.gray)
     err = e_kpa(kf_grid)
@@ -162,8 +170,8 @@ def align_images(
     kf = grid.keyflow_to_current(kf_grid)
     dt = time.perf_counter() - t0
     aligned = len(kf) >= min_keyflow
-    reason = "" if aligned else (f"only {len(kf)} key flows (need {min_keyflow}): the flow found too few "
-                                 "consistent correspondences between the photos")
+    reason = "" if aligned else (f"{len(kf)} key flows (need {min_keyflow}): no consistent correspondence "
+                                 "between the photos; do they show the same scene?")
     log.info("%s: %d key flows, E_kpa %.2f px, %.3f s (grid: %s)", method.name, len(kf), err, dt, grid.source)
     return KeyFlowResult(fw, bw, kf, ft.keypoints, fc.keypoints, err, method.name, dt,
                          keyflow_grid=None if grid.identity else kf_grid, regrid=None if grid.identity else grid,

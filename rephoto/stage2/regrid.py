@@ -16,6 +16,9 @@ current image (H'×W'×3) is first resampled onto the target's grid (H×W×3, th
   like a change of camera), so E_kpa on such a grid understates how far the view is off: it scores
   the residual the similarity / homography cannot explain (parallax, lens), not the pose error.
 
+On a resampled grid the key flow's current end is, by default, the target keypoint tracked by
+Lucas–Kanade into the warped current image (``RegridConfig.track_ends``), not the current keypoint.
+
 ``Regrid`` maps points and flows between the grid and the current image's own pixels, so results
 are reported in the caller's images: flow on the target grid into current pixels, key flow
 (x_target, y_target, x_current, y_current) in each image's own pixels.
@@ -47,6 +50,12 @@ class RegridConfig:
     homography_extra: int = 20  # ... and at least this many more
     max_zoom: float = 8.0  # a scale beyond [1/max_zoom, max_zoom] between the photos is rejected
     identity_tol_px: float = 0.01  # intrinsics whose G moves no grid corner more than this: no resampling
+    # On a resampled grid, end each key flow where Lucas–Kanade tracks the target keypoint into the
+    # warped current image (KeyFlowConfig endpoint="flow", refinement on) instead of at the current
+    # keypoint: found at another scale, a keypoint sits a fraction of its feature's size off the
+    # target's (Strecha at 0.5×: 0.23 px Sampson error with keypoint ends against 0.10 px tracked,
+    # 0.08 px at the same size). The key-flow rule (radius, round trip, descriptors) still selects.
+    track_ends: bool = True
 
     def __post_init__(self) -> None:
         if not 0 < self.ratio < 1 or self.ransac_threshold <= 0 or self.min_inliers < 4:

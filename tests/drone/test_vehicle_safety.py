@@ -17,6 +17,7 @@ from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock, running
 from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig
 
 SPEEDUP = 4.0
+FS_TIMEOUT_S = 2.5  # sim seconds; the client's heartbeat is 1 Hz of vehicle time (ArduPilot's minimum is 2 s)
 FENCE = Fence((-10.0, -10.0, -6.0), (10.0, 10.0, 0.0))
 
 
@@ -48,7 +49,7 @@ def _modes_until(drone, done, timeout_s):
 
 
 def test_link_loss_land_is_set_on_the_vehicle_and_it_lands_where_it_is_not_home():
-    with flying_drone(gcs_failsafe_timeout_s=1.0) as (ap, drone):
+    with flying_drone(gcs_failsafe_timeout_s=FS_TIMEOUT_S) as (ap, drone):
         assert drone.autopilot == "MAV_AUTOPILOT_ARDUPILOTMEGA"
         assert drone.get_param("FS_GCS_ENABLE") == 1
         drone.set_link_loss_action("land")
@@ -56,15 +57,15 @@ def test_link_loss_land_is_set_on_the_vehicle_and_it_lands_where_it_is_not_home(
         away = drone.goto_ned(np.array([3.0, -2.0, -2.0]), timeout_s=20).position_ned
         drone.stop_heartbeat()
         t_stop = drone.telemetry().time_s
-        modes, tel = _modes_until(drone, lambda t: not t.armed, timeout_s=40.0 / SPEEDUP + 10)
+        modes, tel = _modes_until(drone, lambda t: not t.armed, timeout_s=20.0 / SPEEDUP + 10)
         assert modes[0] == "GUIDED" and "LAND" in modes and "RTL" not in modes, modes
-        assert tel.landed and tel.time_s - t_stop < 1.0 + 2.0 / 0.5 + 3.0, "down at LAND_SPEED after ~1 s"
+        assert tel.landed and tel.time_s - t_stop < FS_TIMEOUT_S + 2.0 / 0.5 + 3.0, "the timeout, then LAND_SPEED"
         np.testing.assert_allclose(tel.position_ned[:2], away[:2], atol=0.3)  # straight down, not home
         assert any("GCS Failsafe: LAND" in t for t in drone.statustexts())
 
 
 def test_link_loss_hold_brakes_and_holds_and_rtl_returns():
-    with flying_drone(gcs_failsafe_timeout_s=1.0) as (ap, drone):
+    with flying_drone(gcs_failsafe_timeout_s=FS_TIMEOUT_S) as (ap, drone):
         drone.set_link_loss_action("HOLD")
         assert ap.vehicle.config.gcs_failsafe == 7  # "brake or land"
         drone.set_link_loss_action("RTL")
@@ -72,7 +73,8 @@ def test_link_loss_hold_brakes_and_holds_and_rtl_returns():
         drone.set_link_loss_action("HOLD")
         here = drone.goto_ned(np.array([2.0, 2.0, -2.5]), timeout_s=20).position_ned
         drone.stop_heartbeat()
-        modes, _ = _modes_until(drone, lambda t: t.mode == "BRAKE", timeout_s=3.0 / SPEEDUP + 5)
+        modes, _ = _modes_until(drone, lambda t: t.mode == "BRAKE", timeout_s=5.0 / SPEEDUP + 5)
+        assert modes == ["GUIDED", "BRAKE"], modes
         t0 = drone.telemetry().time_s
         drone.wait_for(lambda t: t.time_s - t0 > 4.0, 4.0 / SPEEDUP + 5, "4 s of sim time")
         tel = drone.telemetry()

@@ -291,3 +291,27 @@ def test_a_retried_command_is_acknowledged_again_not_executed_twice():
         ack = p.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == d.MAV_CMD_NAV_TAKEOFF)
         assert ack.result == d.MAV_RESULT_FAILED
         p.close()
+
+
+def test_change_speed_types_and_fs_gcs_enable_reach_the_vehicle():
+    with autopilot() as (ap, _url):
+        p = Peer(ap.server.url)
+        d = p.d
+        p.heartbeat()
+        results = {}
+        for speed_type, speed in ((1, 0.7), (2, 0.4), (3, 0.3), (7, 1.0), (1, 0.0), (0, -2)):
+            p.mav.command_long_send(1, 1, d.MAV_CMD_DO_CHANGE_SPEED, 0, speed_type, speed, -1, 0, 0, 0, 0)
+            ack = p.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == d.MAV_CMD_DO_CHANGE_SPEED)
+            results[(speed_type, speed)] = ack.result
+        v = ap.vehicle
+        assert results[(7, 1.0)] == d.MAV_RESULT_DENIED, "an unknown speed type"
+        assert all(r == d.MAV_RESULT_ACCEPTED for k, r in results.items() if k != (7, 1.0))
+        assert (v._speed_up, v._speed_down) == pytest.approx((0.4, 0.3))
+        assert v._speed_xy == v.config.speed_xy_mps, "ground speed 0: no change; -2: back to the default"
+        p.mav.param_set_send(1, 1, b"FS_GCS_ENABLE", 5.0, d.MAV_PARAM_TYPE_INT8)
+        echo = p.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "FS_GCS_ENABLE")
+        assert echo.param_value == 5.0 and v.config.gcs_failsafe == 5
+        p.mav.param_set_send(1, 1, b"FS_GCS_ENABLE", 2.5, d.MAV_PARAM_TYPE_INT8)  # no such value: refused
+        echo = p.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "FS_GCS_ENABLE")
+        assert echo.param_value == 5.0 and v.config.gcs_failsafe == 5
+        p.close()

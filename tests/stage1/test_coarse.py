@@ -158,3 +158,18 @@ def test_calibration_flight_refuses_a_bad_fit(tmp_path):
     with pytest.raises(ConfigError, match=r"residual|degenerate"):
         calibrate_in_flight(drone, loc, None, version, camera_source=frame)
     assert not (version / "calibration.json").exists()
+
+
+def test_calibration_room_check_finds_map_points_in_the_way_of_a_move():
+    from rephoto.geometry import Pose
+    from rephoto.stage1.calibrate_flight import blocked_moves
+
+    pose0 = Pose(np.eye(3), np.zeros(3))  # camera at the origin looking along +z, x right, y down
+    scale = 2.0  # map units per metre
+    wall_ahead = np.column_stack([np.linspace(-0.8, 0.8, 20), np.zeros(20), np.full(20, 1.2 * scale)])
+    assert blocked_moves(wall_ahead, pose0, scale, 1.0, 0.5, 3) == {"forward": 20}
+    far = wall_ahead + np.array([0.0, 0.0, 3.0 * scale])
+    assert blocked_moves(far, pose0, scale, 1.0, 0.5, 3) == {}
+    ceiling = np.column_stack([np.linspace(-1, 1, 5), np.full(5, -1.1 * scale), np.zeros(5)])
+    assert blocked_moves(ceiling, pose0, scale, 1.0, 0.5, 3) == {"up": 5}
+    assert blocked_moves(ceiling[:2], pose0, scale, 1.0, 0.5, 3) == {}  # a stray point or two is noise

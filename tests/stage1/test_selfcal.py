@@ -172,3 +172,32 @@ def test_one_camera_per_image_size(survey, tmp_path):
     assert map_camera(version).size == (320, 240)  # most photos
     assert abs(cams[(400, 300)].intrinsics.fx / K_big.fx - 1) < 0.03
     assert Localizer(version).localize(render(site_a(), survey_poses(6, offset=0.3)[2], K_big)).camera_source == "map"
+
+
+def test_principal_point_guard_keeps_it_at_the_centre(survey, tmp_path, caplog):
+    version = build_map(survey[0], tmp_path / "map", make_config(intrinsics=None, max_principal_offset=0.0))
+    cam = map_camera(version)
+    assert cam.params[1:3] == (160.0, 120.0)  # COLMAP's centre, where the import put it: not refined
+    assert "kept at the centre" in caplog.text
+    assert abs(cam.intrinsics.fx / K_TEST.fx - 1) < 0.03
+
+
+def test_register_into_a_selfcal_map_keeps_its_camera(selfcal_map, tmp_path):
+    from rephoto.stage1.mapping import register_images
+
+    root = tmp_path / "map"
+    shutil.copytree(selfcal_map[0], root)
+    before = map_camera(root)
+    new = []
+    for i, pose in enumerate(survey_poses(6, offset=0.5)[1:4]):
+        p = tmp_path / f"new{i}.jpg"
+        cv2.imwrite(str(p), cv2.cvtColor(render(site_a(), pose), cv2.COLOR_RGB2BGR))
+        new.append(p)
+    version = register_images(root, new, make_config(intrinsics=None))
+    assert version.name == "v0002" and map_camera(version) == before
+    rec_cam = next(iter(pycolmap.Reconstruction(str(version / "sparse")).cameras.values()))
+    assert tuple(float(v) for v in rec_cam.params) == before.params
+    small = tmp_path / "small.jpg"
+    cv2.imwrite(str(small), cv2.resize(cv2.imread(str(new[0])), (160, 120)))
+    with pytest.raises(InputFileError, match=r"small\.jpg.*different camera"):
+        register_images(root, [small], make_config(intrinsics=None))

@@ -1,0 +1,231 @@
+"""A real-site patrol, end to end, against a drone that rephoto did not start: ``rephoto bench realsite``.
+
+The simulator only stands in for a drone on the network. Every step is the command a user would run,
+in its own process, and the patrol runs where importing ``rephoto.sim`` raises:
+
+1. a vehicle (``rephoto.sim.serve`` in a separate process) at the map's lighting, reached only through
+   MAVLink and its camera URL;
+2. the target photos as files: simulator snapshots at the targets' viewpoints, one of them from another
+   camera (``other_camera``: another resolution and focal length), as old photos from another drone;
+3. ``rephoto map capture`` flies a waypoint file (shots around the targets and where the drone will
+   hover for its calibration) and saves the stills;
+4. ``rephoto map build --images`` without ``--intrinsics`` (the map self-calibrates);
+5. a new vehicle at the patrol's lighting with the scene changes, and ``rephoto patrol`` on a
+   ``kind: real`` mission: registration, the calibration flown where the drone hovers, every target.
+
+With ``baseline`` it also patrols a ``kind: sim`` mission of the same targets under the same lighting
+and changes (the simulator's own map), and reports the ratio of the mean final E_kpa.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from rephoto.errors import RephotoError
+
+# the patrol runs with the simulator unimportable, as on a machine that only has the real drone
+BLOCK_SIM = "import sys; sys.modules['rephoto.sim'] = None; from rephoto.cli import main; sys.exit(main())"
+
+
+@dataclass(frozen=True)
+class RealSiteConfig:
+    site: str = "indoor"
+    targets: tuple[str, ...] = ("valve_1", "gauge_1", "poster_1")
+    other_camera: str = "valve_1"  # this target's photo comes from another camera
+    other_size: tuple[int, int] = (800, 600)
+    other_hfov_deg: float = 58.0
+    map_lighting: str = "noon"
+    lighting: str = "dusk"
+    changes: tuple[str, ...] = ("damage:wall_east_lower_1:graffiti",)
+    geofence: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-7.0, -3.0, -4.0), (7.0, 3.0, 0.5))
+    shots_preset: str = "tiny"
+    home_yaws_deg: tuple[float, ...] = (-20.0, 0.0, 20.0, 45.0, 70.0, 90.0)
+    speedup: float = 4.0  # the capture flight's simulator clock (the patrol flies in real time)
+    baseline: bool = False
+    timeout_s: float = 1500.0
+    seed: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+QUICK = RealSiteConfig(targets=("valve_1", "gauge_1"))
+
+
+def _run(cmd: list[str], env: dict[str, str], timeout_s: float, what: str) -> str:
+    t0 = time.monotonic()
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout_s)
+    if r.returncode not in (0, 1):
+        tail = (r.stderr or r.stdout).strip().splitlines()[-5:]
+        raise RephotoError(f"{what} exited {r.returncode}: {' | '.join(tail)}")
+    print(f"[realsite] {what}: {time.monotonic() - t0:.0f} s", file=sys.stderr)
+    return r.stdout
+
+
+def _rephoto(*args: str) -> list[str]:
+    return [sys.executable, "-m", "rephoto.cli", *args]
+
+
+def _viewpoint_pose(site: Any, name: str) -> str:
+    vp = site.viewpoints[name]
+    p = vp.position_ned
+    return f"{p[0]},{p[1]},{p[2]},{math.degrees(vp.yaw)},{math.degrees(vp.gimbal_pitch)}"
+
+
+def waypoints(config: RealSiteConfig) -> list[dict[str, float]]:
+    """Shots around the targets (the survey planner's, as a pilot plans a flight from a site plan) and a
+    fan of headings where the drone takes off and will hover for its calibration."""
+    from dataclasses import replace
+
+    from rephoto.sim.sites import get_site
+    from rephoto.stage1.survey import SURVEY_PRESETS, plan_waypoints
+
+    site = get_site(config.site)
+    cfg = replace(SURVEY_PRESETS[config.shots_preset], viewpoints=config.targets, max_viewpoints=None)
+    home = [float(x) for x in site.home_ned]
+    out = [{"x": home[0] + dx, "y": home[1] + dy, "z": -1.5 + dz, "yaw_deg": yaw, "pitch_deg": 0.0}
+           for yaw in config.home_yaws_deg for dx, dy, dz in ((0, 0, 0), (0, 0.8, -0.8))]
+    for w in plan_waypoints(site, cfg, None):
+        out.append({"x": w.position_ned[0], "y": w.position_ned[1], "z": w.position_ned[2],
+                    "yaw_deg": math.degrees(w.yaw), "pitch_deg": math.degrees(w.gimbal_pitch)})
+    return out
+
+
+def _mission(config: RealSiteConfig, name: str, site: dict[str, Any], targets: list[dict[str, Any]],
+             link: dict[str, Any] | None = None, sim: dict[str, Any] | None = None) -> dict[str, Any]:
+    lo, hi = config.geofence
+    m: dict[str, Any] = {"schema_version": 1, "name": name, "site": site, "targets": targets,
+                         "safety": {"geofence": {"min_ned": list(lo), "max_ned": list(hi)}, "max_speed_m_s": 1.0,
+                                    "max_altitude_m": 4.5, "link_loss_action": "LAND"}}
+    if link is not None:
+        m["link"] = link
+    if sim is not None:
+        m["sim"] = sim
+    return m
+
+
+def _write(path: Path, obj: Any) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(obj, sort_keys=False))
+    return path
+
+
+def _serve(config: RealSiteConfig, lighting: str, changes: tuple[str, ...], speedup: float = 1.0) -> Any:
+    from rephoto.sim.serve import ServeConfig, vehicle_process
+
+    return vehicle_process(ServeConfig(site=config.site, lighting=lighting, changes=changes, truth=False,
+                                       mavlink="udpin:127.0.0.1:0", speedup=speedup, seed=config.seed + 5),
+                           timeout_s=120.0)
+
+
+def _link(info: Any) -> dict[str, Any]:
+    return {"mavlink": info.connect, "camera": info.camera, "timeout_s": 30.0}
+
+
+def _target_photos(config: RealSiteConfig, work: Path, env: dict[str, str]) -> dict[str, Path]:
+    from rephoto.sim.sites import get_site
+
+    site = get_site(config.site)
+    photos = {}
+    for name in config.targets:
+        out = work / "targets" / f"{name}.png"
+        size = ["--width", str(config.other_size[0]), "--height", str(config.other_size[1]), "--hfov-deg",
+                str(config.other_hfov_deg)] if name == config.other_camera else []
+        _run(_rephoto("sim", "snapshot", "--site", config.site, "--lighting", config.map_lighting, "--pose",
+                      _viewpoint_pose(site, name), "--out", str(out), "--seed", str(config.seed + 11), *size),
+             env, 120, f"target photo {name}")
+        photos[name] = out
+    return photos
+
+
+def _patrol_rows(stdout: str) -> dict[str, dict[str, Any]]:
+    """target -> {status, e_kpa_final} from ``rephoto patrol``'s summary lines."""
+    rows = {}
+    for line in stdout.splitlines():
+        parts = line.split()
+        if len(parts) >= 7 and parts[0].endswith(":") and "final" in parts:
+            final = parts[parts.index("final") + 1]
+            rows[parts[0][:-1]] = {"status": parts[1], "e_kpa_final": None if final == "None" else float(final)}
+    return rows
+
+
+def run_real_site(config: RealSiteConfig, work: Path) -> dict[str, Any]:
+    """Steps 1–5 of the module doc; returns the patrol's rows and the timings."""
+    env = {**os.environ, "REPHOTO_DATA": str(work / "data"), "REPHOTO_REPORTS": str(work / "reports")}
+    timings: dict[str, float] = {}
+    t0 = time.monotonic()
+    photos = _target_photos(config, work, env)
+    targets = [{"id": n, "photo": str(p)} for n, p in photos.items()]
+    site = {"kind": "real", "name": f"{config.site}-real", "map_dir": str(work / "map")}
+    _write(work / "waypoints.yaml", {"waypoints": waypoints(config)})
+    with _serve(config, config.map_lighting, (), config.speedup) as (_p, info):
+        m = _write(work / "capture.yaml", _mission(config, "capture", site, targets, _link(info)))
+        _run(_rephoto("map", "capture", "--mission", str(m), "--waypoints", str(work / "waypoints.yaml"),
+                      "--out", str(work / "photos")), env, config.timeout_s, "map capture")
+    timings["capture_s"] = time.monotonic() - t0
+    _run(_rephoto("map", "build", "--images", str(work / "photos" / "images"), "--out", str(work / "map")), env,
+         config.timeout_s, "map build (no intrinsics)")
+    timings["map_build_s"] = time.monotonic() - t0 - timings["capture_s"]
+    with _serve(config, config.lighting, config.changes) as (_p, info):
+        m = _write(work / "patrol.yaml", _mission(config, "real-patrol", site, targets, _link(info)))
+        out = _run([sys.executable, "-c", BLOCK_SIM, "patrol", "--mission", str(m)], env, config.timeout_s,
+                   "patrol (rephoto.sim unimportable)")
+    timings["patrol_s"] = time.monotonic() - t0 - timings["capture_s"] - timings["map_build_s"]
+    return {"rows": _patrol_rows(out), "timings_s": timings, "stdout": out,
+            "report": str(next((work / "reports").rglob("report.html"), ""))}
+
+
+def run_sim_site(config: RealSiteConfig, work: Path) -> dict[str, Any]:
+    """The same targets patrolled as a ``kind: sim`` mission (the simulator's own map and transit)."""
+    env = {**os.environ, "REPHOTO_DATA": str(work / "sim-data"), "REPHOTO_REPORTS": str(work / "sim-reports")}
+    sim = {"target_lighting": config.map_lighting, "lighting": config.lighting, "changes": list(config.changes)}
+    targets = [{"id": n, "viewpoint": n} for n in config.targets]
+    m = _write(work / "sim-patrol.yaml", _mission(config, "sim-patrol", {"kind": "sim", "name": config.site},
+                                                  targets, sim=sim))
+    t0 = time.monotonic()
+    out = _run(_rephoto("patrol", "--mission", str(m)), env, config.timeout_s, "simulator-site patrol")
+    return {"rows": _patrol_rows(out), "timings_s": {"total_s": time.monotonic() - t0}}
+
+
+def _mean_final(rows: dict[str, dict[str, Any]]) -> float:
+    vals = [r["e_kpa_final"] for r in rows.values() if r["e_kpa_final"] is not None]
+    return sum(vals) / len(vals) if vals else math.nan
+
+
+def main(config: RealSiteConfig, out_dir: Path) -> dict[str, Any]:
+    """Run the bench; write ``realsite.json`` and ``realsite.md`` into ``out_dir``."""
+    from rephoto.bench.common import markdown_table
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    result: dict[str, Any] = {"config": asdict(config), "real": run_real_site(config, out_dir / "work")}
+    if config.baseline:
+        result["sim"] = run_sim_site(config, out_dir / "work")
+    theta = 5.0  # indoor θ
+    rows = []
+    for tid in config.targets:
+        r = result["real"]["rows"].get(tid, {"status": "missing", "e_kpa_final": None})
+        s = result.get("sim", {}).get("rows", {}).get(tid, {})
+        rows.append({"target": tid, "camera": "other" if tid == config.other_camera else "drone's",
+                     "real status": r["status"], "real E_kpa": r["e_kpa_final"], "under θ": (
+                         r["e_kpa_final"] is not None and r["e_kpa_final"] < theta),
+                     "sim E_kpa": s.get("e_kpa_final")})
+    result["mean_final_real"] = _mean_final(result["real"]["rows"])
+    if "sim" in result:
+        result["mean_final_sim"] = _mean_final(result["sim"]["rows"])
+        result["ratio_real_to_sim"] = result["mean_final_real"] / result["mean_final_sim"]
+    result["table"] = rows
+    (out_dir / "realsite.json").write_text(json.dumps(result, indent=2, default=str))
+    (out_dir / "realsite.md").write_text(markdown_table(rows) + "\n")
+    return result
+
+
+__all__ = ["QUICK", "RealSiteConfig", "main", "run_real_site", "run_sim_site", "waypoints"]
