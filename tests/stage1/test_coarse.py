@@ -170,6 +170,6 @@ def test_calibration_room_check_finds_map_points_in_the_way_of_a_move():
     assert blocked_moves(wall_ahead, pose0, scale, 1.0, 0.5, 3) == {"forward": 20}
     far = wall_ahead + np.array([0.0, 0.0, 3.0 * scale])
     assert blocked_moves(far, pose0, scale, 1.0, 0.5, 3) == {}
-    ceiling = np.column_stack([np.linspace(-1, 1, 5), np.full(5, -1.1 * scale), np.zeros(5)])
+    ceiling = np.column_stack([np.linspace(-0.5, 0.5, 5), np.full(5, -1.1 * scale), np.zeros(5)])
     assert blocked_moves(ceiling, pose0, scale, 1.0, 0.5, 3) == {"up": 5}
     assert blocked_moves(ceiling[:2], pose0, scale, 1.0, 0.5, 3) == {}  # a stray point or two is noise
