@@ -18,8 +18,14 @@ passed, so a failed build never replaces the last good map.
 The map is stale when there is none, when its inputs (site, lighting of the target photos, survey,
 features, the targets' viewpoints) changed, when it is older than ``map_policy.max_age_h`` or when
 the last patrol localized fewer than ``map_policy.min_localized_ratio`` of the targets. New or changed
-target photos alone are registered into the current version (no rebuild). Real sites use the map
-folder of the mission (``rephoto map build``) and fly the calibration over the mission's link.
+target photos alone are registered into the current version (no rebuild).
+
+The site is reached only through its World (``rephoto.world``): the target photos, the site plan
+(simulator: survey, calibration spot and transit are planned on it), and the vehicle for the survey
+and the calibration flight. Real sites use the mission's map folder (``rephoto map build``, whole,
+known or self-calibrated camera), register the target photos of any camera into it, and fly the
+calibration where the drone hovers, behind the mission's limits, when it is missing or stale by
+``map_policy`` (its age, or the last patrol's localized ratio).
 """
 
 from __future__ import annotations
@@ -252,13 +258,8 @@ def record_health(mission: Mission, version: Path, localized_ratio: float, root:
 
 def load_site_map(mission: Mission, root: str | Path | None = None) -> SiteMap:
     """The current map of the mission, with every target registered (InputFileError otherwise)."""
-    from rephoto.stage1.mapping import load_config_intrinsics
-
     version = mapstore.resolve(map_root(mission, root))
-    manifest = mapstore.read_manifest(version)
-    K = load_config_intrinsics(manifest)
-    if K is None:
-        raise InputFileError(f"{version}: the map has no fixed camera intrinsics (build it with known intrinsics)")
+    K = _intrinsics_of(version)
     calib = load_calibration(version)
     tpath = version / TARGETS_FILE
     known = _read_json(tpath) if tpath.is_file() else {}
@@ -421,7 +422,6 @@ def _calibration_flight(mission: Mission, request: VehicleRequest, localizer: An
 
 def _build_sim(mission: Mission, root: Path | None, config: SiteMapConfig, photos: dict[str, Path]) -> Path:
     """Survey, SfM, target registration and calibration flight into a candidate; adopt it when all pass."""
-    from rephoto.stage1.localize import LOCALIZE_PRESETS, Localizer
     from rephoto.stage1.mapping import MapConfig, QualityGate, build_map
     from rephoto.stage1.survey import read_camera_json, survey
 
@@ -444,7 +444,7 @@ def _build_sim(mission: Mission, root: Path | None, config: SiteMapConfig, photo
         version = build_map(out / "images", work / "candidate",
                             MapConfig(intrinsics=K, features=config.features, gate=gate, seed=config.seed))
         t_sfm = time.monotonic() - t0 - t_survey
-        loc = Localizer(version, LOCALIZE_PRESETS[config.localize_preset])
+        loc = _localizer_for(version, config)
         n_ok, failed = _register_targets(version, photos, loc, K, mission.map_policy.min_localized_ratio)
         spot = _calibration_spot(plan, viewpoints, config)
         request = VehicleRequest("calibration", timeout_s=config.vehicle_timeout_s,
@@ -499,19 +499,17 @@ def update_map(mission: Mission, root: str | Path | None = None, config: SiteMap
 
 
 def _intrinsics_of(version: Path) -> Intrinsics:
-    """The map camera's pinhole intrinsics (fixed at build time, or self-calibrated)."""
-    from rephoto.stage1.mapping import load_config_intrinsics
+    """The map camera's pinhole intrinsics (known at build time, or self-calibrated)."""
+    from rephoto.stage1.mapping import map_camera
 
-    K = load_config_intrinsics(mapstore.read_manifest(version))
-    if K is None:
-        raise InputFileError(f"{version}: the map has no fixed camera intrinsics")
-    return K
+    return map_camera(version).intrinsics
 
 
 def _localizer_for(version: Path, config: SiteMapConfig) -> Any:
+    """The localizer that registers target photos: a photo from another camera gets its focal estimated."""
     from rephoto.stage1.localize import LOCALIZE_PRESETS, Localizer
 
-    return Localizer(version, LOCALIZE_PRESETS[config.localize_preset])
+    return Localizer(version, replace(LOCALIZE_PRESETS[config.localize_preset], other_camera="estimate"))
 
 
 def make_localizer(version: Path, preset: str = "fast") -> Any:

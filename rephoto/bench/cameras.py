@@ -1,35 +1,43 @@
 """`rephoto bench cameras`: align a target photo against a live view from another camera.
 
-Old inspection targets often come from another drone or zoom (the paper's Fig. 8). This benchmark
-takes real neighbouring pairs with ground-truth poses (Strecha fountain-P11, Herz-Jesus-P8,
-entry-P10; the target at ``long_side`` px) and resamples the current photo to another camera:
+Old inspection targets often come from another drone or zoom (the paper's Fig. 8). Two suites, each
+with a target photo at ``long_side`` px and the current photo resampled to another camera:
 
-- ``same``: the current photo at the target's size (the reference row of each method);
-- ``scale0.5`` … ``scale1.5``: resized from the full-resolution photo to 0.5×, 0.75×, 1.25×, 1.5× the
-  target's size (another resolution / focal length in pixels);
+- ``strecha``: real neighbouring pairs with ground-truth poses (fountain-P11, Herz-Jesus-P8,
+  entry-P10), scored by the Sampson error of each key flow under the true F (as ``bench align``'s
+  strecha suite). Sampson error is 1D: it does not see an error along the epipolar line;
+- ``warped``: real photos against a copy bent by a known smooth warp (affine + thin-plate, so no
+  homography explains it; ``BENT_VIEW_CHANGE``), scored by the 2D distance of each key flow's
+  current end from the exact flow's (``bench align.keyflow_errors``).
+
+Variants of the current photo:
+
+- ``same``: at the target's size (the reference row of each method);
+- ``scale0.5`` … ``scale1.5``: resized (from the full-resolution photo, for strecha) to 0.5×, 0.75×,
+  1.25×, 1.5× the target's size (another resolution / focal length in pixels);
 - ``crop4:3``: the middle 4:3 of the 3:2 photo (another aspect ratio, principal point moved);
 - ``exif_rot90``: stored rotated 90° with an EXIF Orientation tag (6), which the reader must undo.
 
 Every variant is written as a JPEG (quality ``jpeg_quality``, the ``same`` one too) and read back
-through ``rephoto.imageio.read_image_rgb``. Each is aligned (``stage2.align.align_images``) with the
-grid from both intrinsics (``regrid=intrinsics``) and, where the sizes differ, estimated from SIFT
-matches (``regrid=matches``); ``same`` and ``exif_rot90`` need no regrid (``regrid=same``). On a
-resampled grid the key flow ends where Lucas–Kanade tracks each target keypoint into the warped
-current photo (``RegridConfig.track_ends``), not at a current keypoint; the row ``same, tracked ends``
-scores the same-size pair with that end rule too, for a like-for-like reference (``ratio`` is still
-to the plain ``same`` row: what the pipeline does at the same size).
+through ``rephoto.imageio.read_image_rgb``, then aligned (``stage2.align.align_images``):
 
-Scores, per variant × regrid × method: ``aligned`` the fraction of pairs that ``align`` reports
-aligned (a failure adds no key flow), ``kf_count`` the median key flows per pair,
-``sampson_median_px`` the median Sampson error of the key flow under the ground-truth F, with the
-current ends mapped back into the ``same`` photo's pixels (so every variant is scored in the same
-units, as ``bench align``'s strecha suite scores), ``ratio`` that median over the ``same`` row's of the
-same method in this run, ``sampson_own_px`` the median Sampson error with the current ends in the
-variant's own pixels (F from its own K: at 0.5× a pixel spans twice the scene, so an error that
-doubles in ``sampson_median_px`` but holds here is the resolution's, not the regrid's), ``e_kpa_px``
-the median E_kpa (on the target grid: with intrinsics it should match ``same``'s, the views' real
-misalignment; with matches it is smaller, the fit absorbing part of it), ``grid`` how the regrids
-were estimated, and ``seconds`` the median ``align_images`` time.
+- ``regrid=same``: ``same`` and ``exif_rot90``: no regrid (the paper's path, no resampling);
+- ``regrid=intrinsics``: both cameras' K given (warped: the exact resampling as K). E_kpa is
+  measured on the K_t K_c⁻¹ grid; the flow runs on the current view pre-aligned by a homography /
+  similarity fitted to SIFT matches, key-flow ends tracked by LK (what ``align`` does for two cameras);
+- ``regrid=matches``: no intrinsics: the fitted grid is also the measuring grid. For ``same`` this
+  row forces the fit on the same-size pair (``RegridConfig.estimate_same_size``), which ``align``
+  does not do by default: it shows what the pre-alignment alone is worth.
+
+Scores, per suite × variant × regrid × method: ``aligned`` the fraction of pairs that ``align``
+reports aligned (a failure adds no key flow), ``kf_count`` the median key flows per pair,
+``error_px`` the suite's median key-flow error with the current ends mapped back into the ``same``
+photo's pixels (so every variant is scored in the same units), ``ratio`` that over the ``same`` /
+``same`` row's of the method in this run, ``sampson_own_px`` (strecha) the median Sampson error with
+the current ends in the variant's own pixels (F from its own K: at 0.5× a pixel spans twice the
+scene), ``e_kpa_px`` the median E_kpa (with intrinsics it should match ``same``'s, the views' real
+misalignment; with matches it is smaller, the fit absorbing part of it), ``grid`` the grids the flow
+ran on, and ``seconds`` the median ``align_images`` time.
 Targets from the issue: every variant aligned on every pair, ratio ≤ ``TARGET_RATIO``.
 """
 
@@ -40,7 +48,7 @@ import math
 import tempfile
 import time
 from collections import Counter, defaultdict
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -50,14 +58,15 @@ import numpy as np
 from PIL import Image
 
 from rephoto import geometry
-from rephoto.bench.align import REAL_DIR, _make, _resize_long, _Tally
+from rephoto.bench.align import REAL_DIR, SMALL_VIEW_CHANGE, _make, _resize_long, _Tally, real_photo_paths
 from rephoto.bench.common import markdown_table, write_results
 from rephoto.errors import ConfigError
 from rephoto.imageio import read_image_rgb
 from rephoto.stage2.align import KeyFlowResult, TargetFeatureCache, align_images
 from rephoto.stage2.kadfp.data import strecha_pairs
+from rephoto.stage2.kadfp.warps import dense_flows, random_warp, warp_image
 from rephoto.stage2.methods import AlignmentFailed, FlowMethod
-from rephoto.stage2.refine import KeypointRefineConfig
+from rephoto.stage2.regrid import RegridConfig
 
 log = logging.getLogger(__name__)
 
@@ -67,10 +76,12 @@ SCALES = (0.5, 0.75, 1.25, 1.5)
 VARIANTS = ("same", *(f"scale{s:g}" for s in SCALES), "crop4:3", "exif_rot90")
 SAME_GRID = ("same", "exif_rot90")  # variants at the target's size and camera: no regrid
 DEFAULT_METHODS = ("kadfp", "dis")  # ``rephoto align``'s default, and DIS
-COLUMNS = ("variant", "regrid", "method", "current_size", "pairs", "aligned", "kf_count", "sampson_median_px",
+COLUMNS = ("suite", "variant", "regrid", "method", "current_size", "pairs", "aligned", "kf_count", "error_px",
            "ratio", "sampson_own_px", "e_kpa_px", "grid", "seconds", "note")
+SUITES = {"strecha": "sampson_median_px", "warped": "kf_median_px"}  # suite -> its error_px
+# A bending view change (always a thin-plate part), so no homography explains it
+BENT_VIEW_CHANGE = replace(SMALL_VIEW_CHANGE, p_tps=1.0, tps_jitter=0.03)
 TARGET_RATIO = 1.2
-TRACKED = "same, tracked ends"  # the same-size pair with the key-flow ends a resampled grid uses
 EXIF_ROTATE_CW = 6  # EXIF Orientation: "rotate 90° clockwise to display"
 
 
@@ -79,8 +90,10 @@ class CamerasBenchConfig:
     scenes: tuple[str, ...] = SCENES
     pairs_per_scene: int = 4  # neighbouring pairs per scene
     long_side: int = 640  # the target photo's (and the ``same`` current photo's) long side, px
+    warped_photos: int = 6  # real photos against a bent copy (exact flow; 0: skip the suite)
     methods: tuple[str, ...] = DEFAULT_METHODS
     jpeg_quality: int = 95
+    seed: int = 0
 
     def __post_init__(self) -> None:
         if self.pairs_per_scene < 1 or self.long_side < 64:
@@ -88,8 +101,9 @@ class CamerasBenchConfig:
 
 
 BENCH_PRESETS: dict[str, CamerasBenchConfig] = {
-    "full": CamerasBenchConfig(),  # about 4 minutes on 2 shared CPU cores
-    "quick": CamerasBenchConfig(scenes=("fountain-P11",), pairs_per_scene=1, long_side=480),  # < 1 minute
+    "full": CamerasBenchConfig(),  # about 6 minutes on 2 shared CPU cores
+    # under a minute: one Strecha pair and one warped photo at 480 px
+    "quick": CamerasBenchConfig(scenes=("fountain-P11",), pairs_per_scene=1, warped_photos=1, long_side=480),
 }
 
 
@@ -167,72 +181,85 @@ class _Cell:
     sizes: set = field(default_factory=set)
 
 
+@dataclass(frozen=True)
+class Case:
+    """One target photo and the variants of its current photo; scored by ``poses`` (strecha: the
+    true F) or by ``gt`` (warped: the exact flow H×W×2 into the ``same`` photo, and its valid mask)."""
+
+    suite: str
+    target: np.ndarray
+    K_target: geometry.Intrinsics
+    variants: list[Variant]
+    poses: tuple[geometry.Pose, geometry.Pose] | None = None
+    gt: tuple[np.ndarray, np.ndarray] | None = None
+
+
 def _align_one(method: FlowMethod, target: np.ndarray, cache: TargetFeatureCache, v: Variant,
                mode: str, K_target: geometry.Intrinsics) -> tuple[KeyFlowResult | None, float, str]:
-    """(result, or None when not aligned; seconds; the regrid used or the failure)."""
+    """(result, or None when not aligned; seconds; the grid the flow ran on, or "failed")."""
     t0 = time.perf_counter()
     Ks = {"K_target": K_target, "K_current": v.K} if mode == "intrinsics" else {}
-    # the reference for the tracked ends a resampled grid uses (``RegridConfig.track_ends``), at the same size
-    cfg = replace(method.keyflow, endpoint="flow", refine=method.keyflow.refine or KeypointRefineConfig()) \
-        if mode == TRACKED else None
+    rcfg = RegridConfig(estimate_same_size=True) if mode == "matches" else None  # the same-size pair too
     try:
-        res = align_images(target, v.image, method, cfg, target_features=cache(target), **Ks)
+        res = align_images(target, v.image, method, target_features=cache(target), regrid_cfg=rcfg, **Ks)
     except AlignmentFailed as e:
         log.info("%s on %s: not aligned (%s)", method.name, v.name, e)
         return None, time.perf_counter() - t0, "failed"
-    grid = res.regrid.source if res.regrid is not None else "same"
     if not res.aligned:
         log.info("%s on %s: not aligned (%s)", method.name, v.name, res.reason)
         return None, res.seconds, "failed"
-    return res, res.seconds, grid
+    return res, res.seconds, res.flow_grid.source if res.flow_grid is not None else "same"
 
 
 def _modes(variant: str) -> tuple[str, ...]:
     if variant == "same":
-        return ("same", TRACKED)
+        return ("same", "matches")
     return ("same",) if variant in SAME_GRID else ("intrinsics", "matches")
 
 
-def _score_pair(cells: dict, methods: dict[str, FlowMethod], target: np.ndarray, K_t: geometry.Intrinsics,
-                variants: Sequence[Variant], poses: tuple[geometry.Pose, geometry.Pose]) -> None:
-    F = geometry.fundamental_from_poses(K_t, poses[0], variants[0].K, poses[1])  # in the same photo's pixels
+def _score_case(cells: dict, methods: dict[str, FlowMethod], case: Case) -> None:
+    p = case.poses
+    F = None if p is None else geometry.fundamental_from_poses(case.K_target, p[0], case.variants[0].K, p[1])
+    gt, valid = case.gt or (None, None)
     for name, m in methods.items():
         cache = TargetFeatureCache(m.keyflow)
-        for v in variants:
+        for v in case.variants:
             for mode in _modes(v.name):
-                res, secs, grid = _align_one(m, target, cache, v, mode, K_t)
-                cell = cells[(v.name, mode, name)]
-                cell.tally.add((None if res is None else _to_same_pixels(res, v.A), secs), F=F)
+                res, secs, grid = _align_one(m, case.target, cache, v, mode, case.K_target)
+                cell = cells[(case.suite, v.name, mode, name)]
+                cell.tally.add((None if res is None else _to_same_pixels(res, v.A), secs), gt, valid, F)
                 cell.grids[grid] += 1
                 cell.sizes.add(f"{v.image.shape[1]}×{v.image.shape[0]}")
                 if res is not None and res.n_keyflow:
                     cell.e_kpa.append(res.e_kpa)
-                    F_own = geometry.fundamental_from_poses(K_t, poses[0], v.K, poses[1])
-                    cell.own.append(geometry.sampson_error(F_own, res.keyflow[:, :2], res.keyflow[:, 2:4]))
+                    if p is not None:
+                        F_own = geometry.fundamental_from_poses(case.K_target, p[0], v.K, p[1])
+                        cell.own.append(geometry.sampson_error(F_own, res.keyflow[:, :2], res.keyflow[:, 2:4]))
 
 
 def _rows(cells: dict, methods: Sequence[str]) -> list[dict[str, Any]]:
     rows = []
-    for name in methods:
-        ref = math.nan
-        for v in VARIANTS:
-            for mode in _modes(v):
-                c = cells.get((v, mode, name))
-                if c is None:
-                    continue
-                t = c.tally.row("strecha", v, name)
-                med = t["sampson_median_px"]
-                ref = med if (v, mode) == ("same", "same") else ref
-                rows.append({
-                    "variant": v, "regrid": mode, "method": name, "current_size": ",".join(sorted(c.sizes)),
-                    "pairs": t["pairs"], "aligned": 1.0 - t["failed"] / max(t["pairs"], 1),
-                    "kf_count": t["kf_count"], "sampson_median_px": med,
-                    "ratio": med / ref if ref > 0 else math.nan,
-                    "sampson_own_px": float(np.median(np.concatenate(c.own))) if c.own else math.nan,
-                    "e_kpa_px": float(np.median(c.e_kpa)) if c.e_kpa else math.nan,
-                    "grid": " ".join(f"{k}×{n}" for k, n in sorted(c.grids.items())),
-                    "seconds": t["seconds"], "note": "",
-                })
+    for suite, metric in SUITES.items():
+        for name in methods:
+            ref = math.nan
+            for v in VARIANTS:
+                for mode in _modes(v):
+                    c = cells.get((suite, v, mode, name))
+                    if c is None:
+                        continue
+                    t = c.tally.row(suite, v, name)
+                    err = t[metric]
+                    ref = err if (v, mode) == ("same", "same") else ref
+                    rows.append({
+                        "suite": suite, "variant": v, "regrid": mode, "method": name,
+                        "current_size": ",".join(sorted(c.sizes)), "pairs": t["pairs"],
+                        "aligned": 1.0 - t["failed"] / max(t["pairs"], 1), "kf_count": t["kf_count"],
+                        "error_px": err, "ratio": err / ref if ref > 0 else math.nan,
+                        "sampson_own_px": float(np.median(np.concatenate(c.own))) if c.own else math.nan,
+                        "e_kpa_px": float(np.median(c.e_kpa)) if c.e_kpa else math.nan,
+                        "grid": " ".join(f"{k}×{n}" for k, n in sorted(c.grids.items())),
+                        "seconds": t["seconds"], "note": "",
+                    })
     return rows
 
 
@@ -240,20 +267,57 @@ def check_targets(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per method: align succeeds on every variant and pair; the worst key-flow error ratio to the
     same-size pair ≤ ``TARGET_RATIO`` (over the variants other than ``same``)."""
     out = []
-    for m in dict.fromkeys(r["method"] for r in rows if not r["note"]):
-        mine = [r for r in rows if r["method"] == m and not r["note"]]
+    for suite, m in dict.fromkeys((r["suite"], r["method"]) for r in rows if not r["note"]):
+        mine = [r for r in rows if (r["suite"], r["method"]) == (suite, m) and not r["note"]]
         worst_ok = min(mine, key=lambda r: r["aligned"])
-        out.append({"target": "align succeeds on every variant and pair", "method": m,
+        out.append({"target": f"{suite}: align succeeds on every variant and pair", "method": m,
                     "value": f"lowest {worst_ok['aligned']:.3g} ({worst_ok['variant']}, {worst_ok['regrid']})",
                     "met": all(r["aligned"] == 1.0 for r in mine)})
-        ratios = [r for r in mine if r["variant"] != "same"]  # the tracked-ends reference is no variant
+        ratios = [r for r in mine if r["variant"] != "same"]
         worst = max(ratios, key=lambda r: -1 if math.isnan(r["ratio"]) else r["ratio"]) if ratios else None
         nan = any(math.isnan(r["ratio"]) for r in ratios)
-        out.append({"target": f"key-flow Sampson median <= {TARGET_RATIO}× the same-size pair's", "method": m,
+        what = "Sampson" if SUITES[suite] == "sampson_median_px" else "2D"
+        out.append({"target": f"{suite}: key-flow {what} error median <= {TARGET_RATIO}× the same-size pair's",
+                    "method": m,
                     "value": "-" if worst is None else f"worst {worst['ratio']:.3g} ({worst['variant']}, "
                     f"{worst['regrid']})", "met": None if worst is None else (not nan and all(
                         r["ratio"] <= TARGET_RATIO for r in ratios))})
     return out
+
+
+def _strecha_cases(strecha: Path, cfg: CamerasBenchConfig, tmp: Path) -> Iterator[Case]:
+    for scene in cfg.scenes:
+        if not (strecha / scene / "gt_cameras").is_dir():
+            continue
+        for i, pair in enumerate(strecha_pairs(strecha / scene, max_gap=1)[: cfg.pairs_per_scene]):
+            log.info("bench cameras: %s pair %d (%s, %s)", scene, i, Path(pair.img_a).name, Path(pair.img_b).name)
+            full_a = read_image_rgb(pair.img_a)
+            target = _resize_long(full_a, cfg.long_side)
+            K_t = pair.K_a.scaled(target.shape[1] / full_a.shape[1], target.shape[0] / full_a.shape[0])
+            work = tmp / f"{scene}_{i}"
+            work.mkdir()
+            variants = make_variants(read_image_rgb(pair.img_b), pair.K_b, cfg.long_side, cfg.jpeg_quality, work)
+            yield Case("strecha", target, K_t, variants, poses=(pair.pose_a, pair.pose_b))
+
+
+def _warped_cases(strecha: Path, cfg: CamerasBenchConfig, tmp: Path) -> Iterator[Case]:
+    """Real photos against a copy bent by a known smooth warp (exact flow): the 2D check."""
+    for i, p in enumerate(real_photo_paths(strecha.parent, cfg.warped_photos)):
+        img = _resize_long(read_image_rgb(p), cfg.long_side)
+        h, w = img.shape[:2]
+        T = random_warp(np.random.default_rng([cfg.seed, 15, i]), h, w, BENT_VIEW_CHANGE)
+        current, _ = warp_image(img, T, (h, w))
+        gt, valid, _, _ = dense_flows(T, (h, w), (h, w))
+        K = geometry.Intrinsics(1.0, 1.0, 0.0, 0.0, w, h)  # both in the target's pixels: K_c = A
+        work = tmp / f"warped_{i}"
+        work.mkdir()
+        yield Case("warped", img, K, make_variants(current, K, cfg.long_side, cfg.jpeg_quality, work), gt=(gt, valid))
+
+
+def _cases(strecha: Path, cfg: CamerasBenchConfig, tmp: Path) -> Iterator[Case]:
+    if strecha.is_dir():
+        yield from _strecha_cases(strecha, cfg, tmp)
+        yield from _warped_cases(strecha, cfg, tmp)
 
 
 def run(out_dir: str | Path, *, quick: bool = False, config: CamerasBenchConfig | None = None,
@@ -270,37 +334,29 @@ def run(out_dir: str | Path, *, quick: bool = False, config: CamerasBenchConfig 
     for n in cfg.methods:
         m = _make(n, {})
         if isinstance(m, str):
-            rows.append({"variant": "-", "regrid": "-", "method": n, "pairs": 0, "note": m})
+            rows.append({"suite": "-", "variant": "-", "regrid": "-", "method": n, "pairs": 0, "note": m})
         else:
             methods[n] = m
-    cells: dict[tuple[str, str, str], _Cell] = defaultdict(_Cell)
-    n_pairs = 0
+    cells: dict[tuple[str, str, str, str], _Cell] = defaultdict(_Cell)
+    counts: Counter = Counter()
     if not strecha.is_dir():
-        rows.append({"variant": "-", "regrid": "-", "method": "-", "pairs": 0,
+        rows.append({"suite": "-", "variant": "-", "regrid": "-", "method": "-", "pairs": 0,
                      "note": f"skipped: no Strecha photos at {strecha}"})
     with tempfile.TemporaryDirectory(prefix="rephoto-cameras-") as tmp:
-        for scene in cfg.scenes:
-            if not (strecha / scene / "gt_cameras").is_dir():
-                continue
-            for i, pair in enumerate(strecha_pairs(strecha / scene, max_gap=1)[: cfg.pairs_per_scene]):
-                n_pairs += 1
-                log.info("bench cameras: %s pair %d (%s, %s)", scene, i, Path(pair.img_a).name, Path(pair.img_b).name)
-                full_a = read_image_rgb(pair.img_a)
-                target = _resize_long(full_a, cfg.long_side)
-                K_t = pair.K_a.scaled(target.shape[1] / full_a.shape[1], target.shape[0] / full_a.shape[0])
-                work = Path(tmp) / f"{scene}_{i}"
-                work.mkdir()
-                variants = make_variants(read_image_rgb(pair.img_b), pair.K_b, cfg.long_side, cfg.jpeg_quality, work)
-                _score_pair(cells, methods, target, K_t, variants, (pair.pose_a, pair.pose_b))
+        for case in _cases(strecha, cfg, Path(tmp)):
+            counts[case.suite] += 1
+            _score_case(cells, methods, case)
     rows = _rows(cells, list(methods)) + rows
     targets = check_targets(rows)
     command = COMMAND + (" --quick" if quick else "")
-    extra = {"targets": targets, "seconds_total": round(time.perf_counter() - t_start, 1), "pairs": n_pairs,
+    extra = {"targets": targets, "seconds_total": round(time.perf_counter() - t_start, 1), "pairs": dict(counts),
              "config": {"scenes": list(cfg.scenes), "pairs_per_scene": cfg.pairs_per_scene,
-                        "long_side": cfg.long_side, "methods": list(cfg.methods), "jpeg_quality": cfg.jpeg_quality}}
+                        "warped_photos": cfg.warped_photos, "long_side": cfg.long_side, "methods": list(cfg.methods),
+                        "jpeg_quality": cfg.jpeg_quality}}
     _, md = write_results("cameras", command, rows, Path(out_dir), columns=COLUMNS, extra=extra)
     with md.open("a") as f:
-        f.write(f"\n{n_pairs} pairs, {extra['seconds_total']:.0f} s.\n\n#### Targets\n\n"
+        pairs = ", ".join(f"{n} {k} pairs" for k, n in counts.items()) or "no pairs"
+        f.write(f"\n{pairs}, {extra['seconds_total']:.0f} s.\n\n#### Targets\n\n"
                 + markdown_table(targets, ("target", "method", "value", "met")))
     log.info("bench cameras done in %.0f s: %s", extra["seconds_total"], md)
     return rows

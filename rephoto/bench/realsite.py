@@ -166,13 +166,15 @@ def run_real_site(config: RealSiteConfig, work: Path) -> dict[str, Any]:
     targets = [{"id": n, "photo": str(p)} for n, p in photos.items()]
     site = {"kind": "real", "name": f"{config.site}-real", "map_dir": str(work / "map")}
     _write(work / "waypoints.yaml", {"waypoints": waypoints(config)})
-    with _serve(config, config.map_lighting, (), config.speedup) as (_p, info):
-        m = _write(work / "capture.yaml", _mission(config, "capture", site, targets, _link(info)))
-        _run(_rephoto("map", "capture", "--mission", str(m), "--waypoints", str(work / "waypoints.yaml"),
-                      "--out", str(work / "photos")), env, config.timeout_s, "map capture")
+    if not (work / "photos" / "capture.json").is_file():  # a finished step is kept: the bench resumes
+        with _serve(config, config.map_lighting, (), config.speedup) as (_p, info):
+            m = _write(work / "capture.yaml", _mission(config, "capture", site, targets, _link(info)))
+            _run(_rephoto("map", "capture", "--mission", str(m), "--waypoints", str(work / "waypoints.yaml"),
+                          "--out", str(work / "photos")), env, config.timeout_s, "map capture")
     timings["capture_s"] = time.monotonic() - t0
-    _run(_rephoto("map", "build", "--images", str(work / "photos" / "images"), "--out", str(work / "map")), env,
-         config.timeout_s, "map build (no intrinsics)")
+    if not (work / "map" / "CURRENT").is_file():
+        _run(_rephoto("map", "build", "--images", str(work / "photos" / "images"), "--out", str(work / "map")),
+             env, config.timeout_s, "map build (no intrinsics)")
     timings["map_build_s"] = time.monotonic() - t0 - timings["capture_s"]
     with _serve(config, config.lighting, config.changes) as (_p, info):
         m = _write(work / "patrol.yaml", _mission(config, "real-patrol", site, targets, _link(info)))

@@ -55,9 +55,10 @@ MIN_KEYFLOW = 1
 class KeyFlowResult:
     """flow H×W×2 (target grid, into current pixels), flow_bw H'×W'×2 (current grid, into target
     pixels), keyflow N×4 (x_t, y_t in target pixels; x_c, y_c in current pixels), keypoints N×2 (own
-    pixels). ``keyflow_grid`` N×4: the same key flow with the current ends on the target grid (None:
-    the grids are the same, it is ``keyflow``); E_kpa is measured on it. ``regrid``: how the current
-    image was put on the target's grid (None: same grid). ``aligned`` False: see ``reason``."""
+    pixels). ``keyflow_grid`` N×4: the same key flow with the current ends on the measuring grid
+    (None: the target's own pixels, it is ``keyflow``); E_kpa is measured on it. ``regrid``: the
+    measuring grid (None: the same camera), ``flow_grid`` the grid the flow ran on (None: the current
+    image as it is); see ``align_images``. ``aligned`` False: see ``reason``."""
 
     flow: np.ndarray
     flow_bw: np.ndarray
@@ -69,6 +70,7 @@ class KeyFlowResult:
     seconds: float
     keyflow_grid: np.ndarray | None = None
     regrid: Regrid | None = None
+    flow_grid: Regrid | None = None
     aligned: bool = True
     reason: str = ""
 
@@ -128,15 +130,20 @@ def align_images(
 ) -> KeyFlowResult:
     """Dense flow target->current, key flow and E_kpa for two uint8 RGB images H×W×3, H'×W'×3.
 
-    The images may come from different cameras: with both intrinsics (``K_target``, ``K_current``:
-    ``geometry.Intrinsics`` or 3×3 K, each in its own image's pixels) the current image is put on the
-    target's grid by K_t K_c⁻¹; without, when the sizes differ, by a similarity / homography fitted to
-    SIFT matches (``stage2.regrid``; it absorbs part of any real misalignment, so prefer intrinsics
-    when steering); same size and no intrinsics: no resampling at all. E_kpa is measured on that grid.
-    On a resampled grid the key flow ends where LK tracks each target keypoint into the warped current
-    image (``RegridConfig.track_ends``).
-    Raises AlignmentFailed when the grid cannot be estimated; fewer than ``min_keyflow`` key flows
-    give a result with ``aligned`` False and a ``reason``.
+    The images may come from different cameras (``stage2.regrid``). Two grids are involved:
+
+    - the *measuring* grid, on which E_kpa is taken: K_t K_c⁻¹ with both intrinsics (``K_target``,
+      ``K_current``: ``geometry.Intrinsics`` or 3×3 K, each in its own image's pixels), the target's
+      own pixels when the sizes match and no intrinsics differ, else the fitted one below (which
+      absorbs part of any real misalignment: prefer intrinsics when steering);
+    - the *flow* grid, on which flow and key flow are found: for photos of different cameras, a
+      similarity / homography fitted to SIFT matches (the current view pre-aligned, so each key flow
+      ends where LK tracks the target keypoint, ``RegridConfig.track_ends``); where the fit fails,
+      the measuring grid (key flow ends at keypoints). Same camera: no resampling at all (the paper's
+      path, unless ``RegridConfig.estimate_same_size``).
+
+    Raises AlignmentFailed when no grid is known and none can be fitted; fewer than ``min_keyflow``
+    key flows give a result with ``aligned`` False and a ``reason``.
 
     ``cfg`` None: the method's own key-flow rule (``method.keyflow``). The SIFT keypoints are found
     on a second thread while the flow runs (OpenCV and torch both release the GIL);
@@ -147,35 +154,58 @@ def align_images(
     rcfg = regrid_cfg or RegridConfig()
     target, current = check_rgb(target, "target"), check_rgb(current, "current")
     t0 = time.perf_counter()
-    grid = regrid.choose(target.shape[:2], current.shape[:2], K_target, K_current, rcfg)
+    measure = regrid.choose(target.shape[:2], current.shape[:2], K_target, K_current, rcfg)
     with ThreadPoolExecutor(max_workers=1) as pool:
         found_t = None if target_features is not None else pool.submit(image_features, target, cfg)
         found_c = pool.submit(image_features, current, cfg)
-        if grid is None:  # estimated from the two images' SIFT: wait for them
+        grid = measure
+        if measure is None or not measure.identity or rcfg.estimate_same_size:  # fit one to the SIFT
             ft = target_features if found_t is None else found_t.result()
-            fc = found_c.result()
-            grid = regrid.estimate(ft.keypoints, ft.descriptors, fc.keypoints, fc.descriptors,
-                                   target.shape[:2], current.shape[:2], rcfg)
+            grid = _fitted_grid(ft, found_c.result(), target.shape[:2], current.shape[:2], rcfg, measure)
         on_grid = grid.warp(current)
         fw, bw = method.flow_pair(target, on_grid)
         ft = target_features if found_t is None else found_t.result()
         fc = found_c.result()
     fg = fc if grid.identity else _features_on_grid(fc, grid, on_grid, cfg)
-    if not grid.identity and rcfg.track_ends:
+    if grid.fitted and rcfg.track_ends:
         cfg = replace(cfg, endpoint="flow", refine=cfg.refine or KeypointRefineConfig())
     kf_grid = select_key_flow(fw, ft.keypoints, fg.keypoints, cfg, flow_bw=bw, desc_target=ft.descriptors,
                               desc_current=fg.descriptors, gray_target=ft.gray, gray_current=fg.gray)
-    err = e_kpa(kf_grid)
     fw, bw = grid.flows_to_current(fw, bw)
     kf = grid.keyflow_to_current(kf_grid)
+    measure = measure or grid
+    kf_measured = kf_grid if measure is grid else _keyflow_on(measure, kf)
+    err = e_kpa(kf_measured)
     dt = time.perf_counter() - t0
     aligned = len(kf) >= min_keyflow
     reason = "" if aligned else (f"{len(kf)} key flows (need {min_keyflow}): no consistent correspondence "
                                  "between the photos; do they show the same scene?")
-    log.info("%s: %d key flows, E_kpa %.2f px, %.3f s (grid: %s)", method.name, len(kf), err, dt, grid.source)
+    log.info("%s: %d key flows, E_kpa %.2f px, %.3f s (E_kpa on %s grid, flow on %s grid)", method.name, len(kf),
+             err, dt, measure.source, grid.source)
     return KeyFlowResult(fw, bw, kf, ft.keypoints, fc.keypoints, err, method.name, dt,
-                         keyflow_grid=None if grid.identity else kf_grid, regrid=None if grid.identity else grid,
+                         keyflow_grid=None if measure.identity else kf_measured,
+                         regrid=None if measure.identity else measure, flow_grid=None if grid.identity else grid,
                          aligned=aligned, reason=reason)
+
+
+def _fitted_grid(ft: ImageFeatures, fc: ImageFeatures, target_hw: tuple[int, int], current_hw: tuple[int, int],
+                 cfg: RegridConfig, known: Regrid | None) -> Regrid:
+    """The grid fitted to the SIFT matches; where that fails, the ``known`` one (or AlignmentFailed)."""
+    try:
+        return regrid.estimate(ft.keypoints, ft.descriptors, fc.keypoints, fc.descriptors, target_hw, current_hw, cfg)
+    except AlignmentFailed as e:
+        if known is None:
+            raise
+        log.info("flow on the %s grid: %s", known.source, e)
+        return known
+
+
+def _keyflow_on(grid: Regrid, keyflow: np.ndarray) -> np.ndarray:
+    """N×4 key flow (current ends in current pixels) with the current ends moved onto ``grid``."""
+    kf = np.asarray(keyflow, np.float32).reshape(-1, 4)
+    if grid.identity or len(kf) == 0:
+        return kf
+    return np.concatenate([kf[:, :2], grid.to_grid(kf[:, 2:4]).astype(np.float32)], axis=1)
 
 
 def _features_on_grid(fc: ImageFeatures, grid: Regrid, on_grid: np.ndarray, cfg: KeyFlowConfig) -> ImageFeatures:
@@ -283,20 +313,15 @@ def align_files(
         "e_kpa": None if math.isnan(e) else e,
         "n_keyflow": len(keyflow),
         "method": flow_method.name,
-        "seconds": res.seconds if res is not None else None,
         "target": str(target_path),
         "current": str(current_path),
-        "target_size": [target.shape[1], target.shape[0]],
-        "current_size": [current.shape[1], current.shape[0]],
-        "regrid": _regrid_summary(res, target, current),
-        "n_keypoints_target": len(res.kp_target) if res is not None else None,
-        "n_keypoints_current": len(res.kp_current) if res is not None else None,
+        **_result_details(res, target, current),
         "checkpoint": None if checkpoint is None else str(checkpoint),
         "keyflow_refine": None if cfg.refine is None else asdict(cfg.refine),
         "dense_fusion": None if fuse is None else asdict(fuse),
     }
     result_path.write_text(json.dumps(summary, indent=2) + "\n")
-    grid = res.regrid if res is not None and res.regrid is not None else None
+    grid = res.regrid if res is not None and res.regrid is not None else None  # the measuring grid
     on_grid = current if grid is None else grid.warp(current)
     kf_overlay = keyflow if res is None else res.keyflow_on_grid
     write_rgb(overlay_path, overlay_image(target, on_grid, kf_overlay))
@@ -320,7 +345,18 @@ def _try_align(
         return None, f"OpenCV could not process the pair ({lines[-1].strip() if lines else 'cv2.error'})"
 
 
-def _regrid_summary(res: KeyFlowResult | None, target: np.ndarray, current: np.ndarray) -> dict[str, Any] | None:
-    if res is None:
-        return None
-    return (res.regrid or Regrid.same(target.shape[:2])).summary()
+def _result_details(res: KeyFlowResult | None, target: np.ndarray, current: np.ndarray) -> dict[str, Any]:
+    """result.json's sizes, timing, grids and keypoint counts (None where the pair failed early)."""
+
+    def grid(which: str) -> dict[str, Any] | None:
+        return None if res is None else (getattr(res, which) or Regrid.same(target.shape[:2])).summary()
+
+    return {
+        "seconds": None if res is None else res.seconds,
+        "target_size": [target.shape[1], target.shape[0]],
+        "current_size": [current.shape[1], current.shape[0]],
+        "regrid": grid("regrid"),  # the grid E_kpa is measured on
+        "flow_grid": grid("flow_grid"),  # the grid the flow ran on
+        "n_keypoints_target": None if res is None else len(res.kp_target),
+        "n_keypoints_current": None if res is None else len(res.kp_current),
+    }

@@ -2,22 +2,24 @@
 
 A target photo and a live frame may come from different cameras: another size, aspect ratio, focal
 length or orientation. Dense flow and the key-flow rule work between two images on one grid, so the
-current image (H'×W'×3) is first resampled onto the target's grid (H×W×3, the target's size) by a
-3×3 map ``G`` with ``x_grid ~ G x_current`` (pixel centres at integers):
+current image (H'×W'×3) is resampled onto the target's grid (H×W×3, the target's size) by a 3×3 map
+``G`` with ``x_grid ~ G x_current`` (pixel centres at integers). ``source`` says where G came from:
 
 - ``same``: sizes match and no intrinsics say otherwise: G = I and no resampling at all (the
   same-camera path stays byte-identical).
 - ``intrinsics``: both cameras' K known: G = K_t K_c⁻¹, the exact change of camera at one pose. A
-  perfectly rephotographed view from another zoom then lands on the target pixel for pixel, and
-  E_kpa on the grid is ~0; any E_kpa left is real misalignment. Prefer this for the controller.
-- ``similarity`` / ``homography``: no intrinsics, G estimated from SIFT matches (Lowe ratio test,
-  RANSAC ``estimateAffinePartial2D``; a MAGSAC homography instead when it keeps clearly more inliers).
-  The estimate also absorbs part of the real misalignment (a shift, roll or zoom of the view looks
-  like a change of camera), so E_kpa on such a grid understates how far the view is off: it scores
-  the residual the similarity / homography cannot explain (parallax, lens), not the pose error.
+  perfectly rephotographed view from another zoom lands on the target pixel for pixel, and E_kpa on
+  this grid is ~0; any E_kpa left is real misalignment. The grid to steer by.
+- ``similarity`` / ``homography``: G fitted to SIFT matches (Lowe ratio test, RANSAC
+  ``estimateAffinePartial2D``; a MAGSAC homography instead when it keeps clearly more inliers). The
+  fit also absorbs part of the real misalignment (a shift, roll or zoom of the view looks like a
+  change of camera), so E_kpa on such a grid understates how far the view is off: it scores what the
+  fit cannot explain (parallax, lens), not the pose error.
 
-On a resampled grid the key flow's current end is, by default, the target keypoint tracked by
-Lucas–Kanade into the warped current image (``RegridConfig.track_ends``), not the current keypoint.
+``align_images`` measures E_kpa on the ``intrinsics`` grid where it has one, but runs the flow on the
+fitted grid whenever the cameras differ: that grid pre-aligns the current view, so the key flow's
+current end can be where Lucas–Kanade tracks the target keypoint into the warped view
+(``RegridConfig.track_ends``) rather than at a current keypoint found at another scale.
 
 ``Regrid`` maps points and flows between the grid and the current image's own pixels, so results
 are reported in the caller's images: flow on the target grid into current pixels, key flow
@@ -50,12 +52,17 @@ class RegridConfig:
     homography_extra: int = 20  # ... and at least this many more
     max_zoom: float = 8.0  # a scale beyond [1/max_zoom, max_zoom] between the photos is rejected
     identity_tol_px: float = 0.01  # intrinsics whose G moves no grid corner more than this: no resampling
-    # On a resampled grid, end each key flow where Lucas–Kanade tracks the target keypoint into the
-    # warped current image (KeyFlowConfig endpoint="flow", refinement on) instead of at the current
+    # On a fitted grid, end each key flow where Lucas–Kanade tracks the target keypoint into the
+    # pre-aligned current view (KeyFlowConfig endpoint="flow", refinement on) instead of at the current
     # keypoint: found at another scale, a keypoint sits a fraction of its feature's size off the
-    # target's (Strecha at 0.5×: 0.23 px Sampson error with keypoint ends against 0.10 px tracked,
-    # 0.08 px at the same size). The key-flow rule (radius, round trip, descriptors) still selects.
+    # target's (Strecha fountain at 0.5×: 0.23 px Sampson error with keypoint ends, 0.08 px tracked,
+    # 0.087 px at the same size). Tracking without the pre-alignment is worse than keypoint ends under
+    # perspective (1.45× on 12 Strecha pairs), hence only on a fitted grid. The key-flow rule (radius,
+    # round trip, descriptors) still selects which key flows there are.
     track_ends: bool = True
+    # Also fit a grid to photos of the same size and camera (flow on the pre-aligned view, E_kpa still
+    # in the target's pixels). Off by default: the same-camera path stays the paper's, byte for byte.
+    estimate_same_size: bool = False
 
     def __post_init__(self) -> None:
         if not 0 < self.ratio < 1 or self.ransac_threshold <= 0 or self.min_inliers < 4:
@@ -94,6 +101,11 @@ class Regrid:
     @property
     def identity(self) -> bool:
         return self.source == "same"
+
+    @property
+    def fitted(self) -> bool:
+        """Estimated from matches (``similarity`` / ``homography``)."""
+        return self.source in ("similarity", "homography")
 
     @property
     def scale(self) -> float:
