@@ -437,6 +437,8 @@ def run_patrol(
     if only:
         mission = mission.model_copy(update={"targets": tuple(mission.target(i) for i in only)})
     config = with_safety(config, mission)
+    if isinstance(mission.site, RealSite) and mission.link.camera and vehicle_url is None:
+        _check_camera_url(mission.link.camera, mission.link.timeout_s)  # before the calibration flight too
     root = data_root(root)
     archive = Archive(archive_root(root))
     key = drone_key(mission, vehicle_url)

@@ -271,7 +271,7 @@ def load_site_map(mission: Mission, root: str | Path | None = None) -> SiteMap:
             missing.append(t.id)
             continue
         targets[t.id] = TargetEntry(t.id, Path(e["image"]), Pose(np.array(e["R"]), np.array(e["t"])),
-                                    e.get("photo_sha", ""), _photo_camera(e, K))
+                                    e.get("photo_sha", ""), _photo_camera(e))
     if missing:
         raise InputFileError(f"{version}: targets not registered in the map: {', '.join(missing)} "
                              "(run: rephoto map update --mission M)")
@@ -279,7 +279,7 @@ def load_site_map(mission: Mission, root: str | Path | None = None) -> SiteMap:
     return SiteMap(version, K, calib, info.get("anchor"), targets, info)
 
 
-def _photo_camera(entry: dict[str, Any], K: Intrinsics) -> Intrinsics | None:
+def _photo_camera(entry: dict[str, Any]) -> Intrinsics | None:
     """A target photo's own pinhole camera when it was not taken with the map's: its size and the focal
     length its registration estimated (principal point at the centre). None: the map camera's."""
     w, h = entry.get("width"), entry.get("height")
@@ -289,7 +289,7 @@ def _photo_camera(entry: dict[str, Any], K: Intrinsics) -> Intrinsics | None:
     return Intrinsics(f, f, (int(w) - 1) / 2.0, (int(h) - 1) / 2.0, int(w), int(h))
 
 
-def _register_targets(version: Path, photos: dict[str, Path], localizer: Any, K: Intrinsics,
+def _register_targets(version: Path, photos: dict[str, Path], localizer: Any,
                       min_ratio: float) -> tuple[int, list[str]]:
     """Localize the target photos whose entry is missing or whose photo changed; write targets.json.
 
@@ -311,7 +311,7 @@ def _register_targets(version: Path, photos: dict[str, Path], localizer: Any, K:
         if not hasattr(localizer, "localize"):
             localizer = localizer()
         try:
-            res = localizer.localize(rgb, K if (rgb.shape[1], rgb.shape[0]) == (K.width, K.height) else None)
+            res = localizer.localize(rgb, None)  # the map's camera (with its distortion), else an estimated one
         except LocalizationFailed as e:
             logger.warning("target %s: photo %s does not localize in %s: %s", tid, photo, version.name, e)
             failed.append(tid)
@@ -445,7 +445,7 @@ def _build_sim(mission: Mission, root: Path | None, config: SiteMapConfig, photo
                             MapConfig(intrinsics=K, features=config.features, gate=gate, seed=config.seed))
         t_sfm = time.monotonic() - t0 - t_survey
         loc = _localizer_for(version, config)
-        n_ok, failed = _register_targets(version, photos, loc, K, mission.map_policy.min_localized_ratio)
+        n_ok, failed = _register_targets(version, photos, loc, mission.map_policy.min_localized_ratio)
         spot = _calibration_spot(plan, viewpoints, config)
         request = VehicleRequest("calibration", timeout_s=config.vehicle_timeout_s,
                                  gcs_failsafe_s=config.sim_gcs_failsafe_s, seed=config.seed + 3)
@@ -493,7 +493,7 @@ def update_map(mission: Mission, root: str | Path | None = None, config: SiteMap
         else:
             logger.info("map %s: %s", mission.site.name, status.reason)
             version = mapstore.resolve(map_root(mission, root))
-            _register_targets(version, photos, lambda: _localizer_for(version, config), _intrinsics_of(version),
+            _register_targets(version, photos, lambda: _localizer_for(version, config),
                               mission.map_policy.min_localized_ratio)
         return load_site_map(mission, root)
 
@@ -534,7 +534,7 @@ def _update_real(mission: Mission, status: MapStatus, photos: dict[str, Path], c
 
     version = check_map_folder(mission.site.map_dir, "site.map_dir")
     K = _intrinsics_of(version)
-    _register_targets(version, photos, _localizer_for(version, config), K, mission.map_policy.min_localized_ratio)
+    _register_targets(version, photos, _localizer_for(version, config), mission.map_policy.min_localized_ratio)
     if force or not status.fresh:
         logger.info("map %s: flying the drone-frame calibration over %s (%s)", version, mission.link.mavlink,
                     "forced" if force else status.reason)

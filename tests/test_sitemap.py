@@ -135,18 +135,17 @@ def test_register_targets_only_new_or_changed_photos_and_enforces_the_ratio(tmp_
         p = tmp_path / f"t{i}.png"
         cv2.imwrite(str(p), np.full((16, 16, 3), 100 + i, np.uint8))
         photos[f"t{i}"] = p
-    K = g.Intrinsics(10.0, 10.0, 7.5, 7.5, 16, 16)
     loc = _Loc()
-    assert sitemap._register_targets(v, photos, loc, K, 0.9) == (3, [])
+    assert sitemap._register_targets(v, photos, loc, 0.9) == (3, [])
     assert loc.calls == 3
-    sitemap._register_targets(v, photos, loc, K, 0.9)
+    sitemap._register_targets(v, photos, loc, 0.9)
     assert loc.calls == 3  # nothing changed: nothing localized again
     cv2.imwrite(str(photos["t1"]), np.full((16, 16, 3), 109, np.uint8))
-    sitemap._register_targets(v, photos, loc, K, 0.9)
+    sitemap._register_targets(v, photos, loc, 0.9)
     assert loc.calls == 4 and json.loads((v / "targets.json").read_text())["t1"]["t"][2] == 109.0
     cv2.imwrite(str(photos["t2"]), np.full((16, 16, 3), 107, np.uint8))
     with pytest.raises(LocalizationFailed, match="only 2 of 3 target photos"):
-        sitemap._register_targets(v, photos, _Loc(fail={107}), K, 0.9)
+        sitemap._register_targets(v, photos, _Loc(fail={107}), 0.9)
     assert "t2" not in json.loads((v / "targets.json").read_text())
 
 

@@ -89,7 +89,8 @@ def test_sim_world_plans_every_target_and_keys_maps_by_what_they_show():
 
 
 def test_real_mission_needs_a_geofence_and_a_whole_map(tmp_path):
-    path = _real(tmp_path, REAL.replace("  geofence: {min_ned: [-5, -5, -4], max_ned: [5, 5, 0.5]}\n", "  max_speed_m_s: 1\n"))
+    no_fence = REAL.replace("  geofence: {min_ned: [-5, -5, -4], max_ned: [5, 5, 0.5]}\n", "  max_speed_m_s: 1\n")
+    path = _real(tmp_path, no_fence)
     with pytest.raises(MissionError, match=r"safety\.geofence: a real site needs a geofence"):
         load_mission(path)
     path = _real(tmp_path)
@@ -135,11 +136,10 @@ def test_real_map_calibration_goes_stale_by_map_policy(tmp_path):
 
 
 def test_a_target_photo_from_another_camera_keeps_its_own_intrinsics():
-    K = g.Intrinsics(500.0, 500.0, 319.5, 239.5, 640, 480)
     other = {"camera_source": "estimated", "focal_px": 610.0, "width": 800, "height": 600}
-    got = sitemap._photo_camera(other, K)
+    got = sitemap._photo_camera(other)
     assert (got.fx, got.cx, got.cy, got.width, got.height) == (610.0, 399.5, 299.5, 800, 600)
-    assert sitemap._photo_camera({**other, "camera_source": "map"}, K) is None
+    assert sitemap._photo_camera({**other, "camera_source": "map"}) is None
 
 
 class _Drone:
@@ -211,3 +211,20 @@ print(w.kind, w.plan(), sorted(w.target_photos(None)))
                        env={**os.environ, "PYTHONPATH": str(REPO)})
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["real", "None", "['a']"]
+
+
+def test_a_real_patrol_whose_camera_does_not_answer_flies_nothing(tmp_path):
+    import socket
+
+    from rephoto.patrol import PreflightError, run_patrol
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    text = REAL.replace('link: {mavlink: "udpout:127.0.0.1:9", timeout_s: 1}',
+                        f'link: {{mavlink: "udpout:127.0.0.1:9", camera: "http://127.0.0.1:{port}", timeout_s: 1}}')
+    path = _real(tmp_path, text)
+    _map(tmp_path / "map")
+    with pytest.raises(PreflightError, match=rf"link\.camera http://127\.0\.0\.1:{port} did not answer"):
+        run_patrol(path, root=tmp_path / "data")
+    assert not (tmp_path / "data" / "archive").exists()  # nothing started, nothing archived
