@@ -7,10 +7,12 @@
 2. **Lock** the drone: one patrol per drone at a time (an ``fcntl`` lock under ``<root>/locks``; the
    kernel drops it when the process dies, so a crash never leaves a stale lock).
 3. **Map**: ``sitemap.update_map`` (skipped when fresh).
-4. **Vehicle and pre-flight**: the mission's own simulated vehicle (``sim`` section: lighting,
-   changes, wind, speedup), or a running one (``vehicle_url``, or ``link.mavlink`` for real sites).
-   The drone must answer its HEARTBEAT, CAMERA_INFORMATION and one still, else a clear error and
-   nothing takes off.
+4. **Vehicle and pre-flight**: the vehicle of the site's World (``rephoto.world``: the simulator
+   starts one with the mission's ``sim`` conditions; a real site names ``link.mavlink`` and
+   ``link.camera``), or a running one (``vehicle_url``). The camera URL, the HEARTBEAT,
+   CAMERA_INFORMATION and one still must answer, and the vehicle must accept the link-loss action,
+   else a clear error and nothing takes off. Every motion from here on goes through the mission's
+   speed cap and geofence (``flightsafety.guard``).
 5. **Targets**, in mission order: fly to the target's calibrated position (clear legs on simulator
    sites), ``rephotograph`` (Stage 1, Stage 2, capture; an MCAP flight log per target), dense flow of
    the final photo -> warped pair -> ``change.detect_changes`` with the target's sensitivity, then one
@@ -39,6 +41,7 @@ import numpy as np
 
 from rephoto.archive import Archive, TargetRecord
 from rephoto.change import ChangeConfig, compare_pair, detect_changes
+from rephoto.drone.safety import GuardedDrone
 from rephoto.errors import CameraError, ConfigError, InputFileError, LinkError, RephotoError
 from rephoto.flightsafety import take_off
 from rephoto.locks import exclusive_lock
@@ -322,8 +325,9 @@ def fly_target(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, missi
         why = f"transit failed: {e}"
     if why is not None:
         return TargetRecord(**base, status="failed", message=why, poses={"target": entry.pose}, extra=extra)
-    theta = t.theta_px
-    spec = TargetSpec(t.id, target_rgb, entry.pose, theta, entry.K)
+    if isinstance(veh.drone, GuardedDrone):
+        veh.drone.clamps.clear()  # the safety clamps counted are this target's
+    spec = TargetSpec(t.id, target_rgb, entry.pose, t.theta_px, entry.K)
     flog = None
     if log_path is not None:
         from rephoto.flightlog import FlightLog
