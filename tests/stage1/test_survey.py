@@ -119,12 +119,16 @@ def test_tiny_survey_flight_builds_a_map_that_localizes_a_query(tmp_path):
     from rephoto.stage1.mapping import MapConfig, QualityGate, build_map
     from rephoto.stage1.survey import read_camera_json, survey
 
+    from rephoto.sim.world import SimWorld, truth_recorder
+
     cfg = SurveyConfig(viewpoints=("gauge_1",), lateral_frac=(-0.4, 0.0, 0.4), speedup=8.0)
-    out = survey("indoor", tmp_path / "survey", cfg, truth_out=tmp_path / "truth.json")
+    poses: dict = {}
+    out = survey(SimWorld.for_site("indoor"), tmp_path / "survey", cfg, on_vehicle=truth_recorder(poses))
+    (tmp_path / "truth.json").write_text(json.dumps(poses))
     images = sorted((out / "images").glob("*.jpg"))
     assert len(images) == 12
     meta = json.loads((out / "survey.json").read_text())
-    assert meta["lighting"] == "noon" and len(meta["images"]) == 12
+    assert meta["site"] == "indoor" and len(meta["images"]) == 12
     K = read_camera_json(out / "camera.json")
     assert (K.width, K.height) == (640, 480)
     # flown where planned (telemetry: the vehicle's own estimate)
