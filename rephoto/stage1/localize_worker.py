@@ -85,19 +85,14 @@ def _stop(proc: mp.process.BaseProcess, conn: Connection, timeout_s: float) -> N
     with contextlib.suppress(OSError, ValueError):  # the worker may be gone already
         conn.send(("stop",))
     proc.join(timeout_s)
-    if proc.is_alive():
-        proc.terminate()
-        proc.join(timeout_s)
-    if proc.is_alive():
-        proc.kill()
-        proc.join(timeout_s)
-    conn.close()
+    _kill(proc, conn, timeout_s)
 
 
 def _kill(proc: mp.process.BaseProcess, conn: Connection, timeout_s: float) -> None:
     """Terminate a worker that is busy (it would not read a stop request), then kill it if it lingers."""
-    proc.terminate()
-    proc.join(timeout_s)
+    if proc.is_alive():
+        proc.terminate()
+        proc.join(timeout_s)
     if proc.is_alive():
         proc.kill()
         proc.join(timeout_s)
