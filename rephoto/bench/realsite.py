@@ -139,48 +139,63 @@ def _target_photos(config: RealSiteConfig, work: Path, env: dict[str, str]) -> d
         out = work / "targets" / f"{name}.png"
         size = ["--width", str(config.other_size[0]), "--height", str(config.other_size[1]), "--hfov-deg",
                 str(config.other_hfov_deg)] if name == config.other_camera else []
-        _run(_rephoto("sim", "snapshot", "--site", config.site, "--lighting", config.map_lighting, "--pose",
-                      _viewpoint_pose(site, name), "--out", str(out), "--seed", str(config.seed + 11), *size),
-             env, 120, f"target photo {name}")
+        pose = f"--pose={_viewpoint_pose(site, name)}"  # '=': a pose may start with a minus sign
+        _run(_rephoto("sim", "snapshot", "--site", config.site, "--lighting", config.map_lighting, pose, "--out",
+                      str(out), "--seed", str(config.seed + 11), *size), env, 120, f"target photo {name}")
         photos[name] = out
     return photos
 
 
 def _patrol_rows(stdout: str) -> dict[str, dict[str, Any]]:
-    """target -> {status, e_kpa_final} from ``rephoto patrol``'s summary lines."""
+    """target -> {status, e_kpa_stage1, e_kpa_final} from ``rephoto patrol``'s summary lines."""
     rows = {}
     for line in stdout.splitlines():
         parts = line.split()
-        if len(parts) >= 7 and parts[0].endswith(":") and "final" in parts:
-            final = parts[parts.index("final") + 1]
-            rows[parts[0][:-1]] = {"status": parts[1], "e_kpa_final": None if final == "None" else float(final)}
+        if len(parts) >= 7 and parts[0].endswith(":") and parts[2:4] == ["E_kpa", "stage1"] and "final" in parts:
+            s1, final = parts[4], parts[parts.index("final") + 1]
+            rows[parts[0][:-1]] = {"status": parts[1], "e_kpa_stage1": None if s1 == "None" else float(s1),
+                                   "e_kpa_final": None if final == "None" else float(final)}
     return rows
+
+
+def _step(work: Path, name: str, timings: dict[str, float], fn: Any) -> None:
+    """Run a step once: a finished one is kept (its time read back from ``work/steps.json``)."""
+    path = work / "steps.json"
+    done = json.loads(path.read_text()) if path.is_file() else {}
+    if name not in done:
+        t0 = time.monotonic()
+        fn()
+        done[name] = time.monotonic() - t0
+        path.write_text(json.dumps(done, indent=2))
+    timings[f"{name}_s"] = done[name]
 
 
 def run_real_site(config: RealSiteConfig, work: Path) -> dict[str, Any]:
     """Steps 1–5 of the module doc; returns the patrol's rows and the timings."""
     env = {**os.environ, "REPHOTO_DATA": str(work / "data"), "REPHOTO_REPORTS": str(work / "reports")}
     timings: dict[str, float] = {}
-    t0 = time.monotonic()
+    work.mkdir(parents=True, exist_ok=True)
     photos = _target_photos(config, work, env)
     targets = [{"id": n, "photo": str(p)} for n, p in photos.items()]
     site = {"kind": "real", "name": f"{config.site}-real", "map_dir": str(work / "map")}
     _write(work / "waypoints.yaml", {"waypoints": waypoints(config)})
-    if not (work / "photos" / "capture.json").is_file():  # a finished step is kept: the bench resumes
+
+    def capture() -> None:
         with _serve(config, config.map_lighting, (), config.speedup) as (_p, info):
             m = _write(work / "capture.yaml", _mission(config, "capture", site, targets, _link(info)))
             _run(_rephoto("map", "capture", "--mission", str(m), "--waypoints", str(work / "waypoints.yaml"),
                           "--out", str(work / "photos")), env, config.timeout_s, "map capture")
-    timings["capture_s"] = time.monotonic() - t0
-    if not (work / "map" / "CURRENT").is_file():
-        _run(_rephoto("map", "build", "--images", str(work / "photos" / "images"), "--out", str(work / "map")),
-             env, config.timeout_s, "map build (no intrinsics)")
-    timings["map_build_s"] = time.monotonic() - t0 - timings["capture_s"]
+
+    _step(work, "capture", timings, capture)
+    _step(work, "map_build", timings, lambda: _run(
+        _rephoto("map", "build", "--images", str(work / "photos" / "images"), "--out", str(work / "map")), env,
+        config.timeout_s, "map build (no intrinsics)"))
+    t0 = time.monotonic()
     with _serve(config, config.lighting, config.changes) as (_p, info):
         m = _write(work / "patrol.yaml", _mission(config, "real-patrol", site, targets, _link(info)))
         out = _run([sys.executable, "-c", BLOCK_SIM, "patrol", "--mission", str(m)], env, config.timeout_s,
                    "patrol (rephoto.sim unimportable)")
-    timings["patrol_s"] = time.monotonic() - t0 - timings["capture_s"] - timings["map_build_s"]
+    timings["patrol_s"] = time.monotonic() - t0
     return {"rows": _patrol_rows(out), "timings_s": timings, "stdout": out,
             "report": str(next((work / "reports").rglob("report.html"), ""))}
 
@@ -194,7 +209,11 @@ def run_sim_site(config: RealSiteConfig, work: Path) -> dict[str, Any]:
                                                   targets, sim=sim))
     t0 = time.monotonic()
     out = _run(_rephoto("patrol", "--mission", str(m)), env, config.timeout_s, "simulator-site patrol")
-    return {"rows": _patrol_rows(out), "timings_s": {"total_s": time.monotonic() - t0}}
+    return {"rows": _patrol_rows(out), "timings_s": {"total_s": time.monotonic() - t0}, "stdout": out}
+
+
+def _px(v: float | None) -> str:
+    return "" if v is None else f"{v:.2f}"
 
 
 def _mean_final(rows: dict[str, dict[str, Any]]) -> float:
@@ -206,7 +225,7 @@ def main(config: RealSiteConfig, out_dir: Path) -> dict[str, Any]:
     """Run the bench; write ``realsite.json`` and ``realsite.md`` into ``out_dir``."""
     from rephoto.bench.common import markdown_table
 
-    out_dir = Path(out_dir)
+    out_dir = Path(out_dir).resolve()  # the missions name their files by absolute path
     out_dir.mkdir(parents=True, exist_ok=True)
     result: dict[str, Any] = {"config": asdict(config), "real": run_real_site(config, out_dir / "work")}
     if config.baseline:
@@ -216,10 +235,11 @@ def main(config: RealSiteConfig, out_dir: Path) -> dict[str, Any]:
     for tid in config.targets:
         r = result["real"]["rows"].get(tid, {"status": "missing", "e_kpa_final": None})
         s = result.get("sim", {}).get("rows", {}).get(tid, {})
-        rows.append({"target": tid, "camera": "other" if tid == config.other_camera else "drone's",
-                     "real status": r["status"], "real E_kpa": r["e_kpa_final"], "under θ": (
-                         r["e_kpa_final"] is not None and r["e_kpa_final"] < theta),
-                     "sim E_kpa": s.get("e_kpa_final")})
+        rows.append({"target": tid, "target photo": "other camera" if tid == config.other_camera else "drone camera",
+                     "real: status": r["status"], "real: Stage 1": _px(r.get("e_kpa_stage1")),
+                     "real: final": _px(r["e_kpa_final"]),
+                     "under θ": r["e_kpa_final"] is not None and r["e_kpa_final"] < theta,
+                     "sim: Stage 1": _px(s.get("e_kpa_stage1")), "sim: final": _px(s.get("e_kpa_final"))})
     result["mean_final_real"] = _mean_final(result["real"]["rows"])
     if "sim" in result:
         result["mean_final_sim"] = _mean_final(result["sim"]["rows"])
