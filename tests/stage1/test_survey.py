@@ -114,12 +114,11 @@ def test_tiny_survey_flight_builds_a_map_that_localizes_a_query(tmp_path):
     from rephoto.sim.lighting import get_lighting
     from rephoto.sim.render import Renderer
     from rephoto.sim.truth import pose_from_json
+    from rephoto.sim.world import SimWorld, truth_recorder
     from rephoto.stage1.features import FeatureConfig
     from rephoto.stage1.localize import LocalizeConfig, Localizer
     from rephoto.stage1.mapping import MapConfig, QualityGate, build_map
     from rephoto.stage1.survey import read_camera_json, survey
-
-    from rephoto.sim.world import SimWorld, truth_recorder
 
     cfg = SurveyConfig(viewpoints=("gauge_1",), lateral_frac=(-0.4, 0.0, 0.4), speedup=8.0)
     poses: dict = {}
