@@ -42,7 +42,7 @@ class SimWorld:
     scene changes, wind, speed-up, fence) and its targets."""
 
     site_name: str
-    conditions_: SimConditions = field(default_factory=SimConditions)
+    sim: SimConditions = field(default_factory=SimConditions)
     targets: tuple[Target, ...] = ()
     fence: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     kind: str = "sim"
@@ -80,7 +80,7 @@ class SimWorld:
             site = self.site()
         except ConfigError as e:
             raise MissionError(f"{path}: site.name: {e}") from None
-        sim = self.conditions_
+        sim = self.sim
         for name in ("target_lighting", "lighting"):
             try:
                 get_lighting(getattr(sim, name))
@@ -118,10 +118,10 @@ class SimWorld:
         names = dict.fromkeys(t.viewpoint_name for t in self.targets if t.viewpoint_name is not None)
         vps = {n: [list(plan.viewpoints[n].position_ned), plan.viewpoints[n].yaw, plan.viewpoints[n].gimbal_pitch]
                for n in names}
-        return {"site": self.site_name, "lighting": self.conditions_.target_lighting, "viewpoints": vps}
+        return {"site": self.site_name, "lighting": self.sim.target_lighting, "viewpoints": vps}
 
     def conditions(self) -> dict[str, Any]:
-        return {"lighting": self.conditions_.lighting, "changes": list(self.conditions_.changes)}
+        return {"lighting": self.sim.lighting, "changes": list(self.sim.changes)}
 
     # ---- target photos -------------------------------------------------------------------------
 
@@ -138,7 +138,7 @@ class SimWorld:
                 out[t.id] = t.photo
                 continue
             pose = plan.viewpoints[t.viewpoint_name].camera_pose()
-            key = _json_hash({"site": self.site_name, "lighting": self.conditions_.target_lighting,
+            key = _json_hash({"site": self.site_name, "lighting": self.sim.target_lighting,
                               "R": pose.R.round(9).tolist(), "t": pose.t.round(9).tolist(), "seed": seed})
             out[t.id] = path = Path(folder) / f"{t.id}-{key[:10]}.png"
             if not path.is_file():
@@ -151,7 +151,7 @@ class SimWorld:
         """Shoot stills with the simulator's camera (renderer, exposure, noise, JPEG) posed by hand."""
         from rephoto.sim.posed_camera import PosedCamera
 
-        camera = PosedCamera(self.site_name, self.conditions_.target_lighting, seed)
+        camera = PosedCamera(self.site_name, self.sim.target_lighting, seed)
         try:
             for t, pose, path in todo:
                 try:
@@ -162,7 +162,7 @@ class SimWorld:
                 tmp = path.with_name(f".{path.name}.tmp.png")
                 cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
                 tmp.replace(path)
-                logger.info("target photo %s: rendered under %s", t.id, self.conditions_.target_lighting)
+                logger.info("target photo %s: rendered under %s", t.id, self.sim.target_lighting)
         finally:
             camera.close()
 
@@ -181,7 +181,7 @@ class SimWorld:
         from rephoto.sim.serve import ServeConfig
         from rephoto.sim.vehicle import Fence, VehicleConfig, WindConfig
 
-        sim = self.conditions_
+        sim = self.sim
         now = request.purpose == "patrol"
         speedup = request.speedup if request.speedup is not None else sim.speedup
         return ServeConfig(
