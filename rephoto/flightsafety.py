@@ -1,16 +1,19 @@
 """A mission's ``safety`` section applied to a connected drone, for every flight that the pipeline flies.
 
-``guard(drone, mission)`` wraps the drone in ``drone.safety.GuardedDrone`` with the mission's speed cap
-and geofence, so that transit, the calibration moves, a capture flight and Stages 1–2 all go through
-the same limits. ``take_off(drone, mission, altitude_m)`` sets the link-loss action on the vehicle, the
-GUIDED, the speed cap, arms and climbs (refusing an altitude above ``max_altitude_m``). Nothing here
-retries: a refused command raises, and the caller lands or lets the vehicle's failsafe act.
+``guard(drone, mission)`` wraps the drone in ``drone.safety.GuardedDrone`` with the mission's speed cap,
+geofence and altitude limit, so that transit, the calibration moves, a capture flight and Stages 1–2
+all go through the same limits. ``take_off(drone, mission, altitude_m)`` checks the climb against the
+altitude limit and the fence, sets the link-loss action on the vehicle, GUIDED, the speed cap, arms
+and climbs. Nothing here retries: a refused command raises, and the caller lands (``land``) or lets
+the vehicle's failsafe act.
 """
 
 from __future__ import annotations
 
 import logging
 from typing import Any
+
+import numpy as np
 
 from rephoto.drone.safety import GuardedDrone, SafetyLimits
 from rephoto.errors import ConfigError
@@ -19,18 +22,29 @@ from rephoto.mission import Mission
 logger = logging.getLogger(__name__)
 
 
+# where a mission gives no geofence (simulator sites: the vehicle keeps the site's box), the client's box
+# still caps the altitude; horizontally and downwards it reaches this far
+_OPEN_M = 1.0e4
+
+
 def limits_for(mission: Mission, base: SafetyLimits | None = None) -> SafetyLimits:
-    """``base`` (default limits) capped by the mission's speed and geofence."""
+    """``base`` (default limits) capped by the mission's speed, its geofence and ``max_altitude_m`` (the
+    box's top face is the lower of the fence's top and the altitude limit)."""
     from dataclasses import replace
 
     base = base or SafetyLimits()
     fence = mission.safety.geofence
-    box = {} if fence is None else {"fence_min_ned": tuple(fence.min_ned), "fence_max_ned": tuple(fence.max_ned)}
-    return replace(base, max_speed_m_s=min(base.max_speed_m_s, mission.safety.max_speed_m_s), **box)
+    lo = np.array(fence.min_ned if fence is not None else (-_OPEN_M, -_OPEN_M, -_OPEN_M), float)
+    hi = np.array(fence.max_ned if fence is not None else (_OPEN_M, _OPEN_M, _OPEN_M), float)
+    lo[2] = max(lo[2], -mission.safety.max_altitude_m)
+    return replace(base, max_speed_m_s=min(base.max_speed_m_s, mission.safety.max_speed_m_s),
+                   fence_min_ned=tuple(float(x) for x in lo), fence_max_ned=tuple(float(x) for x in hi))
 
 
 def guard(drone: Any, mission: Mission, base: SafetyLimits | None = None) -> GuardedDrone:
     """The drone behind the mission's limits (an already guarded drone is re-wrapped around its inner one)."""
+    if mission.site.kind == "real" and mission.safety.geofence is None:
+        raise ConfigError("safety.geofence: a real site needs a geofence; nothing flew")
     inner = drone.inner if isinstance(drone, GuardedDrone) else drone
     return GuardedDrone(inner, limits_for(mission, base))
 
@@ -43,21 +57,46 @@ def configure_vehicle(drone: Any, mission: Mission, timeout_s: float = 10.0) -> 
         set_action(mission.safety.link_loss_action, timeout_s=timeout_s)
 
 
-def take_off(drone: Any, mission: Mission, altitude_m: float, timeout_s: float) -> None:
-    """Link-loss action on the vehicle, GUIDED, the speed cap (after GUIDED, which resets it; it caps the
-    climb too), arm, climb to ``altitude_m``."""
+def _check_take_off(drone: Any, mission: Mission, altitude_m: float) -> None:
+    """The climb must end under the altitude limit and inside the geofence, from a spot inside it."""
     if altitude_m > mission.safety.max_altitude_m:
         raise ConfigError(f"take-off altitude {altitude_m:g} m is above safety.max_altitude_m "
-                          f"{mission.safety.max_altitude_m:g}")
+                          f"{mission.safety.max_altitude_m:g}; nothing flew")
+    fence = mission.safety.geofence
+    if fence is None:
+        return
+    if -altitude_m < fence.min_ned[2]:
+        raise ConfigError(f"take-off altitude {altitude_m:g} m is above the geofence's top ({-fence.min_ned[2]:g} m); "
+                          "nothing flew")
+    here = np.asarray(drone.telemetry().position_ned, float)
+    if not (np.all(here[:2] >= fence.min_ned[:2]) and np.all(here[:2] <= fence.max_ned[:2])):
+        raise ConfigError(f"the drone at {np.round(here, 2).tolist()} (NED) is outside safety.geofence; nothing flew")
+
+
+def take_off(drone: Any, mission: Mission, altitude_m: float, timeout_s: float) -> None:
+    """Link-loss action on the vehicle, GUIDED, the speed cap (after GUIDED, which resets it; it caps the
+    climb too), arm, climb to ``altitude_m``. Refuses, before anything flies, a climb above the altitude
+    limit or the fence, or from outside the fence. Callers land in a ``finally`` around it."""
+    _check_take_off(drone, mission, altitude_m)
     configure_vehicle(drone, mission)
     drone.set_mode("GUIDED")
     inner = drone.inner if isinstance(drone, GuardedDrone) else drone
     set_speed = getattr(inner, "set_speed", None)
-    if set_speed is not None:
-        cap = mission.safety.max_speed_m_s
+    if set_speed is not None:  # the guard's cap where there is one (it may be lower than the mission's)
+        cap = drone.limits.max_speed_m_s if isinstance(drone, GuardedDrone) else mission.safety.max_speed_m_s
         set_speed(cap, climb_m_s=cap, descent_m_s=cap)
     drone.arm()
     drone.takeoff(altitude_m, wait=True, timeout_s=timeout_s)
 
 
-__all__ = ["configure_vehicle", "guard", "limits_for", "take_off"]
+def land(drone: Any, timeout_s: float) -> None:
+    """Land and wait (bounded); a failure is logged, and the vehicle's own failsafe takes over."""
+    from rephoto.errors import RephotoError
+
+    try:
+        drone.land(wait=True, timeout_s=timeout_s)
+    except RephotoError as e:
+        logger.warning("landing failed (%s): the vehicle's link-loss action takes over", e)
+
+
+__all__ = ["configure_vehicle", "guard", "land", "limits_for", "take_off"]

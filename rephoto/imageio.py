@@ -61,3 +61,23 @@ def read_image_rgb(path: str | Path) -> np.ndarray:
             f"(need ≥ {DARK_LEVEL:g}); lens cap or black frame?"
         )
     return np.ascontiguousarray(arr)
+
+
+def exif_orientation(path: str | Path) -> int:
+    """The EXIF Orientation tag of an image file (1, upright, when absent or unreadable)."""
+    try:
+        with Image.open(path) as im:
+            return int(im.getexif().get(0x0112, 1) or 1)
+    except _DECODE_ERRORS:
+        return 1
+
+
+def write_upright(src: str | Path, dst: str | Path) -> None:
+    """Write ``src``'s pixels rotated upright, as ``read_image_rgb`` sees them, to ``dst`` (for tools that
+    read files raw and ignore EXIF, such as COLMAP's importer). Same format; JPEG at quality 95."""
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    with Image.open(src) as im:
+        upright = ImageOps.exif_transpose(im).convert("RGB")
+    options = {"quality": 95} if dst.suffix.lower() in (".jpg", ".jpeg") else {}
+    upright.save(dst, **options)

@@ -142,6 +142,8 @@ class Mission(_Strict):
                 raise ValueError(f"targets of a real site need a photo: {', '.join(bad)}")
             if self.sim is not None:
                 raise ValueError("a real site takes no 'sim' section")
+            if self.safety.geofence is None:
+                raise ValueError("a real site needs safety.geofence (min_ned, max_ned): nothing flies without one")
         return self
 
     def target(self, target_id: str) -> Target:

@@ -42,10 +42,8 @@ class RealWorld:
         return self.site.name
 
     def check(self, mission_path: Path) -> None:
-        """A geofence, a whole map folder and readable target photos (MissionError naming the field)."""
-        if self.mission.safety.geofence is None:
-            raise MissionError(f"{mission_path}: safety.geofence: a real site needs a geofence (min_ned, max_ned); "
-                               "nothing flies without one")
+        """A whole map folder and readable target photos (MissionError naming the field); the geofence a
+        real site needs is the schema's rule (``mission.Mission``)."""
         check_map_folder(self.site.map_dir, f"{mission_path}: site.map_dir")
         for i, t in enumerate(self.mission.targets):
             try:

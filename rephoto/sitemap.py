@@ -405,19 +405,17 @@ def _calibration_flight(mission: Mission, request: VehicleRequest, localizer: An
                         route: Any = None) -> dict[str, Any]:
     """Take off from the world's vehicle, fly the calibration behind the mission's limits, land."""
     from rephoto.drone.client import Drone
-    from rephoto.flightsafety import guard, take_off
+    from rephoto.flightsafety import guard, land, take_off
 
     world = world_for(mission)
     timeout = mission.link.timeout_s if isinstance(mission.site, RealSite) else config.connect_timeout_s
     with world.vehicle(request) as endpoint, Drone.connect(endpoint.url, timeout_s=timeout) as link:
         drone = guard(link, mission)
-        take_off(drone, mission, config.takeoff_alt_m, config.goto_timeout_s)
         try:
-            anchor = fly_calibration(drone, localizer, K, version, config, spot, route)
+            take_off(drone, mission, config.takeoff_alt_m, config.goto_timeout_s)
+            return fly_calibration(drone, localizer, K, version, config, spot, route)
         finally:
-            with contextlib.suppress(Exception):
-                drone.land(wait=True, timeout_s=config.goto_timeout_s)
-    return anchor
+            land(drone, config.goto_timeout_s)
 
 
 def _build_sim(mission: Mission, root: Path | None, config: SiteMapConfig, photos: dict[str, Path]) -> Path:

@@ -55,7 +55,7 @@ class KinematicDrone:
         self.cmd_body, self.cmd_rate = np.zeros(3), 0.0
         self.hovers += 1
 
-    def move_body(self, dx, dy, dz, dyaw=0.0, timeout_s=30.0):
+    def move_body(self, dx, dy, dz, dyaw=0.0, timeout_s=30.0, tolerance_m=None):
         self.moves.append((dx, dy, dz))
         self.p += g.frd_to_ned(np.array([dx, dy, dz], float), self.yaw)
         self.v_ned[:] = 0.0

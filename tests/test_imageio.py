@@ -96,3 +96,22 @@ def test_simulator_night_render_is_not_too_dark(tmp_path: Path) -> None:
     if main(argv) != 0:
         pytest.skip("the headless renderer is not available here")
     assert luminance_level(read_image_rgb(out)) > 3 * DARK_LEVEL
+
+
+def test_map_photos_reach_colmap_upright_when_they_carry_an_exif_orientation(tmp_path):
+    from rephoto.imageio import exif_orientation
+    from rephoto.stage1.mapping import _stage_image
+
+    rng = np.random.default_rng(3)
+    src = tmp_path / "rot.jpg"
+    exif = Image.Exif()
+    exif[0x0112] = 6  # rotate 90° clockwise to display
+    Image.fromarray(rng.integers(40, 220, (32, 64, 3), dtype=np.uint8)).save(src, exif=exif, quality=95)
+    assert exif_orientation(src) == 6 and read_image_rgb(src).shape == (64, 32, 3)
+    _stage_image(src, tmp_path / "staged" / "rot.jpg")
+    with Image.open(tmp_path / "staged" / "rot.jpg") as im:  # what COLMAP reads: the raw pixels
+        assert im.size == (32, 64) and exif_orientation(tmp_path / "staged" / "rot.jpg") == 1
+    plain = tmp_path / "plain.png"
+    Image.fromarray(rng.integers(40, 220, (32, 64, 3), dtype=np.uint8)).save(plain)
+    _stage_image(plain, tmp_path / "staged" / "plain.png")
+    assert (tmp_path / "staged" / "plain.png").stat().st_ino == plain.stat().st_ino  # linked, not rewritten

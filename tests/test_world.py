@@ -91,8 +91,8 @@ def test_sim_world_plans_every_target_and_keys_maps_by_what_they_show():
 def test_real_mission_needs_a_geofence_and_a_whole_map(tmp_path):
     no_fence = REAL.replace("  geofence: {min_ned: [-5, -5, -4], max_ned: [5, 5, 0.5]}\n", "  max_speed_m_s: 1\n")
     path = _real(tmp_path, no_fence)
-    with pytest.raises(MissionError, match=r"safety\.geofence: a real site needs a geofence"):
-        load_mission(path)
+    with pytest.raises(MissionError, match=r"real\.yaml:1: \(top level\): a real site needs safety\.geofence"):
+        load_mission(path, check_files=False)
     path = _real(tmp_path)
     with pytest.raises(MissionError, match=r"site\.map_dir: map folder not found"):
         load_mission(path)
@@ -143,8 +143,14 @@ def test_a_target_photo_from_another_camera_keeps_its_own_intrinsics():
 
 
 class _Drone:
-    def __init__(self):
+    """Records every call; telemetry says where it stands."""
+
+    def __init__(self, position=(0.0, 0.0, 0.0)):
         self.calls = []
+        self.position = np.array(position, float)
+
+    def telemetry(self):
+        return type("T", (), {"position_ned": self.position, "mode": "GUIDED"})()
 
     def __getattr__(self, name):
         return lambda *a, **k: self.calls.append((name, a, k))
@@ -154,17 +160,37 @@ def test_take_off_sets_the_link_loss_action_and_speed_cap_and_obeys_the_altitude
     from rephoto.drone.safety import GuardedDrone
     from rephoto.flightsafety import guard, take_off
 
-    m = load_mission(_real(tmp_path), check_files=False)
+    m = load_mission(_real(tmp_path), check_files=False)  # fence -5..5 m, up to 4 m; 30 m limit; 2 m/s cap
     d = _Drone()
-    gd = guard(d, m)
-    assert isinstance(gd, GuardedDrone) and gd.limits.max_speed_m_s <= m.safety.max_speed_m_s
+    gd = guard(d, m)  # the default client limits cap it lower: 1 m/s
+    assert isinstance(gd, GuardedDrone) and gd.limits.max_speed_m_s == min(1.0, m.safety.max_speed_m_s) == 1.0
     assert gd.limits.fence_min_ned == (-5.0, -5.0, -4.0)
     take_off(gd, m, 1.5, 10.0)
-    names = [c[0] for c in d.calls]
-    assert names == ["set_link_loss_action", "set_mode", "set_speed", "arm", "takeoff"]
-    assert d.calls[0][1] == ("RTL",)
-    with pytest.raises(ConfigError, match="max_altitude_m"):
-        take_off(gd, m, 40.0, 10.0)
+    assert [c[0] for c in d.calls] == ["set_link_loss_action", "set_mode", "set_speed", "arm", "takeoff"]
+    assert d.calls[0][1] == ("RTL",) and d.calls[1][1] == ("GUIDED",)
+    assert d.calls[2][1:] == ((1.0,), {"climb_m_s": 1.0, "descent_m_s": 1.0})
+    assert d.calls[4][1] == (1.5,)
+    for alt, why in ((40.0, "max_altitude_m"), (4.5, "geofence's top")):
+        with pytest.raises(ConfigError, match=why):
+            take_off(gd, m, alt, 10.0)
+    with pytest.raises(ConfigError, match=r"outside safety\.geofence"):
+        take_off(guard(_Drone((7.0, 0.0, 0.0)), m), m, 1.5, 10.0)
+
+
+def test_every_motion_is_capped_by_the_altitude_limit_even_without_a_fence(tmp_path):
+    from rephoto.flightsafety import guard, limits_for
+
+    low = parse_mission(REAL.replace("map_policy: {max_age_h: 2}", "map_policy: {max_age_h: 2}\n"
+                                     ).replace("max_ned: [5, 5, 0.5]}", "max_ned: [5, 5, 0.5]}\n  max_altitude_m: 2.5"),
+                        Path("m.yaml"))
+    assert limits_for(low).fence_min_ned[2] == -2.5  # the altitude limit under the fence's 4 m top
+    sim = parse_mission(SIM.replace("sim: {", "safety: {max_altitude_m: 3}\nsim: {"), Path("m.yaml"))
+    lim = limits_for(sim)
+    assert lim.fence_min_ned[2] == -3.0 and lim.fence_max_ned[0] > 1000  # altitude only
+    d = _Drone((0.0, 0.0, -2.0))
+    guard(d, sim).goto_ned(np.array([1.0, 0.0, -8.0]), 0.0)
+    goto = next(c for c in d.calls if c[0] == "goto_ned")
+    assert goto[1][0][2] == pytest.approx(-3.0 + lim.margin_m)  # clipped under the limit, inside the margin
 
 
 def test_waypoint_files_and_limits_are_checked_before_anything_flies(tmp_path):
@@ -194,7 +220,8 @@ def test_map_update_that_flies_is_never_retried_by_the_orchestrator():
     assert map_update.retries == 0 and fly.retries == 0
 
 
-def test_the_real_path_runs_with_the_simulator_unimportable(tmp_path):
+def test_the_real_path_imports_and_answers_with_the_simulator_unimportable(tmp_path):
+    # the whole flight on this path, unimportable simulator included, is tests/test_real_site.py
     path = _real(tmp_path)
     _map(tmp_path / "map")
     code = f"""

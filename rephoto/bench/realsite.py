@@ -60,10 +60,14 @@ class RealSiteConfig:
 QUICK = RealSiteConfig(targets=("valve_1", "gauge_1"))
 
 
-def _run(cmd: list[str], env: dict[str, str], timeout_s: float, what: str) -> str:
+def _run(cmd: list[str], env: dict[str, str], timeout_s: float, what: str, ok: tuple[int, ...] = (0,)) -> str:
+    """Run one step's command; RephotoError with its last lines unless it exits with one of ``ok``."""
     t0 = time.monotonic()
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout_s)
-    if r.returncode not in (0, 1):
+    try:
+        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        raise RephotoError(f"{what}: still running after {timeout_s:g} s; stopped") from None
+    if r.returncode not in ok:
         tail = (r.stderr or r.stdout).strip().splitlines()[-5:]
         raise RephotoError(f"{what} exited {r.returncode}: {' | '.join(tail)}")
     print(f"[realsite] {what}: {time.monotonic() - t0:.0f} s", file=sys.stderr)
@@ -194,7 +198,7 @@ def run_real_site(config: RealSiteConfig, work: Path) -> dict[str, Any]:
     with _serve(config, config.lighting, config.changes) as (_p, info):
         m = _write(work / "patrol.yaml", _mission(config, "real-patrol", site, targets, _link(info)))
         out = _run([sys.executable, "-c", BLOCK_SIM, "patrol", "--mission", str(m)], env, config.timeout_s,
-                   "patrol (rephoto.sim unimportable)")
+                   "patrol (rephoto.sim unimportable)", ok=(0, 1))  # 1: a partial patrol, scored as such
     timings["patrol_s"] = time.monotonic() - t0
     return {"rows": _patrol_rows(out), "timings_s": timings, "stdout": out,
             "report": str(next((work / "reports").rglob("report.html"), ""))}
@@ -208,7 +212,7 @@ def run_sim_site(config: RealSiteConfig, work: Path) -> dict[str, Any]:
     m = _write(work / "sim-patrol.yaml", _mission(config, "sim-patrol", {"kind": "sim", "name": config.site},
                                                   targets, sim=sim))
     t0 = time.monotonic()
-    out = _run(_rephoto("patrol", "--mission", str(m)), env, config.timeout_s, "simulator-site patrol")
+    out = _run(_rephoto("patrol", "--mission", str(m)), env, config.timeout_s, "simulator-site patrol", ok=(0, 1))
     return {"rows": _patrol_rows(out), "timings_s": {"total_s": time.monotonic() - t0}, "stdout": out}
 
 

@@ -231,8 +231,9 @@ class GuardedDrone:
         p, yaw = np.asarray(tel.position_ned, float), float(tel.yaw)
         if not (np.all(np.isfinite(p)) and math.isfinite(yaw)):
             self._ensure_speed(np.array([dx, dy, dz], float))  # the split only needs the move's shape
-            return self._drone.move_body(dx, dy, dz, dyaw, timeout_s=timeout_s)
+            return self._drone.move_body(dx, dy, dz, dyaw, timeout_s=timeout_s, tolerance_m=tolerance_m)
         target = self._target(p + geometry.frd_to_ned(np.array([dx, dy, dz], float), yaw))
         self._ensure_speed(target - p)
         d = geometry.ned_to_frd(target - p, yaw)
-        return self._drone.move_body(float(d[0]), float(d[1]), float(d[2]), dyaw, timeout_s=timeout_s)
+        return self._drone.move_body(float(d[0]), float(d[1]), float(d[2]), dyaw, timeout_s=timeout_s,
+                                     tolerance_m=tolerance_m)

@@ -38,8 +38,9 @@ def site_plan(site: Any) -> SitePlan:
 
 @dataclass(frozen=True)
 class SimWorld:
-    """A simulator site with the mission's conditions (lighting of the target photos and of the patrol,
-    scene changes, wind, speed-up, fence) and its targets."""
+    """A simulator site with the mission's conditions (``sim``: lighting of the target photos and of the
+    patrol, scene changes, wind, speed-up), its targets and the mission's geofence (None: the vehicle
+    keeps the site's own box)."""
 
     site_name: str
     sim: SimConditions = field(default_factory=SimConditions)

@@ -9,6 +9,7 @@ solves M = s·R and X_o; the result goes into the map version folder as ``calibr
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -97,12 +98,17 @@ def _check_room(drone: Any, source: CameraSource, localizer: Any, K: Intrinsics 
     if points is None or not len(points):
         return
     probe = float(config.room_probe_m)
+    start = np.asarray(drone.telemetry().position_ned, float)
     drone.move_body(0.0, probe, 0.0, timeout_s=config.move_timeout_s)
     try:
+        flown = float(np.linalg.norm(np.asarray(drone.telemetry().position_ned, float) - start))
         pose = _localized(source, localizer, K, "probe", config)
     finally:
         drone.move_body(0.0, -probe, 0.0, timeout_s=config.move_timeout_s)
     scale = float(np.linalg.norm(pose.center - pose0.center)) / probe
+    if not (0.5 * probe <= flown <= 2.0 * probe) or not (math.isfinite(scale) and scale > 0):
+        raise ConfigError(f"the calibration's {probe:g} m probe move was not flown as commanded (telemetry "
+                          f"{flown:.2f} m, map scale {scale:.3g}): no room check possible, nothing more flew")
     blocked = blocked_moves(points, pose0, scale, config.step_m, config.room_clearance_m, config.room_max_points)
     if blocked:
         what = ", ".join(f"{m} ({n} map points within {config.room_clearance_m:g} m)" for m, n in blocked.items())

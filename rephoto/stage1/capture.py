@@ -74,8 +74,6 @@ def load_waypoints(path: str | Path) -> list[Waypoint]:
 def check_waypoints(mission: Mission, waypoints: list[Waypoint]) -> None:
     """Every waypoint inside the geofence and under the altitude limit (ConfigError otherwise)."""
     fence = mission.safety.geofence
-    if fence is None and mission.site.kind == "real":
-        raise ConfigError("safety.geofence: a real site needs a geofence (min_ned, max_ned); nothing flew")
     for i, w in enumerate(waypoints):
         p = np.asarray(w.position_ned)
         if -p[2] > mission.safety.max_altitude_m:
@@ -85,11 +83,18 @@ def check_waypoints(mission: Mission, waypoints: list[Waypoint]) -> None:
             raise ConfigError(f"waypoints.{i}: {p.round(2).tolist()} lies outside safety.geofence; nothing flew")
 
 
+def _record(path: Path, mission: str, records: list[dict], flight_s: float) -> None:
+    """Add this flight's stills to ``capture.json`` (the flights before stay listed)."""
+    flights = json.loads(path.read_text()).get("flights", []) if path.is_file() else []
+    flights.append({"mission": mission, "images": records, "flight_s": flight_s})
+    path.write_text(json.dumps({"flights": flights, "images": [r for f in flights for r in f["images"]]}, indent=2))
+
+
 def capture(mission: Mission, waypoints: list[Waypoint], out_dir: str | Path,
             config: CaptureConfig | None = None) -> Path:
     """Fly ``waypoints`` over the mission's link and save a still at each into ``out_dir/images``."""
     from rephoto.drone.client import Drone
-    from rephoto.flightsafety import guard, take_off
+    from rephoto.flightsafety import guard, land, take_off
 
     config = config or CaptureConfig()
     check_waypoints(mission, waypoints)
@@ -101,13 +106,12 @@ def capture(mission: Mission, waypoints: list[Waypoint], out_dir: str | Path,
     request = VehicleRequest("survey", timeout_s=config.connect_timeout_s)
     with world.vehicle(request) as endpoint, Drone.connect(endpoint.url, timeout_s=config.connect_timeout_s) as link:
         drone = guard(link, mission)
-        take_off(drone, mission, config.takeoff_alt_m, config.goto_timeout_s)
         try:
+            take_off(drone, mission, config.takeoff_alt_m, config.goto_timeout_s)
             records = fly_plan(drone, waypoints, out / IMAGES_DIR, flight)
         finally:
-            drone.land(wait=True, timeout_s=config.goto_timeout_s)
-    (out / CAPTURE_FILE).write_text(json.dumps({"mission": mission.name, "images": records,
-                                                "flight_s": time.monotonic() - t0}, indent=2))
+            land(drone, config.goto_timeout_s)
+    _record(out / CAPTURE_FILE, mission.name, records, time.monotonic() - t0)
     logger.info("capture: %d stills in %.0f s into %s", len(records), time.monotonic() - t0, out / IMAGES_DIR)
     return out
 

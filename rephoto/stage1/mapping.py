@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from rephoto.errors import ConfigError, InputFileError, RephotoError
 from rephoto.geometry import Intrinsics
+from rephoto.imageio import exif_orientation, write_upright
 from rephoto.stage1 import mapstore
 from rephoto.stage1.features import FeatureConfig, extract, intrinsics_from_colmap, list_images, read_image_rgb
 from rephoto.stage1.retrieval import RetrievalConfig, RetrievalIndex
@@ -511,6 +512,15 @@ def map_camera(version_dir: Path) -> MapCamera:
 # ---- public API -----------------------------------------------------------------------------
 
 
+def _stage_image(src: Path, dst: Path) -> None:
+    """A map photo into the version's images/: linked, or rotated upright when it carries an EXIF
+    orientation (COLMAP reads files raw, while the features and sizes come from ``read_image_rgb``)."""
+    if exif_orientation(src) == 1:
+        mapstore.link_or_copy(src, dst)
+    else:
+        write_upright(src, dst)
+
+
 def build_map(images_dir: Path, out_dir: Path, config: MapConfig | None = None) -> Path:
     """Build a new map version from every image in ``images_dir``; return the published version folder.
 
@@ -527,7 +537,7 @@ def build_map(images_dir: Path, out_dir: Path, config: MapConfig | None = None) 
     with mapstore.staging(out_dir) as st:
         img_dir = st / "images"
         for n in names:
-            mapstore.link_or_copy(images_dir / n, img_dir / n)
+            _stage_image(images_dir / n, img_dir / n)
         db_path = st / "database.db"
         logger.info("map build: %d images from %s", len(names), images_dir)
         pycolmap.Database.open(str(db_path)).close()  # import_images needs the file to exist
@@ -605,7 +615,7 @@ def register_images(map_dir: Path, images: list[Path], config: MapConfig | None 
         img_dir = st / "images"
         new = [p.name for p in images]
         for p in images:
-            mapstore.link_or_copy(p, img_dir / p.name)
+            _stage_image(p, img_dir / p.name)
         db_path = st / "database.db"
         db = pycolmap.Database.open(str(db_path))
         cam_id = next(iter(db.read_all_cameras())).camera_id

@@ -1,4 +1,4 @@
-"""Automatic survey flight in the simulator: plan viewpoints around the site's targets, fly, save stills.
+"""Automatic survey flight: plan viewpoints on a site plan around the site's targets, fly, save stills.
 
 ``plan_waypoints(site, config)`` is pure planning from the site plan (its meshes and bounds, as a real
 survey is planned from a site plan): around each inspection viewpoint it places camera positions at
@@ -8,8 +8,10 @@ position lies inside the fence box by a margin and keeps a clearance from every 
 the straight legs between consecutive waypoints are checked too (a blocked leg gets a climb-over
 detour, or the waypoint is dropped).
 
-``survey(site_name, out_dir, config) -> Path`` starts a vehicle process, flies the plan through the
-MAVLink client (GUIDED, ``goto_ned``, gimbal), captures a still at each waypoint and writes::
+``survey(world, out_dir, config) -> Path`` plans on ``world.plan()`` (a ``rephoto.world.SitePlan``:
+today only the simulator's World has one; a real site is photographed with ``stage1.capture``), takes
+the World's vehicle, flies the plan through the MAVLink client (GUIDED, ``goto_ned``, gimbal),
+captures a still at each waypoint and writes::
 
     out_dir/images/NNNN.jpg   the stills, as the camera delivered them
     out_dir/camera.json       intrinsics from CAMERA_INFORMATION
@@ -387,7 +389,7 @@ def fly_plan(drone, plan: list[Waypoint], images_dir: Path, config: SurveyConfig
 
     images_dir.mkdir(parents=True, exist_ok=True)
     records: list[dict] = []
-    k = len(list(images_dir.glob("*.jpg")))
+    k = 1 + max((int(p.stem) for p in images_dir.glob("*.jpg") if p.stem.isdigit()), default=-1)
     for wp in tqdm(plan, desc="survey", unit="wp", leave=False):
         try:
             drone.goto_ned(np.array(wp.position_ned), wp.yaw, timeout_s=config.goto_timeout_s,

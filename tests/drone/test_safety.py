@@ -34,7 +34,7 @@ class Recorder:
     def goto_ned(self, position, yaw=None, timeout_s=30.0, tolerance_m=None):
         self.sent.append(("goto", np.asarray(position, float), yaw))
 
-    def move_body(self, dx, dy, dz, dyaw=0.0, timeout_s=30.0):
+    def move_body(self, dx, dy, dz, dyaw=0.0, timeout_s=30.0, tolerance_m=None):
         self.sent.append(("move", np.array([dx, dy, dz]), dyaw))
 
     def capture_still(self):

@@ -173,3 +173,25 @@ def test_calibration_room_check_finds_map_points_in_the_way_of_a_move():
     ceiling = np.column_stack([np.linspace(-0.5, 0.5, 5), np.full(5, -1.1 * scale), np.zeros(5)])
     assert blocked_moves(ceiling, pose0, scale, 1.0, 0.5, 3) == {"up": 5}
     assert blocked_moves(ceiling[:2], pose0, scale, 1.0, 0.5, 3) == {}  # a stray point or two is noise
+
+
+def test_calibration_flight_refuses_moves_without_room_after_its_probe(tmp_path, monkeypatch):
+    from rephoto.stage1 import calibrate_flight
+
+    drone = FakeDrone([1.0, 2.0, -3.0], yaw=0.3)
+    loc = FakeLocalizer(drone, seed=9)
+    version = tmp_path / "map"
+    version.mkdir()
+    (version / "manifest.json").write_text("{}")
+    # a wall 1.2 m ahead of the camera, in the map's frame (scale loc.s)
+    cam = drone.camera_pose()
+    ahead = [cam.center + cam.R.T @ np.array([x, y, 1.2]) for x in (-0.3, 0.0, 0.3) for y in (-0.3, 0.0, 0.3)]
+    wall = np.array([loc.s * loc.Q @ p + loc.T for p in ahead])
+    monkeypatch.setattr(calibrate_flight, "map_points", lambda _map: wall)
+    p0 = drone.p.copy()
+    with pytest.raises(ConfigError, match=r"no room here .* forward \(9 map points"):
+        calibrate_in_flight(drone, loc, None, version, camera_source=frame)
+    assert drone.moves == [(0.0, 0.3, 0.0), (0.0, -0.3, 0.0)]  # only the probe flew, and came back
+    assert np.allclose(drone.p, p0, atol=1e-9)
+    monkeypatch.setattr(calibrate_flight, "map_points", lambda _map: wall + 50 * loc.s)  # far away: room
+    assert calibrate_in_flight(drone, loc, None, version, camera_source=frame).residual_m < 1e-6
