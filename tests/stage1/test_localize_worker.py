@@ -45,7 +45,7 @@ def _queries(n: int) -> list[np.ndarray]:
 
 def test_worker_gives_the_same_poses_and_keeps_the_callers_threads_running(built_map):
     cfg = LOCALIZE_PRESETS["accurate"]  # the slow extraction: the one that stalls threads in-process
-    imgs = _queries(2)
+    imgs = _queries(4)  # enough work (> 0.3 s) for a stall to show, on a fast machine too
     loc = Localizer(built_map[0], cfg)
     t0 = time.perf_counter()
     with _Ticker() as in_process:
