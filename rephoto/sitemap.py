@@ -532,7 +532,8 @@ def _update_real(mission: Mission, status: MapStatus, photos: dict[str, Path], c
 
     version = check_map_folder(mission.site.map_dir, "site.map_dir")
     K = _intrinsics_of(version)
-    _register_targets(version, photos, _localizer_for(version, config), mission.map_policy.min_localized_ratio)
+    _register_targets(version, photos, lambda: _localizer_for(version, config),
+                      mission.map_policy.min_localized_ratio)
     if force or not status.fresh:
         logger.info("map %s: flying the drone-frame calibration over %s (%s)", version, mission.link.mavlink,
                     "forced" if force else status.reason)

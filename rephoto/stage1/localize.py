@@ -143,7 +143,9 @@ class Localizer:
         self.camera = map_camera(self.version_dir)  # known or self-calibrated (mapping.MapCamera)
         self.map_camera = self.camera.colmap()
         self.map_intrinsics = self.camera.intrinsics
-        self._cameras = {size: c.colmap() for size, c in map_cameras(self.version_dir).items()}
+        # every camera of the map by image size, the map's own camera winning for its size
+        self._cameras = {**{size: c.colmap() for size, c in map_cameras(self.version_dir).items()},
+                         self.camera.size: self.map_camera}
         path = self.version_dir / INDEX_FILE
         try:
             with np.load(path) as z:
@@ -175,8 +177,6 @@ class Localizer:
                 raise InputFileError(f"query intrinsics are {K.width}×{K.height} but the image is {w}×{h}")
             return colmap_camera(K), "given"
         cam = self._cameras.get((w, h))
-        if (self.map_camera.width, self.map_camera.height) == (w, h):
-            cam = self.map_camera
         if cam is not None:
             return cam, "map"
         if self.config.other_camera == "estimate":
