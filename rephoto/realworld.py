@@ -8,7 +8,7 @@ legs inside the mission's geofence, which a real mission must give.
 
 from __future__ import annotations
 
-from contextlib import AbstractContextManager
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,7 +17,7 @@ from rephoto.errors import InputFileError
 from rephoto.mission import Mission, MissionError, RealSite
 from rephoto.stage1 import mapstore
 from rephoto.stage1.features import read_image_rgb
-from rephoto.world import VehicleEndpoint, VehicleRequest, fixed_endpoint
+from rephoto.world import VehicleEndpoint, VehicleRequest
 
 # what a published map version holds; a folder without them is half-built
 MAP_PARTS = ("manifest.json", "index.npz", "sparse")
@@ -63,7 +63,7 @@ class RealWorld:
         return None
 
     def vehicle(self, request: VehicleRequest) -> AbstractContextManager[VehicleEndpoint]:
-        return fixed_endpoint(VehicleEndpoint(self.mission.link.mavlink, self.mission.link.camera))
+        return nullcontext(VehicleEndpoint(self.mission.link.mavlink, self.mission.link.camera))  # not ours to start
 
     def map_inputs(self) -> dict[str, Any]:
         return {"site": "real", "map_dir": str(self.site.map_dir)}

@@ -18,7 +18,6 @@ simulator unimportable, and the import contracts (``.importlinter``) hold the re
 from __future__ import annotations
 
 import importlib
-from collections.abc import Iterator
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -127,16 +126,4 @@ def world_for(mission: Mission) -> World:
     return _load(WORLDS[kind]).from_mission(mission)
 
 
-def fixed_endpoint(endpoint: VehicleEndpoint) -> AbstractContextManager[VehicleEndpoint]:
-    """A context that yields an endpoint somebody else runs (a real drone, a running simulator)."""
-    from contextlib import contextmanager
-
-    @contextmanager
-    def hold() -> Iterator[VehicleEndpoint]:
-        yield endpoint
-
-    return hold()
-
-
-__all__ = ["WORLDS", "PlanViewpoint", "SitePlan", "VehicleEndpoint", "VehicleRequest", "World", "fixed_endpoint",
-           "world_for"]
+__all__ = ["WORLDS", "PlanViewpoint", "SitePlan", "VehicleEndpoint", "VehicleRequest", "World", "world_for"]
