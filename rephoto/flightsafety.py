@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from rephoto.drone.safety import GuardedDrone, SafetyLimits
-from rephoto.errors import ConfigError
+from rephoto.errors import ConfigError, RephotoError
 from rephoto.mission import Mission
 
 logger = logging.getLogger(__name__)
@@ -90,11 +90,11 @@ def take_off(drone: Any, mission: Mission, altitude_m: float, timeout_s: float) 
 
 
 def land(drone: Any, timeout_s: float) -> None:
-    """Land and wait (bounded); a failure is logged, and the vehicle's own failsafe takes over."""
-    from rephoto.errors import RephotoError
-
+    """Land and wait (bounded) unless already disarmed; a failure is logged, and the vehicle's own
+    failsafe takes over."""
     try:
-        drone.land(wait=True, timeout_s=timeout_s)
+        if getattr(drone.telemetry(), "armed", True):
+            drone.land(wait=True, timeout_s=timeout_s)
     except RephotoError as e:
         logger.warning("landing failed (%s): the vehicle's link-loss action takes over", e)
 

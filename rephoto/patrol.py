@@ -43,7 +43,7 @@ from rephoto.archive import Archive, TargetRecord
 from rephoto.change import ChangeConfig, compare_pair, detect_changes
 from rephoto.drone.safety import GuardedDrone
 from rephoto.errors import CameraError, ConfigError, InputFileError, LinkError, RephotoError
-from rephoto.flightsafety import take_off
+from rephoto.flightsafety import land, take_off
 from rephoto.locks import exclusive_lock
 from rephoto.mission import Mission, RealSite, Target, load_mission
 from rephoto.rephotograph import RephotoConfig, RephotoResult, TargetSpec
@@ -503,7 +503,7 @@ def run_patrol(
                     if on_target is not None:
                         on_target(patrol_id, rec)
             finally:
-                _land(veh, config)
+                land(veh.drone, config.land_timeout_s)
         if localized:
             sitemap.record_health(mission, site_map.version, sum(localized) / len(localized), root)
         rows_done = archive.archived_targets(patrol_id)
@@ -536,14 +536,6 @@ def write_report(archive_dir: str | Path, patrol_id: str, out_dir: str | Path) -
 
     page = build_report(archive_dir, patrol_id, out_dir)
     return page, build_index(archive_dir, out_dir)
-
-
-def _land(veh: Vehicle, config: PatrolConfig) -> None:
-    try:
-        if getattr(veh.drone.telemetry(), "armed", True):
-            veh.drone.land(wait=True, timeout_s=config.land_timeout_s)
-    except RephotoError as e:  # the vehicle's own failsafe takes over on a dead link
-        logger.warning("patrol: landing failed (%s)", e)
 
 
 def resolve_patrol(root: str | Path | None, patrol_id: str) -> str:
