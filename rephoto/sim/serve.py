@@ -64,6 +64,10 @@ class ServeConfig:
     # 0.3 outdoors (GNSS without RTK). Overrides vehicle.nav_drift_m.
     nav_drift_m: float | None = None
     camera_hfov_deg: float = 70.0
+    # A flight-conditions preset (sim.conditions: calm | gnss | windy | paper): the position estimate,
+    # wind and camera effects. None: the site defaults above and an ideal camera. An explicit
+    # ``wind`` or ``nav_drift_m`` still overrides the preset's.
+    conditions: str | None = None
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
 
@@ -127,6 +131,28 @@ def _site_defaults(config: ServeConfig) -> tuple[Fence, tuple[float, float, floa
     return fence, (float(start[0]), float(start[1]), float(start[2])), float(drift)
 
 
+def _with_conditions(config: ServeConfig) -> tuple[VehicleConfig, WindConfig, Any]:
+    """The vehicle config, wind and camera effects under ``config.conditions`` (None: as configured)."""
+    fence, start, drift = _site_defaults(config)
+    vehicle = replace(config.vehicle, initial_yaw=config.start_yaw, nav_drift_m=drift)
+    if config.conditions is None:
+        return vehicle, config.wind, None
+    from rephoto.sim.conditions import conditions
+    from rephoto.sim.sites import get_site
+
+    cond = conditions(config.conditions)
+    indoor = get_site(config.site).indoor
+    pos, cam = cond.position(indoor), cond.camera
+    vehicle = replace(
+        vehicle, nav_drift_m=pos.horizontal_m if config.nav_drift_m is None else config.nav_drift_m,
+        nav_drift_vertical_m=pos.vertical_m if config.nav_drift_m is None else None, nav_drift_tau_s=pos.tau_s,
+        nav_drift_per_m=pos.drift_per_m, camera_jitter_deg=cam.jitter_deg, camera_jitter_hz=cam.jitter_hz,
+        gimbal_lag_s=cam.gimbal_lag_s,
+    )
+    wind = config.wind if config.wind != WindConfig() else cond.wind_at(indoor)
+    return vehicle, wind, cam
+
+
 def serve(
     config: ServeConfig,
     stop_event: threading.Event | None = None,
@@ -137,11 +163,9 @@ def serve(
     Returns the ReadyInfo after a clean shutdown.
     """
     stop_event = stop_event or threading.Event()
-    fence, start, drift = _site_defaults(config)
-    vehicle = Vehicle(
-        replace(config.vehicle, initial_yaw=config.start_yaw, nav_drift_m=drift),
-        fence=fence, wind=config.wind, seed=config.seed, start_ned=start,
-    )
+    fence, start, _ = _site_defaults(config)
+    vehicle_config, wind, effects = _with_conditions(config)
+    vehicle = Vehicle(vehicle_config, fence=fence, wind=wind, seed=config.seed, start_ned=start)
     clock = SimClock(config.speedup, config.lockstep)
     server = link.UdpServerLink(config.mavlink, config.autopilot.system_id, config.autopilot.component_id)
     camera = None
@@ -156,7 +180,10 @@ def serve(
                 height=config.camera_height, hfov_deg=config.camera_hfov_deg, fps=config.camera_fps,
                 port=config.camera_port, seed=config.seed,
             )
-            camera = CameraService(cam_cfg, lambda: autopilot.snapshot().camera_pose())
+            from rephoto.sim.camera_effects import camera_motion
+
+            camera = CameraService(cam_cfg, lambda: autopilot.snapshot().camera_pose(), effects=effects,
+                                   motion_fn=lambda: camera_motion(autopilot.snapshot()))
             camera.start()
             autopilot.camera = camera
         if config.truth:
@@ -199,6 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lighting", default=ServeConfig.lighting)
     p.add_argument("--changes", nargs="*", default=[], help="scene-change specs")
     p.add_argument("--wind", default="", help="SPEED[@FROM_DEG][~GUST], m/s and degrees, e.g. 3@270~1")
+    p.add_argument("--conditions", default=None,
+                   help="flight conditions preset: calm | gnss | windy | paper (default: site defaults, ideal camera)")
     p.add_argument("--mavlink", default=ServeConfig.mavlink, help="udpin:HOST:PORT (port 0: any free port)")
     p.add_argument("--camera-port", type=int, default=0)
     p.add_argument("--truth-port", type=int, default=0)
@@ -227,13 +256,17 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
             raise ConfigError(f"--{name.replace('_', '-')}: not a port: {getattr(args, name)}")
     if args.nav_drift is not None and not (math.isfinite(args.nav_drift) and args.nav_drift >= 0):
         raise ConfigError(f"--nav-drift: must be ≥ 0 metres, got {args.nav_drift}")
+    if args.conditions is not None:
+        from rephoto.sim.conditions import conditions
+
+        conditions(args.conditions, "--conditions")
     if not math.isfinite(args.speedup) or args.speedup < 0:
         raise ConfigError(f"--speedup: must be ≥ 0, got {args.speedup}")
     return ServeConfig(
         site=args.site, lighting=args.lighting, changes=tuple(args.changes), wind=WindConfig.parse(args.wind),
         mavlink=args.mavlink, camera=not args.no_camera, camera_port=args.camera_port, truth=not args.no_truth,
         truth_port=args.truth_port, speedup=args.speedup, lockstep=args.lockstep, seed=args.seed, vehicle=vehicle,
-        nav_drift_m=args.nav_drift,
+        nav_drift_m=args.nav_drift, conditions=args.conditions,
     )
 
 

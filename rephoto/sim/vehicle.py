@@ -153,8 +153,14 @@ class VehicleConfig:
     yaw_kp: float = 2.0
     drag_per_s: float = 0.3  # linear drag: acceleration per m/s of airspeed
     turbulence_mps2: float = 0.05  # hover drift: std of a slow random acceleration
-    nav_drift_m: float = 0.03  # std of the position-estimate error (random walk, per axis)
+    nav_drift_m: float = 0.03  # std of the position-estimate error (Gauss-Markov, per horizontal axis)
     nav_drift_tau_s: float = 30.0
+    nav_drift_vertical_m: float | None = None  # vertical std; None: 0.3 × nav_drift_m
+    nav_drift_per_m: float = 0.0  # odometry drift: error grown by this fraction of the distance flown
+    # what the gimbal leaves in the image: vibration (std, bandwidth) and a lag on body roll/pitch rates
+    camera_jitter_deg: float = 0.0
+    camera_jitter_hz: float = 8.0
+    gimbal_lag_s: float = 0.0
     yaw_drift_deg: float = 0.5  # std of the heading-estimate error (compass), Gauss-Markov
     yaw_drift_tau_s: float = 60.0
     land_speed_mps: float = 0.5  # LAND_SPEED
@@ -199,11 +205,15 @@ class VehicleConfig:
                 raise ConfigError(f"VehicleConfig.{name}: must be a positive number, got {v!r}")
         non_negative = (
             "nav_drift_m", "yaw_drift_deg", "turbulence_mps2", "drag_per_s", "vel_ki", "disarm_delay_s", "rtl_loiter_s",
+            "nav_drift_per_m", "camera_jitter_deg", "camera_jitter_hz", "gimbal_lag_s",
         )
         for name in non_negative:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"VehicleConfig.{name}: must be a number ≥ 0, got {v!r}")
+        vd = self.nav_drift_vertical_m
+        if vd is not None and not (math.isfinite(vd) and vd >= 0):
+            raise ConfigError(f"VehicleConfig.nav_drift_vertical_m: must be a number ≥ 0 or None, got {vd!r}")
         if self.dt_s > 0.05:
             raise ConfigError(f"VehicleConfig.dt_s: physics step {self.dt_s} s is too coarse (≤ 0.05 s)")
         fs = self.gcs_failsafe
@@ -254,10 +264,13 @@ class VehicleState:
     battery_remaining_pct: float
     failsafe: str  # "" or the active failsafe ("gcs", "battery")
     home_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # what the gimbal does not remove (radians): vibration and the lag on body rates, as (roll, pitch, yaw)
+    camera_residual: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def camera_pose(self) -> geometry.Pose:
-        """True world-to-camera pose (gimbal stabilises roll and pitch)."""
-        return geometry.camera_pose_from_vehicle(self.position_ned, self.yaw, self.gimbal_pitch)
+        """True world-to-camera pose (the gimbal stabilises roll and pitch, up to its residual)."""
+        r, p, y = self.camera_residual
+        return geometry.camera_pose_from_vehicle(self.position_ned, self.yaw + y, self.gimbal_pitch, roll=r, pitch=p)
 
 
 def sqrt_controller(error: float, p: float, accel: float, dt: float) -> float:
@@ -297,6 +310,9 @@ class Vehicle:
         self._rng = np.random.default_rng(seed)
         self._noise: list[list[float]] = []
         self._noise_i = 0
+        self._extra_rng = np.random.default_rng([seed, 1])
+        self._extra: list[list[float]] = []
+        self._extra_i = 0
         self._t = 0.0
         self._p = np.array(start_ned, dtype=float)
         self._p[2] = min(self._p[2], 0.0)
@@ -307,6 +323,9 @@ class Vehicle:
         self._roll = self._pitch = 0.0
         self._roll_rate = self._pitch_rate = 0.0
         self._nav_err = np.zeros(3)
+        self._odo_err = np.zeros(3)  # odometry drift (nav_drift_per_m), along _odo_dir
+        self._odo_dir = np.zeros(3)
+        self._jitter = np.zeros(3)  # camera vibration (roll, pitch, yaw), radians
         self._gust = np.zeros(3)
         self._wind_mean = self.wind.mean_ned()
         self._turb = np.zeros(3)
@@ -365,7 +384,12 @@ class Vehicle:
         return self._landed
 
     def _est_p(self) -> np.ndarray:
-        return self._p + self._nav_err
+        return self._p + self._nav_err + self._odo_err
+
+    def _camera_residual(self) -> tuple[float, float, float]:
+        lag = self.config.gimbal_lag_s
+        j = self._jitter
+        return (float(j[0] + lag * self._roll_rate), float(j[1] + lag * self._pitch_rate), float(j[2]))
 
     def _est_yaw(self) -> float:
         return _wrap(self._yaw + self._yaw_err)
@@ -396,6 +420,7 @@ class Vehicle:
             battery_remaining_pct=100.0 * soc,
             failsafe=self._failsafe,
             home_ned=self._home.copy(),
+            camera_residual=self._camera_residual(),
         )
 
     def pop_messages(self) -> list[tuple[int, str]]:
@@ -708,14 +733,34 @@ class Vehicle:
         self._noise_i += 1
         return self._noise[self._noise_i - 1]
 
+    def _more_normals(self) -> list[float]:
+        """Six more standard normals from a second seeded stream (the conditions' extras), so that
+        turning them on leaves the base stream, and every seeded flight without them, unchanged."""
+        if self._extra_i >= len(self._extra):
+            self._extra = self._extra_rng.standard_normal((1024, 6)).tolist()
+            self._extra_i = 0
+        self._extra_i += 1
+        return self._extra[self._extra_i - 1]
+
     def _update_noise(self, dt: float) -> None:
         c = self.config
         n = self._normals()
-        # position-estimate error: Gauss-Markov with std nav_drift_m (horizontal; a third vertically)
+        # position-estimate error: Gauss-Markov with std nav_drift_m horizontally, nav_drift_vertical_m vertically
         e = self._nav_err
         k = dt / c.nav_drift_tau_s
         q = c.nav_drift_m * math.sqrt(2 * k)
-        e[0], e[1], e[2] = e[0] * (1 - k) + q * n[0], e[1] * (1 - k) + q * n[1], e[2] * (1 - k) + 0.3 * q * n[2]
+        vertical = 0.3 * c.nav_drift_m if c.nav_drift_vertical_m is None else c.nav_drift_vertical_m
+        qz = vertical * math.sqrt(2 * k)
+        e[0], e[1], e[2] = e[0] * (1 - k) + q * n[0], e[1] * (1 - k) + q * n[1], e[2] * (1 - k) + qz * n[2]
+        if c.nav_drift_per_m > 0:
+            self._update_odometry_drift(dt, self._more_normals())
+        if c.camera_jitter_deg > 0:
+            kj = min(1.0, 2 * math.pi * c.camera_jitter_hz * dt)
+            qj = math.radians(c.camera_jitter_deg) * math.sqrt(2 * kj)
+            jt = self._jitter
+            m = self._more_normals()
+            jt[0], jt[1], jt[2] = (jt[0] * (1 - kj) + qj * m[0], jt[1] * (1 - kj) + qj * m[1],
+                                   jt[2] * (1 - kj) + qj * m[2])
         if c.yaw_drift_deg > 0:
             k = dt / c.yaw_drift_tau_s
             self._yaw_err = self._yaw_err * (1 - k) + math.radians(c.yaw_drift_deg) * math.sqrt(2 * k) * n[9]
@@ -729,6 +774,19 @@ class Vehicle:
             k = dt / 1.0
             q = c.turbulence_mps2 * math.sqrt(2 * k)
             t[0], t[1], t[2] = t[0] * (1 - k) + q * n[6], t[1] * (1 - k) + q * n[7], t[2] * (1 - k) + q * n[8]
+
+    def _update_odometry_drift(self, dt: float, n: list[float]) -> None:
+        """Visual-inertial drift: the error grows by nav_drift_per_m of each metre flown, along a
+        direction that turns slowly (a 60 s Gauss-Markov), as scale and heading errors accumulate."""
+        d = self._odo_dir
+        k = dt / 60.0
+        q = math.sqrt(2 * k)
+        d[0], d[1], d[2] = d[0] * (1 - k) + q * n[3], d[1] * (1 - k) + q * n[4], d[2] * (1 - k) + 0.3 * q * n[5]
+        norm = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        if norm < 1e-9 or self._landed:
+            return
+        step = self.config.nav_drift_per_m * math.sqrt(float(self._v @ self._v)) * dt / norm
+        self._odo_err += step * d
 
     def _update_gimbal(self, dt: float) -> None:
         step = math.radians(self.config.gimbal_rate_dps) * dt
