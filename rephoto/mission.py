@@ -97,6 +97,9 @@ class SimConditions(_Strict):
     changes: tuple[str, ...] = Field((), description="scene changes, e.g. remove:crate_1, damage:wall_east:crack")
     wind: str | None = Field(None, description="SPEED[@FROM_DEG][~GUST], e.g. '2@270~0.5' = 2 m/s from the west, "
                                                "0.5 m/s gusts")
+    conditions: str | None = Field(None, description="flight conditions preset: calm | gnss | windy | paper "
+                                                     "(GNSS wander, wind, camera latency and blur); "
+                                                     "default: the site's defaults and an ideal camera")
     speedup: float = Field(1.0, gt=0, le=100)
 
 

@@ -91,6 +91,13 @@ class SimWorld:
             WindConfig.parse(sim.wind)
         except ConfigError as e:
             raise MissionError(f"{path}: sim.wind: {e}") from None
+        if sim.conditions is not None:
+            from rephoto.sim.conditions import conditions
+
+            try:
+                conditions(sim.conditions, "sim.conditions")
+            except ConfigError as e:
+                raise MissionError(f"{path}: {e}") from None
         try:
             apply_changes(site, [parse_change(c) for c in sim.changes])
         except ConfigError as e:
@@ -188,6 +195,7 @@ class SimWorld:
         return ServeConfig(
             site=self.site_name, lighting=sim.lighting if now else sim.target_lighting,
             changes=tuple(sim.changes) if now else (), wind=WindConfig.parse(sim.wind) if now else WindConfig(),
+            conditions=sim.conditions if now else None,
             speedup=speedup, fence=None if self.fence is None else Fence(*self.fence),
             mavlink="udpin:127.0.0.1:0", truth=request.truth, seed=request.seed,
             autopilot=AutopilotConfig(capture_timeout_s=request.capture_timeout_s),
