@@ -498,9 +498,13 @@ class CoastingDrone(FakeDrone):
 
 
 def test_looks_and_the_final_still_wait_for_the_drone_to_come_to_rest():
-    from rephoto.rephotograph import _wait_still
+    from rephoto.stage2.motion import wait_still
 
     cfg = RephotoConfig(still_speed_m_s=0.02, still_timeout_s=2.0)
+
+    def _wait_still(d, c):
+        return wait_still(d, c.still_speed_m_s, c.still_timeout_s, c.coarse)
+
     drone = CoastingDrone((0, 0, -2), 0.0, lag_s=0.2)
     drone.v_ned[:] = (0.3, 0.0, 0.0)
     t0 = drone.t

@@ -133,7 +133,7 @@ def _site_defaults(config: ServeConfig) -> tuple[Fence, tuple[float, float, floa
 
 def _with_conditions(config: ServeConfig) -> tuple[VehicleConfig, WindConfig, Any]:
     """The vehicle config, wind and camera effects under ``config.conditions`` (None: as configured)."""
-    fence, start, drift = _site_defaults(config)
+    _, _, drift = _site_defaults(config)
     vehicle = replace(config.vehicle, initial_yaw=config.start_yaw, nav_drift_m=drift)
     if config.conditions is None:
         return vehicle, config.wind, None

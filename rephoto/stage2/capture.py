@@ -1,0 +1,193 @@
+"""Capture on alignment: watch the live stream at the end of Stage 2 and keep the best photo.
+
+Once the control loop is below θ, the drone hovers, but a real drone does not stand still: its
+position estimate wanders (GNSS), gusts push it, and the camera's frames arrive late. So instead
+of archiving the look that happened to stop the loop, this stage:
+
+1. reads stream frames, each with its capture time, and aligns each on a **fast path** at reduced
+   resolution (``fast_scale``; its key flow is scaled back to full-resolution pixels), several
+   times a second;
+2. hands each fast look to ``servo`` (when given): a small latency-compensated correction that
+   steers from what the camera sees rather than from the drifting estimate;
+3. **fires a still** when a fast look is at or under ``trigger_frac``·θ and the best since the last
+   still, at most every ``min_still_interval_s``, and **confirms** it at full resolution;
+4. stops once a confirmed still is at or under ``good_frac``·θ, after ``max_stills`` stills, or when
+   ``window_s`` vehicle seconds are spent.
+
+The photo kept is the best confirmed one among these stills and ``best`` (the best look the control
+loop already judged), so the archived photo is never worse than the best look seen.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from rephoto.errors import CameraError, ConfigError, LinkError, RephotoError
+
+logger = logging.getLogger(__name__)
+
+# () -> (uint8 RGB H×W×3, capture time in vehicle seconds; NaN when the source has none)
+FrameSource = Callable[[], tuple[np.ndarray, float]]
+
+
+@dataclass(frozen=True, kw_only=True)
+class CaptureConfig:
+    """Constants of capture on alignment (vehicle seconds; fractions of θ)."""
+
+    enabled: bool = False
+    window_s: float = 12.0
+    fast_scale: float = 0.5
+    trigger_frac: float = 0.6
+    good_frac: float = 0.2
+    max_stills: int = 6
+    min_still_interval_s: float = 0.6
+    servo: bool = True
+    servo_gain: float = 0.5  # fraction of the seen position / yaw error corrected per fast look
+    deadband_m: float = 0.004  # smaller corrections are not sent
+    max_step_m: float = 0.1
+
+    def __post_init__(self) -> None:
+        checks = {
+            "window_s": self.window_s > 0, "fast_scale": 0.1 <= self.fast_scale <= 1.0,
+            "trigger_frac": 0 < self.trigger_frac <= 1.0, "good_frac": 0 <= self.good_frac <= self.trigger_frac,
+            "max_stills": self.max_stills >= 1, "min_still_interval_s": self.min_still_interval_s >= 0,
+            "servo_gain": 0 < self.servo_gain <= 1.0, "deadband_m": self.deadband_m >= 0,
+            "max_step_m": self.max_step_m > 0,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ConfigError(f"CaptureConfig.{name} is out of range: {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class Photo:
+    """A judged still: the image, its key flow N×4 (target -> image), E_kpa and when it was taken."""
+
+    image: np.ndarray
+    keyflow: np.ndarray
+    e_kpa: float
+    taken_s: float  # vehicle seconds
+
+
+@dataclass(frozen=True)
+class ScaledLook:
+    """A fast-path alignment in full-resolution pixels: key flow N×4, E_kpa, and the dense flows
+    (H×W×2, target grid / current grid) for the 6-DoF pose."""
+
+    keyflow: np.ndarray
+    e_kpa: float
+    flow: np.ndarray | None
+    flow_bw: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class CaptureOutcome:
+    best: Photo | None
+    frames_evaluated: int
+    stills: int
+    reason: str
+
+
+def better(a: Photo | None, b: Photo | None) -> Photo | None:
+    """The lower-E_kpa of two photos (None and NaN lose)."""
+    if a is None or not math.isfinite(a.e_kpa):
+        return b
+    if b is None or not math.isfinite(b.e_kpa):
+        return a
+    return a if a.e_kpa <= b.e_kpa else b
+
+
+def _up(flow: Any, scale: float, hw: tuple[int, int]) -> np.ndarray | None:
+    if not isinstance(flow, np.ndarray) or flow.ndim != 3:
+        return None
+    h, w = hw
+    return cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR) / scale
+
+
+def fast_aligner(align: Callable[[np.ndarray, np.ndarray], Any], target: np.ndarray,
+                 scale: float) -> Callable[[np.ndarray], ScaledLook | None]:
+    """``align`` at ``scale`` of both images, read back in full-resolution pixels (None: no result)."""
+    h, w = target.shape[:2]
+    size = (max(16, round(w * scale)), max(16, round(h * scale)))
+    small_target = cv2.resize(target, size, interpolation=cv2.INTER_AREA)
+    sx, sy = size[0] / w, size[1] / h
+
+    def look(current: np.ndarray) -> ScaledLook | None:
+        small = cv2.resize(current, size, interpolation=cv2.INTER_AREA)
+        try:
+            res = align(small_target, small)
+        except (LinkError, CameraError):
+            raise
+        except RephotoError as e:  # the aligner's own failure (too few matches): a look without flow
+            logger.debug("capture: fast alignment failed: %s", e)
+            return None
+        kf = np.asarray(res.keyflow, np.float64).reshape(-1, 4)
+        kf = (kf + 0.5) / np.array([sx, sy, sx, sy]) - 0.5  # pixel centres at integers on both grids
+        e = float(np.mean(np.linalg.norm(kf[:, 2:4] - kf[:, :2], axis=1))) if len(kf) else math.nan
+        return ScaledLook(kf, e, _up(getattr(res, "flow", None), sx, (h, w)),
+                          _up(getattr(res, "flow_bw", None), sx, current.shape[:2]))
+
+    return look
+
+
+def capture_on_alignment(
+    vehicle_time: Callable[[], float],
+    frames: FrameSource,
+    still: Callable[[], Photo | None],
+    fast_look: Callable[[np.ndarray], ScaledLook | None],
+    theta: float,
+    config: CaptureConfig,
+    *,
+    best: Photo | None = None,
+    servo: Callable[[ScaledLook, float], None] | None = None,
+    min_points: int = 1,
+    on_look: Callable[[np.ndarray, float], None] | None = None,
+) -> CaptureOutcome:
+    """Watch ``frames``, steer with ``servo``, fire ``still`` (-> a confirmed Photo) at the best moments.
+
+    ``vehicle_time()``: the vehicle clock (s); ``on_look(frame, e_kpa)``: called for every fast look
+    (flight logs). Returns the best photo of ``best`` and the stills, and why watching ended.
+    """
+    t0 = vehicle_time()
+    evaluated = stills = 0
+    best_since_still = math.inf
+    last_still = -math.inf
+    reason = f"watched {config.window_s:g} s"
+    while vehicle_time() - t0 < config.window_s:
+        rgb, t_cap = frames()
+        look = fast_look(rgb)
+        evaluated += 1
+        ok = look is not None and len(look.keyflow) >= min_points and math.isfinite(look.e_kpa)
+        e = look.e_kpa if ok else math.nan
+        if on_look is not None:
+            on_look(rgb, e)
+        if not ok:
+            continue
+        assert look is not None
+        if servo is not None:
+            servo(look, t_cap)
+        now = vehicle_time()
+        ready = now - last_still >= config.min_still_interval_s
+        if e <= config.trigger_frac * theta and e <= best_since_still and ready:
+            photo = still()
+            stills += 1
+            last_still, best_since_still = now, math.inf
+            best = better(best, photo)
+            logger.info("capture: fast look %.2f px -> still %.2f px (best %.2f px)", e,
+                        photo.e_kpa if photo else math.nan, best.e_kpa if best else math.nan)
+            if best is not None and best.e_kpa <= config.good_frac * theta:
+                reason = f"a still at {best.e_kpa:.2f} px ≤ {config.good_frac:g}·θ"
+                break
+            if stills >= config.max_stills:
+                reason = f"{stills} stills taken"
+                break
+        else:
+            best_since_still = min(best_since_still, e)
+    return CaptureOutcome(best, evaluated, stills, reason)

@@ -1,0 +1,158 @@
+"""How Stage 2 moves the drone: hold, wait, settle, a 6-DoF step and a rotate step.
+
+Every wait is bounded twice: in vehicle seconds (what the step means) and in wall seconds
+(``CoarseConfig.command_timeout_s``); a vehicle clock that stops raises LinkError.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from rephoto import geometry
+from rephoto.drone.safety import GuardedDrone
+from rephoto.errors import LinkError
+from rephoto.geometry import Intrinsics, Pose
+from rephoto.stage1.calibration import DroneFrameCalibration
+from rephoto.stage1.coarse import CameraSource, CoarseConfig, drone_state, hold_velocity
+from rephoto.stage2.pose_control import PoseCommand, PoseControlConfig
+
+logger = logging.getLogger(__name__)
+
+
+def _inner(drone: Any) -> Any:
+    return drone.inner if isinstance(drone, GuardedDrone) else drone
+
+
+def reported_pose(drone: Any) -> tuple[np.ndarray, float] | None:
+    """(position NED, yaw) as the drone reports them; None when either is missing."""
+    tel = drone.telemetry()
+    p = np.asarray(getattr(tel, "position_ned", np.full(3, math.nan)), np.float64)
+    yaw = float(getattr(tel, "yaw", math.nan))
+    if not (np.all(np.isfinite(p)) and math.isfinite(yaw)):
+        return None
+    return p, yaw
+
+
+def takes_positions(drone: Any) -> bool:
+    return hasattr(_inner(drone), "send_position_ned")
+
+
+def safe_hover(drone: Any) -> bool:
+    """Hover; False (logged) when even that fails, e.g. because the link is what failed."""
+    try:
+        drone.hover()
+        return True
+    except (LinkError, OSError) as e:
+        logger.warning("stage 2: hover failed (%s)", e)
+        return False
+
+
+def hold_here(drone: Any) -> bool:
+    """A position setpoint at the reported position and heading; False when the drone has none."""
+    here = reported_pose(drone) if takes_positions(drone) else None
+    if here is None:
+        return False
+    drone.send_position_ned(here[0], here[1])
+    return True
+
+
+def wait_vehicle(drone: Any, duration_s: float, cfg: CoarseConfig) -> None:
+    """Wait ``duration_s`` vehicle seconds without sending; LinkError when the vehicle's clock stops."""
+    t0 = drone.telemetry().time_s
+    last_t, last_change = t0, time.monotonic()
+    wall_end = last_change + cfg.command_timeout_s
+    while True:
+        now = drone.telemetry().time_s
+        wall = time.monotonic()
+        if not math.isfinite(now) or now - t0 >= duration_s or wall > wall_end:
+            return
+        if now != last_t:
+            last_t, last_change = now, wall
+        elif wall - last_change > cfg.link_timeout_s:
+            raise LinkError(f"no telemetry for {wall - last_change:.1f} s while settling (link lost?)")
+        if cfg.poll_wall_s > 0:
+            time.sleep(cfg.poll_wall_s)
+
+
+def wait_still(drone: Any, speed_m_s: float, timeout_s: float, cfg: CoarseConfig) -> bool:
+    """Wait until the reported speed is below ``speed_m_s``, at most ``timeout_s`` vehicle seconds;
+    True when it is (also when the drone reports no velocity: nothing to wait for)."""
+    t0 = drone.telemetry().time_s
+    while True:
+        tel = drone.telemetry()
+        v = np.asarray(getattr(tel, "velocity_ned", np.full(3, math.nan)), np.float64)
+        if not np.all(np.isfinite(v)) or float(np.linalg.norm(v)) < speed_m_s:
+            return True
+        if not math.isfinite(tel.time_s) or tel.time_s - t0 >= timeout_s:
+            return False
+        wait_vehicle(drone, min(0.1, timeout_s), cfg)
+
+
+def settle(drone: Any, config: Any) -> None:
+    """After a step: brake and hold (a position setpoint where the drone is, else a zero velocity) for
+    ``config.settle_s``, then wait until it is at rest. ``config``: a RephotoConfig."""
+    if config.hold_position and hold_here(drone):
+        wait_vehicle(drone, config.settle_s, config.coarse)
+    else:
+        drone.hover()
+        hold_velocity(drone, np.zeros(3), 0.0, config.settle_s, config.coarse)
+    wait_still(drone, config.still_speed_m_s, config.still_timeout_s, config.coarse)
+
+
+def set_gimbal_by(drone: Any, d_pitch: float, min_rad: float) -> None:
+    """Turn the gimbal by ``d_pitch`` from its reported pitch (nothing below ``min_rad``)."""
+    if abs(d_pitch) <= min_rad:
+        return
+    tel_pitch = drone.telemetry().gimbal_pitch
+    if math.isfinite(tel_pitch):
+        drone.set_gimbal_pitch(tel_pitch + d_pitch, wait=False)
+
+
+def move_6dof(drone: Any, cmd: PoseCommand, pcfg: PoseControlConfig, ccfg: CoarseConfig, log: Any | None,
+              err: float) -> bool:
+    """One all-axes step: gimbal pitch as an angle command, then the move, as a position setpoint held
+    for the step (True) or a body velocity + yaw rate held (False)."""
+    set_gimbal_by(drone, cmd.e_pitch, pcfg.min_pitch_rad)
+    here = reported_pose(drone) if pcfg.position_steps and takes_positions(drone) else None
+    if here is not None:
+        p, yaw = here
+        goal = p + geometry.frd_to_ned(np.asarray(cmd.d_body, np.float64), yaw)
+        if log is not None:
+            log.command("position_6dof", position_ned=goal.tolist(), yaw=yaw + cmd.d_yaw, hold_s=cmd.hold_s,
+                        e_kpa=err, error_m=cmd.error_m, e_yaw=cmd.error_yaw, e_pitch=cmd.e_pitch)
+        drone.send_position_ned(goal, float(geometry.wrap_angle(yaw + cmd.d_yaw)))
+        wait_vehicle(drone, cmd.hold_s, ccfg)
+        return True
+    if log is not None:
+        log.command("velocity_body_6dof", v_body=np.asarray(cmd.v_body).tolist(), yaw_rate=cmd.yaw_rate,
+                    hold_s=cmd.hold_s, e_kpa=err, error_m=cmd.error_m, e_yaw=cmd.error_yaw, e_pitch=cmd.e_pitch)
+    hold_velocity(drone, np.asarray(cmd.v_body, np.float64), cmd.yaw_rate, cmd.hold_s, ccfg)
+    return False
+
+
+def rotate_step(drone: Any, camera_source: CameraSource, localizer: Any, calibration: DroneFrameCalibration,
+                target_state: dict[str, float], K: Intrinsics | None, config: Any) -> tuple[Pose, dict]:
+    """Localize, then turn yaw (yaw-rate hold) and gimbal pitch towards the target; no translation.
+
+    Raises LocalizationFailed when the frame does not localize. Returns (pose, command record).
+    ``config``: a RephotoConfig (yaw_gain, rotate_s, max_yaw_rate, coarse).
+    """
+    loc = localizer.localize(camera_source(), K)
+    state = drone_state(calibration, loc.pose)
+    e_yaw = float(geometry.wrap_angle(target_state["yaw"] - state["yaw"]))
+    e_pitch = float(geometry.wrap_angle(target_state["pitch"] - state["pitch"]))
+    rate = float(np.clip(config.yaw_gain * e_yaw / config.rotate_s, -config.max_yaw_rate, config.max_yaw_rate))
+    tel_pitch = drone.telemetry().gimbal_pitch
+    base = tel_pitch if math.isfinite(tel_pitch) else state["pitch"]
+    if abs(e_pitch) > 1e-4:
+        drone.set_gimbal_pitch(base + e_pitch, wait=False)
+    if abs(rate) > 1e-6:
+        hold_velocity(drone, np.zeros(3), rate, config.rotate_s, config.coarse)
+    drone.hover()
+    return loc.pose, {"yaw_rate": rate, "hold_s": config.rotate_s, "e_yaw": e_yaw, "e_pitch": e_pitch,
+                      "gimbal_pitch": base + e_pitch}
