@@ -418,7 +418,8 @@ def cmd_bench_rephoto(args: argparse.Namespace) -> int:
     from rephoto.bench import rephoto as bench_rephoto
 
     config = bench_rephoto.QUICK if args.quick else bench_rephoto.RephotoBenchConfig()
-    changes: dict = {"checkpoints": _named_checkpoints(args.checkpoint), "method": args.method}
+    changes: dict = {"checkpoints": _named_checkpoints(args.checkpoint), "method": args.method,
+                     "conditions": args.conditions}
     if args.modes:
         changes["modes"] = tuple(m.strip() for m in args.modes.split(",") if m.strip())
     if args.trials is not None:
@@ -718,10 +719,12 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--out", default="reports/bench/rephoto")
     bp.add_argument("--sites", nargs="*", default=None)
     bp.add_argument("--modes", default=None, help="comma-separated, of stage1,full,cnn_encoder,no_kp_loss,"
-                    "no_interleave,6dof")
+                    "no_interleave,6dof,capture")
     bp.add_argument("--trials", default=None, help="trials per site: N, or N,N,N for indoor,yard,campus "
                     "(default 12,7,5; quick 3)")
     bp.add_argument("--method", default="dis", choices=("dis", "sift", "kadfp"), help="flow method without KADFP")
+    bp.add_argument("--conditions", default="calm",
+                    help="flight conditions preset of the vehicle: calm | gnss | windy | paper (default calm)")
     bp.add_argument("--checkpoint", action="append", help="kadfp=PATH (full), kadfp_cnn=PATH, kadfp_nokp=PATH")
     bp.add_argument("--work", default=None, help="keep maps here and reuse them (default: a temporary folder)")
 

@@ -100,3 +100,10 @@ def test_wind_spec_is_checked_before_flight(tmp_path):
     assert ok.sim.wind == "2@270~0.5"
     with pytest.raises(MissionError, match=r"sim.wind: .*SPEED\[@FROM_DEG\]"):
         load_mission(write(tmp_path, GOOD.replace("lighting: dusk", "lighting: dusk\n  wind: 'strong'")))
+
+
+def test_conditions_preset_is_checked_before_flight(tmp_path):
+    ok = load_mission(write(tmp_path, GOOD.replace("lighting: dusk", "lighting: dusk\n  conditions: paper")))
+    assert ok.sim.conditions == "paper"
+    with pytest.raises(MissionError, match=r"sim.conditions: unknown conditions preset 'stormy' \(known: calm"):
+        load_mission(write(tmp_path, GOOD.replace("lighting: dusk", "lighting: dusk\n  conditions: stormy")))

@@ -53,22 +53,23 @@ from rephoto.sim.posed_camera import PosedCamera
 logger = logging.getLogger(__name__)
 
 SITES = ("indoor", "yard", "campus")
-MODES = ("stage1", "full", "cnn_encoder", "no_kp_loss", "no_interleave", "6dof")
+MODES = ("stage1", "full", "cnn_encoder", "no_kp_loss", "no_interleave", "6dof", "capture")
 FLYING = tuple(m for m in MODES if m != "stage1")
 CHECKPOINT_MODES = {"cnn_encoder": "kadfp_cnn", "no_kp_loss": "kadfp_nokp"}  # mode -> checkpoint name
 PAPER_TRIALS = {"indoor": 12, "yard": 7, "campus": 5}
-TABLE_COLUMNS = ("site", "mode", "trials", "mean_e_kpa", "median_e_kpa", "mean_e_kpa_ref", "success_pct",
-                 "median_pos_cm", "median_rot_deg", "median_iterations", "median_flight_s", "compute_s_per_iter",
-                 "method", "controller", "note")
+TABLE_COLUMNS = ("conditions", "site", "mode", "trials", "mean_e_kpa", "median_e_kpa", "mean_e_kpa_ref",
+                 "success_pct", "median_pos_cm", "median_rot_deg", "median_iterations", "median_frames",
+                 "median_to_capture_s", "median_flight_s", "compute_s_per_iter", "method", "controller", "note")
 TRIAL_FIELDS = ("site", "mode", "trial", "viewpoint", "lighting_target", "lighting_current", "e_kpa_stage1",
                 "e_kpa_final", "e_kpa_ref", "success", "reason", "pos_err_m", "rot_err_deg", "iterations", "flight_s",
-                "compute_s_per_iter", "method", "controller", "target_image", "final_image")
+                "compute_s_per_iter", "method", "controller", "target_image", "final_image", "conditions",
+                "frames_evaluated", "time_to_capture_s")
 
 
 @dataclass(frozen=True)
 class RephotoBenchConfig:
     trials: dict[str, int] = field(default_factory=lambda: dict(PAPER_TRIALS))
-    modes: tuple[str, ...] = ("stage1", "full", "no_interleave", "6dof", "cnn_encoder", "no_kp_loss")
+    modes: tuple[str, ...] = ("stage1", "full", "no_interleave", "6dof", "capture", "cnn_encoder", "no_kp_loss")
     viewpoints: dict[str, tuple[str, ...]] = field(default_factory=lambda: {
         "indoor": ("gauge_1", "panel_1"), "yard": ("door_1", "meter_1"), "campus": ("door_main", "sign_1")})
     map_lighting: str = "noon"
@@ -85,12 +86,9 @@ class RephotoBenchConfig:
     budget_wall_s: float = 180.0
     coarse_iterations: int = 12
     takeoff_m: float = 1.2
-    # position-estimate wander of the vehicle (m, std; None: the site's default, 0.05 indoors, 0.3 outdoors).
-    # Outdoors the bench flies an RTK-grade estimate: with 0.3 m (GNSS without RTK, 30 s time constant) the
-    # true position wanders ~15 cm during one 4 s control step while the estimate holds still, and the
-    # 1 m calibration moves are off by ~30 cm.
-    nav_drift_m: dict[str, float | None] = field(default_factory=lambda: {"indoor": None, "yard": 0.05,
-                                                                           "campus": 0.05})
+    # the flight-conditions preset of the vehicle (sim.conditions): calm (RTK-grade outdoors, an ideal
+    # camera: the bench's world before issue 16), gnss, windy or paper
+    conditions: str = "calm"
     speedup: float = 1.0  # see localize_sim.SimBenchConfig.flight_speedup
     max_map_images: int | None = None
     seed: int = 0
@@ -101,6 +99,9 @@ class RephotoBenchConfig:
             raise ConfigError(f"bench rephoto: unknown modes {bad} (known: {', '.join(MODES)})")
         if any(n < 1 for n in self.trials.values()):
             raise ConfigError(f"bench rephoto: trials per site must be ≥ 1, got {self.trials}")
+        from rephoto.sim.conditions import conditions
+
+        conditions(self.conditions, "--conditions")
 
 
 QUICK = RephotoBenchConfig(
@@ -149,6 +150,7 @@ def _mode_config(mode: str, site_indoor: bool, config: RephotoBenchConfig) -> tu
     """(RephotoConfig, method) for a flying mode, or None when it needs a checkpoint not given."""
     from rephoto.rephotograph import RephotoConfig
     from rephoto.stage1.coarse import CoarseConfig
+    from rephoto.stage2.capture import CaptureConfig
     from rephoto.stage2.interleaved import InterleavedConfig
 
     if mode in CHECKPOINT_MODES:
@@ -164,7 +166,8 @@ def _mode_config(mode: str, site_indoor: bool, config: RephotoBenchConfig) -> tu
     rc = RephotoConfig(coarse=CoarseConfig(max_iterations=config.coarse_iterations,
                                            budget_wall_s=config.budget_wall_s / 2),
                        interleaved=icfg, method=method, checkpoint=checkpoint,
-                       controller="6dof" if mode == "6dof" else "interleaved",
+                       controller="6dof" if mode in ("6dof", "capture") else "interleaved",
+                       capture=CaptureConfig(enabled=mode == "capture"),
                        max_iterations=config.max_iterations, budget_wall_s=config.budget_wall_s, settle_s=0.3)
     return rc, method
 
@@ -340,12 +343,12 @@ def _flight_localizer(version: Path, preset: Any, loc: Any) -> Any:
 def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, version: Path, K: Intrinsics,
                 calib: Any, tris: np.ndarray, survey_cfg: Any, rng: np.random.Generator, out_dir: Path,
                 config: RephotoBenchConfig) -> tuple[list[dict[str, Any]], Any]:
+    from rephoto.drone.camera import MjpegStream, fetch_still
     from rephoto.drone.client import Drone
     from rephoto.rephotograph import RephotoConfig, TargetSpec, make_aligner, rephotograph
     from rephoto.sim.serve import ServeConfig, vehicle_process
     from rephoto.sim.truth import TruthClient
     from rephoto.stage1.calibrate_flight import calibrate_in_flight
-    from rephoto.stage1.coarse import still_source
 
     indoor = site.name == "indoor"
     modes = [m for m in config.modes if m != "stage1"] or ["full"]
@@ -354,19 +357,22 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
     reference = make_aligner(RephotoConfig(method=config.reference_method))
     rows: list[dict[str, Any]] = []
     serve = ServeConfig(site=site.name, lighting=lighting, mavlink="udpin:127.0.0.1:0", speedup=config.speedup,
-                        seed=config.seed + 5, nav_drift_m=config.nav_drift_m.get(site.name))
+                        seed=config.seed + 5, conditions=config.conditions)
     with vehicle_process(serve, timeout_s=180) as (_proc, info), Drone.connect(info.connect, timeout_s=30) as drone:
         truth = TruthClient(info.truth)
         drone.set_mode("GUIDED")
         drone.arm()
         drone.takeoff(config.takeoff_m, wait=True, timeout_s=60)
-        still = still_source(drone)
-        shot_poses: list[Any] = []
+        shots: list[tuple[np.ndarray, int]] = []
 
-        def source() -> np.ndarray:  # every still, with the true camera pose it was taken from
-            rgb = still()
-            shot_poses.append(truth.camera_pose())
+        def source() -> np.ndarray:  # every still, with its index for the true pose it was taken from
+            url = drone.capture_still(timeout_s=30.0)
+            rgb = fetch_still(url, timeout_s=30.0)
+            shots.append((rgb, int(url.rstrip("/").rsplit("/", 1)[-1].split(".")[0])))
             return rgb
+
+        stream = MjpegStream(info.stream) if info.stream and "capture" in modes else None
+        frames = _stamped_frames(stream) if stream is not None else None
 
         if calib is None:
             p, yaw, pitch = _start_pose(site, targets[0].viewpoint, rng, config, survey_cfg, tris, True)
@@ -400,11 +406,12 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                     _h["flight_s"] = drone.telemetry().time_s - _t0
                     _h["coarse"] = coarse
 
-                shot_poses.clear()
+                shots.clear()
                 res = rephotograph(drone, source, loc, calib, spec, K, rc, aligner=aligners[mode],
-                                   on_stage1=at_handover, capture=source)
-                # scored where the final photo was taken (the last still), else where the drone ended
-                final_true = shot_poses[-1] if res.final_image is not None and shot_poses else truth.camera_pose()
+                                   on_stage1=at_handover, capture=source, frames=frames if mode == "capture" else None)
+                # scored where the kept photo was taken (its still's true pose), else where the drone ended
+                index = next((i for rgb, i in shots if rgb is res.final_image), None)
+                final_true = truth.still_truth(index)[0] if index is not None else truth.camera_pose()
                 d, a = geometry.pose_error(final_true, tg.true_pose)
                 e_final = res.e_kpa_final if math.isfinite(res.e_kpa_final) else _last_finite(res.e_kpa_history)
                 final_path = ""
@@ -420,6 +427,8 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                              if res.compute_s_per_iter else math.nan,
                              "method": method, "controller": res.controller, "final_image": final_path,
                              "stage1_iterations": res.coarse.iterations if res.coarse else 0,
+                             "conditions": config.conditions, "frames_evaluated": res.frames_evaluated,
+                             "time_to_capture_s": res.time_to_capture_s,
                              "safety_clamps": res.safety_clamps})
                 logger.info("bench rephoto %s/%d %s: %s, E_kpa %.2f -> %.2f, %.1f cm %.2f°, %d it", site.name,
                             tg.trial, mode, res.reason, res.e_kpa_stage1, e_final, d * 100, math.degrees(a),
@@ -436,11 +445,25 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                                   "iterations": coarse.iterations, "flight_s": handover["flight_s"],
                                   "compute_s_per_iter": coarse.elapsed_s / max(coarse.iterations, 1),
                                   "method": "sfm", "controller": "pid", "final_image": "",
+                                  "conditions": config.conditions,
                                   "note": f"scored at the handover of the {mode} flight"}
             if "stage1" in config.modes and stage1_row is not None:
                 rows.append(stage1_row)
+        if stream is not None:
+            stream.close()
         drone.land()
     return rows, calib
+
+
+def _stamped_frames(stream: Any) -> Any:
+    """The live stream as capture on alignment reads it: the newest frame, with its capture time."""
+    stream.start()
+
+    def read() -> tuple[np.ndarray, float]:
+        f = stream.read_stamped(timeout_s=10.0, newer_than=time.monotonic())
+        return f.rgb, f.capture_time_s
+
+    return read
 
 
 # ---- tables --------------------------------------------------------------------------------------
@@ -460,7 +483,8 @@ def summarize(trials: Sequence[dict[str, Any]], site: str | None, mode: str) -> 
     """One table row over the trials of ``site`` (None: all sites) and ``mode``."""
     rows = [t for t in trials if t["mode"] == mode and (site is None or t["site"] == site)]
     flown = [t for t in rows if not t.get("skipped")]
-    out: dict[str, Any] = {"site": site or "all", "mode": mode, "trials": len(flown)}
+    out: dict[str, Any] = {"conditions": rows[0].get("conditions", "") if rows else "", "site": site or "all",
+                           "mode": mode, "trials": len(flown)}
     if not flown:
         out["note"] = rows[0]["reason"] if rows else "not run"
         return out
@@ -472,6 +496,8 @@ def summarize(trials: Sequence[dict[str, Any]], site: str | None, mode: str) -> 
         median_pos_cm=100.0 * _median([t["pos_err_m"] for t in flown]),
         median_rot_deg=_median([t["rot_err_deg"] for t in flown]),
         median_iterations=_median([t["iterations"] for t in flown]),
+        median_frames=_median([t.get("frames_evaluated", math.nan) for t in flown]),
+        median_to_capture_s=_median([t.get("time_to_capture_s", math.nan) for t in flown]),
         median_flight_s=_median([t["flight_s"] for t in flown]),
         compute_s_per_iter=_median([t["compute_s_per_iter"] for t in flown]),
         method=",".join(sorted({str(t["method"]) for t in flown})),
@@ -525,7 +551,8 @@ def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = Fals
     write_results("rephoto", command, tabs["table1"], out_dir, columns=TABLE_COLUMNS,
                   extra={"trials": trials, "tables": tabs, "total_s": total, "targets": TARGETS})
     md = out_dir / "rephoto.md"
-    md.write_text(md.read_text().replace("### rephoto\n", "### rephoto: Table I (Stage 1 alone vs full)\n", 1)
+    md.write_text(md.read_text().replace("### rephoto\n", f"### rephoto: Table I (Stage 1 alone vs full), "
+                                                        f"conditions {config.conditions}\n", 1)
                   + "\n#### Table II (modes)\n\n" + markdown_table(tabs["table2"], TABLE_COLUMNS)
                   + f"\n{TARGETS}. Total {total:.0f} s.\n")
     if json_out is not None:

@@ -1,0 +1,98 @@
+"""Flight-conditions presets: named, checked, and felt by the vehicle the way their figures say."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rephoto.errors import ConfigError
+from rephoto.sim.conditions import PRESETS, CameraEffects, PositionEstimate, conditions
+from rephoto.sim.serve import ServeConfig, _with_conditions
+from rephoto.sim.vehicle import Vehicle, VehicleConfig, WindConfig
+from tests.sim.test_vehicle import FENCE, flying
+
+
+def test_the_four_presets_exist_and_grow_harder():
+    assert list(PRESETS) == ["calm", "gnss", "windy", "paper"]
+    calm, gnss, windy, paper = (conditions(n) for n in PRESETS)
+    assert calm.camera.ideal and calm.wind == WindConfig()
+    assert gnss.outdoor.horizontal_m == pytest.approx(0.75)  # DJI ±1.5 m read as 2σ
+    assert windy.wind.speed_mps == 8.0 and windy.wind.gust_mps == 3.0  # the issue's Beaufort 5
+    assert 0.1 <= paper.camera.latency_s <= 0.25 and paper.wind.speed_mps > 0 and paper.indoor.drift_per_m > 0
+    assert paper.wind_at(indoor=True) == WindConfig()  # no wind indoors
+
+
+def test_unknown_presets_and_bad_fields_name_themselves():
+    with pytest.raises(ConfigError, match=r"sim.conditions: unknown conditions preset 'storm' \(known: calm, gnss"):
+        conditions("storm", "sim.conditions")
+    with pytest.raises(ConfigError, match=r"position.horizontal_m"):
+        PositionEstimate(horizontal_m=-1.0, vertical_m=0.1)
+    with pytest.raises(ConfigError, match=r"camera.latency_s"):
+        CameraEffects(latency_s=math.nan)
+
+
+def test_serve_applies_a_preset_by_site_and_an_explicit_wind_wins():
+    vehicle, wind, cam = _with_conditions(ServeConfig(site="yard", conditions="paper"))
+    assert vehicle.nav_drift_m == pytest.approx(0.75) and vehicle.nav_drift_tau_s == 60.0
+    assert wind.speed_mps == 2.5 and cam.latency_s == pytest.approx(0.165)
+    vehicle, wind, _ = _with_conditions(ServeConfig(site="indoor", conditions="paper"))
+    assert vehicle.nav_drift_per_m == pytest.approx(0.01) and wind == WindConfig()
+    _, wind, _ = _with_conditions(ServeConfig(site="yard", conditions="paper", wind=WindConfig(speed_mps=1.0)))
+    assert wind.speed_mps == 1.0
+    vehicle, wind, cam = _with_conditions(ServeConfig(site="yard"))
+    assert cam is None and vehicle.nav_drift_m == 0.3  # no preset: the site default, an ideal camera
+
+
+def test_the_position_estimate_wanders_with_its_std_and_time_constant():
+    cfg = VehicleConfig(nav_drift_m=0.5, nav_drift_vertical_m=0.1, nav_drift_tau_s=1.0)
+    v = flying(config=cfg, seed=3)
+    gaps = []
+    for _ in range(400):
+        v.run(0.1)
+        s = v.state()
+        gaps.append(s.est_position_ned - s.position_ned)
+    gaps = np.array(gaps)
+    assert 0.35 < gaps[:, 0].std() < 0.65 and 0.35 < gaps[:, 1].std() < 0.65
+    assert 0.06 < gaps[:, 2].std() < 0.14
+    lag1 = np.corrcoef(gaps[:-10, 0], gaps[10:, 0])[0, 1]  # 1 s apart: e^-1
+    assert 0.1 < lag1 < 0.6
+
+
+def test_odometry_drift_grows_with_the_distance_flown():
+    v = flying(config=VehicleConfig(nav_drift_m=0.0, nav_drift_per_m=0.01), seed=1)
+    before = v.state()
+    gap0 = np.linalg.norm(before.est_position_ned - before.position_ned)
+    v.set_position_target(np.array([8.0, 0.0, -2.0]))
+    v.run(12.0)
+    s = v.state()
+    flown = np.linalg.norm(s.position_ned - before.position_ned)
+    gap = np.linalg.norm(s.est_position_ned - s.position_ned) - gap0
+    assert flown > 5.0 and 0.002 * flown < gap < 0.02 * flown
+
+
+def test_vibration_and_gimbal_lag_show_in_the_camera_pose_only_when_configured():
+    still = Vehicle(VehicleConfig(), fence=FENCE, seed=2)
+    assert still.state().camera_residual == (0.0, 0.0, 0.0)
+    v = flying(config=VehicleConfig(camera_jitter_deg=0.02, camera_jitter_hz=8.0), seed=2)
+    res = []
+    for _ in range(200):
+        v.run(0.05)
+        res.append(v.state().camera_residual)
+    deg = np.degrees(np.array(res))
+    assert 0.01 < deg[:, 1].std() < 0.04
+    s = v.state()
+    level = s.camera_pose()
+    ideal = type(s)(**{**s.__dict__, "camera_residual": (0.0, 0.0, 0.0)}).camera_pose()
+    assert not np.allclose(level.R, ideal.R)
+
+
+def test_serve_refuses_an_unknown_preset_in_one_line():
+    p = subprocess.run([sys.executable, "-m", "rephoto.sim.serve", "--conditions", "stormy", "--no-camera"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--conditions: unknown conditions preset 'stormy'" in lines[0]
