@@ -29,7 +29,7 @@ def _scripted(errors: list[float], clock: Clock):
     seen: list[float] = []
 
     def truth() -> float:
-        return errors[min(int(round(clock.t / clock.step)) - 1, len(errors) - 1)]
+        return errors[min(round(clock.t / clock.step) - 1, len(errors) - 1)]
 
     def fast(_rgb: np.ndarray) -> ScaledLook:
         e = truth()
