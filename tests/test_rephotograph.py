@@ -547,3 +547,23 @@ def test_the_look_that_stops_the_loop_is_the_final_photo():
     assert res.success, res.reason
     assert res.final_image is looks[-1]
     assert res.e_kpa_final == res.e_kpa_history[-1] and len(res.final_key_flow) > 0
+
+
+def test_capture_on_alignment_keeps_a_photo_no_worse_than_any_look():
+    from rephoto.stage2.capture import CaptureConfig
+
+    drone, loc, calib, aligner, target = _setup(seed=3, bias_m=BIAS)
+    cfg = _config(capture=CaptureConfig(enabled=True, fast_scale=1.0, window_s=3.0, min_still_interval_s=0.0))
+    res = run(drone, loc, calib, aligner, target, cfg)
+    assert res.success, res.reason
+    assert res.frames_evaluated > res.iterations  # the stream was watched after the loop said done
+    looks = [e for e in res.e_kpa_history if math.isfinite(e)]
+    assert res.e_kpa_final <= min(looks) + 1e-9
+    assert 0 < res.time_to_capture_s < res.flight_s
+
+
+def test_the_kept_look_is_the_best_one_seen():
+    drone, loc, calib, aligner, target = _setup(seed=0, bias_m=BIAS)
+    res = run(drone, loc, calib, aligner, target)
+    assert res.success
+    assert res.e_kpa_final == pytest.approx(min(e for e in res.e_kpa_history if math.isfinite(e)))
