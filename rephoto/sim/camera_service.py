@@ -7,13 +7,22 @@ publishes it as JPEG. Stills are requested from any thread and rendered by that 
 
 HTTP endpoints (what an IP camera on a real drone offers; no pose, no depth):
 
-- ``GET /stream.mjpg``: ``multipart/x-mixed-replace`` MJPEG at ``fps`` (``cv2.VideoCapture`` reads it)
+- ``GET /stream.mjpg``: ``multipart/x-mixed-replace`` MJPEG at ``fps`` (``cv2.VideoCapture`` reads it);
+  each part carries ``X-Frame-Index``, ``X-Timestamp`` (wall clock when sent) and, when the camera
+  knows the vehicle clock, ``X-Capture-Time`` (vehicle seconds at mid-exposure)
 - ``GET /snapshot.jpg``: the latest video frame (a fresh one when idle rendering is off)
 - ``GET /stills/<i>.jpg``: still number ``i`` (full quality)
 - ``GET /info``: JSON ``width, height, fx, fy, cx, cy, zoom``: datasheet and calibration values
 
 Ground truth for scoring goes through Python only: ``truth_for_still(i)`` gives the pose, intrinsics
 (and depth, with the real renderer) a still was rendered with. Pipeline code must not call it.
+
+Given a ``motion_fn`` (the camera's motion and the vehicle clock), frames are rendered at the motion
+sampled at their trigger and carry its vehicle time. Camera effects
+(``rephoto.sim.conditions.CameraEffects``) then blur each frame over the exposure and skew it by the
+rolling shutter (``camera_effects``) before the sensor model's noise, and publish it, like a still's
+completion, only once the vehicle clock has passed its capture time plus the latency. Stills may be
+exposed with a lagging auto-exposure. Ideal effects give the same bytes as none.
 
 With ``render_idle`` off (the default) video frames are rendered only while someone watches the
 stream or waits for a snapshot; a software renderer would otherwise hold a CPU core. ``stats()``
@@ -25,20 +34,25 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import queue
 import re
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import NamedTuple
 
 import numpy as np
 
 from rephoto.errors import CameraError, ConfigError, RenderError, RephotoError
 from rephoto.geometry import Intrinsics, Pose
+from rephoto.sim.camera_effects import CameraMotion, apply_motion_effects
 from rephoto.sim.camera_model import CameraModel, CameraModelConfig, encode_jpeg
+from rephoto.sim.conditions import CameraEffects
 
 logger = logging.getLogger(__name__)
 
@@ -49,6 +63,8 @@ ZOOM_RANGE = (1.0, 4.0)
 _STILL_RE = re.compile(r"^/stills/(\d+)\.jpg$")
 _SNAPSHOT_WAIT_S = 10.0  # a snapshot may have to wait for a fresh render
 _STILL_EXPOSURE_ROUNDS = 4  # renders allowed to settle a still's exposure
+_CLOCK_POLL_S = 0.002  # how often held frames check the vehicle clock
+_LATENCY_SLACK_S = 2.0  # a held frame or still goes out at latency + this, wall time, whatever the clock
 
 
 @dataclass(frozen=True)
@@ -75,6 +91,7 @@ class CameraConfig:
     start_timeout_s: float = 120.0  # renderer start-up (site build, GL context)
     still_timeout_s: float = 20.0  # one still render
     max_stills: int = 1000  # oldest stills are dropped beyond this
+    nominal_depth_m: float = 5.0  # scene depth for motion effects when the renderer gives no depth map
 
     def __post_init__(self) -> None:
         checks = {
@@ -86,6 +103,7 @@ class CameraConfig:
             "still_jpeg_quality": 1 <= self.still_jpeg_quality <= 100,
             "port": 0 <= self.port <= 65535,
             "max_stills": self.max_stills >= 1,
+            "nominal_depth_m": math.isfinite(self.nominal_depth_m) and self.nominal_depth_m > 0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -106,6 +124,17 @@ class StillTruth:
     gain: float
     time: float  # time.time() when rendered
     depth: np.ndarray | None = None  # float32 H×W metres along the optical axis (real renderer only)
+    capture_time_s: float = math.nan  # vehicle seconds at mid-exposure (NaN: no vehicle clock)
+
+
+class VideoFrame(NamedTuple):
+    """A published video frame: its index, ``time.time()`` when published, the JPEG, and its capture
+    time in vehicle seconds (NaN without a vehicle clock)."""
+
+    index: int
+    stamp: float
+    jpeg: bytes
+    capture_time_s: float = math.nan
 
 
 @dataclass
@@ -113,12 +142,14 @@ class _Stats:
     frames: int = 0
     late: int = 0  # times the render loop fell more than a frame behind its schedule
     render_s: float = 0.0
+    effects_s: float = 0.0
     model_s: float = 0.0
     jpeg_s: float = 0.0
 
-    def add(self, render_s: float, model_s: float, jpeg_s: float) -> None:
+    def add(self, render_s: float, effects_s: float, model_s: float, jpeg_s: float) -> None:
         self.frames += 1
         self.render_s += render_s
+        self.effects_s += effects_s
         self.model_s += model_s
         self.jpeg_s += jpeg_s
 
@@ -128,6 +159,7 @@ class _Stats:
             "frames": self.frames,
             "late": self.late,
             "render_ms": 1000 * self.render_s / n,
+            "effects_ms": 1000 * self.effects_s / n,
             "model_ms": 1000 * self.model_s / n,
             "jpeg_ms": 1000 * self.jpeg_s / n,
         }
@@ -138,6 +170,92 @@ class _StillRequest:
     done: threading.Event = field(default_factory=threading.Event)
     index: int = -1
     error: BaseException | None = None
+
+
+class _Delivery:
+    """Holds frames and still completions until the vehicle clock has passed their capture time plus
+    the latency, then runs their actions in order, on its own thread.
+
+    ``clock()`` gives vehicle seconds (polled every ``_CLOCK_POLL_S`` while anything is held; with a
+    speed-up it runs faster than the wall clock). Whatever the clock does, an action runs at most
+    ``latency_s + _LATENCY_SLACK_S`` wall seconds after it was queued, and after ``latency_s`` if the
+    clock fails. ``stop()`` runs what is still held.
+    """
+
+    def __init__(self, clock: Callable[[], float], latency_s: float) -> None:
+        self._clock = clock
+        self._latency = float(latency_s)
+        self._pending: deque[tuple[float, float, Callable[[], None]]] = deque()  # (due, queued, action)
+        self._cond = threading.Condition()
+        self._stopping = False
+        self._clock_failed = False
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name="camera-delivery", daemon=True)
+        self._thread.start()
+
+    def put(self, capture_s: float, action: Callable[[], None]) -> None:
+        with self._cond:
+            self._pending.append((capture_s + self._latency, time.monotonic(), action))
+            self._cond.notify_all()
+
+    def stop(self, timeout_s: float) -> None:
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                logger.warning("camera service: delivery thread did not stop within %.1f s", timeout_s)
+        self._thread = None
+        while True:
+            with self._cond:
+                if not self._pending:
+                    return
+                action = self._pending.popleft()[2]
+            self._run_action(action)
+
+    def _now(self) -> float | None:
+        try:
+            return float(self._clock())
+        except Exception:  # a failing clock must not hold frames forever
+            if not self._clock_failed:
+                logger.exception("camera service: vehicle clock failed; delivering by wall time")
+            self._clock_failed = True
+            return None
+
+    def _ready(self, due: float, queued: float) -> bool:
+        waited = time.monotonic() - queued
+        if waited >= self._latency + _LATENCY_SLACK_S:
+            return True
+        now = self._now()
+        return waited >= self._latency if now is None else now >= due
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._pending and not self._stopping:
+                    self._cond.wait(0.25)
+                if self._stopping:
+                    return
+                due, queued, action = self._pending[0]
+            if self._ready(due, queued):
+                with self._cond:
+                    self._pending.popleft()
+                self._run_action(action)
+                continue
+            with self._cond:
+                if not self._stopping:
+                    self._cond.wait(_CLOCK_POLL_S)
+
+    @staticmethod
+    def _run_action(action: Callable[[], None]) -> None:
+        try:
+            action()
+        except Exception:  # one bad publication must not stop the others
+            logger.exception("camera service: delivering a frame failed")
 
 
 class _Source:
@@ -194,6 +312,11 @@ class CameraService:
     ``render_fn(pose, K, frame_index) -> uint8 H×W×3 RGB`` replaces the real renderer (tests); it is
     also called only from the render thread. ``frame_index`` counts video frames from 0; still ``i``
     is rendered with ``frame_index = -1 - i``.
+
+    ``motion_fn() -> CameraMotion`` (thread-safe and cheap: it is also polled as the vehicle clock)
+    replaces ``pose_fn`` for rendering and stamps frames and stills with its vehicle time.
+    ``effects`` (None or ideal: none) add motion blur, rolling shutter and latency, which need
+    ``motion_fn``, and the stills' auto-exposure lag, which does not.
     """
 
     def __init__(
@@ -202,16 +325,21 @@ class CameraService:
         pose_fn: Callable[[], Pose],
         *,
         render_fn: RenderFn | None = None,
+        effects: CameraEffects | None = None,
+        motion_fn: Callable[[], CameraMotion] | None = None,
     ) -> None:
         self.config = config
         self._pose_fn = pose_fn
         self._render_fn_arg = render_fn
+        self._effects = effects if effects is not None and not effects.ideal else None
+        self._motion_fn = motion_fn
+        self._delivery: _Delivery | None = None
         self._model = CameraModel(config.model)
         self._base_K = config.base_intrinsics
         self._zoom = 1.0
         self._lock = threading.Lock()
         self._frame_cond = threading.Condition(self._lock)
-        self._latest: tuple[int, float, bytes] | None = None  # (frame index, time.time(), jpeg)
+        self._latest: VideoFrame | None = None
         self._stills: dict[int, bytes] = {}
         self._truth: dict[int, StillTruth] = {}
         self._next_still = 0
@@ -271,6 +399,10 @@ class CameraService:
         self._server.daemon_threads = True
         self._stop.clear()
         self._fatal = None
+        if self._motion_fn is not None and self._effects is not None and self._effects.latency_s > 0:
+            motion_fn = self._motion_fn
+            self._delivery = _Delivery(lambda: motion_fn().time_s, self._effects.latency_s)
+            self._delivery.start()
         self._render_thread = threading.Thread(target=self._render_loop, name="camera-render", daemon=True)
         self._render_thread.start()
         if not self._ready.wait(self.config.start_timeout_s) or self._fatal is not None:
@@ -303,9 +435,12 @@ class CameraService:
                 t.join(timeout_s)
                 if t.is_alive():
                     logger.warning("camera service: thread %s did not stop within %.1f s", t.name, timeout_s)
+        if self._delivery is not None:  # after the render thread: completes what it queued
+            self._delivery.stop(timeout_s)
         self._server = None
         self._http_thread = None
         self._render_thread = None
+        self._delivery = None
         self._ready.clear()
         # Fail any still requests that were never served.
         while True:
@@ -324,7 +459,7 @@ class CameraService:
         self.stop()
 
     def capture_still(self, timeout_s: float | None = None) -> tuple[int, str]:
-        """Render a still at the current pose; returns (index, URL of the JPEG)."""
+        """Render a still at the current pose; returns (index, URL of the JPEG) after its latency."""
         if self._render_thread is None or not self._render_thread.is_alive():
             raise CameraError("camera service: not running, cannot capture a still")
         timeout_s = self.config.still_timeout_s if timeout_s is None else timeout_s
@@ -350,7 +485,8 @@ class CameraService:
 
     # ---- what the HTTP handlers read -----------------------------------------------------
 
-    def latest_frame(self) -> tuple[int, float, bytes] | None:
+    def latest_frame(self) -> VideoFrame | None:
+        """The latest published video frame (None before the first)."""
         with self._lock:
             return self._latest
 
@@ -372,7 +508,7 @@ class CameraService:
         with self._lock:
             return self.config.render_idle or self._watchers > 0
 
-    def wait_frame(self, after_index: int, timeout_s: float) -> tuple[int, float, bytes] | None:
+    def wait_frame(self, after_index: int, timeout_s: float) -> VideoFrame | None:
         """The first frame with index > after_index, or None on timeout or stop."""
         deadline = time.monotonic() + timeout_s
         with self._frame_cond:
@@ -473,77 +609,145 @@ class CameraService:
             except queue.Empty:
                 return
             try:
-                req.index = self._render_still(source)
+                req.index, capture_s = self._render_still(source)
             except Exception as e:  # handed back to capture_still's caller
                 logger.exception("camera still failed")
                 req.error = e
-            req.done.set()
+                req.done.set()
+            else:
+                self._deliver(capture_s, req.done.set)
             if self._stop.is_set():
                 return
 
+    # ---- one frame or still ----------------------------------------------------------------
+
+    def _sample(self) -> tuple[Pose, CameraMotion | None]:
+        """The pose to render at and, given a ``motion_fn``, the camera's motion (one sample)."""
+        if self._motion_fn is None:
+            return self._pose_fn(), None
+        motion = self._motion_fn()
+        return motion.pose, motion
+
+    def _deliver(self, capture_s: float, action: Callable[[], None]) -> None:
+        """Run ``action`` once the vehicle clock is past ``capture_s`` + latency (now without latency)."""
+        if self._delivery is None or not math.isfinite(capture_s):
+            action()
+        else:
+            self._delivery.put(capture_s, action)
+
     def _render_at_pose(
-        self, source: _Source, index: int, gain: float
-    ) -> tuple[np.ndarray, np.ndarray | None, float, Pose, Intrinsics]:
-        pose = self._pose_fn()
+        self, source: _Source, pose: Pose, index: int, gain: float
+    ) -> tuple[np.ndarray, np.ndarray | None, float, Intrinsics]:
         K = self.intrinsics
         rgb, depth, applied = source(pose, K, index, gain)
         expected = (K.height, K.width, 3)
         if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.shape != expected:
             got = (getattr(rgb, "shape", None), getattr(rgb, "dtype", None))
             raise RenderError(f"render_fn returned {got}, expected uint8 {expected}")
-        return rgb, depth, applied, pose, K
+        return rgb, depth, applied, K
+
+    def _moved(
+        self, rgb: np.ndarray, depth: np.ndarray | None, K: Intrinsics, motion: CameraMotion | None
+    ) -> np.ndarray:
+        """Motion blur and rolling shutter on a render (optics and readout, before sensor noise)."""
+        fx = self._effects
+        if motion is None or fx is None or (fx.exposure_s == 0 and fx.readout_s == 0):
+            return rgb
+        scene_depth = depth if depth is not None else self.config.nominal_depth_m
+        return apply_motion_effects(rgb, K, motion, fx.exposure_s, fx.readout_s, scene_depth)
 
     def _render_frame(self, source: _Source, frame_index: int, *, settle: bool = False) -> None:
         t0 = time.perf_counter()
+        pose, motion = self._sample()
         gain = self._model.gain
-        rgb, _, applied, _, _ = self._render_at_pose(source, frame_index, gain)
+        rgb, depth, applied, K = self._render_at_pose(source, pose, frame_index, gain)
         t1 = time.perf_counter()
+        rgb = self._moved(rgb, depth, K, motion)
+        t2 = time.perf_counter()
         out = self._model.process(rgb, (self.config.seed, 0, frame_index), applied_gain=applied)
         if settle:  # power-on metering: start the stream near the right exposure
             self._model.gain = self._model.converged_gain(self._model.linearize(rgb), start=gain, applied_gain=applied)
-        t2 = time.perf_counter()
-        jpeg = encode_jpeg(out, self.config.jpeg_quality)
         t3 = time.perf_counter()
+        jpeg = encode_jpeg(out, self.config.jpeg_quality)
+        t4 = time.perf_counter()
+        capture_s = motion.time_s if motion is not None else math.nan
+        with self._lock:
+            self._stats.add(t1 - t0, t2 - t1, t3 - t2, t4 - t3)
+        self._deliver(capture_s, lambda: self._publish(VideoFrame(frame_index, 0.0, jpeg, capture_s)))
+
+    def _publish(self, frame: VideoFrame) -> None:
         with self._frame_cond:
-            self._latest = (frame_index, time.time(), jpeg)
-            self._stats.add(t1 - t0, t2 - t1, t3 - t2)
+            self._latest = frame._replace(stamp=time.time())
             self._frame_cond.notify_all()
 
-    def _render_still(self, source: _Source) -> int:
+    def _render_still(self, source: _Source) -> tuple[int, float]:
+        """Render, expose and store the next still; returns (index, capture time in vehicle seconds)."""
         with self._lock:
             index = self._next_still
             self._next_still += 1
         seed = (self.config.seed, 1, index)
-        if not source.applies_gain:
-            rgb, depth, _, pose, K = self._render_at_pose(source, -1 - index, 1.0)
-            out, gain = self._model.still(rgb, seed)
+        pose, motion = self._sample()
+        rounds = self._effects.still_exposure_rounds if self._effects is not None else 0
+        if rounds > 0:
+            out, gain, depth, K = self._still_lagging(source, pose, motion, index, seed, rounds)
+        elif not source.applies_gain:
+            rgb, depth, _, K = self._render_at_pose(source, pose, -1 - index, 1.0)
+            out, gain = self._model.still(self._moved(rgb, depth, K, motion), seed)
         else:
-            # A camera meters before the shot: re-render until the gain the renderer used is the one
-            # auto-exposure converges to on the still's own image.
-            # A camera meters before the shot. Re-render at the gain auto-exposure converges to on
-            # the still's own image, unless the rest can be applied digitally without visible loss:
-            # at most one stop brighter, and not darker with highlights clipped.
-            target = self._model.gain
-            for _ in range(_STILL_EXPOSURE_ROUNDS):
-                rendered = target
-                rgb, depth, _, pose, K = self._render_at_pose(source, -1 - index, rendered)
-                linear = self._model.linearize(rgb)
-                target = self._model.converged_gain(linear, start=rendered, applied_gain=rendered)
-                clipped = float(np.mean(rgb[::4, ::4].max(axis=2) >= 254))
-                darker = target < rendered * 2.0**-self.config.model.tolerance_stops
-                if target <= 2.0 * rendered and not (darker and clipped > 0.005):
-                    break
-            gain = target
-            out = self._model.expose(linear, gain, seed, applied_gain=rendered)
+            out, gain, depth, K = self._still_metered(source, pose, motion, index, seed)
         jpeg = encode_jpeg(out, self.config.still_jpeg_quality)
+        capture_s = motion.time_s if motion is not None else math.nan
         with self._lock:
             self._stills[index] = jpeg
-            self._truth[index] = StillTruth(index, pose, K, gain, time.time(), depth)
+            self._truth[index] = StillTruth(index, pose, K, gain, time.time(), depth, capture_s)
             for old in [i for i in self._stills if i <= index - self.config.max_stills]:
                 self._stills.pop(old, None)
                 self._truth.pop(old, None)
         logger.debug("still %d rendered at gain %.2f", index, gain)
-        return index
+        return index, capture_s
+
+    def _still_metered(
+        self, source: _Source, pose: Pose, motion: CameraMotion | None, index: int, seed: tuple[int, ...]
+    ) -> tuple[np.ndarray, float, np.ndarray | None, Intrinsics]:
+        """A still from a renderer that applies the gain: (uint8 H×W×3, gain, depth, K).
+
+        A camera meters before the shot. Re-render at the gain auto-exposure converges to on the
+        still's own image, unless the rest can be applied digitally without visible loss: at most one
+        stop brighter, and not darker with highlights clipped.
+        """
+        target = self._model.gain
+        for _ in range(_STILL_EXPOSURE_ROUNDS):
+            rendered = target
+            rgb, depth, _, K = self._render_at_pose(source, pose, -1 - index, rendered)
+            rgb = self._moved(rgb, depth, K, motion)
+            linear = self._model.linearize(rgb)
+            target = self._model.converged_gain(linear, start=rendered, applied_gain=rendered)
+            clipped = float(np.mean(rgb[::4, ::4].max(axis=2) >= 254))
+            darker = target < rendered * 2.0**-self.config.model.tolerance_stops
+            if target <= 2.0 * rendered and not (darker and clipped > 0.005):
+                break
+        return self._model.expose(linear, target, seed, applied_gain=rendered), target, depth, K
+
+    def _still_lagging(
+        self, source: _Source, pose: Pose, motion: CameraMotion | None, index: int, seed: tuple[int, ...], rounds: int
+    ) -> tuple[np.ndarray, float, np.ndarray | None, Intrinsics]:
+        """A still exposed at the running auto-exposure gain stepped at most ``rounds`` times toward
+        its own image's target (a real camera's metering lags a lighting change): (rgb, gain, depth, K)."""
+        gain = self._model.gain
+        rgb, depth, applied, K = self._render_at_pose(source, pose, -1 - index, gain)
+        linear = self._model.linearize(self._moved(rgb, depth, K, motion))
+        for _ in range(rounds):
+            new = self._model.next_gain(self._model.meter(linear, gain / applied), gain)
+            if new == gain:
+                break
+            gain = new
+        return self._model.expose(linear, gain, seed, applied_gain=applied), gain, depth, K
+
+
+def _capture_header(frame: VideoFrame) -> dict[str, str]:
+    """``X-Capture-Time`` (vehicle seconds, 6 decimals) when the frame has one."""
+    t = frame.capture_time_s
+    return {"X-Capture-Time": f"{t:.6f}"} if math.isfinite(t) else {}
 
 
 def _make_handler(service: CameraService) -> type[BaseHTTPRequestHandler]:
@@ -565,7 +769,9 @@ def _make_handler(service: CameraService) -> type[BaseHTTPRequestHandler]:
                     if frame is None:
                         self._error(HTTPStatus.SERVICE_UNAVAILABLE, "no frame yet")
                     else:
-                        self._send(frame[2], "image/jpeg", {"X-Frame-Index": str(frame[0])})
+                        self._send(
+                            frame.jpeg, "image/jpeg", {"X-Frame-Index": str(frame.index), **_capture_header(frame)}
+                        )
                 elif path == "/info":
                     self._send(json.dumps(service.info()).encode(), "application/json")
                 elif (m := _STILL_RE.match(path)) is not None:
@@ -608,10 +814,11 @@ def _make_handler(service: CameraService) -> type[BaseHTTPRequestHandler]:
                     frame = service.wait_frame(last, 1.0)
                     if frame is None:
                         continue
-                    last, stamp, jpeg = frame
+                    last, stamp, jpeg = frame.index, frame.stamp, frame.jpeg
+                    extra = "".join(f"{k}: {v}\r\n" for k, v in _capture_header(frame).items())
                     head = (
                         f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n"
-                        f"X-Frame-Index: {last}\r\nX-Timestamp: {stamp:.6f}\r\n\r\n"
+                        f"X-Frame-Index: {last}\r\nX-Timestamp: {stamp:.6f}\r\n{extra}\r\n"
                     )
                     self.wfile.write(head.encode() + jpeg + b"\r\n")
                     self.wfile.flush()

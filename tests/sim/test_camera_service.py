@@ -14,7 +14,9 @@ import pytest
 from rephoto.drone.camera import MjpegStream, fetch_camera_info, fetch_still
 from rephoto.errors import CameraError, RenderError
 from rephoto.geometry import Intrinsics, Pose, camera_pose_from_vehicle
+from rephoto.sim.camera_effects import CameraMotion
 from rephoto.sim.camera_service import CameraConfig, CameraService
+from rephoto.sim.conditions import CameraEffects
 
 W, H = 160, 120
 
@@ -284,3 +286,168 @@ def test_renders_only_when_watched_unless_render_idle():
     with idle:
         time.sleep(0.4)
         assert idle.stats()["frames"] >= 4  # a real camera keeps streaming
+
+
+# ---- camera effects: latency, capture times, motion blur, exposure lag ---------------------
+
+
+class MotionBox:
+    """A fake ``motion_fn``: the camera's motion at a vehicle clock the test sets, thread-safe."""
+
+    def __init__(self, time_s: float, east: float = 0.0, v_cam=(0.0, 0.0, 0.0)) -> None:
+        self._lock = threading.Lock()
+        self.time_s = time_s
+        self.pose = camera_pose_from_vehicle(np.array([0.0, east, -10.0]), yaw=0.0)
+        self.v_cam = np.asarray(v_cam, float)
+
+    def set_time(self, time_s: float) -> None:
+        with self._lock:
+            self.time_s = time_s
+
+    def __call__(self) -> CameraMotion:
+        with self._lock:
+            return CameraMotion(self.time_s, self.pose, self.v_cam, np.zeros(3))
+
+
+def _cfg(**kw) -> CameraConfig:
+    return CameraConfig(site="s", lighting="l", width=W, height=H, fps=20.0, seed=3, **kw)
+
+
+def _wait_for(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
+def test_ideal_effects_give_identical_bytes():
+    """No effects, ideal effects with a motion_fn: the same frame and still bytes (seeded noise)."""
+    outputs = []
+    for kw in ({}, {"effects": CameraEffects()}, {"effects": CameraEffects(), "motion_fn": MotionBox(7.0, 2.0)}):
+        with CameraService(_cfg(), PoseBox(2.0), render_fn=BarRenderer(), **kw) as svc:
+            frame = svc.latest_frame()
+            index, url = svc.capture_still()
+            outputs.append((frame.jpeg, fetch_still(url, timeout_s=5.0).tobytes(), svc.truth_for_still(index)))
+    assert outputs[0][0] == outputs[1][0] == outputs[2][0]
+    assert outputs[0][1] == outputs[1][1] == outputs[2][1]
+    assert np.isnan(outputs[0][2].capture_time_s) and outputs[2][2].capture_time_s == 7.0
+    assert outputs[0][2].gain == outputs[2][2].gain
+
+
+def test_frame_not_published_before_capture_plus_latency():
+    clock = MotionBox(10.0)
+    effects = CameraEffects(latency_s=0.5)
+    with CameraService(_cfg(render_idle=True), PoseBox(), render_fn=BarRenderer(), effects=effects,
+                       motion_fn=clock) as svc:  # fmt: skip
+        time.sleep(0.3)
+        assert svc.latest_frame() is None  # frames captured at 10.0 wait for the clock to reach 10.5
+        clock.set_time(10.49)
+        time.sleep(0.1)
+        assert svc.latest_frame() is None
+        clock.set_time(10.5)
+        assert _wait_for(lambda: svc.latest_frame() is not None, 0.5)
+        assert svc.latest_frame().capture_time_s == 10.0
+        t = 10.5
+        for _ in range(30):  # vehicle time at 2x wall time: every visible frame is latency old
+            t += 0.02
+            clock.set_time(t)
+            time.sleep(0.01)
+            frame = svc.latest_frame()
+            assert frame.capture_time_s + 0.5 <= t + 1e-9
+        assert frame.capture_time_s > 10.0  # and frames keep coming
+        stats = svc.stats()
+    assert stats["frames"] >= 5 and "effects_ms" in stats
+
+
+def test_stream_parts_carry_capture_time(service):
+    plain, _, _ = service
+    effects = CameraEffects(exposure_s=0.001)  # not ideal, but nothing moves
+    with CameraService(_cfg(), PoseBox(), render_fn=BarRenderer(), effects=effects,
+                       motion_fn=MotionBox(12.345678)) as svc:  # fmt: skip
+        with urllib.request.urlopen(svc.stream_url, timeout=5) as r:
+            assert r.readline().strip() == b"--rephotoframe"
+            headers = {}
+            while (line := r.readline().strip()) != b"":
+                k, v = line.decode().split(":", 1)
+                headers[k] = v.strip()
+        assert headers["X-Capture-Time"] == "12.345678"
+        assert int(headers["X-Frame-Index"]) >= 0 and float(headers["X-Timestamp"]) > 0
+        with MjpegStream(svc.stream_url, timeout_s=5.0) as cam:
+            frame = cam.read_stamped(timeout_s=5.0)
+        assert frame.capture_time_s == pytest.approx(12.345678, abs=1e-9) and frame.index >= 0
+        with urllib.request.urlopen(svc.url + "/snapshot.jpg", timeout=5) as r:
+            assert r.headers["X-Capture-Time"] == "12.345678"
+    with MjpegStream(plain.stream_url, timeout_s=5.0) as cam:  # no motion_fn: no capture time
+        frame = cam.read_stamped(timeout_s=5.0)
+    assert np.isnan(frame.capture_time_s) and frame.index >= 0 and frame.rgb.shape == (H, W, 3)
+
+
+def test_still_waits_for_its_latency():
+    clock = MotionBox(5.0, east=1.5)
+    effects = CameraEffects(latency_s=0.3)
+    with CameraService(_cfg(), PoseBox(), render_fn=BarRenderer(), effects=effects, motion_fn=clock) as svc:
+        result: list = []
+        t0 = time.monotonic()
+        worker = threading.Thread(target=lambda: result.append(svc.capture_still(timeout_s=5.0)))
+        worker.start()
+        time.sleep(0.25)
+        assert not result  # rendered, but the vehicle clock has not passed 5.3
+        clock.set_time(5.31)
+        worker.join(1.0)
+        assert result and time.monotonic() - t0 < 1.0
+        truth = svc.truth_for_still(result[0][0])
+        assert truth.capture_time_s == 5.0
+        assert np.allclose(truth.pose.center, [0.0, 1.5, -10.0])  # rendered at the motion's pose
+        # A stopped clock holds a still no longer than latency + 2 s of wall time.
+        t0 = time.monotonic()
+        svc.capture_still(timeout_s=5.0)
+        assert 0.3 <= time.monotonic() - t0 < 2.3 + 1.0
+
+
+def _bar_width(rgb: np.ndarray) -> float:
+    """Width of the bright bar in px: its area over its peak, above the textured background."""
+    prof = rgb.astype(float).mean(axis=(0, 2))
+    prof -= np.median(prof)
+    return float(prof.sum() / prof.max())
+
+
+def test_motion_blur_reaches_stills_with_nominal_depth():
+    """10 m/s right at a nominal 5 m for 50 ms: an 8 px bar smears to v T f / Z ≈ 11.4 px."""
+    widths = {}
+    for name, effects in (("sharp", None), ("blurred", CameraEffects(exposure_s=0.05))):
+        motion = MotionBox(1.0, v_cam=(10.0, 0.0, 0.0))
+        with CameraService(_cfg(), PoseBox(), render_fn=BarRenderer(), effects=effects, motion_fn=motion) as svc:
+            _, url = svc.capture_still()
+            widths[name] = _bar_width(fetch_still(url, timeout_s=5.0))
+            fx = svc.intrinsics.fx
+    assert widths["sharp"] == pytest.approx(8.0, abs=1.0)
+    assert widths["blurred"] == pytest.approx(10.0 * 0.05 * fx / 5.0, rel=0.15)
+
+
+class DimmingRenderer(BarRenderer):
+    """The BarRenderer's scene, dark until ``bright`` is set (the lights come on)."""
+
+    bright = False
+
+    def __call__(self, pose, K, frame_index):
+        img = super().__call__(pose, K, frame_index)
+        return img if self.bright else (img // 6).astype(np.uint8)
+
+
+def test_still_exposure_lags_a_lighting_change():
+    gains = {}
+    for rounds in (0, 1):
+        render = DimmingRenderer()
+        effects = CameraEffects(still_exposure_rounds=rounds) if rounds else None
+        with CameraService(_cfg(), PoseBox(), render_fn=render, effects=effects) as svc:
+            dark_gain = svc.capture_still()[0]
+            render.bright = True
+            index, _ = svc.capture_still()
+            gains[rounds] = (svc.truth_for_still(dark_gain).gain, svc.truth_for_still(index).gain)
+    # Converged on its own image, the still after the change drops its gain a lot; one metering
+    # round from the (dark-adapted) running exposure moves at most max_step_stops (0.5 stops).
+    assert gains[0][1] < gains[0][0] / 3.0
+    assert gains[1][1] < gains[1][0] * 1.0001
+    assert gains[1][1] == pytest.approx(gains[0][0] * 2.0**-0.5, rel=0.02)
