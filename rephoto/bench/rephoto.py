@@ -348,7 +348,6 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
     from rephoto.rephotograph import RephotoConfig, TargetSpec, make_aligner, rephotograph
     from rephoto.sim.serve import ServeConfig, vehicle_process
     from rephoto.sim.truth import TruthClient
-    from rephoto.stage1.calibrate_flight import calibrate_in_flight
 
     indoor = site.name == "indoor"
     modes = [m for m in config.modes if m != "stage1"] or ["full"]
@@ -375,13 +374,8 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
         frames = _stamped_frames(stream) if stream is not None else None
 
         if calib is None:
-            p, yaw, pitch = _start_pose(site, targets[0].viewpoint, rng, config, survey_cfg, tris, True)
-            truth.teleport(p, yaw, pitch)
-            drone.hover()
-            time.sleep(0.5)
-            calib = calibrate_in_flight(drone, loc, K, version, camera_source=source)
-            logger.info("bench rephoto %s: calibration s=%.3f, residual %.1f cm", site.name, calib.s,
-                        calib.residual_m * 100)
+            calib = _calibrate(drone, truth, source, site, targets[0].viewpoint, rng, config, survey_cfg, tris,
+                               loc, K, version)
         for tg in targets:
             start = _start_pose(site, tg.viewpoint, rng, config, survey_cfg, tris)
             spec = TargetSpec(tg.viewpoint, tg.rgb, tg.map_pose)
@@ -453,6 +447,31 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
             stream.close()
         drone.land()
     return rows, calib
+
+
+def _calibrate(drone: Any, truth: Any, source: Any, site: Any, viewpoint: str, rng: np.random.Generator,
+               config: RephotoBenchConfig, survey_cfg: Any, tris: np.ndarray, loc: Any, K: Intrinsics,
+               version: Path, attempts: int = 4) -> Any:
+    """The calibration flight from a start near ``viewpoint``; a start whose room check fails (map points
+    within reach of a 1 m move, as the pipeline refuses on a real site) is drawn again."""
+    from rephoto.stage1.calibrate_flight import calibrate_in_flight
+
+    for attempt in range(attempts):
+        p, yaw, pitch = _start_pose(site, viewpoint, rng, config, survey_cfg, tris, True)
+        truth.teleport(p, yaw, pitch)
+        drone.hover()
+        time.sleep(0.5)
+        try:
+            calib = calibrate_in_flight(drone, loc, K, version, camera_source=source)
+        except ConfigError as e:
+            if "no room" not in str(e) or attempt == attempts - 1:
+                raise
+            logger.info("bench rephoto %s: calibration start %d refused (%s); another start", site.name, attempt, e)
+            continue
+        logger.info("bench rephoto %s: calibration s=%.3f, residual %.1f cm", site.name, calib.s,
+                    calib.residual_m * 100)
+        return calib
+    raise AssertionError("unreachable")
 
 
 def _stamped_frames(stream: Any) -> Any:

@@ -12,7 +12,9 @@ Sources of the figures (± read as 2σ):
   GNSS. RTK (DJI Matrice 300 RTK, D-RTK 2): 1 cm + 1 ppm horizontal, 1.5 cm + 1 ppm vertical.
 - **GNSS error correlation.** Single-frequency receivers' horizontal error autocorrelation bends
   near one minute (D. L. Wilson, "GPS errors: correlation"; Sensors 20(21):6050, 2020, fits an
-  Ornstein–Uhlenbeck process): a Gauss–Markov wander with a 60 s time constant.
+  Ornstein–Uhlenbeck process): a Gauss–Markov wander with a 60 s time constant, smoothed by a
+  second stage of the same constant so that its rate stays near σ/τ (about 1 cm/s), as a fix's
+  is bounded by its Doppler velocity (u-blox M8 class: 0.05 m/s), not rough like a random walk.
 - **Visual-inertial drift indoors.** VIO odometry drifts by a fraction of the distance flown,
   0.5–1 % being typical of published EuRoC-class results; hovering, the downward vision
   positioning holds ±0.3 m / ±0.1 m (DJI, above).
@@ -53,9 +55,10 @@ class PositionEstimate:
     vertical_m: float
     tau_s: float = 30.0
     drift_per_m: float = 0.0
+    smooth: bool = True  # a second-order wander: smooth at short lags (see VehicleConfig.nav_drift_order)
 
     def __post_init__(self) -> None:
-        _check("position", {f.name: getattr(self, f.name) for f in fields(self)})
+        _check("position", {f.name: getattr(self, f.name) for f in fields(self) if f.name != "smooth"})
         if self.tau_s <= 0:
             raise ConfigError(f"conditions: position.tau_s must be > 0, got {self.tau_s!r}")
 
@@ -108,7 +111,7 @@ class FlightConditions:
         return WindConfig() if indoor else self.wind
 
 
-_RTK = PositionEstimate(horizontal_m=0.05, vertical_m=0.017, tau_s=30.0)
+_RTK = PositionEstimate(horizontal_m=0.05, vertical_m=0.017, tau_s=30.0, smooth=False)
 _VISION = PositionEstimate(horizontal_m=0.15, vertical_m=0.05, tau_s=20.0, drift_per_m=0.005)
 _VISION_VIO = PositionEstimate(horizontal_m=0.15, vertical_m=0.05, tau_s=20.0, drift_per_m=0.01)
 _GNSS = PositionEstimate(horizontal_m=0.75, vertical_m=0.25, tau_s=60.0)
@@ -120,7 +123,7 @@ _DRYDEN_L_M = 67.0  # low-altitude longitudinal length scale at ~10 m (MIL-F-878
 
 PRESETS: dict[str, FlightConditions] = {
     "calm": FlightConditions(
-        "calm", indoor=PositionEstimate(0.05, 0.017), outdoor=_RTK,
+        "calm", indoor=PositionEstimate(0.05, 0.017, smooth=False), outdoor=_RTK,
         note="RTK-grade outdoors, beacons indoors, no wind, an ideal camera: the benchmarks' old world"),
     "gnss": FlightConditions(
         "gnss", indoor=_VISION, outdoor=_GNSS, camera=_OCUSYNC2,

@@ -157,6 +157,10 @@ class VehicleConfig:
     nav_drift_tau_s: float = 30.0
     nav_drift_vertical_m: float | None = None  # vertical std; None: 0.3 × nav_drift_m
     nav_drift_per_m: float = 0.0  # odometry drift: error grown by this fraction of the distance flown
+    # 1: a first-order Gauss-Markov wander (rough at short lags); 2: the same passed through a second
+    # first-order stage of the same time constant (smooth: its rate is bounded, about nav_drift_m / tau
+    # per second, as a GNSS fix's is by its Doppler velocity), with the same stationary std
+    nav_drift_order: int = 1
     # what the gimbal leaves in the image: vibration (std, bandwidth) and a lag on body roll/pitch rates
     camera_jitter_deg: float = 0.0
     camera_jitter_hz: float = 8.0
@@ -211,6 +215,8 @@ class VehicleConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"VehicleConfig.{name}: must be a number ≥ 0, got {v!r}")
+        if self.nav_drift_order not in (1, 2):
+            raise ConfigError(f"VehicleConfig.nav_drift_order: 1 or 2, got {self.nav_drift_order!r}")
         vd = self.nav_drift_vertical_m
         if vd is not None and not (math.isfinite(vd) and vd >= 0):
             raise ConfigError(f"VehicleConfig.nav_drift_vertical_m: must be a number ≥ 0 or None, got {vd!r}")
@@ -323,6 +329,7 @@ class Vehicle:
         self._roll = self._pitch = 0.0
         self._roll_rate = self._pitch_rate = 0.0
         self._nav_err = np.zeros(3)
+        self._nav_raw = np.zeros(3)  # nav_drift_order 2: the stage that drives the smooth wander
         self._odo_err = np.zeros(3)  # odometry drift (nav_drift_per_m), along _odo_dir
         self._odo_dir = np.zeros(3)
         self._jitter = np.zeros(3)  # camera vibration (roll, pitch, yaw), radians
@@ -751,7 +758,13 @@ class Vehicle:
         q = c.nav_drift_m * math.sqrt(2 * k)
         vertical = 0.3 * c.nav_drift_m if c.nav_drift_vertical_m is None else c.nav_drift_vertical_m
         qz = vertical * math.sqrt(2 * k)
-        e[0], e[1], e[2] = e[0] * (1 - k) + q * n[0], e[1] * (1 - k) + q * n[1], e[2] * (1 - k) + qz * n[2]
+        if c.nav_drift_order == 2:  # the driving stage, scaled so that the smoothed output keeps the std
+            r = self._nav_raw
+            q2, qz2 = q * math.sqrt(2.0), qz * math.sqrt(2.0)
+            r[0], r[1], r[2] = r[0] * (1 - k) + q2 * n[0], r[1] * (1 - k) + q2 * n[1], r[2] * (1 - k) + qz2 * n[2]
+            e += (r - e) * k
+        else:
+            e[0], e[1], e[2] = e[0] * (1 - k) + q * n[0], e[1] * (1 - k) + q * n[1], e[2] * (1 - k) + qz * n[2]
         if c.nav_drift_per_m > 0:
             self._update_odometry_drift(dt, self._more_normals())
         if c.camera_jitter_deg > 0:

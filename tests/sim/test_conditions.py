@@ -38,6 +38,7 @@ def test_unknown_presets_and_bad_fields_name_themselves():
 def test_serve_applies_a_preset_by_site_and_an_explicit_wind_wins():
     vehicle, wind, cam = _with_conditions(ServeConfig(site="yard", conditions="paper"))
     assert vehicle.nav_drift_m == pytest.approx(0.75) and vehicle.nav_drift_tau_s == 60.0
+    assert vehicle.nav_drift_order == 2
     assert wind.speed_mps == 2.5 and cam.latency_s == pytest.approx(0.165)
     vehicle, wind, _ = _with_conditions(ServeConfig(site="indoor", conditions="paper"))
     assert vehicle.nav_drift_per_m == pytest.approx(0.01) and wind == WindConfig()
@@ -96,3 +97,22 @@ def test_serve_refuses_an_unknown_preset_in_one_line():
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "--conditions: unknown conditions preset 'stormy'" in lines[0]
+
+
+def test_the_smooth_wander_keeps_its_std_but_moves_centimetres_a_second():
+    rough = VehicleConfig(nav_drift_m=0.5, nav_drift_vertical_m=0.1, nav_drift_tau_s=2.0)
+    smooth = VehicleConfig(nav_drift_m=0.5, nav_drift_vertical_m=0.1, nav_drift_tau_s=2.0, nav_drift_order=2)
+    stats = {}
+    for name, cfg in (("rough", rough), ("smooth", smooth)):
+        v = flying(config=cfg, seed=4)
+        gaps = []
+        for _ in range(2000):
+            v.run(0.05)
+            s = v.state()
+            gaps.append(s.est_position_ned[0] - s.position_ned[0])
+        g = np.array(gaps)
+        stats[name] = (g.std(), np.abs(np.diff(g)).mean() / 0.05)  # std, mean rate (m/s)
+    assert 0.3 < stats["smooth"][0] < 0.7 and 0.3 < stats["rough"][0] < 0.7
+    assert stats["smooth"][1] < 0.3 * stats["rough"][1]
+    with pytest.raises(ConfigError, match="nav_drift_order"):
+        VehicleConfig(nav_drift_order=3)
