@@ -69,7 +69,7 @@ class RealWorld:
         return {"site": "real", "map_dir": str(self.site.map_dir)}
 
     def conditions(self) -> dict[str, Any]:
-        return {"lighting": None, "changes": []}
+        return {"lighting": None, "changes": [], "conditions": "real"}
 
 
 def check_map_folder(map_dir: Path, where: str) -> Path:

@@ -82,7 +82,7 @@ def test_sim_world_plans_every_target_and_keys_maps_by_what_they_show():
     plan = w.plan()
     assert {"gauge_1", "target:b"} <= set(plan.viewpoints) and plan.triangles.shape[1:] == (3, 3)
     assert plan.viewpoints["target:b"].position_ned == (1.0, 0.5, -1.5)
-    assert w.conditions() == {"lighting": "dusk", "changes": ["remove:workbench"]}
+    assert w.conditions() == {"lighting": "dusk", "changes": ["remove:workbench"], "conditions": "site defaults"}
     other = world_for(parse_mission(SIM.replace("target_lighting: noon", "target_lighting: night"), Path("m.yaml")))
     assert w.map_inputs() != other.map_inputs()
     assert set(w.map_inputs()["viewpoints"]) == {"gauge_1", "target:b"}

@@ -951,7 +951,7 @@ class Vehicle:
         """Desired velocity toward ``target`` under (horizontal, climb, descent) speed ``limits``."""
         c = self.config
         speed_xy, speed_up, speed_down = limits
-        ex, ey, ez = (target - self._p - self._nav_err).tolist()
+        ex, ey, ez = (target - self._est_p()).tolist()
         d = math.hypot(ex, ey)
         vx = vy = 0.0
         if d > 1e-9:
@@ -989,7 +989,7 @@ class Vehicle:
         if not f.enabled:
             return v_des
         c = self.config
-        p = (self._p + self._nav_err).tolist()
+        p = self._est_p().tolist()
         v = self._v.tolist()
         out = v_des.tolist()
         limited = ""

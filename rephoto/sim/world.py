@@ -129,7 +129,8 @@ class SimWorld:
         return {"site": self.site_name, "lighting": self.sim.target_lighting, "viewpoints": vps}
 
     def conditions(self) -> dict[str, Any]:
-        return {"lighting": self.sim.lighting, "changes": list(self.sim.changes)}
+        return {"lighting": self.sim.lighting, "changes": list(self.sim.changes),
+                "conditions": self.sim.conditions or "site defaults"}
 
     # ---- target photos -------------------------------------------------------------------------
 

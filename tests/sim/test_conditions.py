@@ -116,3 +116,13 @@ def test_the_smooth_wander_keeps_its_std_but_moves_centimetres_a_second():
     assert stats["smooth"][1] < 0.3 * stats["rough"][1]
     with pytest.raises(ConfigError, match="nav_drift_order"):
         VehicleConfig(nav_drift_order=3)
+
+
+def test_the_controller_flies_the_estimate_it_reports_with_odometry_drift():
+    v = flying(config=VehicleConfig(nav_drift_m=0.0, nav_drift_per_m=0.05), seed=5)
+    v.set_position_target(np.array([5.0, 0.0, -2.0]))
+    v.run(10.0)
+    goal = v.state().est_position_ned + np.array([0.0, 0.5, 0.0])
+    v.set_position_target(goal)
+    v.run(6.0)
+    assert np.linalg.norm(v.state().est_position_ned - goal) < 0.02  # it holds what it reports
