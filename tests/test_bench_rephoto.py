@@ -66,7 +66,9 @@ def test_run_writes_trials_tables_and_markdown(tmp_path, monkeypatch):
     out = tmp_path / "out"
     res = bench.run(out, sites=["indoor"], quick=True, json_out=tmp_path / "r.json", work_dir=tmp_path / "w")
     d = json.loads((tmp_path / "r.json").read_text())
-    assert set(d) >= {"trials", "tables"} and len(d["trials"]) == 2 and res["tables"] == d["tables"]
+    assert set(d) >= {"trials", "tables", "conditions"} and len(d["trials"]) == 2
+    assert json.dumps(res["tables"], sort_keys=True) == json.dumps(d["tables"], sort_keys=True)
+    assert d["conditions"] == "calm" and "targets (calm)" in d["targets"]
     assert set(d["tables"]) == {"table1", "table2"}
     md = (out / "rephoto.md").read_text()
     assert "Table I" in md and "Table II" in md and "| indoor | full | 1 | 1.5 | 1.5 | 2 |" in md

@@ -533,8 +533,13 @@ def tables(trials: Sequence[dict[str, Any]], sites: Sequence[str], modes: Sequen
     return {"table1": table1, "table2": table2}
 
 
-TARGETS = ("targets: full mean E_kpa ≤ 2 px indoor, ≤ 4 px outdoor; ≥ 95% success; ≤ 5 cm, ≤ 0.5°; "
-           "median ≤ 40 iterations")
+TARGETS = {
+    "calm": "targets (calm): the default controller ≤ 1.0 px indoor, ≤ 1.5 px outdoor",
+    "paper": "targets (paper): full ≤ the paper's 4.72 / 9.43 / 9.62 px; the default controller ≤ 2 px indoor, "
+             "≤ 3 px outdoor, ≥ 95% success, median ≤ 3 cm and ≤ 0.3°, median ≤ 30 s from the handover to capture",
+    "windy": "targets (windy): ≥ 90% success and ≤ 4 px, or a clean abort with the reason",
+    "gnss": "targets (gnss): none of its own; compare with calm and paper",
+}
 
 
 def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = False,
@@ -566,14 +571,17 @@ def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = Fals
     tabs = tables(trials, sites, config.modes)
     total = time.monotonic() - t0
     command = command or ("rephoto bench rephoto" + (" --quick" if quick else ""))
-    result = {"trials": trials, "tables": tabs, "total_s": total, "targets": TARGETS}
+    targets = TARGETS.get(config.conditions, "")
+    result = {"trials": trials, "tables": tabs, "total_s": total, "targets": targets,
+              "conditions": config.conditions}
     write_results("rephoto", command, tabs["table1"], out_dir, columns=TABLE_COLUMNS,
-                  extra={"trials": trials, "tables": tabs, "total_s": total, "targets": TARGETS})
+                  extra={"trials": trials, "tables": tabs, "total_s": total, "targets": targets,
+                         "conditions": config.conditions})
     md = out_dir / "rephoto.md"
     md.write_text(md.read_text().replace("### rephoto\n", f"### rephoto: Table I (Stage 1 alone vs full), "
                                                         f"conditions {config.conditions}\n", 1)
                   + "\n#### Table II (modes)\n\n" + markdown_table(tabs["table2"], TABLE_COLUMNS)
-                  + f"\n{TARGETS}. Total {total:.0f} s.\n")
+                  + f"\n{targets}. Total {total:.0f} s.\n")
     if json_out is not None:
         json_out = Path(json_out)
         json_out.parent.mkdir(parents=True, exist_ok=True)
