@@ -409,8 +409,7 @@ class FineTune:
         p, yaw = here
         logger.debug("stage 2 servo: seen %.1f cm (frd %s), yaw %.2f°, lag %.2f s, step %s", cmd.error_m * 100,
                      np.round(cmd.error_frd * 100, 1), math.degrees(cmd.error_yaw), lag, np.round(d * 100, 1))
-        p_cap = p - (v * lag if np.all(np.isfinite(v)) else 0.0)
-        goal = p_cap + geometry.frd_to_ned(d, yaw)
+        goal = motion.compensated_goal(p, v, lag, d, yaw)
         if self.log is not None:
             self.log.command("position_capture", position_ned=goal.tolist(), yaw=yaw + d_yaw, lag_s=lag,
                              error_m=cmd.error_m, e_kpa=look.e_kpa)

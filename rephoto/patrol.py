@@ -120,6 +120,8 @@ class Vehicle:
     capture: Callable[[], np.ndarray]
     route: Callable[[np.ndarray, np.ndarray], list[np.ndarray]] | None = None
     own_process: bool = False
+    # the live stream, () -> (rgb, capture time in vehicle seconds), for capture on alignment (None: off)
+    frames: Callable[[], tuple[np.ndarray, float]] | None = None
 
 
 @dataclass(frozen=True)
@@ -245,7 +247,32 @@ def open_vehicle(mission: Mission, vehicle_url: str | None, config: PatrolConfig
                                  "nothing flew") from None
         plan = world.plan()
         route = plan_route(plan, config.sitemap) if plan is not None else None
-        yield Vehicle(drone, source, source, route, endpoint.own_process)
+        frames = _live_stream(drone, config, stack)
+        yield Vehicle(drone, source, source, route, endpoint.own_process, frames)
+
+
+def _live_stream(drone: Any, config: PatrolConfig, stack: contextlib.ExitStack) -> Any:
+    """The camera's video stream (VIDEO_STREAM_INFORMATION) read with capture times, when capture on
+    alignment is on; None when it is off or the camera offers no HTTP stream (looks are stills then)."""
+    from rephoto.drone.camera import MjpegStream
+
+    if not config.rephoto.capture.enabled:
+        return None
+    try:
+        uri = drone.video_stream_uri(timeout_s=config.camera_timeout_s)
+    except (LinkError, AttributeError) as e:
+        logger.info("patrol: no video stream (%s): capture on alignment watches stills", e)
+        return None
+    if not uri.startswith("http"):
+        logger.info("patrol: video stream %r is not MJPEG over HTTP: capture on alignment watches stills", uri)
+        return None
+    stream = stack.enter_context(MjpegStream(uri, timeout_s=config.camera_timeout_s))
+
+    def read() -> tuple[np.ndarray, float]:
+        f = stream.read_stamped(timeout_s=config.camera_timeout_s, newer_than=time.monotonic())
+        return f.rgb, f.capture_time_s
+
+    return read
 
 
 # ---- one target --------------------------------------------------------------------------------------
@@ -336,8 +363,9 @@ def fly_target(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, missi
         flog = FlightLog(log_path)
         extra["flight_log"] = str(log_path)
     try:
+        live = {"frames": veh.frames} if veh.frames is not None else {}
         res = rephotograph_fn(veh.drone, veh.camera_source, localizer, site_map.calibration, spec, site_map.K,
-                              config.rephoto, flog, capture=veh.capture, aligner=aligner)
+                              config.rephoto, flog, capture=veh.capture, aligner=aligner, **live)
     finally:
         if flog is not None:
             flog.close()

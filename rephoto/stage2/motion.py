@@ -42,6 +42,15 @@ def takes_positions(drone: Any) -> bool:
     return hasattr(_inner(drone), "send_position_ned")
 
 
+def compensated_goal(p_now: np.ndarray, v_now: np.ndarray, lag_s: float, d_body: np.ndarray, yaw: float) -> np.ndarray:
+    """Where to go (NED, (3,)) for a step ``d_body`` (FRD, m) seen in a frame ``lag_s`` old: the step
+    taken from where the drone was when the frame was captured (now minus velocity × lag), not from
+    where it is now. A non-finite velocity counts as at rest."""
+    v = np.asarray(v_now, np.float64)
+    back = v * max(0.0, lag_s) if np.all(np.isfinite(v)) else np.zeros(3)
+    return np.asarray(p_now, np.float64) - back + geometry.frd_to_ned(np.asarray(d_body, np.float64), yaw)
+
+
 def safe_hover(drone: Any) -> bool:
     """Hover; False (logged) when even that fails, e.g. because the link is what failed."""
     try:
