@@ -5,10 +5,10 @@
 1. **Stage 1** (``stage1.coarse.fly_coarse``): localize + PID towards ``target.pose`` (map frame).
    It gives up (and so does this) only when it never localized or the vehicle left its mode; an
    unfinished coarse flight that did localize still hands over to Stage 2.
-2. **Stage 2** loop, at most ``max_iterations`` and ``budget_wall_s``: take a frame, align it with the
-   target photo (``stage2.align.align_images``: dense flow -> key flow N×4 -> E_kpa), and ask the
-   controller, ``config.controller`` ("auto", the default: 6dof when ``K`` and the map points are
-   there, else interleaved):
+2. **Stage 2** (``finetune.FineTune``), at most ``max_iterations`` and ``budget_wall_s``, one look at a
+   time: **look** (a frame aligned with the target photo by ``stage2.align.align_images``: dense flow
+   -> key flow N×4 -> E_kpa), **decide** (``config.controller``; "auto", the default: 6dof when ``K``
+   and the map points are there, else interleaved), **act**, and settle:
 
    **"interleaved"** (the paper's, ``stage2.interleaved.decide``):
    - ``translate``: hold ``velocity_frd`` in the body frame for ``interleaved.step_s`` vehicle seconds,
@@ -16,7 +16,6 @@
      the drone takes position setpoints, else a zero-velocity hover), then wait until the drone is at
      rest (``still_speed_m_s``, at most ``still_timeout_s``) so that looks and the still see it still;
    - ``rotate``: localize, and correct yaw (a yaw-rate hold) and gimbal pitch only (no translation);
-   - ``done``: that look is the final image (``look_is_final``), or a fresh still is captured;
 
    **"6dof"** (``stage2.pose_control``): the dense flow carries the map points seen in the target
    view into the current frame, PnP gives the current camera's map pose, and x, y, z, yaw and gimbal
@@ -24,8 +23,7 @@
    (reported position + the step, heading + the yaw step) held ``pose_control.step_s``, or a body
    velocity + yaw rate when the drone takes no position setpoints. Done below θ once the estimated
    error is within tolerance, E_kpa is below ``fine_frac``·θ, or E_kpa stops improving for
-   ``patience`` looks.
-   A look whose PnP fails falls back on the interleaved decision for that look.
+   ``patience`` looks. A look whose PnP fails falls back on the interleaved decision for that look.
 
    Both:
    - no new best E_kpa in ``stall_iterations`` translate looks (the sideways slide a yaw offset causes,
@@ -33,8 +31,11 @@
    - ``stuck``, too many looks without key flow, localization lost, E_kpa growing far past its best
      (wind pushing the drone off), a LinkError / CameraError, the vehicle leaving its flight mode, or
      a spent budget: hover and return ``success=False`` with the reason.
-3. The final image: the look that stopped the loop (``look_is_final``, looks being stills), or a fresh
-   still aligned once more: ``final_key_flow`` and ``e_kpa_final``.
+3. **Done**, below θ: the photo kept is the best look seen (``look_is_final``: looks are stills), or a
+   fresh still judged once more; with ``capture.enabled``, capture on alignment (``stage2.capture``)
+   watches the live stream (``frames``) at reduced resolution, steers by small latency-compensated
+   position setpoints, fires stills at the best moments and keeps the best of them and of the looks.
+   A photo is kept as a success only when its own E_kpa is below θ.
 
 **Zoom (paper Fig. 8).** When the target photo was taken with other intrinsics (``TargetSpec.K``)
 than the drone camera's ``K``, every frame is resampled onto the target's intrinsics (a pure-intrinsics
