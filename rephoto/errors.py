@@ -35,3 +35,10 @@ class CameraError(RephotoError):
 
 class LocalizationFailed(RephotoError):
     """An image could not be localized with enough confidence."""
+
+
+def check_fields(config: object, checks: dict[str, bool], how: str = "is out of range") -> None:
+    """ConfigError naming the first field of ``config`` whose check is False, with its value."""
+    for name, ok in checks.items():
+        if not ok:
+            raise ConfigError(f"{type(config).__name__}.{name} {how}: {getattr(config, name)!r}")

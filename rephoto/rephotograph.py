@@ -63,7 +63,7 @@ from typing import Any
 import numpy as np
 
 from rephoto.drone.safety import GuardedDrone, SafetyLimits
-from rephoto.errors import CameraError, ConfigError, LinkError
+from rephoto.errors import CameraError, ConfigError, LinkError, check_fields
 from rephoto.finetune import FineTune, Record, vehicle_time
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1.calibration import DroneFrameCalibration
@@ -152,9 +152,7 @@ class RephotoConfig:
             "max_recaptures": self.max_recaptures >= 0,
             "max_pnp_failures": self.max_pnp_failures >= 1,
         }
-        for name, ok in checks.items():
-            if not ok:
-                raise ConfigError(f"RephotoConfig.{name} is out of range: {getattr(self, name)!r}")
+        check_fields(self, checks)
         if self.method not in ("kadfp", "dis", "sift"):
             raise ConfigError(f"RephotoConfig.method: unknown alignment method {self.method!r} (kadfp|dis|sift)")
         if self.controller not in CONTROLLERS:

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 from scipy.special import ndtri
 
-from rephoto.errors import ConfigError
+from rephoto.errors import ConfigError, check_fields
 
 logger = logging.getLogger(__name__)
 
@@ -65,9 +65,7 @@ class CameraModelConfig:
             "gamma": self.gamma > 0.0,
             "metering_stride": self.metering_stride >= 1,
         }
-        for name, ok in checks.items():
-            if not ok:
-                raise ConfigError(f"CameraModelConfig.{name}: bad value {getattr(self, name)!r}")
+        check_fields(self, checks, "has a bad value")
 
 
 def _check_rgb(rgb: np.ndarray, name: str = "rgb") -> None:

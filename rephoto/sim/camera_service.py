@@ -48,7 +48,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from rephoto.errors import CameraError, ConfigError, RenderError, RephotoError
+from rephoto.errors import CameraError, ConfigError, RenderError, RephotoError, check_fields
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.sim.camera_effects import CameraMotion, apply_motion_effects
 from rephoto.sim.camera_model import CameraModel, CameraModelConfig, encode_jpeg
@@ -105,9 +105,7 @@ class CameraConfig:
             "max_stills": self.max_stills >= 1,
             "nominal_depth_m": math.isfinite(self.nominal_depth_m) and self.nominal_depth_m > 0,
         }
-        for name, ok in checks.items():
-            if not ok:
-                raise ConfigError(f"CameraConfig.{name}: bad value {getattr(self, name)!r}")
+        check_fields(self, checks, "has a bad value")
 
     @property
     def base_intrinsics(self) -> Intrinsics:

@@ -29,7 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from rephoto.errors import CameraError, ConfigError, LinkError, RephotoError
+from rephoto.errors import CameraError, LinkError, RephotoError, check_fields
 
 logger = logging.getLogger(__name__)
 
@@ -61,9 +61,7 @@ class CaptureConfig:
             "servo_gain": 0 < self.servo_gain <= 1.0, "deadband_m": self.deadband_m >= 0,
             "max_step_m": self.max_step_m > 0,
         }
-        for name, ok in checks.items():
-            if not ok:
-                raise ConfigError(f"CaptureConfig.{name} is out of range: {getattr(self, name)!r}")
+        check_fields(self, checks)
 
 
 @dataclass(frozen=True)

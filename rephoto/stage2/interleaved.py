@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rephoto.errors import ConfigError
+from rephoto.errors import check_fields
 from rephoto.geometry import R_OPTICAL_FROM_FRD, Intrinsics, rot_y
 from rephoto.stage2.keyflow import e_kpa
 
@@ -130,9 +130,7 @@ class InterleavedConfig:
             "rotation_explains": 0.0 <= self.rotation_explains <= 1.0,
             "min_rotation_rad": self.min_rotation_rad >= 0,
         }
-        for name, ok in checks.items():
-            if not ok:
-                raise ConfigError(f"InterleavedConfig.{name} is out of range: {getattr(self, name)!r}")
+        check_fields(self, checks)
 
     @property
     def theta(self) -> float:

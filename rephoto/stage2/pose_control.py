@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from rephoto import geometry
-from rephoto.errors import ConfigError, LocalizationFailed
+from rephoto.errors import LocalizationFailed, check_fields
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1.calibration import DroneFrameCalibration
 from rephoto.stage1.coarse import body_velocity, drone_state
@@ -93,9 +93,7 @@ class PoseControlConfig:
             "min_inlier_ratio": 0 <= self.min_inlier_ratio <= 1,
             "max_step_m": self.max_step_m > 0,
         }
-        for name, ok in checks.items():
-            if not ok:
-                raise ConfigError(f"PoseControlConfig.{name} is out of range: {getattr(self, name)!r}")
+        check_fields(self, checks)
 
 
 @dataclass(frozen=True)
