@@ -9,10 +9,11 @@ of archiving the look that happened to stop the loop, this stage:
    times a second;
 2. hands each fast look to ``servo`` (when given): a small latency-compensated correction that
    steers from what the camera sees rather than from the drifting estimate;
-3. **fires a still** when a fast look is at or under ``trigger_frac``·θ and the best since the last
-   still, at most every ``min_still_interval_s``, and **confirms** it at full resolution;
-4. stops once a confirmed still is at or under ``good_frac``·θ, after ``max_stills`` stills, or when
-   ``window_s`` vehicle seconds are spent.
+3. **fires a still** when a fast look is at or under min(``trigger_frac``·θ, ``trigger_px``) and the
+   best since the last still, at most every ``min_still_interval_s``, and **confirms** it at full
+   resolution;
+4. stops once a confirmed still is at or under min(``good_frac``·θ, ``good_px``), after
+   ``max_stills`` stills, or when ``window_s`` vehicle seconds are spent.
 
 The photo kept is the best confirmed one among these stills and ``best`` (the best look the control
 loop already judged), so the archived photo is never worse than the best look seen.
@@ -44,8 +45,12 @@ class CaptureConfig:
     enabled: bool = False
     window_s: float = 12.0
     fast_scale: float = 0.5
+    # fire a still at or under min(trigger_frac·θ, trigger_px); stop once one is at or under
+    # min(good_frac·θ, good_px): outdoors θ is 10 px, but a good photo is a pixel off, not two
     trigger_frac: float = 0.6
+    trigger_px: float = 3.0
     good_frac: float = 0.2
+    good_px: float = 1.0
     max_stills: int = 6
     min_still_interval_s: float = 0.6
     servo: bool = True
@@ -59,7 +64,8 @@ class CaptureConfig:
             "trigger_frac": 0 < self.trigger_frac <= 1.0, "good_frac": 0 <= self.good_frac <= self.trigger_frac,
             "max_stills": self.max_stills >= 1, "min_still_interval_s": self.min_still_interval_s >= 0,
             "servo_gain": 0 < self.servo_gain <= 1.0, "deadband_m": self.deadband_m >= 0,
-            "max_step_m": self.max_step_m > 0,
+            "max_step_m": self.max_step_m > 0, "trigger_px": self.trigger_px > 0,
+            "good_px": 0 <= self.good_px <= self.trigger_px,
         }
         check_fields(self, checks)
 
@@ -153,6 +159,8 @@ def capture_on_alignment(
     ``vehicle_time()``: the vehicle clock (s); ``on_look(frame, e_kpa)``: called for every fast look
     (flight logs). Returns the best photo of ``best`` and the stills, and why watching ended.
     """
+    trigger = min(config.trigger_frac * theta, config.trigger_px)
+    good = min(config.good_frac * theta, config.good_px)
     t0 = vehicle_time()
     evaluated = stills = 0
     best_since_still = math.inf
@@ -173,15 +181,15 @@ def capture_on_alignment(
             servo(look, t_cap)
         now = vehicle_time()
         ready = now - last_still >= config.min_still_interval_s
-        if e <= config.trigger_frac * theta and e <= best_since_still and ready:
+        if e <= trigger and e <= best_since_still and ready:
             photo = still()
             stills += 1
             last_still, best_since_still = now, math.inf
             best = better(best, photo)
             logger.info("capture: fast look %.2f px -> still %.2f px (best %.2f px)", e,
                         photo.e_kpa if photo else math.nan, best.e_kpa if best else math.nan)
-            if best is not None and best.e_kpa <= config.good_frac * theta:
-                reason = f"a still at {best.e_kpa:.2f} px ≤ {config.good_frac:g}·θ"
+            if best is not None and best.e_kpa <= good:
+                reason = f"a still at {best.e_kpa:.2f} px ≤ {good:.2f} px"
                 break
             if stills >= config.max_stills:
                 reason = f"{stills} stills taken"

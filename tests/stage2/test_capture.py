@@ -49,7 +49,7 @@ def test_the_best_still_is_kept_and_watching_stops_once_one_is_good():
     out = capture_on_alignment(clock.now, clock.frame, still, fast, 5.0, cfg)
     assert out.best is not None and out.best.e_kpa == pytest.approx(0.8)  # 0.8 ≤ 0.2·5: stop there
     assert out.frames_evaluated == 6 and out.stills == 4  # 2.9, 2.0, 1.4 and 0.8 fired (≤ 3 px, a new best)
-    assert "≤ 0.2·θ" in out.reason
+    assert "≤ 1.00 px" in out.reason
 
 
 def test_a_photo_is_never_worse_than_the_best_look_already_seen():
@@ -101,6 +101,14 @@ def test_better_prefers_the_lower_finite_error():
     a = Photo(np.zeros(1), np.zeros((0, 4)), 2.0, 0.0)
     b = Photo(np.zeros(1), np.zeros((0, 4)), math.nan, 0.0)
     assert better(a, b) is a and better(b, a) is a and better(None, a) is a and better(None, None) is None
+
+
+def test_outdoors_the_pixel_ceilings_hold_where_θ_is_loose():
+    clock = Clock(0.25)
+    fast, still, _ = _scripted([5.0, 2.5, 1.8, 0.9, 0.5], clock)
+    out = capture_on_alignment(clock.now, clock.frame, still, fast, 10.0,
+                               CaptureConfig(enabled=True, min_still_interval_s=0.0, window_s=10))
+    assert out.stills == 3 and out.best is not None and out.best.e_kpa == pytest.approx(0.9)  # 5 px never fired
 
 
 def test_capture_config_names_a_bad_field():
