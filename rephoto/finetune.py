@@ -9,13 +9,15 @@
 3. **act** (``_act``): a position or velocity step, or a localize-and-rotate step, then settle;
 4. **done** (``_done``): the photo to archive: the best look seen (looks are stills), or a fresh
    still (``look_is_final`` False), or, with ``capture.enabled``, capture on alignment
-   (``stage2.capture``): watch the stream, steer, and fire the still at the best moment.
+   (``stage2.capture``): watch the live stream (opened for the watch only), steer, and fire the still
+   at the best moment.
 
 Every stop rule raises :class:`Stop` with its reason; ``rephotograph`` turns it into the result.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -31,7 +33,7 @@ from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1.calibration import DroneFrameCalibration
 from rephoto.stage1.coarse import drone_state, hold_velocity
 from rephoto.stage2 import motion
-from rephoto.stage2.capture import FrameSource, Photo, ScaledLook, better, capture_on_alignment, fast_aligner
+from rephoto.stage2.capture import LiveStream, Photo, ScaledLook, better, capture_on_alignment, fast_aligner
 from rephoto.stage2.interleaved import Decision, decide
 from rephoto.stage2.pose_control import TargetStructure, correspondences, estimate_pose, pose_command
 
@@ -118,13 +120,13 @@ class FineTune:
                  target: TargetSpec, K: Intrinsics | None, K_eff: Intrinsics | None, config: RephotoConfig,
                  align: Callable[[np.ndarray, np.ndarray], Any],
                  structure: TargetStructure | None, record: Record, *, log: Any | None = None,
-                 frames: FrameSource | None = None, deadline: float = math.inf) -> None:
+                 live: LiveStream | None = None, deadline: float = math.inf) -> None:
         # camera_source: frames as the camera gives them (localization); look_source: the same on the
         # target's grid (alignment); capture: a fresh still on the target's grid
         self.drone, self.camera_source, self.look_source, self.capture = drone, camera_source, look_source, capture
         self.localizer, self.calibration, self.target = localizer, calibration, target
         self.K, self.K_eff, self.config, self.align = K, K_eff, config, align
-        self.structure, self.rec, self.log, self.frames, self.deadline = structure, record, log, frames, deadline
+        self.structure, self.rec, self.log, self.live, self.deadline = structure, record, log, live, deadline
         self.icfg = (config.interleaved if target.theta_px is None
                      else replace(config.interleaved, theta_px=target.theta_px))
         self.pcfg = config.pose_control
@@ -364,18 +366,19 @@ class FineTune:
 
     def _capture_on_alignment(self) -> None:
         ccfg = self.config.capture
-        frames = self.frames or (lambda: (self.look_source(), vehicle_time(self.drone)))
+        looks = contextlib.nullcontext(lambda: (self.look_source(), vehicle_time(self.drone)))
         best = self.rec.best_look if self.config.look_is_final else None
 
         def on_look(frame: np.ndarray, e: float) -> None:
             if self.log is not None and math.isfinite(e):
                 self.log.e_kpa(e, self.rec.iterations, "capture")
 
-        out = capture_on_alignment(
-            lambda: vehicle_time(self.drone), frames, self._still, fast_aligner(self.align, self.target.image,
-                                                                                ccfg.fast_scale),
-            self.theta, ccfg, best=best, servo=self._servo if ccfg.servo and self.structure is not None else None,
-            min_points=self.icfg.min_points, on_look=on_look)
+        with (self.live() if self.live is not None else looks) as frames:  # the stream is open for the watch
+            out = capture_on_alignment(
+                lambda: vehicle_time(self.drone), frames, self._still,
+                fast_aligner(self.align, self.target.image, ccfg.fast_scale), self.theta, ccfg, best=best,
+                servo=self._servo if ccfg.servo and self.structure is not None else None,
+                min_points=self.icfg.min_points, on_look=on_look)
         self.rec.frames_evaluated += out.frames_evaluated
         logger.info("stage 2 %s: capture on alignment: %s, %d frames, %d stills", self.target.id, out.reason,
                     out.frames_evaluated, out.stills)

@@ -120,8 +120,8 @@ class Vehicle:
     capture: Callable[[], np.ndarray]
     route: Callable[[np.ndarray, np.ndarray], list[np.ndarray]] | None = None
     own_process: bool = False
-    # the live stream, () -> (rgb, capture time in vehicle seconds), for capture on alignment (None: off)
-    frames: Callable[[], tuple[np.ndarray, float]] | None = None
+    # opens the live stream for capture on alignment (``stage2.capture.LiveStream``; None: off)
+    live: Callable[[], Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -247,14 +247,13 @@ def open_vehicle(mission: Mission, vehicle_url: str | None, config: PatrolConfig
                                  "nothing flew") from None
         plan = world.plan()
         route = plan_route(plan, config.sitemap) if plan is not None else None
-        frames = _live_stream(drone, config, stack)
-        yield Vehicle(drone, source, source, route, endpoint.own_process, frames)
+        yield Vehicle(drone, source, source, route, endpoint.own_process, _live_stream(drone, config))
 
 
-def _live_stream(drone: Any, config: PatrolConfig, stack: contextlib.ExitStack) -> Any:
-    """The camera's video stream (VIDEO_STREAM_INFORMATION) read with capture times, when capture on
-    alignment is on; None when it is off or the camera offers no HTTP stream (looks are stills then)."""
-    from rephoto.drone.camera import MjpegStream
+def _live_stream(drone: Any, config: PatrolConfig) -> Any:
+    """Opens the camera's video stream (VIDEO_STREAM_INFORMATION) for capture on alignment, when it is
+    on; None when it is off or the camera offers no HTTP stream (capture watches stills then)."""
+    from rephoto.drone.camera import stamped_stream
 
     if not config.rephoto.capture.enabled:
         return None
@@ -266,13 +265,7 @@ def _live_stream(drone: Any, config: PatrolConfig, stack: contextlib.ExitStack) 
     if not uri.startswith("http"):
         logger.info("patrol: video stream %r is not MJPEG over HTTP: capture on alignment watches stills", uri)
         return None
-    stream = stack.enter_context(MjpegStream(uri, timeout_s=config.camera_timeout_s))
-
-    def read() -> tuple[np.ndarray, float]:
-        f = stream.read_stamped(timeout_s=config.camera_timeout_s, newer_than=time.monotonic())
-        return f.rgb, f.capture_time_s
-
-    return read
+    return lambda: stamped_stream(uri, timeout_s=config.camera_timeout_s)
 
 
 # ---- one target --------------------------------------------------------------------------------------
@@ -363,7 +356,7 @@ def fly_target(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, missi
         flog = FlightLog(log_path)
         extra["flight_log"] = str(log_path)
     try:
-        live = {"frames": veh.frames} if veh.frames is not None else {}
+        live = {"live": veh.live} if veh.live is not None else {}
         res = rephotograph_fn(veh.drone, veh.camera_source, localizer, site_map.calibration, spec, site_map.K,
                               config.rephoto, flog, capture=veh.capture, aligner=aligner, **live)
     finally:

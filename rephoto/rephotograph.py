@@ -33,7 +33,7 @@
      a spent budget: hover and return ``success=False`` with the reason.
 3. **Done**, below θ: the photo kept is the best look seen (``look_is_final``: looks are stills), or a
    fresh still judged once more; with ``capture.enabled``, capture on alignment (``stage2.capture``)
-   watches the live stream (``frames``) at reduced resolution, steers by small latency-compensated
+   watches the live stream (``live``) at reduced resolution, steers by small latency-compensated
    position setpoints, fires stills at the best moments and keeps the best of them and of the looks.
    A photo is kept as a success only when its own E_kpa is below θ.
 
@@ -52,10 +52,11 @@ Nothing here reads the simulator's truth channel: only telemetry, camera frames 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -68,7 +69,7 @@ from rephoto.finetune import FineTune, Record, vehicle_time
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1.calibration import DroneFrameCalibration
 from rephoto.stage1.coarse import CameraSource, CoarseConfig, CoarseResult, fly_coarse
-from rephoto.stage2.capture import CaptureConfig, FrameSource
+from rephoto.stage2.capture import CaptureConfig, FrameSource, LiveStream
 from rephoto.stage2.interleaved import InterleavedConfig
 from rephoto.stage2.motion import safe_hover
 from rephoto.stage2.pose_control import PoseControlConfig, TargetStructure, target_structure
@@ -239,7 +240,7 @@ def rephotograph(
     aligner: Aligner | None = None,
     map_points: np.ndarray | None = None,
     on_stage1: Callable[[CoarseResult], None] | None = None,
-    frames: FrameSource | None = None,
+    live: LiveStream | None = None,
 ) -> RephotoResult:
     """Rephotograph one target: Stage 1, Stage 2, capture. Never raises for flight failures.
 
@@ -250,9 +251,9 @@ def rephotograph(
     ``capture``: takes the final photo (default: a still over MAVLink); ``aligner``: (target, current)
     -> KeyFlowResult (default: ``align_images`` with ``config.method``); ``map_points`` N×3: the map's
     3D points for the 6-DoF controller (default: ``localizer.points``); ``on_stage1``: called with the
-    coarse result at the Stage 1 -> Stage 2 handover (benchmarks score that point); ``frames``: the
-    live stream, () -> (rgb, capture time in vehicle seconds), for capture on alignment (default:
-    looks from ``camera_source``).
+    coarse result at the Stage 1 -> Stage 2 handover (benchmarks score that point); ``live``: opens the
+    live stream for capture on alignment, a context manager yielding () -> (rgb, capture time in
+    vehicle seconds) (``drone.camera.stamped_stream``; default: looks from ``camera_source``).
     Bad configuration (unknown method, missing checkpoint, 6dof without K or map points) raises
     ConfigError before anything flies.
     """
@@ -283,7 +284,7 @@ def rephotograph(
             return finish(False, why)
         fine = FineTune(drone, camera_source, lambda: resample(camera_source()), lambda: resample(raw_capture()),
                         localizer, calibration, target, K, K_eff, config, align, structure, rec, log=log,
-                        frames=_resampled(frames, resample), deadline=deadline)
+                        live=_resampled(live, resample), deadline=deadline)
         return finish(*fine.run())
     except LinkError as e:
         return finish(False, f"link lost: {type(e).__name__}: {e}")
@@ -368,15 +369,22 @@ def _result(drone: Any, target: TargetSpec, config: RephotoConfig, controller: s
     )
 
 
-def _resampled(frames: FrameSource | None, resample: Callable[[np.ndarray], np.ndarray]) -> FrameSource | None:
-    if frames is None:
+def _resampled(live: LiveStream | None, resample: Callable[[np.ndarray], np.ndarray]) -> LiveStream | None:
+    """The live stream with every frame resampled onto the target's grid."""
+    if live is None:
         return None
 
-    def read() -> tuple[np.ndarray, float]:
-        rgb, t = frames()
-        return resample(rgb), t
+    @contextlib.contextmanager
+    def opened() -> Iterator[FrameSource]:
+        with live() as read:
 
-    return read
+            def frame() -> tuple[np.ndarray, float]:
+                rgb, t = read()
+                return resample(rgb), t
+
+            yield frame
+
+    return opened
 
 
 def _resampler(K: Intrinsics | None, K_target: Intrinsics | None) -> Callable[[np.ndarray], np.ndarray]:

@@ -31,14 +31,13 @@ alone: its first look is below θ). Writes ``rephoto.{json,md}`` into the output
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import math
 import shutil
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -344,7 +343,7 @@ def _flight_localizer(version: Path, preset: Any, loc: Any) -> Any:
 def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, version: Path, K: Intrinsics,
                 calib: Any, tris: np.ndarray, survey_cfg: Any, rng: np.random.Generator, out_dir: Path,
                 config: RephotoBenchConfig) -> tuple[list[dict[str, Any]], Any]:
-    from rephoto.drone.camera import fetch_still
+    from rephoto.drone.camera import fetch_still, stamped_stream
     from rephoto.drone.client import Drone
     from rephoto.rephotograph import RephotoConfig, TargetSpec, make_aligner, rephotograph
     from rephoto.sim.serve import ServeConfig, vehicle_process
@@ -400,9 +399,9 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                     _h["coarse"] = coarse
 
                 shots.clear()
-                with _live_stream(info.stream if mode == "capture" else "") as frames:
-                    res = rephotograph(drone, source, loc, calib, spec, K, rc, aligner=aligners[mode],
-                                       on_stage1=at_handover, capture=source, frames=frames)
+                live = (lambda: stamped_stream(info.stream)) if mode == "capture" and info.stream else None
+                res = rephotograph(drone, source, loc, calib, spec, K, rc, aligner=aligners[mode],
+                                   on_stage1=at_handover, capture=source, live=live)
                 # scored where the kept photo was taken (its still's true pose), else where the drone ended
                 index = next((i for rgb, i in shots if rgb is res.final_image), None)
                 final_true = truth.still_truth(index)[0] if index is not None else truth.camera_pose()
@@ -470,25 +469,6 @@ def _calibrate(drone: Any, truth: Any, source: Any, site: Any, viewpoint: str, r
                     calib.residual_m * 100)
         return calib
     raise AssertionError("unreachable")
-
-
-@contextlib.contextmanager
-def _live_stream(url: str) -> Iterator[Any]:
-    """The live stream as capture on alignment reads it (the newest frame, with its capture time),
-    open only for the flight that uses it, so that the camera renders video only then; None without
-    a URL."""
-    from rephoto.drone.camera import MjpegStream
-
-    if not url:
-        yield None
-        return
-    with MjpegStream(url) as stream:
-
-        def read() -> tuple[np.ndarray, float]:
-            f = stream.read_stamped(timeout_s=10.0, newer_than=time.monotonic())
-            return f.rgb, f.capture_time_s
-
-        yield read
 
 
 # ---- tables --------------------------------------------------------------------------------------

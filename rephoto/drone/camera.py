@@ -25,6 +25,7 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -345,6 +346,20 @@ def _int_header(headers: dict[str, str], name: str) -> int:
         return int(headers[name])
     except (KeyError, ValueError):
         return -1
+
+
+@contextlib.contextmanager
+def stamped_stream(url: str, timeout_s: float = 10.0) -> Iterator[Callable[[], tuple[np.ndarray, float]]]:
+    """The MJPEG stream at ``url`` opened for one watch: yields ``read() -> (rgb, capture time)``, the
+    first frame received after each call (capture time in the camera's clock, NaN when it sends none),
+    and closes the connection on exit, so that a camera rendering on demand stops."""
+    with MjpegStream(url, timeout_s=timeout_s) as stream:
+
+        def read() -> tuple[np.ndarray, float]:
+            f = stream.read_stamped(timeout_s=timeout_s, newer_than=time.monotonic())
+            return f.rgb, f.capture_time_s
+
+        yield read
 
 
 def _http_get(url: str, timeout_s: float) -> bytes:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,6 +37,8 @@ logger = logging.getLogger(__name__)
 
 # () -> (uint8 RGB H×W×3, capture time in vehicle seconds; NaN when the source has none)
 FrameSource = Callable[[], tuple[np.ndarray, float]]
+# () -> the live stream opened for one watch: a context manager yielding a FrameSource
+LiveStream = Callable[[], AbstractContextManager[FrameSource]]
 
 
 @dataclass(frozen=True, kw_only=True)
