@@ -12,6 +12,7 @@ from rephoto.errors import ConfigError, LocalizationFailed
 from rephoto.rephotograph import RephotoConfig, RephotoResult, TargetSpec, rephotograph
 from rephoto.stage1.calibration import calibrate_from_poses
 from rephoto.stage1.coarse import CoarseConfig
+from rephoto.stage2.capture import CaptureConfig
 from rephoto.stage2.interleaved import InterleavedConfig
 
 BIAS = (0.05, 0.12, 0.06)  # m, NED: a localization bias that Stage 1 cannot see
@@ -83,8 +84,10 @@ def _calibration(drone):
 
 
 def _config(**kw):
+    # the control loop alone: capture on alignment (on by default) has its own tests below and in
+    # tests/stage2/test_capture.py
     base = dict(coarse=CoarseConfig(poll_wall_s=0.0, max_iterations=30),
-                interleaved=InterleavedConfig(theta_px=3.0), settle_s=0.3)
+                interleaved=InterleavedConfig(theta_px=3.0), settle_s=0.3, capture=CaptureConfig(enabled=False))
     base.update(kw)
     return RephotoConfig(**base)
 
@@ -550,8 +553,6 @@ def test_the_look_that_stops_the_loop_is_the_final_photo():
 
 
 def test_capture_on_alignment_keeps_a_photo_no_worse_than_any_look():
-    from rephoto.stage2.capture import CaptureConfig
-
     drone, loc, calib, aligner, target = _setup(seed=3, bias_m=BIAS)
     cfg = _config(capture=CaptureConfig(enabled=True, fast_scale=1.0, window_s=3.0, min_still_interval_s=0.0))
     res = run(drone, loc, calib, aligner, target, cfg)

@@ -45,7 +45,7 @@ LiveStream = Callable[[], AbstractContextManager[FrameSource]]
 class CaptureConfig:
     """Constants of capture on alignment (vehicle seconds; fractions of θ)."""
 
-    enabled: bool = False
+    enabled: bool = True
     window_s: float = 12.0
     fast_scale: float = 0.5
     # fire a still at or under min(trigger_frac·θ, trigger_px); stop once one is at or under
