@@ -131,6 +131,7 @@ class FineTune:
                      else replace(config.interleaved, theta_px=target.theta_px))
         self.pcfg = config.pose_control
         self.c = _Counters()
+        self._t0 = 0.0  # when the current look's alignment started (perf_counter), for its compute time
         self.target_state = drone_state(calibration, target.pose)
         self.start_mode = getattr(drone.telemetry(), "mode", None)
 
@@ -237,15 +238,17 @@ class FineTune:
                f"pitch {math.degrees(cmd.e_pitch):.2f}°")
         return Decision("move", err, theta, velocity_frd=cmd.v_body, reason=why), cmd
 
-    def _pose_command(self, result: Any, seed: int) -> Any:
-        """The PnP pose of a look and the step towards the target; LocalizationFailed when implausible."""
+    def _pose_command(self, result: Any, seed: int, keep_pose: bool = True) -> Any:
+        """The PnP pose of a look and the step towards the target; LocalizationFailed when implausible.
+        ``keep_pose``: record the pose in ``Record.poses`` (the control loop's looks, not every frame)."""
         assert self.structure is not None and self.K_eff is not None
         uv, X = correspondences(self.structure, result, self.pcfg)
         est = estimate_pose(uv, X, self.K_eff, self.target.pose, self.pcfg, seed=seed)
         cmd = pose_command(self.calibration, self.target.pose, est.pose, self.pcfg)
         if cmd.error_m > self.pcfg.max_step_m:
             raise LocalizationFailed(f"6-DoF: implausible step of {cmd.error_m:.2f} m")
-        self.rec.poses.append((f"pnp@{seed + 1}", est.pose))
+        if keep_pose:
+            self.rec.poses.append((f"pnp@{seed + 1}", est.pose))
         return cmd
 
     def _decide_interleaved(self, look: _Look) -> Decision:
@@ -392,7 +395,7 @@ class FineTune:
         then, from the reported velocity) plus a fraction of the seen error, as a position setpoint."""
         ccfg = self.config.capture
         try:
-            cmd = self._pose_command(look, seed=self.rec.frames_evaluated)
+            cmd = self._pose_command(look, seed=self.rec.frames_evaluated, keep_pose=False)
         except LocalizationFailed:
             return
         here = motion.reported_pose(self.drone) if motion.takes_positions(self.drone) else None
