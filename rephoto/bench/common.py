@@ -29,7 +29,7 @@ def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None
     return "\n".join(lines) + "\n"
 
 
-def _git_commit() -> str:
+def git_commit() -> str:
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5)
         return out.stdout.strip() or "unknown"
@@ -45,15 +45,19 @@ def write_results(
     *,
     columns: Sequence[str] | None = None,
     extra: dict[str, Any] | None = None,
+    commit: str | None = None,
 ) -> tuple[Path, Path]:
-    """Write ``<out_dir>/<name>.json`` and ``<out_dir>/<name>.md``; return both paths."""
+    """Write ``<out_dir>/<name>.json`` and ``<out_dir>/<name>.md``; return both paths.
+
+    ``commit``: the code the run started from (default: HEAD now; a long run should pass the one it
+    read at its start, since commits may land while it runs)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     meta = {
         "benchmark": name,
         "command": command,
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "commit": _git_commit(),
+        "commit": commit or git_commit(),
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
     }
     json_path = out_dir / f"{name}.json"

@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from rephoto import geometry
-from rephoto.bench.common import markdown_table, write_results
+from rephoto.bench.common import git_commit, markdown_table, write_results
 from rephoto.errors import ConfigError, LocalizationFailed, RephotoError
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.sim.posed_camera import PosedCamera
@@ -541,6 +541,7 @@ def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = Fals
     if bad:
         raise ConfigError(f"bench rephoto: unknown sites {bad} (known: {', '.join(SITES)})")
     out_dir = Path(out_dir)
+    started_at = git_commit()
     tmp = Path(tempfile.mkdtemp(prefix="rephoto-bench-rephoto-")) if work_dir is None else Path(work_dir)
     trials: list[dict[str, Any]] = []
     t0 = time.monotonic()
@@ -562,7 +563,7 @@ def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = Fals
               "conditions": config.conditions}
     write_results("rephoto", command, tabs["table1"], out_dir, columns=TABLE_COLUMNS,
                   extra={"trials": trials, "tables": tabs, "total_s": total, "targets": targets,
-                         "conditions": config.conditions})
+                         "conditions": config.conditions}, commit=started_at)
     md = out_dir / "rephoto.md"
     md.write_text(md.read_text().replace("### rephoto\n", f"### rephoto: Table I (Stage 1 alone vs full), "
                                                         f"conditions {config.conditions}\n", 1)
