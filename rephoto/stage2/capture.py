@@ -9,9 +9,9 @@ of archiving the look that happened to stop the loop, this stage:
    times a second;
 2. hands each fast look to ``servo`` (when given): a small latency-compensated correction that
    steers from what the camera sees rather than from the drifting estimate;
-3. **fires a still** when a fast look is at or under min(``trigger_frac``·θ, ``trigger_px``) and the
-   best since the last still, at most every ``min_still_interval_s``, and **confirms** it at full
-   resolution;
+3. **fires a still** when a fast look is at or under min(``trigger_frac``·θ, ``trigger_px``), the
+   best since the last still and better than the best photo kept so far, at most every
+   ``min_still_interval_s``, and **confirms** it at full resolution;
 4. stops once a confirmed still is at or under min(``good_frac``·θ, ``good_px``), after
    ``max_stills`` stills, or when ``window_s`` vehicle seconds are spent.
 
@@ -184,7 +184,8 @@ def capture_on_alignment(
             servo(look, t_cap)
         now = vehicle_time()
         ready = now - last_still >= config.min_still_interval_s
-        if e <= trigger and e <= best_since_still and ready:
+        promising = best is None or not math.isfinite(best.e_kpa) or e < best.e_kpa  # it may beat the best
+        if e <= trigger and e <= best_since_still and promising and ready:
             photo = still()
             stills += 1
             last_still, best_since_still = now, math.inf

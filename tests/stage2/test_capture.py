@@ -58,8 +58,21 @@ def test_a_photo_is_never_worse_than_the_best_look_already_seen():
     seen_before = Photo(np.zeros((8, 8, 3), np.uint8), np.zeros((20, 4), np.float32), 1.1, 0.0)
     cfg = CaptureConfig(enabled=True, window_s=1.0, min_still_interval_s=0.0)
     out = capture_on_alignment(clock.now, clock.frame, still, fast, 5.0, cfg, best=seen_before)
-    assert out.stills >= 1
-    assert out.best is seen_before  # every still was worse than the earlier look
+    assert out.stills == 0  # no frame promised to beat the earlier look, so no still was spent
+    assert out.best is seen_before and out.frames_evaluated == 4
+
+
+def test_a_worse_still_never_replaces_the_best_photo():
+    clock = Clock(0.25)
+    fast, _, _ = _scripted([2.0, 1.5, 1.2], clock)
+    stills = iter([2.4, 1.3, 3.0])  # what the confirmed stills read: the second is the best
+
+    def photo() -> Photo:
+        return Photo(np.zeros((8, 8, 3), np.uint8), np.zeros((20, 4), np.float32), next(stills), clock.t)
+
+    cfg = CaptureConfig(enabled=True, window_s=0.75, min_still_interval_s=0.0)
+    out = capture_on_alignment(clock.now, clock.frame, photo, fast, 5.0, cfg)
+    assert out.stills == 3 and out.best is not None and out.best.e_kpa == pytest.approx(1.3)
 
 
 def test_no_still_fires_above_the_trigger_and_the_window_is_bounded():
