@@ -419,7 +419,7 @@ def cmd_bench_rephoto(args: argparse.Namespace) -> int:
 
     config = bench_rephoto.QUICK if args.quick else bench_rephoto.RephotoBenchConfig()
     changes: dict = {"checkpoints": _named_checkpoints(args.checkpoint), "method": args.method,
-                     "conditions": args.conditions}
+                     "conditions": args.conditions, "calibration_conditions": args.calibration_conditions}
     if args.modes:
         changes["modes"] = tuple(m.strip() for m in args.modes.split(",") if m.strip())
     if args.trials is not None:
@@ -725,6 +725,8 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--method", default="dis", choices=("dis", "sift", "kadfp"), help="flow method without KADFP")
     bp.add_argument("--conditions", default="calm",
                     help="flight conditions preset of the vehicle: calm | gnss | windy | paper (default calm)")
+    bp.add_argument("--calibration-conditions", default=None,
+                    help="fly the drone-frame calibration under this preset instead (e.g. calm, for windy)")
     bp.add_argument("--checkpoint", action="append", help="kadfp=PATH (full), kadfp_cnn=PATH, kadfp_nokp=PATH")
     bp.add_argument("--work", default=None, help="keep maps here and reuse them (default: a temporary folder)")
 

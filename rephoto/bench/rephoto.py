@@ -31,13 +31,14 @@ alone: its first look is below θ). Writes ``rephoto.{json,md}`` into the output
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
 import shutil
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -89,6 +90,9 @@ class RephotoBenchConfig:
     # the flight-conditions preset of the vehicle (sim.conditions): calm (RTK-grade outdoors, an ideal
     # camera: the bench's world before issue 16), gnss, windy or paper
     conditions: str = "calm"
+    # the preset the drone-frame calibration is flown under (None: ``conditions``); a user calibrates
+    # in calm air once and reuses it, and in Beaufort 5 gusts its 1 m moves never settle within 5 cm
+    calibration_conditions: str | None = None
     speedup: float = 1.0  # see localize_sim.SimBenchConfig.flight_speedup
     max_map_images: int | None = None
     seed: int = 0
@@ -102,6 +106,8 @@ class RephotoBenchConfig:
         from rephoto.sim.conditions import conditions
 
         conditions(self.conditions, "--conditions")
+        if self.calibration_conditions is not None:
+            conditions(self.calibration_conditions, "--calibration-conditions")
 
 
 QUICK = RephotoBenchConfig(
@@ -317,6 +323,9 @@ def bench_site(site_name: str, work: Path, out_dir: Path, config: RephotoBenchCo
     rows: list[dict[str, Any]] = []
     calib = None
     with _flight_localizer(version, preset, loc) as floc:
+        if config.calibration_conditions not in (None, config.conditions) and targets:
+            calib = _calibration_flight(site, lightings[0], targets[0].viewpoint, floc, version, K, tris, survey_cfg,
+                                        rng, config)
         for k, lighting in enumerate(lightings):
             mine = [t for j, t in enumerate(targets) if j % len(lightings) == k]
             if not mine:
@@ -343,11 +352,8 @@ def _flight_localizer(version: Path, preset: Any, loc: Any) -> Any:
 def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, version: Path, K: Intrinsics,
                 calib: Any, tris: np.ndarray, survey_cfg: Any, rng: np.random.Generator, out_dir: Path,
                 config: RephotoBenchConfig) -> tuple[list[dict[str, Any]], Any]:
-    from rephoto.drone.camera import fetch_still, stamped_stream
-    from rephoto.drone.client import Drone
+    from rephoto.drone.camera import stamped_stream
     from rephoto.rephotograph import RephotoConfig, TargetSpec, make_aligner, rephotograph
-    from rephoto.sim.serve import ServeConfig, vehicle_process
-    from rephoto.sim.truth import TruthClient
 
     indoor = site.name == "indoor"
     modes = [m for m in config.modes if m != "stage1"] or ["full"]
@@ -355,20 +361,9 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
     aligners = {m: make_aligner(p[0]) for m, p in plans.items() if p is not None}
     reference = make_aligner(RephotoConfig(method=config.reference_method))
     rows: list[dict[str, Any]] = []
-    serve = ServeConfig(site=site.name, lighting=lighting, mavlink="udpin:127.0.0.1:0", speedup=config.speedup,
-                        seed=config.seed + 5, conditions=config.conditions)
-    with vehicle_process(serve, timeout_s=180) as (_proc, info), Drone.connect(info.connect, timeout_s=30) as drone:
-        truth = TruthClient(info.truth)
-        drone.set_mode("GUIDED")
-        drone.arm()
-        drone.takeoff(config.takeoff_m, wait=True, timeout_s=60)
+    with _airborne(site.name, lighting, config, config.conditions) as (drone, truth, info):
         shots: list[tuple[np.ndarray, int]] = []
-
-        def source() -> np.ndarray:  # every still, with its index for the true pose it was taken from
-            url = drone.capture_still(timeout_s=30.0)
-            rgb = fetch_still(url, timeout_s=30.0)
-            shots.append((rgb, int(url.rstrip("/").rsplit("/", 1)[-1].split(".")[0])))
-            return rgb
+        source = _still_source(drone, shots)
 
 
         if calib is None:
@@ -442,8 +437,47 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                                   "note": f"scored at the handover of the {mode} flight"}
             if "stage1" in config.modes and stage1_row is not None:
                 rows.append(stage1_row)
-        drone.land()
     return rows, calib
+
+
+@contextlib.contextmanager
+def _airborne(site: str, lighting: str, config: RephotoBenchConfig, conditions: str) -> Iterator[tuple[Any, Any, Any]]:
+    """A vehicle process under ``conditions``, connected, armed and hovering: (drone, truth, ready info)."""
+    from rephoto.drone.client import Drone
+    from rephoto.sim.serve import ServeConfig, vehicle_process
+    from rephoto.sim.truth import TruthClient
+
+    serve = ServeConfig(site=site, lighting=lighting, mavlink="udpin:127.0.0.1:0", speedup=config.speedup,
+                        seed=config.seed + 5, conditions=conditions)
+    with vehicle_process(serve, timeout_s=180) as (_proc, info), Drone.connect(info.connect, timeout_s=30) as drone:
+        drone.set_mode("GUIDED")
+        drone.arm()
+        drone.takeoff(config.takeoff_m, wait=True, timeout_s=60)
+        yield drone, TruthClient(info.truth), info
+        drone.land()
+
+
+def _still_source(drone: Any, shots: list[tuple[np.ndarray, int]]) -> Any:
+    """Stills over MAVLink, each recorded in ``shots`` with its index (for its true pose)."""
+    from rephoto.drone.camera import fetch_still
+
+    def source() -> np.ndarray:
+        url = drone.capture_still(timeout_s=30.0)
+        rgb = fetch_still(url, timeout_s=30.0)
+        shots.append((rgb, int(url.rstrip("/").rsplit("/", 1)[-1].split(".")[0])))
+        return rgb
+
+    return source
+
+
+def _calibration_flight(site: Any, lighting: str, viewpoint: str, loc: Any, version: Path, K: Intrinsics,
+                        tris: np.ndarray, survey_cfg: Any, rng: np.random.Generator, config: RephotoBenchConfig) -> Any:
+    """The drone-frame calibration flown under ``config.calibration_conditions`` (calm air, as a user
+    calibrates once and reuses the calibration), for flights under other conditions."""
+    with _airborne(site.name, lighting, config, config.calibration_conditions or config.conditions) as (
+            drone, truth, _info):
+        return _calibrate(drone, truth, _still_source(drone, []), site, viewpoint, rng, config, survey_cfg, tris,
+                          loc, K, version)
 
 
 def _calibrate(drone: Any, truth: Any, source: Any, site: Any, viewpoint: str, rng: np.random.Generator,
