@@ -148,6 +148,7 @@ class VehicleConfig:
     vel_kp: float = 3.0
     vel_ki: float = 1.0
     angle_max_deg: float = 30.0  # ANGLE_MAX
+    attitude_tau_s: float = 0.15  # ATC_INPUT_TC: how fast roll and pitch follow the commanded tilt
     yaw_rate_max_dps: float = 90.0
     yaw_accel_dps2: float = 180.0
     yaw_kp: float = 2.0
@@ -209,7 +210,7 @@ class VehicleConfig:
                 raise ConfigError(f"VehicleConfig.{name}: must be a positive number, got {v!r}")
         non_negative = (
             "nav_drift_m", "yaw_drift_deg", "turbulence_mps2", "drag_per_s", "vel_ki", "disarm_delay_s", "rtl_loiter_s",
-            "nav_drift_per_m", "camera_jitter_deg", "camera_jitter_hz", "gimbal_lag_s",
+            "nav_drift_per_m", "camera_jitter_deg", "camera_jitter_hz", "gimbal_lag_s", "attitude_tau_s",
         )
         for name in non_negative:
             v = getattr(self, name)
@@ -870,6 +871,10 @@ class Vehicle:
         cyaw, syaw = math.cos(self._yaw), math.sin(self._yaw)
         pitch = math.atan2(-(cyaw * cx + syaw * cy), G)
         roll = math.atan2((-syaw * cx + cyaw * cy) * math.cos(pitch), G)
+        # the attitude follows the commanded tilt with ATC_INPUT_TC, so its rates (which the gimbal's
+        # lag leaves in the image) are those of a real airframe, not of a setpoint's step
+        k = dt / max(c.attitude_tau_s, dt)
+        roll, pitch = self._roll + (roll - self._roll) * k, self._pitch + (pitch - self._pitch) * k
         self._roll_rate = (roll - self._roll) / dt
         self._pitch_rate = (pitch - self._pitch) / dt
         self._roll, self._pitch = roll, pitch

@@ -126,3 +126,14 @@ def test_the_controller_flies_the_estimate_it_reports_with_odometry_drift():
     v.set_position_target(goal)
     v.run(6.0)
     assert np.linalg.norm(v.state().est_position_ned - goal) < 0.02  # it holds what it reports
+
+
+def test_a_setpoint_step_does_not_jerk_the_camera_through_the_gimbal_lag():
+    v = flying(config=VehicleConfig(gimbal_lag_s=0.01), seed=6, wind=WindConfig(speed_mps=8.0, gust_mps=3.0))
+    worst = 0.0
+    for k in range(6):
+        v.set_position_target(v.state().est_position_ned + np.array([0.3, -0.2, 0.0]) * (-1) ** k)
+        for _ in range(40):  # every physics step right after the setpoint
+            v.step()
+            worst = max(worst, *np.abs(np.degrees(v.state().camera_residual[:2])))
+    assert worst < 1.5  # degrees; the instantaneous tilt of a step left 67° for one physics step
