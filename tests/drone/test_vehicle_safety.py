@@ -57,9 +57,11 @@ def test_link_loss_land_is_set_on_the_vehicle_and_it_lands_where_it_is_not_home(
         away = drone.goto_ned(np.array([3.0, -2.0, -2.0]), timeout_s=20).position_ned
         drone.stop_heartbeat()
         t_stop = drone.telemetry().time_s
-        modes, tel = _modes_until(drone, lambda t: not t.armed, timeout_s=20.0 / SPEEDUP + 10)
+        # disarmed (HEARTBEAT) and landed (EXTENDED_SYS_STATE, a slower stream): wait for both, since
+        # one telemetry snapshot can hold the first before the second arrives
+        modes, tel = _modes_until(drone, lambda t: not t.armed and t.landed, timeout_s=20.0 / SPEEDUP + 10)
         assert modes[0] == "GUIDED" and "LAND" in modes and "RTL" not in modes, modes
-        assert tel.landed and tel.time_s - t_stop < FS_TIMEOUT_S + 2.0 / 0.5 + 3.0, "the timeout, then LAND_SPEED"
+        assert tel.time_s - t_stop < FS_TIMEOUT_S + 2.0 / 0.5 + 3.0, "the timeout, then LAND_SPEED"
         np.testing.assert_allclose(tel.position_ned[:2], away[:2], atol=0.3)  # straight down, not home
         assert any("GCS Failsafe: LAND" in t for t in drone.statustexts())
 
