@@ -219,20 +219,25 @@ def _features_on_grid(fc: ImageFeatures, grid: Regrid, on_grid: np.ndarray, cfg:
 
 
 class TargetFeatureCache:
-    """``image_features`` of the last target seen, reused while the same target (same pixels)
-    comes back: a rephotograph aligns one target photo against every look."""
+    """``image_features`` of the last ``size`` targets seen, reused while the same target (same pixels)
+    comes back: a rephotograph aligns one target photo against every look, and capture on alignment
+    alternates between it and its reduced copy."""
 
-    def __init__(self, cfg: KeyFlowConfig) -> None:
+    def __init__(self, cfg: KeyFlowConfig, size: int = 2) -> None:
         self.cfg = cfg
-        self._key: tuple | None = None
-        self._features: ImageFeatures | None = None
+        self.size = size
+        self._entries: list[tuple[tuple, ImageFeatures]] = []  # most recent last
 
     def __call__(self, target: np.ndarray) -> ImageFeatures:
         target = np.ascontiguousarray(target)
         key = (target.shape, target.dtype.str, hashlib.blake2b(target.data, digest_size=16).digest())
-        if key != self._key or self._features is None:
-            self._key, self._features = key, image_features(target, self.cfg)
-        return self._features
+        for i, (k, features) in enumerate(self._entries):
+            if k == key:
+                self._entries.append(self._entries.pop(i))
+                return features
+        features = image_features(target, self.cfg)
+        self._entries = [*self._entries, (key, features)][-self.size:]
+        return features
 
 
 def _edges(img: np.ndarray) -> np.ndarray:

@@ -135,3 +135,20 @@ def test_align_cli_records_the_key_flow_rule(tmp_path: Path, photo: np.ndarray) 
     raw = json.loads((tmp_path / "raw" / "result.json").read_text())
     assert refined["keyflow_refine"]["window"] == KeypointRefineConfig().window and raw["keyflow_refine"] is None
     assert refined["dense_fusion"]["window"] == DenseFusionConfig().window and raw["dense_fusion"] is None
+
+
+def test_the_target_feature_cache_keeps_the_full_and_the_reduced_target(monkeypatch):
+    from rephoto.stage2 import align as align_mod
+
+    calls = []
+    monkeypatch.setattr(align_mod, "image_features", lambda img, cfg: calls.append(img.shape) or img.shape)
+    cache = align_mod.TargetFeatureCache(cfg=None)
+    full, small = np.zeros((48, 64, 3), np.uint8), np.zeros((24, 32, 3), np.uint8)
+    for img in (full, small, full, small, full):
+        assert cache(img) == img.shape
+    assert calls == [(48, 64, 3), (24, 32, 3)]  # each computed once while they alternate
+    cache(np.ones((12, 16, 3), np.uint8))  # a third target pushes out the least recent (small)
+    cache(full)
+    assert len(calls) == 3
+    cache(small)
+    assert calls[-1] == (24, 32, 3) and len(calls) == 4
