@@ -292,11 +292,30 @@ def align_files(
     """The ``rephoto align`` command (``kadfp``: KADFP's inference settings, default the shipped
     ones; ``K_target`` / ``K_current``: both cameras' intrinsics, see ``align_images``). Raises
     RephotoError subclasses on bad input (exit 2); a pair that cannot be aligned returns a result
-    with ``aligned`` False and a ``reason`` (exit 3), written into result.json."""
-    flow_method = make_method(method, checkpoint, kadfp)  # fail fast on a bad method / checkpoint
+    with ``aligned`` False and a ``reason`` (exit 3), written into result.json. The photos are read
+    before the model is loaded."""
+    target, current = read_rgb(target_path), read_rgb(current_path)
+    flow_method = make_method(method, checkpoint, kadfp)
+    return align_loaded(flow_method, target, current, out_dir, cfg, paths=(target_path, current_path),
+                        checkpoint=checkpoint, K_target=K_target, K_current=K_current)
+
+
+def align_loaded(
+    flow_method: FlowMethod,
+    target: np.ndarray,
+    current: np.ndarray,
+    out_dir: str | Path,
+    cfg: KeyFlowConfig | None = None,
+    *,
+    paths: tuple[str | Path, str | Path],
+    checkpoint: str | Path | None = None,
+    K_target: Any = None,
+    K_current: Any = None,
+) -> AlignResult:
+    """``align_files`` with the photos read and the method (its model) loaded: the batch mode's step."""
     fuse = flow_method.cfg.fuse if isinstance(flow_method, KADFPMethod) else None
     cfg = cfg or flow_method.keyflow
-    target, current = read_rgb(target_path), read_rgb(current_path)
+    target_path, current_path = paths
     res, failure = _try_align(target, current, flow_method, cfg, K_target, K_current)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
