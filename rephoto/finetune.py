@@ -132,6 +132,7 @@ class FineTune:
         self.pcfg = config.pose_control
         self.c = _Counters()
         self._t0 = 0.0  # when the current look's alignment started (perf_counter), for its compute time
+        self._unlogged: tuple[int, int, float, int, int] | None = None  # a look whose decision the log awaits
         self.target_state = drone_state(calibration, target.pose)
         self.start_mode = getattr(drone.telemetry(), "mode", None)
 
@@ -148,9 +149,12 @@ class FineTune:
                 if look is None:
                     continue
                 d, cmd = self._decide(look)
+                self._log_look()
                 self._act(d, cmd, look)
         except Stop as s:
             return s.success, s.reason
+        finally:
+            self._log_look()
 
     # ---- 1. look ------------------------------------------------------------------------------
 
@@ -168,6 +172,7 @@ class FineTune:
     def _look(self) -> _Look | None:
         """A frame aligned with the target; None (after settling) when it has too few key flows."""
         frame = self.look_source()
+        seen_ns = time.time_ns()  # flight log time of the frame
         taken = vehicle_time(self.drone)
         self._t0 = time.perf_counter()
         res = align_safely(self.align, self.target.image, frame)
@@ -175,9 +180,10 @@ class FineTune:
         self.rec.history.append(err)
         self.rec.frames_evaluated += 1
         if self.log is not None:
-            self.log.image_rgb(frame)
+            self.log.image_rgb(frame, t_ns=seen_ns)
             if math.isfinite(err):
-                self.log.e_kpa(err, self.rec.iterations, "stage2")
+                self.log.e_kpa(err, self.rec.iterations, "stage2", t_ns=seen_ns)
+            self._unlogged = (seen_ns, self.rec.iterations, err, len(kf), self.rec.frames_evaluated)
         if len(kf) >= self.icfg.min_points:
             self.c.no_flow = 0
             if self.config.look_is_final:
@@ -185,6 +191,7 @@ class FineTune:
             return _Look(frame, res, kf, err, taken)
         self.rec.compute.append(time.perf_counter() - self._t0)
         self.rec.decisions.append("no_flow")
+        self._log_look()
         self.c.no_flow += 1
         self.rec.iterations += 1
         logger.info("stage 2 %s: look %d has %d key flows (%d in a row)", self.target.id, self.rec.iterations,
@@ -194,6 +201,15 @@ class FineTune:
                               "(occlusion or darkness?)")
         motion.settle(self.drone, self.config)
         return None
+
+    def _log_look(self) -> None:
+        """The last look's /stage2/look record, with the decision taken on it (once it is taken)."""
+        pending, self._unlogged = self._unlogged, None
+        if pending is None or self.log is None:
+            return
+        t_ns, it, err, n, frame = pending
+        decision = self.rec.decisions[it] if len(self.rec.decisions) > it else None
+        self.log.look(iteration=it, stage="stage2", e_kpa=err, key_flows=n, decision=decision, frame=frame, t_ns=t_ns)
 
     # ---- 2. decide ----------------------------------------------------------------------------
 
@@ -322,8 +338,7 @@ class FineTune:
             return
         c.loc_fail = 0
         self.rec.poses.append((f"rotate@{self.rec.iterations}", pose))
-        if self.log is not None:
-            self.log.pose(pose)
+        if self.log is not None:  # its localization (pose, inliers) is logged by the localizer (rephotograph)
             self.log.command("rotate", **rcmd)
 
     # ---- 4. done ------------------------------------------------------------------------------
@@ -360,11 +375,14 @@ class FineTune:
         """A fresh still, judged at full resolution."""
         rgb = self.capture()
         taken = vehicle_time(self.drone)
-        if self.log is not None:
-            self.log.image_rgb(rgb)
+        seen_ns = self.log.image_rgb(rgb) if self.log is not None else 0
         res = align_safely(self.align, self.target.image, rgb)
         kf, err = keyflow_of(res)
         self.rec.frames_evaluated += 1
+        if self.log is not None:
+            self.log.look(iteration=self.rec.iterations, stage="still", e_kpa=err, key_flows=len(kf),
+                          decision="aligned" if err < self.theta else "not_aligned",
+                          frame=self.rec.frames_evaluated, t_ns=seen_ns)
         return Photo(rgb, kf.astype(np.float32), err, taken)
 
     def _capture_on_alignment(self) -> None:
@@ -372,9 +390,18 @@ class FineTune:
         looks = contextlib.nullcontext(lambda: (self.look_source(), vehicle_time(self.drone)))
         best = self.rec.best_look if self.config.look_is_final else None
 
-        def on_look(frame: np.ndarray, e: float) -> None:
-            if self.log is not None and math.isfinite(e):
-                self.log.e_kpa(e, self.rec.iterations, "capture")
+        watched = [0]  # capture frames logged so far (Record counts them when the watch ends)
+
+        def on_look(frame: np.ndarray, e: float, key_flows: int) -> None:
+            if self.log is None:
+                return
+            watched[0] += 1
+            t_ns = self.log.image_rgb(frame)
+            if math.isfinite(e):
+                self.log.e_kpa(e, self.rec.iterations, "capture", t_ns=t_ns)
+            self.log.look(iteration=self.rec.iterations, stage="capture", e_kpa=e, key_flows=key_flows,
+                          decision="watch" if math.isfinite(e) else "no_flow",
+                          frame=self.rec.frames_evaluated + watched[0], t_ns=t_ns)
 
         with (self.live() if self.live is not None else looks) as frames:  # the stream is open for the watch
             out = capture_on_alignment(

@@ -282,8 +282,9 @@ def rephotograph(
         why = _stage1_failure(coarse_res, deadline, config)
         if why:
             return finish(False, why)
+        logged = log.logged_localizer(localizer, "stage2") if log is not None else localizer  # rotate steps
         fine = FineTune(drone, camera_source, lambda: resample(camera_source()), lambda: resample(raw_capture()),
-                        localizer, calibration, target, K, K_eff, config, align, structure, rec, log=log,
+                        logged, calibration, target, K, K_eff, config, align, structure, rec, log=log,
                         live=_resampled(live, resample), deadline=deadline)
         return finish(*fine.run())
     except LinkError as e:
@@ -315,15 +316,16 @@ def _stage1(drone: Any, camera_source: CameraSource, localizer: Any, calibration
             on_stage1: Callable[[CoarseResult], None] | None) -> CoarseResult:
     """Stage 1: localize and fly near the target (paper Sec. III-A)."""
     ccfg = replace(config.coarse, budget_wall_s=min(config.coarse.budget_wall_s, config.budget_wall_s))
-    coarse = fly_coarse(drone, camera_source, localizer, calibration, target.pose, K, ccfg)
+    # the flight log records every localization (frame, pose, inliers) as it happens
+    logged = log.logged_localizer(localizer, "stage1") if log is not None else localizer
+    coarse = fly_coarse(drone, camera_source, logged, calibration, target.pose, K, ccfg)
     if on_stage1 is not None:
         on_stage1(coarse)
     if coarse.final_pose is not None:
         rec.poses.append(("stage1", coarse.final_pose))
-        if log is not None:
-            log.pose(coarse.final_pose)
     if log is not None:
-        log.log(f"{target.id}: Stage 1 {coarse.reason}", level="info", name="rephotograph")
+        log.log(f"{target.id}: Stage 1 {coarse.reason}", level="info" if coarse.success else "warning",
+                name="rephotograph")
     return coarse
 
 
@@ -351,10 +353,15 @@ def _result(drone: Any, target: TargetSpec, config: RephotoConfig, controller: s
     flight = t1 - t_veh0 if math.isfinite(t1) and math.isfinite(t_veh0) else math.nan
     logger.log(logging.INFO if success else logging.WARNING, "rephotograph %s: %s after %d iterations (%s)",
                target.id, "done" if success else "failed", rec.iterations, reason)
-    if log is not None:
-        log.log(f"{target.id}: {'success' if success else 'failed'}: {reason}", level="info" if success else "warning",
-                name="rephotograph")
     final = rec.final
+    if log is not None:
+        aborted = reason.startswith(("link lost", "camera failed"))
+        log.outcome({
+            "target_id": target.id, "success": success, "reason": reason, "iterations": rec.iterations,
+            "frames_evaluated": rec.frames_evaluated, "e_kpa_stage1": rec.history[0] if rec.history else math.nan,
+            "e_kpa_final": final.e_kpa if final is not None else math.nan, "controller": controller,
+            "safety_clamps": dict(drone.clamps) if isinstance(drone, GuardedDrone) else {},
+        }, level="info" if success else "error" if aborted else "warning")
     to_capture = final.taken_s - rec.stage2_t0 if final is not None else math.nan
     return RephotoResult(
         target_id=target.id, success=success, reason=reason, target_image=target.image,

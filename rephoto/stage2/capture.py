@@ -155,12 +155,13 @@ def capture_on_alignment(
     best: Photo | None = None,
     servo: Callable[[ScaledLook, float], None] | None = None,
     min_points: int = 1,
-    on_look: Callable[[np.ndarray, float], None] | None = None,
+    on_look: Callable[[np.ndarray, float, int], None] | None = None,
 ) -> CaptureOutcome:
     """Watch ``frames``, steer with ``servo``, fire ``still`` (-> a confirmed Photo) at the best moments.
 
-    ``vehicle_time()``: the vehicle clock (s); ``on_look(frame, e_kpa)``: called for every fast look
-    (flight logs). Returns the best photo of ``best`` and the stills, and why watching ended.
+    ``vehicle_time()``: the vehicle clock (s); ``on_look(frame, e_kpa, key_flows)``: called for every
+    fast look (flight logs; e_kpa NaN when it has too few key flows). Returns the best photo of ``best``
+    and the stills, and why watching ended.
     """
     trigger = min(config.trigger_frac * theta, config.trigger_px)
     good = min(config.good_frac * theta, config.good_px)
@@ -176,7 +177,7 @@ def capture_on_alignment(
         ok = look is not None and len(look.keyflow) >= min_points and math.isfinite(look.e_kpa)
         e = look.e_kpa if ok else math.nan
         if on_look is not None:
-            on_look(rgb, e)
+            on_look(rgb, e, 0 if look is None else len(look.keyflow))
         if not ok:
             continue
         assert look is not None

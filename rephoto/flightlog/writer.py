@@ -1,0 +1,354 @@
+"""FlightLog: one MCAP file per target, in Foxglove's well-known protobuf schemas plus JSON channels.
+
+Every write goes through one lock (the MCAP writer is not thread-safe: the telemetry recorder and the
+MAVLink listener write from their own threads). Timestamps are wall-clock nanoseconds (default: now).
+
+Frames: ``map`` is the SfM map of the localizations (shown in ENU axes), ``world`` the vehicle's local
+ENU (its local NED origin), ``base_link`` the vehicle body (FLU), ``camera`` the camera (optical axes).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rephoto import geometry
+
+LOG_LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+IMAGE_MAX_WIDTH = 640
+IMAGE_QUALITY = 80
+
+
+# ---- JSON channels ----------------------------------------------------------------------------------
+
+NUMBER = {"type": ["number", "null"]}  # null: NaN or unknown
+INTEGER = {"type": "integer"}
+STRING = {"type": "string"}
+VEC3 = {"type": ["array", "null"], "items": {"type": ["number", "null"]}, "minItems": 3, "maxItems": 3}
+
+
+def json_object(title: str, properties: dict[str, Any], required: list[str] | None = None, *,
+                description: str = "", extra: bool = False) -> dict[str, Any]:
+    """A draft 2020-12 JSON Schema of one object (``required``: all properties unless given)."""
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "description": description,
+        "type": "object", "properties": properties,
+        "required": list(properties) if required is None else required, "additionalProperties": extra,
+    }
+
+
+@dataclass(frozen=True)
+class JsonKind:
+    """One kind of JSON message: its MCAP schema name and JSON Schema."""
+
+    name: str
+    schema: dict[str, Any]
+
+
+def clean_json(x: Any) -> Any:
+    """``x`` as plain JSON: numpy to Python, NaN and ±inf to null, tuples to lists, bytes to int lists."""
+    if isinstance(x, dict):
+        return {str(k): clean_json(v) for k, v in x.items()}
+    if isinstance(x, list | tuple | np.ndarray):
+        return [clean_json(v) for v in (x.tolist() if isinstance(x, np.ndarray) else x)]
+    if isinstance(x, bytes | bytearray):
+        return list(x)
+    if isinstance(x, bool | np.bool_):
+        return bool(x)
+    if isinstance(x, int | np.integer):
+        return int(x)
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+def encode_json(payload: dict[str, Any]) -> bytes:
+    return json.dumps(clean_json(payload), allow_nan=False, separators=(",", ":")).encode()
+
+
+COMMAND = JsonKind("rephoto.Command", json_object("Command", {
+    "kind": STRING,
+    "v_body": VEC3, "position_ned": VEC3, "yaw": NUMBER, "yaw_rate": NUMBER, "hold_s": NUMBER, "e_kpa": NUMBER,
+}, ["kind"], description="A setpoint or step Stage 2 decided on (what the link sent is on /mavlink/tx)",
+    extra=True))
+EKPA = JsonKind("rephoto.Ekpa", json_object("E_kpa", {
+    "e_kpa": {"type": "number"}, "iteration": INTEGER, "stage": STRING,
+}, description="E_kpa (px) of a look, a capture frame or the final photo"))
+LOOK = JsonKind("rephoto.Stage2Look", json_object("Stage 2 look", {
+    "iteration": INTEGER, "frame": INTEGER,
+    "stage": {"enum": ["stage2", "capture", "still"]},
+    "e_kpa": NUMBER, "key_flows": {"type": "integer", "minimum": 0},
+    "decision": {"type": ["string", "null"]},
+}, description="One evaluated frame (its image is on /camera/image at the same time): E_kpa (px), key "
+               "flows, and what the loop decided"))
+LOCALIZATION = JsonKind("rephoto.Localization", json_object("Localization", {
+    "stage": STRING, "success": {"type": "boolean"},
+    "inliers": {"type": ["integer", "null"]}, "confidence": NUMBER, "position_map": VEC3,
+    "error": {"type": ["string", "null"]}, "localize_s": NUMBER,
+}, description="One localization against the map (its pose is on /pose/estimated)"))
+OUTCOME = JsonKind("rephoto.Outcome", json_object("Outcome", {
+    "target_id": STRING, "success": {"type": "boolean"}, "reason": STRING, "iterations": INTEGER,
+    "frames_evaluated": INTEGER, "e_kpa_stage1": NUMBER, "e_kpa_final": NUMBER, "controller": STRING,
+    "safety_clamps": {"type": "object", "additionalProperties": {"type": "integer"}},
+}, description="How the target went"))
+
+
+# ---- protobuf helpers -------------------------------------------------------------------------------
+
+
+def timestamp(t_ns: int) -> Any:
+    from google.protobuf.timestamp_pb2 import Timestamp
+
+    ts = Timestamp()
+    ts.FromNanoseconds(int(t_ns))
+    return ts
+
+
+def set_pose(msg_pose: Any, position: np.ndarray, q_xyzw: np.ndarray) -> None:
+    """Fill a foxglove.Pose (position, orientation) in place."""
+    msg_pose.position.x, msg_pose.position.y, msg_pose.position.z = (float(v) for v in position)
+    o = msg_pose.orientation
+    o.x, o.y, o.z, o.w = (float(v) for v in q_xyzw)
+
+
+def pose_in_frame(position: np.ndarray, q_xyzw: np.ndarray, frame_id: str, t_ns: int) -> Any:
+    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+
+    msg = PoseInFrame(timestamp=timestamp(t_ns), frame_id=frame_id)
+    set_pose(msg.pose, position, q_xyzw)
+    return msg
+
+
+def frame_transform(position: np.ndarray, q_xyzw: np.ndarray, parent: str, child: str, t_ns: int) -> Any:
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+    tf = FrameTransform(timestamp=timestamp(t_ns), parent_frame_id=parent, child_frame_id=child)
+    tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in position)
+    tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in q_xyzw)
+    return tf
+
+
+def small_jpeg(rgb: np.ndarray, max_width: int = IMAGE_MAX_WIDTH, quality: int = IMAGE_QUALITY) -> bytes:
+    """uint8 RGB H×W×3 as a JPEG at most ``max_width`` wide."""
+    import cv2
+
+    h, w = rgb.shape[:2]
+    if w > max_width:
+        rgb = cv2.resize(rgb, (max_width, max(1, round(h * max_width / w))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    assert ok, "cv2.imencode failed on a uint8 RGB image"
+    return buf.tobytes()
+
+
+# ---- the writer -------------------------------------------------------------------------------------
+
+
+class FlightLog:
+    """Write one MCAP file; a context manager. Thread-safe; writes after ``close`` are dropped."""
+
+    def __init__(self, path: str | Path, *, chunk_size: int = 256 * 1024) -> None:
+        """``chunk_size``: bytes per compressed chunk; a crash loses at most the chunk being filled."""
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.path.with_suffix(self.path.suffix + ".part")
+        self._file = open(self._tmp, "wb")  # noqa: SIM115 - closed in close()
+        try:
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+            self._writer.start(profile="", library="rephoto")
+        except BaseException:
+            self._file.close()
+            raise
+        self._lock = threading.Lock()
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._closed = False
+
+    # -- channels and the one write path --
+
+    def _write(self, topic: str, register: Callable[[], int], data: bytes, t_ns: int | None) -> int:
+        t = time.time_ns() if t_ns is None else int(t_ns)
+        with self._lock:
+            if self._closed:
+                return t
+            cid = self._channels.get(topic)
+            if cid is None:
+                cid = self._channels[topic] = register()
+            self._writer.add_message(cid, log_time=t, data=data, publish_time=t)
+        return t
+
+    def _schema_id(self, name: str, register: Callable[[], int]) -> int:
+        if name not in self._schemas:
+            self._schemas[name] = register()
+        return self._schemas[name]
+
+    def proto(self, topic: str, msg: Any, t_ns: int | None = None) -> int:
+        """Write a protobuf message (a foxglove schema) on ``topic``; returns its time (ns)."""
+        from mcap_protobuf.schema import register_schema
+
+        def channel() -> int:
+            sid = self._schema_id(msg.DESCRIPTOR.full_name, lambda: register_schema(self._writer, type(msg)))
+            return self._writer.register_channel(topic, "protobuf", sid)
+
+        return self._write(topic, channel, msg.SerializeToString(), t_ns)
+
+    def json(self, topic: str, kind: JsonKind, payload: dict[str, Any], t_ns: int | None = None) -> int:
+        """Write ``payload`` (one ``kind``) on ``topic``; returns its time (ns)."""
+
+        def channel() -> int:
+            sid = self._schema_id(kind.name, lambda: self._writer.register_schema(
+                kind.name, "jsonschema", json.dumps(kind.schema).encode()))
+            return self._writer.register_channel(topic, "json", sid)
+
+        return self._write(topic, channel, encode_json(payload), t_ns)
+
+    # -- camera and localization --
+
+    def image(self, jpeg: bytes, t_ns: int | None = None, topic: str = "/camera/image") -> int:
+        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+        t = time.time_ns() if t_ns is None else int(t_ns)
+        msg = CompressedImage(timestamp=timestamp(t), frame_id="camera", data=jpeg, format="jpeg")
+        return self.proto(topic, msg, t)
+
+    def image_rgb(self, rgb: np.ndarray, t_ns: int | None = None, quality: int = IMAGE_QUALITY,
+                  topic: str = "/camera/image") -> int:
+        """A frame, downscaled to at most 640 px wide; returns its time (ns)."""
+        return self.image(small_jpeg(rgb, quality=quality), t_ns, topic)
+
+    def pose(self, pose: geometry.Pose, *, truth: bool = False, t_ns: int | None = None) -> int:
+        """A camera's map pose (world→camera) on /pose/estimated (and /tf map→camera), or /pose/true."""
+        t = time.time_ns() if t_ns is None else int(t_ns)
+        pos, q = geometry.enu_pose_of_camera(pose)
+        self.proto("/pose/true" if truth else "/pose/estimated", pose_in_frame(pos, q, "map", t), t)
+        if not truth:
+            self.proto("/tf", frame_transform(pos, q, "map", "camera", t), t)
+        return t
+
+    def localization(self, stage: str, result: Any | None, *, error: str | None = None, localize_s: float = math.nan,
+                     t_ns: int | None = None) -> int:
+        """One localization: its pose (when it succeeded) and a /localization record."""
+        t = time.time_ns() if t_ns is None else int(t_ns)
+        pose = getattr(result, "pose", None)
+        if pose is not None:
+            self.pose(pose, t_ns=t)
+        inliers = getattr(result, "num_inliers", None)
+        self.json("/localization", LOCALIZATION, {
+            "stage": stage, "success": pose is not None, "inliers": None if inliers is None else int(inliers),
+            "confidence": float(getattr(result, "confidence", math.nan)),
+            "position_map": None if pose is None else pose.center, "error": error, "localize_s": localize_s,
+        }, t)
+        return t
+
+    def logged_localizer(self, localizer: Any, stage: str) -> LoggedLocalizer:
+        """``localizer`` with every ``localize`` call (frame, pose or failure) written here."""
+        return LoggedLocalizer(localizer, self, stage)
+
+    # -- Stage 2 --
+
+    def look(self, *, iteration: int, stage: str, e_kpa: float, key_flows: int, decision: str | None,
+             frame: int | None = None, t_ns: int | None = None) -> int:
+        """One evaluated frame on /stage2/look (log its image at the same ``t_ns``)."""
+        payload = {"iteration": int(iteration), "frame": -1 if frame is None else int(frame), "stage": stage,
+                   "e_kpa": float(e_kpa), "key_flows": int(key_flows), "decision": decision}
+        return self.json("/stage2/look", LOOK, payload, t_ns)
+
+    def command(self, kind: str, t_ns: int | None = None, **fields: Any) -> int:
+        return self.json("/command", COMMAND, {"kind": kind, **fields}, t_ns)
+
+    def e_kpa(self, value: float, iteration: int, stage: str, t_ns: int | None = None) -> int:
+        return self.json("/e_kpa", EKPA, {"e_kpa": float(value), "iteration": int(iteration), "stage": stage}, t_ns)
+
+    # -- messages for people --
+
+    def log(self, message: str, level: str = "info", name: str = "rephoto", t_ns: int | None = None) -> int:
+        """A foxglove.Log on /log (``level``: debug | info | warning | error | fatal)."""
+        from foxglove_schemas_protobuf.Log_pb2 import Log
+
+        t = time.time_ns() if t_ns is None else int(t_ns)
+        return self.proto("/log", Log(timestamp=timestamp(t), level=LOG_LEVEL.get(level, 2), message=message,
+                                      name=name), t)
+
+    def outcome(self, payload: dict[str, Any], level: str, t_ns: int | None = None) -> int:
+        """How the target went: a Log at ``level`` and a /rephoto/outcome record (schema ``OUTCOME``)."""
+        t = time.time_ns() if t_ns is None else int(t_ns)
+        verdict = "success" if payload["success"] else "failed"
+        self.log(f"{payload['target_id']}: {verdict}: {payload['reason']}", level=level, name="rephotograph", t_ns=t)
+        return self.json("/rephoto/outcome", OUTCOME, payload, t)
+
+    # -- the vehicle --
+
+    def mavlink(self, direction: str, msg: Any) -> None:
+        """A MAVLink message the link sent (``"tx"``) or received (``"rx"``); the kinds worth replaying only
+        (setpoints, commands, ACKs, parameters, gimbal commands; STATUSTEXT as a Log). Never raises."""
+        from rephoto.flightlog.mavlink import record_mavlink
+
+        record_mavlink(self, direction, msg)
+
+    @contextmanager
+    def recording(self, drone: Any, hz: float = 5.0, **kw: Any) -> Iterator[Any]:
+        """Sample ``drone.telemetry()`` at ``hz`` in a background thread and record its MAVLink traffic
+        while the block runs; stops and joins on exit. Never raises into the flight."""
+        from rephoto.flightlog.vehicle import RecorderConfig, TelemetryRecorder
+
+        rec = TelemetryRecorder(self, drone, RecorderConfig(hz=hz, **kw))
+        rec.start()
+        try:
+            yield rec
+        finally:
+            rec.stop()
+
+    # -- the file --
+
+    def close(self) -> None:
+        """Finish the file and move it into place (a crash leaves only the ``.part`` file)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._writer.finish()
+            finally:
+                self._file.close()
+        self._tmp.replace(self.path)
+
+    def __enter__(self) -> FlightLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class LoggedLocalizer:
+    """A localizer whose ``localize`` calls are logged (frame on /localization/image, pose, record); the
+    rest of it passes through. Results and errors are those of the wrapped localizer."""
+
+    def __init__(self, localizer: Any, log: FlightLog, stage: str) -> None:
+        self._localizer, self._log, self._stage = localizer, log, stage
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._localizer, name)
+
+    def localize(self, rgb: np.ndarray, K: Any) -> Any:
+        from rephoto.errors import RephotoError
+
+        t = self._log.image_rgb(rgb, topic="/localization/image")
+        t0 = time.perf_counter()
+        try:
+            result = self._localizer.localize(rgb, K)
+        except RephotoError as e:  # LocalizationFailed, and anything else it raises, recorded then re-raised
+            self._log.localization(self._stage, None, error=f"{type(e).__name__}: {e}",
+                                   localize_s=time.perf_counter() - t0, t_ns=t)
+            raise
+        self._log.localization(self._stage, result, localize_s=time.perf_counter() - t0, t_ns=t)
+        return result
