@@ -18,6 +18,7 @@ body offsets are FRD (forward, right, down) relative to the current heading. Ang
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
 import threading
@@ -29,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from rephoto import geometry
-from rephoto.drone import link
+from rephoto.drone import link, signing
 from rephoto.errors import CameraError, CommandRejected, ConfigError, LinkError, LinkTimeout
 from rephoto.geometry import Intrinsics
 
@@ -158,17 +159,27 @@ class Drone:
         self._scale_known = False
         self._gimbal_limits = (math.radians(-90.0), math.radians(30.0))
         self._capture_seq = 0
+        self._listeners: list[Callable[[str, Any], None]] = []
+        self._listener_failed: set[int] = set()
         self._rx = threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True)
         self._hb = threading.Thread(target=self._hb_loop, name="mavlink-heartbeat", daemon=True)
 
     # ---- connection -----------------------------------------------------------------------------
 
     @classmethod
-    def connect(cls, url: str, timeout_s: float = 10.0, config: ClientConfig | None = None) -> Drone:
-        """Open ``url`` and wait up to ``timeout_s`` for the vehicle's HEARTBEAT; LinkTimeout if none."""
+    def connect(cls, url: str, timeout_s: float = 10.0, config: ClientConfig | None = None,
+                signing_key: bytes | None = None) -> Drone:
+        """Open ``url`` and wait up to ``timeout_s`` for the vehicle's HEARTBEAT; LinkTimeout if none.
+
+        ``signing_key`` (32 bytes; None: from the environment, see :mod:`rephoto.drone.signing`) turns MAVLink 2
+        signing on: every packet is signed and unsigned or wrongly signed packets from the vehicle are dropped.
+        """
         config = config or ClientConfig()
         deadline = time.monotonic() + timeout_s
+        key = signing_key if signing_key is not None else signing.load_key()
         conn = link.connect(url, config.source_system, config.source_component, timeout_s)
+        if key is not None:
+            signing.setup_connection(conn, key)
         drone = cls(conn, url, config)
         drone._rx.start()
         drone._hb.start()  # sends the first HEARTBEAT immediately
@@ -242,12 +253,37 @@ class Drone:
 
     # ---- threads --------------------------------------------------------------------------------
 
+    def add_listener(self, fn: Callable[[str, Any], None]) -> None:
+        """Call ``fn(direction, msg)`` for every MAVLink message sent (``"tx"``) and received (``"rx"``).
+
+        It runs on the sending or the receiving thread: keep it short. Its exceptions are logged, never raised.
+        """
+        self._listeners.append(fn)
+
+    def remove_listener(self, fn: Callable[[str, Any], None]) -> None:
+        with contextlib.suppress(ValueError):
+            self._listeners.remove(fn)
+
+    def _notify(self, direction: str, msg: Any) -> None:
+        for fn in list(self._listeners):
+            try:
+                fn(direction, msg)
+            except Exception:  # a listener must never break the link; its first failure is logged in full
+                first = id(fn) not in self._listener_failed
+                self._listener_failed.add(id(fn))
+                logger.log(logging.ERROR if first else logging.DEBUG, "MAVLink listener %r failed on %s %s", fn,
+                           direction, msg.get_type(), exc_info=first)
+
     def _send(self, method: str, *args: Any) -> None:
+        """``mav.<name>_send(*args)``: encode, send (signed when signing is on), tell the listeners."""
+        mav = self._conn.mav
         with self._send_lock:
             try:
-                getattr(self._conn.mav, method)(*args)
+                msg = getattr(mav, method.removesuffix("_send") + "_encode")(*args)
+                mav.send(msg)
             except OSError as e:
                 raise LinkError(f"send {method} to {self.url} failed: {e}") from e
+        self._notify("tx", msg)
 
     def _hb_loop(self) -> None:
         d = self._d
@@ -278,6 +314,7 @@ class Drone:
                 continue
             if msg is None:
                 continue
+            self._notify("rx", msg)
             try:
                 self._on_message(msg)
             except (AttributeError, TypeError, ValueError, IndexError) as e:

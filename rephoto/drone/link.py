@@ -278,7 +278,8 @@ class UdpServerLink:
     thread-safe: use it from one thread.
     """
 
-    def __init__(self, url: str, system_id: int = 1, component_id: int = COMP_AUTOPILOT, max_peers: int = 8):
+    def __init__(self, url: str, system_id: int = 1, component_id: int = COMP_AUTOPILOT, max_peers: int = 8,
+                 signing_key: bytes | None = None):
         u = parse_udp_url(url)
         if u.mode != "udpin":
             raise ConfigError(f"vehicle MAVLink URL must be udpin:HOST:PORT, got {url!r}")
@@ -295,12 +296,30 @@ class UdpServerLink:
         self._sock.setblocking(False)
         host, port = self._sock.getsockname()[:2]
         self.url = f"udpin:{host}:{port}"
-        self.mav = d.MAVLink(_PeerSink(self), srcSystem=system_id, srcComponent=component_id)
+        self._system_id = system_id
+        self._signing_key = signing_key
+        self.mav = self.encoder(component_id)
         self._parsers: dict[tuple[str, int], Any] = {}
         self._peers: list[tuple[str, int]] = []
         self._max_peers = max_peers
         self.bad_packets = 0
         self.packets_in = 0
+        self._rejected = 0
+
+    def encoder(self, component_id: int) -> Any:
+        """A pymavlink encoder that sends as ``component_id`` of this system to every peer (signed when the
+        link signs), e.g. a camera component beside the autopilot on the same socket."""
+        mav = self._d.MAVLink(_PeerSink(self), srcSystem=self._system_id, srcComponent=component_id)
+        if self._signing_key is not None:
+            from rephoto.drone import signing
+
+            signing.sign(mav, self._signing_key)
+        return mav
+
+    @property
+    def rejected_unsigned(self) -> int:
+        """Packets dropped because signing is on and they were unsigned or wrongly signed."""
+        return self._rejected
 
     @property
     def peers(self) -> list[tuple[str, int]]:
@@ -313,6 +332,10 @@ class UdpServerLink:
                 self._parsers.pop(next(iter(self._parsers)))
             p = self._d.MAVLink(None, srcSystem=0, srcComponent=0)
             p.robust_parsing = True
+            if self._signing_key is not None:
+                from rephoto.drone import signing
+
+                signing.verify(p, self._signing_key)
             self._parsers[addr] = p
         return p
 
@@ -353,6 +376,8 @@ class UdpServerLink:
         for m in msgs:
             if m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN_"):  # unknown ids: no CRC check
                 self.bad_packets += 1
+                if "signature" in str(getattr(m, "reason", "")).lower():
+                    self._rejected += 1
                 continue
             good.append(m)
         if good and addr not in self._peers:

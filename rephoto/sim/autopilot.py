@@ -6,13 +6,21 @@ subset of ArduPilot's MAVLink interface that rephoto uses:
 - HEARTBEAT at 1 Hz (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_ARDUPILOTMEGA, Copter mode numbers);
 - SET_MODE (acknowledged with a COMMAND_ACK for command 11, as ArduPilot does) and MAV_CMD_DO_SET_MODE;
 - COMMAND_LONG / COMMAND_INT: arm/disarm, takeoff, land, RTL, change speed, condition yaw,
-  SET_MESSAGE_INTERVAL, REQUEST_MESSAGE, gimbal manager v2 pitch/yaw, mount control, image capture,
-  camera zoom; every command answers a COMMAND_ACK;
+  SET_MESSAGE_INTERVAL, REQUEST_MESSAGE, GET_HOME_POSITION, gimbal manager v2 pitch/yaw, mount control,
+  DO_REPOSITION (global frames, AMSL or above home), MISSION_START; every command answers a COMMAND_ACK;
 - SET_POSITION_TARGET_LOCAL_NED in LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED and BODY_OFFSET_NED
-  (body frames: heading-relative velocity, position offset and yaw, as in ArduPilot);
-- streams (LOCAL_POSITION_NED, ATTITUDE, SYS_STATUS, ...) at the rates SET_MESSAGE_INTERVAL asks;
-- CAMERA_INFORMATION, VIDEO_STREAM_INFORMATION, CAMERA_IMAGE_CAPTURED for the camera service;
-- a handful of parameters (PARAM_REQUEST_LIST / READ / SET) and TIMESYNC.
+  (body frames: heading-relative velocity, position offset and yaw, as in ArduPilot), and
+  SET_POSITION_TARGET_GLOBAL_INT;
+- streams (LOCAL_POSITION_NED, ATTITUDE, ATTITUDE_QUATERNION, SYS_STATUS with its health bits, GPS_RAW_INT,
+  VFR_HUD, HOME_POSITION, MISSION_CURRENT, ...) at the rates SET_MESSAGE_INTERVAL asks (see
+  :mod:`rephoto.sim.telemetry_messages`); HOME_POSITION and GPS_GLOBAL_ORIGIN also when home changes;
+- the mission protocol for the mission, fence and rally lists (:mod:`rephoto.sim.mission_protocol`): the
+  fence's polygons and circles are enforced by the vehicle, the mission flies in AUTO
+  (:mod:`rephoto.sim.mission_runner`);
+- the camera as its own component 100 (:mod:`rephoto.sim.camera_component`);
+- parameters (PARAM_REQUEST_LIST / READ / SET, integers typed as ArduPilot types them, cast to float),
+  TIMESYNC, and a MAVFTP that answers every request with an ACK or NAK (:mod:`rephoto.sim.mavftp`);
+- MAVLink 2 signing when the link has a key (:mod:`rephoto.drone.signing`).
 
 All times are sim time: ``time_boot_ms`` is the vehicle's clock, so a client measures simulated
 flight time. Malformed packets and out-of-range values never stop the loop: they are dropped or
@@ -30,30 +38,25 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from rephoto import geometry
 from rephoto.drone import link
 from rephoto.errors import ConfigError, LinkError
-from rephoto.geometry import Intrinsics
+from rephoto.sim import mavftp
+from rephoto.sim.camera_component import Camera, CameraComponent, encode_camera_information
+from rephoto.sim.local_origin import EARTH_RADIUS_M, LocalOrigin, zones_from_fence_items
+from rephoto.sim.mission_protocol import MissionItem, MissionServer
+from rephoto.sim.mission_runner import MissionRunner
+from rephoto.sim.telemetry_messages import TelemetryMessages
 from rephoto.sim.vehicle import SEVERITY_WARNING, Ack, Vehicle, VehicleState
 
 logger = logging.getLogger(__name__)
 
-EARTH_RADIUS_M = 6378137.0
-
-
-class Camera(Protocol):
-    """What the autopilot needs from ``rephoto.sim.camera_service.CameraService``."""
-
-    @property
-    def intrinsics(self) -> Intrinsics: ...
-    @property
-    def stream_url(self) -> str: ...
-    def capture_still(self, timeout_s: float | None = None) -> tuple[int, str]: ...
-    def set_zoom(self, factor: float) -> None: ...
+__all__ = ["EARTH_RADIUS_M", "Autopilot", "AutopilotConfig", "Camera", "SimClock", "encode_camera_information",
+           "running"]
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,11 @@ class AutopilotConfig:
         ("GLOBAL_POSITION_INT", 2.0),
         ("EXTENDED_SYS_STATE", 1.0),
         ("GIMBAL_DEVICE_ATTITUDE_STATUS", 2.0),
+        ("GPS_RAW_INT", 2.0),
+        ("VFR_HUD", 2.0),
+        ("ATTITUDE_QUATERNION", 4.0),
+        ("MISSION_CURRENT", 1.0),
+        ("HOME_POSITION", 0.5),  # also sent when it changes and on request
     )
     max_stream_hz: float = 100.0
     home_lat_deg: float = -35.363261  # ArduPilot SITL's default home (CMAC)
@@ -121,14 +129,6 @@ class SimClock:
 
 
 @dataclass
-class _Capture:
-    future: Future[tuple[int, str]]
-    time_boot_ms: int
-    state: VehicleState
-    sender: tuple[int, int]
-
-
-@dataclass
 class _Stream:
     period_s: float
     next_s: float = 0.0
@@ -139,26 +139,29 @@ class _Param:
     field: str | None  # VehicleConfig field it maps to (None: fixed value)
     scale: float = 1.0  # param = field × scale
     value: float = 0.0
+    type: str = "REAL32"  # MAV_PARAM_TYPE_<type>, as ArduPilot declares it; integers travel cast to float
 
 
 PARAMS: dict[str, _Param] = {
-    "SYSID_THISMAV": _Param(None, value=1.0),
-    "FS_GCS_ENABLE": _Param("gcs_failsafe"),
+    "SYSID_THISMAV": _Param(None, value=1.0, type="INT16"),
+    "FS_GCS_ENABLE": _Param("gcs_failsafe", type="INT8"),
     "FS_GCS_TIMEOUT": _Param("gcs_failsafe_timeout_s"),
     "WPNAV_SPEED": _Param("speed_xy_mps", 100.0),
     "WPNAV_SPEED_UP": _Param("speed_up_mps", 100.0),
     "WPNAV_SPEED_DN": _Param("speed_down_mps", 100.0),
     "WPNAV_ACCEL": _Param("accel_xy_mps2", 100.0),
-    "LAND_SPEED": _Param("land_speed_mps", 100.0),
-    "RTL_ALT": _Param("rtl_alt_m", 100.0),
-    "RTL_LOIT_TIME": _Param("rtl_loiter_s", 1000.0),
-    "ANGLE_MAX": _Param("angle_max_deg", 100.0),
-    "DISARM_DELAY": _Param("disarm_delay_s"),
-    "FENCE_ENABLE": _Param(None, value=1.0),
+    "LAND_SPEED": _Param("land_speed_mps", 100.0, type="INT16"),
+    "RTL_ALT": _Param("rtl_alt_m", 100.0, type="INT32"),
+    "RTL_LOIT_TIME": _Param("rtl_loiter_s", 1000.0, type="INT32"),
+    "ANGLE_MAX": _Param("angle_max_deg", 100.0, type="INT16"),
+    "DISARM_DELAY": _Param("disarm_delay_s", type="INT8"),
+    "FENCE_ENABLE": _Param(None, value=1.0, type="INT8"),
+    "FENCE_ACTION": _Param("fence_action", type="INT8"),
+    "ARMING_CHECK": _Param("arming_check", type="INT32"),
 }
 
 
-class Autopilot:
+class Autopilot(TelemetryMessages):
     """MAVLink front end of a :class:`Vehicle` on a :class:`link.UdpServerLink`.
 
     Everything runs on the thread that calls :meth:`run` (or :meth:`spin_once` in tests); other
@@ -187,16 +190,18 @@ class Autopilot:
             self._default_streams[msg_id] = hz
             self._streams[msg_id] = _Stream(1.0 / hz)
         self._streams[self._d.MAVLINK_MSG_ID_HEARTBEAT] = _Stream(1.0 / self.config.heartbeat_hz)
-        self._senders: dict[int, Callable[[VehicleState], None]] = self._make_senders()
+        self.camera_component = CameraComponent(self)
+        self.missions = MissionServer(self._mav, self._d, self._on_mission_upload)
+        self.mission_runner = MissionRunner(self)
+        self._senders: dict[int, Callable[[VehicleState], None]] = {
+            **self._make_senders(), **self.camera_component.senders()
+        }
         self._snapshot = vehicle.state()
         self._calls: queue.Queue[tuple[Callable[[], Any], Future[Any]]] = queue.Queue()
         self._executor: ThreadPoolExecutor | None = None
-        self._captures: list[_Capture] = []
-        self._pending_shots: list[tuple[float, tuple[int, int]]] = []
-        self._image_count = 0
-        self._zoom = 1.0
-        self._zoom_rate = 0.0
         self._gimbal_flags = 0
+        self._home_sent: tuple[float, ...] | None = None
+        self.origin = LocalOrigin(self.config.home_lat_deg, self.config.home_lon_deg, self.config.home_alt_m)
         self._last_sender: tuple[int, int] = (255, 0)
         self.handled = 0
         self._recent_acks: dict[tuple[Any, ...], int] = {}
@@ -256,7 +261,7 @@ class Autopilot:
             n = min(n, max_steps)
         for _ in range(n):
             self.vehicle.step()
-            self._update_zoom(dt)
+            self.camera_component.step(dt)
         self._snapshot = self.vehicle.state()
         self._service(self._snapshot)
         return n
@@ -282,8 +287,14 @@ class Autopilot:
             if t >= st.next_s:
                 st.next_s = max(st.next_s + st.period_s, t) if st.next_s > 0 else t + st.period_s
                 self._send_message(msg_id, s)
-        self._fire_pending_shots(s)
-        self._finish_captures()
+        home = tuple(float(x) for x in s.home_ned)
+        if home != self._home_sent and self.server.peers:  # HOME_POSITION on change (arming sets home)
+            self._home_sent = home
+            self._send_home(s)
+            self._send_message(self._d.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, s)
+        self.camera_component.service(s)
+        self.missions.tick()
+        self.mission_runner.tick(s)
 
     def _send_message(self, msg_id: int, s: VehicleState) -> bool:
         sender = self._senders.get(msg_id)
@@ -307,6 +318,8 @@ class Autopilot:
     def _handle(self, msg: Any) -> None:
         t = msg.get_type()
         handler = getattr(self, "_on_" + t.lower(), None)
+        if handler is None and t.startswith("MISSION_"):
+            handler = self._on_mission_message
         if handler is None:
             return
         self.handled += 1
@@ -343,7 +356,10 @@ class Autopilot:
         if name is None:
             self.statustext(SEVERITY_WARNING, f"Unknown mode {number}")
             return Ack("denied", f"unknown mode {number}")
-        ack = self.vehicle.set_mode(name)
+        if name == "AUTO" and self.vehicle.mode != "AUTO":
+            ack = self.mission_runner.start(self.missions.current_seq)
+        else:
+            ack = self.vehicle.set_mode(name)
         if not ack.ok:
             self.statustext(SEVERITY_WARNING, f"Mode change to {name} failed: {ack.reason}"[:50])
         return ack
@@ -355,9 +371,12 @@ class Autopilot:
         sender = (msg.get_srcSystem(), msg.get_srcComponent())
         key = (sender, int(msg.command), tuple(None if math.isnan(x) else x for x in p))
         if msg.confirmation > 0 and key in self._recent_acks:  # a retry whose ACK was lost: don't redo it
-            self._ack(int(msg.command), self._recent_acks[key], sender)
+            self._ack(int(msg.command), self._recent_acks[key], sender, msg.target_component)
             return
-        result = self._command(int(msg.command), p, sender)
+        if int(msg.command) == self._d.MAV_CMD_DO_REPOSITION:  # COMMAND_LONG carries degrees, AMSL altitude
+            result = self._reposition(self._d.MAV_FRAME_GLOBAL, p, p[4], p[5], sender)
+        else:
+            result = self._command(int(msg.command), p, sender, msg.target_component)
         self._recent_acks[key] = result
         if len(self._recent_acks) > 32:
             self._recent_acks.pop(next(iter(self._recent_acks)))
@@ -366,9 +385,13 @@ class Autopilot:
         if not self._for_us(msg.target_system, msg.target_component):
             return
         p = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
-        self._command(int(msg.command), p, (msg.get_srcSystem(), msg.get_srcComponent()))
+        sender = (msg.get_srcSystem(), msg.get_srcComponent())
+        if int(msg.command) == self._d.MAV_CMD_DO_REPOSITION:
+            self._reposition(int(msg.frame), p, msg.x * 1e-7, msg.y * 1e-7, sender)
+            return
+        self._command(int(msg.command), p, sender, msg.target_component)
 
-    def _command(self, cmd: int, p: list[float], sender: tuple[int, int]) -> int:
+    def _command(self, cmd: int, p: list[float], sender: tuple[int, int], target_component: int = 1) -> int:
         self._last_sender = sender
         d = self._d
         handlers: dict[int, Callable[[list[float]], int]] = {
@@ -382,18 +405,14 @@ class Autopilot:
             d.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_message_interval,
             d.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
             d.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: lambda p: self._request(d.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
-            d.MAV_CMD_REQUEST_CAMERA_INFORMATION: lambda p: self._request(d.MAVLINK_MSG_ID_CAMERA_INFORMATION),
-            d.MAV_CMD_REQUEST_CAMERA_SETTINGS: lambda p: self._request(d.MAVLINK_MSG_ID_CAMERA_SETTINGS),
-            d.MAV_CMD_REQUEST_CAMERA_CAPTURE_STATUS: lambda p: self._request(
-                d.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS
-            ),
+            d.MAV_CMD_GET_HOME_POSITION: lambda p: self._request(d.MAVLINK_MSG_ID_HOME_POSITION),
             d.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW: self._cmd_gimbal_pitchyaw,
             d.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE: lambda p: d.MAV_RESULT_ACCEPTED,
             d.MAV_CMD_DO_MOUNT_CONTROL: self._cmd_mount_control,
-            d.MAV_CMD_IMAGE_START_CAPTURE: self._cmd_image_start,
-            d.MAV_CMD_IMAGE_STOP_CAPTURE: self._cmd_image_stop,
-            d.MAV_CMD_SET_CAMERA_ZOOM: self._cmd_zoom,
-            d.MAV_CMD_SET_CAMERA_MODE: lambda p: d.MAV_RESULT_ACCEPTED if self.camera else d.MAV_RESULT_UNSUPPORTED,
+            d.MAV_CMD_MISSION_START: lambda p: self._result(
+                self.mission_runner.start(int(p[0]) if math.isfinite(p[0]) else 0)
+            ),
+            **self.camera_component.commands(),
         }
         fn = handlers.get(cmd)
         if fn is None:
@@ -405,11 +424,13 @@ class Autopilot:
             result = fn(p)
         for severity, text in self.vehicle.pop_messages():  # the reason goes out before the ACK
             self.statustext(severity, text)
-        self._ack(cmd, result, sender)
+        self._ack(cmd, result, sender, target_component)
         return result
 
-    def _ack(self, command: int, result: int, sender: tuple[int, int]) -> None:
-        self._mav.command_ack_send(command, result, 0, 0, sender[0], sender[1])
+    def _ack(self, command: int, result: int, sender: tuple[int, int], target_component: int = 1) -> None:
+        """COMMAND_ACK from the component the command was addressed to (the camera answers its own)."""
+        mav = self.camera_component.mav if target_component == link.COMP_CAMERA and self.camera else self._mav
+        mav.command_ack_send(command, result, 0, 0, sender[0], sender[1])
 
     def _result(self, ack: Ack) -> int:
         d = self._d
@@ -511,58 +532,6 @@ class Autopilot:
     def _cmd_mount_control(self, p: list[float]) -> int:
         return self._gimbal_pitch_deg(p[0], p[2], math.nan, 0)
 
-    def _cmd_image_start(self, p: list[float]) -> int:
-        d = self._d
-        if self.camera is None:
-            return d.MAV_RESULT_UNSUPPORTED
-        interval, count = float(p[1]), int(p[2]) if math.isfinite(p[2]) else 1
-        if count == 0 or count > self.config.max_captures or interval < 0:
-            self.statustext(SEVERITY_WARNING, f"Capture: count 1..{self.config.max_captures} only")
-            return d.MAV_RESULT_DENIED
-        t = self.vehicle.time_s
-        self._pending_shots = [(t + i * interval, self._last_sender) for i in range(count)]
-        return d.MAV_RESULT_ACCEPTED
-
-    def _cmd_image_stop(self, p: list[float]) -> int:
-        self._pending_shots = []
-        return self._d.MAV_RESULT_ACCEPTED
-
-    def _cmd_zoom(self, p: list[float]) -> int:
-        d = self._d
-        if self.camera is None:
-            return d.MAV_RESULT_UNSUPPORTED
-        kind, value = int(p[0]), float(p[1])
-        zmax = self.config.zoom_max
-        if kind == d.ZOOM_TYPE_RANGE:
-            if not 0 <= value <= 100:
-                self.statustext(SEVERITY_WARNING, "Zoom range clamped to 0..100")
-            self._set_zoom(1.0 + (zmax - 1.0) * min(100.0, max(0.0, value)) / 100.0)
-        elif kind == d.ZOOM_TYPE_CONTINUOUS:
-            self._zoom_rate = 0.0 if value == 0 else math.copysign(self.config.zoom_rate_per_s, value)
-        elif kind == d.ZOOM_TYPE_STEP:
-            self._set_zoom(self._zoom + 0.25 * value)
-        elif kind == d.ZOOM_TYPE_FOCAL_LENGTH:
-            base_f = self._focal_mm(self.camera.intrinsics) / self._zoom
-            self._set_zoom(value / base_f)
-        else:
-            return d.MAV_RESULT_DENIED
-        return d.MAV_RESULT_ACCEPTED
-
-    def _set_zoom(self, factor: float) -> None:
-        zmax = self.config.zoom_max
-        if not 1.0 <= factor <= zmax:
-            self.vehicle.say(SEVERITY_WARNING, f"Zoom clamped to 1..{zmax:.0f}x", key="zoom-clamp")
-        self._zoom = min(zmax, max(1.0, factor))
-        if self.camera is not None:
-            self.camera.set_zoom(self._zoom)
-
-    def _update_zoom(self, dt: float) -> None:
-        if self._zoom_rate != 0.0:
-            z = self._zoom + self._zoom_rate * dt
-            if not 1.0 <= z <= self.config.zoom_max:
-                self._zoom_rate = 0.0
-            self._set_zoom(min(self.config.zoom_max, max(1.0, z)))
-
     def _on_set_position_target_local_ned(self, msg: Any) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
             return
@@ -602,6 +571,94 @@ class Autopilot:
             yaw = float(msg.yaw) + (s.est_yaw if body else 0.0)
         rate = float(msg.yaw_rate) if use_rate and not use_yaw else None
         self.vehicle.set_position_target(pos, vel, yaw, rate)
+
+    # ---- global-frame targets ----------------------------------------------------------------
+
+    def _global_to_ned(self, frame: int, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
+        """NED estimate-frame point of a global position: MAV_FRAME_GLOBAL(_INT) altitudes are AMSL,
+        GLOBAL_RELATIVE_ALT(_INT) ones above home. ConfigError for another frame or a bad coordinate."""
+        d = self._d
+        n, e = self.origin.north_east(lat_deg, lon_deg)
+        if frame in (d.MAV_FRAME_GLOBAL, d.MAV_FRAME_GLOBAL_INT):
+            down = self.origin.alt_m - alt_m
+        elif frame in (d.MAV_FRAME_GLOBAL_RELATIVE_ALT, d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            down = float(self._snapshot.home_ned[2]) - alt_m
+        else:
+            raise ConfigError(f"frame {link.enum_name('MAV_FRAME', frame)} not supported")
+        if not math.isfinite(alt_m):
+            raise ConfigError(f"altitude not finite: {alt_m!r}")
+        return np.array([n, e, down])
+
+    def _reposition(self, frame: int, p: list[float], lat_deg: float, lon_deg: float, sender: tuple[int, int]) -> int:
+        """MAV_CMD_DO_REPOSITION: fly to a global position in GUIDED (entered first when param2 asks it with
+        MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), at ground speed param1 (−1 or 0: the default), facing param4°
+        (NaN: keep the heading)."""
+        d = self._d
+        cmd = d.MAV_CMD_DO_REPOSITION
+        try:
+            target = self._global_to_ned(frame, lat_deg, lon_deg, float(p[6]))
+        except ConfigError as e:
+            self.statustext(SEVERITY_WARNING, f"Reposition: {e}"[:50])
+            self._ack(cmd, d.MAV_RESULT_DENIED, sender)
+            return d.MAV_RESULT_DENIED
+        flags = int(p[1]) if math.isfinite(p[1]) else 0
+        ack = Ack("accepted")
+        if self.vehicle.mode != "GUIDED" and flags & d.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE:
+            ack = self.vehicle.set_mode("GUIDED")
+        if ack.ok and math.isfinite(p[0]) and p[0] > 0:
+            ack = self.vehicle.set_speed(float(p[0]), "xy")
+        if ack.ok:
+            yaw = math.radians(p[3]) if math.isfinite(p[3]) else None
+            ack = self.vehicle.set_position_target(target, yaw=yaw)
+        for severity, text in self.vehicle.pop_messages():
+            self.statustext(severity, text)
+        result = self._result(ack)
+        self._ack(cmd, result, sender)
+        return result
+
+    def _on_set_position_target_global_int(self, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        mask = int(msg.type_mask)
+        try:
+            pos = None
+            if not mask & link.IGNORE_POSITION:
+                pos = self._global_to_ned(int(msg.coordinate_frame), msg.lat_int * 1e-7, msg.lon_int * 1e-7, msg.alt)
+            vel = None if mask & link.IGNORE_VELOCITY else np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+        except ConfigError as e:
+            self.vehicle.say(SEVERITY_WARNING, f"Setpoint rejected: {e}"[:50], key="global-frame")
+            return
+        yaw = None if mask & link.IGNORE_YAW else float(msg.yaw)
+        rate = None if mask & link.IGNORE_YAW_RATE or yaw is not None else float(msg.yaw_rate)
+        self.vehicle.set_position_target(pos, vel, yaw, rate)
+
+    # ---- missions, fence, rally ---------------------------------------------------------------
+
+    def _on_mission_message(self, msg: Any) -> None:
+        if self._for_us(getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)):
+            self.missions.handle(msg)
+
+    def _on_mission_upload(self, mission_type: int, items: list[MissionItem]) -> int:
+        """Check (and for a fence, apply) an uploaded list; its MAV_MISSION_RESULT."""
+        d = self._d
+        if mission_type != d.MAV_MISSION_TYPE_FENCE:
+            return d.MAV_MISSION_ACCEPTED
+        try:
+            zones = zones_from_fence_items(items, self.origin, d)
+        except ConfigError as e:
+            self.statustext(SEVERITY_WARNING, f"Fence rejected: {e}"[:50])
+            return d.MAV_MISSION_INVALID
+        self.vehicle.set_zones(zones)
+        return d.MAV_MISSION_ACCEPTED
+
+    # ---- MAVFTP -------------------------------------------------------------------------------
+
+    def _on_file_transfer_protocol(self, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        payload = mavftp.reply(msg.payload)
+        if payload is not None:
+            self._mav.file_transfer_protocol_send(0, msg.get_srcSystem(), msg.get_srcComponent(), payload)
 
     def _on_request_data_stream(self, msg: Any) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
@@ -649,7 +706,11 @@ class Autopilot:
             value: Any = msg.param_value / par.scale
             if isinstance(current, bool):
                 value = bool(round(value))
+            elif isinstance(current, int) and float(value).is_integer():
+                value = int(value)
             try:
+                if par.type != "REAL32" and not float(msg.param_value).is_integer():
+                    raise ConfigError(f"{msg.param_value:g} is not an integer")
                 self.vehicle.config = replace(self.vehicle.config, **{par.field: value})
             except ConfigError as e:
                 self.statustext(SEVERITY_WARNING, f"{name}: {e}"[:50])
@@ -658,231 +719,19 @@ class Autopilot:
     def _send_param(self, name: str, index: int) -> None:
         par = PARAMS[name]
         value = par.value if par.field is None else float(getattr(self.vehicle.config, par.field)) * par.scale
-        self._mav.param_value_send(name.encode(), value, self._d.MAV_PARAM_TYPE_REAL32, len(PARAMS), index)
+        if par.type != "REAL32":
+            value = float(round(value))
+        ptype = getattr(self._d, "MAV_PARAM_TYPE_" + par.type)
+        self._mav.param_value_send(name.encode(), value, ptype, len(PARAMS), index)
 
     def _on_timesync(self, msg: Any) -> None:
         if msg.tc1 == 0:
             self._mav.timesync_send(int(self.vehicle.time_s * 1e9), msg.ts1)
 
-    # ---- camera -------------------------------------------------------------------------------
-
-    def _fire_pending_shots(self, s: VehicleState) -> None:
-        while self._pending_shots and self._pending_shots[0][0] <= s.time_s:
-            _, sender = self._pending_shots.pop(0)
-            if self.camera is None or self._executor is None:
-                self.statustext(SEVERITY_WARNING, "Capture: camera not running")
-                continue
-            fut = self._executor.submit(self.camera.capture_still, self.config.capture_timeout_s)
-            self._captures.append(_Capture(fut, int(s.time_s * 1000), s, sender))
-
-    def _finish_captures(self) -> None:
-        keep = []
-        for cap in self._captures:
-            if not cap.future.done():
-                keep.append(cap)
-                continue
-            try:
-                index, url = cap.future.result()
-                ok = 1
-            except Exception as e:  # a failed render must not stop the vehicle
-                logger.warning("still capture failed: %s", e)
-                self.statustext(SEVERITY_WARNING, f"Capture failed: {e}"[:50])
-                index, url, ok = -1, "", 0
-            self._image_count += ok
-            s = cap.state
-            lat, lon = self._latlon(s.est_position_ned)
-            q = _wxyz(geometry.rot_z(s.est_yaw) @ geometry.rot_y(s.gimbal_pitch))
-            self._mav.camera_image_captured_send(
-                cap.time_boot_ms, int(time.time() * 1e6), 0, lat, lon,
-                int((self.config.home_alt_m - s.est_position_ned[2]) * 1000), int(-s.est_position_ned[2] * 1000),
-                q, index, ok, url.encode()[:205],
-            )
-        self._captures = keep
-
-    def _focal_mm(self, K: Intrinsics) -> float:
-        return encode_camera_information(K, self.config.sensor_width_mm)[0]
-
     # ---- sending ------------------------------------------------------------------------------
 
     def _latlon(self, p_ned: np.ndarray) -> tuple[int, int]:
-        c = self.config
-        lat = c.home_lat_deg + math.degrees(p_ned[0] / EARTH_RADIUS_M)
-        lon = c.home_lon_deg + math.degrees(p_ned[1] / (EARTH_RADIUS_M * math.cos(math.radians(c.home_lat_deg))))
-        return round(lat * 1e7), round(lon * 1e7)
-
-    def _make_senders(self) -> dict[int, Callable[[VehicleState], None]]:
-        d = self._d
-        return {
-            d.MAVLINK_MSG_ID_HEARTBEAT: self._send_heartbeat,
-            d.MAVLINK_MSG_ID_SYS_STATUS: self._send_sys_status,
-            d.MAVLINK_MSG_ID_SYSTEM_TIME: lambda s: self._mav.system_time_send(
-                int(time.time() * 1e6), int(s.time_s * 1000)
-            ),
-            d.MAVLINK_MSG_ID_ATTITUDE: lambda s: self._mav.attitude_send(
-                int(s.time_s * 1000), s.roll, s.pitch, s.est_yaw, s.roll_rate, s.pitch_rate, s.yaw_rate
-            ),
-            d.MAVLINK_MSG_ID_LOCAL_POSITION_NED: lambda s: self._mav.local_position_ned_send(
-                int(s.time_s * 1000), *map(float, s.est_position_ned), *map(float, s.est_velocity_ned)
-            ),
-            d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._send_global_position,
-            d.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._send_extended_sys_state,
-            d.MAVLINK_MSG_ID_BATTERY_STATUS: self._send_battery_status,
-            d.MAVLINK_MSG_ID_HOME_POSITION: self._send_home,
-            d.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._send_autopilot_version,
-            d.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS: self._send_gimbal_attitude,
-            d.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION: self._send_gimbal_manager_information,
-            d.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS: lambda s: self._mav.gimbal_manager_status_send(
-                int(s.time_s * 1000), self._gimbal_flags, 1, self._last_sender[0], self._last_sender[1], 0, 0
-            ),
-            d.MAVLINK_MSG_ID_CAMERA_INFORMATION: self._send_camera_information,
-            d.MAVLINK_MSG_ID_CAMERA_SETTINGS: lambda s: self._mav.camera_settings_send(
-                int(s.time_s * 1000), d.CAMERA_MODE_IMAGE,
-                100.0 * (self._zoom - 1.0) / max(self.config.zoom_max - 1.0, 1e-9), -1.0,
-            ),
-            d.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS: lambda s: self._mav.camera_capture_status_send(
-                int(s.time_s * 1000), 1 if self._captures else 0, 0, 0.0, 0, -1.0, self._image_count
-            ),
-            d.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION: self._send_video_stream_information,
-        }
-
-    def _send_heartbeat(self, s: VehicleState) -> None:
-        d = self._d
-        base = d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | d.MAV_MODE_FLAG_STABILIZE_ENABLED
-        if s.mode in ("GUIDED", "RTL", "LAND"):
-            base |= d.MAV_MODE_FLAG_GUIDED_ENABLED
-        if s.armed:
-            base |= d.MAV_MODE_FLAG_SAFETY_ARMED
-        status = d.MAV_STATE_CRITICAL if s.failsafe else (d.MAV_STATE_ACTIVE if s.armed else d.MAV_STATE_STANDBY)
-        self._mav.heartbeat_send(
-            d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_ARDUPILOTMEGA, base, link.COPTER_MODES[s.mode], status, 3
-        )
-
-    def _send_sys_status(self, s: VehicleState) -> None:
-        d = self._d
-        names = (
-            "3D_GYRO", "3D_ACCEL", "3D_MAG", "ABSOLUTE_PRESSURE", "GPS", "ANGULAR_RATE_CONTROL",
-            "ATTITUDE_STABILIZATION", "YAW_POSITION", "Z_ALTITUDE_CONTROL", "XY_POSITION_CONTROL",
-            "MOTOR_OUTPUTS", "GEOFENCE", "AHRS", "BATTERY",
-        )
-        bits = 0
-        for n in names:
-            bits |= int(getattr(d, "MAV_SYS_STATUS_SENSOR_" + n, 0))
-        health = bits
-        if not self.vehicle.fence.contains(s.position_ned):
-            health &= ~int(d.MAV_SYS_STATUS_GEOFENCE)
-        self._mav.sys_status_send(
-            bits, bits, health, 200, int(s.battery_voltage * 1000), int(s.battery_current_a * 100),
-            round(s.battery_remaining_pct), 0, 0, 0, 0, 0, 0,
-        )
-
-    def _send_global_position(self, s: VehicleState) -> None:
-        p, v = s.est_position_ned, s.est_velocity_ned
-        lat, lon = self._latlon(p)
-        hdg = round(math.degrees(s.est_yaw) * 100) % 36000
-        self._mav.global_position_int_send(
-            int(s.time_s * 1000), lat, lon, int((self.config.home_alt_m - p[2]) * 1000), int(-p[2] * 1000),
-            int(v[0] * 100), int(v[1] * 100), int(v[2] * 100), hdg,
-        )
-
-    def _send_extended_sys_state(self, s: VehicleState) -> None:
-        d = self._d
-        if s.landed:
-            state = d.MAV_LANDED_STATE_ON_GROUND
-        elif s.mode == "LAND" or (s.mode == "RTL" and s.velocity_ned[2] > 0.2):
-            state = d.MAV_LANDED_STATE_LANDING
-        elif s.velocity_ned[2] < -0.2 and -s.position_ned[2] < 1.0:
-            state = d.MAV_LANDED_STATE_TAKEOFF
-        else:
-            state = d.MAV_LANDED_STATE_IN_AIR
-        self._mav.extended_sys_state_send(d.MAV_VTOL_STATE_MC, state)
-
-    def _send_battery_status(self, s: VehicleState) -> None:
-        d = self._d
-        volts = [int(s.battery_voltage * 1000)] + [65535] * 9
-        consumed = int((1.0 - s.battery_remaining_pct / 100.0) * self.vehicle.config.battery_capacity_mah)
-        self._mav.battery_status_send(
-            0, d.MAV_BATTERY_FUNCTION_ALL, d.MAV_BATTERY_TYPE_LIPO, 32767, volts, int(s.battery_current_a * 100),
-            consumed, -1, round(s.battery_remaining_pct),
-        )
-
-    def _send_home(self, s: VehicleState) -> None:
-        lat, lon = self._latlon(s.home_ned)
-        h = s.home_ned
-        self._mav.home_position_send(
-            lat, lon, int((self.config.home_alt_m - h[2]) * 1000), float(h[0]), float(h[1]), float(h[2]),
-            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(s.time_s * 1e6),
-        )
-
-    def _send_autopilot_version(self, s: VehicleState) -> None:
-        d = self._d
-        caps = 0
-        for n in ("MAVLINK2", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_INT", "PARAM_FLOAT"):
-            caps |= int(getattr(d, "MAV_PROTOCOL_CAPABILITY_" + n, 0))
-        version = (4 << 24) | (5 << 16) | (7 << 8) | 255  # "4.5.7 official", what SITL reports today
-        self._mav.autopilot_version_send(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
-
-    def _send_gimbal_attitude(self, s: VehicleState) -> None:
-        d = self._d
-        flags = d.GIMBAL_DEVICE_FLAGS_ROLL_LOCK | d.GIMBAL_DEVICE_FLAGS_PITCH_LOCK
-        flags |= getattr(d, "GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME", 0)
-        half = 0.5 * s.gimbal_pitch
-        q = [math.cos(half), 0.0, math.sin(half), 0.0]  # (w, x, y, z): pitch about the body's right axis
-        nan = float("nan")
-        self._mav.gimbal_device_attitude_status_send(
-            0, 0, int(s.time_s * 1000), flags, q, nan, nan, nan, 0, s.est_yaw, nan, 1
-        )
-
-    def _send_gimbal_manager_information(self, s: VehicleState) -> None:
-        d = self._d
-        caps = d.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_AXIS | d.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_LOCK
-        vc = self.vehicle.config
-        self._mav.gimbal_manager_information_send(
-            int(s.time_s * 1000), caps, 1, 0.0, 0.0,
-            math.radians(vc.gimbal_pitch_min_deg), math.radians(vc.gimbal_pitch_max_deg), 0.0, 0.0,
-        )
-
-    def _send_camera_information(self, s: VehicleState) -> None:
-        if self.camera is None:
-            return
-        d = self._d
-        K = self.camera.intrinsics
-        c = self.config
-        focal, width_mm, height_mm = encode_camera_information(K, c.sensor_width_mm)
-        flags = d.CAMERA_CAP_FLAGS_CAPTURE_IMAGE | d.CAMERA_CAP_FLAGS_HAS_VIDEO_STREAM
-        flags |= getattr(d, "CAMERA_CAP_FLAGS_HAS_BASIC_ZOOM", 0)
-        self._mav.camera_information_send(
-            int(s.time_s * 1000), _bytes32(c.camera_vendor), _bytes32(c.camera_model), 1, focal,
-            width_mm, height_mm, K.width, K.height, 0, flags, 0, b"", 1, 0,
-        )
-
-    def _send_video_stream_information(self, s: VehicleState) -> None:
-        if self.camera is None:
-            return
-        d = self._d
-        K = self.camera.intrinsics
-        self._mav.video_stream_information_send(
-            1, 1, d.VIDEO_STREAM_TYPE_TCP_MPEG,
-            d.VIDEO_STREAM_STATUS_FLAGS_RUNNING, 0.0, K.width, K.height, 0, 0,
-            round(math.degrees(K.hfov)), b"sim", self.camera.stream_url.encode()[:160],
-        )
-
-
-def _bytes32(text: str) -> list[int]:
-    b = text.encode()[:32]
-    return list(b) + [0] * (32 - len(b))
-
-
-def _wxyz(R: np.ndarray) -> list[float]:
-    x, y, z, w = geometry.quaternion_xyzw(R)
-    return [float(w), float(x), float(y), float(z)]
-
-
-def encode_camera_information(K: Intrinsics, sensor_width_mm: float) -> tuple[float, float, float]:
-    """(focal length mm, sensor width mm, sensor height mm) that encode ``K`` (centred principal point)."""
-    pitch_h = sensor_width_mm / K.width
-    focal = K.fx * pitch_h
-    return focal, sensor_width_mm, K.height * focal / K.fy
-
+        return self.origin.latlon_e7(p_ned)
 
 
 @contextlib.contextmanager

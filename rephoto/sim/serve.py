@@ -6,8 +6,10 @@
     READY mavlink=udpin:127.0.0.1:14550 connect=udpout:127.0.0.1:14550 camera=http://127.0.0.1:8554 \
 stream=http://127.0.0.1:8554/stream.mjpg truth=http://127.0.0.1:8555
 
-(``none`` for a part that is off) and runs until SIGTERM/SIGINT. ``connect`` is the URL a ground
-station passes to ``Drone.connect``. :func:`serve_in_subprocess` starts one for tests and benchmarks.
+(``none`` for a part that is off) and runs until SIGTERM/SIGINT. ``--signing-key-file PATH`` (or
+``REPHOTO_MAVLINK_KEY`` / ``REPHOTO_MAVLINK_KEY_FILE``) turns MAVLink 2 signing on: unsigned packets are
+refused. ``connect`` is the URL a ground station passes to ``Drone.connect``. :func:`serve_in_subprocess`
+starts one for tests and benchmarks.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from rephoto.drone import link
+from rephoto.drone import link, signing
 from rephoto.errors import ConfigError, LinkError, LinkTimeout, RephotoError
 from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock
 from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig, WindConfig
@@ -70,6 +72,9 @@ class ServeConfig:
     conditions: str | None = None
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
+    # MAVLink 2 signing: the key's file (never the key itself: this config travels as JSON on a command line).
+    # None: REPHOTO_MAVLINK_KEY / REPHOTO_MAVLINK_KEY_FILE from the environment, else no signing.
+    signing_key_file: str | None = None
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -168,7 +173,11 @@ def serve(
     vehicle_config, wind, effects = _with_conditions(config)
     vehicle = Vehicle(vehicle_config, fence=fence, wind=wind, seed=config.seed, start_ned=start)
     clock = SimClock(config.speedup, config.lockstep)
-    server = link.UdpServerLink(config.mavlink, config.autopilot.system_id, config.autopilot.component_id)
+    key = signing.load_key(config.signing_key_file)
+    server = link.UdpServerLink(config.mavlink, config.autopilot.system_id, config.autopilot.component_id,
+                                signing_key=key)
+    if key is not None:
+        logger.info("MAVLink 2 signing on: unsigned packets are refused")
     camera = None
     truth = None
     try:
@@ -241,13 +250,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="std (m) of the position-estimate wander (default: 0.05 indoors, 0.3 outdoors)")
     p.add_argument("--no-gcs-failsafe", action="store_true", help="FS_GCS_ENABLE=0")
     p.add_argument("--gcs-failsafe-timeout", type=float, default=VehicleConfig.gcs_failsafe_timeout_s)
+    p.add_argument("--signing-key-file", default=None, metavar="PATH",
+                   help="MAVLink 2 signing key (64 hex digits or 32 bytes); default: $REPHOTO_MAVLINK_KEY(_FILE)")
     p.add_argument("--config-json", default=None, help=argparse.SUPPRESS)
     return p
 
 
 def config_from_args(args: argparse.Namespace) -> ServeConfig:
     if args.config_json:
-        return ServeConfig.from_json(args.config_json)
+        config = ServeConfig.from_json(args.config_json)
+        signing.load_key(config.signing_key_file)  # a bad key is a bad input: one line, exit 2
+        return config
+    signing.load_key(args.signing_key_file)
     vehicle = replace(
         VehicleConfig(), gcs_failsafe=not args.no_gcs_failsafe, gcs_failsafe_timeout_s=args.gcs_failsafe_timeout
     )
@@ -267,7 +281,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
         site=args.site, lighting=args.lighting, changes=tuple(args.changes), wind=WindConfig.parse(args.wind),
         mavlink=args.mavlink, camera=not args.no_camera, camera_port=args.camera_port, truth=not args.no_truth,
         truth_port=args.truth_port, speedup=args.speedup, lockstep=args.lockstep, seed=args.seed, vehicle=vehicle,
-        nav_drift_m=args.nav_drift, conditions=args.conditions,
+        nav_drift_m=args.nav_drift, conditions=args.conditions, signing_key_file=args.signing_key_file,
     )
 
 

@@ -1,5 +1,6 @@
 """The drone client against the vehicle process over real UDP loopback (no camera)."""
 
+import contextlib
 import math
 import subprocess
 import sys
@@ -11,9 +12,10 @@ import pytest
 from rephoto.drone import link
 from rephoto.drone.client import ClientConfig, Drone
 from rephoto.errors import ConfigError, LinkTimeout
+from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock, running
 from rephoto.sim.serve import ServeConfig, vehicle_process
 from rephoto.sim.truth import TruthClient
-from rephoto.sim.vehicle import Fence
+from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig
 
 SPEEDUP = 5.0
 
@@ -89,6 +91,7 @@ def test_client_rejects_bad_setpoints_before_sending():
         (["--mavlink", "tcp:127.0.0.1:5760"], "MAVLink URL"),
         (["--wind", "strong"], "--wind"),
         (["--speedup", "-1"], "--speedup"),
+        (["--signing-key-file", "/nonexistent/key"], "signing key file"),
     ],
 )
 def test_serve_bad_input_prints_one_line_and_exits_2(args, message):
@@ -100,3 +103,79 @@ def test_serve_bad_input_prints_one_line_and_exits_2(args, message):
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("rephoto: error:") and message in lines[0], out.stderr
     assert "Traceback" not in out.stderr and "READY" not in out.stdout
+
+
+KEY = bytes(range(32))
+
+
+@contextlib.contextmanager
+def in_process_vehicle(signing_key=None, speedup=4.0):
+    server = link.UdpServerLink("udpin:127.0.0.1:0", signing_key=signing_key)
+    vehicle = Vehicle(VehicleConfig(), fence=Fence((-10.0, -10.0, -6.0), (10.0, 10.0, 0.0)), seed=2)
+    ap = Autopilot(vehicle, server, SimClock(speedup), None, AutopilotConfig())
+    with running(ap):
+        yield ap, link.peer_url(server.url)
+
+
+def test_a_signed_client_flies_a_signed_vehicle_and_nothing_else_gets_through(monkeypatch):
+    monkeypatch.delenv("REPHOTO_MAVLINK_KEY", raising=False)
+    monkeypatch.delenv("REPHOTO_MAVLINK_KEY_FILE", raising=False)
+    with in_process_vehicle(signing_key=KEY) as (ap, url):
+        with Drone.connect(url, timeout_s=5, signing_key=KEY) as drone:
+            drone.set_mode("GUIDED")
+            drone.arm()
+            up = drone.takeoff(1.0, timeout_s=15)
+            assert -up.position_ned[2] == pytest.approx(1.0, abs=0.1)
+            drone.land(wait=True, timeout_s=20)
+        assert not ap.snapshot().armed and ap.snapshot().landed
+        rejected = ap.server.rejected_unsigned
+        with pytest.raises(LinkTimeout):  # another key: the vehicle's packets fail its check, and its own ours
+            Drone.connect(url, timeout_s=1.5, signing_key=bytes(32))
+        assert ap.server.rejected_unsigned > rejected
+        rejected = ap.server.rejected_unsigned
+        with pytest.raises(LinkTimeout):  # unsigned: refused, so never a peer the vehicle talks to
+            Drone.connect(url, timeout_s=1.5)
+        assert ap.server.rejected_unsigned > rejected and len(ap.server.peers) == 1, "only the signed client"
+        assert not ap.snapshot().armed
+    # and a signed client refuses an unsigned vehicle
+    with in_process_vehicle() as (ap, url), pytest.raises(LinkTimeout):
+        Drone.connect(url, timeout_s=1.5, signing_key=KEY)
+
+
+def test_listeners_see_every_message_both_ways_and_a_failing_listener_breaks_nothing(caplog):
+    seen = {"tx": [], "rx": []}
+
+    def record(direction, msg):
+        seen[direction].append(msg.get_type())
+
+    def broken(direction, msg):
+        raise RuntimeError("listener bug")
+
+    with in_process_vehicle() as (_ap, url), Drone.connect(url, timeout_s=5) as drone:
+        drone.add_listener(record)
+        drone.add_listener(broken)
+        drone.set_mode("GUIDED")
+        drone.arm()
+        drone.remove_listener(broken)
+        drone.disarm()
+    assert {"COMMAND_LONG", "HEARTBEAT"} <= set(seen["tx"])
+    assert {"COMMAND_ACK", "HEARTBEAT", "LOCAL_POSITION_NED"} <= set(seen["rx"])
+    assert seen["tx"].count("COMMAND_LONG") >= 3 and seen["rx"].count("COMMAND_ACK") >= 3
+    assert "listener bug" in caplog.text or "failed on" in caplog.text
+
+
+def test_serve_takes_its_signing_key_from_a_file(tmp_path, monkeypatch):
+    monkeypatch.delenv("REPHOTO_MAVLINK_KEY", raising=False)
+    monkeypatch.delenv("REPHOTO_MAVLINK_KEY_FILE", raising=False)
+    key_file = tmp_path / "mavlink.key"
+    key_file.write_text(KEY.hex())
+    cfg = ServeConfig(camera=False, truth=False, mavlink="udpin:127.0.0.1:0", speedup=SPEEDUP,
+                      start_ned=(0.0, 0.0, 0.0), fence=Fence((-10.0, -10.0, -6.0), (10.0, 10.0, 0.0)),
+                      signing_key_file=str(key_file))
+    with vehicle_process(cfg, timeout_s=60) as (_proc, info):
+        with pytest.raises(LinkTimeout):
+            Drone.connect(info.connect, timeout_s=1.0)  # unsigned: never answered
+        with Drone.connect(info.connect, timeout_s=5, signing_key=KEY) as drone:
+            drone.set_mode("GUIDED")
+            drone.arm()
+            assert drone.telemetry().armed

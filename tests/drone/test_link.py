@@ -93,3 +93,69 @@ def test_importing_link_has_no_side_effects_and_pymavlink_speaks_mavlink2():
     out = subprocess.run([sys.executable, "-W", "error", "-c", code], capture_output=True, text=True, timeout=60,
                          env=env)
     assert out.returncode == 0, out.stderr[-2000:]
+
+
+KEY = bytes(range(32))
+
+
+def test_signing_key_comes_from_a_file_or_the_environment_and_bad_keys_are_config_errors(tmp_path):
+    from rephoto.drone import signing
+
+    hex_file, raw_file, bad_file = tmp_path / "k.hex", tmp_path / "k.bin", tmp_path / "bad"
+    hex_file.write_text(KEY.hex() + "\n")
+    raw_file.write_bytes(KEY)
+    bad_file.write_text("abcd")
+    assert signing.load_key(hex_file, env={}) == KEY
+    assert signing.load_key(raw_file, env={}) == KEY
+    assert signing.load_key(None, env={signing.KEY_ENV: KEY.hex()}) == KEY
+    assert signing.load_key(None, env={signing.KEY_FILE_ENV: str(raw_file)}) == KEY
+    assert signing.load_key(None, env={}) is None
+    with pytest.raises(ConfigError, match="bad"):
+        signing.load_key(bad_file, env={})
+    with pytest.raises(ConfigError, match="missing"):
+        signing.load_key(tmp_path / "missing", env={})
+    with pytest.raises(ConfigError, match=signing.KEY_ENV):
+        signing.load_key(None, env={signing.KEY_ENV: "00" * 31})
+
+
+def test_a_signing_server_link_takes_only_packets_signed_with_its_key_and_signs_its_own():
+    from rephoto.drone import signing
+
+    server = link.UdpServerLink("udpin:127.0.0.1:0", signing_key=KEY)
+    d = link.mavlink_dialect()
+    port = link.parse_udp_url(server.url).port
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.settimeout(2.0)
+
+    def heartbeat(key):
+        enc = d.MAVLink(None, srcSystem=255, srcComponent=190)
+        if key is not None:
+            signing.sign(enc, key)
+        return d.MAVLink_heartbeat_message(d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3).pack(enc)
+
+    def received():
+        got, end = [], time.monotonic() + 0.5
+        while time.monotonic() < end:
+            got += server.recv(0.05)
+        return [m.get_type() for m, _ in got]
+
+    try:
+        for key in (None, bytes(32)):  # unsigned, then signed with another key: refused, no peer learnt
+            sock.sendto(heartbeat(key), ("127.0.0.1", port))
+            assert received() == []
+        assert server.peers == [] and server.rejected_unsigned == 2
+        sock.sendto(heartbeat(KEY), ("127.0.0.1", port))
+        assert received() == ["HEARTBEAT"] and len(server.peers) == 1
+        server.encoder(link.COMP_CAMERA).statustext_send(6, b"signed")
+        data = sock.recv(1024)
+        strict = d.MAVLink(None)
+        signing.verify(strict, KEY)
+        msg = strict.parse_buffer(data)[0]
+        assert msg.get_type() == "STATUSTEXT" and msg.get_srcComponent() == link.COMP_CAMERA and msg._signed
+        wrong = d.MAVLink(None)
+        signing.verify(wrong, bytes(32))
+        wrong.robust_parsing = True
+        assert [m.get_type() for m in wrong.parse_buffer(data)] == ["BAD_DATA"], "another key cannot read it"
+    finally:
+        sock.close()
+        server.close()

@@ -20,9 +20,9 @@ FENCE = Fence((-10.0, -10.0, -6.0), (10.0, 10.0, 0.0))
 
 
 @contextlib.contextmanager
-def autopilot(camera=None, speedup=4.0, lockstep=False, vehicle_config=None):
+def autopilot(camera=None, speedup=4.0, lockstep=False, vehicle_config=None, start_ned=(0.0, 0.0, 0.0)):
     server = link.UdpServerLink("udpin:127.0.0.1:0")
-    vehicle = Vehicle(vehicle_config or VehicleConfig(), fence=FENCE, seed=1)
+    vehicle = Vehicle(vehicle_config or VehicleConfig(), fence=FENCE, seed=1, start_ned=start_ned)
     ap = Autopilot(vehicle, server, SimClock(speedup, lockstep), camera, AutopilotConfig())
     with running(ap):
         yield ap, link.peer_url(server.url)
@@ -206,12 +206,17 @@ class FakeCamera:
 def test_camera_information_capture_zoom_and_gimbal():
     cam = FakeCamera()
     with autopilot(camera=cam) as (_ap, url), Drone.connect(url, timeout_s=5) as drone:
+        sent = []
+        drone.add_listener(lambda way, m: sent.append(m) if m.get_type() == "COMMAND_LONG" else None)
+        time.sleep(0.5)  # the camera component's HEARTBEAT (1 Hz of sim time)
         info = drone.camera_info()
         K = info.intrinsics()
         assert (K.width, K.height) == (640, 480)
         assert K.fx == pytest.approx(cam.K.fx, rel=1e-5) and K.fy == pytest.approx(cam.K.fy, rel=1e-5)
         assert info.focal_length_mm > 0 and info.sensor_width_mm == pytest.approx(6.4)
         assert drone.capture_still() == "http://127.0.0.1:9/stills/0.jpg"
+        camera_cmds = (drone._d.MAV_CMD_REQUEST_MESSAGE, drone._d.MAV_CMD_IMAGE_START_CAPTURE)
+        assert {m.target_component for m in sent if m.command in camera_cmds} == {100}, "to the camera component"
         assert drone.capture_still() == "http://127.0.0.1:9/stills/1.jpg"
         drone.set_zoom_range(100)
         assert cam.zoom == pytest.approx(4.0)
@@ -228,8 +233,11 @@ def test_camera_information_capture_zoom_and_gimbal():
 
 def test_without_a_camera_capture_is_unsupported_and_rejections_carry_the_reason():
     with autopilot() as (_ap, url), Drone.connect(url, timeout_s=5) as drone:
+        sent = []
+        drone.add_listener(lambda way, m: sent.append(m) if m.get_type() == "COMMAND_LONG" else None)
         with pytest.raises(CommandRejected, match="UNSUPPORTED"):
             drone.capture_still(timeout_s=3)
+        assert {m.target_component for m in sent} == {1}, "no camera heartbeat: camera commands go to the autopilot"
         drone.set_mode("GUIDED")
         with pytest.raises(CommandRejected, match="not armed"):
             drone.takeoff(2.0)
@@ -314,4 +322,242 @@ def test_change_speed_types_and_fs_gcs_enable_reach_the_vehicle():
         p.mav.param_set_send(1, 1, b"FS_GCS_ENABLE", 2.5, d.MAV_PARAM_TYPE_INT8)  # no such value: refused
         echo = p.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "FS_GCS_ENABLE")
         assert echo.param_value == 5.0 and v.config.gcs_failsafe == 5
+        p.close()
+
+
+def sys_status_bits(p, d):
+    m = p.wait(lambda m: m.get_type() == "SYS_STATUS")
+    return {name: bool(m.onboard_control_sensors_health & getattr(d, "MAV_SYS_STATUS_" + name))
+            for name in ("GEOFENCE", "AHRS", "PREARM_CHECK", "SENSOR_GPS")}, m
+
+
+def test_sys_status_health_prearm_and_geofence_bits_and_an_integer_arming_check():
+    with autopilot(start_ned=(12.0, 0.0, 0.0)) as (ap, _url):  # outside the ±10 m fence box
+        p = Peer(ap.server.url)
+        d = p.d
+        p.heartbeat()
+        bits, m = sys_status_bits(p, d)
+        assert m.onboard_control_sensors_present & d.MAV_SYS_STATUS_PREARM_CHECK
+        assert bits == {"GEOFENCE": False, "AHRS": True, "PREARM_CHECK": False, "SENSOR_GPS": True}
+        p.mav.command_long_send(1, 1, d.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        assert p.wait(lambda m: m.get_type() == "COMMAND_ACK").result == d.MAV_RESULT_FAILED
+        p.mav.param_set_send(1, 1, b"ARMING_CHECK", 0, d.MAV_PARAM_TYPE_INT32)
+        echo = p.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "ARMING_CHECK")
+        assert (echo.param_type, echo.param_value) == (d.MAV_PARAM_TYPE_INT32, 0.0)
+        assert sys_status_bits(p, d)[0]["PREARM_CHECK"], "arming would pass now"
+        p.mav.command_long_send(1, 1, d.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        assert p.wait(lambda m: m.get_type() == "COMMAND_ACK").result == d.MAV_RESULT_ACCEPTED
+        p.mav.param_request_list_send(1, 1)
+        values = [m for m in p.collect(0.5) if m.get_type() == "PARAM_VALUE"]
+        types = {m.param_id: m.param_type for m in values}
+        assert len(types) == values[0].param_count
+        assert types["FS_GCS_ENABLE"] == d.MAV_PARAM_TYPE_INT8 and types["WPNAV_SPEED"] == d.MAV_PARAM_TYPE_REAL32
+        assert types["RTL_ALT"] == d.MAV_PARAM_TYPE_INT32
+        p.close()
+    with autopilot() as (ap, _url):
+        p = Peer(ap.server.url)
+        p.heartbeat()
+        assert sys_status_bits(p, p.d)[0] == {"GEOFENCE": True, "AHRS": True, "PREARM_CHECK": True, "SENSOR_GPS": True}
+        p.close()
+
+
+def test_the_camera_is_component_100_with_its_own_heartbeat_and_acks():
+    cam = FakeCamera()
+    with autopilot(camera=cam) as (ap, _url):
+        p = Peer(ap.server.url)
+        d = p.d
+        p.heartbeat()
+        hb = p.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 100)
+        assert (hb.type, hb.autopilot) == (d.MAV_TYPE_CAMERA, d.MAV_AUTOPILOT_INVALID)
+        p.mav.command_long_send(1, 100, d.MAV_CMD_REQUEST_MESSAGE, 0, d.MAVLINK_MSG_ID_CAMERA_INFORMATION,
+                                0, 0, 0, 0, 0, 0)
+        got = p.collect(0.5)
+        info = [m for m in got if m.get_type() == "CAMERA_INFORMATION"]
+        ack = [m for m in got if m.get_type() == "COMMAND_ACK" and m.command == d.MAV_CMD_REQUEST_MESSAGE]
+        assert info and info[0].get_srcComponent() == 100 and info[0].resolution_h == 640
+        assert ack and ack[0].get_srcComponent() == 100 and ack[0].result == d.MAV_RESULT_ACCEPTED
+        for comp in (100, 1):  # addressed to the camera, or to the autopilot as our client did before
+            p.mav.command_long_send(1, comp, d.MAV_CMD_IMAGE_START_CAPTURE, 0, 0, 0, 1, 0, 0, 0, 0)
+            got = p.collect(0.5)
+            ack = [m for m in got if m.get_type() == "COMMAND_ACK" and m.command == d.MAV_CMD_IMAGE_START_CAPTURE]
+            assert ack[0].get_srcComponent() == comp and ack[0].result == d.MAV_RESULT_ACCEPTED
+            shot = [m for m in got if m.get_type() == "CAMERA_IMAGE_CAPTURED"]
+            assert shot[0].get_srcComponent() == 100 and shot[0].capture_result == 1
+        assert cam.stills == 2
+        p.close()
+
+
+def test_gps_raw_vfr_hud_and_attitude_quaternion_stream_by_default_and_follow_message_interval():
+    with autopilot(speedup=4.0) as (ap, _url):
+        p = Peer(ap.server.url)
+        d = p.d
+        p.heartbeat()
+        msgs = p.collect(1.5)  # ≈ 6 s of sim time
+        count = {t: sum(m.get_type() == t for m in msgs) for t in ("GPS_RAW_INT", "VFR_HUD", "ATTITUDE_QUATERNION")}
+        assert all(n >= 5 for n in count.values()), count
+        gps = next(m for m in msgs if m.get_type() == "GPS_RAW_INT")
+        assert gps.fix_type == d.GPS_FIX_TYPE_3D_FIX and gps.satellites_visible > 0 and gps.lat == -353632610
+        q = next(m for m in msgs if m.get_type() == "ATTITUDE_QUATERNION")
+        assert math.isclose(q.q1 ** 2 + q.q2 ** 2 + q.q3 ** 2 + q.q4 ** 2, 1.0, rel_tol=1e-5)
+        p.mav.command_long_send(1, 1, d.MAV_CMD_SET_MESSAGE_INTERVAL, 0, d.MAVLINK_MSG_ID_GPS_RAW_INT, 50000, 0, 0,
+                                0, 0, 0)
+        p.mav.command_long_send(1, 1, d.MAV_CMD_SET_MESSAGE_INTERVAL, 0, d.MAVLINK_MSG_ID_VFR_HUD, -1, 0, 0, 0, 0, 0)
+        p.collect(0.3)
+        msgs = p.collect(1.0)
+        t = np.array([m.time_boot_ms for m in msgs if m.get_type() == "ATTITUDE_QUATERNION"])
+        assert len(t) > 3
+        t = np.array([m.time_usec for m in msgs if m.get_type() == "GPS_RAW_INT"]) / 1e6
+        assert np.median(np.diff(t)) == pytest.approx(0.05, abs=0.01), "20 Hz of sim time"
+        assert not [m for m in msgs if m.get_type() == "VFR_HUD"]
+        p.close()
+
+
+def test_mission_protocol_upload_download_clear_in_float_and_int_for_all_three_lists():
+    with autopilot() as (ap, _url):
+        p = Peer(ap.server.url)
+        d = p.d
+        p.heartbeat()
+        lat, lon = -35.3632, 149.1653
+        # a rally list in float MISSION_ITEMs: the vehicle asks back in kind (MISSION_REQUEST)
+        p.mav.mission_count_send(1, 1, 2, d.MAV_MISSION_TYPE_RALLY)
+        for seq in range(2):
+            req = p.wait(lambda m: m.get_type() in ("MISSION_REQUEST", "MISSION_REQUEST_INT"))
+            assert req.seq == seq and req.mission_type == d.MAV_MISSION_TYPE_RALLY
+            assert req.get_type() == ("MISSION_REQUEST_INT" if seq == 0 else "MISSION_REQUEST")
+            p.mav.mission_item_send(1, 1, seq, d.MAV_FRAME_GLOBAL_RELATIVE_ALT, d.MAV_CMD_NAV_RALLY_POINT, 0, 1,
+                                    0, 0, 0, 0, lat + seq * 1e-4, lon, 10.0, d.MAV_MISSION_TYPE_RALLY)
+        ack = p.wait(lambda m: m.get_type() == "MISSION_ACK")
+        assert (ack.type, ack.mission_type) == (d.MAV_MISSION_ACCEPTED, d.MAV_MISSION_TYPE_RALLY)
+        p.mav.mission_request_list_send(1, 1, d.MAV_MISSION_TYPE_RALLY)
+        assert p.wait(lambda m: m.get_type() == "MISSION_COUNT").count == 2
+        p.mav.mission_request_int_send(1, 1, 1, d.MAV_MISSION_TYPE_RALLY)
+        item = p.wait(lambda m: m.get_type() == "MISSION_ITEM_INT")
+        f32 = np.float32  # MISSION_ITEM carries float32 degrees (about 1 m): what came in goes out
+        want = (1, round(float(f32(lat + 1e-4)) * 1e7), round(float(f32(lon)) * 1e7), 10.0)
+        assert (item.seq, item.x, item.y, item.z) == want
+        assert len(ap.missions.lists[d.MAV_MISSION_TYPE_MISSION]) == 0, "lists are kept apart"
+        # a malformed fence (a 2-vertex polygon) is refused and leaves the vehicle's zones alone
+        p.mav.mission_count_send(1, 1, 2, d.MAV_MISSION_TYPE_FENCE)
+        for seq in range(2):
+            p.wait(lambda m, seq=seq: m.get_type() == "MISSION_REQUEST_INT" and m.seq == seq)
+            p.mav.mission_item_int_send(1, 1, seq, d.MAV_FRAME_GLOBAL, d.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, 0,
+                                        1, 2, 0, 0, 0, int(lat * 1e7), int((lon + seq * 1e-4) * 1e7), 0,
+                                        d.MAV_MISSION_TYPE_FENCE)
+        ack = p.wait(lambda m: m.get_type() == "MISSION_ACK")
+        assert ack.type == d.MAV_MISSION_INVALID and not ap.vehicle.zones.zones
+        p.mav.mission_clear_all_send(1, 1, d.MAV_MISSION_TYPE_ALL)
+        assert p.wait(lambda m: m.get_type() == "MISSION_ACK").type == d.MAV_MISSION_ACCEPTED
+        p.mav.mission_request_list_send(1, 1, d.MAV_MISSION_TYPE_RALLY)
+        assert p.wait(lambda m: m.get_type() == "MISSION_COUNT").count == 0
+        p.close()
+
+
+def test_every_mavftp_request_is_answered_at_once():
+    from rephoto.sim import mavftp
+
+    for opcode in range(1, 20):
+        req = list(mavftp.HEADER.pack(7, 3, opcode, 0, 0, 0, 0, 0)) + [0] * 239
+        rep = mavftp.reply(req)
+        seq, session, op, size, req_op = mavftp.HEADER.unpack_from(bytes(rep))[:5]
+        assert (seq, session, req_op) == (8, 3, opcode) and op in (mavftp.OP_ACK, mavftp.OP_NAK)
+        if op == mavftp.OP_NAK:
+            assert size == 1 and rep[mavftp.HEADER.size] in (mavftp.ERR_FILE_NOT_FOUND, mavftp.ERR_UNKNOWN_COMMAND)
+    assert mavftp.reply(list(mavftp.HEADER.pack(1, 0, mavftp.OP_NAK, 0, 0, 0, 0, 0))) is None, "never answer a reply"
+    with autopilot() as (ap, _url):
+        p = Peer(ap.server.url)
+        p.heartbeat()
+        p.mav.file_transfer_protocol_send(0, 1, 1, list(mavftp.HEADER.pack(1, 0, mavftp.OP_OPEN_FILE_RO, 0, 0, 0, 0, 0))
+                                          + [0] * 239)
+        m = p.wait(lambda m: m.get_type() == "FILE_TRANSFER_PROTOCOL")
+        assert m.payload[3] == mavftp.OP_NAK and m.payload[mavftp.HEADER.size] == mavftp.ERR_FILE_NOT_FOUND
+        p.close()
+
+
+def test_global_targets_reposition_and_home_over_mavlink():
+    with autopilot(speedup=6.0) as (ap, _url):
+        p = Peer(ap.server.url)
+        d = p.d
+        p.heartbeat()
+        v = ap.vehicle
+        ap.call_in_loop(lambda: (v.set_mode("GUIDED"), v.arm(), v.takeoff(3.0)))
+        end = time.monotonic() + 5
+        while -ap.snapshot().est_position_ned[2] < 2.9 and time.monotonic() < end:
+            p.heartbeat()
+            time.sleep(0.1)
+        origin = ap.origin
+        dn = 1e-7 * (origin.latlon_e7(np.array([1.0, 0.0]))[0] - origin.latlon_e7(np.zeros(2))[0])  # degrees per m
+
+        def arrive(target, what):
+            end = time.monotonic() + 6
+            while math.dist(ap.snapshot().est_position_ned, target) > 0.3:
+                assert time.monotonic() < end, f"{what}: at {ap.snapshot().est_position_ned}"
+                p.heartbeat()
+                time.sleep(0.1)
+
+        p.mav.set_position_target_global_int_send(
+            0, 1, 1, d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, link.TYPE_MASK_POSITION,
+            round((origin.lat_deg + 4 * dn) * 1e7), round(origin.lon_deg * 1e7), 3.0, 0, 0, 0, 0, 0, 0, 0, 0,
+        )
+        arrive((4.0, 0.0, -3.0), "SET_POSITION_TARGET_GLOBAL_INT")
+        lat, lon = np.float32(origin.lat_deg + 2 * dn), np.float32(origin.lon_deg)  # COMMAND_LONG: float32, AMSL
+        p.mav.command_long_send(1, 1, d.MAV_CMD_DO_REPOSITION, 0, -1, 0, 0, math.nan, lat, lon, origin.alt_m + 4.0)
+        assert p.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == d.MAV_CMD_DO_REPOSITION).result == 0
+        arrive((*origin.north_east(float(lat), float(lon)), -4.0), "DO_REPOSITION")
+        p.mav.command_int_send(1, 1, d.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, d.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0,
+                               math.nan, round(origin.lat_deg * 1e7), round(origin.lon_deg * 1e7), 3.0)
+        ack = p.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == d.MAV_CMD_DO_REPOSITION)
+        assert ack.result == d.MAV_RESULT_DENIED, "terrain frames are not simulated"
+        p.mav.command_long_send(1, 1, d.MAV_CMD_REQUEST_MESSAGE, 0, d.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+                                0, 0, 0, 0, 0, 0)
+        o = p.wait(lambda m: m.get_type() == "GPS_GLOBAL_ORIGIN")
+        assert (o.latitude, o.longitude) == origin.latlon_e7(np.zeros(2))
+        p.mav.command_long_send(1, 1, d.MAV_CMD_GET_HOME_POSITION, 0, 0, 0, 0, 0, 0, 0, 0)
+        h = p.wait(lambda m: m.get_type() == "HOME_POSITION")
+        assert (h.latitude, h.longitude) == origin.latlon_e7(ap.snapshot().home_ned)
+        p.close()
+
+
+def test_auto_flies_the_uploaded_mission_from_takeoff_to_landing():
+    with autopilot(speedup=8.0) as (ap, _url):
+        p = Peer(ap.server.url)
+        d = p.d
+        p.heartbeat()
+        o = ap.origin
+        lat, lon = o.latlon_e7(np.array([4.0, -3.0]))
+        rel = d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+        items = [  # home, takeoff to 3 m, a waypoint 4 m N 3 m W at 2 m (1 s hold), an unknown item, land
+            (d.MAV_FRAME_GLOBAL_INT, d.MAV_CMD_NAV_WAYPOINT, 0, 0, *o.latlon_e7(np.zeros(2)), 0.0),
+            (rel, d.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 3.0),
+            (rel, d.MAV_CMD_NAV_WAYPOINT, 1.0, 0.5, lat, lon, 2.0),
+            (rel, d.MAV_CMD_DO_SET_RELAY, 0, 0, 0, 0, 0.0),
+            (rel, d.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0.0),
+        ]
+        p.mav.command_long_send(1, 1, d.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0)
+        assert p.wait(lambda m: m.get_type() == "COMMAND_ACK").result == d.MAV_RESULT_FAILED, "no mission yet"
+        p.mav.mission_count_send(1, 1, len(items), d.MAV_MISSION_TYPE_MISSION)
+        for seq, (frame, cmd, p1, p2, x, y, z) in enumerate(items):
+            p.wait(lambda m, seq=seq: m.get_type() == "MISSION_REQUEST_INT" and m.seq == seq)
+            p.mav.mission_item_int_send(1, 1, seq, frame, cmd, 0, 1, p1, p2, 0, 0, x, y, z, d.MAV_MISSION_TYPE_MISSION)
+        assert p.wait(lambda m: m.get_type() == "MISSION_ACK").type == d.MAV_MISSION_ACCEPTED
+        v = ap.vehicle
+        assert ap.call_in_loop(lambda: (v.set_mode("GUIDED"), v.arm()))[1].ok
+        p.mav.command_long_send(1, 1, d.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0)
+        assert p.wait(lambda m: m.get_type() == "COMMAND_ACK").result == d.MAV_RESULT_ACCEPTED
+        assert p.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1).custom_mode == 3  # AUTO
+        reached, lowest, at_wp = [], 0.0, []
+        end = time.monotonic() + 15
+        while ap.snapshot().armed or not reached:
+            assert time.monotonic() < end, f"mission not flown: reached {reached}, mode {ap.snapshot().mode}"
+            p.heartbeat()
+            for m in p.collect(0.1):
+                if m.get_type() == "MISSION_ITEM_REACHED":
+                    reached.append(m.seq)
+                    at_wp.append(ap.snapshot().est_position_ned.copy())
+            lowest = min(lowest, float(ap.snapshot().est_position_ned[2]))
+        assert reached == [1, 2, 3]
+        assert lowest == pytest.approx(-3.0, abs=0.3), "climbed to the takeoff altitude"
+        assert np.allclose(at_wp[1], (4.0, -3.0, -2.0), atol=0.5)
+        s = ap.snapshot()
+        assert s.landed and not s.armed and s.mode == "LAND"
+        assert np.allclose(s.est_position_ned[:2], (4.0, -3.0), atol=0.6), "landed where the mission said"
         p.close()

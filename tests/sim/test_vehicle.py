@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rephoto.errors import ConfigError
-from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig, WindConfig
+from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig, WindConfig, Zone, Zones
 
 FENCE = Fence((-10.0, -10.0, -6.0), (10.0, 10.0, 0.0), margin_m=0.5)
 
@@ -313,3 +313,63 @@ def test_change_speed_caps_position_moves_per_axis_until_guided_is_entered_again
     v.set_position_target(np.array([-4.0, 0.0, -2.0]))
     states = record(v, 4.0)
     assert max(math.hypot(*s.velocity_ned[:2]) for s in states) > 2.0
+
+
+def test_zone_geometry_inside_and_distance_to_the_boundary():
+    square = Zone(True, vertices=((-4.0, -4.0), (4.0, -4.0), (4.0, 4.0), (-4.0, 4.0)))
+    circle = Zone(False, center=(0.0, 10.0), radius_m=2.0)
+    assert square.inside((0.0, 0.0)) and not square.inside((5.0, 0.0))
+    assert square.distance_along((1.0, 0.0), (1.0, 0.0)) == pytest.approx(3.0)
+    assert square.distance_along((0.0, 0.0), (math.sqrt(0.5), math.sqrt(0.5))) == pytest.approx(4 * math.sqrt(2))
+    assert circle.distance_along((0.0, 0.0), (0.0, 1.0)) == pytest.approx(8.0)
+    assert circle.distance_along((0.0, 0.0), (1.0, 0.0)) == math.inf
+    zones = Zones((square, circle))
+    assert zones.allows(np.array([0.0, 0.0, -1.0])) and not zones.allows(np.array([0.0, 9.0, -1.0]))
+    with pytest.raises(ConfigError):
+        Zone(True, vertices=((0.0, 0.0), (1.0, 1.0)))
+    with pytest.raises(ConfigError):
+        Zone(False, radius_m=0.0)
+
+
+@pytest.mark.parametrize("zone, velocity, axis, limit", [
+    (Zone(True, vertices=((-6.0, -6.0), (6.0, -6.0), (6.0, 6.0), (-6.0, 6.0))), (3.0, 0.0), 0, 6.0),
+    (Zone(False, center=(0.0, 8.0), radius_m=2.0), (0.0, 3.0), 1, 6.0),
+])
+def test_uploaded_zones_stop_the_vehicle_at_their_boundary(zone, velocity, axis, limit):
+    v = flying()
+    v.set_zones(Zones((zone,)))
+    texts(v)
+    far = []
+    for _ in range(8):  # push toward the zone's boundary at 3 m/s for 8 s
+        v.set_velocity_target(np.array([*velocity, 0.0]))
+        v.run(1.0)
+        far.append(v.state().position_ned[axis])
+    assert max(far) < limit, "never crosses the zone boundary"
+    assert max(far) > limit - 1.5, "it got close to it first"
+    assert any("zone limit" in t for t in texts(v))
+    assert not v.fence_breached()
+
+
+def test_arming_outside_a_zone_is_refused_unless_arming_check_is_off():
+    zones = Zones((Zone(True, center=(20.0, 0.0), radius_m=3.0),))
+    v = Vehicle(VehicleConfig(), fence=FENCE)
+    v.set_zones(zones)
+    v.set_mode("GUIDED")
+    assert v.prearm_failure() == "outside the fence"
+    assert not v.arm().ok and v.fence_breached()
+    v.config = VehicleConfig(arming_check=0)
+    assert v.prearm_failure() == "" and v.arm().ok
+
+
+@pytest.mark.parametrize("action, mode", [(0, "GUIDED"), (1, "RTL"), (2, "LAND")])
+def test_a_breach_in_flight_takes_the_fence_action(action, mode):
+    v = flying(config=VehicleConfig(fence_action=action))
+    v.set_zones(Zones((Zone(True, center=(0.0, 0.0), radius_m=5.0),)))
+    texts(v)
+    v.teleport(np.array([7.0, 0.0, -2.0]))  # pushed out of the circle (as a gust could)
+    v.run(0.1)
+    said = texts(v)
+    assert v.fence_breached() and any("Fence breached" in t for t in said)
+    assert v.mode == mode
+    with pytest.raises(ConfigError, match="FENCE_ACTION"):
+        VehicleConfig(fence_action=5)

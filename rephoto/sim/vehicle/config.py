@@ -1,0 +1,193 @@
+"""Vehicle constants, the flight-controller parameters, command outcomes and the state snapshot."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from rephoto import geometry
+from rephoto.errors import ConfigError
+
+G = 9.80665
+
+# MAV_SEVERITY values (kept here so this module needs no MAVLink).
+SEVERITY_CRITICAL = 2
+SEVERITY_ERROR = 3
+SEVERITY_WARNING = 4
+SEVERITY_NOTICE = 5
+SEVERITY_INFO = 6
+
+# Flight modes this vehicle flies, by ArduPilot Copter name (AUTO flies the mission: rephoto.sim.mission_runner).
+MODES = ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "RTL", "LAND", "BRAKE", "AUTO")
+ARMABLE_MODES = ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "BRAKE")
+HOLD_MODES = ("STABILIZE", "ALT_HOLD", "LOITER", "BRAKE")  # no pilot here: they hold position
+# FS_GCS_ENABLE value -> the mode entered when the GCS heartbeat is lost (ArduPilot Copter 4.x numbering):
+# 0 off, 1 RTL, 2 RTL (its "continue in AUTO" is FS_OPTIONS now), 3 SmartRTL or RTL, 4 SmartRTL or Land, 5 Land,
+# 6 DO_LAND_START or RTL, 7 Brake or Land. There is no SmartRTL path or mission here, so 3, 4 and 6 take their
+# fallbacks, as Copter does when the first choice is unavailable.
+# FENCE_ACTION value -> the mode entered on a fence breach in flight ("": report it only).
+FENCE_ACTION_MODES: dict[int, str] = {0: "", 1: "RTL", 2: "LAND"}
+GCS_FAILSAFE_MODES: dict[int, str] = {0: "", 1: "RTL", 2: "RTL", 3: "RTL", 4: "LAND", 5: "LAND", 6: "RTL", 7: "BRAKE"}
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Dynamics and flight-controller parameters (ArduPilot-like defaults)."""
+
+    dt_s: float = 1.0 / 400.0  # physics step
+    speed_xy_mps: float = 5.0  # WPNAV_SPEED
+    speed_up_mps: float = 2.5  # WPNAV_SPEED_UP
+    speed_down_mps: float = 1.5  # WPNAV_SPEED_DN
+    accel_xy_mps2: float = 2.5  # WPNAV_ACCEL
+    accel_z_mps2: float = 1.5
+    velocity_tau_s: float = 0.2  # first-order response of the velocity reference
+    pos_kp_xy: float = 1.0  # PSC_POSXY_P
+    pos_kp_z: float = 1.0  # PSC_POSZ_P
+    vel_kp: float = 3.0
+    vel_ki: float = 1.0
+    angle_max_deg: float = 30.0  # ANGLE_MAX
+    attitude_tau_s: float = 0.15  # ATC_INPUT_TC: how fast roll and pitch follow the commanded tilt
+    yaw_rate_max_dps: float = 90.0
+    yaw_accel_dps2: float = 180.0
+    yaw_kp: float = 2.0
+    drag_per_s: float = 0.3  # linear drag: acceleration per m/s of airspeed
+    turbulence_mps2: float = 0.05  # hover drift: std of a slow random acceleration
+    nav_drift_m: float = 0.03  # std of the position-estimate error (Gauss-Markov, per horizontal axis)
+    nav_drift_tau_s: float = 30.0
+    nav_drift_vertical_m: float | None = None  # vertical std; None: 0.3 × nav_drift_m
+    nav_drift_per_m: float = 0.0  # odometry drift: error grown by this fraction of the distance flown
+    # 1: a first-order Gauss-Markov wander (rough at short lags); 2: the same passed through a second
+    # first-order stage of the same time constant (smooth: its rate is bounded, about nav_drift_m / tau
+    # per second, as a GNSS fix's is by its Doppler velocity), with the same stationary std
+    nav_drift_order: int = 1
+    # what the gimbal leaves in the image: vibration (std, bandwidth) and a lag on body roll/pitch rates
+    camera_jitter_deg: float = 0.0
+    camera_jitter_hz: float = 8.0
+    gimbal_lag_s: float = 0.0
+    yaw_drift_deg: float = 0.5  # std of the heading-estimate error (compass), Gauss-Markov
+    yaw_drift_tau_s: float = 60.0
+    land_speed_mps: float = 0.5  # LAND_SPEED
+    land_alt_low_m: float = 10.0  # LAND_ALT_LOW: faster descent above it
+    rtl_alt_m: float = 15.0  # RTL_ALT (clamped under the fence ceiling)
+    rtl_loiter_s: float = 5.0  # RTL_LOIT_TIME
+    velocity_timeout_s: float = 3.0  # GUIDED: stop when no velocity setpoint for this long
+    gcs_failsafe: int = 1  # FS_GCS_ENABLE (see GCS_FAILSAFE_MODES; True/False read as 1/0)
+    gcs_failsafe_timeout_s: float = 5.0  # FS_GCS_TIMEOUT
+    disarm_delay_s: float = 10.0  # DISARM_DELAY: armed on the ground this long -> disarm
+    gimbal_pitch_min_deg: float = -90.0
+    gimbal_pitch_max_deg: float = 30.0
+    gimbal_rate_dps: float = 90.0
+    battery_capacity_mah: float = 10000.0
+    battery_cells: int = 4
+    hover_current_a: float = 18.0
+    battery_low_pct: float = 20.0  # warning
+    battery_failsafe_pct: float = 0.0  # > 0: RTL below this (BATT_FS_LOW_ACT), 0: off as in ArduPilot
+    initial_yaw: float = 0.0
+    arming_check: int = 1  # ARMING_CHECK: 0 skips the pre-arm checks (fence, battery), as the bitmask's 0 does
+    fence_action: int = 0  # FENCE_ACTION on a breach in flight: 0 report only, 1 RTL, 2 LAND (Copter's default is 1)
+
+    def __post_init__(self) -> None:
+        positive = (
+            "dt_s",
+            "speed_xy_mps",
+            "speed_up_mps",
+            "speed_down_mps",
+            "accel_xy_mps2",
+            "accel_z_mps2",
+            "velocity_tau_s",
+            "yaw_rate_max_dps",
+            "yaw_accel_dps2",
+            "land_speed_mps",
+            "velocity_timeout_s",
+            "gcs_failsafe_timeout_s",
+            "gimbal_rate_dps",
+            "battery_capacity_mah",
+            "nav_drift_tau_s",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"VehicleConfig.{name}: must be a positive number, got {v!r}")
+        non_negative = (
+            "nav_drift_m", "yaw_drift_deg", "turbulence_mps2", "drag_per_s", "vel_ki", "disarm_delay_s", "rtl_loiter_s",
+            "nav_drift_per_m", "camera_jitter_deg", "camera_jitter_hz", "gimbal_lag_s", "attitude_tau_s",
+        )
+        for name in non_negative:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"VehicleConfig.{name}: must be a number ≥ 0, got {v!r}")
+        if self.fence_action not in FENCE_ACTION_MODES:
+            raise ConfigError(f"VehicleConfig.fence_action (FENCE_ACTION): one of {sorted(FENCE_ACTION_MODES)}, "
+                              f"got {self.fence_action!r}")
+        if self.nav_drift_order not in (1, 2):
+            raise ConfigError(f"VehicleConfig.nav_drift_order: 1 or 2, got {self.nav_drift_order!r}")
+        vd = self.nav_drift_vertical_m
+        if vd is not None and not (math.isfinite(vd) and vd >= 0):
+            raise ConfigError(f"VehicleConfig.nav_drift_vertical_m: must be a number ≥ 0 or None, got {vd!r}")
+        if self.dt_s > 0.05:
+            raise ConfigError(f"VehicleConfig.dt_s: physics step {self.dt_s} s is too coarse (≤ 0.05 s)")
+        fs = self.gcs_failsafe
+        if not (isinstance(fs, int | float) and math.isfinite(fs) and float(fs).is_integer()
+                and int(fs) in GCS_FAILSAFE_MODES):
+            raise ConfigError(f"VehicleConfig.gcs_failsafe (FS_GCS_ENABLE): one of {sorted(GCS_FAILSAFE_MODES)}, "
+                              f"got {fs!r}")
+        object.__setattr__(self, "gcs_failsafe", int(fs))
+
+
+@dataclass(frozen=True)
+class Ack:
+    """Outcome of a command: ``result`` is accepted / denied / failed / temporarily_rejected."""
+
+    result: str
+    reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.result == "accepted"
+
+
+ACCEPTED = Ack("accepted")
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """A snapshot. Arrays are shape (3,) float64, NED metres and m/s; angles in radians."""
+
+    time_s: float
+    position_ned: np.ndarray  # truth
+    velocity_ned: np.ndarray  # truth
+    est_position_ned: np.ndarray  # what the flight controller believes and reports
+    est_velocity_ned: np.ndarray
+    roll: float
+    pitch: float
+    yaw: float  # truth
+    est_yaw: float  # what the flight controller believes and reports
+    roll_rate: float
+    pitch_rate: float
+    yaw_rate: float
+    gimbal_pitch: float
+    armed: bool
+    mode: str
+    landed: bool
+    battery_voltage: float
+    battery_current_a: float
+    battery_remaining_pct: float
+    failsafe: str  # "" or the active failsafe ("gcs", "battery")
+    home_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # what the gimbal does not remove (radians): vibration and the lag on body rates, as (roll, pitch, yaw)
+    camera_residual: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def camera_pose(self) -> geometry.Pose:
+        """True world-to-camera pose (the gimbal stabilises roll and pitch, up to its residual)."""
+        r, p, y = self.camera_residual
+        return geometry.camera_pose_from_vehicle(self.position_ned, self.yaw + y, self.gimbal_pitch, roll=r, pitch=p)
+
+
+def with_overrides(config: VehicleConfig, **changes: object) -> VehicleConfig:
+    """``dataclasses.replace`` that reports unknown fields as a ConfigError."""
+    try:
+        return replace(config, **changes)  # type: ignore[arg-type]
+    except TypeError as e:
+        raise ConfigError(f"VehicleConfig: {e}") from e
