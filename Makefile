@@ -24,11 +24,13 @@ demo: $(STAMP)
 	$(BIN)/rephoto demo --out reports/demo
 
 # A local Prefect server (SQLite under data/prefect), the deployments of prefect.yaml and a process worker.
+# Ctrl-C, SIGTERM or SIGHUP (to make's process group) stops the worker and the server (flows/serve.py).
 PREFECT_PORT ?= 4200
+PREFECT_HOME_DIR ?= $(CURDIR)/data/prefect
 serve: $(STAMP)
-	PREFECT_HOME=$(CURDIR)/data/prefect PREFECT_API_URL=http://127.0.0.1:$(PREFECT_PORT)/api \
+	PREFECT_HOME=$(PREFECT_HOME_DIR) PREFECT_API_URL=http://127.0.0.1:$(PREFECT_PORT)/api \
 	PREFECT_SERVER_ANALYTICS_ENABLED=false DO_NOT_TRACK=1 REPHOTO_REPO=$(CURDIR) \
-	$(BIN)/python -m flows.serve
+	exec $(BIN)/python -m flows.serve
 
 bench: $(STAMP)
 	$(BIN)/rephoto bench render --out reports/bench

@@ -1,10 +1,10 @@
-"""Flow ``patrol``: validate; update the map if stale; fly every target (archive + change); report."""
+"""Flow ``patrol``: validate; update the map if stale; take off; one task run per target; land; report."""
 
 from __future__ import annotations
 
 from prefect import flow
 
-from flows.tasks import artifacts, fly, map_update, report, validate
+from flows.tasks import artifacts, fly, fly_target, land, map_update, report, validate
 
 
 @flow(name="patrol", log_prints=True)
@@ -14,7 +14,13 @@ def patrol(mission: str, data: str | None = None, reports: str | None = None, re
 
     m = validate(mission)
     map_update(mission, data)
-    run = fly(mission, data, resume, vehicle)
+    session = fly(mission, data, resume, vehicle)
+    with session:  # an error lands the drone and leaves the patrol resumable
+        for t in session.todo:
+            state = fly_target(session, t.id, return_state=True)
+            if t.id not in session.archived:  # it raised, retries spent: archived as failed, the others go on
+                session.fail(t, f"gave up: {state.message}")
+        run = land(session)
     pages = report(run["archive"], run["patrol_id"], str(reports_root(data, reports)))
     rows = artifacts(run["archive"], run["patrol_id"], m["name"], pages["report"])
     print(f"patrol {run['patrol_id']} {run['status']}: report {pages['report']}")

@@ -20,6 +20,9 @@
    battery below the floor or a lost link skips the rest (archived as ``skipped``).
 6. **Land**, finish the patrol record, write the HTML/CSV report and the index.
 
+``PatrolSession`` holds these steps (open -> ``fly_one`` per target -> close -> result), so the CLI and
+the Prefect flow (one task run per target) fly the same code.
+
 Resume (``resume=PATROL_ID``) re-flies only the targets with no archived entry (or a ``skipped``
 one); whatever was archived before the crash stays as it is.
 """
@@ -62,6 +65,10 @@ class PatrolBusy(ConfigError):
 
 class PreflightError(RephotoError):
     """The drone or its camera did not answer before take-off: nothing flew."""
+
+
+class TargetNotStarted(RephotoError):
+    """A transient link error before anything of this target moved: nothing of it flew, safe to retry."""
 
 
 def _default_rephoto() -> RephotoConfig:
@@ -288,8 +295,11 @@ def _transit(veh: Vehicle, site_map: SiteMap, t: Target, mission: Mission, confi
     fence = mission.safety.geofence
     if fence is not None and not (np.all(p >= fence.min_ned) and np.all(p <= fence.max_ned)):
         return f"target position {np.round(p, 2).tolist()} lies outside the geofence"
-    here = np.asarray(veh.drone.telemetry().position_ned, float)
-    points = veh.route(here, p) if veh.route is not None else [p]
+    try:
+        here = np.asarray(veh.drone.telemetry().position_ned, float)
+    except LinkError as e:
+        raise TargetNotStarted(f"not started: no telemetry before the transit to {t.id} ({e})") from None
+    points = veh.route(here, p) if veh.route is not None else [p]  # nothing has moved up to here
     for q in points:
         veh.drone.goto_ned(np.asarray(q), yaw, timeout_s=config.transit_timeout_s)
     veh.drone.set_gimbal_pitch(pitch, wait=True, timeout_s=10.0)
@@ -332,7 +342,8 @@ def _analyse(target_rgb: np.ndarray, current: np.ndarray, aligner: Any, t: Targe
 
 def fly_target(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, mission: Mission, config: PatrolConfig,
                rephotograph_fn: Callable[..., RephotoResult], aligner: Any, log_path: Path | None) -> TargetRecord:
-    """Transit, rephotograph, analyse one target; never raises for a flight failure (a failed record)."""
+    """Transit, rephotograph, analyse one target; never raises for a flight failure (a failed record).
+    TargetNotStarted: a link error before the first motion of this target (the caller may retry)."""
     entry = site_map.targets[t.id]
     target_rgb = _read_rgb(entry.photo)
     base = {"target_id": t.id, "name": t.name, "target_rgb": target_rgb}
@@ -433,6 +444,216 @@ def _not_ready(drone: Any, floor_pct: float) -> str | None:
     return None
 
 
+class PatrolSession:
+    """One patrol, step by step, for the CLI (``run_patrol``) and the Prefect flow alike:
+
+    ``PatrolSession.open(...)`` validates, takes the drone's lock, makes the map current, opens the vehicle
+    (pre-flight) and takes off; ``fly_one(t)`` flies (or skips) each target of ``todo`` in order and
+    archives it at once; ``close()`` lands, stops the vehicle, records the patrol's status and releases the
+    lock; ``result()`` writes the report. As a context manager it closes on a clean exit; on an exception
+    it lands and lets go, but leaves the patrol ``running`` for a resume.
+    """
+
+    def __init__(self, mission: Mission, mission_path: Path, config: PatrolConfig, root: Path, key: str,
+                 on_target: Callable[[str, TargetRecord], None] | None = None) -> None:
+        self.mission, self.mission_path, self.config, self.root, self.key = mission, mission_path, config, root, key
+        self.archive = Archive(archive_root(root))
+        self.on_target = on_target
+        self.patrol_id: str | None = None
+        self.todo: list[Target] = []
+        self.flown: list[str] = []  # target ids flown in this run
+        self.archived: list[str] = []  # target ids archived in this run (flown, failed or skipped)
+        self.status: str | None = None  # complete | partial, once closed
+        self.stop_reason: str | None = None  # why the rest is skipped (battery, link lost, failsafe)
+        self._localized: list[bool] = []  # per target where Stage 1 ran: did it localize?
+        self._outer = contextlib.ExitStack()  # the lock and the localizer
+        self._inner = contextlib.ExitStack()  # the vehicle, and landing it
+        self._closed = False
+
+    # ---- start -----------------------------------------------------------------------------------
+
+    @classmethod
+    def open(cls, mission_path: str | Path, *, root: str | Path | None = None, resume: str | None = None,
+             vehicle_url: str | None = None, config: PatrolConfig | None = None, deps: PatrolDeps | None = None,
+             on_target: Callable[[str, TargetRecord], None] | None = None,
+             only: list[str] | None = None) -> PatrolSession:
+        """Everything up to the take-off; see ``run_patrol`` for the arguments. Raises MissionError,
+        PatrolBusy or PreflightError before anything flies (and then holds nothing)."""
+        mission = load_mission(mission_path)
+        if only:
+            mission = mission.model_copy(update={"targets": tuple(mission.target(i) for i in only)})
+        config = with_safety(config or PatrolConfig(), mission)
+        if isinstance(mission.site, RealSite) and mission.link.camera and vehicle_url is None:
+            _check_camera_url(mission.link.camera, mission.link.timeout_s)  # before the calibration flight too
+        session = cls(mission, Path(mission_path), config, data_root(root), drone_key(mission, vehicle_url), on_target)
+        try:
+            session._start(resume, vehicle_url, deps or PatrolDeps())
+        except BaseException:
+            session._abort()
+            raise
+        return session
+
+    def _start(self, resume: str | None, vehicle_url: str | None, deps: PatrolDeps) -> None:
+        from rephoto import sitemap
+        from rephoto.rephotograph import make_aligner, rephotograph
+
+        mission, config = self.mission, self.config
+        self._outer.enter_context(drone_lock(self.root, self.key, config.lock_timeout_s,
+                                             note=f"mission {mission.name}"))
+        if resume is not None:
+            info = self.archive.patrol_info(resume)
+            if info.get("mission") != mission.name:
+                raise ConfigError(f"patrol {resume!r} belongs to mission {info.get('mission')!r}, not {mission.name!r}")
+            self.archive.cleanup()
+        self.site_map = (deps.site_map or sitemap.update_map)(mission, self.root, config.sitemap)
+        self.localizer = (deps.localizer or (lambda sm, preset: sm.localizer(preset)))(self.site_map,
+                                                                                       config.localize_preset)
+        self._outer.callback(getattr(self.localizer, "close", lambda: None))
+        self.aligner = deps.aligner or make_aligner(config.rephoto)
+        self._rephotograph = deps.rephotograph or rephotograph
+        self.vehicle = self._inner.enter_context((deps.vehicle or open_vehicle)(mission, vehicle_url, config))
+        self.patrol_id = self._begin_record(resume)
+        self.todo = _todo(self.archive, self.patrol_id, mission)
+        logger.info("patrol %s: %d targets to fly (%s)", self.patrol_id, len(self.todo),
+                    ", ".join(t.id for t in self.todo))
+        self._inner.callback(land, self.vehicle.drone, config.land_timeout_s)
+        if self.todo:
+            take_off(self.vehicle.drone, mission, config.takeoff_alt_m, config.transit_timeout_s)
+
+    def _begin_record(self, resume: str | None) -> str:
+        """A new patrol in the archive, or the resumed one marked running again."""
+        if resume is None:
+            meta = {"map_version": self.site_map.version.name, "mission_file": str(self.mission_path.resolve()),
+                    "drone": self.key, **world_for(self.mission).conditions()}
+            return self.archive.new_patrol(self.mission.name, site=self.mission.site.name,
+                                           targets=[t.id for t in self.mission.targets], meta=meta)
+        info = self.archive.patrol_info(resume)
+        now = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        self.archive.finish_patrol(resume, "running", resumed_utc=[*info.get("resumed_utc", []), now])
+        return resume
+
+    # ---- one target ------------------------------------------------------------------------------
+
+    def target(self, target_id: str) -> Target:
+        return self.mission.target(target_id)
+
+    def fly_one(self, t: Target, *, retry_ok: bool = False) -> TargetRecord:
+        """Fly (or skip) target ``t`` and archive it; never raises for a flight failure (a failed record).
+
+        A transient link error before anything of this target moved raises TargetNotStarted when
+        ``retry_ok`` (nothing archived: the caller may try again, e.g. Prefect's bounded retries);
+        otherwise it is archived as failed. A target that started is never handed back for a retry."""
+        try:
+            rec = self._fly_or_skip(t)
+        except TargetNotStarted as e:
+            if retry_ok:
+                raise
+            rec = TargetRecord(t.id, name=t.name, status="failed", message=str(e))
+            if not _link_alive(self.vehicle.drone):
+                self.stop_reason = f"skipped after the link was lost at {t.id}"
+        self.record(rec)
+        return rec
+
+    def fail(self, t: Target, why: str) -> TargetRecord:
+        """Archive ``t`` as failed (a caller gave up on it, e.g. after its retries)."""
+        rec = TargetRecord(t.id, name=t.name, status="failed", message=why)
+        self.record(rec)
+        return rec
+
+    def record(self, rec: TargetRecord) -> None:
+        assert self.patrol_id is not None, "record() before open()"
+        self.archive.save_target(self.patrol_id, rec)
+        self.archived.append(rec.target_id)
+        logger.info("patrol %s: %s %s (%s)", self.patrol_id, rec.target_id, rec.status, rec.message)
+        if self.on_target is not None:
+            self.on_target(self.patrol_id, rec)
+
+    def _fly_or_skip(self, t: Target) -> TargetRecord:
+        drone = self.vehicle.drone
+        if self.stop_reason is None:
+            try:
+                self.stop_reason = _not_ready(drone, self.mission.safety.battery_floor_pct)
+            except LinkError as e:
+                raise TargetNotStarted(f"not started: no telemetry before {t.id} ({e})") from None
+        if self.stop_reason is not None:
+            return TargetRecord(t.id, name=t.name, status="skipped", message=self.stop_reason)
+        assert self.patrol_id is not None
+        log_path = (self.archive.patrol_dir(self.patrol_id) / "logs" / f"{t.id}.mcap"
+                    if self.config.flight_logs else None)
+        try:
+            rec = fly_target(self.vehicle, self.site_map, self.localizer, t, self.mission, self.config,
+                             self._rephotograph, self.aligner, log_path)
+        except TargetNotStarted:
+            raise
+        except Exception as e:  # one target's failure must not end the patrol
+            logger.exception("patrol %s: target %s raised", self.patrol_id, t.id)
+            rec = TargetRecord(t.id, name=t.name, status="failed", message=f"{type(e).__name__}: {e}")
+        self.flown.append(t.id)
+        if rec.extra.get("localized") is not None:
+            self._localized.append(bool(rec.extra["localized"]))
+        if rec.message.startswith("link lost") and not _link_alive(drone):
+            self.stop_reason = f"skipped after the link was lost at {t.id}"
+        return rec
+
+    # ---- finish ----------------------------------------------------------------------------------
+
+    def close(self) -> str:
+        """Land, stop the vehicle, record the patrol as complete or partial, release the drone; the status."""
+        if self._closed:
+            return self.status or "running"
+        self._closed = True
+        try:
+            self._inner.close()  # land, then the vehicle
+            self.status = self._finish_record()
+        finally:
+            self._outer.close()
+        return self.status
+
+    def _abort(self) -> None:
+        """Land and let go after an error; the patrol stays ``running`` (resume re-flies what is missing)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._inner.close()
+        finally:
+            self._outer.close()
+
+    def _finish_record(self) -> str:
+        assert self.patrol_id is not None
+        if self._localized:
+            from rephoto import sitemap
+
+            sitemap.record_health(self.mission, self.site_map.version, sum(self._localized) / len(self._localized),
+                                  self.root)
+        pid, archive = self.patrol_id, self.archive
+        done = archive.archived_targets(pid)
+        statuses = [archive.load_meta(pid, t.id).get("status") for t in self.mission.targets if t.id in done]
+        complete = len(done) >= len(self.mission.targets) and all(s != "skipped" for s in statuses)
+        return archive.finish_patrol(pid, "complete" if complete else "partial")["status"]
+
+    def result(self, *, report: bool = True, reports: str | Path | None = None) -> PatrolResult:
+        """The patrol's result (after ``close``), with its HTML/CSV report when ``report``."""
+        from rephoto.report.csv import summary_rows
+
+        assert self.patrol_id is not None and self._closed, "result() before close()"
+        report_path = index_path = None
+        if report:
+            report_path, index_path = write_report(self.archive.root, self.patrol_id, reports_root(self.root, reports))
+        status = self.status or self.archive.patrol_info(self.patrol_id).get("status", "running")
+        return PatrolResult(self.patrol_id, status, self.archive.root, report_path, index_path,
+                            summary_rows(self.archive, self.patrol_id), list(self.flown))
+
+    def __enter__(self) -> PatrolSession:
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self._abort()
+
+
 def run_patrol(
     mission_path: str | Path,
     *,
@@ -453,91 +674,11 @@ def run_patrol(
     mission's own simulator; ``only``: fly just these target ids (``rephoto fly``). Raises
     MissionError, PatrolBusy or PreflightError before anything flies.
     """
-    from rephoto import sitemap
-    from rephoto.rephotograph import make_aligner, rephotograph
-
-    config = config or PatrolConfig()
-    deps = deps or PatrolDeps()
-    mission = load_mission(mission_path)
-    if only:
-        mission = mission.model_copy(update={"targets": tuple(mission.target(i) for i in only)})
-    config = with_safety(config, mission)
-    if isinstance(mission.site, RealSite) and mission.link.camera and vehicle_url is None:
-        _check_camera_url(mission.link.camera, mission.link.timeout_s)  # before the calibration flight too
-    root = data_root(root)
-    archive = Archive(archive_root(root))
-    key = drone_key(mission, vehicle_url)
-    with contextlib.ExitStack() as stack:
-        stack.enter_context(drone_lock(root, key, config.lock_timeout_s, note=f"mission {mission.name}"))
-        if resume is not None:
-            info = archive.patrol_info(resume)
-            if info.get("mission") != mission.name:
-                raise ConfigError(f"patrol {resume!r} belongs to mission {info.get('mission')!r}, not {mission.name!r}")
-            archive.cleanup()
-        site_map = (deps.site_map or sitemap.update_map)(mission, root, config.sitemap)
-        localizer = (deps.localizer or (lambda sm, preset: sm.localizer(preset)))(site_map, config.localize_preset)
-        stack.callback(getattr(localizer, "close", lambda: None))
-        aligner = deps.aligner or make_aligner(config.rephoto)
-        fly = deps.rephotograph or rephotograph
-        open_v = deps.vehicle or open_vehicle
-        flown: list[str] = []
-        with open_v(mission, vehicle_url, config) as veh:
-            if resume is None:
-                meta = {"map_version": site_map.version.name, "mission_file": str(Path(mission_path).resolve()),
-                        "drone": key, **world_for(mission).conditions()}
-                patrol_id = archive.new_patrol(mission.name, site=mission.site.name,
-                                               targets=[t.id for t in mission.targets], meta=meta)
-            else:
-                patrol_id = resume
-                info = archive.patrol_info(patrol_id)
-                archive.finish_patrol(patrol_id, "running", resumed_utc=[*info.get("resumed_utc", []),
-                                                                         time.strftime("%Y-%m-%dT%H:%M:%SZ",
-                                                                                       time.gmtime())])
-            todo = _todo(archive, patrol_id, mission)
-            logger.info("patrol %s: %d targets to fly (%s)", patrol_id, len(todo), ", ".join(t.id for t in todo))
-            localized: list[bool] = []  # per target where Stage 1 ran: did it localize?
-            stop_reason: str | None = None
-            try:
-                if todo:
-                    take_off(veh.drone, mission, config.takeoff_alt_m, config.transit_timeout_s)
-                for t in todo:
-                    if stop_reason is None:
-                        stop_reason = _not_ready(veh.drone, mission.safety.battery_floor_pct)
-                    if stop_reason is not None:
-                        rec = TargetRecord(t.id, name=t.name, status="skipped", message=stop_reason)
-                    else:
-                        log_path = (archive.patrol_dir(patrol_id) / "logs" / f"{t.id}.mcap"
-                                    if config.flight_logs else None)
-                        try:
-                            rec = fly_target(veh, site_map, localizer, t, mission, config, fly, aligner, log_path)
-                        except Exception as e:  # one target's failure must not end the patrol
-                            logger.exception("patrol %s: target %s raised", patrol_id, t.id)
-                            rec = TargetRecord(t.id, name=t.name, status="failed",
-                                               message=f"{type(e).__name__}: {e}")
-                        flown.append(t.id)
-                        if rec.extra.get("localized") is not None:
-                            localized.append(bool(rec.extra["localized"]))
-                        if rec.message.startswith("link lost") and not _link_alive(veh.drone):
-                            stop_reason = f"skipped after the link was lost at {t.id}"
-                    archive.save_target(patrol_id, rec)
-                    logger.info("patrol %s: %s %s (%s)", patrol_id, t.id, rec.status, rec.message)
-                    if on_target is not None:
-                        on_target(patrol_id, rec)
-            finally:
-                land(veh.drone, config.land_timeout_s)
-        if localized:
-            sitemap.record_health(mission, site_map.version, sum(localized) / len(localized), root)
-        rows_done = archive.archived_targets(patrol_id)
-        statuses = [archive.load_meta(patrol_id, t.id).get("status") for t in mission.targets if t.id in rows_done]
-        complete = len(rows_done) >= len(mission.targets) and all(s != "skipped" for s in statuses)
-        info = archive.finish_patrol(patrol_id, "complete" if complete else "partial")
-    report_path = index_path = None
-    if report:
-        report_path, index_path = write_report(archive.root, patrol_id, reports_root(root, reports))
-    from rephoto.report.csv import summary_rows
-
-    return PatrolResult(patrol_id, info["status"], archive.root, report_path, index_path,
-                        summary_rows(archive, patrol_id), flown)
+    with PatrolSession.open(mission_path, root=root, resume=resume, vehicle_url=vehicle_url, config=config,
+                            deps=deps, on_target=on_target, only=only) as session:
+        for t in session.todo:
+            session.fly_one(t)
+    return session.result(report=report, reports=reports)
 
 
 def running_vehicle(url: str, timeout_s: float = 3.0) -> bool:
@@ -573,7 +714,8 @@ def resolve_patrol(root: str | Path | None, patrol_id: str) -> str:
 
 
 __all__ = [
-    "PatrolBusy", "PatrolConfig", "PatrolDeps", "PatrolResult", "PreflightError", "Vehicle", "archive_root",
+    "PatrolBusy", "PatrolConfig", "PatrolDeps", "PatrolResult", "PatrolSession", "PreflightError", "TargetNotStarted",
+    "Vehicle", "archive_root",
     "drone_key", "drone_lock", "fly_target", "open_vehicle", "reports_root", "resolve_patrol", "run_patrol",
     "running_vehicle", "with_safety",
     "write_report",

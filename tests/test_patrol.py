@@ -356,3 +356,62 @@ def test_mission_speed_limit_caps_both_stages(tmp_path):
     fast = with_safety(PatrolConfig(), load_mission(write_mission(tmp_path, MISSION.replace(
         "safety: {", "safety: {max_speed_m_s: 5, "))))
     assert fast.rephoto.coarse.controller.xyz.output_limit == PatrolConfig().rephoto.coarse.controller.xyz.output_limit
+
+
+def test_a_target_whose_flight_did_not_start_is_handed_back_for_a_retry_and_archived_only_once(tmp_path):
+    from rephoto.patrol import PatrolSession, TargetNotStarted
+
+    class FlakyDrone(FakeDrone):
+        drops = 1
+
+        def telemetry(self):
+            if self.drops and "takeoff" in self.calls:  # the link drops once, before the first target moves
+                self.drops -= 1
+                raise LinkTimeout("no telemetry within 1 s")
+            return super().telemetry()
+
+    drone, flown = FlakyDrone(), []
+    with PatrolSession.open(write_mission(tmp_path), root=tmp_path / "data", config=CFG,
+                            deps=deps_for(tmp_path, drone, [], flown)) as s:
+        first = s.todo[0]
+        with pytest.raises(TargetNotStarted, match="not started"):
+            s.fly_one(first, retry_ok=True)
+        assert flown == [] and s.archived == [] and s.archive.archived_targets(s.patrol_id) == set()
+        assert s.fly_one(first, retry_ok=True).status == "ok"
+        drone.drops = 1  # without retries (the CLI) it is archived as failed and the patrol goes on
+        assert s.fly_one(s.todo[1]).status == "failed"
+        assert [r.status for r in map(s.fly_one, s.todo[2:])] == ["ok"]
+    res = s.result(report=False)
+    assert flown == ["gauge_1", "valve_1"] and res.flown == flown and drone.calls[-1] == "land"
+    assert {r["target_id"]: r["status"] for r in res.rows} == {"gauge_1": "ok", "gauge_2": "failed", "valve_1": "ok"}
+
+
+def test_transit_hands_a_target_back_only_while_nothing_has_moved(tmp_path):
+    from dataclasses import replace
+
+    from rephoto.mission import load_mission
+    from rephoto.patrol import TargetNotStarted, fly_target
+
+    class Drone(FakeDrone):
+        fail_telemetry = True
+
+        def telemetry(self):
+            if self.fail_telemetry:
+                raise LinkTimeout("no telemetry within 1 s")
+            return super().telemetry()
+
+        def goto_ned(self, p, yaw, timeout_s):
+            self.calls.append("goto")
+            raise LinkTimeout("no position reached")  # it moved, then the link failed
+
+    m = load_mission(write_mission(tmp_path))
+    sm = replace(fake_site_map(tmp_path), anchor={"position_ned": [0.0, 0.0, -1.5], "yaw": 0.0})
+    drone, flown = Drone(), []
+    veh = Vehicle(drone, lambda: _texture(0), lambda: _texture(0))
+    args = (veh, sm, object(), m.targets[0], m, CFG, fake_fly(flown), fake_aligner, None)
+    with pytest.raises(TargetNotStarted, match="before the transit"):
+        fly_target(*args)
+    assert drone.calls == [] and flown == []
+    drone.fail_telemetry = False
+    rec = fly_target(*args)  # a transit that moved and failed is archived as failed, never handed back
+    assert drone.calls == ["goto"] and rec.status == "failed" and "transit failed" in rec.message and flown == []
