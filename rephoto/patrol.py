@@ -340,6 +340,38 @@ def _analyse(target_rgb: np.ndarray, current: np.ndarray, aligner: Any, t: Targe
     return out
 
 
+def _open_log(log_path: Path | None, extra: dict[str, Any]) -> Any:
+    """The target's MCAP flight log (None without a path); its path goes into the record."""
+    if log_path is None:
+        return None
+    from rephoto.flightlog import FlightLog
+
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    extra["flight_log"] = str(log_path)
+    return FlightLog(log_path)
+
+
+def _transit_and_rephotograph(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, mission: Mission,
+                              config: PatrolConfig, rephotograph_fn: Callable[..., RephotoResult], aligner: Any,
+                              flog: Any, target_rgb: np.ndarray) -> RephotoResult | str:
+    """The target's flight: its result, or why the transit failed."""
+    try:
+        why = _transit(veh, site_map, t, mission, config)
+    except (LinkError, ConfigError) as e:
+        why = f"transit failed: {e}"
+    if why is not None:
+        if flog is not None:
+            flog.log(f"{t.id}: {why}", level="error", name="patrol")
+        return why
+    if isinstance(veh.drone, GuardedDrone):
+        veh.drone.clamps.clear()  # the safety clamps counted are this target's
+    entry = site_map.targets[t.id]
+    spec = TargetSpec(t.id, target_rgb, entry.pose, t.theta_px, entry.K)
+    live = {"live": veh.live} if veh.live is not None else {}
+    return rephotograph_fn(veh.drone, veh.camera_source, localizer, site_map.calibration, spec, site_map.K,
+                           config.rephoto, flog, capture=veh.capture, aligner=aligner, **live)
+
+
 def fly_target(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, mission: Mission, config: PatrolConfig,
                rephotograph_fn: Callable[..., RephotoResult], aligner: Any, log_path: Path | None) -> TargetRecord:
     """Transit, rephotograph, analyse one target; never raises for a flight failure (a failed record).
@@ -350,29 +382,16 @@ def fly_target(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, missi
     extra: dict[str, Any] = {"theta_px": t.theta_px or config.rephoto.interleaved.theta_px,
                              "map_version": site_map.version.name, "photo": str(entry.photo), "notes": t.notes}
     t0 = time.monotonic()
-    try:
-        why = _transit(veh, site_map, t, mission, config)
-    except (LinkError, ConfigError) as e:
-        why = f"transit failed: {e}"
-    if why is not None:
-        return TargetRecord(**base, status="failed", message=why, poses={"target": entry.pose}, extra=extra)
-    if isinstance(veh.drone, GuardedDrone):
-        veh.drone.clamps.clear()  # the safety clamps counted are this target's
-    spec = TargetSpec(t.id, target_rgb, entry.pose, t.theta_px, entry.K)
-    flog = None
-    if log_path is not None:
-        from rephoto.flightlog import FlightLog
-
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        flog = FlightLog(log_path)
-        extra["flight_log"] = str(log_path)
-    try:
-        live = {"live": veh.live} if veh.live is not None else {}
-        res = rephotograph_fn(veh.drone, veh.camera_source, localizer, site_map.calibration, spec, site_map.K,
-                              config.rephoto, flog, capture=veh.capture, aligner=aligner, **live)
+    flog = _open_log(log_path, extra)
+    try:  # the log records the whole target: transit, Stage 1, Stage 2, with the vehicle's telemetry beside
+        with flog.recording(veh.drone, hz=5.0) if flog is not None else contextlib.nullcontext():
+            res = _transit_and_rephotograph(veh, site_map, localizer, t, mission, config, rephotograph_fn,
+                                            aligner, flog, target_rgb)
     finally:
         if flog is not None:
             flog.close()
+    if isinstance(res, str):
+        return TargetRecord(**base, status="failed", message=res, poses={"target": entry.pose}, extra=extra)
     current = res.final_image
     if current is None:  # a failed flight: what the drone sees where it gave up
         with contextlib.suppress(LinkError, CameraError):
