@@ -7,11 +7,12 @@ Errors name the file, the line and the field. Paths in a mission are relative to
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from rephoto.errors import ConfigError, InputFileError
 
@@ -20,22 +21,28 @@ _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
 class MissionError(ConfigError):
-    """A mission file that does not validate. The message names file, line and field."""
+    """A mission file that does not validate: one ``file:line: field: message`` per problem, in ``errors``
+    (sorted by line) and joined by newlines in the message."""
+
+    def __init__(self, errors: str | Sequence[str]) -> None:
+        self.errors = (errors,) if isinstance(errors, str) else tuple(errors)
+        super().__init__("\n".join(self.errors))
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    # strict: a number is a number, never a quoted string or a boolean (as the JSON Schema says)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 class SimSite(_Strict):
-    kind: Literal["sim"] = "sim"
+    kind: Literal["sim"]
     name: str = Field(description="simulator site: indoor, yard or campus")
 
 
 class RealSite(_Strict):
     kind: Literal["real"]
     name: str
-    map_dir: Path = Field(description="folder of the site's map (rephoto map build)")
+    map_dir: Path = Field(strict=False, description="folder of the site's map (rephoto map build)")
 
 
 class Link(_Strict):
@@ -59,9 +66,16 @@ class SimPose(_Strict):
 
 
 class Target(_Strict):
-    id: str = Field(description="unique id: letters, digits, _ . -")
+    # exactly one source, in the JSON Schema too (a null counts as not given, as in the validator)
+    model_config = ConfigDict(json_schema_extra={"oneOf": [
+        {"required": ["photo"], "properties": {"photo": {"type": "string"}}},
+        {"required": ["viewpoint"], "properties": {"viewpoint": {"type": "string"}}},
+        {"required": ["sim_pose"], "properties": {"sim_pose": {"type": "object"}}},
+    ]})
+
+    id: str = Field(description="unique id: letters, digits, _ . -", json_schema_extra={"pattern": _ID.pattern})
     name: str = ""
-    photo: Path | None = Field(None, description="the earlier target photo to re-capture")
+    photo: Path | None = Field(None, strict=False, description="the earlier target photo to re-capture")
     viewpoint: str | None = Field(None, description="simulator only: a named viewpoint of the site")
     sim_pose: SimPose | None = Field(None, description="simulator only: take the target photo from this pose")
     theta_px: float | None = Field(None, gt=0, le=100, description="E_kpa threshold (default by site kind)")
@@ -94,7 +108,8 @@ class Target(_Strict):
 class SimConditions(_Strict):
     target_lighting: str = Field("noon", description="lighting when the target photos were taken")
     lighting: str = Field("overcast", description="lighting during this patrol")
-    changes: tuple[str, ...] = Field((), description="scene changes, e.g. remove:crate_1, damage:wall_east:crack")
+    changes: tuple[str, ...] = Field((), strict=False,
+                                     description="scene changes, e.g. remove:crate_1, damage:wall_east:crack")
     wind: str | None = Field(None, description="SPEED[@FROM_DEG][~GUST], e.g. '2@270~0.5' = 2 m/s from the west, "
                                                "0.5 m/s gusts")
     conditions: str | None = Field(None, description="flight conditions preset: calm | gnss | windy | paper "
@@ -104,8 +119,8 @@ class SimConditions(_Strict):
 
 
 class Geofence(_Strict):
-    min_ned: tuple[float, float, float]
-    max_ned: tuple[float, float, float]
+    min_ned: tuple[float, float, float] = Field(strict=False)
+    max_ned: tuple[float, float, float] = Field(strict=False)
 
     @model_validator(mode="after")
     def _ordered(self) -> Geofence:
@@ -129,25 +144,48 @@ class Mission(_Strict):
     site: Annotated[SimSite | RealSite, Field(discriminator="kind")]
     link: Link = Link()
     map_policy: MapPolicy = MapPolicy()
-    targets: tuple[Target, ...] = Field(min_length=1)
+    # at least one (checked below: a min_length would also fire, wrongly, when a target is invalid)
+    targets: tuple[Target, ...] = Field(strict=False, json_schema_extra={"minItems": 1})
     sim: SimConditions | None = None
-    safety: Safety = Safety()
+    safety: Safety = Field(Safety(), validate_default=True)
 
-    @model_validator(mode="after")
-    def _consistent(self) -> Mission:
-        ids = [t.id for t in self.targets]
+    # Cross-field checks are field validators, so that errors name the field; ``info.data`` holds the
+    # fields declared above (``site`` only when it validated).
+
+    @field_validator("schema_version", mode="before")
+    @classmethod
+    def _not_a_bool(cls, v: object) -> object:
+        if isinstance(v, bool):  # YAML 'true' would otherwise pass as 1
+            raise ValueError(f"Input should be 1, got {v!r}")
+        return v
+
+    @field_validator("targets")
+    @classmethod
+    def _targets_consistent(cls, targets: tuple[Target, ...], info: ValidationInfo) -> tuple[Target, ...]:
+        if not targets:
+            raise ValueError("give at least one target")
+        ids = [t.id for t in targets]
         dup = sorted({i for i in ids if ids.count(i) > 1})
         if dup:
             raise ValueError(f"duplicate target ids: {', '.join(dup)}")
-        if self.site.kind == "real":
-            bad = [t.id for t in self.targets if t.photo is None]
-            if bad:
-                raise ValueError(f"targets of a real site need a photo: {', '.join(bad)}")
-            if self.sim is not None:
-                raise ValueError("a real site takes no 'sim' section")
-            if self.safety.geofence is None:
-                raise ValueError("a real site needs safety.geofence (min_ned, max_ned): nothing flies without one")
-        return self
+        bad = [t.id for t in targets if t.photo is None]
+        if isinstance(info.data.get("site"), RealSite) and bad:
+            raise ValueError(f"targets of a real site need a photo: {', '.join(bad)}")
+        return targets
+
+    @field_validator("sim")
+    @classmethod
+    def _sim_only_on_sim_sites(cls, sim: SimConditions | None, info: ValidationInfo) -> SimConditions | None:
+        if sim is not None and isinstance(info.data.get("site"), RealSite):
+            raise ValueError("a real site takes no 'sim' section")
+        return sim
+
+    @field_validator("safety")
+    @classmethod
+    def _real_sites_fenced(cls, safety: Safety, info: ValidationInfo) -> Safety:
+        if safety.geofence is None and isinstance(info.data.get("site"), RealSite):
+            raise ValueError("a real site needs safety.geofence (min_ned, max_ned): nothing flies without one")
+        return safety
 
     def target(self, target_id: str) -> Target:
         for t in self.targets:
@@ -165,71 +203,235 @@ def mission_json_schema() -> dict[str, Any]:
 
 # ---- loading --------------------------------------------------------------------------------
 
+MAX_DEPTH = 64  # nesting levels; a mission needs about six
+MAX_NODES = 100_000  # YAML nodes once aliases are expanded (an alias bomb stops here)
+MAX_NUMBER_CHARS = 100  # a longer number is a typo, and Python will not even read one over 4300 digits
+_UNION_TAGS = {"sim", "real"}  # pydantic puts the site kind into an error's location
+
 
 def _line_of(node: yaml.Node | None, loc: tuple[Any, ...]) -> int | None:
     """1-based line of the YAML node at pydantic location ``loc`` (the deepest node that exists)."""
     line = node.start_mark.line + 1 if node is not None else None
-    for key in loc:
+    for i, key in enumerate(loc):
         if isinstance(node, yaml.MappingNode):
-            nxt = next((v for k, v in node.value if k.value == key), None)
-            if nxt is None:
-                key_node = next((k for k, _ in node.value if k.value == key), None)
-                return key_node.start_mark.line + 1 if key_node is not None else line
-            node = nxt
+            pair = next(((k, v) for k, v in node.value if k.value == str(key)), None)
+            if pair is None:
+                if i + 1 < len(loc):
+                    continue  # a union tag such as 'sim', not a YAML key
+                return line
+            node = pair[1] if i + 1 < len(loc) else pair[0]  # a key's own line for its last step
         elif isinstance(node, yaml.SequenceNode) and isinstance(key, int) and key < len(node.value):
             node = node.value[key]
         else:
-            continue  # pydantic adds union tags such as 'sim' to loc; they are not YAML keys
+            continue
         line = node.start_mark.line + 1
     return line
 
 
-def _format_error(path: Path, root: yaml.Node | None, err: dict[str, Any]) -> str:
+def _field_of(loc: tuple[Any, ...]) -> tuple[Any, ...]:
+    """``loc`` without the site-kind tag pydantic inserts after 'site'."""
+    if len(loc) > 1 and loc[0] == "site" and loc[1] in _UNION_TAGS:
+        return (loc[0], *loc[2:])
+    return loc
+
+
+def _format_error(path: Path, root: yaml.Node | None, err: dict[str, Any]) -> tuple[int, str]:
     loc = tuple(err["loc"])
-    shown = [p for p in loc if not (isinstance(p, str) and p in {"sim", "real"} and loc[0] == "site")]
-    field = ".".join(str(p) for p in shown) or "(top level)"
-    line = _line_of(root, loc)
-    msg = err["msg"].removeprefix("Value error, ")
+    field = ".".join(str(p) for p in _field_of(loc)) or "(top level)"
+    tag_error = err["type"] in ("union_tag_not_found", "union_tag_invalid")
+    line = _line_of(root, (*loc, "kind") if tag_error else loc)
+    msg = err["msg"].removeprefix("Value error, ").replace("a valid tuple", "a list")
     if err["type"] == "extra_forbidden":
         msg = "unknown key"
+    elif err["type"] == "path_type":
+        msg = "Input should be a valid path (a string)"
+    elif tag_error:
+        field += ".kind"
+        msg = "missing: give kind: sim or kind: real" if err["type"] == "union_tag_not_found" else msg
+    return _located(path, line, field, msg)
+
+
+def _located(path: Path, line: int | None, field: str, msg: str) -> tuple[int, str]:
+    """(line, 'file:line: field: message'); line 0 and 'file: ...' where there is no line."""
     where = f"{path}:{line}" if line else str(path)
-    return f"{where}: {field}: {msg}"
+    return (line or 0, f"{where}: {field}: {msg}" if field else f"{where}: {msg}")
+
+
+def _depth_error(text: str, path: Path) -> tuple[int, str] | None:
+    """Nesting deeper than MAX_DEPTH, found by the (iterative) scanner before the recursive composer."""
+    depth = 0
+    for tok in yaml.scan(text, Loader=yaml.SafeLoader):
+        if isinstance(tok, _OPENERS):
+            depth += 1
+            if depth > MAX_DEPTH:
+                msg = f"malformed YAML: nested deeper than {MAX_DEPTH} levels"
+                return _located(path, tok.start_mark.line + 1, "", msg)
+        elif isinstance(tok, _CLOSERS):
+            depth -= 1
+    return None
+
+
+_OPENERS = (yaml.BlockMappingStartToken, yaml.BlockSequenceStartToken, yaml.FlowMappingStartToken,
+            yaml.FlowSequenceStartToken)
+_CLOSERS = (yaml.BlockEndToken, yaml.FlowMappingEndToken, yaml.FlowSequenceEndToken)
+
+
+def _yaml_error(text: str, path: Path, e: yaml.YAMLError) -> tuple[int, str]:
+    mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
+    if mark is not None:
+        line = mark.line + 1
+    elif isinstance(e, yaml.reader.ReaderError):  # a control character: only its position is known
+        line = text.count("\n", 0, e.position) + 1
+    else:
+        line = None
+    problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+    return _located(path, line, "", f"malformed YAML: {problem}")
+
+
+def _walk(root: yaml.Node) -> Iterator[tuple[yaml.Node, tuple[Any, ...]]]:
+    """Every node with its location, aliases expanded, depth first; stops after MAX_NODES + 1."""
+    stack: list[tuple[yaml.Node, tuple[Any, ...]]] = [(root, ())]
+    seen = 0
+    while stack and seen <= MAX_NODES:
+        node, loc = stack.pop()
+        seen += 1
+        yield node, loc
+        if isinstance(node, yaml.MappingNode):
+            stack += [(v, (*loc, k.value if isinstance(k, yaml.ScalarNode) else "?")) for k, v in node.value]
+        elif isinstance(node, yaml.SequenceNode):
+            stack += [(v, (*loc, i)) for i, v in enumerate(node.value)]
+
+
+def _node_errors(root: yaml.Node, path: Path) -> tuple[list[tuple[int, str]], bool]:
+    """Problems the YAML loader lets through: duplicate keys (the last would silently win), numbers too
+    long to read, alias bombs. Returns (errors, fatal): fatal ones stop before the document is built."""
+    errors: set[tuple[int, str]] = set()
+    fatal = False
+    count = 0
+    for node, loc in _walk(root):
+        count += 1
+        field = ".".join(str(p) for p in loc[:MAX_DEPTH]) or "(top level)"
+        if len(loc) > MAX_DEPTH:  # only an alias can nest this deep: the scanner saw to the rest
+            errors.add(_located(path, node.start_mark.line + 1, field, f"nested deeper than {MAX_DEPTH} levels "
+                                "through aliases (a recursive alias?)"))
+            return sorted(errors), True
+        if isinstance(node, yaml.MappingNode):
+            errors.update(_key_errors(node, loc, path))
+        elif isinstance(node, yaml.ScalarNode) and len(node.value) > MAX_NUMBER_CHARS and node.tag in _NUMBER_TAGS:
+            errors.add(_located(path, node.start_mark.line + 1, field,
+                                f"number too long ({len(node.value)} characters)"))
+            fatal = True
+    if count > MAX_NODES:
+        errors.add(_located(path, root.start_mark.line + 1, "(top level)",
+                            f"more than {MAX_NODES} values once aliases are expanded (an alias bomb?)"))
+        fatal = True
+    return sorted(errors), fatal
+
+
+def _key_errors(node: yaml.MappingNode, loc: tuple[Any, ...], path: Path) -> Iterator[tuple[int, str]]:
+    """Keys of one mapping that are no strings (``1:``, ``null:``) or come twice."""
+    first: dict[str, int] = {}
+    for k, _ in node.value:
+        if not isinstance(k, yaml.ScalarNode):
+            continue  # a collection as key: the constructor refuses it ("unhashable key")
+        line, key = k.start_mark.line + 1, ".".join(str(p) for p in (*loc, k.value))
+        if k.tag not in (_STR_TAG, _MERGE_TAG):
+            yield _located(path, line, key, f"a key must be a string, not {k.value!r} (quote it)")
+        if k.value in first and k.tag != _MERGE_TAG:
+            yield _located(path, line, key, f"duplicate key (first at line {first[k.value]})")
+        first.setdefault(k.value, line)
+
+
+_NUMBER_TAGS = {"tag:yaml.org,2002:int", "tag:yaml.org,2002:float"}
+_STR_TAG, _MERGE_TAG = "tag:yaml.org,2002:str", "tag:yaml.org,2002:merge"
+
+
+def _read_yaml(text: str, path: Path) -> tuple[yaml.Node | None, Any, list[tuple[int, str]]]:
+    """(root node, data, problems): MissionError at once for YAML that cannot be read at all."""
+    loader = None
+    try:
+        loader = yaml.SafeLoader(text)  # checks the characters already
+        depth = _depth_error(text, path)
+        if depth:
+            raise MissionError(depth[1])
+        root = loader.get_single_node()
+        errors, fatal = _node_errors(root, path) if root is not None else ([], False)
+        if fatal:
+            raise MissionError([e for _, e in errors])
+        return root, (loader.construct_document(root) if root is not None else None), errors
+    except yaml.YAMLError as e:
+        raise MissionError(_yaml_error(text, path, e)[1]) from None
+    except (ValueError, RecursionError) as e:  # what the constructor may still raise on odd input
+        raise MissionError(f"{path}: malformed YAML: {e}") from None
+    finally:
+        if loader is not None:
+            loader.dispose()
+
+
+def _parse(text: str, path: Path) -> tuple[Mission, yaml.Node]:
+    """The mission and its YAML tree; a MissionError that lists every problem, sorted by line."""
+    root, data, errors = _read_yaml(text, path)
+    if root is None:
+        raise MissionError(f"{path}: the file is empty: a mission is a YAML mapping with schema_version, name, "
+                           "site and targets")
+    if not isinstance(data, dict):
+        errors.append(_located(path, root.start_mark.line + 1, "(top level)",
+                               "a mission is a YAML mapping with schema_version, name, site and targets"))
+        raise MissionError([e for _, e in sorted(errors)])
+    try:
+        mission = Mission.model_validate(data)
+    except ValidationError as e:  # (a key that is no string was reported above, at its line)
+        errors += [_format_error(path, root, err) for err in e.errors() if err["type"] != "invalid_key"]
+    if errors:
+        raise MissionError([e for _, e in sorted(errors)])
+    return mission, root
 
 
 def parse_mission(text: str, path: Path) -> Mission:
+    """The validated mission in ``text`` (read from ``path``); MissionError listing every problem."""
+    return _parse(text, path)[0]
+
+
+def _read_text(path: Path) -> str:
     try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f"{path}:{mark.line + 1}" if mark else str(path)
-        raise MissionError(f"{where}: malformed YAML: {getattr(e, 'problem', None) or e}") from None
-    if not isinstance(data, dict):
-        raise MissionError(f"{path}: a mission is a YAML mapping with schema_version, name, site and targets")
+        raw = path.read_bytes()
+    except OSError as e:
+        raise InputFileError(f"{path}: cannot read the mission: {e.strerror or e}") from None
     try:
-        return Mission.model_validate(data)
-    except ValidationError as e:
-        errors = e.errors()
-        first = _format_error(path, root, errors[0])
-        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-        raise MissionError(first + more) from None
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise MissionError(f"{path}:{line}: not UTF-8 text (byte 0x{raw[e.start]:02x})") from None
 
 
 def load_mission(path: str | Path, *, check_files: bool = True) -> Mission:
     """Read and validate a mission; with ``check_files`` also check names and files it refers to.
 
-    Relative paths (target photos, map folder) are resolved against the mission file's folder.
+    Relative paths (target photos, map folder) are resolved against the mission file's folder. The
+    MissionError lists every problem of the file (``.errors``), sorted by line.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputFileError(f"cannot read mission {path}: {e}") from None
-    mission = parse_mission(text, path)
+    mission, root = _parse(_read_text(path), path)
     mission = _resolve_paths(mission, path.parent)
     if check_files:
-        check_references(mission, path)
+        try:
+            check_references(mission, path)
+        except MissionError as e:
+            raise MissionError(_with_lines(e.errors, path, root)) from None
     return mission
+
+
+def _with_lines(errors: Sequence[str], path: Path, root: yaml.Node) -> list[str]:
+    """'file: field: message' errors of the reference checks, given the line of their field."""
+    out = []
+    for err in errors:
+        field, sep, msg = err.removeprefix(f"{path}: ").partition(": ")
+        if not (err.startswith(f"{path}: ") and sep and re.fullmatch(r"[\w.]+", field)):
+            out.append((0, err))
+            continue
+        loc = tuple(int(p) if p.isdigit() else p for p in field.split("."))
+        out.append(_located(path, _line_of(root, loc), field, msg))
+    return [e for _, e in sorted(out)]
 
 
 def _resolve_paths(m: Mission, base: Path) -> Mission:
@@ -248,7 +450,11 @@ def check_references(m: Mission, path: Path) -> None:
     (simulator names, or a real site's map folder and geofence)."""
     from rephoto.world import world_for
 
-    for i, t in enumerate(m.targets):
-        if t.photo is not None and not t.photo.is_file():
-            raise MissionError(f"{path}: targets.{i}.photo: target photo not found: {t.photo}")
-    world_for(m).check(path)
+    errors = [f"{path}: targets.{i}.photo: target photo not found: {t.photo}"
+              for i, t in enumerate(m.targets) if t.photo is not None and not t.photo.is_file()]
+    try:
+        world_for(m).check(path)  # the first problem only
+    except MissionError as e:
+        errors += e.errors
+    if errors:
+        raise MissionError(errors)

@@ -107,3 +107,36 @@ def test_conditions_preset_is_checked_before_flight(tmp_path):
     assert ok.sim.conditions == "paper"
     with pytest.raises(MissionError, match=r"sim.conditions: unknown conditions preset 'stormy' \(known: calm"):
         load_mission(write(tmp_path, GOOD.replace("lighting: dusk", "lighting: dusk\n  conditions: stormy")))
+
+
+@pytest.mark.parametrize(
+    ("edit", "expect"),
+    [
+        (lambda s: s.replace("max_speed_m_s: 1.5", "max_speed_m_s: '1.5'"), r"m.yaml:14: safety.max_speed_m_s: "),
+        (lambda s: s.replace("max_speed_m_s: 1.5", "max_speed_m_s: true"), r"m.yaml:14: safety.max_speed_m_s: "),
+        (lambda s: s.replace("schema_version: 1", "schema_version: true"), r"m.yaml:1: schema_version: "),
+        (lambda s: s.replace("{kind: sim, name: indoor}", "{name: indoor}"), r"m.yaml:3: site.kind: missing"),
+        (lambda s: s.replace("  - id: t2\n", "  - id: t2\n    id: t3\n"), r"m.yaml:9: targets.1.id: duplicate key"),
+    ],
+    ids=["quoted-number", "bool-number", "bool-version", "no-site-kind", "duplicate-key"],
+)
+def test_what_the_json_schema_refuses_the_validator_refuses_too(tmp_path, edit, expect):
+    import jsonschema
+    import yaml
+
+    text = edit(GOOD)
+    schema = json.loads((REPO / "missions" / "mission.schema.json").read_text())
+    data = yaml.safe_load(text)
+    if "duplicate key" not in expect:  # a duplicate key is gone once loaded: no schema can see it
+        assert not jsonschema.Draft202012Validator(schema).is_valid(data)
+    with pytest.raises(MissionError, match=expect):
+        load_mission(write(tmp_path, text), check_files=False)
+
+
+def test_every_schema_error_is_listed_in_line_order(tmp_path):
+    text = GOOD.replace("theta_px: 3", "theta_px: -3").replace("schema_version: 1", "schema_version: 7")
+    text = text.replace("max_speed_m_s: 1.5", "max_sped: 1.5")
+    with pytest.raises(MissionError) as e:
+        load_mission(write(tmp_path, text), check_files=False)
+    assert [err.split(": ")[1] for err in e.value.errors] == ["schema_version", "targets.0.theta_px", "safety.max_sped"]
+    assert [int(err.split(":")[1]) for err in e.value.errors] == [1, 7, 14]

@@ -330,13 +330,16 @@ def test_resume_after_a_kill_flies_only_the_missing_targets(tmp_path):
     assert len(ar.index()) == 3 and "resumed_utc" in ar.patrol_info(pid)
 
 
-def test_cli_patrol_and_fly_refuse_a_bad_mission_in_one_line(tmp_path, capsys):
+def test_cli_patrol_and_fly_refuse_a_bad_mission_with_one_line_per_error(tmp_path, capsys):
     from rephoto.cli import main
 
     bad = write_mission(tmp_path, MISSION.replace("targets:", "targetz:"))
     assert main(["patrol", "--mission", str(bad), "--data", str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "targets: Field required" in err and "Traceback" not in err
+    lines = err.splitlines()
+    assert lines[0].startswith("rephoto: error: ") and "Traceback" not in err
+    assert any("targets: Field required" in ln for ln in lines) and any("targetz: unknown key" in ln for ln in lines)
+    assert all(f"{bad}:" in ln for ln in lines)  # each error names the file and its line
     good = write_mission(tmp_path)
     assert main(["fly", "--mission", str(good), "--target", "nope", "--data", str(tmp_path / "d")]) == 2
     assert "has no target 'nope'" in capsys.readouterr().err

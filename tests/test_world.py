@@ -91,7 +91,7 @@ def test_sim_world_plans_every_target_and_keys_maps_by_what_they_show():
 def test_real_mission_needs_a_geofence_and_a_whole_map(tmp_path):
     no_fence = REAL.replace("  geofence: {min_ned: [-5, -5, -4], max_ned: [5, 5, 0.5]}\n", "  max_speed_m_s: 1\n")
     path = _real(tmp_path, no_fence)
-    with pytest.raises(MissionError, match=r"real\.yaml:1: \(top level\): a real site needs safety\.geofence"):
+    with pytest.raises(MissionError, match=r"real\.yaml:\d+: safety: a real site needs safety\.geofence"):
         load_mission(path, check_files=False)
     path = _real(tmp_path)
     with pytest.raises(MissionError, match=r"site\.map_dir: map folder not found"):

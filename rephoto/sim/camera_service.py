@@ -60,7 +60,7 @@ RenderFn = Callable[[Pose, Intrinsics, int], np.ndarray]
 
 BOUNDARY = "rephotoframe"
 ZOOM_RANGE = (1.0, 4.0)
-_STILL_RE = re.compile(r"^/stills/(\d+)\.jpg$")
+_STILL_RE = re.compile(r"^/stills/(\d{1,9})\.jpg$")  # bounded: int() of 5000 digits raises
 _SNAPSHOT_WAIT_S = 10.0  # a snapshot may have to wait for a fresh render
 _STILL_EXPOSURE_ROUNDS = 4  # renders allowed to settle a still's exposure
 _CLOCK_POLL_S = 0.002  # how often held frames check the vehicle clock
@@ -391,7 +391,7 @@ class CameraService:
         if self._render_thread is not None:
             return
         try:
-            self._server = ThreadingHTTPServer((self.config.host, self.config.port), _make_handler(self))
+            self._server = _Server((self.config.host, self.config.port), _make_handler(self))
         except OSError as e:
             raise CameraError(f"camera service: cannot listen on {self.config.host}:{self.config.port}: {e}") from e
         self._server.daemon_threads = True
@@ -748,10 +748,23 @@ def _capture_header(frame: VideoFrame) -> dict[str, str]:
     return {"X-Capture-Time": f"{t:.6f}"} if math.isfinite(t) else {}
 
 
+class _Server(ThreadingHTTPServer):
+    # the listen backlog: socketserver's 5 makes a burst of connections (a browser, a slow client or a
+    # scan) wait seconds in SYN retries before a frame request even gets accepted
+    request_queue_size = 128
+
+    def handle_error(self, request: object, client_address: object) -> None:
+        # a request the handler did not expect: logged (socketserver would print to stderr), never fatal
+        logger.warning("camera service: request from %s failed", client_address, exc_info=True)
+
+
 def _make_handler(service: CameraService) -> type[BaseHTTPRequestHandler]:
     class Handler(BaseHTTPRequestHandler):
         server_version = "rephoto-simcam/1.0"
         timeout = 10.0  # socket timeout for reading the request and for each write
+        # a request line without a version is answered as HTTP/1.0, with a status line: never a bare
+        # HTTP/0.9 body (what http.server does by default)
+        default_request_version = "HTTP/1.0"
 
         def log_message(self, format: str, *args: object) -> None:
             logger.debug("http %s: " + format, self.address_string(), *args)
@@ -780,8 +793,9 @@ def _make_handler(service: CameraService) -> type[BaseHTTPRequestHandler]:
                         self._send(data, "image/jpeg")
                 else:
                     self._error(HTTPStatus.NOT_FOUND, f"unknown path {path}")
-            except (BrokenPipeError, ConnectionResetError, TimeoutError):
+            except OSError:  # the client went away or stalled (broken pipe, reset, timeout)
                 logger.debug("http client %s went away", self.address_string())
+                self.close_connection = True
 
         def _send(self, body: bytes, ctype: str, extra: dict[str, str] | None = None) -> None:
             self.send_response(HTTPStatus.OK)
