@@ -21,6 +21,7 @@ import collections
 import contextlib
 import logging
 import math
+import random
 import threading
 import time
 from collections.abc import Callable
@@ -64,10 +65,12 @@ class ClientConfig:
     setpoint_resend_s: float = 0.2  # position setpoints are re-sent this often (vehicle time; PX4 needs > 2 Hz)
     max_time_scale: float = 200.0  # cap on the measured vehicle-time / wall-time ratio
     statustext_keep: int = 1000
+    capture_recheck_s: float = 1.5  # no CAMERA_IMAGE_CAPTURED this long (wall s) after a capture: ask for it again
 
     def __post_init__(self) -> None:
         for name in ("heartbeat_hz", "command_timeout_s", "telemetry_hz", "status_hz", "position_tolerance_m",
-                     "yaw_tolerance_rad", "settle_speed_mps", "setpoint_resend_s", "max_time_scale"):
+                     "yaw_tolerance_rad", "settle_speed_mps", "setpoint_resend_s", "max_time_scale",
+                     "capture_recheck_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"ClientConfig.{name}: must be a positive number, got {v!r}")
@@ -158,7 +161,9 @@ class Drone:
         self._time_scale = 1.0
         self._scale_known = False
         self._gimbal_limits = (math.radians(-90.0), math.radians(30.0))
-        self._capture_seq = 0
+        # IMAGE_START_CAPTURE's sequence number (the camera drops a resent one): a random start, so that a
+        # new client's first capture is not taken for a resend of the last client's
+        self._capture_seq = random.randrange(1, 1 << 20)
         self._listeners: list[Callable[[str, Any], None]] = []
         self._listener_failed: set[int] = set()
         self._rx = threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True)
@@ -796,6 +801,20 @@ class Drone:
         self.command_long(self._d.MAV_CMD_SET_CAMERA_ZOOM, (self._d.ZOOM_TYPE_RANGE, percent),
                           target_component=self._camera_target())
 
+    def _await_captured(self, fresh: Callable[[], Any], deadline: float, timeout_s: float) -> Any:
+        """The CAMERA_IMAGE_CAPTURED ``fresh`` picks; every ``capture_recheck_s`` without it, the latest one is
+        asked for again (MAV_CMD_REQUEST_MESSAGE, image -1), as on a lossy link it may have been dropped."""
+        d = self._d
+        while True:
+            wait = min(self.config.capture_recheck_s, deadline - time.monotonic())
+            with self._cond:
+                if self._cond.wait_for(lambda: fresh() is not None, max(0.0, wait)):
+                    return fresh()
+            if time.monotonic() >= deadline:
+                raise LinkTimeout(f"no CAMERA_IMAGE_CAPTURED from {self.url} within {timeout_s:g} s")
+            self._send("command_long_send", self.target_system, self._camera_target(), d.MAV_CMD_REQUEST_MESSAGE,
+                       0, float(d.MAVLINK_MSG_ID_CAMERA_IMAGE_CAPTURED), -1.0, 0, 0, 0, 0, 0)
+
     def capture_still(self, timeout_s: float = 10.0) -> str:
         """MAV_CMD_IMAGE_START_CAPTURE (one image); waits for CAMERA_IMAGE_CAPTURED, returns file_url."""
         deadline = time.monotonic() + timeout_s
@@ -810,10 +829,7 @@ class Drone:
         self._capture_seq += 1
         self.command_long(self._d.MAV_CMD_IMAGE_START_CAPTURE, (0, 0, 1, self._capture_seq),
                           min(timeout_s, 5.0), self._camera_target())
-        with self._cond:
-            if not self._cond.wait_for(lambda: fresh() is not None, max(0.0, deadline - time.monotonic())):
-                raise LinkTimeout(f"no CAMERA_IMAGE_CAPTURED from {self.url} within {timeout_s:g} s")
-            msg = fresh()
+        msg = self._await_captured(fresh, deadline, timeout_s)
         if msg.capture_result != 1:
             raise CameraError(f"capture failed on the vehicle (image {msg.image_index}); see its STATUSTEXT")
         url = link.text_field(msg.file_url)

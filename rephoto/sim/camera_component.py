@@ -41,6 +41,10 @@ class Camera(Protocol):
     def set_zoom(self, factor: float) -> None: ...
 
 
+_KEEP_SENT = 64  # CAMERA_IMAGE_CAPTURED messages kept for a ground station that asks for one again
+_RESENT_WITHIN_S = 10.0  # a capture command with the last one's sequence number within this is a resend
+
+
 @dataclass
 class _Capture:
     future: Future[tuple[int, str]]
@@ -75,6 +79,10 @@ class CameraComponent:
         self._captures: list[_Capture] = []
         self._pending_shots: list[float] = []
         self._image_count = 0
+        # IMAGE_START_CAPTURE's sequence number and when it came: the same one again soon after is a resent
+        # command (its ACK was lost), and takes no second shot
+        self._last_sequence = (0.0, -math.inf)
+        self._sent: dict[int, tuple] = {}  # CAMERA_IMAGE_CAPTURED by image index, to send again on request
         self._zoom = 1.0
         self._zoom_rate = 0.0
         self._next_heartbeat_s = 0.0
@@ -141,8 +149,25 @@ class CameraComponent:
         if count == 0 or count > limit or interval < 0:
             self._ap.statustext(SEVERITY_WARNING, f"Capture: count 1..{limit} only")
             return d.MAV_RESULT_DENIED
+        sequence = float(p[3]) if math.isfinite(p[3]) else 0.0
         t = self._ap.vehicle.time_s
+        last, at = self._last_sequence
+        if sequence > 0 and sequence == last and t - at < _RESENT_WITHIN_S:
+            return d.MAV_RESULT_ACCEPTED
+        self._last_sequence = (sequence, t)
         self._pending_shots = [t + i * interval for i in range(count)]
+        return d.MAV_RESULT_ACCEPTED
+
+    def resend_captured(self, index: int) -> int:
+        """MAV_CMD_REQUEST_MESSAGE for CAMERA_IMAGE_CAPTURED: image ``index`` again (-1: the latest), as the
+        camera protocol lets a ground station recover one it missed."""
+        d = self._d
+        if self.camera is None:
+            return d.MAV_RESULT_UNSUPPORTED
+        key = max(self._sent, default=None) if index < 0 else index
+        if key not in self._sent:
+            return d.MAV_RESULT_DENIED
+        self.mav.camera_image_captured_send(*self._sent[key])
         return d.MAV_RESULT_ACCEPTED
 
     def _cmd_image_stop(self, p: list[float]) -> int:
@@ -210,11 +235,13 @@ class CameraComponent:
             s = cap.state
             lat, lon = self._ap._latlon(s.est_position_ned)
             q = _wxyz(geometry.rot_z(s.est_yaw) @ geometry.rot_y(s.gimbal_pitch))
-            self.mav.camera_image_captured_send(
-                cap.time_boot_ms, int(time.time() * 1e6), 0, lat, lon,
-                int((self._ap.config.home_alt_m - s.est_position_ned[2]) * 1000), int(-s.est_position_ned[2] * 1000),
-                q, index, ok, url.encode()[:205],
-            )
+            fields = (cap.time_boot_ms, int(time.time() * 1e6), 0, lat, lon,
+                      int((self._ap.config.home_alt_m - s.est_position_ned[2]) * 1000),
+                      int(-s.est_position_ned[2] * 1000), q, index, ok, url.encode()[:205])
+            self.mav.camera_image_captured_send(*fields)
+            if index >= 0:
+                self._sent[index] = fields
+                self._sent.pop(index - _KEEP_SENT, None)
         self._captures = keep
 
     # ---- messages -----------------------------------------------------------------------------

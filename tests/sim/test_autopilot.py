@@ -231,6 +231,37 @@ def test_camera_information_capture_zoom_and_gimbal():
             drone.capture_still()
 
 
+def test_a_lost_image_captured_is_asked_for_again_and_a_resent_capture_takes_no_second_shot():
+    cam = FakeCamera()
+    with autopilot(camera=cam) as (ap, url), Drone.connect(url, timeout_s=5) as drone:
+        comp = ap.camera_component
+        send, dropped = comp.mav.camera_image_captured_send, []
+
+        def lossy(*fields):  # the link drops the first CAMERA_IMAGE_CAPTURED
+            if not dropped:
+                dropped.append(fields[8])
+                return None
+            return send(*fields)
+
+        comp.mav.camera_image_captured_send = lossy
+        asked = []
+        drone.add_listener(lambda way, m: asked.append(m) if way == "tx" and m.get_type() == "COMMAND_LONG"
+                           and m.command == drone._d.MAV_CMD_REQUEST_MESSAGE and m.param1 == 263 else None)
+        assert drone.capture_still(timeout_s=8) == "http://127.0.0.1:9/stills/0.jpg"
+        assert dropped == [0] and asked and asked[0].param2 == -1  # recovered by asking for the latest again
+        p = Peer(ap.server.url)
+        d = p.d
+        p.heartbeat()
+        for confirmation in (0, 1):  # the same request twice, as after a lost ACK
+            p.mav.command_long_send(1, 100, d.MAV_CMD_IMAGE_START_CAPTURE, confirmation, 0, 0, 1, 777, 0, 0, 0)
+        got = p.collect(2.0)
+        acks = [m for m in got if m.get_type() == "COMMAND_ACK" and m.command == d.MAV_CMD_IMAGE_START_CAPTURE]
+        assert [a.result for a in acks] == [d.MAV_RESULT_ACCEPTED] * 2
+        assert [m.image_index for m in got if m.get_type() == "CAMERA_IMAGE_CAPTURED"] == [1]
+        assert cam.stills == 2  # one shot for the capture above, one for the resent request
+        p.close()
+
+
 def test_without_a_camera_capture_is_unsupported_and_rejections_carry_the_reason():
     with autopilot() as (_ap, url), Drone.connect(url, timeout_s=5) as drone:
         sent = []
