@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from rephoto.errors import ConfigError, InputFileError
+from rephoto.errors import ConfigError, InputFileError, RephotoError
 from rephoto.geometry import Pose
 from rephoto.locks import exclusive_lock
 
@@ -59,6 +59,11 @@ INDEX_COLUMNS = (
 STATUSES = ("ok", "failed", "skipped")
 _SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 _LOCK_TIMEOUT_S = 30.0
+
+
+class ArchiveWriteError(RephotoError):
+    """A write to the archive failed (disk full, file too large, I/O error); entries archived earlier
+    are untouched and the half-written one was removed (defined here: errors.py is shared)."""
 
 
 @dataclass(frozen=True)
@@ -106,12 +111,19 @@ def _fsync_dir(path: Path) -> None:
 
 
 def _write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Write ``path`` whole or not at all; on failure (ENOSPC, EFBIG, ...) the temporary file goes and
+    ArchiveWriteError names ``path``; the earlier content of ``path`` stays."""
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise ArchiveWriteError(f"archive: cannot write {path}: {e.strerror or e}") from e
     _fsync_dir(path.parent)
 
 
@@ -209,6 +221,11 @@ class Archive:
             slug = re.sub(r"[^A-Za-z0-9_.-]+", "-", mission_name).strip("-.")[:40] or "patrol"
             patrol_id = f"{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{slug}-{uuid.uuid4().hex[:4]}"
         d = self.patrol_dir(patrol_id)
+        with self._lock():  # the sequence number orders patrols whatever the wall clock says
+            return self._create_patrol(d, patrol_id, mission_name, site, targets, meta)
+
+    def _create_patrol(self, d: Path, patrol_id: str, mission_name: str, site: str, targets: Sequence[str],
+                       meta: dict[str, Any] | None) -> str:
         if (d / "patrol.json").exists():
             raise ConfigError(f"archive: patrol {patrol_id!r} already exists in {self.root}")
         (d / "targets").mkdir(parents=True, exist_ok=True)
@@ -220,6 +237,7 @@ class Archive:
             "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "finished_utc": None,
             "status": "running",
+            "seq": 1 + max((self._seq(p) for p in self._patrol_names()), default=0),
             **(meta or {}),
         }
         _write_json_atomic(d / "patrol.json", info)
@@ -240,11 +258,23 @@ class Archive:
         return info
 
     def patrols(self) -> list[str]:
-        """Patrol ids, oldest first."""
+        """Patrol ids, oldest first: in the order they were created (``seq`` in patrol.json), which holds
+        when the wall clock that stamps the ids jumped back; patrols without a ``seq`` (older archives)
+        come first, by id."""
+        return sorted(self._patrol_names(), key=lambda p: (self._seq(p), p))
+
+    def _patrol_names(self) -> list[str]:
         base = self.root / "patrols"
         if not base.is_dir():
             return []
-        return sorted(p.name for p in base.iterdir() if (p / "patrol.json").is_file())
+        return [p.name for p in base.iterdir() if (p / "patrol.json").is_file()]
+
+    def _seq(self, patrol_id: str) -> int:
+        try:
+            seq = json.loads((self.root / "patrols" / patrol_id / "patrol.json").read_text()).get("seq", 0)
+        except (OSError, ValueError, AttributeError):
+            return 0
+        return seq if isinstance(seq, int) else 0
 
     def finish_patrol(self, patrol_id: str, status: str = "complete", **meta: Any) -> dict[str, Any]:
         """Mark a patrol finished ("complete", "partial", "aborted"); returns its updated info."""
@@ -264,13 +294,58 @@ class Archive:
 
     # targets
     def save_target(self, patrol_id: str, rec: TargetRecord) -> Path:
-        """Archive one target atomically; returns its folder. Replaces an earlier entry of the same id."""
+        """Archive one target atomically; returns its folder. Replaces an earlier entry of the same id.
+
+        A write that fails (disk full, file too large) removes the half-written folder and raises
+        ArchiveWriteError; every earlier entry, and an earlier entry of this id, stays as it was. An
+        index that cannot be written after the entry landed is logged and repaired by ``index()``.
+        """
         info = self.patrol_info(patrol_id)
         for nm in ("target_rgb", "current_rgb", "aligned_rgb"):
             _check_image(nm, getattr(rec, nm), rec.target_id)
         final = self.target_dir(patrol_id, rec.target_id)
         tmp = final.parent / f".tmp-{rec.target_id}-{uuid.uuid4().hex[:8]}"
-        tmp.mkdir(parents=True)
+        try:
+            tmp.mkdir(parents=True)
+            meta = self._write_entry(tmp, patrol_id, rec, info)
+            self._move_into_place(tmp, final, rec.target_id)
+        except OSError as e:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise ArchiveWriteError(f"archive {self.root}: cannot archive target {rec.target_id!r} of patrol "
+                                    f"{patrol_id!r}: {e.strerror or e}; earlier entries are untouched") from e
+        try:
+            with self._lock():
+                df = self._read_index()
+                df = df[~((df.patrol_id == patrol_id) & (df.target_id == rec.target_id))]
+                new = pd.DataFrame([self._row(meta, final)], columns=list(INDEX_COLUMNS))
+                df = pd.concat([df, new], ignore_index=True) if len(df) else new
+                self._write_index(df)
+        except ArchiveWriteError as e:  # the entry is whole on disk; index() adds its row later
+            log.warning("archive: %s/%s saved, but the index was not updated (%s)", patrol_id, rec.target_id, e)
+            return final
+        log.info("archive: %s/%s saved (%s)", patrol_id, rec.target_id, rec.status)
+        return final
+
+    @staticmethod
+    def _move_into_place(tmp: Path, final: Path, target_id: str) -> None:
+        """Rename the finished ``tmp`` to ``final``; an earlier entry is set aside first and put back if
+        the rename fails (``cleanup`` also restores one left aside by a kill)."""
+        old = None
+        if final.exists():
+            old = final.parent / f".old-{target_id}-{uuid.uuid4().hex[:8]}"
+            os.rename(final, old)
+        try:
+            os.rename(tmp, final)
+        except OSError:
+            if old is not None:
+                os.rename(old, final)
+            raise
+        _fsync_dir(final.parent)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+    def _write_entry(self, tmp: Path, patrol_id: str, rec: TargetRecord, info: dict[str, Any]) -> dict[str, Any]:
+        """Every file of the entry into ``tmp``, meta.json last, fsynced; returns the meta."""
         files: dict[str, str] = {}
 
         def put(name: str, data: bytes) -> None:
@@ -321,22 +396,7 @@ class Archive:
         }
         _write_file(tmp / "meta.json", json.dumps(meta, indent=2, default=_json_default).encode())
         _fsync_dir(tmp)
-        old = None
-        if final.exists():
-            old = final.parent / f".old-{rec.target_id}-{uuid.uuid4().hex[:8]}"
-            os.rename(final, old)
-        os.rename(tmp, final)
-        _fsync_dir(final.parent)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-        with self._lock():
-            df = self._read_index()
-            df = df[~((df.patrol_id == patrol_id) & (df.target_id == rec.target_id))]
-            new = pd.DataFrame([self._row(meta, final)], columns=list(INDEX_COLUMNS))
-            df = pd.concat([df, new], ignore_index=True) if len(df) else new
-            self._write_index(df)
-        log.info("archive: %s/%s saved (%s)", patrol_id, rec.target_id, rec.status)
-        return final
+        return meta
 
     def load_meta(self, patrol_id: str, target_id: str) -> dict[str, Any]:
         p = self.target_dir(patrol_id, target_id) / "meta.json"

@@ -9,6 +9,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -255,6 +256,11 @@ def cmd_align(args: argparse.Namespace) -> int:
     from rephoto.stage2.keyflow import KeyFlowConfig
     from rephoto.stage2.methods import KADFPInferenceConfig
 
+    positional = [a for a in (args.target, args.current) if a is not None]
+    if len(positional) != (0 if args.pairs is not None else 2):
+        raise ConfigError("align: give TARGET and CURRENT, or --pairs FILE.csv")
+    if args.pairs is not None:
+        return _align_batch(args)
     Ks = []  # 3×3 K per photo from 'fx,fy,cx,cy' (its own pixels, centres at integers), or None
     for who, text in (("target", args.target_intrinsics), ("current", args.current_intrinsics)):
         fx, fy, cx, cy = parse_floats(text, 4, f"--{who}-intrinsics") if text is not None else (1, 1, 0, 0)
@@ -275,6 +281,25 @@ def cmd_align(args: argparse.Namespace) -> int:
         return 3
     print(f"E_kpa {result.e_kpa:.2f} px over {result.n_keyflow} key flows ({args.method}); wrote {args.out}")
     return 0
+
+
+def _align_batch(args: argparse.Namespace) -> int:
+    from rephoto.stage2.batch import align_pairs
+    from rephoto.stage2.keyflow import KeyFlowConfig
+    from rephoto.stage2.methods import KADFPInferenceConfig
+
+    if args.target_intrinsics or args.current_intrinsics:
+        raise ConfigError("--pairs: give intrinsics per pair in the file (target_intrinsics, current_intrinsics)")
+    s = align_pairs(args.pairs, args.out, method=args.method, checkpoint=args.checkpoint,
+                    cfg=KeyFlowConfig() if args.no_refine else None,
+                    kadfp=KADFPInferenceConfig(fuse=None) if args.no_fuse else None)
+    for r in s["rows"]:
+        e = "-" if r["e_kpa"] is None else f"{r['e_kpa']:.2f} px"
+        print(f"{r['name']}: {'aligned' if r['aligned'] else 'not aligned'}, E_kpa {e}, {r['n_keyflow']} key flows")
+    median = "-" if s["median_pair_s"] is None else f"{s['median_pair_s']:.2f} s"
+    print(f"{s['aligned']}/{s['pairs']} aligned ({s['method']}); model loaded in {s['model_load_s']:.2f} s, "
+          f"{median} per pair (median); wrote {args.out}/pairs.csv")
+    return 0 if s["aligned"] == s["pairs"] else 3
 
 
 def cmd_train_kadfp(args: argparse.Namespace) -> int:
@@ -323,12 +348,22 @@ def cmd_train_export(args: argparse.Namespace) -> int:
 
 
 def cmd_mission_validate(args: argparse.Namespace) -> int:
-    from rephoto.mission import load_mission
+    """Every file is checked; every problem is one ``file:line: field: message`` line on stderr; exit 2 if any."""
+    from rephoto.mission import MissionError, load_mission
 
+    failed = False
     for path in args.missions:
-        m = load_mission(path)
-        print(f"{path}: ok ({m.site.kind} site {m.site.name!r}, {len(m.targets)} targets)")
-    return 0
+        try:
+            m = load_mission(path)
+        except MissionError as e:
+            print("\n".join(e.errors), file=sys.stderr)
+            failed = True
+        except RephotoError as e:  # an unreadable file: the message names it
+            print(e, file=sys.stderr)
+            failed = True
+        else:
+            print(f"{path}: ok ({m.site.kind} site {m.site.name!r}, {len(m.targets)} targets)")
+    return 2 if failed else 0
 
 
 def cmd_mission_schema(args: argparse.Namespace) -> int:
@@ -343,13 +378,9 @@ def cmd_mission_schema(args: argparse.Namespace) -> int:
 
 
 def cmd_log_summary(args: argparse.Namespace) -> int:
-    from rephoto.flightlog import summarize
+    from rephoto.flightlog import format_summary, summarize
 
-    s = summarize(args.file)
-    cut = " (cut short: read up to where it ends)" if s["truncated"] else ""
-    print(f"{s['file']}: {s['duration_s']:.1f} s{cut}")
-    for topic, info in s["topics"].items():
-        print(f"  {topic:<20} {info['schema']:<28} {info['messages']:>6} messages")
+    print(format_summary(summarize(args.file)))
     return 0
 
 
@@ -538,6 +569,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rephoto", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    p.add_argument("--signing-key-file", default=None, metavar="PATH",
+                   help="MAVLink 2 signing key for every link this command opens, and the simulated vehicles it "
+                        "starts (64 hex digits or 32 bytes; default $REPHOTO_MAVLINK_KEY(_FILE); never in a mission)")
     sub = p.add_subparsers(dest="command", required=True)
 
     def add(parent, name: str, fn: Callable[[argparse.Namespace], int], help: str) -> argparse.ArgumentParser:
@@ -613,8 +647,11 @@ def build_parser() -> argparse.ArgumentParser:
     lc.add_argument("--json", default=None)
 
     al = add(sub, "align", cmd_align, "dense flow, key flow and E_kpa between a target photo and a current view")
-    al.add_argument("target")
-    al.add_argument("current")
+    al.add_argument("target", nargs="?")
+    al.add_argument("current", nargs="?")
+    al.add_argument("--pairs", default=None, metavar="FILE.csv",
+                    help="align every pair of a CSV file (target,current[,name,target_intrinsics,"
+                         "current_intrinsics]) with one model load, into --out/NAME/")
     al.add_argument("--out", required=True)
     al.add_argument("--method", default="kadfp", choices=["kadfp", "dis", "sift"])
     al.add_argument("--checkpoint", default=None, help="KADFP weights (default: the shipped checkpoint)")
@@ -730,6 +767,13 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--checkpoint", action="append", help="kadfp=PATH (full), kadfp_cnn=PATH, kadfp_nokp=PATH")
     bp.add_argument("--work", default=None, help="keep maps here and reuse them (default: a temporary folder)")
 
+    from rephoto.bench import faults as bench_faults
+    from rephoto.bench import fuzz as bench_fuzz
+    from rephoto.bench import soak as bench_soak
+
+    for bench_module in (bench_faults, bench_fuzz, bench_soak):  # each defines its own options
+        bench_module.add_parser(bench, add)
+
     rp = add(sub, "report", cmd_report, "HTML + CSV report of a patrol (RUN: patrol id, latest or all) and the index")
     rp.add_argument("run")
     rp.add_argument("--archive", default="data/archive")
@@ -753,6 +797,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def use_signing_key(path: str) -> None:
+    """Check the key file, and hand it to every link and vehicle process of this command (through the environment)."""
+    from rephoto.drone import signing
+
+    signing.load_key(path)
+    os.environ[signing.KEY_FILE_ENV] = str(Path(path).resolve())
+    os.environ.pop(signing.KEY_ENV, None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     for i in range(len(argv) - 1):  # `sim serve` options belong to the vehicle process's own parser
@@ -763,6 +816,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     level = logging.DEBUG if args.verbose else logging.INFO
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
+        if args.signing_key_file:
+            use_signing_key(args.signing_key_file)
         return int(args.func(args) or 0)
     except RephotoError as e:
         print(f"rephoto: error: {e}", file=sys.stderr)

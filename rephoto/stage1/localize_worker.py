@@ -9,8 +9,11 @@ Same API and errors as ``Localizer``: ``LocalizationFailed`` and ``InputFileErro
 worker are raised again in the caller. Every wait has a timeout. A call that runs past
 ``call_timeout_s`` kills the worker, starts a fresh one (bounded by ``start_timeout_s``) and raises
 ``LocalizationTimeout``, a ``LocalizationFailed``: callers count it as one failed localization of that
-image and the next call is served by the new worker. A worker that dies, or a restart that fails,
-raises ``LocalizerWorkerError`` and the localizer stays closed (create a new one to go on).
+image and the next call is served by the new worker. A worker that dies during a call (killed, out of
+memory, a crash in native code) is replaced the same way, up to ``max_restarts`` times, and that call
+raises ``LocalizerWorkerDied`` (a ``LocalizerWorkerError`` and a ``LocalizationFailed``). A restart
+that fails, or one more death, raises ``LocalizerWorkerError`` and the localizer stays closed (create
+a new one to go on).
 """
 
 from __future__ import annotations
@@ -41,6 +44,10 @@ class LocalizerWorkerError(RephotoError):
 
 class LocalizationTimeout(LocalizationFailed):
     """One localization ran past ``call_timeout_s``: that image failed; the worker was replaced."""
+
+
+class LocalizerWorkerDied(LocalizerWorkerError, LocalizationFailed):
+    """The worker died during one localization: that image failed; a fresh worker serves the next call."""
 
 
 def _serve(conn: Connection, version_dir: str, config: Any) -> None:
@@ -103,8 +110,9 @@ class LocalizerProcess:
     """``Localizer(version_dir, config)`` served by a worker process. Use as a context manager or ``close()``."""
 
     def __init__(self, map_dir: Path, config: Any = None, *, start_timeout_s: float = 120.0,
-                 call_timeout_s: float = 30.0, stop_timeout_s: float = 5.0) -> None:
+                 call_timeout_s: float = 30.0, stop_timeout_s: float = 5.0, max_restarts: int = 3) -> None:
         self.call_timeout_s = call_timeout_s
+        self.max_restarts = max_restarts
         self.start_timeout_s = start_timeout_s
         self.restarts = 0
         self._map_dir = Path(map_dir)
@@ -182,11 +190,15 @@ class LocalizerProcess:
                 and image_rgb.dtype == np.uint8):
             raise InputFileError(f"query must be an H×W×3 uint8 RGB array, got {getattr(image_rgb, 'shape', None)}")
         try:
-            self._conn.send(("localize", np.ascontiguousarray(image_rgb), K))
-        except (OSError, ValueError) as e:
-            self.close("worker pipe broken")
-            raise LocalizerWorkerError(f"localizer worker died (exit code {self._proc.exitcode})") from e
-        kind, payload = self._receive(self.call_timeout_s, "localizing")
+            try:
+                self._conn.send(("localize", np.ascontiguousarray(image_rgb), K))
+            except (OSError, ValueError) as e:
+                self.close("worker pipe broken")
+                raise LocalizerWorkerError(f"localizer worker died (exit code {self._proc.exitcode})") from e
+            kind, payload = self._receive(self.call_timeout_s, "localizing")
+        except LocalizerWorkerError as e:
+            self._replace_dead(str(e))
+            raise LocalizerWorkerDied(f"{e}; this image failed, a new worker was started") from e
         if kind == "timeout":
             why = f"took more than {self.call_timeout_s:g} s on one image"
             self._restart(why)
@@ -194,6 +206,14 @@ class LocalizerProcess:
         if kind == "error":
             raise payload
         return payload
+
+    def _replace_dead(self, why: str) -> None:
+        """A fresh worker after one died (the localizer was closed by it); LocalizerWorkerError when the
+        restarts are used up or the new one does not start."""
+        if self.restarts >= self.max_restarts:
+            raise LocalizerWorkerError(f"{why}; {self.restarts} restarts used up, the localizer stays closed")
+        self._closed_reason = None
+        self._restart(f"died ({why})")
 
     def localize_path(self, path: Path, K: Intrinsics | None = None):
         """``localize`` on an image file; errors name the file."""

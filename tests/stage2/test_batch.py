@@ -77,3 +77,16 @@ def test_inputs_are_checked_before_the_model_loads(pairs_dir: Path) -> None:
     with pytest.raises(InputFileError, match=r"line 3: .*junk\.png"):
         batch.align_pairs(pf, pairs_dir / "out", method="kadfp", checkpoint=pairs_dir / "no-such.pt")
     assert not (pairs_dir / "out").exists()
+
+
+def test_cli_batch_mode_and_its_bad_input(pairs_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from rephoto.cli import main
+
+    pf = _pairs_file(pairs_dir, "target,current\ntarget.png,a.png\n")
+    assert main(["align", "--pairs", str(pf), "--out", str(pairs_dir / "out"), "--method", "dis"]) == 0
+    assert "1/1 aligned (dis)" in capsys.readouterr().out
+    assert main(["align", "target.png", "--pairs", str(pf), "--out", str(pairs_dir / "o2")]) == 2
+    _pairs_file(pairs_dir, "target,current\ntarget.png,gone.png\n")
+    assert main(["align", "--pairs", str(pf), "--out", str(pairs_dir / "o3")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 2 and f"{pf}:2: current: no such image" in err and "Traceback" not in err
