@@ -76,15 +76,24 @@ def _check_take_off(drone: Any, mission: Mission, altitude_m: float) -> None:
 def take_off(drone: Any, mission: Mission, altitude_m: float, timeout_s: float) -> None:
     """Link-loss action on the vehicle, GUIDED, the speed cap (after GUIDED, which resets it; it caps the
     climb too), arm, climb to ``altitude_m``. Refuses, before anything flies, a climb above the altitude
-    limit or the fence, or from outside the fence. Callers land in a ``finally`` around it."""
+    limit or the fence, or from outside the fence. Callers land in a ``finally`` around it.
+
+    A vehicle already in the air (a resume while its link-loss RTL is still flying) is taken over in
+    GUIDED where it is, instead of a NAV_TAKEOFF it would refuse."""
     _check_take_off(drone, mission, altitude_m)
     configure_vehicle(drone, mission)
+    tel = drone.telemetry()
+    airborne = bool(getattr(tel, "armed", False)) and getattr(tel, "landed", None) is False
     drone.set_mode("GUIDED")
     inner = drone.inner if isinstance(drone, GuardedDrone) else drone
     set_speed = getattr(inner, "set_speed", None)
     if set_speed is not None:  # the guard's cap where there is one (it may be lower than the mission's)
         cap = drone.limits.max_speed_m_s if isinstance(drone, GuardedDrone) else mission.safety.max_speed_m_s
         set_speed(cap, climb_m_s=cap, descent_m_s=cap)
+    if airborne:
+        logger.info("the vehicle is already in the air: taken over in GUIDED at %.1f m", -tel.position_ned[2])
+        drone.hover()
+        return
     drone.arm()
     drone.takeoff(altitude_m, wait=True, timeout_s=timeout_s)
 

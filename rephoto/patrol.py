@@ -610,7 +610,7 @@ class PatrolSession:
         self.flown.append(t.id)
         if rec.extra.get("localized") is not None:
             self._localized.append(bool(rec.extra["localized"]))
-        if rec.message.startswith("link lost") and not _link_alive(drone):
+        if not _link_alive(drone):  # whatever the target's own failure said: the rest stays for a resume
             self.stop_reason = f"skipped after the link was lost at {t.id}"
         return rec
 

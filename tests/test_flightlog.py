@@ -437,3 +437,21 @@ def test_a_closed_loop_flight_in_the_simulator_is_logged_at_its_rates(tmp_path):
     assert modes[-1] == "GUIDED" and any(m["armed"] for topic, _, m, _ in msgs if topic == "/vehicle/state")
     assert s["topics"]["/rephoto/outcome"]["messages"] == 1
     check_json_messages(path)
+
+
+def test_a_full_disk_ends_the_log_not_the_flight(tmp_path):
+    import errno
+
+    from rephoto.flightlog import FlightLog
+
+    log = FlightLog(tmp_path / "f.mcap", chunk_size=1024)
+    log.log("before the disk filled")
+
+    def full(_data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    log._file.write = full
+    for i in range(200):  # fills chunks: the writer flushes them to the (full) file
+        log.log(f"message {i} " + "x" * 64)
+    log.close()  # no exception reaches the caller
+    assert log._failed and not (tmp_path / "f.mcap").exists() and (tmp_path / "f.mcap.part").exists()

@@ -145,12 +145,14 @@ def test_a_target_photo_from_another_camera_keeps_its_own_intrinsics():
 class _Drone:
     """Records every call; telemetry says where it stands."""
 
-    def __init__(self, position=(0.0, 0.0, 0.0)):
+    def __init__(self, position=(0.0, 0.0, 0.0), airborne=False):
         self.calls = []
         self.position = np.array(position, float)
+        self.airborne = airborne
 
     def telemetry(self):
-        return type("T", (), {"position_ned": self.position, "mode": "GUIDED"})()
+        return type("T", (), {"position_ned": self.position, "mode": "RTL" if self.airborne else "GUIDED",
+                              "armed": self.airborne, "landed": not self.airborne})()
 
     def __getattr__(self, name):
         return lambda *a, **k: self.calls.append((name, a, k))
@@ -175,6 +177,10 @@ def test_take_off_sets_the_link_loss_action_and_speed_cap_and_obeys_the_altitude
             take_off(gd, m, alt, 10.0)
     with pytest.raises(ConfigError, match=r"outside safety\.geofence"):
         take_off(guard(_Drone((7.0, 0.0, 0.0)), m), m, 1.5, 10.0)
+    flying = _Drone((1.0, 0.0, -2.0), airborne=True)  # a resume while the link-loss RTL still flies it
+    take_off(guard(flying, m), m, 1.5, 10.0)
+    assert [c[0] for c in flying.calls] == ["set_link_loss_action", "set_mode", "set_speed", "hover"]
+    assert flying.calls[1][1] == ("GUIDED",)  # taken over where it is: no arm, no NAV_TAKEOFF
 
 
 def test_every_motion_is_capped_by_the_altitude_limit_even_without_a_fence(tmp_path):

@@ -66,11 +66,13 @@ class ClientConfig:
     max_time_scale: float = 200.0  # cap on the measured vehicle-time / wall-time ratio
     statustext_keep: int = 1000
     capture_recheck_s: float = 1.5  # no CAMERA_IMAGE_CAPTURED this long (wall s) after a capture: ask for it again
+    request_recheck_s: float = 1.0  # a requested message not here after this long (wall s): request it again
+    link_lost_s: float = 8.0  # no HEARTBEAT for this long (wall s): waits for motion end with LinkError
 
     def __post_init__(self) -> None:
         for name in ("heartbeat_hz", "command_timeout_s", "telemetry_hz", "status_hz", "position_tolerance_m",
                      "yaw_tolerance_rad", "settle_speed_mps", "setpoint_resend_s", "max_time_scale",
-                     "capture_recheck_s"):
+                     "capture_recheck_s", "request_recheck_s", "link_lost_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"ClientConfig.{name}: must be a positive number, got {v!r}")
@@ -433,6 +435,12 @@ class Drone:
         with self._cond:
             return [text for _, _, text in self._statustexts]
 
+    def _check_heartbeat(self, tel: Telemetry, what: str) -> None:
+        """LinkError when the vehicle, once heard, has sent no HEARTBEAT for ``link_lost_s``: a dead vehicle
+        ends a wait at once instead of at its timeout."""
+        if math.isfinite(tel.heartbeat_age_s) and tel.heartbeat_age_s > self.config.link_lost_s:
+            raise LinkError(f"{what}: no HEARTBEAT from {self.url} for {tel.heartbeat_age_s:.0f} s (link lost)")
+
     def wait_for(self, predicate: Callable[[Telemetry], bool], timeout_s: float, what: str) -> Telemetry:
         """Wait until ``predicate(telemetry)``; LinkTimeout naming ``what`` after ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
@@ -440,6 +448,7 @@ class Drone:
             tel = self.telemetry()
             if predicate(tel):
                 return tel
+            self._check_heartbeat(tel, what)
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise LinkTimeout(f"{what}: not reached within {timeout_s:g} s ({self.url})")
@@ -521,12 +530,16 @@ class Drone:
         with self._cond:
             mark = self._latest.get(name, (0, None))[0]
         self.command_long(d.MAV_CMD_REQUEST_MESSAGE, (msg_id,), timeout_s, target_component)
-        with self._cond:
-            ok = self._cond.wait_for(lambda: self._latest.get(name, (0, None))[0] > mark,
-                                     max(0.0, deadline - time.monotonic()))
-            if not ok:
+        comp = self.target_component if target_component is None else target_component
+        while True:  # on a lossy link the message (not the ACK) may be what was lost: ask again
+            wait = min(self.config.request_recheck_s, deadline - time.monotonic())
+            with self._cond:
+                if self._cond.wait_for(lambda: self._latest.get(name, (0, None))[0] > mark, max(0.0, wait)):
+                    return self._latest[name][1]
+            if time.monotonic() >= deadline:
                 raise LinkTimeout(f"{name} requested but not received from {self.url} within {timeout_s:g} s")
-            return self._latest[name][1]
+            self._send("command_long_send", self.target_system, comp, d.MAV_CMD_REQUEST_MESSAGE, 0,
+                       float(msg_id), 0, 0, 0, 0, 0, 0)
 
     @property
     def autopilot(self) -> str:
@@ -731,6 +744,7 @@ class Drone:
             tel = self.telemetry()
             if tel.mode != start_mode:
                 raise LinkError(f"goto_ned: vehicle left {start_mode} (now {tel.mode}) before arriving")
+            self._check_heartbeat(tel, "goto_ned")
             dist = float(np.linalg.norm(tel.position_ned - target))
             yaw_err = abs(float(geometry.wrap_angle(tel.yaw - yaw)))
             if dist < tol and yaw_err < c.yaw_tolerance_rad and np.linalg.norm(tel.velocity_ned) < c.settle_speed_mps:

@@ -9,7 +9,9 @@ ENU (its local NED origin), ``base_link`` the vehicle body (FLU), ``camera`` the
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import math
 import threading
 import time
@@ -22,6 +24,8 @@ from typing import Any
 import numpy as np
 
 from rephoto import geometry
+
+logger = logging.getLogger(__name__)
 
 LOG_LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 IMAGE_MAX_WIDTH = 640
@@ -173,6 +177,7 @@ class FlightLog:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._closed = False
+        self._failed = False  # a write failed (disk full): the log stopped there
 
     # -- channels and the one write path --
 
@@ -181,11 +186,22 @@ class FlightLog:
         with self._lock:
             if self._closed:
                 return t
-            cid = self._channels.get(topic)
-            if cid is None:
-                cid = self._channels[topic] = register()
-            self._writer.add_message(cid, log_time=t, data=data, publish_time=t)
+            try:
+                cid = self._channels.get(topic)
+                if cid is None:
+                    cid = self._channels[topic] = register()
+                self._writer.add_message(cid, log_time=t, data=data, publish_time=t)
+            except OSError as e:  # a full disk ends the log, never the flight
+                self._give_up(e)
         return t
+
+    def _give_up(self, e: OSError) -> None:
+        """Stop logging after a write failed (the ``.part`` file keeps what was written before)."""
+        logger.warning("flight log %s: %s; logging stops, the flight goes on", self.path, e)
+        self._closed = True
+        self._failed = True
+        with contextlib.suppress(OSError):
+            self._file.close()
 
     def _schema_id(self, name: str, register: Callable[[], int]) -> int:
         if name not in self._schemas:
@@ -318,9 +334,10 @@ class FlightLog:
             self._closed = True
             try:
                 self._writer.finish()
-            finally:
                 self._file.close()
-        self._tmp.replace(self.path)
+                self._tmp.replace(self.path)
+            except OSError as e:
+                self._give_up(e)
 
     def __enter__(self) -> FlightLog:
         return self

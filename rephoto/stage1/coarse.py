@@ -112,12 +112,22 @@ def body_velocity(v_frame: np.ndarray, yaw: float) -> np.ndarray:
     return geometry.rot_z(yaw).T @ np.asarray(v_frame, dtype=np.float64)
 
 
-def still_source(drone: Any, timeout_s: float = 30.0) -> CameraSource:
-    """A camera source that captures a still (MAVLink) and downloads it."""
+def still_source(drone: Any, timeout_s: float = 30.0, attempts: int = 2) -> CameraSource:
+    """A camera source that captures a still (MAVLink) and downloads it. A still that arrives corrupt or
+    fails to download is taken again, ``attempts`` times in all (a photo, not a motion: safe to repeat)."""
     from rephoto.drone.camera import fetch_still
+    from rephoto.errors import CameraError
+
+    def once() -> np.ndarray:
+        return fetch_still(drone.capture_still(timeout_s=timeout_s), timeout_s=timeout_s)
 
     def take() -> np.ndarray:
-        return fetch_still(drone.capture_still(timeout_s=timeout_s), timeout_s=timeout_s)
+        for _ in range(attempts - 1):
+            try:
+                return once()
+            except CameraError as e:
+                logger.warning("still failed (%s); taking another", e)
+        return once()
 
     return take
 

@@ -195,3 +195,30 @@ def test_calibration_flight_refuses_moves_without_room_after_its_probe(tmp_path,
     assert np.allclose(drone.p, p0, atol=1e-9)
     monkeypatch.setattr(calibrate_flight, "map_points", lambda _map: wall + 50 * loc.s)  # far away: room
     assert calibrate_in_flight(drone, loc, None, version, camera_source=frame).residual_m < 1e-6
+
+
+def test_a_corrupt_still_is_taken_once_more_then_the_error_stands(monkeypatch):
+    from rephoto.drone import camera
+    from rephoto.errors import CameraError
+    from rephoto.stage1.coarse import still_source
+
+    shots, outcomes = [], []
+
+    class Drone:
+        def capture_still(self, timeout_s):
+            shots.append(timeout_s)
+            return f"http://cam/stills/{len(shots)}.jpg"
+
+    def fetch(url, timeout_s):
+        ok = outcomes.pop(0)
+        if not ok:
+            raise CameraError(f"{url}: not a JPEG")
+        return np.zeros((4, 4, 3), np.uint8)
+
+    monkeypatch.setattr(camera, "fetch_still", fetch)
+    outcomes[:] = [False, True]
+    assert still_source(Drone(), timeout_s=1.0)().shape == (4, 4, 3) and len(shots) == 2
+    outcomes[:] = [False, False]
+    with pytest.raises(CameraError, match=r"stills/4\.jpg"):
+        still_source(Drone(), timeout_s=1.0)()
+    assert len(shots) == 4  # two attempts each, never more

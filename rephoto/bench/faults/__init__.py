@@ -9,7 +9,7 @@ fault           injected
 loss10, loss30  UDP proxy drops 10 % / 30 % of the packets, both ways (per-direction seeded RNG)
 delay200        every packet 200 ms late
 dup_reorder     10 % duplicated, 10 % held back behind the next packet
-blackout        nothing passes for 5 s, 3 s after take-off (the vehicle's FS_GCS_TIMEOUT is 3 s)
+blackout        nothing passes for 5 s, 3 s after take-off (the vehicle's FS_GCS_TIMEOUT is 4 s)
 camera_stall    camera proxy: stream and stills stall 8 s, twice, 20 s apart
 camera_corrupt  camera proxy: 30 % of JPEGs with flipped bytes or truncated
 vehicle_kill    the vehicle process SIGKILLed 4 s after take-off; a new vehicle, ``--resume latest``

@@ -18,7 +18,7 @@ class FaultsConfig:
     lighting: str = "dusk"
     changes: tuple[str, ...] = ("damage:wall_east_lower_1:graffiti",)
     link_loss_action: str = "RTL"
-    gcs_failsafe_s: float = 3.0  # the vehicle's FS_GCS_TIMEOUT: under the 5 s blackout
+    gcs_failsafe_s: float = 4.0  # the vehicle's FS_GCS_TIMEOUT: under the 5 s blackout, over 3 lost heartbeats
     trials: int = 1
     loss10_trials: int = 7  # × len(targets) targets at 10 % loss
     kills: int = 10
