@@ -14,7 +14,6 @@ import argparse
 import contextlib
 import io
 import random
-import sys
 import tempfile
 import time
 import traceback
@@ -206,9 +205,3 @@ def fuzz_failures(json_path: Path) -> int:
     import json
 
     return len(json.loads(json_path.read_text())["failures"])
-
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m rephoto.bench.fuzz", description=__doc__.splitlines()[0])
-    _arguments(parser)
-    sys.exit(cmd(parser.parse_args()))

@@ -334,20 +334,5 @@ def add_parser(bench_subparsers: Any, add: Callable[..., Any]) -> Any:
                              "patrols in a row in one process: leaked threads, fds, children, ports; archive"))
 
 
-def _main(argv: list[str] | None = None) -> int:
-    p = add_arguments(argparse.ArgumentParser(prog="python -m rephoto.bench.soak", description=__doc__.split("\n")[0]))
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return cmd_bench_soak(args)
-    except RephotoError as e:
-        print(f"rephoto: error: {e}", file=sys.stderr)
-        return 2
-
-
 __all__ = ["QUICK", "SoakConfig", "add_parser", "child_processes", "drift", "holdings", "hover_look", "main",
            "open_ports"]
-
-
-if __name__ == "__main__":
-    sys.exit(_main())

@@ -138,7 +138,7 @@ def judge(fault: str, trials: list[dict[str, Any]]) -> dict[str, Any]:
     return row
 
 
-def _md(rows: list[dict[str, Any]], config: FaultsConfig) -> str:
+def _md(rows: list[dict[str, Any]], config: FaultsConfig, run: dict[str, str]) -> str:
     from rephoto.bench.common import markdown_table
 
     table = [{"fault": r["fault"], "trials": r["trials"], "what the system did (first trial)": r["system"],
@@ -146,7 +146,8 @@ def _md(rows: list[dict[str, Any]], config: FaultsConfig) -> str:
               "targets ok": f"{r['targets_ok']}/{r['targets']}", "archived lost": r["archived_lost"],
               "target": r["target"], "met": "yes" if r["met"] else "NO"} for r in rows]
     single = f" ({', '.join(config.single_target_faults)}: the first only)" if config.single_target_faults else ""
-    head = (f"# rephoto bench faults\n\nSite {config.site}, targets {', '.join(config.targets)}{single}, lighting "
+    head = (f"# rephoto bench faults\n\n`{run['command']}` ({run['date']}, commit {run['commit']})\n\n"
+            f"Site {config.site}, targets {', '.join(config.targets)}{single}, lighting "
             f"{config.lighting}; vehicle FS_GCS_TIMEOUT {config.gcs_failsafe_s:g} s, link-loss action "
             f"{config.link_loss_action}; seed {config.seed}. Details per trial in faults.json.\n\n")
     return head + markdown_table(table) + "\n" + RECOVER_LEGEND
@@ -202,14 +203,19 @@ def main(config: FaultsConfig, out_dir: Path, work: Path | None = None) -> dict[
     out_dir = Path(out_dir).resolve()
     work = Path(work).resolve() if work is not None else out_dir / "work"
     out_dir.mkdir(parents=True, exist_ok=True)
+    from rephoto.bench.common import git_commit
+
+    run = {"command": "rephoto " + " ".join(sys.argv[1:]), "commit": git_commit(),  # the code at the start
+           "date": time.strftime("%Y-%m-%d %H:%M:%S")}
     t0 = time.monotonic()
     results, rows = {}, []
     for fault in config.faults or FAULT_NAMES:
         results[fault] = run_fault(config, work, fault)
         rows.append(judge(fault, results[fault]))
-    report = {"config": asdict(config), "rows": rows, "trials": results, "wall_s": round(time.monotonic() - t0, 1)}
+    report = {**run, "config": asdict(config), "rows": rows, "trials": results,
+              "wall_s": round(time.monotonic() - t0, 1)}
     (out_dir / "faults.json").write_text(json.dumps(report, indent=2, default=str))
-    (out_dir / "faults.md").write_text(_md(rows, config) + _details(results))
+    (out_dir / "faults.md").write_text(_md(rows, config, run) + _details(results))
     return report
 
 
