@@ -56,7 +56,7 @@ class ClientConfig:
     source_component: int = link.COMP_MISSIONPLANNER
     heartbeat_hz: float = 1.0  # in vehicle time
     command_timeout_s: float = 1.0  # one attempt
-    command_attempts: int = 3
+    command_attempts: int = 5  # each lost to 10 % loss either way 19 % of the time: 5 tries fail 1 in 4,000
     telemetry_hz: float = 20.0  # LOCAL_POSITION_NED and ATTITUDE
     status_hz: float = 2.0  # SYS_STATUS, EXTENDED_SYS_STATE, gimbal attitude
     position_tolerance_m: float = 0.05
@@ -590,13 +590,16 @@ class Drone:
 
     def get_param(self, name: str, timeout_s: float = 3.0) -> float:
         """PARAM_REQUEST_READ ``name``: its value (LinkTimeout when the vehicle does not answer)."""
-        with self._cond:
-            mark = self._params.get(name, (0, None))[0]
-        self._send("param_request_read_send", self.target_system, self.target_component, name.encode(), -1)
-        seen = self._param_echo(name, mark, time.monotonic() + timeout_s, None)
-        if seen is None:
-            raise LinkTimeout(f"no PARAM_VALUE for {name} from {self.url} within {timeout_s:g} s")
-        return seen[1]
+        deadline = time.monotonic() + timeout_s
+        per_try = timeout_s / self.config.command_attempts
+        for _ in range(self.config.command_attempts):  # the request or its answer may be lost: ask again
+            with self._cond:
+                mark = self._params.get(name, (0, None))[0]
+            self._send("param_request_read_send", self.target_system, self.target_component, name.encode(), -1)
+            seen = self._param_echo(name, mark, min(deadline, time.monotonic() + per_try), None)
+            if seen is not None:
+                return seen[1]
+        raise LinkTimeout(f"no PARAM_VALUE for {name} from {self.url} within {timeout_s:g} s")
 
     def set_link_loss_action(self, action: str, timeout_s: float = 5.0) -> None:
         """What the vehicle does on its own when this ground station's HEARTBEAT stops: ``RTL``, ``LAND`` or
