@@ -610,7 +610,7 @@ class PatrolSession:
         self.flown.append(t.id)
         if rec.extra.get("localized") is not None:
             self._localized.append(bool(rec.extra["localized"]))
-        if not _link_alive(drone):  # whatever the target's own failure said: the rest stays for a resume
+        if rec.status == "failed" and not _link_alive(drone):  # whatever its failure said: the rest waits for a resume
             self.stop_reason = f"skipped after the link was lost at {t.id}"
         return rec
 
