@@ -12,7 +12,8 @@ Suites (one table row per suite × condition × method; ``align.json`` / ``align
   alone says little).
 - ``real_synth``: real photos (``../shared/data/real``) with a small synthetic viewpoint change (a
   mild random affine / thin-plate warp, exact ground-truth flow) and a synthetic lighting change
-  (``none``, ``exposure``: gamma/exposure/colour, ``night``: dark, tinted, a local lamp, noise).
+  (``bench.lighting``: ``none``, ``exposure``, ``overcast``, ``shadow``, ``white_balance``, ``dusk``,
+  ``night``). ``epe_px`` is the mean over pairs of each pair's mean error, ``epe_median_px`` their median.
 - ``strecha``: real pairs with ground-truth poses (Strecha fountain-P11, Herz-Jesus-P8, entry-P10,
   neighbouring images): Sampson error of the key flow under the true F.
 - ``curve``: accuracy against time over the work resolution (DIS, KADFP) and GRU iterations
@@ -50,13 +51,15 @@ import numpy as np
 
 from rephoto import geometry
 from rephoto.bench.common import markdown_table, write_results
+from rephoto.bench.lighting import LIGHTINGS, relight
 from rephoto.errors import ConfigError, RephotoError
 from rephoto.sim.pairs import SimPairConfig, benchmark_config, generate_sim_pairs
 from rephoto.stage2.align import KeyFlowResult, align_images
 from rephoto.stage2.flowops import sample_flow
 from rephoto.stage2.imageio import read_rgb
-from rephoto.stage2.kadfp.checkpoint import TRAIN_HINT, default_checkpoint
+from rephoto.stage2.kadfp.checkpoint import TRAIN_HINT, default_checkpoint, read_checkpoint
 from rephoto.stage2.kadfp.data import strecha_pairs
+from rephoto.stage2.kadfp.scenes import site_of, trained_sites
 from rephoto.stage2.kadfp.simpairs import load_gt_flow, load_sim_pairs
 from rephoto.stage2.kadfp.warps import WarpConfig, dense_flows, random_warp, warp_image
 from rephoto.stage2.keyflow import KeyFlowConfig
@@ -89,14 +92,15 @@ REFERENCE_METHODS = ("zero", "gt")  # the identity flow and the ground-truth flo
 KADFP_METHODS = (*KADFP_VARIANTS, "kadfp_raw")  # scored against the KADFP targets
 DEFAULT_METHODS = ("dis", "sift", "kadfp", "kadfp_cnn", "kadfp_nokp", *REFINE_VARIANTS)
 COLUMNS = (
-    "suite", "condition", "method", "config", "pairs", "failed", "epe_px", "out1", "out3", "out5",
+    "suite", "condition", "method", "config", "pairs", "failed", "epe_px", "epe_median_px", "out1", "out3", "out5",
     "kf_median_px", "kf_mean_px", "kf_count", "kf_good", "sampson_median_px", "seconds", "note",
 )
-REAL_LIGHTINGS = ("none", "exposure", "night")
+REAL_LIGHTINGS = LIGHTINGS
 # Targets from the issue.
 TARGET_KF_MEDIAN_PX = 0.5
 TARGET_KF_COUNT = 200
 TARGET_SECONDS = 0.5
+DARK_RATIO = 0.8  # at dusk and night the shipped aligner must be this much better than DIS
 GOOD_KF_PX = 1.0  # kf_good: key flows per pair within this of the ground truth
 # A small synthetic viewpoint change: ±3° rotation, ±7 % scale, ±4 % shift, mild bending.
 SMALL_VIEW_CHANGE = WarpConfig(
@@ -226,6 +230,17 @@ def _make(
     return make_method(name)  # ConfigError on an unknown name
 
 
+def trained_sites_of(checkpoints: dict[str, Path], built: dict[str, FlowMethod]) -> set[str]:
+    """The Strecha sites any benched KADFP checkpoint trained on: their scenes are not scored."""
+    sites: set[str] = set()
+    for name in built:
+        base = "kadfp" if name == "kadfp_raw" else name
+        if base in KADFP_VARIANTS:
+            ckpt = checkpoints.get(base) or (default_checkpoint() if base == "kadfp" else None)
+            sites |= trained_sites(read_checkpoint(ckpt)) if ckpt is not None else set()
+    return sites
+
+
 # ---- scoring ----------------------------------------------------------------------------------
 
 
@@ -312,6 +327,7 @@ class _Tally:
             "pairs": len(self.counts),
             "failed": self.failed,
             **{k: mean(k) for k in ("epe_px", "out1", "out3", "out5")},
+            "epe_median_px": float(np.median([d["epe_px"] for d in self.dense])) if self.dense else math.nan,
             "kf_median_px": float(np.median(kf)) if len(kf) else math.nan,
             "kf_mean_px": float(np.mean(kf)) if len(kf) else math.nan,
             "kf_count": float(np.median(self.counts)) if self.counts else math.nan,
@@ -344,39 +360,23 @@ def _resize_long(img: np.ndarray, long_side: int) -> np.ndarray:
     return cv2.resize(img, (round(img.shape[1] * s), round(img.shape[0] * s)), interpolation=cv2.INTER_AREA)
 
 
-def relight(img: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
-    """A synthetic lighting change (``none``, ``exposure``, ``night``): uint8 H×W×3 -> uint8 H×W×3."""
-    if kind == "none":
-        return img.copy()
-    x = img.astype(np.float32) / 255.0
-    h, w = x.shape[:2]
-    if kind == "exposure":
-        x = (x**1.5) * 0.65 * np.array([1.1, 1.0, 0.85], np.float32)
-        noise = 0.01
-    elif kind == "night":
-        cx, cy = rng.uniform(0.2, 0.8) * w, rng.uniform(0.2, 0.8) * h
-        ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-        lamp = 1.0 / (1.0 + ((xs - cx) ** 2 + (ys - cy) ** 2) / (0.3 * max(h, w)) ** 2)
-        x = (x**1.4) * (0.06 + 0.3 * lamp)[..., None] * np.array([1.2, 0.95, 0.7], np.float32) + 0.015
-        noise = 0.02
-    else:
-        raise ConfigError(f"AlignBenchConfig.real_lightings: unknown kind {kind!r}; choose from {REAL_LIGHTINGS}")
-    x = x + rng.normal(0.0, noise, x.shape).astype(np.float32)
-    return (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+def held_out_scenes(real_dir: Path, skip_sites: set[str] = frozenset()) -> list[Path]:
+    """The Strecha scene folders whose site no benched checkpoint trained on (``scenes.trained_sites``)."""
+    return [s for s in sorted((real_dir / "strecha").glob("*")) if site_of(s.name) not in skip_sites]
 
 
-def real_photo_paths(real_dir: Path, n: int) -> list[Path]:
-    """Up to ``n`` real photos kept out of training: the Strecha scenes' images, taking the scenes in
-    turn (first image of each, then the next, ...); the Sacré-Cœur photos (which the shipped weights
-    were trained on) only when Strecha has too few."""
-    scenes = [sorted((s / "images").glob("*.jpg")) for s in sorted((real_dir / "strecha").glob("*"))]
+def real_photo_paths(real_dir: Path, n: int, skip_sites: set[str] = frozenset()) -> list[Path]:
+    """Up to ``n`` real photos kept out of training: the held-out Strecha scenes' images, taking the
+    scenes in turn (first image of each, then the next, ...); the Sacré-Cœur photos (which the shipped
+    weights were trained on) only when Strecha has too few."""
+    scenes = [sorted((s / "images").glob("*.jpg")) for s in held_out_scenes(real_dir, skip_sites)]
     turns = [ps[i] for i in range(max(map(len, scenes), default=0)) for ps in scenes if i < len(ps)]
     return (turns + sorted((real_dir / "sacre_coeur" / "mapping").glob("*.jpg")))[:n]
 
 
-def real_synth_cases(real_dir: Path, cfg: AlignBenchConfig) -> list[Case]:
+def real_synth_cases(real_dir: Path, cfg: AlignBenchConfig, skip_sites: set[str] = frozenset()) -> list[Case]:
     cases: list[Case] = []
-    for i, p in enumerate(real_photo_paths(real_dir, cfg.real_photos)):
+    for i, p in enumerate(real_photo_paths(real_dir, cfg.real_photos, skip_sites)):
         img = _resize_long(read_rgb(p), cfg.real_long_side)
         h, w = img.shape[:2]
         rng = np.random.default_rng([cfg.seed, 11, i])
@@ -388,9 +388,9 @@ def real_synth_cases(real_dir: Path, cfg: AlignBenchConfig) -> list[Case]:
     return cases
 
 
-def strecha_cases(real_dir: Path, cfg: AlignBenchConfig) -> list[Case]:
+def strecha_cases(real_dir: Path, cfg: AlignBenchConfig, skip_sites: set[str] = frozenset()) -> list[Case]:
     cases: list[Case] = []
-    for scene in sorted((real_dir / "strecha").glob("*")):
+    for scene in held_out_scenes(real_dir, skip_sites):
         if not (scene / "gt_cameras").is_dir():
             continue
         for pair in strecha_pairs(scene, max_gap=1)[: cfg.strecha_pairs_per_scene]:
@@ -483,16 +483,36 @@ def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int]) -> 
                         "met": verdict(ok, *inputs)})
         if m == "gt":
             continue
-        if m in KADFP_METHODS:
-            for cond in ("exposure", "night"):
-                e, d = get("real_synth", cond, m, "epe_px"), get("real_synth", cond, "dis", "epe_px")
-                out.append({"target": f"real photos, {cond} lighting: dense EPE below DIS", "method": m,
-                            "value": f"{e:.3g} vs {d:.3g} px", "met": verdict(e < d, e, d)})
+        if m == "kadfp":
+            out += real_photo_targets(get)
         secs = [r["seconds"] for r in rows if (r["suite"], r["method"], r["config"]) == ("sim", m, "")]
         s = float(np.median(secs)) if secs else math.nan
         out.append({"target": f"<= {TARGET_SECONDS} s per {sim_size[0]}×{sim_size[1]} sim pair", "method": m,
                     "value": f"{s:.3g} s", "met": verdict(s <= TARGET_SECONDS, s)})
     return out
+
+
+def real_photo_targets(get: Callable[[str, str, str, str], float]) -> list[dict[str, Any]]:
+    """Issue 18's targets for the shipped aligner against DIS on the real photos, per lighting: median
+    dense error and key-flow error at most DIS's (at most ``DARK_RATIO`` of it at dusk and night), and
+    at least as many key flows per pair."""
+    out = []
+    for cond in LIGHTINGS:
+        ratio = DARK_RATIO if cond in ("dusk", "night") else 1.0
+        for key, what in (("epe_median_px", "median dense error"), ("kf_median_px", "key-flow error")):
+            k, d = get("real_synth", cond, "kadfp", key), get("real_synth", cond, "dis", key)
+            out.append({"target": f"real photos, {cond}: {what} <= {ratio:g}× DIS's", "method": "kadfp",
+                        "value": f"{k:.3g} vs {d:.3g} px ({k / d:.2f}×)" if d else f"{k:.3g} vs {d:.3g} px",
+                        "met": verdict_le(k, ratio * d)})
+        k, d = get("real_synth", cond, "kadfp", "kf_count"), get("real_synth", cond, "dis", "kf_count")
+        out.append({"target": f"real photos, {cond}: key flows per pair >= DIS's", "method": "kadfp",
+                    "value": f"{k:.0f} vs {d:.0f}", "met": verdict_le(d, k)})
+    return out
+
+
+def verdict_le(a: float, b: float) -> bool | None:
+    """a <= b, or None when either was not measured."""
+    return None if math.isnan(a) or math.isnan(b) else bool(a <= b)
 
 
 # ---- entry point ------------------------------------------------------------------------------
@@ -535,11 +555,12 @@ def run(
     sim = sim_cases(sim_dir)
     rows += _score("sim", sim, built, cfg.keyflow)
     real = Path(real_dir) if real_dir is not None else None
+    skip = trained_sites_of(ckpts, built)
     if real is not None and real.is_dir():
         if cfg.real_photos > 0:
-            rows += _score("real_synth", real_synth_cases(real, cfg), built, cfg.keyflow)
+            rows += _score("real_synth", real_synth_cases(real, cfg, skip), built, cfg.keyflow)
         if cfg.strecha_pairs_per_scene > 0:
-            rows += _score("strecha", strecha_cases(real, cfg), built, cfg.keyflow)
+            rows += _score("strecha", strecha_cases(real, cfg, skip), built, cfg.keyflow)
     elif cfg.real_photos > 0 or cfg.strecha_pairs_per_scene > 0:
         log.warning("real photos not found at %s: real_synth and strecha suites skipped", real_dir)
         rows.append({**_Tally().row("real", "-", "-"), "pairs": 0, "note": f"skipped: no real photos at {real_dir}"})
@@ -551,10 +572,14 @@ def run(
     command += "".join(f" --checkpoint {k}={v}" for k, v in sorted(ckpts.items()))
     if cfg.keyflow_radius is not None:
         command += f" --keyflow-radius {cfg.keyflow_radius:g}"
-    extra = {"targets": targets, "seconds_total": round(time.perf_counter() - t_start, 1),
+    held = [p.name for p in held_out_scenes(real, skip)] if real is not None and real.is_dir() else []
+    extra = {"targets": targets, "strecha_scenes_scored": held, "sites_trained_on": sorted(skip),
+             "seconds_total": round(time.perf_counter() - t_start, 1),
              "sim_pairs": len(sim), "kadfp_variants": KADFP_VARIANTS, "refine_variants": REFINE_VARIANTS}
     _, md = write_results("align", command, rows, out, columns=COLUMNS, extra=extra)
     with md.open("a") as f:
+        f.write(f"\nStrecha scenes scored: {', '.join(held) or 'none'} (sites the KADFP checkpoints trained on, "
+                f"skipped: {', '.join(sorted(skip)) or 'none'}).\n")
         f.write("\n#### Targets\n\n" + markdown_table(targets, ("target", "method", "value", "met")))
     log.info("bench align done in %.0f s: %s", extra["seconds_total"], md)
     return rows

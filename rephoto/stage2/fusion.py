@@ -6,13 +6,17 @@ lighting change. ``fuse_flows`` keeps, at each pixel, the candidate whose warp m
 image look most like the target there: the Hamming distance between census transforms
 (unaffected by any monotonic brightness change), summed over a ``window`` × ``window`` box. The
 candidates are the network's flow, the network's flow plus a DIS residual (DIS between the target
-and the current image warped by the network's flow), and DIS alone where it agrees with the network
-to within a gate (``fuse_with_dis``).
+and the current image warped by the network's flow), and DIS alone (``fuse_with_dis``). Far from the
+network's flow (the gate), DIS is kept only where its census cost beats the other two clearly (the
+margin): where DIS fails under large motion it is tens of px off yet can still win the census in
+flat areas, but where the network is the one that is grossly wrong, DIS must stay a candidate, or
+the fusion ends worse than DIS. A variational refinement of the fused flow (OpenCV's, the one DIS
+ends with) then brings it to sub-pixel where the candidates were a fraction of a pixel off.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -37,6 +41,35 @@ def dis_flow(a: np.ndarray, b: np.ndarray, preset: str) -> np.ndarray:
 
 
 @dataclass(frozen=True, kw_only=True)
+class VariationalConfig:
+    """OpenCV's variational refinement (the last step of DIS): a data term of brightness and gradient
+    constancy on the contrast-normalised images, and a smoothness term."""
+
+    fixed_point_iterations: int = 5
+    sor_iterations: int = 5
+    alpha: float = 20.0  # smoothness weight
+    gamma: float = 10.0  # gradient-constancy weight
+    delta: float = 5.0  # brightness-constancy weight
+
+    def __post_init__(self) -> None:
+        if self.fixed_point_iterations < 1 or self.sor_iterations < 1:
+            raise ValueError("VariationalConfig: fixed_point_iterations and sor_iterations must be >= 1")
+        if min(self.alpha, self.gamma, self.delta) < 0:
+            raise ValueError("VariationalConfig: alpha, gamma and delta must be >= 0")
+
+
+def variational_refine(a: np.ndarray, b: np.ndarray, flow: np.ndarray, cfg: VariationalConfig) -> np.ndarray:
+    """``flow`` (a->b, H×W×2 on a's grid) refined variationally between the uint8 grey images a and b."""
+    vr = cv2.VariationalRefinement_create()
+    vr.setFixedPointIterations(cfg.fixed_point_iterations)
+    vr.setSorIterations(cfg.sor_iterations)
+    vr.setAlpha(cfg.alpha)
+    vr.setGamma(cfg.gamma)
+    vr.setDelta(cfg.delta)
+    return vr.calc(a, b, np.array(flow, np.float32, order="C"))
+
+
+@dataclass(frozen=True, kw_only=True)
 class DenseFusionConfig:
     long_side: int = 640  # fusion (and its DIS) work resolution, long side px
     window: int = 31  # box (px, odd) over which the census cost is summed
@@ -45,14 +78,20 @@ class DenseFusionConfig:
     # DIS is a candidate only within this of the network's flow (px at ``long_side``): where DIS
     # fails (large motion) its flow is tens of px off, and would still win the census in flat areas.
     dis_gate: float = 16.0
+    # ...unless its census cost is below this fraction of the better of the other two there.
+    dis_margin: float = 0.7
     # DIS alone is a candidate in the backward flow too (a second DIS run). Off: the backward flow
     # (the forward-backward checks' only use of it) fuses the network and its DIS residual; the
     # align bench's median key-flow counts move by 1-2 per pair and flow_pair is ~10 % faster.
     dis_backward: bool = False
+    # The variational refinement of the fused flow (both directions); None: the fused flow as chosen.
+    variational: VariationalConfig | None = field(default_factory=lambda: VariationalConfig())
 
     def __post_init__(self) -> None:
         if self.window < 1 or self.window % 2 == 0:
             raise ValueError(f"DenseFusionConfig.window must be odd and >= 1, got {self.window}")
+        if not 0 < self.dis_margin <= 1:
+            raise ValueError(f"DenseFusionConfig.dis_margin must be in (0, 1], got {self.dis_margin}")
         if not self.dis_gate > 0:
             raise ValueError(f"DenseFusionConfig.dis_gate must be > 0, got {self.dis_gate}")
         if self.long_side < 16:
@@ -91,6 +130,21 @@ def census_cost(census_a: np.ndarray, b: np.ndarray, flow: np.ndarray, window: i
     return cv2.boxFilter(bits, cv2.CV_32F, (window, window), normalize=False)
 
 
+def select_flows(candidates: list[np.ndarray], costs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(flow H×W×2, index H×W uint8): at each pixel the candidate of least cost (ties keep the earlier)."""
+    if not candidates or len(candidates) != len(costs):
+        raise ValueError("select_flows: need one cost per candidate, and at least one candidate")
+    fused = np.array(candidates[0], np.float32)
+    best = np.array(costs[0], np.float32)
+    choice = np.zeros(best.shape, np.uint8)
+    for i, (flow, cost) in enumerate(zip(candidates[1:], costs[1:], strict=True), start=1):
+        better = cost < best
+        np.copyto(fused, flow, where=better[..., None])
+        choice[better] = i
+        np.minimum(best, cost, out=best)
+    return fused, choice
+
+
 def fuse_flows(
     a: np.ndarray, b: np.ndarray, candidates: list[np.ndarray], cfg: DenseFusionConfig = DenseFusionConfig()
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -101,16 +155,7 @@ def fuse_flows(
     if not candidates:
         raise ValueError("fuse_flows: no candidate flow")
     census_a = census(a)
-    fused = np.array(candidates[0], np.float32)
-    best = census_cost(census_a, b, fused, cfg.window)
-    choice = np.zeros(best.shape, np.uint8)
-    for i, flow in enumerate(candidates[1:], start=1):
-        cost = census_cost(census_a, b, flow, cfg.window)
-        better = cost < best
-        np.copyto(fused, flow, where=better[..., None])
-        choice[better] = i
-        np.minimum(best, cost, out=best)
-    return fused, choice
+    return select_flows(candidates, [census_cost(census_a, b, f, cfg.window) for f in candidates])
 
 
 def fuse_with_dis(
@@ -121,11 +166,20 @@ def fuse_with_dis(
     cfg: DenseFusionConfig = DenseFusionConfig(),
 ) -> np.ndarray:
     """The fused flow a->b from the network's flow and DIS's (both on a's grid, a and b same size):
-    candidates the network, the network plus a DIS residual, and DIS (``None``: not a candidate)
-    where it is within ``cfg.dis_gate`` px of the network (ties keep the earlier)."""
+    candidates the network, the network plus a DIS residual, and DIS (``None``: not a candidate),
+    which counts beyond ``cfg.dis_gate`` px of the network only where its cost is under
+    ``cfg.dis_margin`` of the others' (ties keep the earlier); then refined (``cfg.variational``)."""
+    census_a = census(a)
     candidates = [network, residual_flow(a, b, network, cfg.residual_preset)]
+    costs = [census_cost(census_a, b, f, cfg.window) for f in candidates]
     if dis is not None:
         d = dis - network
         far = d[..., 0] ** 2 + d[..., 1] ** 2 > cfg.dis_gate**2
-        candidates.append(np.where(far[..., None], network, dis))
-    return fuse_flows(a, b, candidates, cfg)[0]
+        cost = census_cost(census_a, b, dis, cfg.window)
+        doubtful = far & ~(cost < cfg.dis_margin * np.minimum(costs[0], costs[1]))
+        candidates.append(dis)
+        costs.append(np.where(doubtful, np.inf, cost).astype(np.float32))
+    fused = select_flows(candidates, costs)[0]
+    if cfg.variational is None:
+        return fused
+    return variational_refine(a, b, fused, cfg.variational)

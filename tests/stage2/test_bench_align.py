@@ -147,8 +147,11 @@ def test_real_synth_cases_have_exact_gt(tmp_path: Path) -> None:
     err_gt = np.abs(back[m] - target[m]).mean()
     err_zero = np.abs(current[m].astype(float) - target[m]).mean()
     assert err_gt < 0.3 * err_zero
-    night = cases[2][2]
-    assert night.mean() < 0.4 * current.mean()
+    by_kind = {c[0]: c[2] for c in cases}
+    assert by_kind["night"].mean() < 0.4 * current.mean()
+    assert by_kind["dusk"].mean() < 0.6 * current.mean()
+    warm = by_kind["white_balance"].reshape(-1, 3).mean(0) - current.reshape(-1, 3).mean(0)
+    assert warm[0] > 5 and warm[2] < -5  # 3200 K light under a daylight balance: red up, blue down
 
 
 def test_real_photos_are_the_held_out_strecha_scenes_in_turn(tmp_path: Path) -> None:
@@ -188,9 +191,29 @@ def test_targets_no_key_flow_is_a_miss_and_an_unmeasured_condition_is_open() -> 
     assert targets[("sim night", "dis")]["met"] is True
     assert targets[("sim night", "kadfp")]["met"] is False  # measured, and no key flow survived
     assert targets[("sim dusk", "kadfp")]["met"] is None  # no dusk pairs at all
-    assert targets[("real photos, exposure lighting", "kadfp")]["met"] is None
+    checked = bench.check_targets([_target_row("night", "kadfp", 0.4, 250)], (320, 240))
+    real = [t for t in checked if t["target"].startswith("real photos")]
+    assert len(real) == 3 * len(bench.REAL_LIGHTINGS) and all(t["met"] is None for t in real)  # none measured
     speed = targets[("<= 0.5 s per 320×240 sim pair", "kadfp")]
     assert speed["met"] is True and speed["value"] == "0.2 s"
+
+
+def _real_row(cond: str, method: str, epe: float, kf: float, count: float) -> dict:
+    return {"suite": "real_synth", "condition": cond, "method": method, "config": "", "note": "",
+            "epe_median_px": epe, "kf_median_px": kf, "kf_count": count}
+
+
+def test_real_photo_targets_ask_for_dis_or_better_and_a_fifth_better_in_the_dark() -> None:
+    rows = [_real_row("overcast", "dis", 0.30, 0.20, 500), _real_row("overcast", "kadfp", 0.30, 0.19, 500),
+            _real_row("dusk", "dis", 0.50, 0.30, 400), _real_row("dusk", "kadfp", 0.45, 0.20, 399)]
+    get = {(r["condition"], r["method"], k): r[k] for r in rows for k in ("epe_median_px", "kf_median_px", "kf_count")}
+    t = {x["target"]: x["met"] for x in bench.real_photo_targets(lambda _s, c, m, k: get.get((c, m, k), float("nan")))}
+    assert t["real photos, overcast: median dense error <= 1× DIS's"] is True  # a tie is enough in mild light
+    assert t["real photos, overcast: key flows per pair >= DIS's"] is True
+    assert t["real photos, dusk: median dense error <= 0.8× DIS's"] is False  # 0.9× is not a fifth better
+    assert t["real photos, dusk: key-flow error <= 0.8× DIS's"] is True
+    assert t["real photos, dusk: key flows per pair >= DIS's"] is False
+    assert t["real photos, night: key-flow error <= 0.8× DIS's"] is None  # not measured
 
 
 def test_beating_the_baselines_needs_a_lower_median_and_as_many_good_key_flows() -> None:
@@ -205,3 +228,18 @@ def test_beating_the_baselines_needs_a_lower_median_and_as_many_good_key_flows()
     both = _targets([*base, _target_row("dusk", "kadfp", 0.24, 520, 500)])
     assert both[("sim dusk", "kadfp")]["met"] is True
     assert both[("sim dusk", "kadfp")]["value"] == "0.24 px, 520 (500 within 1 px)"
+
+
+def test_scenes_of_a_site_trained_on_are_not_scored(tmp_path: Path) -> None:
+    """Herz-Jesus-P8 is the church of Herz-Jesus-P25: a checkpoint trained on P25 is never scored on P8."""
+    real = tmp_path / "real"
+    for scene in ("Herz-Jesus-P8", "Herz-Jesus-P25", "fountain-P11"):
+        (real / "strecha" / scene / "images").mkdir(parents=True)
+        (real / "strecha" / scene / "images" / "0000.jpg").touch()
+    model = KADFP(MODEL_PRESETS["tiny"])
+    ckpt = save_checkpoint(tmp_path / "p25.pt", model, model.cfg, step=1, extra={"train_scenes": ["Herz-Jesus-P25"]})
+    skip = bench.trained_sites_of({"kadfp": ckpt}, {"kadfp": bench.ZeroFlow(), "dis": bench.ZeroFlow()})
+    assert skip == {"Herz-Jesus"}
+    assert [p.name for p in bench.held_out_scenes(real, skip)] == ["fountain-P11"]
+    assert [p.parts[-3] for p in bench.real_photo_paths(real, 5, skip)] == ["fountain-P11"]
+    assert len(bench.real_photo_paths(real, 5)) == 3  # nothing trained on: every scene is scored

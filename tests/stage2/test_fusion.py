@@ -1,15 +1,19 @@
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 from rephoto.stage2.fusion import (
     DenseFusionConfig,
+    VariationalConfig,
     census,
     census_cost,
     fuse_flows,
+    fuse_with_dis,
     residual_flow,
+    variational_refine,
     warp_by_flow,
 )
 from rephoto.stage2.kadfp.config import MODEL_PRESETS
@@ -96,3 +100,35 @@ def test_kadfp_fusion_recovers_a_shift_a_random_network_misses(photo: np.ndarray
 def test_fusion_config_rejects_bad_values(kw: dict) -> None:
     with pytest.raises(ValueError, match="DenseFusionConfig"):
         DenseFusionConfig(**kw)
+
+
+def test_dis_far_from_a_grossly_wrong_network_is_kept_where_it_matches_clearly(photo: np.ndarray) -> None:
+    """The failure the margin mends: where the network is 30 px off, DIS (right) lies beyond the gate;
+    the gate alone would keep the network's or the residual's wrong flow there."""
+    a, b, true = _pair(photo)
+    network = true.copy()
+    network[:, : a.shape[1] // 3] += np.array((30.0, 0.0), np.float32)  # grossly wrong on the left third
+    cfg = DenseFusionConfig(window=15, variational=None)
+    gated_only = fuse_with_dis(a, b, network, true, DenseFusionConfig(window=15, variational=None, dis_margin=1e-9))
+    fused = fuse_with_dis(a, b, network, true, cfg)
+    left = (slice(20, -20), slice(20, a.shape[1] // 3 - 20))
+    err = np.linalg.norm(fused - true, axis=-1)[left]
+    assert np.median(err) < 0.05
+    assert np.median(np.linalg.norm(gated_only - true, axis=-1)[left]) > 5 * max(np.median(err), 0.05)
+
+
+def test_variational_refinement_smooths_out_a_noisy_flow(photo: np.ndarray) -> None:
+    """What it mends in the fusion: sub-pixel, locally varying error (patch seams, noise)."""
+    a, b, true = _pair(photo)
+    noise = np.random.default_rng(0).normal(0.0, 1.0, true.shape).astype(np.float32)
+    noisy = true + cv2.GaussianBlur(noise, (0, 0), 3)
+    refined = variational_refine(a, b, noisy, VariationalConfig())
+    inner = (slice(20, -20), slice(20, -20))
+    before = np.linalg.norm(noisy - true, axis=-1)[inner].mean()
+    after = np.linalg.norm(refined - true, axis=-1)[inner].mean()
+    assert after < 0.5 * before, (before, after)
+
+
+def test_fusion_config_refuses_a_margin_outside_0_1() -> None:
+    with pytest.raises(ValueError, match="dis_margin"):
+        DenseFusionConfig(dis_margin=1.5)
