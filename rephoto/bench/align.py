@@ -61,6 +61,7 @@ from rephoto.stage2.kadfp.checkpoint import TRAIN_HINT, default_checkpoint, read
 from rephoto.stage2.kadfp.data import strecha_pairs
 from rephoto.stage2.kadfp.scenes import site_of, trained_sites
 from rephoto.stage2.kadfp.simpairs import load_gt_flow, load_sim_pairs
+from rephoto.stage2.kadfp.variants import variant_encoder
 from rephoto.stage2.kadfp.warps import WarpConfig, dense_flows, random_warp, warp_image
 from rephoto.stage2.keyflow import KeyFlowConfig
 from rephoto.stage2.methods import (
@@ -224,7 +225,8 @@ def _make(
         if ckpt is None or not Path(ckpt).is_file():
             return f"skipped: no checkpoint (train with `{TRAIN_HINT}`)"
         try:
-            return KADFPMethod.from_checkpoint(ckpt, kadfp_cfg or KADFPInferenceConfig())
+            return KADFPMethod.from_checkpoint(ckpt, kadfp_cfg or KADFPInferenceConfig(),
+                                               expect_encoder=variant_encoder(name))
         except RephotoError as e:
             return f"skipped: {e}"
     return make_method(name)  # ConfigError on an unknown name

@@ -574,6 +574,9 @@ def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = Fals
     bad = [s for s in sites if s not in SITES]
     if bad:
         raise ConfigError(f"bench rephoto: unknown sites {bad} (known: {', '.join(SITES)})")
+    from rephoto.stage2.kadfp.variants import check_variant_checkpoints  # torch: only when a bench runs
+
+    check_variant_checkpoints(config.checkpoints)  # a wrong file or encoder fails here, before any flight
     out_dir = Path(out_dir)
     started_at = git_commit()
     tmp = Path(tempfile.mkdtemp(prefix="rephoto-bench-rephoto-")) if work_dir is None else Path(work_dir)

@@ -24,6 +24,7 @@ from rephoto.stage2.flowops import resize_flow
 from rephoto.stage2.fusion import DIS_PRESETS, DenseFusionConfig, dis_flow, fuse_with_dis
 from rephoto.stage2.imageio import check_rgb
 from rephoto.stage2.kadfp.checkpoint import default_checkpoint, load_model
+from rephoto.stage2.kadfp.config import EncoderKind
 from rephoto.stage2.kadfp.model import KADFP
 from rephoto.stage2.kadfp.padder import InputPadder
 from rephoto.stage2.keyflow import KeyFlowConfig
@@ -193,10 +194,12 @@ class KADFPMethod:
 
     @classmethod
     def from_checkpoint(
-        cls, checkpoint: str | Path | None, cfg: KADFPInferenceConfig = KADFPInferenceConfig()
+        cls, checkpoint: str | Path | None, cfg: KADFPInferenceConfig = KADFPInferenceConfig(),
+        *, expect_encoder: EncoderKind | None = None,
     ) -> KADFPMethod:
-        """Raises CheckpointError (naming the training command) if missing or corrupt."""
-        model, _ = load_model(checkpoint, device=cfg.device)
+        """Raises CheckpointError (naming the training command) if missing or corrupt, or (with
+        ``expect_encoder``) trained with another feature encoder."""
+        model, _ = load_model(checkpoint, device=cfg.device, expect_encoder=expect_encoder)
         return cls(model, cfg)
 
     def flow_small(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

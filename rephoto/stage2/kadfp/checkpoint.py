@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from rephoto.errors import ConfigError, InputFileError
-from rephoto.stage2.kadfp.config import ModelConfig
+from rephoto.stage2.kadfp.config import EncoderKind, ModelConfig
 from rephoto.stage2.kadfp.model import KADFP
 
 log = logging.getLogger(__name__)
@@ -81,20 +81,28 @@ def read_checkpoint(path: str | Path | None) -> dict[str, Any]:
 
 
 def load_model(
-    path: str | Path | None, model_config: ModelConfig | None = None, device: str | torch.device = "cpu"
+    path: str | Path | None, model_config: ModelConfig | None = None, device: str | torch.device = "cpu",
+    *, expect_encoder: EncoderKind | None = None,
 ) -> tuple[KADFP, dict[str, Any]]:
     """Build the network from a checkpoint (in eval mode) and return (model, raw checkpoint dict).
 
-    If ``model_config`` is given it must match the stored one, else CheckpointError.
+    If ``model_config`` is given it must match the stored one, and ``expect_encoder`` the stored
+    feature encoder, else CheckpointError.
     """
     blob = read_checkpoint(path)
     try:
-        stored = ModelConfig.from_dict(blob["model_config"])
-    except ConfigError as e:
+        stored = ModelConfig.from_dict(blob.get("model_config"))
+    except (ConfigError, TypeError, AttributeError) as e:  # not a dict, or bad values
         raise CheckpointError(f"KADFP checkpoint {path}: stored model config is invalid: {e}") from e
+    if expect_encoder is not None and stored.encoder != EncoderKind(expect_encoder):
+        raise CheckpointError(f"KADFP checkpoint {path} has a {stored.encoder.value} feature encoder, "
+                              f"expected {EncoderKind(expect_encoder).value}")
     if model_config is not None and model_config != stored:
         raise CheckpointError(f"KADFP checkpoint {path} was trained with a different model config than requested")
-    model = KADFP(stored)
+    try:
+        model = KADFP(stored)
+    except (ConfigError, TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"KADFP checkpoint {path}: stored model config is invalid: {type(e).__name__}") from e
     try:
         model.load_state_dict(blob["model"], strict=True)
     except RuntimeError as e:
