@@ -318,6 +318,8 @@ def cmd_train_kadfp(args: argparse.Namespace) -> int:
         cfg = replace(cfg, model=replace(cfg.model, encoder=EncoderKind(args.encoder)))
     if args.no_kp_loss:
         cfg = replace(cfg, loss=replace(cfg.loss, alpha_kp=0.0))
+    if args.hold_out is not None:  # scene folder names that never train ("" holds none out)
+        cfg = replace(cfg, data=replace(cfg.data, hold_out=tuple(n for n in args.hold_out.split(",") if n)))
     ckpt = train.train(
         cfg, Path(args.out), data_dirs=[Path(d) for d in args.data], resume=not args.no_resume,
         max_steps=args.max_steps, init=Path(args.init) if args.init else None,
@@ -440,6 +442,16 @@ def cmd_bench_cameras(args: argparse.Namespace) -> int:
     cameras.run(Path(args.out), quick=args.quick, config=config,
                 real_dir=Path(args.real_dir) if args.real_dir else cameras.REAL_DIR)
     print((Path(args.out) / "cameras.md").read_text())
+    return 0
+
+
+def cmd_bench_batch(args: argparse.Namespace) -> int:
+    from rephoto.bench import batch
+
+    config = batch.config_from(args.quick, args.pairs, args.methods, args.checkpoint)
+    batch.run(Path(args.out), quick=args.quick, config=config, work_dir=Path(args.work) if args.work else None,
+              real_dir=Path(args.real_dir) if args.real_dir else batch.REAL_DIR)
+    print((Path(args.out) / "batch.md").read_text())
     return 0
 
 
@@ -677,6 +689,8 @@ def build_parser() -> argparse.ArgumentParser:
     tk.add_argument("--encoder", choices=("twins", "cnn"), default=None, help="override the preset's feature encoder")
     tk.add_argument("--no-kp-loss", action="store_true", help="train without the keypoints loss (α = 0)")
     tk.add_argument("--init", default=None, help="start from this checkpoint's weights (a new run; same model)")
+    tk.add_argument("--hold-out", default=None, metavar="NAME[,NAME...]",
+                    help="Strecha-style scene folders that never train (overrides the preset's), e.g. Herz-Jesus-P8")
     te = add(train, "export", cmd_train_export, "strip a training checkpoint to inference weights")
     te.add_argument("checkpoint")
     te.add_argument("--out", required=True)
@@ -739,6 +753,16 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--out", default="reports/bench")
     bm.add_argument("--methods", default=None, help="comma-separated (default kadfp,dis)")
     bm.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
+
+    bb = add(bench, "batch", cmd_bench_batch,
+             "seconds per 640×480 pair of `rephoto align --pairs`: KADFP against DIS and SIFT in the same run")
+    bb.add_argument("--pairs", type=int, default=None, help="pairs (default 24; --quick 6)")
+    bb.add_argument("--quick", action="store_true", help="6 pairs")
+    bb.add_argument("--methods", default=None, help="comma-separated (default kadfp,dis,sift)")
+    bb.add_argument("--checkpoint", default=None, help="KADFP weights (default: the shipped checkpoint)")
+    bb.add_argument("--out", default="reports/bench")
+    bb.add_argument("--work", default=None, help="keep the pairs and each method's output here")
+    bb.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
 
     bc = add(bench, "change", cmd_bench_change, "change detection against ground-truth masks, vs plain differencing")
     bc.add_argument("--quick", action="store_true")

@@ -149,3 +149,111 @@ def test_cli_trains_the_table_ii_ablations(tmp_path: Path, photo_dir: Path) -> N
     assert cnn.model.encoder == "cnn" and cnn.loss.alpha_kp == PRESETS["tiny"].loss.alpha_kp
     assert nokp.loss.alpha_kp == 0.0 and nokp.model.encoder == PRESETS["tiny"].model.encoder
     assert all(json.loads(ln)["kp"] >= 0 for ln in (tmp_path / "nokp" / "loss_log.jsonl").read_text().splitlines())
+
+
+def _strecha_scene(root: Path, name: str, n: int = 3) -> Path:
+    """A tiny Strecha-style scene: n 64×64 jpgs in images/ and their cameras in gt_cameras/."""
+    import cv2
+    import numpy as np
+
+    from rephoto import geometry
+
+    scene = root / name
+    (scene / "images").mkdir(parents=True)
+    (scene / "gt_cameras").mkdir()
+    rng = np.random.default_rng(len(name))
+    K = geometry.Intrinsics.from_hfov(64, 64, 1.0)
+    for i in range(n):
+        img = cv2.resize(rng.integers(0, 255, (9, 9, 3), dtype=np.uint8), (64, 64), interpolation=cv2.INTER_CUBIC)
+        cv2.imwrite(str(scene / "images" / f"{i:04d}.jpg"), img)
+        T = geometry.Pose(geometry.rot_y(0.02 * i), np.array([0.2 * i, 0.0, 0.0]))
+        txt = f"# width height\n64 64\n# K\n{' '.join(map(str, K.K.ravel()))}\n"
+        txt += f"# R, t\n{' '.join(map(str, T.R.ravel()))}\n{' '.join(map(str, T.t))}\n"
+        (scene / "gt_cameras" / f"{i:04d}.jpg.txt").write_text(txt)
+    return scene
+
+
+def _held_out_cfg(hold_out: tuple[str, ...]) -> TrainConfig:
+    from rephoto.stage2.kadfp.sensor import SensorConfig
+
+    tiny = PRESETS["tiny"]
+    return dataclasses.replace(tiny, steps=1, data=dataclasses.replace(tiny.data, sensor=SensorConfig(),
+                                                                       hold_out=hold_out))
+
+
+def test_hold_out_removes_a_scene_by_name(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from rephoto.stage2.kadfp.data import PhotoWarpDataset, PosedPairDataset
+    from rephoto.stage2.kadfp.train import build_datasets
+
+    root = tmp_path / "strecha"
+    a, b = _strecha_scene(root, "Abbey-P3"), _strecha_scene(root, "Abbey-P5")
+    every = build_datasets([root], _held_out_cfg(()))
+    assert every.train_scenes == ["Abbey-P3", "Abbey-P5"] and len(every) == 6 + 6  # 6 photos, 2 × 3 pairs
+    with caplog.at_level("INFO"):
+        data = build_datasets([root], _held_out_cfg(("Abbey-P5", "Nowhere-P1")))
+    assert data.train_scenes == ["Abbey-P3"]
+    photos, pairs = (next(d for d in data.datasets if isinstance(d, t)) for t in (PhotoWarpDataset, PosedPairDataset))
+    assert len(photos) == 3 and all(p.is_relative_to(a) for p in photos.paths)
+    assert len(pairs) == 3 and all(Path(p.img_a).is_relative_to(a) for p in pairs.pairs)
+    assert "'Nowhere-P1' matches no scene" in caplog.text and "held out Abbey-P5" in caplog.text
+    # photos of a held-out scene stay out when its images/ folder is given directly
+    only = build_datasets([b / "images", a], _held_out_cfg(("Abbey-P5",)))
+    assert only.train_scenes == ["Abbey-P3"] and len(only) == 3 + 3
+    assert build_datasets([b / "images"], _held_out_cfg(())).train_scenes == ["Abbey-P5"]
+
+
+def test_train_records_its_scenes_with_sensor_augmentation(tmp_path: Path, photo_dir: Path) -> None:
+    from rephoto.stage2.kadfp.scenes import site_of, trained_sites
+
+    root = tmp_path / "strecha"
+    _strecha_scene(root, "Abbey-P3")
+    _strecha_scene(root, "Abbey-P5")
+    _strecha_scene(root, "Mill-P2")
+    cfg = _held_out_cfg(("Abbey-P5",))
+    ckpt = train(cfg, tmp_path / "a", data_dirs=[root], progress=False)
+    blob = read_checkpoint(ckpt)
+    assert blob["step"] == 1 and blob["extra"]["train_scenes"] == ["Abbey-P3", "Mill-P2"]
+    assert TrainConfig.from_dict(blob["train_config"]) == cfg  # the SensorConfig and hold_out come back
+    assert trained_sites(blob) == {"Abbey", "Mill"}  # so a benchmark skips Abbey-P5 too
+    assert site_of("Herz-Jesus-P25") == site_of("Herz-Jesus-P8") == "Herz-Jesus" and site_of("fountain") == "fountain"
+    assert trained_sites({"extra": {}}) == set()
+    # a run started from it keeps the scenes its weights have seen; exports keep them too
+    b = train(PRESETS["tiny"], tmp_path / "b", data_dirs=[photo_dir], progress=False, init=ckpt, max_steps=1)
+    assert read_checkpoint(b)["extra"]["train_scenes"] == ["Abbey-P3", "Mill-P2"]
+    # --hold-out overrides the preset's; with every scene held out the list is empty
+    from rephoto.cli import main
+
+    held = "Abbey-P3,Abbey-P5,Mill-P2"
+    assert main(["train", "kadfp", "--preset", "tiny", "--out", str(tmp_path / "c"), "--data", str(root),
+                 str(photo_dir), "--hold-out", held, "--max-steps", "1"]) == 0
+    c = read_checkpoint(tmp_path / "c" / "checkpoint.pt")
+    assert c["extra"]["train_scenes"] == [] and TrainConfig.from_dict(c["train_config"]).data.hold_out == tuple(
+        held.split(","))
+
+
+def test_old_train_config_without_the_new_keys_still_resumes(tmp_path: Path, photo_dir: Path) -> None:
+    from rephoto.stage2.kadfp.sensor import SensorConfig
+    from rephoto.stage2.kadfp.train import _comparable
+
+    for name in ("tiny", "cpu", "cpu-more"):
+        old = PRESETS[name].to_dict()
+        del old["data"]["sensor"], old["data"]["hold_out"]
+        assert TrainConfig.from_dict(old) == PRESETS[name]
+        assert _comparable(old) == _comparable(PRESETS[name].to_dict())
+    assert _comparable(PRESETS["cpu"].to_dict()) != _comparable(PRESETS["cpu-real"].to_dict())
+    cfg = dataclasses.replace(PRESETS["tiny"], steps=1)
+    ckpt = train(cfg, tmp_path / "a", data_dirs=[photo_dir], progress=False)
+    blob = torch.load(ckpt, weights_only=True)
+    del blob["train_config"]["data"]["sensor"], blob["train_config"]["data"]["hold_out"]
+    torch.save(blob, ckpt)  # as a checkpoint written before the keys existed
+    train(dataclasses.replace(cfg, steps=2), tmp_path / "a", data_dirs=[photo_dir], progress=False)
+    assert read_checkpoint(ckpt)["step"] == 2
+    with_sensor = dataclasses.replace(cfg, steps=3, data=dataclasses.replace(cfg.data, sensor=SensorConfig()))
+    with pytest.raises(ConfigError, match="different config"):
+        train(with_sensor, tmp_path / "a", data_dirs=[photo_dir], progress=False)
+
+
+def test_cpu_real_trains_only_herz_jesus_p25_of_strecha(real_dir: Path) -> None:
+    from rephoto.stage2.kadfp.train import build_datasets
+
+    assert build_datasets([real_dir / "strecha"], PRESETS["cpu-real"]).train_scenes == ["Herz-Jesus-P25"]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import types
 import typing
 from dataclasses import dataclass, field
 from typing import Any
@@ -97,8 +98,16 @@ class ModelConfig:
         return config_from_dict(cls, d, "ModelConfig")
 
 
+def _optional_dataclass(hint: Any) -> Any:
+    """``X`` for a hint ``X | None`` where X is a dataclass, else ``hint`` itself."""
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    union = typing.get_origin(hint) in (typing.Union, types.UnionType)
+    return args[0] if union and len(args) == 1 and dataclasses.is_dataclass(args[0]) else hint
+
+
 def config_from_dict(cls: type, d: dict[str, Any], where: str) -> Any:
-    """Rebuild a (nested) frozen dataclass from ``asdict`` output; unknown keys are an error."""
+    """Rebuild a (nested) frozen dataclass from ``asdict`` output; unknown keys are an error, missing
+    ones take their defaults (fields added since keep the old behaviour by default)."""
     if not isinstance(d, dict):
         raise ConfigError(f"{where}: expected a mapping, got {type(d).__name__}")
     fields = {f.name for f in dataclasses.fields(cls)}
@@ -108,7 +117,7 @@ def config_from_dict(cls: type, d: dict[str, Any], where: str) -> Any:
     hints = typing.get_type_hints(cls)
     kwargs: dict[str, Any] = {}
     for name, value in d.items():
-        hint = hints.get(name)
+        hint = _optional_dataclass(hints.get(name))
         if isinstance(hint, type) and dataclasses.is_dataclass(hint) and isinstance(value, dict):
             kwargs[name] = config_from_dict(hint, value, f"{where}.{name}")
         elif isinstance(hint, type) and issubclass(hint, enum.Enum) and not isinstance(value, hint):

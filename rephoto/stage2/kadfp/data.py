@@ -13,6 +13,11 @@ Sample layout (after default collation, B leading):
   ``pose``: img1, img2 (3×H×W), F (3×3, x_2^T F x_1 = 0 in crop pixels), K1, K2 (3×3 crop
             intrinsics), valid (scalar float32)
 Every sample is a pure function of (seed, index), so training resumes on exactly the same data.
+
+Lighting changes: ``photometric`` (augment.py) by default; with ``DataConfig.sensor`` set, the
+camera model of sensor.py *instead* (not after it: both darken, tint and add noise, and stacked
+they would compound), drawn independently for each image of a pair, as ``photometric`` is.
+``DataConfig.hold_out`` names Strecha-style scenes that never train (see ``train.build_datasets``).
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from rephoto import geometry
 from rephoto.errors import ConfigError, InputFileError
 from rephoto.stage2.imageio import read_rgb
 from rephoto.stage2.kadfp.augment import PhotometricConfig, photometric
+from rephoto.stage2.kadfp.sensor import SensorConfig, sensor_relight
 from rephoto.stage2.kadfp.warps import WarpConfig, dense_flows, random_warp, warp_image
 from rephoto.stage2.keypoints import SiftConfig, detect_keypoints
 
@@ -49,6 +55,8 @@ class DataConfig:
     photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
     sift: SiftConfig = field(default_factory=lambda: SiftConfig(max_keypoints=512))
     min_baseline: float = 1e-6  # posed pairs closer than this (in pose units) give no SED
+    sensor: SensorConfig | None = None  # the camera model, in place of ``photometric``; None: photometric
+    hold_out: tuple[str, ...] = ()  # Strecha-style scene folder names that never train ("Herz-Jesus-P8")
 
 
 @dataclass(frozen=True)
@@ -104,6 +112,13 @@ def _random_crop(
     return img, K
 
 
+def relight(img: np.ndarray, rng: np.random.Generator, cfg: DataConfig) -> np.ndarray:
+    """The lighting change of one image: the camera model if ``cfg.sensor`` is set, else ``photometric``."""
+    if cfg.sensor is not None:
+        return sensor_relight(img, rng, cfg.sensor)
+    return photometric(img, rng, cfg.photometric)
+
+
 def warp_sample(img_b: np.ndarray, rng: np.random.Generator, cfg: DataConfig) -> dict[str, np.ndarray]:
     """The synthetic pair <B, B'> of a crop B (uint8 h×w×3): images, both GT flows, keypoints."""
     h, w = img_b.shape[:2]
@@ -125,8 +140,8 @@ def warp_sample(img_b: np.ndarray, rng: np.random.Generator, cfg: DataConfig) ->
         m = len(kps)
         kp_src[:m], kp_dst[:m], kp_valid[:m] = kps, dst, 1.0
     return {
-        "img1": _to_chw(photometric(img_b, rng, cfg.photometric)),
-        "img2": _to_chw(photometric(img_bp, rng, cfg.photometric)),
+        "img1": _to_chw(relight(img_b, rng, cfg)),
+        "img2": _to_chw(relight(img_bp, rng, cfg)),
         "flow_fw": np.ascontiguousarray(fw.transpose(2, 0, 1)),
         "valid_fw": vfw.astype(np.float32),
         "flow_bw": np.ascontiguousarray(bw.transpose(2, 0, 1)),
@@ -206,8 +221,8 @@ class PosedPairDataset(Dataset):
             F = geometry.fundamental_from_poses(K_a, pair.pose_a, K_b, pair.pose_b)
         ok = baseline > self.cfg.min_baseline and bool(np.all(np.isfinite(F)))
         pose = {
-            "img1": _to_chw(photometric(a, rng, self.cfg.photometric)),
-            "img2": _to_chw(photometric(b, rng, self.cfg.photometric)),
+            "img1": _to_chw(relight(a, rng, self.cfg)),
+            "img2": _to_chw(relight(b, rng, self.cfg)),
             "F": (F if ok else np.zeros((3, 3))).astype(np.float32),
             "K1": K_a.K.astype(np.float32),
             "K2": K_b.K.astype(np.float32),

@@ -2,17 +2,20 @@
 
 CPU or CUDA, resumable (the checkpoint stores configs, step, optimizer and RNG state; each batch
 is a pure function of (seed, step), so a resumed run continues exactly), a tqdm progress bar and
-a JSONL loss log (``loss_log.jsonl``) beside ``checkpoint.pt``.
+a JSONL loss log (``loss_log.jsonl``) beside ``checkpoint.pt``. The checkpoint's
+``extra["train_scenes"]`` names the Strecha-style scenes trained on (this run's and those of the
+``--init`` checkpoint it started from), so a benchmark can skip their sites (``scenes.trained_sites``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,6 +41,8 @@ from rephoto.stage2.kadfp.data import (
 )
 from rephoto.stage2.kadfp.losses import LossConfig, total_loss
 from rephoto.stage2.kadfp.model import KADFP, count_parameters
+from rephoto.stage2.kadfp.scenes import enclosing_scenes, log_hold_out, scenes_under
+from rephoto.stage2.kadfp.sensor import SensorConfig
 from rephoto.stage2.kadfp.simpairs import find_sim_pair_dirs, sim_posed_pairs
 from rephoto.stage2.kadfp.warps import WarpConfig
 from rephoto.stage2.keypoints import SiftConfig
@@ -82,10 +87,12 @@ _STAGE2_MOTION = WarpConfig(max_rotation=0.08, scale_range=(0.92, 1.08), max_ani
 
 
 def _cpu_run(crop_hw: tuple[int, int], *, steps: int, loss: LossConfig | None = None,
-             photometric: PhotometricConfig | None = None, lr: float = 4e-4, seed: int = 0) -> TrainConfig:
+             photometric: PhotometricConfig | None = None, lr: float = 4e-4, seed: int = 0,
+             sensor: SensorConfig | None = None, hold_out: tuple[str, ...] = ()) -> TrainConfig:
     """A CPU run of the shipped model: batch 2 on Stage 2's motion, checkpoints every 50 steps."""
     data = DataConfig(crop_hw=crop_hw, max_keypoints=128, warp=_STAGE2_MOTION,
-                      photometric=photometric or PhotometricConfig(), sift=SiftConfig(max_keypoints=256))
+                      photometric=photometric or PhotometricConfig(), sift=SiftConfig(max_keypoints=256),
+                      sensor=sensor, hold_out=hold_out)
     return TrainConfig(data=data, loss=loss or LossConfig(), steps=steps, batch_size=2, lr=lr, warmup=50,
                        ckpt_every=50, seed=seed, amp=False)
 
@@ -126,6 +133,13 @@ PRESETS: dict[str, TrainConfig] = {
     # A fifth run, from ``cpu-extra`` on new batches (seed 2), longer than a session: it resumes
     # from its checkpoint each time. The shipped weights are its export (weights/TRAINING.md).
     "cpu-more": _cpu_run((144, 192), steps=4000, lr=2e-4, seed=2),
+    # Real training data: fine-tunes the shipped weights (``--init weights/kadfp.pt``) on new batches
+    # (seed 3) at a quarter of ``cpu``'s peak rate, with the camera model (sensor.py: low light,
+    # lamps, white balance, vignetting, noise, tone curves, JPEG) in place of ``photometric``. Of
+    # Strecha only Herz-Jesus-P25 trains (posed pairs with real geometry for SED, and its photos);
+    # P8 (the same church), entry-P10 and fountain-P11 stay held out for the benchmark.
+    "cpu-real": _cpu_run((144, 192), steps=1500, lr=1e-4, seed=3, sensor=SensorConfig(),
+                         hold_out=("Herz-Jesus-P8", "entry-P10", "fountain-P11")),
     # Paper-like sizes (RAFT widths, 12 iterations); needs a GPU.
     "paper": TrainConfig(
         model=MODEL_PRESETS["paper"],
@@ -164,7 +178,8 @@ class MixedDataset(Dataset):
     item is asked for index ``local + len·e`` so its random warp differs from epoch to epoch.
     """
 
-    def __init__(self, datasets: Sequence[Dataset], seed: int) -> None:
+    def __init__(self, datasets: Sequence[Dataset], seed: int, train_scenes: Sequence[str] = ()) -> None:
+        self.train_scenes = list(train_scenes)  # Strecha-style scenes among the data (build_datasets)
         self.datasets = [d for d in datasets if len(d)]  # type: ignore[arg-type]
         if not self.datasets:
             raise ConfigError("no training data: every source is empty")
@@ -191,20 +206,34 @@ def build_datasets(
 
     Recognised inside a folder: Strecha-style scenes (``images/`` + ``gt_cameras/``), MegaDepth
     ``scene_info/*.npz`` (image paths relative to that folder) and simulator pair folders
-    (``simpairs.json``, see ``rephoto.sim.pairs.generate_sim_pairs``).
+    (``simpairs.json``, see ``rephoto.sim.pairs.generate_sim_pairs``). Strecha-style scenes named
+    in ``cfg.data.hold_out`` give neither pairs nor photos; the result's ``train_scenes`` are the
+    sorted names of those that train (by posed pairs or photos).
     """
+    hold = set(cfg.data.hold_out)
     photos = list_images(data_dirs) if data_dirs else []
     pairs = list(posed_pairs)
+    used: set[str] = set()
+    held: set[str] = set()
     for d in data_dirs:
         d = Path(d)
         for sim in find_sim_pair_dirs(d):  # simulator pairs: posed pairs only, not also photo warps
             pairs += sim_posed_pairs(sim)
             photos = [p for p in photos if not p.is_relative_to(sim)]
-        for cams in sorted(d.rglob("gt_cameras")):
-            if (cams.parent / "images").is_dir():
-                pairs += strecha_pairs(cams.parent)
+        for scene in scenes_under(d):
+            if scene.name in hold:
+                held.add(scene.name)
+            else:
+                used.add(scene.name)
+                pairs += strecha_pairs(scene)
         for npz in sorted(d.glob("scene_info/*.npz")):
             pairs += megadepth_pairs(d, npz)
+    owners = enclosing_scenes(photos)
+    held |= {o for o in owners if o in hold}
+    used |= {o for o in owners if o is not None and o not in hold}
+    kept = [p for p, o in zip(photos, owners, strict=True) if o not in hold]
+    log_hold_out(hold, held, len(photos) - len(kept))
+    photos = kept
     sets: list[Dataset] = []
     if photos:
         sets.append(PhotoWarpDataset(photos, cfg.data, cfg.seed))
@@ -212,8 +241,8 @@ def build_datasets(
         sets.append(PosedPairDataset(pairs, cfg.data, cfg.seed))
     if not sets:
         raise ConfigError(f"no training images in {[str(d) for d in data_dirs]}: pass photo folders with --data DIR")
-    log.info("training data: %d photos, %d posed pairs", len(photos), len(pairs))
-    return MixedDataset(sets, cfg.seed)
+    log.info("training data: %d photos, %d posed pairs; scenes %s", len(photos), len(pairs), sorted(used) or "none")
+    return MixedDataset(sets, cfg.seed, train_scenes=sorted(used))
 
 
 def _device(name: str) -> torch.device:
@@ -225,6 +254,11 @@ def _device(name: str) -> torch.device:
 
 
 def _comparable(d: dict[str, Any]) -> dict[str, Any]:
+    """A stored train_config as it compares on resume: round-tripped through TrainConfig, so a
+    config stored before a field was added compares with that field's default (the old behaviour)."""
+    if d:
+        with contextlib.suppress(ConfigError):  # one this version cannot read compares as stored (so differs)
+            d = TrainConfig.from_dict(d).to_dict()
     return {k: v for k, v in d.items() if k not in ("steps", "device", "num_workers")}
 
 
@@ -271,12 +305,14 @@ def train(
     max_steps: int | None = None,
     progress: bool = True,
     init: str | Path | None = None,
+    stop: Callable[[int], bool] | None = None,
 ) -> Path:
     """Train (or resume training) KADFP; returns the path of the latest checkpoint.
 
     ``max_steps`` stops early at that global step (the LR schedule still follows ``cfg.steps``).
     ``init``: start a new run from that checkpoint's weights (same model config; a fresh optimizer
-    and step 0); ignored when resuming.
+    and step 0); ignored when resuming. ``stop(step)`` is asked after every step; when it says
+    True the run checkpoints there and returns (a wall-time budget, say), resumable like any stop.
     """
     cfg = resolve_config(preset_or_config)
     out = Path(out_dir)
@@ -289,6 +325,7 @@ def train(
     model = KADFP(cfg.model).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, eps=1e-8)
     step = 0
+    scenes: set[str] = set()  # Strecha-style scenes trained on, by this run and the runs it started from
     if resume and ckpt_path.is_file():
         blob = read_checkpoint(ckpt_path)
         if _comparable(blob.get("train_config") or {}) != _comparable(cfg.to_dict()):
@@ -296,6 +333,7 @@ def train(
         model.load_state_dict(blob["model"])
         opt.load_state_dict(blob["optimizer"])
         step = int(blob["step"])
+        scenes |= set(blob["extra"].get("train_scenes", []))
         if "torch_rng" in blob["extra"]:
             torch.set_rng_state(blob["extra"]["torch_rng"])
         _truncate_log(log_path, step)
@@ -304,8 +342,9 @@ def train(
         if log_path.exists():
             log_path.unlink()
         if init is not None:
-            start, _ = load_model(init, cfg.model)
+            start, start_blob = load_model(init, cfg.model)
             model.load_state_dict(start.state_dict())
+            scenes |= set((start_blob.get("extra") or {}).get("train_scenes", []))
             log.info("starting from the weights of %s", init)
     (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     log.info("KADFP %s encoder, %d parameters, on %s", cfg.model.encoder.value, count_parameters(model), device)
@@ -315,6 +354,7 @@ def train(
         return ckpt_path
 
     data = build_datasets(data_dirs, cfg, posed_pairs)
+    scenes |= set(data.train_scenes)
     loader = DataLoader(
         data,
         batch_size=cfg.batch_size,
@@ -325,7 +365,8 @@ def train(
     )
 
     def save(at: int) -> None:
-        extra = {"torch_rng": torch.get_rng_state(), "init": str(init) if init is not None else None}
+        extra = {"torch_rng": torch.get_rng_state(), "init": str(init) if init is not None else None,
+                 "train_scenes": sorted(scenes)}
         save_checkpoint(ckpt_path, model, cfg.model, step=at, optimizer=opt, train_config=cfg.to_dict(), extra=extra)
 
     model.train()
@@ -349,7 +390,11 @@ def train(
             flog.flush()
             bar.update(1)
             bar.set_postfix(loss=f"{parts['total']:.3f}")
-            if step % cfg.ckpt_every == 0 or step == end:
+            stopping = stop is not None and stop(step)
+            if step % cfg.ckpt_every == 0 or step == end or stopping:
                 save(step)
+            if stopping:
+                log.info("stopped at step %d on request", step)
+                break
     bar.close()
     return ckpt_path
