@@ -23,6 +23,14 @@ class Warp:
     def inverse(self, pts: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
+    def inverse_grid(self, h: int, w: int) -> np.ndarray:
+        """``inverse(grid_points(h, w))``, solved once per grid size (a TPS inverse iterates, and a
+        training sample asks for the same grid twice: to render B' and for the backward flow)."""
+        cache = self.__dict__.setdefault("_inverse_grids", {})
+        if (h, w) not in cache:
+            cache[(h, w)] = self.inverse(grid_points(h, w))
+        return cache[(h, w)]
+
 
 @dataclass(frozen=True)
 class AffineWarp(Warp):
@@ -129,7 +137,7 @@ def grid_points(h: int, w: int) -> np.ndarray:
 def warp_image(img: np.ndarray, warp: Warp, out_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Render B' (out_hw) from B (H×W×C uint8): B'(y) = B(T⁻¹(y)). Returns (image, valid H'×W' bool)."""
     h, w = out_hw
-    src = warp.inverse(grid_points(h, w)).reshape(h, w, 2).astype(np.float32)
+    src = warp.inverse_grid(h, w).reshape(h, w, 2).astype(np.float32)
     out = cv2.remap(img, src[..., 0], src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     H, W = img.shape[:2]
     valid = (src[..., 0] >= 0) & (src[..., 0] <= W - 1) & (src[..., 1] >= 0) & (src[..., 1] <= H - 1)
@@ -148,7 +156,7 @@ def dense_flows(warp: Warp, hw_b: tuple[int, int], hw_bp: tuple[int, int]) -> tu
     fw = (q - p).reshape(h, w, 2).astype(np.float32)
     vfw = ((q[:, 0] >= 0) & (q[:, 0] <= wp - 1) & (q[:, 1] >= 0) & (q[:, 1] <= hp - 1)).reshape(h, w)
     p2 = grid_points(hp, wp)
-    q2 = warp.inverse(p2)
+    q2 = warp.inverse_grid(hp, wp)
     bw = (q2 - p2).reshape(hp, wp, 2).astype(np.float32)
     vbw = ((q2[:, 0] >= 0) & (q2[:, 0] <= w - 1) & (q2[:, 1] >= 0) & (q2[:, 1] <= h - 1)).reshape(hp, wp)
     return fw, vfw, bw, vbw
