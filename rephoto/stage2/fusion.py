@@ -80,10 +80,10 @@ class DenseFusionConfig:
     dis_gate: float = 16.0
     # ...unless its census cost is below this fraction of the better of the other two there.
     dis_margin: float = 0.7
-    # DIS alone is a candidate in the backward flow too (a second DIS run). Off: the backward flow
-    # (the forward-backward checks' only use of it) fuses the network and its DIS residual; the
-    # align bench's median key-flow counts move by 1-2 per pair and flow_pair is ~10 % faster.
-    dis_backward: bool = False
+    # DIS alone is a candidate in the backward flow too (a second DIS run, beside the network). The
+    # backward flow is what the forward-backward check reads: with DIS in it, the key flows per real
+    # photo pair rose from 964 to 974 (none), 736 to 746 (shadow), 356 to 359 (night), 6 photos.
+    dis_backward: bool = True
     # The variational refinement of the fused flow (both directions); None: the fused flow as chosen.
     variational: VariationalConfig | None = field(default_factory=lambda: VariationalConfig())
 

@@ -12,15 +12,17 @@ row is (x_target, y_target, x_current, y_current) with the current end the match
 (``endpoint="keypoint"``, the paper's definition) or the flow end p + f(p) (``"flow"``). Each
 current keypoint is used at most once (the nearest flow end wins). With ``refine`` (and the two
 contrast-normalised grey images), each flow end, and each backward end of the round trip, is first
-refined by Lucas–Kanade from where the dense flow put it (``stage2.refine``); ``None`` is the paper's
-rule on the raw flow.
+refined by Lucas–Kanade from where the dense flow put it (``stage2.refine``), and a keypoint whose
+refined ends fail the rule is still judged on the raw flow's (LK that loses its track, or lands on
+another keypoint, need not cost a key flow; ``refine.fallback_radius``); ``None`` is the paper's rule
+on the raw flow.
 E_kpa = mean ‖X_current − X_target‖ over the key flow: 0 when the two views are aligned.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -86,20 +88,15 @@ def select_key_flow(
     if refine is not None and (gray_target is None or gray_current is None):
         raise ValueError("select_key_flow: KeyFlowConfig.refine needs gray_target and gray_current")
     ends = kp_t + sample_flow(flow_fw, kp_t)
-    tracked = np.ones(len(kp_t), bool)
-    if refine is not None:
-        ends, tracked = refine_ends(gray_target, gray_current, kp_t, ends, refine)
-    dist, nn = cKDTree(kp_c).query(ends, k=1)
-    ok = tracked & (dist <= cfg.radius)
-    if flow_bw is not None and cfg.fb_threshold > 0:
-        flow_bw = check_flow(flow_bw, "flow_bw")
-        h2, w2 = flow_bw.shape[:2]
-        in_cur = (ends[:, 0] >= 0) & (ends[:, 0] <= w2 - 1) & (ends[:, 1] >= 0) & (ends[:, 1] <= h2 - 1)
-        back = ends + sample_flow(flow_bw, ends)
-        if refine is not None:
-            back, back_tracked = refine_ends(gray_current, gray_target, ends, back, refine)
-            ok &= back_tracked
-        ok &= in_cur & (np.linalg.norm(back - kp_t, axis=1) <= cfg.fb_threshold)
+    fallback = -1.0 if refine is None or refine.fallback_radius is None else refine.fallback_radius
+    raw_cfg = cfg if refine is None else replace(cfg, radius=fallback)  # -1: no raw end passes
+    ok, dist, nn = _passes(ends, None, kp_t, kp_c, raw_cfg, flow_bw)
+    if refine is not None:  # LK-refined ends where they pass, else the raw flow's
+        refined, tracked = refine_ends(gray_target, gray_current, kp_t, ends, refine)
+        lk = (gray_target, gray_current, refine)
+        ok_r, dist_r, nn_r = _passes(refined, lk, kp_t, kp_c, cfg, flow_bw, tracked)
+        ends = np.where(ok_r[:, None], refined, ends)
+        dist, nn, ok = np.where(ok_r, dist_r, dist), np.where(ok_r, nn_r, nn), ok | ok_r
     if use_desc:
         ok &= np.linalg.norm(d_t - d_c[nn], axis=1) <= cfg.max_descriptor_distance
     idx = np.flatnonzero(ok)
@@ -111,6 +108,32 @@ def select_key_flow(
     idx = np.sort(order[first])
     cur = kp_c[nn[idx]] if cfg.endpoint == "keypoint" else ends[idx]
     return np.concatenate([kp_t[idx], cur], axis=1).astype(np.float32)
+
+
+def _passes(
+    ends: np.ndarray,
+    lk: tuple[np.ndarray, np.ndarray, KeypointRefineConfig] | None,
+    kp_t: np.ndarray,
+    kp_c: np.ndarray,
+    cfg: KeyFlowConfig,
+    flow_bw: np.ndarray | None,
+    tracked: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(passes, distance to and index of the nearest current keypoint) for each flow end: within
+    ``cfg.radius`` of a keypoint and, with ``flow_bw``, back to within ``cfg.fb_threshold`` of its
+    start (the backward end refined by LK too when ``lk`` = (grey target, grey current, config))."""
+    dist, nn = cKDTree(kp_c).query(ends, k=1)
+    ok = (dist <= cfg.radius) if tracked is None else tracked & (dist <= cfg.radius)
+    if flow_bw is not None and cfg.fb_threshold > 0:
+        flow_bw = check_flow(flow_bw, "flow_bw")
+        h2, w2 = flow_bw.shape[:2]
+        in_cur = (ends[:, 0] >= 0) & (ends[:, 0] <= w2 - 1) & (ends[:, 1] >= 0) & (ends[:, 1] <= h2 - 1)
+        back = ends + sample_flow(flow_bw, ends)
+        if lk is not None:
+            back, back_tracked = refine_ends(lk[1], lk[0], ends, back, lk[2])
+            ok &= back_tracked
+        ok &= in_cur & (np.linalg.norm(back - kp_t, axis=1) <= cfg.fb_threshold)
+    return ok, dist, nn
 
 
 def e_kpa(keyflow: np.ndarray) -> float:

@@ -20,12 +20,17 @@ class KeypointRefineConfig:
     pyramid_levels: int = 1  # extra pyramid levels above full resolution
     max_iterations: int = 20
     epsilon: float = 0.01  # stop when an update moves less than this (px)
+    # A keypoint whose refined ends fail the key-flow rule is judged on the raw flow's ends, within
+    # this radius (px; tighter than the rule's 2: an untracked end is less sure); None: LK's ends only.
+    fallback_radius: float | None = 1.5
 
     def __post_init__(self) -> None:
         if self.window < 3 or self.window % 2 == 0:
             raise ValueError(f"KeypointRefineConfig.window must be odd and >= 3, got {self.window}")
         if self.pyramid_levels < 0 or self.max_iterations < 1:
             raise ValueError("KeypointRefineConfig: pyramid_levels >= 0 and max_iterations >= 1 required")
+        if self.fallback_radius is not None and not self.fallback_radius > 0:
+            raise ValueError(f"KeypointRefineConfig.fallback_radius must be > 0 or None, got {self.fallback_radius}")
 
 
 def refine_ends(

@@ -53,3 +53,25 @@ def test_refined_key_flow_survives_where_the_coarse_flow_fails_the_paper_rule(ph
 def test_refine_config_rejects_an_even_window() -> None:
     with pytest.raises(ValueError, match="window"):
         KeypointRefineConfig(window=20)
+
+
+def test_a_keypoint_lk_loses_is_still_judged_on_the_raw_flow(photo: np.ndarray) -> None:
+    """The flow is exact, but LK sees a blank current image and loses every track: with the fallback
+    the key flows are the raw rule's (within the tighter radius), without it there are almost none."""
+    target, current = _pair(photo)
+    kp_t, d_t = detect_and_describe(target)
+    kp_c, d_c = detect_and_describe(current)
+    fw = np.zeros((*target.shape[:2], 2), np.float32)
+    fw[...] = TRUE
+    bw = -fw
+    blank = np.full(target.shape[:2], 128, np.uint8)
+    paper = select_key_flow(fw, kp_t, kp_c, KeyFlowConfig(radius=1.5), bw, d_t, d_c)
+
+    def keyflow(fallback: float | None) -> np.ndarray:
+        cfg = KeyFlowConfig(refine=KeypointRefineConfig(fallback_radius=fallback))
+        return select_key_flow(fw, kp_t, kp_c, cfg, bw, d_t, d_c, gray_target=normalize_gray(target),
+                               gray_current=blank)
+
+    assert len(paper) > 100
+    assert len(keyflow(1.5)) >= 0.95 * len(paper)
+    assert len(keyflow(None)) < 0.2 * len(paper)
