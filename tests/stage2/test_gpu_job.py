@@ -74,7 +74,7 @@ def test_from_shipped_one_cpu_step(tmp_path: Path, textures: Path, monkeypatch: 
 @pytest.mark.parametrize("args, says", [
     ([], "no training data"),
     (["--data", "{tmp}/nope"], "no training data"),
-    (["--preset", "paper", "--data", "{photos}"], "--from shipped needs --preset small"),
+    (["--preset", "paper", "--data", "{photos}"], "--from shipped needs the small model"),
     (["--from", "{tmp}/none.pt", "--data", "{photos}"], "does not exist"),
     (["--preset", "paper", "--from", str(SHIPPED), "--data", "{photos}"], "different model config"),
     (["--preset", "huge", "--data", "{photos}"], "invalid choice"),
@@ -124,7 +124,7 @@ def test_budget_rate_skips_the_start() -> None:
 def test_gpu_settings(tmp_path: Path, textures: Path) -> None:
     """CUDA settings: the preset's model and crops, batch 8, a worker per spare core, benchmark scenes held out."""
     (tmp_path / "real" / "fountain-P11").mkdir(parents=True)
-    job = gpu_job.JobConfig(data=(textures, tmp_path / "real"))
+    job = gpu_job.JobConfig(preset="small", data=(textures, tmp_path / "real"))
     cfg = gpu_job.train_config(job, cuda=True, init=SHIPPED)
     small = PRESETS["small"]
     assert (cfg.device, cfg.amp, cfg.batch_size, cfg.lr, cfg.warmup) == ("cuda", True, 8, 2e-4, 100)
@@ -132,3 +132,9 @@ def test_gpu_settings(tmp_path: Path, textures: Path) -> None:
     assert 1 <= cfg.num_workers <= 14 and cfg.data.hold_out == ("fountain-P11",)
     scratch = gpu_job.train_config(replace(job, batch_size=4, lr=1e-4), cuda=True, init=None)
     assert (scratch.batch_size, scratch.lr, scratch.warmup) == (4, 1e-4, 300)
+
+
+def test_the_default_job_fine_tunes_the_shipped_model_on_real_data_with_the_camera_model(textures: Path) -> None:
+    cfg = gpu_job.train_config(gpu_job.JobConfig(data=(textures,)), cuda=True, init=SHIPPED)
+    assert cfg.model == PRESETS["small"].model and cfg.data.sensor is not None
+    assert set(cfg.data.hold_out) == {"Herz-Jesus-P8", "entry-P10", "fountain-P11"}

@@ -16,7 +16,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -140,6 +140,11 @@ PRESETS: dict[str, TrainConfig] = {
     # P8 (the same church), entry-P10 and fountain-P11 stay held out for the benchmark.
     "cpu-real": _cpu_run((144, 192), steps=1500, lr=1e-4, seed=3, sensor=SensorConfig(),
                          hold_out=("Herz-Jesus-P8", "entry-P10", "fountain-P11")),
+    # ``cpu-real`` sized for a GPU (``gpu_job``, which sets steps from the measured rate, batch 8 and
+    # the data workers): the shipped model on Stage 2's motion and the camera model, larger crops.
+    "gpu-real": replace(_cpu_run((192, 256), steps=3000, lr=2e-4, seed=4, sensor=SensorConfig(),
+                                 hold_out=("Herz-Jesus-P8", "entry-P10", "fountain-P11")),
+                        batch_size=8, warmup=100, ckpt_every=500, amp=True),
     # Paper-like sizes (RAFT widths, 12 iterations); needs a GPU.
     "paper": TrainConfig(
         model=MODEL_PRESETS["paper"],
