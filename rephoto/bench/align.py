@@ -28,6 +28,8 @@ Each method is scored with its own key-flow rule (``method.keyflow``): the KADFP
 their flow ends at keypoints by Lucas–Kanade (``stage2.refine``), DIS and SIFT use the paper's rule.
 The ablations of that refinement (``REFINE_VARIANTS``): ``kadfp_raw`` (the shipped weights, the
 paper's rule on the raw flow), ``dis_lk`` and ``sift_lk`` (the baselines with the same refinement).
+The fusion's ablations (``FUSION_VARIANTS``): the shipped KADFP with one of its four parts taken
+out, and ``kadfp_prev`` with all four.
 ``seconds`` is the median wall-clock time of ``align_images`` per pair (flow both ways, SIFT
 keypoints in both images, key-flow selection). A method that raises ``AlignmentFailed`` on a pair
 counts in ``failed`` and adds no dense error and zero key flows for that pair.
@@ -88,6 +90,15 @@ REFINE_VARIANTS = {
     "kadfp_raw": "shipped KADFP, paper's key-flow rule (no LK refinement)",
     "dis_lk": "DIS + LK key-flow refinement",
     "sift_lk": "SIFT + LK key-flow refinement",
+}
+# The fusion's choices (issue 18), each the shipped configuration with one part taken out; ``kadfp_prev``
+# takes out all four (the configuration before issue 18).
+FUSION_VARIANTS = {
+    "kadfp_novr": "shipped KADFP without the variational refinement of the fused flow",
+    "kadfp_gateonly": "shipped KADFP, DIS never a candidate beyond the 16-px gate (no margin)",
+    "kadfp_nodisbw": "shipped KADFP, DIS not a candidate in the backward flow",
+    "kadfp_nofallback": "shipped KADFP, key flow on LK-refined ends only (no raw-flow fallback)",
+    "kadfp_prev": "the fusion and key flow before issue 18 (none of the four)",
 }
 REFERENCE_METHODS = ("zero", "gt")  # the identity flow and the ground-truth flow (where there is one)
 KADFP_METHODS = (*KADFP_VARIANTS, "kadfp_raw")  # scored against the KADFP targets
@@ -206,6 +217,20 @@ def _with_radius(method: FlowMethod, radius: float | None) -> FlowMethod:
     return method
 
 
+def fusion_variant(name: str, cfg: KADFPInferenceConfig) -> KADFPInferenceConfig:
+    """``cfg`` with the part of the fusion that ``name`` (``FUSION_VARIANTS``) takes out taken out."""
+    fuse, refine = cfg.fuse, cfg.refine
+    if fuse is None or refine is None:
+        raise ConfigError(f"{name}: a fusion variant needs a configuration with fusion and LK refinement")
+    off = {"kadfp_novr": {"variational"}, "kadfp_gateonly": {"margin"}, "kadfp_nodisbw": {"disbw"},
+           "kadfp_nofallback": {"fallback"}, "kadfp_prev": {"variational", "margin", "disbw", "fallback"}}[name]
+    fuse = replace(fuse, variational=None if "variational" in off else fuse.variational,
+                   dis_margin=0.0 if "margin" in off else fuse.dis_margin,
+                   dis_backward=fuse.dis_backward and "disbw" not in off)
+    refine = replace(refine, fallback_radius=None if "fallback" in off else refine.fallback_radius)
+    return replace(cfg, fuse=fuse, refine=refine)
+
+
 def _make(
     name: str, checkpoints: dict[str, Path], kadfp_cfg: KADFPInferenceConfig | None = None
 ) -> FlowMethod | str:
@@ -217,6 +242,9 @@ def _make(
     if name == "kadfp_raw":
         raw = replace(kadfp_cfg or KADFPInferenceConfig(), refine=None, fuse=None)
         m = _make("kadfp", checkpoints, raw)
+        return m if isinstance(m, str) else WithKeyFlow(m, name, m.keyflow)
+    if name in FUSION_VARIANTS:
+        m = _make("kadfp", checkpoints, fusion_variant(name, kadfp_cfg or KADFPInferenceConfig()))
         return m if isinstance(m, str) else WithKeyFlow(m, name, m.keyflow)
     if name in ("dis_lk", "sift_lk"):
         return WithKeyFlow(make_method(name.removesuffix("_lk")), name, KeyFlowConfig(refine=KeypointRefineConfig()))
@@ -577,7 +605,8 @@ def run(
     held = [p.name for p in held_out_scenes(real, skip)] if real is not None and real.is_dir() else []
     extra = {"targets": targets, "strecha_scenes_scored": held, "sites_trained_on": sorted(skip),
              "seconds_total": round(time.perf_counter() - t_start, 1),
-             "sim_pairs": len(sim), "kadfp_variants": KADFP_VARIANTS, "refine_variants": REFINE_VARIANTS}
+             "sim_pairs": len(sim), "kadfp_variants": KADFP_VARIANTS, "refine_variants": REFINE_VARIANTS,
+             "fusion_variants": FUSION_VARIANTS}
     _, md = write_results("align", command, rows, out, columns=COLUMNS, extra=extra)
     with md.open("a") as f:
         f.write(f"\nStrecha scenes scored: {', '.join(held) or 'none'} (sites the KADFP checkpoints trained on, "

@@ -78,7 +78,7 @@ class DenseFusionConfig:
     # DIS is a candidate only within this of the network's flow (px at ``long_side``): where DIS
     # fails (large motion) its flow is tens of px off, and would still win the census in flat areas.
     dis_gate: float = 16.0
-    # ...unless its census cost is below this fraction of the better of the other two there.
+    # ...unless its census cost is below this fraction of the better of the other two there (0: never).
     dis_margin: float = 0.7
     # DIS alone is a candidate in the backward flow too (a second DIS run, beside the network). The
     # backward flow is what the forward-backward check reads: with DIS in it, the key flows per real
@@ -90,8 +90,9 @@ class DenseFusionConfig:
     def __post_init__(self) -> None:
         if self.window < 1 or self.window % 2 == 0:
             raise ValueError(f"DenseFusionConfig.window must be odd and >= 1, got {self.window}")
-        if not 0 < self.dis_margin <= 1:
-            raise ValueError(f"DenseFusionConfig.dis_margin must be in (0, 1], got {self.dis_margin}")
+        if not 0 <= self.dis_margin <= 1:
+            raise ValueError(f"DenseFusionConfig.dis_margin must be in [0, 1] (0: never beyond the gate), "
+                             f"got {self.dis_margin}")
         if not self.dis_gate > 0:
             raise ValueError(f"DenseFusionConfig.dis_gate must be > 0, got {self.dis_gate}")
         if self.long_side < 16:

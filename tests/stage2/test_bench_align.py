@@ -243,3 +243,13 @@ def test_scenes_of_a_site_trained_on_are_not_scored(tmp_path: Path) -> None:
     assert [p.name for p in bench.held_out_scenes(real, skip)] == ["fountain-P11"]
     assert [p.parts[-3] for p in bench.real_photo_paths(real, 5, skip)] == ["fountain-P11"]
     assert len(bench.real_photo_paths(real, 5)) == 3  # nothing trained on: every scene is scored
+
+
+def test_each_fusion_variant_takes_out_its_own_part() -> None:
+    shipped = bench.KADFPInferenceConfig()
+    prev = bench.fusion_variant("kadfp_prev", shipped)
+    assert prev.fuse.variational is None and prev.fuse.dis_margin == 0 and not prev.fuse.dis_backward
+    assert prev.refine.fallback_radius is None
+    novr = bench.fusion_variant("kadfp_novr", shipped)
+    assert novr.fuse.variational is None and novr.fuse.dis_margin == shipped.fuse.dis_margin
+    assert novr.refine == shipped.refine and bench.fusion_variant("kadfp_nodisbw", shipped).fuse.dis_backward is False

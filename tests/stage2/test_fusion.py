@@ -109,7 +109,7 @@ def test_dis_far_from_a_grossly_wrong_network_is_kept_where_it_matches_clearly(p
     network = true.copy()
     network[:, : a.shape[1] // 3] += np.array((30.0, 0.0), np.float32)  # grossly wrong on the left third
     cfg = DenseFusionConfig(window=15, variational=None)
-    gated_only = fuse_with_dis(a, b, network, true, DenseFusionConfig(window=15, variational=None, dis_margin=1e-9))
+    gated_only = fuse_with_dis(a, b, network, true, DenseFusionConfig(window=15, variational=None, dis_margin=0.0))
     fused = fuse_with_dis(a, b, network, true, cfg)
     left = (slice(20, -20), slice(20, a.shape[1] // 3 - 20))
     err = np.linalg.norm(fused - true, axis=-1)[left]
