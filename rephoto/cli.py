@@ -420,10 +420,9 @@ def cmd_bench_align(args: argparse.Namespace) -> int:
 
     checkpoints = _named_checkpoints(args.checkpoint)
     methods = tuple(args.methods.split(",")) if args.methods else align.DEFAULT_METHODS
-    config = None
-    if args.keyflow_radius is not None:
-        preset = align.BENCH_PRESETS["quick" if args.quick else "full"]
-        config = replace(preset, keyflow_radius=args.keyflow_radius)
+    preset = align.BENCH_PRESETS["quick" if args.quick else "full"]
+    config = replace(preset, keyflow_radius=args.keyflow_radius,
+                     skip_sites=tuple(s for s in (args.skip_sites or "").split(",") if s))
     align.run(Path(args.out), methods=methods, checkpoints=checkpoints, quick=args.quick, config=config,
               real_dir=Path(args.real_dir) if args.real_dir else align.REAL_DIR)
     print((Path(args.out) / "align.md").read_text())
@@ -745,6 +744,8 @@ def build_parser() -> argparse.ArgumentParser:
     ba.add_argument("--methods", default=None, help="comma-separated, e.g. dis,sift,kadfp")
     ba.add_argument("--checkpoint", action="append", help="NAME=PATH for kadfp, kadfp_cnn, kadfp_nokp")
     ba.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
+    ba.add_argument("--skip-sites", default=None,
+                    help="comma-separated Strecha sites not to score (e.g. Herz-Jesus), beside those trained on")
     ba.add_argument("--keyflow-radius", type=float, default=None,
                     help="score every method with this key-flow radius r (px) instead of its own (2)")
     bm = add(bench, "cameras", cmd_bench_cameras,

@@ -134,6 +134,9 @@ class AlignBenchConfig:
     curve_iters: tuple[int, ...] = (4, 8, 12)  # KADFP GRU iterations for the curve
     keyflow: KeyFlowConfig | None = None  # None: each method's own rule (``method.keyflow``)
     keyflow_radius: float | None = None  # every rule's radius r instead of its own (px); None: own
+    # Strecha sites not scored besides those a benched checkpoint trained on (``--skip-sites``): to
+    # score two checkpoints on the same scenes when only one of them trained on a site.
+    skip_sites: tuple[str, ...] = ()
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -585,7 +588,7 @@ def run(
     sim = sim_cases(sim_dir)
     rows += _score("sim", sim, built, cfg.keyflow)
     real = Path(real_dir) if real_dir is not None else None
-    skip = trained_sites_of(ckpts, built)
+    skip = trained_sites_of(ckpts, built) | set(cfg.skip_sites)
     if real is not None and real.is_dir():
         if cfg.real_photos > 0:
             rows += _score("real_synth", real_synth_cases(real, cfg, skip), built, cfg.keyflow)
@@ -602,6 +605,8 @@ def run(
     command += "".join(f" --checkpoint {k}={v}" for k, v in sorted(ckpts.items()))
     if cfg.keyflow_radius is not None:
         command += f" --keyflow-radius {cfg.keyflow_radius:g}"
+    if cfg.skip_sites:
+        command += " --skip-sites " + ",".join(cfg.skip_sites)
     held = [p.name for p in held_out_scenes(real, skip)] if real is not None and real.is_dir() else []
     extra = {"targets": targets, "strecha_scenes_scored": held, "sites_trained_on": sorted(skip),
              "seconds_total": round(time.perf_counter() - t_start, 1),
@@ -610,7 +615,7 @@ def run(
     _, md = write_results("align", command, rows, out, columns=COLUMNS, extra=extra)
     with md.open("a") as f:
         f.write(f"\nStrecha scenes scored: {', '.join(held) or 'none'} (sites the KADFP checkpoints trained on, "
-                f"skipped: {', '.join(sorted(skip)) or 'none'}).\n")
+                f"and --skip-sites, skipped: {', '.join(sorted(skip)) or 'none'}).\n")
         f.write("\n#### Targets\n\n" + markdown_table(targets, ("target", "method", "value", "met")))
     log.info("bench align done in %.0f s: %s", extra["seconds_total"], md)
     return rows
