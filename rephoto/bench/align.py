@@ -13,7 +13,9 @@ Suites (one table row per suite × condition × method; ``align.json`` / ``align
 - ``real_synth``: real photos (``../shared/data/real``) with a small synthetic viewpoint change (a
   mild random affine / thin-plate warp, exact ground-truth flow) and a synthetic lighting change
   (``bench.lighting``: ``none``, ``exposure``, ``overcast``, ``shadow``, ``white_balance``, ``dusk``,
-  ``night``). ``epe_px`` is the mean over pairs of each pair's mean error, ``epe_median_px`` their median.
+  ``night``). ``epe_px`` is the mean over pairs of each pair's mean error, ``epe_median_px`` their median;
+  ``worse_pairs`` (the shipped ``kadfp`` only, when ``dis`` and ``kadfp_raw`` run too) counts the pairs
+  whose error is over 2 % above the better of the fusion's two candidates on that pair.
 - ``strecha``: real pairs with ground-truth poses (Strecha fountain-P11, Herz-Jesus-P8, entry-P10,
   neighbouring images): Sampson error of the key flow under the true F.
 - ``curve``: accuracy against time over the work resolution (DIS, KADFP) and GRU iterations
@@ -105,7 +107,7 @@ KADFP_METHODS = (*KADFP_VARIANTS, "kadfp_raw")  # scored against the KADFP targe
 DEFAULT_METHODS = ("dis", "sift", "kadfp", "kadfp_cnn", "kadfp_nokp", *REFINE_VARIANTS)
 COLUMNS = (
     "suite", "condition", "method", "config", "pairs", "failed", "epe_px", "epe_median_px", "out1", "out3", "out5",
-    "kf_median_px", "kf_mean_px", "kf_count", "kf_good", "sampson_median_px", "seconds", "note",
+    "kf_median_px", "kf_mean_px", "kf_count", "kf_good", "sampson_median_px", "seconds", "worse_pairs", "note",
 )
 REAL_LIGHTINGS = LIGHTINGS
 # Targets from the issue.
@@ -113,6 +115,7 @@ TARGET_KF_MEDIAN_PX = 0.5
 TARGET_KF_COUNT = 200
 TARGET_SECONDS = 0.5
 DARK_RATIO = 0.8  # at dusk and night the shipped aligner must be this much better than DIS
+WORSE_TOLERANCE = 0.02  # worse_pairs: a pair is worse than its best candidate by more than this fraction
 GOOD_KF_PX = 1.0  # kf_good: key flows per pair within this of the ground truth
 # A small synthetic viewpoint change: ±3° rotation, ±7 % scale, ±4 % shift, mild bending.
 SMALL_VIEW_CHANGE = WarpConfig(
@@ -324,6 +327,7 @@ class _Tally:
     counts: list[int] = field(default_factory=list)
     good: list[int] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
+    pair_epe: list[float] = field(default_factory=list)  # each pair's EPE in case order (NaN: failed)
     failed: int = 0
 
     def add(self, result: tuple[KeyFlowResult | None, float], gt: np.ndarray | None = None,
@@ -336,10 +340,12 @@ class _Tally:
             self.counts.append(0)
             if has_gt:
                 self.good.append(0)
+                self.pair_epe.append(math.nan)
             return
         self.counts.append(res.n_keyflow)
         if has_gt:
             self.dense.append(dense_errors(res.flow, gt, valid))
+            self.pair_epe.append(self.dense[-1]["epe_px"])
             self.kf_err.append(keyflow_errors(res.keyflow, gt, valid))
             self.good.append(int((self.kf_err[-1] <= GOOD_KF_PX).sum()))
         if F is not None and res.n_keyflow:
@@ -360,7 +366,8 @@ class _Tally:
             "pairs": len(self.counts),
             "failed": self.failed,
             **{k: mean(k) for k in ("epe_px", "out1", "out3", "out5")},
-            "epe_median_px": float(np.median([d["epe_px"] for d in self.dense])) if self.dense else math.nan,
+            "epe_median_px": float(np.nanmedian(self.pair_epe)) if np.isfinite(self.pair_epe).any() else math.nan,
+            "worse_pairs": math.nan,
             "kf_median_px": float(np.median(kf)) if len(kf) else math.nan,
             "kf_mean_px": float(np.mean(kf)) if len(kf) else math.nan,
             "kf_count": float(np.median(self.counts)) if self.counts else math.nan,
@@ -450,7 +457,23 @@ def _score(
                 m.set_truth(gt, valid)
             tallies[(condition(cond), name)].add(_align(m, target, current, kcfg), gt, valid, F)
     order = list(dict.fromkeys(condition(c[0]) for c in cases))
-    return [tallies[(c, name)].row(suite, c, name, config) for c in order for name in methods if (c, name) in tallies]
+    rows = [tallies[(c, name)].row(suite, c, name, config) for c in order for name in methods if (c, name) in tallies]
+    for r in rows:
+        if r["method"] == "kadfp":
+            r["worse_pairs"] = worse_than_candidates(tallies, r["condition"])
+    return rows
+
+
+def worse_than_candidates(tallies: dict[tuple[str, str], _Tally], cond: str) -> float:
+    """Pairs where the shipped KADFP's dense error exceeds by over ``WORSE_TOLERANCE`` the better of its
+    two candidates, DIS and the network alone (``kadfp_raw``), on the same pair; a failed pair counts
+    as worse. NaN unless all three were scored."""
+    runs = [tallies.get((cond, m)) for m in ("kadfp", "dis", "kadfp_raw")]
+    if any(t is None or not t.pair_epe for t in runs):
+        return math.nan
+    fused, dis, raw = (np.array(t.pair_epe) for t in runs)  # type: ignore[union-attr]
+    best = np.fmin(dis, raw)
+    return float(np.sum(~(fused <= best * (1 + WORSE_TOLERANCE))))
 
 
 def _curve(
@@ -540,6 +563,9 @@ def real_photo_targets(get: Callable[[str, str, str, str], float]) -> list[dict[
         k, d = get("real_synth", cond, "kadfp", "kf_count"), get("real_synth", cond, "dis", "kf_count")
         out.append({"target": f"real photos, {cond}: key flows per pair >= DIS's", "method": "kadfp",
                     "value": f"{k:.0f} vs {d:.0f}", "met": verdict_le(d, k)})
+        w = get("real_synth", cond, "kadfp", "worse_pairs")
+        out.append({"target": f"real photos, {cond}: no pair worse than its best candidate (DIS, network)",
+                    "method": "kadfp", "value": f"{w:.0f} worse", "met": verdict_le(w, 0.0)})
     return out
 
 

@@ -193,7 +193,7 @@ def test_targets_no_key_flow_is_a_miss_and_an_unmeasured_condition_is_open() -> 
     assert targets[("sim dusk", "kadfp")]["met"] is None  # no dusk pairs at all
     checked = bench.check_targets([_target_row("night", "kadfp", 0.4, 250)], (320, 240))
     real = [t for t in checked if t["target"].startswith("real photos")]
-    assert len(real) == 3 * len(bench.REAL_LIGHTINGS) and all(t["met"] is None for t in real)  # none measured
+    assert len(real) == 4 * len(bench.REAL_LIGHTINGS) and all(t["met"] is None for t in real)  # none measured
     speed = targets[("<= 0.5 s per 320×240 sim pair", "kadfp")]
     assert speed["met"] is True and speed["value"] == "0.2 s"
 
@@ -253,3 +253,12 @@ def test_each_fusion_variant_takes_out_its_own_part() -> None:
     novr = bench.fusion_variant("kadfp_novr", shipped)
     assert novr.fuse.variational is None and novr.fuse.dis_margin == shipped.fuse.dis_margin
     assert novr.refine == shipped.refine and bench.fusion_variant("kadfp_nodisbw", shipped).fuse.dis_backward is False
+
+
+def test_a_pair_counts_as_worse_only_past_the_better_candidate_on_that_pair() -> None:
+    tallies = {("night", m): bench._Tally(pair_epe=v) for m, v in (
+        ("kadfp", [0.50, 1.00, 0.30, float("nan")]),  # the 4th failed: worse
+        ("dis", [0.40, 2.00, 0.30, 0.50]),
+        ("kadfp_raw", [2.00, 0.99, 0.90, 0.50]))}
+    assert bench.worse_than_candidates(tallies, "night") == 2  # pair 1 (0.50 > 0.40·1.02) and the failed one
+    assert np.isnan(bench.worse_than_candidates(tallies, "dusk"))
