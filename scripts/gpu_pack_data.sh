@@ -2,7 +2,7 @@
 # Pack the GPU training job's data into gpu_data/ (git-ignored; it travels to the GPU machine as a `carry` path).
 #
 # 1. Here: bash scripts/gpu_pack_data.sh
-#    gpu_data/sim                           <- data/train/sim (simulator pairs), if it exists
+#    gpu_data/sim                           <- data/train/sim (simulator pairs, as JPEG, no eval-only flows), if it exists
 #    gpu_data/real/sacre_coeur              <- ../shared/data/real/sacre_coeur
 #    gpu_data/real/strecha/Herz-Jesus-P25   <- ../shared/data/real/strecha/Herz-Jesus-P25
 #    (fountain-P11, entry-P10 and Herz-Jesus-P8 stay out: they are held out for benchmarking.)
@@ -15,8 +15,8 @@
 #      .venv/bin/rephoto bench align --quick --methods kadfp --out reports/bench_shipped
 #      .venv/bin/rephoto bench align --quick --methods kadfp --checkpoint kadfp=data/train/kadfp_gpu/kadfp.pt \
 #        --out reports/bench_gpu
-#    (and the full `bench align` if the quick one wins). Mind that bench align's real_synth photos take every
-#    Strecha scene under ../shared/data/real/strecha, Herz-Jesus-P25 included, which this data trains on.
+#    (and the full `bench align` if the quick one wins). Both weights trained on Herz-Jesus-P25, so bench align
+#    scores fountain-P11 and entry-P10 only (it skips the sites a checkpoint's train_scenes name).
 # 4. If the GPU weights win: cp data/train/kadfp_gpu/{kadfp.pt,TRAINING.md} rephoto/stage2/kadfp/weights/ and add
 #    the benchmark numbers to TRAINING.md (its Machine line already names the GPU; its Data line says gpu_data/...:
 #    the sources are listed above).
@@ -26,8 +26,24 @@ REAL=${REAL:-../shared/data/real}
 MAX_MIB=50
 rm -rf gpu_data
 mkdir -p gpu_data/real/strecha
+PY=${PY:-.venv/bin/python}
 if [ -d data/train/sim ]; then
-  cp -r data/train/sim gpu_data/sim
+  # The training view only: images re-encoded as JPEG (quality 95), no evaluation-only flows (~10× smaller).
+  "$PY" - data/train/sim gpu_data/sim <<'PYEOF'
+import json, sys
+from pathlib import Path
+import cv2
+src, dst = Path(sys.argv[1]), Path(sys.argv[2])
+(dst / "images").mkdir(parents=True)
+manifest = json.loads((src / "simpairs.json").read_text())
+for pair in manifest["pairs"]:
+    pair.pop("gt_flow_eval_only", None)
+    for key in ("target", "current"):
+        jpg = Path(pair[key]).with_suffix(".jpg")
+        cv2.imwrite(str(dst / jpg), cv2.imread(str(src / pair[key])), [cv2.IMWRITE_JPEG_QUALITY, 95])
+        pair[key] = jpg.as_posix()
+(dst / "simpairs.json").write_text(json.dumps(manifest))
+PYEOF
 else
   echo "note: no data/train/sim (make it with: .venv/bin/rephoto sim pairs --out data/train/sim" \
        "--pairs-per-viewpoint 6); packing the real photos only"
