@@ -82,7 +82,8 @@ class DenseFusionConfig:
     dis_margin: float = 0.7
     # DIS alone is a candidate in the backward flow too (a second DIS run, beside the network). The
     # backward flow is what the forward-backward check reads: with DIS in it, the key flows per real
-    # photo pair rose from 964 to 974 (none), 736 to 746 (shadow), 356 to 359 (night), 6 photos.
+    # photo pair rose from 968 to 978 (none), 743 to 771 (shadow), 344 to 348 (night; bench align's
+    # ``kadfp_nodisbw`` ablation).
     dis_backward: bool = True
     # The variational refinement of the fused flow (both directions); None: the fused flow as chosen.
     variational: VariationalConfig | None = field(default_factory=lambda: VariationalConfig())
