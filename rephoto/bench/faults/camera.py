@@ -9,7 +9,6 @@ from dataclasses import asdict
 from typing import Any
 
 from rephoto.bench.faults.camera_proxy import CameraFault
-from rephoto.bench.faults.monitor import airborne
 from rephoto.bench.faults.outcome import did, outcome
 from rephoto.bench.faults.rig import Trial
 from rephoto.bench.faults.udp_proxy import Impairment
@@ -34,7 +33,7 @@ def run_camera(trial: Trial, fault: str) -> dict[str, Any]:
     began: dict[str, float] = {}
 
     def start_faults(_proc: Any, done: threading.Event) -> None:
-        if mon.wait_for(airborne, trial.config.patrol_timeout_s, done) is not None:
+        if trial.until_airborne(mon, done):
             cam.begin()
             began["t"] = time.monotonic()
 

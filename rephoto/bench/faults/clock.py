@@ -19,7 +19,6 @@ from typing import Any
 
 from rephoto.archive import Archive
 from rephoto.bench.faults.archive_check import check_archive
-from rephoto.bench.faults.monitor import airborne
 from rephoto.bench.faults.outcome import did, outcome
 from rephoto.bench.faults.rig import Trial, patrol_id, resumed_id, wait_landed
 from rephoto.bench.faults.udp_proxy import Impairment
@@ -57,7 +56,7 @@ def run_clock(trial: Trial, fault: str = "clock_jump") -> dict[str, Any]:
     proxy, _, rewriter = trial.proxies(info, Impairment(), clock=jumps)
 
     def start_jumps(_proc: Any, done: threading.Event) -> None:
-        if mon.wait_for(airborne, trial.config.patrol_timeout_s, done) is not None:
+        if trial.until_airborne(mon, done):
             jumps.begin()
 
     first = trial.patrol(proxy.url, name="patrol-vehicle-clock", on_start=start_jumps)

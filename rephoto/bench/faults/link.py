@@ -8,7 +8,6 @@ import time
 from dataclasses import asdict
 from typing import Any
 
-from rephoto.bench.faults.monitor import airborne
 from rephoto.bench.faults.outcome import did, outcome
 from rephoto.bench.faults.rig import Trial
 from rephoto.bench.faults.udp_proxy import Impairment
@@ -45,7 +44,7 @@ def run_blackout(trial: Trial, fault: str = "blackout") -> dict[str, Any]:
     window: dict[str, float] = {}
 
     def inject(_proc: Any, done: threading.Event) -> None:
-        if mon.wait_for(airborne, trial.config.patrol_timeout_s, done) is None:
+        if not trial.until_airborne(mon, done):
             return
         if done.wait(3.0):
             return

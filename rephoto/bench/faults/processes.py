@@ -13,7 +13,6 @@ from typing import Any
 
 from rephoto.archive import Archive
 from rephoto.bench.faults.archive_check import check_archive
-from rephoto.bench.faults.monitor import airborne
 from rephoto.bench.faults.outcome import did, outcome
 from rephoto.bench.faults.rig import Trial, alive, localizer_workers, wait_landed
 
@@ -35,7 +34,7 @@ def run_vehicle_kill(trial: Trial, fault: str = "vehicle_kill", after_s: float =
     killed: dict[str, float] = {}
 
     def kill(_proc: Any, done: threading.Event) -> None:
-        if mon.wait_for(airborne, trial.config.patrol_timeout_s, done) is None or done.wait(after_s):
+        if not trial.until_airborne(mon, done) or done.wait(after_s):
             return
         vp.proc.send_signal(signal.SIGKILL)
         killed["t"] = time.monotonic()
@@ -67,7 +66,7 @@ def run_localizer_kill(trial: Trial, fault: str = "localizer_kill", after_s: flo
     seen: dict[str, Any] = {}
 
     def kill(proc: Any, done: threading.Event) -> None:
-        if mon.wait_for(airborne, trial.config.patrol_timeout_s, done) is None or done.wait(after_s):
+        if not trial.until_airborne(mon, done) or done.wait(after_s):
             return
         workers = localizer_workers(proc.pid)
         if not workers:

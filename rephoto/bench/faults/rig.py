@@ -30,7 +30,7 @@ from rephoto.bench.faults.archive_check import check_archive
 from rephoto.bench.faults.camera_proxy import CameraFault, CameraProxy
 from rephoto.bench.faults.config import QUICK, FaultsConfig
 from rephoto.bench.faults.mavlink_rewrite import MavRewriter
-from rephoto.bench.faults.monitor import VehicleMonitor
+from rephoto.bench.faults.monitor import VehicleMonitor, airborne
 from rephoto.bench.faults.udp_proxy import Impairment, UdpProxy
 from rephoto.errors import RephotoError
 
@@ -183,6 +183,11 @@ class Trial:
         self.data.mkdir(parents=True)
         shutil.copytree(self.base / "data" / "sites", self.data / "sites")
         self.mission.write_text(yaml.safe_dump(mission or mission_dict(self.config), sort_keys=False))
+
+    def until_airborne(self, mon: VehicleMonitor, done: threading.Event) -> bool:
+        """Wait until the watched vehicle is airborne: False if the patrol ended (``done``) or the
+        patrol's timeout passed first."""
+        return mon.wait_for(airborne, self.config.patrol_timeout_s, done) is not None
 
     def close(self) -> None:
         for fn in reversed(self.cleanups):
