@@ -87,6 +87,8 @@ def select_key_flow(
     refine = cfg.refine
     if refine is not None and (gray_target is None or gray_current is None):
         raise ValueError("select_key_flow: KeyFlowConfig.refine needs gray_target and gray_current")
+    if flow_bw is not None and cfg.fb_threshold > 0:
+        flow_bw = check_flow(flow_bw, "flow_bw")  # once, for both the raw and the refined ends
     ends = kp_t + sample_flow(flow_fw, kp_t)
     fallback = -1.0 if refine is None or refine.fallback_radius is None else refine.fallback_radius
     raw_cfg = cfg if refine is None else replace(cfg, radius=fallback)  # -1: no raw end passes
@@ -121,11 +123,11 @@ def _passes(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(passes, distance to and index of the nearest current keypoint) for each flow end: within
     ``cfg.radius`` of a keypoint and, with ``flow_bw``, back to within ``cfg.fb_threshold`` of its
-    start (the backward end refined by LK too when ``lk`` = (grey target, grey current, config))."""
+    start (the backward end refined by LK too when ``lk`` = (grey target, grey current, config)).
+    ``flow_bw`` is already checked."""
     dist, nn = cKDTree(kp_c).query(ends, k=1)
     ok = (dist <= cfg.radius) if tracked is None else tracked & (dist <= cfg.radius)
     if flow_bw is not None and cfg.fb_threshold > 0:
-        flow_bw = check_flow(flow_bw, "flow_bw")
         h2, w2 = flow_bw.shape[:2]
         in_cur = (ends[:, 0] >= 0) & (ends[:, 0] <= w2 - 1) & (ends[:, 1] >= 0) & (ends[:, 1] <= h2 - 1)
         back = ends + sample_flow(flow_bw, ends)
