@@ -53,6 +53,7 @@ from rephoto.mission import Mission, RealSite
 from rephoto.stage1 import mapstore
 from rephoto.stage1.calibrate_flight import CalibrationFlightConfig
 from rephoto.stage1.calibration import CALIBRATION_FILE, DroneFrameCalibration, load_calibration
+from rephoto.stage1.calibration_plan import CalibrationPlan, CalibrationPlanConfig
 from rephoto.stage1.features import FeatureConfig
 from rephoto.stage1.survey import SURVEY_PRESETS, SurveyConfig
 from rephoto.world import SitePlan, VehicleRequest, world_for
@@ -91,6 +92,7 @@ class SiteMapConfig:
     min_points: int = 200
     localize_preset: str = "fast"
     calibration: CalibrationFlightConfig = field(default_factory=CalibrationFlightConfig)
+    calibration_plan: CalibrationPlanConfig = field(default_factory=CalibrationPlanConfig)  # real sites
     takeoff_alt_m: float = 1.5
     vehicle_timeout_s: float = 180.0
     connect_timeout_s: float = 30.0
@@ -355,12 +357,16 @@ def _calibration_spot(plan: SitePlan, viewpoints: tuple[str, ...],
 
 
 def fly_calibration(drone: Any, localizer: Any, K: Intrinsics, version: Path, config: SiteMapConfig,
-                    spot: tuple[np.ndarray, float, float] | None, route: Any = None) -> dict[str, Any]:
-    """Fly to ``spot`` (None: where it hovers), fly the four calibration shots and save them into
-    ``version``. Returns the anchor (vehicle NED position, yaw, gimbal pitch at the original shot)."""
-    from rephoto.stage1.calibrate_flight import calibrate_in_flight
+                    spot: tuple[np.ndarray, float, float] | None, route: Any = None,
+                    plan: CalibrationPlan | None = None) -> dict[str, Any]:
+    """Fly to ``spot`` (None: where it hovers) or to ``plan``'s spot, fly the four calibration shots
+    (``plan``'s moves, else the paper's) and save them into ``version``. Returns the anchor (vehicle NED
+    position, yaw, gimbal pitch at the original shot), with the plan, the moves and the residual."""
+    from rephoto.stage1.calibrate_flight import MOVES, calibrate_in_flight
     from rephoto.stage1.coarse import still_source
 
+    if plan is not None:
+        spot = (np.asarray(plan.spot_ned, float), plan.yaw, plan.gimbal_pitch)
     if spot is not None:
         p, yaw, pitch = spot
         for q in route(drone.telemetry().position_ned, p) if route is not None else [p]:
@@ -369,9 +375,16 @@ def fly_calibration(drone: Any, localizer: Any, K: Intrinsics, version: Path, co
     tel = drone.telemetry()
     anchor = {"position_ned": [float(x) for x in tel.position_ned], "yaw": float(tel.yaw),
               "gimbal_pitch": float(tel.gimbal_pitch)}
+    moves = plan.moves if plan is not None else None
+    flight = replace(config.calibration, room_probe_m=None) if plan is not None else config.calibration
     calib = calibrate_in_flight(drone, localizer, K, version, camera_source=still_source(drone),
-                                config=config.calibration)
+                                config=flight, moves=moves)
     anchor["residual_m"] = calib.residual_m
+    anchor["max_residual_m"] = calib.max_residual_m
+    anchor["moves"] = [{"name": n, "frd_m": list(v)} for n, v in
+                       (moves or [(n, tuple(config.calibration.step_m * x for x in u)) for n, u in MOVES])]
+    if plan is not None:
+        anchor["plan"] = plan.to_json()
     return anchor
 
 
@@ -403,17 +416,25 @@ def plan_route(plan: SitePlan, config: SiteMapConfig) -> Any:
 def _calibration_flight(mission: Mission, request: VehicleRequest, localizer: Any, K: Intrinsics, version: Path,
                         config: SiteMapConfig, spot: tuple[np.ndarray, float, float] | None,
                         route: Any = None) -> dict[str, Any]:
-    """Take off from the world's vehicle, fly the calibration behind the mission's limits, land."""
+    """Take off from the world's vehicle, fly the calibration behind the mission's limits, land.
+
+    Without a ``spot`` (a real site) the spot and moves are planned from the map before anything takes
+    off (``calibration_plan``); NoCalibrationSpot then says what to photograph, and nothing flies."""
     from rephoto.drone.client import Drone
     from rephoto.flightsafety import guard, land, take_off
+    from rephoto.stage1.calibration_plan import plan_for_map
 
     world = world_for(mission)
     timeout = mission.link.timeout_s if isinstance(mission.site, RealSite) else config.connect_timeout_s
     with world.vehicle(request) as endpoint, Drone.connect(endpoint.url, timeout_s=timeout) as link:
         drone = guard(link, mission)
+        plan = None
+        if spot is None:
+            hover = np.asarray(drone.telemetry().position_ned, float) - np.array([0.0, 0.0, config.takeoff_alt_m])
+            plan = plan_for_map(version, mission, hover, config.calibration_plan)
         try:
             take_off(drone, mission, config.takeoff_alt_m, config.goto_timeout_s)
-            return fly_calibration(drone, localizer, K, version, config, spot, route)
+            return fly_calibration(drone, localizer, K, version, config, spot, route, plan)
         finally:
             land(drone, config.goto_timeout_s)
 
@@ -542,3 +563,29 @@ def _update_real(mission: Mission, status: MapStatus, photos: dict[str, Path], c
             anchor = _calibration_flight(mission, request, loc, K, version, config, None)
         _write_sitemap(version, mission, anchor, inputs=map_inputs(mission, config))
     return load_site_map(mission, root)
+
+
+def calibrate_map(mission: Mission, root: str | Path | None = None, config: SiteMapConfig | None = None) -> SiteMap:
+    """Fly the drone-frame calibration now and store it with the current map (``rephoto map calibrate``):
+    calibrate once in good light, and patrols reuse it under ``map_policy``. A real site plans the spot
+    from its map; a simulator site needs its map built (``rephoto map update``)."""
+    config = config or SiteMapConfig()
+    with _file_lock(site_dir(mission, root) / ".map.lock", config.lock_timeout_s, f"map of {mission.site.name}"):
+        photos = target_photos(mission, root)
+        if isinstance(mission.site, RealSite):
+            return _update_real(mission, map_status(mission, root, config), photos, config, root, True)
+        version = mapstore.resolve(map_root(mission, root))
+        if not (version / SITEMAP_FILE).is_file():
+            raise InputFileError(f"{version}: not a patrol map yet; build it with: rephoto map update --mission M")
+        plan = world_for(mission).plan()
+        spot = _calibration_spot(plan, survey_viewpoints(mission), config)
+        request = VehicleRequest("calibration", timeout_s=config.vehicle_timeout_s,
+                                 gcs_failsafe_s=config.sim_gcs_failsafe_s, seed=config.seed + 3)
+        with contextlib.closing(make_localizer(version, config.localize_preset)) as loc:
+            anchor = _calibration_flight(mission, request, loc, _intrinsics_of(version), version,
+                                         replace(config, calibration=replace(config.calibration, room_probe_m=None)),
+                                         spot, plan_route(plan, config))
+        info = {k: v for k, v in _read_json(version / SITEMAP_FILE).items()
+                if k not in ("anchor", "mission", "built_utc", "built_unix")}
+        _write_sitemap(version, mission, anchor, **info)
+        return load_site_map(mission, root)

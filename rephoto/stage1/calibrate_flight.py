@@ -1,9 +1,10 @@
 """Drone-frame calibration flight (paper Eq. 1–2): four shots, localized, solved, stored with the map.
 
-From where the drone hovers it takes the original shot, then flies +``step_m`` right, back; +``step_m``
-up, back; +``step_m`` forward, back (body-frame position moves through the MAVLink client), shooting
-at each offset. The four shots are localized in the map and ``calibration.calibrate_from_poses``
-solves M = s·R and X_o; the result goes into the map version folder as ``calibration.json``.
+From where the drone hovers it takes the original shot, then flies each of three body-frame moves and
+back, shooting at each offset: by default +``step_m`` right, up and forward (the paper's), or the moves a
+``CalibrationPlan`` chose from the map (± directions, shorter where room is short). The four shots are
+localized in the map and ``calibration.solve_calibration_moves`` solves M = s·R and X_o; the result goes
+into the map version folder as ``calibration.json``.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import numpy as np
 from rephoto.errors import ConfigError, LocalizationFailed
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1 import mapstore
-from rephoto.stage1.calibration import DroneFrameCalibration, calibrate_from_poses, save_calibration
+from rephoto.stage1.calibration import DroneFrameCalibration, frd_to_ruf, save_calibration, solve_calibration_moves
 from rephoto.stage1.coarse import CameraSource, still_source
 
 logger = logging.getLogger(__name__)
@@ -47,18 +48,27 @@ class CalibrationFlightConfig:
                               f"{self.step_m}, {self.tries_per_shot}")
 
 
+class CalibrationShotFailed(LocalizationFailed):
+    """A calibration shot that did not localize, with what to do about it."""
+
+
 def _localized(source: CameraSource, localizer: Any, K: Intrinsics | None, what: str,
-               config: CalibrationFlightConfig) -> Pose:
+               config: CalibrationFlightConfig, where: str = "") -> Pose:
     last: Exception | None = None
     for _ in range(config.tries_per_shot):
         try:
             return localizer.localize(source(), K).pose
         except LocalizationFailed as e:
             last = e
-    raise LocalizationFailed(f"calibration shot '{what}' did not localize in {config.tries_per_shot} tries: {last}")
+    raise CalibrationShotFailed(
+        f"calibration shot '{what}'{where} did not localize in {config.tries_per_shot} tries ({last}): the map has "
+        "too few photos of what the camera sees there; photograph that view from a few positions and headings "
+        "and rebuild the map, or calibrate in good light with: rephoto map calibrate --mission M")
 
 
+# the paper's moves, as (name, body FRD unit vector)
 MOVES = (("right", (0.0, 1.0, 0.0)), ("up", (0.0, 0.0, -1.0)), ("forward", (1.0, 0.0, 0.0)))
+Move = tuple[str, tuple[float, float, float]]  # (name, body FRD metres)
 # each body move's direction in the camera's axes (x right, y down, z forward), gimbal pitch ignored:
 # the tube's margin covers it
 _CAMERA_AXES = {"right": (1.0, 0.0, 0.0), "up": (0.0, -1.0, 0.0), "forward": (0.0, 0.0, 1.0)}
@@ -123,28 +133,31 @@ def calibrate_in_flight(
     map_dir: Path,
     camera_source: CameraSource | None = None,
     config: CalibrationFlightConfig | None = None,
+    moves: tuple[Move, ...] | None = None,
 ) -> DroneFrameCalibration:
     """Fly the four calibration shots, solve Eq. 1 and save it into the map's current version.
 
     ``drone``: a connected, airborne ``Drone`` in GUIDED (needs ``move_body``); ``camera_source``:
-    () -> uint8 RGB H×W×3, by default stills through MAVLink. Raises LocalizationFailed if a shot
-    will not localize, ConfigError if the solution is degenerate or its residual exceeds
-    ``max_residual_m`` or a move has no room (``room_*``). Returns the calibration; the drone ends
-    where it started.
+    () -> uint8 RGB H×W×3, by default stills through MAVLink; ``moves``: three independent body-frame
+    moves (a plan's, whose room was checked on the map: no probe then), by default ``step_m`` along
+    ``MOVES``. Raises CalibrationShotFailed if a shot will not localize, ConfigError if the solution is
+    degenerate or its residual exceeds ``max_residual_m`` or a move has no room (``room_*``). Returns
+    the calibration; the drone ends where it started.
     """
     config = config or CalibrationFlightConfig()
     source = camera_source or still_source(drone)
-    d = config.step_m
     poses = {"original": _localized(source, localizer, K, "original", config)}
-    _check_room(drone, source, localizer, K, map_dir, poses["original"], config)
-    for what, unit in MOVES:
-        frd = tuple(d * x for x in unit)
+    if moves is None:
+        moves = tuple((name, tuple(config.step_m * x for x in unit)) for name, unit in MOVES)
+        _check_room(drone, source, localizer, K, map_dir, poses["original"], config)
+    for what, frd in moves:
         drone.move_body(*frd, timeout_s=config.move_timeout_s)
         try:
-            poses[what] = _localized(source, localizer, K, what, config)
+            poses[what] = _localized(source, localizer, K, what, config, f" ({_describe(frd)})")
         finally:
             drone.move_body(*(-x for x in frd), timeout_s=config.move_timeout_s)
-    calib = calibrate_from_poses(poses["original"], poses["right"], poses["up"], poses["forward"], d)
+    ruf = frd_to_ruf(np.array([m for _, m in moves], dtype=np.float64))
+    calib = solve_calibration_moves(poses["original"].center, [poses[w].center for w, _ in moves], ruf)
     if calib.max_residual_m > config.max_residual_m:
         raise ConfigError(
             f"drone-frame calibration residual {calib.max_residual_m:.3f} m exceeds {config.max_residual_m} m "
@@ -153,3 +166,10 @@ def calibrate_in_flight(
     path = save_calibration(calib, mapstore.resolve(Path(map_dir)))
     logger.info("drone-frame calibration saved to %s (s=%.4f, residual %.3f m)", path, calib.s, calib.residual_m)
     return calib
+
+
+def _describe(frd: tuple[float, float, float]) -> str:
+    """'0.75 m left' for a body FRD move along one axis."""
+    names = (("forward", "back"), ("right", "left"), ("down", "up"))
+    i = int(np.argmax(np.abs(frd)))
+    return f"{abs(frd[i]):.2g} m {names[i][0] if frd[i] > 0 else names[i][1]}"

@@ -119,31 +119,46 @@ class DroneFrameCalibration:
 def solve_calibration(
     X_o: np.ndarray, X_right: np.ndarray, X_up: np.ndarray, X_forward: np.ndarray, step_m: float = 1.0
 ) -> DroneFrameCalibration:
-    """Solve Eq. 1 for M = s·R from four camera centres (each (3,), SfM coordinates).
-
-    R is the orthonormal matrix closest to M (orthogonal Procrustes, det kept as measured: −1 for the
-    left-handed RUF frame in a right-handed world); s = tr(Rᵀ M)/3 is the least-squares scale.
-    Raises ConfigError when the shots are degenerate (a step too small, or collinear steps).
-    """
-    X_o = np.asarray(X_o, dtype=np.float64).reshape(3)
-    cols = [np.asarray(x, dtype=np.float64).reshape(3) - X_o for x in (X_right, X_up, X_forward)]
+    """Solve Eq. 1 for M = s·R from four camera centres (each (3,), SfM coordinates), after moves of
+    ``step_m`` right, up and forward. See ``solve_calibration_moves`` for any three moves."""
     if step_m <= 0:
         raise ConfigError(f"calibration step_m must be positive, got {step_m}")
-    M = np.stack(cols, axis=1) / step_m
+    return solve_calibration_moves(X_o, [X_right, X_up, X_forward], step_m * np.eye(3), step_m)
+
+
+def solve_calibration_moves(
+    X_o: np.ndarray, X_ends: list[np.ndarray], moves_ruf: np.ndarray, step_m: float | None = None
+) -> DroneFrameCalibration:
+    """Eq. 1 for any three independent known moves: ``M D = [X_1 − X_o, X_2 − X_o, X_3 − X_o]``.
+
+    ``moves_ruf``: 3×3, row i the i-th move in drone RUF metres (±right, ±up, ±forward, any length);
+    ``X_ends``: the three camera centres after them (SfM). R is the orthonormal matrix closest to
+    M = ΔX D⁻¹ (orthogonal Procrustes, det kept as measured: −1 for the left-handed RUF frame in a
+    right-handed world); s = tr(Rᵀ M)/3 is the least-squares scale. The residual is each move's miss
+    ‖ΔX_i − s R d_i‖ / s in metres. Raises ConfigError for degenerate moves or shots.
+    """
+    X_o = np.asarray(X_o, dtype=np.float64).reshape(3)
+    D = np.asarray(moves_ruf, dtype=np.float64).reshape(3, 3).T  # columns: the moves
+    d_sv = np.linalg.svd(D, compute_uv=False)
+    if d_sv[0] <= 0 or d_sv[2] / d_sv[0] < 0.2:
+        raise ConfigError(f"calibration moves are not independent: {D.T.round(3).tolist()} (RUF metres)")
+    dX = np.stack([np.asarray(x, dtype=np.float64).reshape(3) - X_o for x in X_ends], axis=1)
+    M = dX @ np.linalg.inv(D)
     U, S, Vt = np.linalg.svd(M)
     if S[0] <= 0 or S[2] / S[0] < 0.2:
         raise ConfigError(
             f"calibration shots are degenerate: singular values of M are {S.round(4).tolist()} "
-            "(right/up/forward moves not independent, or a shot was not localized correctly)"
+            "(a shot was not localized correctly, or a move was not flown)"
         )
     R = U @ Vt
     s = float(np.trace(R.T @ M) / 3.0)
-    per_axis = np.linalg.norm(M - s * R, axis=0) / s  # metres (per metre of step)
-    residual = float(np.sqrt(np.mean(per_axis**2)) * step_m)
+    miss = np.linalg.norm(dX - s * R @ D, axis=0) / s  # metres, per move
+    residual = float(np.sqrt(np.mean(miss**2)))
     if np.linalg.det(R) > 0:
         logger.warning("calibration: R has det +1; the RUF drone frame is left-handed, expected det -1")
     logger.info("drone-frame calibration: s=%.4f SfM units/m, residual %.3f m", s, residual)
-    return DroneFrameCalibration(s, R, X_o, residual, float(per_axis.max() * step_m), step_m)
+    step = float(np.linalg.norm(D, axis=0).max()) if step_m is None else float(step_m)
+    return DroneFrameCalibration(s, R, X_o, residual, float(miss.max()), step)
 
 
 def calibrate_from_poses(

@@ -18,6 +18,7 @@ the camera of any map, known or self-calibrated.
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 import time
@@ -521,6 +522,19 @@ def _stage_image(src: Path, dst: Path) -> None:
         write_upright(src, dst)
 
 
+def capture_positions(images_dir: Path, names: set[str]) -> dict[str, list[float]]:
+    """image name → the vehicle's local-NED position when it was taken, from the ``capture.json`` that
+    ``rephoto map capture`` writes beside its ``images/``; {} for photos without such a record."""
+    record = Path(images_dir).parent / "capture.json"
+    if not record.is_file():
+        return {}
+    try:
+        images = json.loads(record.read_text()).get("images", [])
+        return {r["image"]: [float(x) for x in r["telemetry_ned"]] for r in images if r["image"] in names}
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise InputFileError(f"{record}: not a capture record ({e})") from None
+
+
 def build_map(images_dir: Path, out_dir: Path, config: MapConfig | None = None) -> Path:
     """Build a new map version from every image in ``images_dir``; return the published version folder.
 
@@ -563,6 +577,9 @@ def build_map(images_dir: Path, out_dir: Path, config: MapConfig | None = None) 
         _write_model(rec, st)
         write_index(rec, db_path, st, config)
         registered = {rec.image(i).name for i in rec.reg_image_ids()}
+        positions = capture_positions(images_dir, registered)
+        if positions:
+            mapstore.write_json(st / mapstore.POSITIONS_FILE, positions)
         mapstore.write_json(st / mapstore.MANIFEST, {
             "kind": "build",
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

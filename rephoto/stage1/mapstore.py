@@ -10,6 +10,8 @@ Layout of a map root ``MAP``::
         index.npz               what localization needs (per-image 2D–3D observations + descriptors)
         retrieval.npz           global-descriptor retrieval index
         manifest.json           config, quality stats, parent version, image list
+        positions.json          the vehicle's local-NED position at each photo, where ``rephoto map capture``
+                                recorded one (the calibration is planned on it)
         calibration.json        drone-frame calibration, targets.json target poses, sitemap.json (what
                                 a patrol map was built from): optional, the only files added after publishing
     MAP/staging/<name>/         a build in progress; removed when it fails
@@ -37,6 +39,7 @@ logger = logging.getLogger(__name__)
 
 CURRENT = "CURRENT"
 MANIFEST = "manifest.json"
+POSITIONS_FILE = "positions.json"
 _VERSION_RE = re.compile(r"^v(\d{4,})$")
 
 
