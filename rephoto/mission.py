@@ -368,8 +368,9 @@ def _read_yaml(text: str, path: Path) -> tuple[yaml.Node | None, Any, list[tuple
             loader.dispose()
 
 
-def _parse(text: str, path: Path) -> tuple[Mission, yaml.Node]:
-    """The mission and its YAML tree; a MissionError that lists every problem, sorted by line."""
+def _parse(text: str, path: Path) -> tuple[Mission | None, yaml.Node, dict[Any, Any], list[tuple[int, str]]]:
+    """(mission, YAML tree, data, every schema problem as (line, error)); the mission is None when there
+    is a problem. MissionError at once when there is no mapping to validate."""
     root, data, errors = _read_yaml(text, path)
     if root is None:
         raise MissionError(f"{path}: the file is empty: a mission is a YAML mapping with schema_version, name, "
@@ -378,18 +379,20 @@ def _parse(text: str, path: Path) -> tuple[Mission, yaml.Node]:
         errors.append(_located(path, root.start_mark.line + 1, "(top level)",
                                "a mission is a YAML mapping with schema_version, name, site and targets"))
         raise MissionError([e for _, e in sorted(errors)])
+    mission = None
     try:
         mission = Mission.model_validate(data)
     except ValidationError as e:  # (a key that is no string was reported above, at its line)
         errors += [_format_error(path, root, err) for err in e.errors() if err["type"] != "invalid_key"]
-    if errors:
-        raise MissionError([e for _, e in sorted(errors)])
-    return mission, root
+    return (None if errors else mission), root, data, errors
 
 
 def parse_mission(text: str, path: Path) -> Mission:
     """The validated mission in ``text`` (read from ``path``); MissionError listing every problem."""
-    return _parse(text, path)[0]
+    mission, _, _, errors = _parse(text, path)
+    if mission is None:
+        raise MissionError([e for _, e in sorted(errors)])
+    return mission
 
 
 def _read_text(path: Path) -> str:
@@ -408,10 +411,15 @@ def load_mission(path: str | Path, *, check_files: bool = True) -> Mission:
     """Read and validate a mission; with ``check_files`` also check names and files it refers to.
 
     Relative paths (target photos, map folder) are resolved against the mission file's folder. The
-    MissionError lists every problem of the file (``.errors``), sorted by line.
+    MissionError lists every problem of the file (``.errors``), sorted by line: with ``check_files``,
+    the unknown names and missing files too, even when the schema is not met.
     """
     path = Path(path)
-    mission, root = _parse(_read_text(path), path)
+    mission, root, data, errors = _parse(_read_text(path), path)
+    if mission is None:
+        if check_files:
+            errors += _reference_errors(data, root, path)
+        raise MissionError([e for _, e in sorted(errors)])
     mission = _resolve_paths(mission, path.parent)
     if check_files:
         try:
@@ -447,14 +455,57 @@ def _resolve_paths(m: Mission, base: Path) -> Mission:
 
 def check_references(m: Mission, path: Path) -> None:
     """Names and files a mission refers to exist: target photos here, the rest by the site's World
-    (simulator names, or a real site's map folder and geofence)."""
+    (simulator names, or a real site's map folder and geofence). MissionError listing every problem."""
     from rephoto.world import world_for
 
     errors = [f"{path}: targets.{i}.photo: target photo not found: {t.photo}"
               for i, t in enumerate(m.targets) if t.photo is not None and not t.photo.is_file()]
     try:
-        world_for(m).check(path)  # the first problem only
+        world_for(m).check(path)
     except MissionError as e:
         errors += e.errors
     if errors:
         raise MissionError(errors)
+
+
+def reference_names(data: Any) -> dict[str, str]:
+    """The names a mission's data refers to in its site's world, by field: ``site.name``,
+    ``sim.target_lighting``, ``sim.lighting``, ``sim.wind``, ``sim.conditions``, ``sim.changes.<i>`` and
+    ``targets.<i>.viewpoint``. Read leniently (every string where a name belongs), so that the names of a
+    mission that does not meet the schema are checked too."""
+    names: dict[str, str] = {}
+    if not isinstance(data, dict):
+        return names
+    site, sim, targets = data.get("site"), data.get("sim"), data.get("targets")
+    if isinstance(site, dict) and isinstance(site.get("name"), str):
+        names["site.name"] = site["name"]
+    if isinstance(sim, dict):
+        names.update({f"sim.{k}": sim[k] for k in ("target_lighting", "lighting", "wind", "conditions")
+                      if isinstance(sim.get(k), str)})
+        changes = sim.get("changes")
+        if isinstance(changes, list | tuple):
+            names.update({f"sim.changes.{i}": c for i, c in enumerate(changes) if isinstance(c, str)})
+    for i, t in enumerate(targets if isinstance(targets, list | tuple) else ()):
+        if isinstance(t, dict) and isinstance(t.get("viewpoint"), str):
+            names[f"targets.{i}.viewpoint"] = t["viewpoint"]
+    return names
+
+
+def _reference_errors(data: dict[Any, Any], root: yaml.Node, path: Path) -> list[tuple[int, str]]:
+    """(line, error) for the missing target photos and unknown names of a mission that does not meet the
+    schema, as far as they can be read from its data; the names are checked by the World of its site kind."""
+    from rephoto.world import check_names
+
+    errors = []
+    targets = data.get("targets")
+    for i, t in enumerate(targets if isinstance(targets, list) else ()):
+        photo = t.get("photo") if isinstance(t, dict) else None
+        if isinstance(photo, str) and photo and not (path.parent / photo).is_file():
+            field = f"targets.{i}.photo"
+            errors.append(_located(path, _line_of(root, ("targets", i, "photo")), field,
+                                   f"target photo not found: {path.parent / photo}"))
+    site = data.get("site")
+    for field, msg in check_names(site.get("kind") if isinstance(site, dict) else None, reference_names(data)):
+        loc = tuple(int(p) if p.isdigit() else p for p in field.split("."))
+        errors.append(_located(path, _line_of(root, loc), field, msg))
+    return errors

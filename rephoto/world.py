@@ -10,6 +10,10 @@ A patrol, a map update and a survey see a site only through a ``World``:
 - ``map_inputs()``: what a map of this site is built from (a changed value makes the map stale);
 - ``conditions()``: what the archive records about this patrol's conditions.
 
+A World class may also offer ``check_names(names)``: the names a mission refers to (``mission.reference_names``,
+read leniently from the YAML) that its world does not know, so that they are listed beside the schema
+errors of a mission that cannot be built yet (``check_names(kind, names)`` here).
+
 ``world_for(mission)`` picks the World by ``mission.site.kind``. The worlds are looked up by module
 name, so nothing in the pipeline imports ``rephoto.sim``: a ``kind: real`` mission runs with the
 simulator unimportable, and the import contracts (``.importlinter``) hold the rest.
@@ -18,6 +22,7 @@ simulator unimportable, and the import contracts (``.importlinter``) hold the re
 from __future__ import annotations
 
 import importlib
+from collections.abc import Mapping
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -126,4 +131,19 @@ def world_for(mission: Mission) -> World:
     return _load(WORLDS[kind]).from_mission(mission)
 
 
-__all__ = ["WORLDS", "PlanViewpoint", "SitePlan", "VehicleEndpoint", "VehicleRequest", "World", "world_for"]
+def check_names(kind: object, names: Mapping[str, str]) -> list[tuple[str, str]]:
+    """(field, message) for every name of ``names`` (field -> name, from ``mission.reference_names``) that
+    the World of site kind ``kind`` does not know, all of them; [] for an unknown kind or a World that
+    has no names to check."""
+    if not isinstance(kind, str) or kind not in WORLDS:
+        return []  # the schema names the kind
+    try:
+        world = _load(WORLDS[kind])
+    except ConfigError as e:
+        return [("site.kind", str(e))]
+    check = getattr(world, "check_names", None)
+    return [] if check is None else list(check(names))
+
+
+__all__ = ["WORLDS", "PlanViewpoint", "SitePlan", "VehicleEndpoint", "VehicleRequest", "World", "check_names",
+           "world_for"]

@@ -85,7 +85,7 @@ def test_published_schema_is_current():
 
 def test_changes_with_unknown_names_are_refused_before_flight(tmp_path):
     text = GOOD.replace("  lighting: dusk\n", "  lighting: dusk\n  changes: [remove:no_such_thing]\n")
-    with pytest.raises(MissionError, match=r"sim.changes: .*no_such_thing"):
+    with pytest.raises(MissionError, match=r"m.yaml:13: sim.changes.0: .*no_such_thing"):
         load_mission(write(tmp_path, text))
 
 

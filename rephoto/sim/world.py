@@ -13,7 +13,7 @@ import hashlib
 import json
 import logging
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +22,7 @@ import cv2
 
 from rephoto import geometry
 from rephoto.errors import CameraError, ConfigError, InputFileError
-from rephoto.mission import Mission, MissionError, SimConditions, Target
+from rephoto.mission import Mission, MissionError, SimConditions, Target, reference_names
 from rephoto.world import PlanViewpoint, SitePlan, VehicleEndpoint, VehicleRequest
 
 logger = logging.getLogger(__name__)
@@ -71,41 +71,58 @@ class SimWorld:
     # ---- checks ------------------------------------------------------------------------------
 
     def check(self, mission_path: Path) -> None:
-        """Site, lightings, wind, scene changes and viewpoints exist (MissionError naming the field)."""
+        """Site, lightings, wind, conditions, scene changes and viewpoints exist (MissionError listing every
+        unknown one, each naming its field)."""
+        names = reference_names({"site": {"name": self.site_name}, "sim": self.sim.model_dump(),
+                                 "targets": [t.model_dump() for t in self.targets]})
+        errors = self.check_names(names)
+        if errors:
+            raise MissionError([f"{mission_path}: {field}: {msg}" for field, msg in errors])
+
+    @staticmethod
+    def check_names(names: Mapping[str, str]) -> list[tuple[str, str]]:
+        """(field, message) for every name of ``names`` (field -> name, as ``mission.reference_names`` gives
+        them) the simulator does not know: the site, both lightings, the wind, the conditions preset, each
+        scene change and each viewpoint (the last two only on a known site)."""
         from rephoto.sim.changes import apply_changes, parse_change
+        from rephoto.sim.conditions import conditions
         from rephoto.sim.lighting import get_lighting
+        from rephoto.sim.sites import get_site
         from rephoto.sim.vehicle import WindConfig
 
-        path = mission_path
-        try:
-            site = self.site()
-        except ConfigError as e:
-            raise MissionError(f"{path}: site.name: {e}") from None
-        sim = self.sim
-        for name in ("target_lighting", "lighting"):
-            try:
-                get_lighting(getattr(sim, name))
-            except ConfigError as e:
-                raise MissionError(f"{path}: sim.{name}: {e}") from None
-        try:
-            WindConfig.parse(sim.wind)
-        except ConfigError as e:
-            raise MissionError(f"{path}: sim.wind: {e}") from None
-        if sim.conditions is not None:
-            from rephoto.sim.conditions import conditions
+        errors: list[tuple[str, str]] = []
 
+        def check(key: str, fn: Callable[[str], Any]) -> Any:
+            """fn(the name at ``key``), or None with the error listed."""
             try:
-                conditions(sim.conditions, "sim.conditions")
+                return fn(names[key])
             except ConfigError as e:
-                raise MissionError(f"{path}: {e}") from None
-        try:
-            apply_changes(site, [parse_change(c) for c in sim.changes])
-        except ConfigError as e:
-            raise MissionError(f"{path}: sim.changes: {e}") from None
-        for i, t in enumerate(self.targets):
-            if t.viewpoint is not None and t.viewpoint not in site.viewpoints:
-                known = ", ".join(sorted(site.viewpoints))
-                raise MissionError(f"{path}: targets.{i}.viewpoint: unknown viewpoint {t.viewpoint!r}; known: {known}")
+                errors.append((key, str(e).removeprefix(f"{key}: ")))
+                return None
+
+        site = check("site.name", get_site) if "site.name" in names else None
+        for key in ("sim.target_lighting", "sim.lighting"):
+            if key in names:
+                check(key, get_lighting)
+        if "sim.wind" in names:
+            check("sim.wind", WindConfig.parse)
+        if "sim.conditions" in names:
+            check("sim.conditions", lambda name: conditions(name, "sim.conditions"))
+        applied: list[Any] = []  # the changes so far that apply, in order
+        for key in sorted((k for k in names if k.startswith("sim.changes.")), key=lambda k: int(k.split(".")[2])):
+            change = check(key, parse_change)
+            if change is None or site is None:
+                continue
+            try:
+                apply_changes(site, [*applied, change])
+            except ConfigError as e:
+                errors.append((key, str(e)))
+            else:
+                applied.append(change)
+        for key, name in names.items():
+            if site is not None and key.startswith("targets.") and name not in site.viewpoints:
+                errors.append((key, f"unknown viewpoint {name!r}; known: {', '.join(sorted(site.viewpoints))}"))
+        return errors
 
     # ---- the site plan -------------------------------------------------------------------------
 
