@@ -1,0 +1,7 @@
+"""``python -m rephoto.cli``: the same as the ``rephoto`` console script."""
+
+import sys
+
+from rephoto.cli import main
+
+sys.exit(main())

@@ -1,0 +1,295 @@
+"""``rephoto bench``: the benchmarks (JSON + markdown).
+
+The benchmarks of ``LAZY_BENCHES`` define their own options (``add_parser(bench, add)`` in their
+module); their parsers are ``BenchParser``s that import the module only when that benchmark's
+arguments are parsed or its help is shown, so that building the CLI's parser imports no benchmark."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from rephoto.cli._common import add, parse_floats, quiet_colmap
+from rephoto.errors import ConfigError
+
+# name: (the module whose ``add_parser(bench, add)`` registers it, the help it gives there); a test checks
+# that the help here is the module's
+LAZY_BENCHES = {
+    "faults": ("rephoto.bench.faults", "inject faults on loopback into real patrols; prove 0 archived data lost"),
+    "fuzz": ("rephoto.bench.fuzz", "fuzzed missions, MAVLink and HTTP input: refused cleanly, never a crash"),
+    "soak": ("rephoto.bench.soak", "patrols in a row in one process: leaked threads, fds, children, ports; archive"),
+}
+
+
+class BenchParser(argparse.ArgumentParser):
+    """The parser of one bench sub-command. Given ``module``, that module's ``add_parser(bench, add)``
+    adds its options and command here the first time the parser parses, or formats its help or usage."""
+
+    def __init__(self, *args: Any, module: str | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.module = module
+
+    def load(self) -> BenchParser:
+        if self.module is not None:
+            module, self.module = importlib.import_module(self.module), None
+
+            def add_here(_parent: Any, _name: str, fn: Any, help: str) -> BenchParser:
+                self.set_defaults(func=fn)
+                self.description = help
+                return self
+
+            module.add_parser(None, add_here)
+        return self
+
+    def parse_known_args(self, args: Sequence[str] | None = None,
+                         namespace: argparse.Namespace | None = None) -> tuple[argparse.Namespace, list[str]]:
+        self.load()
+        return super().parse_known_args(args, namespace)
+
+    def format_usage(self) -> str:
+        self.load()
+        return super().format_usage()
+
+    def format_help(self) -> str:
+        self.load()
+        return super().format_help()
+
+
+def cmd_bench_render(args: argparse.Namespace) -> int:
+    from rephoto.bench import render
+
+    rows = render.run(Path(args.out), sites=args.sites, frames=args.frames, width=args.width, height=args.height)
+    from rephoto.bench.common import markdown_table
+
+    print(markdown_table(rows))
+    print(f"results in {args.out}/render.json and render.md")
+    return 0
+
+
+def _named_checkpoints(items: list[str] | None) -> dict[str, Path]:
+    """``--checkpoint NAME=PATH`` (repeated) for the KADFP variants (``bench.align.KADFP_VARIANTS``)."""
+    from rephoto.bench.align import KADFP_VARIANTS
+
+    out = {}
+    for item in items or []:
+        name, sep, path = item.partition("=")
+        if not sep or name not in KADFP_VARIANTS:
+            raise ConfigError(f"--checkpoint: expected {'|'.join(KADFP_VARIANTS)}=PATH, got {item!r}")
+        out[name] = Path(path)
+    return out
+
+
+def cmd_bench_align(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from rephoto.bench import align
+
+    checkpoints = _named_checkpoints(args.checkpoint)
+    methods = tuple(args.methods.split(",")) if args.methods else align.DEFAULT_METHODS
+    preset = align.BENCH_PRESETS["quick" if args.quick else "full"]
+    config = replace(preset, keyflow_radius=args.keyflow_radius,
+                     skip_sites=tuple(s for s in (args.skip_sites or "").split(",") if s))
+    align.run(Path(args.out), methods=methods, checkpoints=checkpoints, quick=args.quick, config=config,
+              real_dir=Path(args.real_dir) if args.real_dir else align.REAL_DIR)
+    print((Path(args.out) / "align.md").read_text())
+    return 0
+
+
+def cmd_bench_cameras(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from rephoto.bench import cameras
+
+    config = None
+    if args.methods:
+        config = replace(cameras.BENCH_PRESETS["quick" if args.quick else "full"],
+                         methods=tuple(args.methods.split(",")))
+    cameras.run(Path(args.out), quick=args.quick, config=config,
+                real_dir=Path(args.real_dir) if args.real_dir else cameras.REAL_DIR)
+    print((Path(args.out) / "cameras.md").read_text())
+    return 0
+
+
+def cmd_bench_batch(args: argparse.Namespace) -> int:
+    from rephoto.bench import batch
+
+    config = batch.config_from(args.quick, args.pairs, args.methods, args.checkpoint)
+    batch.run(Path(args.out), quick=args.quick, config=config, work_dir=Path(args.work) if args.work else None,
+              real_dir=Path(args.real_dir) if args.real_dir else batch.REAL_DIR)
+    print((Path(args.out) / "batch.md").read_text())
+    return 0
+
+
+def cmd_bench_rephoto(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from rephoto.bench import rephoto as bench_rephoto
+
+    config = bench_rephoto.QUICK if args.quick else bench_rephoto.RephotoBenchConfig()
+    changes: dict = {"checkpoints": _named_checkpoints(args.checkpoint), "method": args.method,
+                     "conditions": args.conditions, "calibration_conditions": args.calibration_conditions}
+    if args.modes:
+        changes["modes"] = tuple(m.strip() for m in args.modes.split(",") if m.strip())
+    if args.trials is not None:
+        counts = [int(v) for v in parse_floats(args.trials, (1, len(bench_rephoto.SITES)), "--trials")]
+        changes["trials"] = dict(zip(bench_rephoto.SITES, counts * (len(bench_rephoto.SITES) // len(counts)),
+                                     strict=True))
+    config = replace(config, **changes)
+    bench_rephoto.run(Path(args.out), sites=args.sites, quick=args.quick, config=config,
+                      json_out=Path(args.json) if args.json else None,
+                      work_dir=Path(args.work) if args.work else None,
+                      command="rephoto " + " ".join(sys.argv[1:]))
+    print((Path(args.out) / "rephoto.md").read_text())
+    return 0
+
+
+def cmd_bench_change(args: argparse.Namespace) -> int:
+    from rephoto.bench import change
+
+    change.run(Path(args.out), quick=args.quick)
+    print((Path(args.out) / "change.md").read_text())
+    return 0
+
+
+def cmd_bench_realsite(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from rephoto.bench import realsite
+
+    config = dataclasses.replace(realsite.QUICK if args.quick else realsite.RealSiteConfig(), baseline=args.baseline)
+    res = realsite.main(config, Path(args.out))
+    print((Path(args.out) / "realsite.md").read_text())
+    if "ratio_real_to_sim" in res:
+        print(f"mean final E_kpa: real site {res['mean_final_real']:.2f} px, simulator site "
+              f"{res['mean_final_sim']:.2f} px (ratio {res['ratio_real_to_sim']:.2f})")
+    return 0
+
+
+def cmd_bench_localize(args: argparse.Namespace) -> int:
+    quiet_colmap(args)
+    from rephoto.bench import localize
+    from rephoto.bench.common import markdown_table
+
+    if not (args.real or args.sim):
+        raise ConfigError("bench localize: give --sim, --real or both")
+    if args.sim:
+        from dataclasses import replace
+
+        from rephoto.bench import localize_sim
+
+        work = Path(args.work) if args.work else None
+        sim_cfg = localize_sim.QUICK if args.quick else localize_sim.SimBenchConfig()
+        if args.queries:
+            sim_cfg = replace(sim_cfg, queries_per_lighting=args.queries)
+        if args.flight_speedup:
+            sim_cfg = replace(sim_cfg, flight_speedup=args.flight_speedup)
+        if args.survey:
+            from rephoto.stage1.survey import survey_preset
+
+            sim_cfg = replace(sim_cfg, survey=replace(survey_preset(args.survey), viewpoints=sim_cfg.survey.viewpoints,
+                                                      max_viewpoints=sim_cfg.survey.max_viewpoints))
+        print(markdown_table(localize_sim.run_sim(Path(args.out), args.sites, quick=args.quick, work_dir=work,
+                                                  config=sim_cfg)))
+        print(f"results in {args.out}/localize_sim.json and .md")
+    if args.real:
+        scenes, scale, baseline = args.scenes, args.scale, not args.no_baseline
+        if args.quick:  # one scene at half resolution, no COLMAP baselines
+            scenes, scale, baseline = scenes or ["Herz-Jesus-P8"], 0.5 if args.scale == 1.0 else args.scale, False
+        rows = localize.run_real(Path(args.out), scenes, scale=scale, with_baseline=baseline,
+                                 selfcal=not args.no_selfcal)
+        print(markdown_table(rows, localize.COLUMNS))
+        print(f"results in {args.out}/localize_real.json and .md")
+    return 0
+
+
+def register(sub: Any) -> None:
+    """``bench render|localize|align|cameras|batch|change|realsite|rephoto`` and the ``LAZY_BENCHES``."""
+    bench = sub.add_parser("bench", help="benchmarks (JSON + markdown)").add_subparsers(
+        dest="bench_command", required=True, parser_class=BenchParser
+    )
+    br = add(bench, "render", cmd_bench_render, "renderer milliseconds per frame, per site")
+    br.add_argument("--out", default="reports/bench")
+    br.add_argument("--sites", nargs="*", default=None)
+    br.add_argument("--frames", type=int, default=30)
+    br.add_argument("--width", type=int, default=640)
+    br.add_argument("--height", type=int, default=480)
+
+    bl = add(bench, "localize", cmd_bench_localize, "localization accuracy against ground truth")
+    bl.add_argument("--real", action="store_true", help="the Strecha scenes in ../shared/data/real")
+    bl.add_argument("--sim", action="store_true", help="the simulator sites: map under one lighting, queries under all")
+    bl.add_argument("--quick", action="store_true",
+                    help="--sim on one site with a small map (≤ 10 min); --real: Herz-Jesus-P8 at half scale, "
+                         "no baselines")
+    bl.add_argument("--no-baseline", action="store_true", help="--real without the COLMAP-defaults maps")
+    bl.add_argument("--no-selfcal", action="store_true", help="--real without the self-calibrated map")
+    bl.add_argument("--sites", nargs="*", default=None)
+    bl.add_argument("--scenes", nargs="*", default=None)
+    bl.add_argument("--scale", type=float, default=1.0, help="image scale for the real scenes")
+    bl.add_argument("--work", default=None,
+                    help="--sim work folder, kept: a rerun reuses the site maps built there")
+    bl.add_argument("--queries", type=int, default=None, help="--sim queries per lighting")
+    bl.add_argument("--survey", default=None,
+                    help="--sim map survey plan (dense: ~1.5× the images of default)")
+    bl.add_argument("--flight-speedup", type=float, default=None, help="--sim flights' simulator speedup")
+    bl.add_argument("--out", default="reports/bench")
+
+    ba = add(bench, "align", cmd_bench_align, "dense flow and key flow against ground truth (sim + real photos)")
+    ba.add_argument("--quick", action="store_true")
+    ba.add_argument("--out", default="reports/bench")
+    ba.add_argument("--methods", default=None, help="comma-separated, e.g. dis,sift,kadfp")
+    ba.add_argument("--checkpoint", action="append", help="NAME=PATH for kadfp, kadfp_cnn, kadfp_nokp")
+    ba.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
+    ba.add_argument("--skip-sites", default=None,
+                    help="comma-separated Strecha sites not to score (e.g. Herz-Jesus), beside those trained on")
+    ba.add_argument("--keyflow-radius", type=float, default=None,
+                    help="score every method with this key-flow radius r (px) instead of its own (2)")
+    bm = add(bench, "cameras", cmd_bench_cameras,
+             "align real pairs whose current photo comes from another camera (size, zoom, crop, EXIF rotation)")
+    bm.add_argument("--quick", action="store_true", help="one Strecha pair at 480 px (< 1 min)")
+    bm.add_argument("--out", default="reports/bench")
+    bm.add_argument("--methods", default=None, help="comma-separated (default kadfp,dis)")
+    bm.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
+
+    bb = add(bench, "batch", cmd_bench_batch,
+             "seconds per 640×480 pair of `rephoto align --pairs`: KADFP against DIS and SIFT in the same run")
+    bb.add_argument("--pairs", type=int, default=None, help="pairs (default 24; --quick 6)")
+    bb.add_argument("--quick", action="store_true", help="6 pairs")
+    bb.add_argument("--methods", default=None, help="comma-separated (default kadfp,dis,sift)")
+    bb.add_argument("--checkpoint", default=None, help="KADFP weights (default: the shipped checkpoint)")
+    bb.add_argument("--out", default="reports/bench")
+    bb.add_argument("--work", default=None, help="keep the pairs and each method's output here")
+    bb.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
+
+    bc = add(bench, "change", cmd_bench_change, "change detection against ground-truth masks, vs plain differencing")
+    bc.add_argument("--quick", action="store_true")
+    bc.add_argument("--out", default="reports/bench")
+
+    brs = add(bench, "realsite", cmd_bench_realsite,
+              "a kind: real patrol end to end against a separate vehicle process (capture, map without intrinsics)")
+    brs.add_argument("--quick", action="store_true", help="two targets")
+    brs.add_argument("--baseline", action="store_true", help="also patrol the same targets as a kind: sim mission")
+    brs.add_argument("--out", default="reports/bench/realsite")
+
+    bp = add(bench, "rephoto", cmd_bench_rephoto, "closed-loop rephotography in the simulator: Tables I and II")
+    bp.add_argument("--quick", action="store_true", help="stage1 and full, 3 trials per site (≤ 10 min)")
+    bp.add_argument("--json", default=None, help="also write {trials, tables} here")
+    bp.add_argument("--out", default="reports/bench/rephoto")
+    bp.add_argument("--sites", nargs="*", default=None)
+    bp.add_argument("--modes", default=None, help="comma-separated, of stage1,full,cnn_encoder,no_kp_loss,"
+                    "no_interleave,6dof,capture")
+    bp.add_argument("--trials", default=None, help="trials per site: N, or N,N,N for indoor,yard,campus "
+                    "(default 12,7,5; quick 3)")
+    bp.add_argument("--method", default="dis", choices=("dis", "sift", "kadfp"), help="flow method without KADFP")
+    bp.add_argument("--conditions", default="calm",
+                    help="flight conditions preset of the vehicle: calm | gnss | windy | paper (default calm)")
+    bp.add_argument("--calibration-conditions", default=None,
+                    help="fly the drone-frame calibration under this preset instead (e.g. calm, for windy)")
+    bp.add_argument("--checkpoint", action="append", help="kadfp=PATH (full), kadfp_cnn=PATH, kadfp_nokp=PATH")
+    bp.add_argument("--work", default=None, help="keep maps here and reuse them (default: a temporary folder)")
+
+    for name, (module, help) in LAZY_BENCHES.items():  # each defines its own options, loaded on use
+        bench.add_parser(name, help=help, description=help, module=module)

@@ -1,0 +1,84 @@
+"""``rephoto report``, ``patrol``, ``fly`` and ``demo``: the patrol pipeline end to end."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from rephoto.cli._common import add, quiet_colmap
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from rephoto.report.html import build_for
+
+    page = build_for(args.run, Path(args.archive), Path(args.out))
+    print(f"report: {page}")
+    return 0
+
+
+def _print_patrol(res) -> None:
+    print(f"patrol {res.patrol_id}: {res.status}; archive {res.archive_root}/patrols/{res.patrol_id}")
+    for r in res.rows:
+        print(f"  {r['target_id']}: {r['status']} E_kpa stage1 {r.get('e_kpa_stage1')} final {r.get('e_kpa_final')} "
+              f"change {r.get('change_score')}")
+    if res.report is not None:
+        print(f"report: {res.report}")
+
+
+def cmd_patrol(args: argparse.Namespace) -> int:
+    quiet_colmap(args)
+    from rephoto.patrol import resolve_patrol, run_patrol
+
+    resume = resolve_patrol(args.data, args.resume) if args.resume else None
+    res = run_patrol(args.mission, root=args.data, reports=args.reports, resume=resume, vehicle_url=args.vehicle)
+    _print_patrol(res)
+    return 0 if res.status == "complete" else 1
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    quiet_colmap(args)
+    from rephoto.mission import RealSite, load_mission
+    from rephoto.patrol import run_patrol, running_vehicle
+
+    mission = load_mission(args.mission)
+    mission.target(args.target)
+    url = args.vehicle
+    if url is None and not isinstance(mission.site, RealSite) and running_vehicle(mission.link.mavlink):
+        url = mission.link.mavlink
+    print(f"flying {args.target} on " + (url or "the mission's own simulated vehicle (none answered at "
+                                               f"{mission.link.mavlink})"))
+    res = run_patrol(args.mission, root=args.data, reports=args.reports, vehicle_url=url, only=[args.target])
+    _print_patrol(res)
+    return 0 if res.rows and res.rows[0]["status"] == "ok" else 1
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    quiet_colmap(args)
+    from rephoto import demo
+
+    return demo.main(Path(args.out))
+
+
+def register(sub: Any) -> None:
+    """``report``, ``patrol``, ``fly`` and ``demo``."""
+    rp = add(sub, "report", cmd_report, "HTML + CSV report of a patrol (RUN: patrol id, latest or all) and the index")
+    rp.add_argument("run")
+    rp.add_argument("--archive", default="data/archive")
+    rp.add_argument("--out", default="reports")
+
+    pt = add(sub, "patrol", cmd_patrol, "run a patrol of a mission: map if stale, every target, archive, report")
+    pt.add_argument("--mission", required=True)
+    pt.add_argument("--resume", default=None, metavar="PATROL_ID", help="resume a patrol (or 'latest')")
+    pt.add_argument("--vehicle", default=None, help="MAVLink URL of a running vehicle (default: the mission's sim)")
+    pt.add_argument("--data", default=None, help="data folder (default $REPHOTO_DATA or data/)")
+    pt.add_argument("--reports", default=None, help="report folder (default $REPHOTO_REPORTS or DATA/reports)")
+    fl = add(sub, "fly", cmd_fly, "rephotograph one target of a mission (a running vehicle at its link, else its sim)")
+    fl.add_argument("--mission", required=True)
+    fl.add_argument("--target", required=True)
+    fl.add_argument("--vehicle", default=None, help="MAVLink URL of a running vehicle")
+    fl.add_argument("--data", default=None)
+    fl.add_argument("--reports", default=None)
+
+    demo = add(sub, "demo", cmd_demo, "the demo on the simulator (what `make demo` runs)")
+    demo.add_argument("--out", default="reports/demo")
