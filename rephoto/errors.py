@@ -42,3 +42,19 @@ def check_fields(config: object, checks: dict[str, bool], how: str = "is out of 
     for name, ok in checks.items():
         if not ok:
             raise ConfigError(f"{type(config).__name__}.{name} {how}: {getattr(config, name)!r}")
+
+
+class FirmwareError(RephotoError):
+    """The flight firmware (ArduPilot SITL) cannot run: a missing or wrong binary, a port taken, an early exit."""
+
+
+class VehicleNotReady(LinkTimeout):
+    """The vehicle did not become ready to arm (EKF, pre-arm checks) in time; the message carries its reasons."""
+
+
+class ModeChanged(LinkError):
+    """The vehicle changed flight mode on its own (failsafe, fence, pilot): the wait in progress ended."""
+
+
+class UnknownParameter(CommandRejected):
+    """The vehicle has no parameter of that name (it never echoed a PARAM_VALUE for it)."""

@@ -32,7 +32,16 @@ import numpy as np
 
 from rephoto import geometry
 from rephoto.drone import link, signing
-from rephoto.errors import CameraError, CommandRejected, ConfigError, LinkError, LinkTimeout
+from rephoto.errors import (
+    CameraError,
+    CommandRejected,
+    ConfigError,
+    LinkError,
+    LinkTimeout,
+    ModeChanged,
+    UnknownParameter,
+    VehicleNotReady,
+)
 from rephoto.geometry import Intrinsics
 
 logger = logging.getLogger(__name__)
@@ -41,6 +50,22 @@ NAN = float("nan")
 
 
 _MODE_FLAGS = 0x7F  # HEARTBEAT.base_mode without MAV_MODE_FLAG_SAFETY_ARMED
+_UNSET = ""  # the mode this client wants before the first HEARTBEAT names the one it starts in
+
+
+def _ekf_healthy(d: Any, flags: int) -> bool:
+    """EKF_STATUS_REPORT flags a GUIDED flight needs: attitude, velocity, a vertical and a horizontal position
+    (absolute or relative), and none of constant-position mode, uninitialised, GPS glitching."""
+    need = d.EKF_ATTITUDE | d.EKF_VELOCITY_HORIZ | d.EKF_VELOCITY_VERT | d.EKF_POS_VERT_ABS
+    bad = d.EKF_CONST_POS_MODE | d.EKF_UNINITIALIZED | d.EKF_GPS_GLITCHING
+    return flags & need == need and bool(flags & (d.EKF_POS_HORIZ_ABS | d.EKF_POS_HORIZ_REL)) and not flags & bad
+
+
+def _ekf_flag_names(d: Any, flags: int) -> str:
+    """EKF_STATUS_REPORT flags as names without the ``EKF_`` prefix, e.g. ``ATTITUDE|VELOCITY_HORIZ``."""
+    names = [e.name.removeprefix("EKF_") for v, e in sorted(d.enums["EKF_STATUS_FLAGS"].items())
+             if v and v & flags == v and e.name != "EKF_STATUS_FLAGS_ENUM_END"]
+    return "|".join(names) or f"0x{flags:x}"
 
 
 def _same_value(a: float, b: float) -> bool:
@@ -155,6 +180,19 @@ class Drone:
         self._params: dict[str, tuple[int, Any]] = {}  # param id -> (serial, PARAM_VALUE)
         self._param_serial = 0
         self._mode_changes = 0  # flight-mode changes seen in HEARTBEATs
+        # The mode this client last asked for (the one it found at connect until then; None: any, e.g. during
+        # a PX4 take-off, whose modes follow on their own), and the latest change it did not ask for:
+        # (from, to, wall time). Every wait ends with ModeChanged while one stands (see _check_mode).
+        self._wanted_mode: str | None = _UNSET
+        self._mode_now: str | None = None
+        self._mode_event: tuple[str, str, float] | None = None
+        # The speeds last set with set_speed, and whether the vehicle is under position control since then:
+        # ArduPilot restarts its position controller, with its default speeds, at the first position target after
+        # a take-off, a velocity target or a mode change, so that the first one is followed by the speeds again.
+        self._speeds: tuple[float, float | None, float | None] | None = None
+        self._position_control = False
+        self._ekf_stream = False  # the vehicle accepted EKF_STATUS_REPORT: readiness needs a healthy one
+        self._ekf_good_serial: int | None = None  # message serial when the EKF last turned healthy
         self._msg_serial = 0
         self._statustexts: collections.deque[tuple[float, int, str]] = collections.deque(
             maxlen=config.statustext_keep
@@ -218,6 +256,12 @@ class Drone:
                 self.set_message_interval(msg_id, hz, timeout_s=max(0.2, min(1.0, deadline - time.monotonic())))
             except LinkError as e:  # a vehicle may not stream everything: telemetry shows NaN there
                 logger.warning("%s", e)
+        try:  # ArduPilot's EKF health, for wait_ready (a vehicle without it: readiness goes by SYS_STATUS)
+            self.set_message_interval(d.MAVLINK_MSG_ID_EKF_STATUS_REPORT, c.status_hz,
+                                      timeout_s=max(0.2, min(1.0, deadline - time.monotonic())))
+            self._ekf_stream = True
+        except LinkError as e:
+            logger.debug("no EKF_STATUS_REPORT stream: %s", e)
         try:
             info = self.request_message(d.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION, timeout_s=0.5)
             self._gimbal_limits = (float(info.pitch_min), float(info.pitch_max))
@@ -303,14 +347,19 @@ class Drone:
             now = time.monotonic()
             if now - last >= period:
                 last = now
-                try:
+                try:  # nothing a send can raise stops the heartbeat: it runs until close / stop_heartbeat
                     self._send("heartbeat_send", d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0, d.MAV_STATE_ACTIVE)
-                except LinkError as e:
-                    logger.debug("%s", e)
+                except (LinkError, OSError, ValueError, AttributeError) as e:
+                    logger.debug("heartbeat: %s", e)
             self._hb_stop.wait(min(0.05, period))
 
     def _rx_loop(self) -> None:
         while not self._stop.is_set():
+            if link.peer_closed(self._conn):  # nothing more will come; waits end on _check_heartbeat
+                with self._cond:
+                    self._cond.notify_all()
+                self._stop.wait(0.1)
+                continue
             try:
                 msg = self._conn.recv_match(blocking=True, timeout=0.1)
             except (OSError, ValueError) as e:
@@ -354,11 +403,19 @@ class Drone:
                     self._mode_changes += 1
                 self._hb_msg, self._hb_time = msg, now
                 self._autopilot, self._mav_type = msg.autopilot, msg.type
+                self._on_mode(link.mode_string(msg), now)
             elif t == "LOCAL_POSITION_NED":
                 self._pos, self._pos_time = msg, now
                 self._update_time_scale(now, msg.time_boot_ms / 1000.0)
             elif t == "ATTITUDE":
                 self._att = msg
+                if self._pos is None:  # no position yet (ArduPilot before its EKF origin): the clock from here
+                    self._update_time_scale(now, msg.time_boot_ms / 1000.0)
+            elif t == "EKF_STATUS_REPORT":
+                if not _ekf_healthy(self._d, int(msg.flags)):
+                    self._ekf_good_serial = None
+                elif self._ekf_good_serial is None:
+                    self._ekf_good_serial = self._msg_serial
             elif t == "GIMBAL_DEVICE_ATTITUDE_STATUS":
                 w, x, y, z = msg.q
                 self._gimbal = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
@@ -386,6 +443,31 @@ class Drone:
             elif t == "CAMERA_INFORMATION" and self._camera_component is None:
                 self._camera_component = msg.get_srcComponent()
             self._cond.notify_all()
+
+    def _on_mode(self, mode: str, now: float) -> None:
+        """A HEARTBEAT's mode (under ``_cond``): a change into a mode this client did not ask for is kept as
+        ``_mode_event`` (it ends every wait); back in the wanted mode, it is forgotten."""
+        old, self._mode_now = self._mode_now, mode
+        if self._wanted_mode == _UNSET:
+            self._wanted_mode = mode  # the mode it starts in is the one it is expected to keep
+        if old is None or mode == old:
+            return
+        self._position_control = False  # a new mode starts its own controller
+        if self._wanted_mode is None:
+            return
+        if mode == self._wanted_mode:
+            self._mode_event = None
+        else:
+            self._mode_event = (old, mode, now)
+            logger.warning("the vehicle switched from %s to %s on its own (this client asked for %s)", old, mode,
+                           self._wanted_mode)
+
+    def _want_mode(self, mode: str | None) -> str | None:
+        """Expect ``mode`` from now on (None: any), forgetting an earlier unasked change; returns the previous."""
+        with self._cond:
+            previous, self._wanted_mode, self._mode_event = self._wanted_mode, mode, None
+            self._position_control = False
+        return previous
 
     def _update_time_scale(self, wall: float, vehicle_s: float) -> None:
         ref = self._scale_ref
@@ -436,19 +518,41 @@ class Drone:
             return [text for _, _, text in self._statustexts]
 
     def _check_heartbeat(self, tel: Telemetry, what: str) -> None:
-        """LinkError when the vehicle, once heard, has sent no HEARTBEAT for ``link_lost_s``: a dead vehicle
-        ends a wait at once instead of at its timeout."""
+        """LinkError when the vehicle, once heard, has sent no HEARTBEAT for ``link_lost_s`` or has closed the
+        connection: a dead vehicle ends a wait at once instead of at its timeout."""
+        if link.peer_closed(self._conn):
+            raise LinkError(f"{what}: {self.url} closed the connection (link lost)")
         if math.isfinite(tel.heartbeat_age_s) and tel.heartbeat_age_s > self.config.link_lost_s:
             raise LinkError(f"{what}: no HEARTBEAT from {self.url} for {tel.heartbeat_age_s:.0f} s (link lost)")
 
+    def _check_mode(self, what: str) -> None:
+        """ModeChanged, naming the mode, once the vehicle has switched mode on its own (a failsafe, the fence, a
+        pilot) since this client last asked for one; with the vehicle's STATUSTEXTs from around the switch."""
+        with self._cond:
+            event, wanted = self._mode_event, self._wanted_mode
+            if event is None:
+                return
+
+            def said() -> list[str]:
+                return [text for t, _, text in self._statustexts if t >= event[2] - 0.2]
+
+            # its reason ("GCS Failsafe") may follow the HEARTBEAT that shows the mode: wait for it, briefly
+            self._cond.wait_for(lambda: bool(said()), max(0.0, event[2] + 0.3 - time.monotonic()))
+            texts = said()
+        reason = f" ({'; '.join(dict.fromkeys(texts[-3:]))})" if texts else ""
+        raise ModeChanged(f"{what}: the vehicle switched from {event[0]} to {event[1]} on its own (this client "
+                          f"asked for {wanted}){reason}")
+
     def wait_for(self, predicate: Callable[[Telemetry], bool], timeout_s: float, what: str) -> Telemetry:
-        """Wait until ``predicate(telemetry)``; LinkTimeout naming ``what`` after ``timeout_s``."""
+        """Wait until ``predicate(telemetry)``; LinkTimeout naming ``what`` after ``timeout_s``. Ends at once with
+        ModeChanged when the vehicle changes mode on its own, and with LinkError when the link is lost."""
         deadline = time.monotonic() + timeout_s
         while True:
             tel = self.telemetry()
             if predicate(tel):
                 return tel
             self._check_heartbeat(tel, what)
+            self._check_mode(what)
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise LinkTimeout(f"{what}: not reached within {timeout_s:g} s ({self.url})")
@@ -456,8 +560,73 @@ class Drone:
                 self._cond.wait(min(remaining, 0.1))
 
     def wait_mode(self, mode: str, timeout_s: float = 10.0) -> Telemetry:
+        """Wait until the vehicle is in ``mode``, and expect it from then on: a mode it switched to on its own
+        (a failsafe's RTL) no longer ends the waits that follow."""
         mode = mode.upper()
-        return self.wait_for(lambda t: t.mode == mode, timeout_s, f"mode {mode}")
+        tel = self.wait_for(lambda t: t.mode == mode, timeout_s, f"mode {mode}")
+        with self._cond:
+            if self._mode_now == mode:
+                self._wanted_mode, self._mode_event = mode, None
+        return tel
+
+    def readiness(self) -> tuple[bool, str]:
+        """(ready to arm, what is missing): a position estimate (LOCAL_POSITION_NED), a healthy EKF (where the
+        vehicle streams EKF_STATUS_REPORT) and the pre-arm checks passing (SYS_STATUS's PREARM_CHECK bit, where
+        it reports one, in a report sent after the EKF turned healthy: the bit reads healthy before the first
+        check has run)."""
+        d = self._d
+        with self._cond:
+            pos, sys_entry, ekf_entry = self._pos, self._latest.get("SYS_STATUS"), self._latest.get("EKF_STATUS_REPORT")
+            ekf_good = 0 if not self._ekf_stream else self._ekf_good_serial
+        if self._ekf_stream:
+            if ekf_entry is None:
+                return False, "no EKF_STATUS_REPORT yet"
+            if ekf_good is None:
+                return False, f"EKF not healthy (flags {_ekf_flag_names(d, int(ekf_entry[1].flags))})"
+        if pos is None:
+            return False, "no position estimate (LOCAL_POSITION_NED) yet"
+        bit = int(d.MAV_SYS_STATUS_PREARM_CHECK)
+        if sys_entry is None:
+            return False, "no SYS_STATUS yet"
+        serial, sys = sys_entry
+        if sys.onboard_control_sensors_present & bit:
+            if serial <= ekf_good:
+                return False, "pre-arm checks not yet run with a healthy EKF"
+            if not sys.onboard_control_sensors_health & bit:
+                return False, "pre-arm checks failing"
+        return True, ""
+
+    def prearm_texts(self, keep: int = 3) -> list[str]:
+        """The vehicle's latest distinct ``PreArm: ...`` STATUSTEXTs (oldest first), at most ``keep``."""
+        with self._cond:
+            texts = [text for _, _, text in self._statustexts if text.lower().startswith("prearm")]
+        return list(dict.fromkeys(reversed(texts)))[:keep][::-1]
+
+    def wait_ready(self, timeout_s: float = 90.0) -> Telemetry:
+        """Wait (``timeout_s`` wall seconds) until the vehicle could arm (see :meth:`readiness`): ArduPilot
+        SITL needs about 37 s of simulated time from a cold start. VehicleNotReady on timeout, with what was
+        missing and the vehicle's own latest pre-arm STATUSTEXTs (asked for with MAV_CMD_RUN_PREARM_CHECKS
+        when none came); LinkError when the link is lost."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            ok, missing = self.readiness()
+            if ok:
+                return self.telemetry()
+            tel = self.telemetry()
+            self._check_heartbeat(tel, "wait_ready")
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            with self._cond:
+                self._cond.wait(min(remaining, 0.1))
+        if not self.prearm_texts():  # the firmware repeats them only every 30 s: ask for them once, bounded
+            with contextlib.suppress(LinkError):
+                self.command_long(self._d.MAV_CMD_RUN_PREARM_CHECKS, (), 1.0)
+                with self._cond:
+                    self._cond.wait_for(lambda: bool(self.prearm_texts()), 1.0)
+        said = self.prearm_texts()
+        says = f"; it says: {'; '.join(said)}" if said else "; it sent no PreArm message"
+        raise VehicleNotReady(f"the vehicle at {self.url} was not ready to arm within {timeout_s:g} s: {missing}{says}")
 
     # ---- commands -------------------------------------------------------------------------------
 
@@ -546,6 +715,11 @@ class Drone:
         """The autopilot its HEARTBEAT names, e.g. ``"MAV_AUTOPILOT_ARDUPILOTMEGA"``."""
         return link.enum_name("MAV_AUTOPILOT", self._autopilot)
 
+    @property
+    def autopilot_id(self) -> int:
+        """The HEARTBEAT's MAV_AUTOPILOT number (3: ArduPilot, 12: PX4)."""
+        return int(self._autopilot)
+
     def _param_echo(self, name: str, mark: int, until: float, want: float | None) -> tuple[Any, float] | None:
         """The first PARAM_VALUE of ``name`` after ``mark`` (the first equal to ``want`` when one comes before
         ``until``, else the last one seen), with its decoded value; None if none came."""
@@ -565,8 +739,9 @@ class Drone:
 
     def set_param(self, name: str, value: float, param_type: int | None = None, timeout_s: float = 5.0) -> float:
         """PARAM_SET ``name`` = ``value`` and wait for the vehicle's PARAM_VALUE echo (re-sent on each of
-        ``command_attempts`` tries). Returns the echoed value. LinkTimeout when no echo comes; CommandRejected
-        when the echo carries another value (the vehicle refused or clamped it)."""
+        ``command_attempts`` tries). Returns the echoed value. UnknownParameter when no echo comes while the
+        vehicle is heard (ArduPilot ignores a PARAM_SET for a name it does not have); LinkError when the link is
+        lost meanwhile; CommandRejected when the echo carries another value (the vehicle refused or clamped it)."""
         d = self._d
         if len(name.encode()) > 16 or not name:
             raise ConfigError(f"parameter name must be 1–16 characters, got {name!r}")
@@ -585,11 +760,16 @@ class Drone:
             if seen is not None and _same_value(seen[1], value):
                 return seen[1]
         if seen is None:
-            raise LinkTimeout(f"no PARAM_VALUE echo for {name} from {self.url} within {timeout_s:g} s")
+            self._check_heartbeat(self.telemetry(), f"parameter {name}")
+            raise UnknownParameter(f"parameter {name}: {self.url} has no such parameter (no PARAM_VALUE echo to "
+                                   f"{self.config.command_attempts} PARAM_SETs in {timeout_s:g} s)")
         raise CommandRejected(f"parameter {name}: set to {value:g} but {self.url} reports {seen[1]:g}")
 
     def get_param(self, name: str, timeout_s: float = 3.0) -> float:
-        """PARAM_REQUEST_READ ``name``: its value (LinkTimeout when the vehicle does not answer)."""
+        """PARAM_REQUEST_READ ``name``: its value. UnknownParameter when the vehicle, still heard, does not
+        answer any of ``command_attempts`` requests; LinkError when the link is lost meanwhile."""
+        if len(name.encode()) > 16 or not name:
+            raise ConfigError(f"parameter name must be 1–16 characters, got {name!r}")
         deadline = time.monotonic() + timeout_s
         per_try = timeout_s / self.config.command_attempts
         for _ in range(self.config.command_attempts):  # the request or its answer may be lost: ask again
@@ -599,7 +779,9 @@ class Drone:
             seen = self._param_echo(name, mark, min(deadline, time.monotonic() + per_try), None)
             if seen is not None:
                 return seen[1]
-        raise LinkTimeout(f"no PARAM_VALUE for {name} from {self.url} within {timeout_s:g} s")
+        self._check_heartbeat(self.telemetry(), f"parameter {name}")
+        raise UnknownParameter(f"parameter {name}: {self.url} has no such parameter (no PARAM_VALUE for "
+                               f"{self.config.command_attempts} requests in {timeout_s:g} s)")
 
     def set_link_loss_action(self, action: str, timeout_s: float = 5.0) -> None:
         """What the vehicle does on its own when this ground station's HEARTBEAT stops: ``RTL``, ``LAND`` or
@@ -612,13 +794,23 @@ class Drone:
         self.set_param(name, value, ptype, timeout_s)
         logger.info("link-loss action %s: %s = %d on %s", action.upper(), name, value, self.url)
 
+    def configure_link_loss(self, action: str, loss_timeout_s: float | None = None,
+                            timeout_s: float = 5.0) -> Any:
+        """:func:`rephoto.drone.failsafe.configure_link_loss` on this vehicle: the action, the loss timeout and
+        (ArduPilot) FS_OPTIONS, each read back. Returns its LinkLossSettings."""
+        from rephoto.drone.failsafe import configure_link_loss
+
+        return configure_link_loss(self, action, loss_timeout_s, timeout_s)
+
     def set_speed(self, ground_m_s: float, climb_m_s: float | None = None, descent_m_s: float | None = None,
                   timeout_s: float | None = None) -> bool:
         """MAV_CMD_DO_CHANGE_SPEED: the autopilot's speed for position-controlled moves (GUIDED targets): ground
         speed, and climb / descent speed where given. Climb and descent go first (firmware that ignores the
         speed type then still ends at the ground speed); a vehicle that refuses them is logged, not an error.
-        ArduPilot resets these to its defaults when GUIDED is entered again. Returns whether the vertical
-        speeds given were accepted; CommandRejected / LinkTimeout when the ground speed is not."""
+        ArduPilot resets these to its defaults when GUIDED is entered again, and when its position controller
+        restarts at the first position target after a take-off or velocity targets: the client sends them again
+        after that first target (see :meth:`send_position_ned`). Returns whether the vertical speeds given were
+        accepted; CommandRejected / LinkTimeout when the ground speed is not."""
         for v in (ground_m_s, climb_m_s, descent_m_s):
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"set_speed: speeds must be positive numbers of m/s, got {v!r}")
@@ -633,13 +825,20 @@ class Drone:
                 vertical_ok = False
                 logger.warning("set_speed: vertical speed not set (%s)", e)
         self.command_long(d.MAV_CMD_DO_CHANGE_SPEED, (1, ground_m_s, -1, 0), timeout_s)  # SPEED_TYPE_GROUNDSPEED
+        self._speeds = (ground_m_s, climb_m_s, descent_m_s)
         return vertical_ok
 
     def set_mode(self, mode: str, timeout_s: float = 5.0) -> None:
         """Switch flight mode (ArduPilot names: GUIDED, LOITER, RTL, LAND, ...) and wait for it."""
         params, expected = link.mode_request(self._autopilot, self._mav_type, mode)
         deadline = time.monotonic() + timeout_s
-        self.command_long(self._d.MAV_CMD_DO_SET_MODE, params, timeout_s)
+        previous = self._want_mode(expected)
+        self._position_control = False
+        try:
+            self.command_long(self._d.MAV_CMD_DO_SET_MODE, params, timeout_s)
+        except LinkError:
+            self._want_mode(previous)
+            raise
         self.wait_for(lambda t: t.mode == expected, max(0.1, deadline - time.monotonic()), f"mode {expected}")
 
     def arm(self, timeout_s: float = 5.0) -> None:
@@ -660,6 +859,9 @@ class Drone:
         if not (math.isfinite(alt_m) and alt_m > 0):
             raise ConfigError(f"takeoff: altitude must be a positive number of metres, got {alt_m!r}")
         deadline = time.monotonic() + timeout_s
+        if self._autopilot == self._d.MAV_AUTOPILOT_PX4:  # PX4 goes TAKEOFF, then HOLD on its own
+            self._want_mode(None)
+        self._position_control = False
         self.command_long(self._d.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, NAN, NAN, NAN, alt_m), min(timeout_s, 5.0))
         if not wait:
             return self.telemetry()
@@ -673,12 +875,14 @@ class Drone:
     def land(self, wait: bool = False, timeout_s: float = 120.0) -> None:
         """Land where it is (LAND mode); with ``wait``, until it has disarmed on the ground."""
         deadline = time.monotonic() + timeout_s
+        self._want_mode("LAND")
         self.command_long(self._d.MAV_CMD_NAV_LAND, (0, 0, 0, NAN, NAN, NAN, NAN), min(timeout_s, 5.0))
         if wait:
             self.wait_for(lambda t: not t.armed, max(0.1, deadline - time.monotonic()), "landed and disarmed")
 
     def rtl(self) -> None:
         """Return to launch (RTL mode)."""
+        self._want_mode("RTL")
         self.command_long(self._d.MAV_CMD_NAV_RETURN_TO_LAUNCH)
 
     # ---- setpoints ------------------------------------------------------------------------------
@@ -688,6 +892,8 @@ class Drone:
         values = [*pos, *vel, yaw, yaw_rate]
         if not all(math.isfinite(x) for x in values):
             raise ConfigError(f"setpoint: values must be finite, got {values}")
+        if mask & link.IGNORE_POSITION:
+            self._position_control = False
         boot_ms = int(max(0.0, self.telemetry().time_s if self._pos is not None else 0.0) * 1000) & 0xFFFFFFFF
         self._send(
             "set_position_target_local_ned_send", boot_ms, self.target_system, self.target_component, frame, mask,
@@ -706,13 +912,19 @@ class Drone:
                        (vn, ve, vd), 0.0, yaw_rate)
 
     def send_position_ned(self, position: np.ndarray, yaw: float | None = None) -> None:
-        """One position setpoint (shape (3,), local NED). With ``yaw`` None, the heading is kept."""
+        """One position setpoint (shape (3,), local NED). With ``yaw`` None, the heading is kept. The first one
+        after a take-off, a velocity setpoint or a mode change is followed by the speeds of :meth:`set_speed`
+        again (ArduPilot has just reset them), waiting for its COMMAND_ACK."""
         p = np.asarray(position, dtype=float).reshape(3)
         if yaw is None:
             yaw = self.telemetry().yaw
             yaw = 0.0 if math.isnan(yaw) else yaw
         self._setpoint(self._d.MAV_FRAME_LOCAL_NED, link.TYPE_MASK_POSITION_YAW, (p[0], p[1], p[2]),
                        (0.0, 0.0, 0.0), geometry.wrap_angle(yaw), 0.0)
+        if not self._position_control:
+            self._position_control = True
+            if self._speeds is not None:  # after the target, which restarted ArduPilot's position controller
+                self.set_speed(*self._speeds)
 
     def hover(self) -> None:
         """Stop: zero velocity, zero yaw rate."""
@@ -725,7 +937,9 @@ class Drone:
         """Fly to ``position`` (shape (3,), local NED) facing ``yaw`` (None: keep the heading) and
         wait until within tolerance and settled. Re-sends the setpoint (idempotent) while waiting.
 
-        LinkError if the vehicle leaves GUIDED (e.g. a failsafe), LinkTimeout after ``timeout_s``.
+        ModeChanged (a LinkError) at once if the vehicle is not in GUIDED (ArduPilot ignores position targets
+        in any other mode) or leaves the mode it started in (a failsafe, the fence, a pilot); LinkTimeout after
+        ``timeout_s``.
         """
         c = self.config
         target = np.asarray(position, dtype=float).reshape(3)
@@ -737,7 +951,11 @@ class Drone:
         yaw = float(geometry.wrap_angle(yaw))
         tol = c.position_tolerance_m if tolerance_m is None else tolerance_m
         deadline = time.monotonic() + timeout_s
+        self._check_mode("goto_ned")
         start_mode = self.telemetry().mode
+        if self._autopilot == self._d.MAV_AUTOPILOT_ARDUPILOTMEGA and start_mode != "GUIDED":
+            raise ModeChanged(f"goto_ned: the vehicle is in {start_mode}, not GUIDED, where it ignores position "
+                              "targets: set GUIDED first")
         next_send = 0.0
         while True:
             now = time.monotonic()
@@ -745,9 +963,10 @@ class Drone:
                 self.send_position_ned(target, yaw)
                 next_send = now + c.setpoint_resend_s / self._time_scale
             tel = self.telemetry()
-            if tel.mode != start_mode:
-                raise LinkError(f"goto_ned: vehicle left {start_mode} (now {tel.mode}) before arriving")
             self._check_heartbeat(tel, "goto_ned")
+            self._check_mode("goto_ned")
+            if tel.mode != start_mode:
+                raise ModeChanged(f"goto_ned: vehicle left {start_mode} (now {tel.mode}) before arriving")
             dist = float(np.linalg.norm(tel.position_ned - target))
             yaw_err = abs(float(geometry.wrap_angle(tel.yaw - yaw)))
             if dist < tol and yaw_err < c.yaw_tolerance_rad and np.linalg.norm(tel.velocity_ned) < c.settle_speed_mps:

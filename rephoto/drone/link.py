@@ -175,7 +175,28 @@ def connect(
         conn = mu.mavlink_connection(url, **kwargs)
     except (OSError, ValueError, TypeError) as e:
         raise LinkError(f"cannot open MAVLink URL {url!r}: {e}") from e
+    if url.startswith("tcp:"):
+        _note_tcp_close(conn)
     return conn
+
+
+def _note_tcp_close(conn: Any) -> None:
+    """A TCP connection whose peer closes sets ``conn.peer_closed`` instead of pymavlink's print on every
+    read after it (and, without autoreconnect, nothing else): the client ends its waits with a LinkError."""
+    conn.peer_closed = False
+
+    def closed() -> None:
+        if not conn.peer_closed:
+            logger.warning("the vehicle closed the TCP connection %s", getattr(conn, "address", ""))
+        conn.peer_closed = True
+
+    conn.handle_eof = closed
+    conn.handle_disconnect = closed
+
+
+def peer_closed(conn: Any) -> bool:
+    """Whether the vehicle closed this connection (TCP only; a datagram link cannot tell)."""
+    return bool(getattr(conn, "peer_closed", False))
 
 
 def mode_string(heartbeat: Any) -> str:

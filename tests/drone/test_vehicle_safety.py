@@ -12,7 +12,7 @@ import pytest
 from rephoto.drone import link
 from rephoto.drone.client import ClientConfig, Drone
 from rephoto.drone.safety import GuardedDrone, SafetyLimits
-from rephoto.errors import CommandRejected, ConfigError, LinkError, LinkTimeout
+from rephoto.errors import CommandRejected, ConfigError, LinkError, ModeChanged, UnknownParameter
 from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock, running
 from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig
 
@@ -78,6 +78,9 @@ def test_link_loss_hold_brakes_and_holds_and_rtl_returns():
         modes, _ = _modes_until(drone, lambda t: t.mode == "BRAKE", timeout_s=5.0 / SPEEDUP + 5)
         assert modes == ["GUIDED", "BRAKE"], modes
         t0 = drone.telemetry().time_s
+        with pytest.raises(ModeChanged, match=r"from GUIDED to BRAKE on its own .*GCS Failsafe"):
+            drone.wait_for(lambda t: False, 5.0, "a wait after a mode the client did not ask for")
+        drone.wait_mode("BRAKE", timeout_s=1.0)  # the client takes the failsafe's mode: waits go on
         drone.wait_for(lambda t: t.time_s - t0 > 4.0, 4.0 / SPEEDUP + 5, "4 s of sim time")
         tel = drone.telemetry()
         assert tel.mode == "BRAKE" and tel.armed and not tel.landed
@@ -91,7 +94,7 @@ def test_link_loss_bad_action_refused_value_and_unknown_parameter_are_typed_erro
         with pytest.raises(CommandRejected, match="reports 1"):
             drone.set_param("FS_GCS_ENABLE", 9, timeout_s=1.0)  # not an FS_GCS_ENABLE value: the echo keeps 1
         t0 = time.monotonic()
-        with pytest.raises(LinkTimeout, match="NO_SUCH_PARAM"):
+        with pytest.raises(UnknownParameter, match="NO_SUCH_PARAM"):
             drone.set_param("NO_SUCH_PARAM", 1.0, timeout_s=0.6)  # ArduPilot ignores unknown names
         assert time.monotonic() - t0 < 1.5
 

@@ -1,0 +1,216 @@
+"""The drone client on the real flight firmware: ArduPilot Copter SITL (``rephoto.sim.firmware``).
+
+One firmware process (``--speedup SPEEDUP``, in a tmp folder) serves the whole module; each flight test brings
+the vehicle to the state it needs (ready, GUIDED, airborne). Bounds are in simulated seconds where the firmware
+sets them (its pre-arm wait, FS_GCS_TIMEOUT) and in wall seconds for the client's waits. Without the binary,
+the flight tests skip with one line; the bad-binary tests run everywhere.
+"""
+
+import math
+import os
+import stat
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from rephoto.drone.client import Drone
+from rephoto.drone.failsafe import FS_OPT_CONTINUE_IF_LANDING, FS_OPT_GCS_CONTINUE_IF_PILOT_CONTROL
+from rephoto.errors import FirmwareError, ModeChanged, RephotoError, UnknownParameter
+from rephoto.sim import firmware
+from rephoto.sim.firmware import Firmware, FirmwareConfig
+
+SPEEDUP = 10.0  # stable on the 2-core machine: ready in ~4.5 s wall (see the report in the commit)
+READY_SIM_S = 60.0  # pre-arm checks pass ~42 s of simulated time after a cold start
+FS_GCS_TIMEOUT_S = 5.0  # ArduCopter's default
+
+
+def _sim_wall(sim_s: float, margin_s: float = 5.0) -> float:
+    """A wall-clock bound for ``sim_s`` simulated seconds."""
+    return sim_s / SPEEDUP + margin_s
+
+
+@pytest.fixture(scope="module")
+def fw(tmp_path_factory):
+    try:
+        firmware.resolve_binary()
+    except FirmwareError as e:
+        pytest.skip(f"ArduPilot SITL not available: {e}")
+    cfg = FirmwareConfig(speedup=SPEEDUP, instance=firmware.free_instance(first=20),
+                         run_dir=str(tmp_path_factory.mktemp("sitl")), udp_port=0)
+    f = Firmware.start(cfg)
+    try:
+        yield f
+    finally:
+        code = f.stop()
+        assert code in (0, -15), f"firmware exit {code}: {f.log_tail()}"
+
+
+@pytest.fixture(scope="module")
+def drone(fw):
+    d = Drone.connect(fw.url, timeout_s=10)
+    try:
+        yield d
+    finally:
+        d.close()
+
+
+def _airborne(drone, alt_m=3.0):
+    """Ready, GUIDED, armed and at ``alt_m`` (taken over where it is when already flying)."""
+    drone.wait_ready(timeout_s=_sim_wall(READY_SIM_S))
+    drone.set_mode("GUIDED")
+    tel = drone.telemetry()
+    if not (tel.armed and tel.landed is False):
+        drone.arm()
+        return drone.takeoff(alt_m, timeout_s=_sim_wall(20.0))
+    return drone.goto_ned(np.array([*tel.position_ned[:2], -alt_m]), timeout_s=_sim_wall(20.0), tolerance_m=0.15)
+
+
+# ---- the launcher ------------------------------------------------------------------------------
+
+
+def test_a_bad_sitl_path_is_one_typed_line(tmp_path, monkeypatch):
+    cases = {}
+    with pytest.raises(FirmwareError) as e:
+        firmware.check_binary(tmp_path / "nope")
+    cases["missing"] = str(e.value)
+    assert "not found" in cases["missing"] and "--sitl" in cases["missing"]
+    plain = tmp_path / "plain"
+    plain.write_text("#!/bin/sh\necho hi\n")
+    with pytest.raises(FirmwareError, match="not an executable"):
+        firmware.check_binary(plain)
+    plain.chmod(plain.stat().st_mode | stat.S_IXUSR)
+    with pytest.raises(FirmwareError, match="not ArduCopter"):
+        firmware.check_binary(plain)
+    monkeypatch.setenv(firmware.ENV_SITL, str(tmp_path / "from-env"))
+    with pytest.raises(FirmwareError, match=r"\$REPHOTO_ARDUPILOT_SITL") as e:
+        Firmware.start(FirmwareConfig())
+    cases["env"] = str(e.value)
+    for text in cases.values():
+        assert "\n" not in text
+    with pytest.raises(RephotoError, match="instance"):
+        FirmwareConfig(instance=-1)
+    with pytest.raises(RephotoError, match="params"):
+        FirmwareConfig(params={"bad name": 1})
+
+
+def test_the_binary_is_arducopter_sitl():
+    try:
+        path, version = firmware.check_binary()
+    except FirmwareError as e:
+        pytest.skip(f"ArduPilot SITL not available: {e}")
+    assert version.startswith("ArduCopter V4.") and os.access(path, os.X_OK)
+
+
+# ---- flying it ---------------------------------------------------------------------------------
+
+
+def test_ready_within_the_firmware_pre_arm_wait(fw, drone):
+    assert drone.autopilot == "MAV_AUTOPILOT_ARDUPILOTMEGA" and fw.url.endswith(str(fw.config.tcp_port))
+    t0 = time.monotonic()
+    tel = drone.wait_ready(timeout_s=_sim_wall(READY_SIM_S))
+    wall = time.monotonic() - t0
+    ok, missing = drone.readiness()
+    assert ok, missing
+    assert tel.time_s < READY_SIM_S, f"ready at {tel.time_s:.1f} s of simulated time"
+    assert not tel.armed and np.all(np.isfinite(tel.position_ned))
+    print(f"ready at {tel.time_s:.1f} s simulated, {wall:.1f} s wall after connect; time scale "
+          f"{drone.time_scale:.1f}")
+
+
+def test_guided_take_off_to_3_m(drone):
+    tel = _airborne(drone, 3.0)
+    assert tel.mode == "GUIDED" and tel.armed
+    assert -tel.position_ned[2] == pytest.approx(3.0, abs=0.15)
+
+
+def test_position_speed_yaw_and_velocity_setpoints(drone):
+    start = _airborne(drone, 3.0).position_ned
+    # DO_CHANGE_SPEED, every type accepted, set before the first position target after the take-off (which
+    # restarts ArduPilot's position controller at its default 5 m/s: the client sends the speeds again)
+    assert drone.set_speed(1.0, climb_m_s=1.0, descent_m_s=1.0)
+    fastest = []
+
+    def on_message(direction, msg):
+        if direction == "rx" and msg.get_type() == "LOCAL_POSITION_NED":
+            fastest.append(math.hypot(msg.vx, msg.vy))
+
+    drone.add_listener(on_message)
+    target = start + np.array([4.0, 0.0, 0.0])
+    t0 = drone.telemetry().time_s
+    tel = drone.goto_ned(target, yaw=0.0, timeout_s=_sim_wall(20.0), tolerance_m=0.1)
+    drone.remove_listener(on_message)
+    assert np.linalg.norm(tel.position_ned - target) < 0.1
+    assert 0.9 < max(fastest) < 1.15, f"the speed limit holds: {max(fastest):.2f} m/s"
+    assert tel.time_s - t0 < 12.0, "4 m at 1 m/s"
+    target = start + np.array([4.0, 2.0, 0.0])  # the 2 m target
+    tel = drone.goto_ned(target, yaw=0.0, timeout_s=_sim_wall(15.0), tolerance_m=0.1)
+    assert np.linalg.norm(tel.position_ned - target) < 0.1
+    tel = drone.goto_ned(target, yaw=math.pi / 2, timeout_s=_sim_wall(15.0), tolerance_m=0.15)  # face east
+    assert abs(math.remainder(tel.yaw - math.pi / 2, 2 * math.pi)) < math.radians(3)
+    # velocity: 1 m/s east for ~2 s of simulated time, re-sent as ArduPilot wants
+    t_end = drone.telemetry().time_s + 2.0
+    seen = []
+    while drone.telemetry().time_s < t_end:
+        drone.send_velocity_ned(0.0, 1.0, 0.0)
+        seen.append(drone.telemetry().velocity_ned[1])
+        time.sleep(0.02)
+    assert max(seen) > 0.8, f"east speed reached {max(seen):.2f} m/s"
+    drone.hover()
+
+
+def test_an_unknown_parameter_is_one_typed_line_naming_it(drone):
+    t0 = time.monotonic()
+    with pytest.raises(UnknownParameter, match="NO_SUCH_PARAM") as e:
+        drone.set_param("NO_SUCH_PARAM", 1.0, timeout_s=1.0)
+    assert time.monotonic() - t0 < 2.0 and "\n" not in str(e.value)
+    with pytest.raises(UnknownParameter, match="NOR_THIS_ONE"):
+        drone.get_param("NOR_THIS_ONE", timeout_s=1.0)
+    assert drone.get_param("FS_GCS_TIMEOUT") == pytest.approx(FS_GCS_TIMEOUT_S)  # a real one still reads
+
+
+def test_land_then_a_gcs_loss_rtl_ends_the_wait_at_once_naming_the_mode(drone):
+    _airborne(drone, 3.0)
+    drone.land(wait=True, timeout_s=_sim_wall(20.0))
+    assert drone.telemetry().mode == "LAND" and not drone.telemetry().armed
+
+    start = _airborne(drone, 3.0).position_ned
+    settings = drone.configure_link_loss("RTL", loss_timeout_s=FS_GCS_TIMEOUT_S)
+    assert (settings.enable_param, settings.enable_value, settings.timeout_s) == ("FS_GCS_ENABLE", 1, 5.0)
+    assert settings.options & FS_OPT_CONTINUE_IF_LANDING and not settings.options & FS_OPT_GCS_CONTINUE_IF_PILOT_CONTROL
+    drone.set_speed(0.5)  # a long way to go: the failsafe comes first
+    hover_t = drone.telemetry().time_s
+    drone.wait_for(lambda t: t.time_s > hover_t + 1.5 * FS_GCS_TIMEOUT_S, _sim_wall(10.0),
+                   "no failsafe while the heartbeat goes on")
+    assert drone.telemetry().mode == "GUIDED", "the client's heartbeat kept the vehicle in GUIDED"
+
+    stopped = {}
+
+    def stop_later():
+        time.sleep(0.3)
+        drone.stop_heartbeat()
+
+    def on_message(direction, msg):  # simulated times of the client's last HEARTBEAT and the first in RTL
+        if msg.get_type() != "HEARTBEAT":
+            return
+        if direction == "tx":
+            stopped["t"] = drone.telemetry().time_s
+        elif msg.custom_mode == 6 and "rtl" not in stopped:
+            stopped["rtl"] = drone.telemetry().time_s
+
+    drone.add_listener(on_message)
+    threading.Thread(target=stop_later, daemon=True).start()
+    t_wall = time.monotonic()
+    with pytest.raises(ModeChanged, match=r"to RTL on its own .*GCS Failsafe") as e:
+        drone.goto_ned(start + np.array([8.0, 0.0, 0.0]), timeout_s=40.0, tolerance_m=0.1)
+    wall = time.monotonic() - t_wall
+    drone.remove_listener(on_message)
+    tel = drone.telemetry()
+    delay = stopped["rtl"] - stopped["t"]
+    print(f"RTL {delay:.2f} s of simulated time after the last heartbeat; wait ended {wall:.1f} s wall after it "
+          f"began: {e.value}")
+    assert tel.mode == "RTL"
+    assert FS_GCS_TIMEOUT_S - 1.0 < delay <= FS_GCS_TIMEOUT_S + 1.0, f"RTL {delay:.2f} s after the heartbeat stopped"
+    assert wall < _sim_wall(FS_GCS_TIMEOUT_S + 1.0, margin_s=2.0), "the wait ended at once, not at its 40 s"
+    assert "\n" not in str(e.value)
