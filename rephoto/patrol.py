@@ -544,6 +544,9 @@ class PatrolSession:
         if resume is None:
             meta = {"map_version": self.site_map.version.name, "mission_file": str(self.mission_path.resolve()),
                     "drone": self.key, **world_for(self.mission).conditions()}
+            summary = self.site_map.calibration_summary()
+            if summary is not None:
+                meta["calibration"] = summary
             return self.archive.new_patrol(self.mission.name, site=self.mission.site.name,
                                            targets=[t.id for t in self.mission.targets], meta=meta)
         info = self.archive.patrol_info(resume)

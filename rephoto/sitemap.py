@@ -132,6 +132,18 @@ class SiteMap:
     targets: dict[str, TargetEntry]
     info: dict[str, Any]
 
+    def calibration_summary(self) -> dict[str, Any] | None:
+        """Where the calibration was flown, its moves and residual, for the patrol record and report;
+        None when unknown (a map calibrated before this was recorded)."""
+        a = self.anchor
+        if not a or "moves" not in a:
+            return None
+        return {"planned": "plan" in a, "position_ned": [float(x) for x in a["position_ned"]],
+                "yaw_deg": math.degrees(float(a["yaw"])), "residual_m": float(a.get("residual_m", math.nan)),
+                "max_residual_m": float(a.get("max_residual_m", a.get("residual_m", math.nan))),
+                "moves": [{"name": m["name"], "length_m": float(np.linalg.norm(m["frd_m"]))} for m in a["moves"]],
+                **({"photo": a["plan"]["photo"]} if "plan" in a else {})}
+
     def localizer(self, preset: str = "fast") -> Any:
         """A Localizer on this version (the worker-process variant where one exists)."""
         return make_localizer(self.version, preset)

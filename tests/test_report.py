@@ -135,3 +135,15 @@ def test_build_for_run_names(tmp_path):
     assert (tmp_path / "r2" / "20260101T000000Z-yard-0001" / "report.html").is_file()
     with pytest.raises(InputFileError, match="no patrol 'nope'"):
         build_for("nope", ar.root, out)
+
+
+def test_report_names_where_the_calibration_was_flown(tmp_path):
+    ar = Archive(tmp_path / "arch")
+    calib = {"planned": True, "position_ned": [2.2, 0.4, -1.55], "yaw_deg": 90.0, "residual_m": 0.031,
+             "max_residual_m": 0.044, "moves": [{"name": "back", "length_m": 1.0}, {"name": "left", "length_m": 0.75},
+                                                 {"name": "down", "length_m": 0.5}]}
+    pid = ar.new_patrol("hall", site="hall", targets=["door_1"], meta={"calibration": calib})
+    html = build_report(ar.root, pid, tmp_path / "reports").read_text()
+    assert "calibration: planned from the map" in html
+    assert "back 1.00 m, left 0.75 m, down 0.50 m" in html and "residual 3.1 cm (largest 4.4 cm)" in html
+    assert "(2.2, 0.4, -1.55)" in html

@@ -7,11 +7,14 @@ in its own process, and the patrol runs where importing ``rephoto.sim`` raises:
    MAVLink and its camera URL;
 2. the target photos as files: simulator snapshots at the targets' viewpoints, one of them from another
    camera (``other_camera``: another resolution and focal length), as old photos from another drone;
-3. ``rephoto map capture`` flies a waypoint file (shots around the targets and where the drone will
-   hover for its calibration) and saves the stills;
+3. ``rephoto map capture`` flies a waypoint file and saves the stills: with ``capture: site`` the survey
+   planner's shots around the targets and a fan where the drone takes off; with ``capture: targets``
+   what a user photographs (a few positions and headings per target at its own height, nothing of the
+   take-off spot, a dock away from the targets), so the calibration must be planned from the map;
 4. ``rephoto map build --images`` without ``--intrinsics`` (the map self-calibrates);
 5. a new vehicle at the patrol's lighting with the scene changes, and ``rephoto patrol`` on a
-   ``kind: real`` mission: registration, the calibration flown where the drone hovers, every target.
+   ``kind: real`` mission: registration, the calibration (at the spot planned from the map when the
+   photos carry their positions), every target.
 
 With ``baseline`` it also patrols a ``kind: sim`` mission of the same targets under the same lighting
 and changes (the simulator's own map), and reports the ratio of the mean final E_kpa.
@@ -29,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from rephoto.errors import RephotoError
@@ -50,6 +54,12 @@ class RealSiteConfig:
     geofence: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-7.0, -3.0, -4.0), (7.0, 3.0, 0.5))
     shots_preset: str = "tiny"
     home_yaws_deg: tuple[float, ...] = (-20.0, 0.0, 20.0, 45.0, 70.0, 90.0)
+    capture: str = "site"  # site | targets (see the module doc)
+    dock_ned: tuple[float, float, float] | None = None  # the take-off spot; None: the site's home
+    # capture: targets, per target: stand-offs back and lateral offsets (m), heights above and below its own
+    user_offsets_m: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.0, -0.6), (0.0, 0.6), (0.7, -0.4), (0.7, 0.4))
+    user_heights_m: tuple[float, ...] = (-0.15, 0.25)
+    user_extra_yaws_deg: tuple[float, ...] = (-20.0, 20.0)
     speedup: float = 4.0  # the capture flight's simulator clock (the patrol flies in real time)
     baseline: bool = False
     timeout_s: float = 1500.0
@@ -58,6 +68,10 @@ class RealSiteConfig:
 
 
 QUICK = RealSiteConfig(targets=("valve_1", "gauge_1"))
+# what a user does: photos only around the targets, the dock in the hall's north-west corner (3.6 m from
+# the nearest target, clear straight legs to all three)
+USER = RealSiteConfig(capture="targets", dock_ned=(-6.5, 2.5, 0.0))
+CAPTURES = ("site", "targets")
 
 
 def _run(cmd: list[str], env: dict[str, str], timeout_s: float, what: str, ok: tuple[int, ...] = (0,)) -> str:
@@ -85,6 +99,18 @@ def _viewpoint_pose(site: Any, name: str) -> str:
 
 
 def waypoints(config: RealSiteConfig) -> list[dict[str, float]]:
+    """The capture flight's waypoints, by ``config.capture`` (see the module doc)."""
+    if config.capture not in CAPTURES:
+        raise RephotoError(f"realsite: capture must be one of {', '.join(CAPTURES)}, got {config.capture!r}")
+    return _site_waypoints(config) if config.capture == "site" else _user_waypoints(config)
+
+
+def _wp(p: Any, yaw: float, pitch: float) -> dict[str, float]:
+    return {"x": float(p[0]), "y": float(p[1]), "z": float(p[2]), "yaw_deg": math.degrees(yaw),
+            "pitch_deg": math.degrees(pitch)}
+
+
+def _site_waypoints(config: RealSiteConfig) -> list[dict[str, float]]:
     """Shots around the targets (the survey planner's, as a pilot plans a flight from a site plan) and a
     fan of headings where the drone takes off and will hover for its calibration."""
     from dataclasses import replace
@@ -94,12 +120,31 @@ def waypoints(config: RealSiteConfig) -> list[dict[str, float]]:
 
     site = get_site(config.site)
     cfg = replace(SURVEY_PRESETS[config.shots_preset], viewpoints=config.targets, max_viewpoints=None)
-    home = [float(x) for x in site.home_ned]
+    home = [float(x) for x in (config.dock_ned or site.home_ned)]
     out = [{"x": home[0] + dx, "y": home[1] + dy, "z": -1.5 + dz, "yaw_deg": yaw, "pitch_deg": 0.0}
            for yaw in config.home_yaws_deg for dx, dy, dz in ((0, 0, 0), (0, 0.8, -0.8))]
-    for w in plan_waypoints(site, cfg, None):
-        out.append({"x": w.position_ned[0], "y": w.position_ned[1], "z": w.position_ned[2],
-                    "yaw_deg": math.degrees(w.yaw), "pitch_deg": math.degrees(w.gimbal_pitch)})
+    out += [_wp(w.position_ned, w.yaw, w.gimbal_pitch) for w in plan_waypoints(site, cfg, None)]
+    return out
+
+
+def _user_waypoints(config: RealSiteConfig) -> list[dict[str, float]]:
+    """Per target, from a few positions around its viewpoint at its own height (and a little above and
+    below), each aimed at the target, plus two more headings from the viewpoint itself."""
+    from rephoto import geometry
+    from rephoto.sim.sites import get_site
+    from rephoto.stage1.survey import aim
+
+    site = get_site(config.site)
+    out = []
+    for name in config.targets:
+        vp = site.viewpoints[name]
+        c = np.asarray(vp.position_ned, float)
+        subject = c + geometry.frd_to_ned(np.array([2.0, 0.0, 0.0]), vp.yaw)  # toward what the photo shows
+        for back, side in config.user_offsets_m:
+            for dz in config.user_heights_m:
+                p = c + geometry.frd_to_ned(np.array([-back, side, -dz]), vp.yaw)
+                out.append(_wp(p, *aim(p, subject)))
+        out += [_wp(c, vp.yaw + math.radians(d), vp.gimbal_pitch) for d in config.user_extra_yaws_deg]
     return out
 
 
@@ -126,8 +171,8 @@ def _serve(config: RealSiteConfig, lighting: str, changes: tuple[str, ...], spee
     from rephoto.sim.serve import ServeConfig, vehicle_process
 
     return vehicle_process(ServeConfig(site=config.site, lighting=lighting, changes=changes, truth=False,
-                                       mavlink="udpin:127.0.0.1:0", speedup=speedup, seed=config.seed + 5),
-                           timeout_s=120.0)
+                                       mavlink="udpin:127.0.0.1:0", speedup=speedup, seed=config.seed + 5,
+                                       start_ned=config.dock_ned), timeout_s=120.0)
 
 
 def _link(info: Any) -> dict[str, Any]:
@@ -174,14 +219,9 @@ def _step(work: Path, name: str, timings: dict[str, float], fn: Any) -> None:
     timings[f"{name}_s"] = done[name]
 
 
-def run_real_site(config: RealSiteConfig, work: Path) -> dict[str, Any]:
-    """Steps 1–5 of the module doc; returns the patrol's rows and the timings."""
-    env = {**os.environ, "REPHOTO_DATA": str(work / "data"), "REPHOTO_REPORTS": str(work / "reports")}
-    timings: dict[str, float] = {}
-    work.mkdir(parents=True, exist_ok=True)
-    photos = _target_photos(config, work, env)
-    targets = [{"id": n, "photo": str(p)} for n, p in photos.items()]
-    site = {"kind": "real", "name": f"{config.site}-real", "map_dir": str(work / "map")}
+def _capture_and_build(config: RealSiteConfig, work: Path, env: dict[str, str], site: dict[str, Any],
+                       targets: list[dict[str, Any]], timings: dict[str, float]) -> None:
+    """Steps 3–4, and the calibration flown once at the map's lighting (``rephoto map calibrate``)."""
     _write(work / "waypoints.yaml", {"waypoints": waypoints(config)})
 
     def capture() -> None:
@@ -190,17 +230,43 @@ def run_real_site(config: RealSiteConfig, work: Path) -> dict[str, Any]:
             _run(_rephoto("map", "capture", "--mission", str(m), "--waypoints", str(work / "waypoints.yaml"),
                           "--out", str(work / "photos")), env, config.timeout_s, "map capture")
 
+    def calibrate() -> None:
+        with _serve(config, config.map_lighting, ()) as (_p, info):
+            m = _write(work / "calibrate.yaml", _mission(config, "real-patrol", site, targets, _link(info)))
+            _run([sys.executable, "-c", BLOCK_SIM, "map", "calibrate", "--mission", str(m)], env, config.timeout_s,
+                 "map calibrate (rephoto.sim unimportable)")
+
     _step(work, "capture", timings, capture)
     _step(work, "map_build", timings, lambda: _run(
         _rephoto("map", "build", "--images", str(work / "photos" / "images"), "--out", str(work / "map")), env,
         config.timeout_s, "map build (no intrinsics)"))
-    t0 = time.monotonic()
-    with _serve(config, config.lighting, config.changes) as (_p, info):
-        m = _write(work / "patrol.yaml", _mission(config, "real-patrol", site, targets, _link(info)))
-        out = _run([sys.executable, "-c", BLOCK_SIM, "patrol", "--mission", str(m)], env, config.timeout_s,
-                   "patrol (rephoto.sim unimportable)", ok=(0, 1))  # 1: a partial patrol, scored as such
-    timings["patrol_s"] = time.monotonic() - t0
-    return {"rows": _patrol_rows(out), "timings_s": timings, "stdout": out,
+    _step(work, "calibrate", timings, calibrate)
+
+
+def run_real_site(config: RealSiteConfig, work: Path, lightings: tuple[str, ...] | None = None,
+                  runs: int = 1) -> dict[str, Any]:
+    """Steps 1–5 of the module doc, then ``runs`` patrols under each of ``lightings`` (default: the
+    config's) on the same map and calibration; returns each patrol's rows and the timings."""
+    env = {**os.environ, "REPHOTO_DATA": str(work / "data"), "REPHOTO_REPORTS": str(work / "reports")}
+    timings: dict[str, float] = {}
+    work.mkdir(parents=True, exist_ok=True)
+    photos = _target_photos(config, work, env)
+    targets = [{"id": n, "photo": str(p)} for n, p in photos.items()]
+    site = {"kind": "real", "name": f"{config.site}-real", "map_dir": str(work / "map")}
+    _capture_and_build(config, work, env, site, targets, timings)
+    patrols = []
+    for lighting in lightings or (config.lighting,):
+        for run in range(runs):
+            t0 = time.monotonic()
+            with _serve(config, lighting, config.changes) as (_p, info):
+                m = _write(work / "patrol.yaml", _mission(config, "real-patrol", site, targets, _link(info)))
+                out = _run([sys.executable, "-c", BLOCK_SIM, "patrol", "--mission", str(m)], env, config.timeout_s,
+                           f"patrol at {lighting}, run {run + 1} (rephoto.sim unimportable)", ok=(0, 1))
+            patrols.append({"lighting": lighting, "run": run + 1, "rows": _patrol_rows(out), "stdout": out,
+                            "patrol_s": time.monotonic() - t0})
+    sitemap = json.loads(next((work / "map" / "versions").glob("v*/sitemap.json")).read_text())
+    return {"rows": patrols[0]["rows"], "patrols": patrols, "timings_s": timings, "stdout": patrols[0]["stdout"],
+            "calibration": sitemap.get("anchor"), "photos": len(list((work / "photos" / "images").glob("*.jpg"))),
             "report": str(next((work / "reports").rglob("report.html"), ""))}
 
 
@@ -225,16 +291,11 @@ def _mean_final(rows: dict[str, dict[str, Any]]) -> float:
     return sum(vals) / len(vals) if vals else math.nan
 
 
-def main(config: RealSiteConfig, out_dir: Path) -> dict[str, Any]:
-    """Run the bench; write ``realsite.json`` and ``realsite.md`` into ``out_dir``."""
-    from rephoto.bench.common import markdown_table
+THETA_PX = 5.0  # indoor θ
 
-    out_dir = Path(out_dir).resolve()  # the missions name their files by absolute path
-    out_dir.mkdir(parents=True, exist_ok=True)
-    result: dict[str, Any] = {"config": asdict(config), "real": run_real_site(config, out_dir / "work")}
-    if config.baseline:
-        result["sim"] = run_sim_site(config, out_dir / "work")
-    theta = 5.0  # indoor θ
+
+def _target_rows(config: RealSiteConfig, result: dict[str, Any]) -> list[dict[str, Any]]:
+    """The first patrol, target by target, beside the simulator-site baseline when it ran."""
     rows = []
     for tid in config.targets:
         r = result["real"]["rows"].get(tid, {"status": "missing", "e_kpa_final": None})
@@ -242,16 +303,44 @@ def main(config: RealSiteConfig, out_dir: Path) -> dict[str, Any]:
         rows.append({"target": tid, "target photo": "other camera" if tid == config.other_camera else "drone camera",
                      "real: status": r["status"], "real: Stage 1": _px(r.get("e_kpa_stage1")),
                      "real: final": _px(r["e_kpa_final"]),
-                     "under θ": r["e_kpa_final"] is not None and r["e_kpa_final"] < theta,
+                     "under θ": r["e_kpa_final"] is not None and r["e_kpa_final"] < THETA_PX,
                      "sim: Stage 1": _px(s.get("e_kpa_stage1")), "sim: final": _px(s.get("e_kpa_final"))})
-    result["mean_final_real"] = _mean_final(result["real"]["rows"])
+    return rows
+
+
+def _patrol_table(config: RealSiteConfig, patrols: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per patrol: how many targets were archived ok under θ, and the mean final E_kpa."""
+    out = []
+    for p in patrols:
+        ok = [t for t in config.targets if p["rows"].get(t, {}).get("status") == "ok"
+              and (p["rows"][t].get("e_kpa_final") or math.inf) < THETA_PX]
+        out.append({"lighting": p["lighting"], "run": p["run"], "ok under θ": f"{len(ok)} / {len(config.targets)}",
+                    "mean final E_kpa": _px(_mean_final(p["rows"])), "patrol (s)": f"{p['patrol_s']:.0f}"})
+    return out
+
+
+def main(config: RealSiteConfig, out_dir: Path, lightings: tuple[str, ...] | None = None,
+         runs: int = 1) -> dict[str, Any]:
+    """Run the bench; write ``realsite.json`` and ``realsite.md`` into ``out_dir``."""
+    from rephoto.bench.common import markdown_table
+
+    out_dir = Path(out_dir).resolve()  # the missions name their files by absolute path
+    out_dir.mkdir(parents=True, exist_ok=True)
+    real = run_real_site(config, out_dir / "work", lightings, runs)
+    result: dict[str, Any] = {"config": asdict(config), "real": real}
+    if config.baseline:
+        result["sim"] = run_sim_site(config, out_dir / "work")
+    result["mean_final_real"] = _mean_final(real["rows"])
     if "sim" in result:
         result["mean_final_sim"] = _mean_final(result["sim"]["rows"])
         result["ratio_real_to_sim"] = result["mean_final_real"] / result["mean_final_sim"]
-    result["table"] = rows
+    result["table"] = _target_rows(config, result)
+    result["patrol_table"] = _patrol_table(config, real["patrols"])
+    result["all_ok"] = all(r["ok under θ"].startswith(f"{len(config.targets)} ") for r in result["patrol_table"])
     (out_dir / "realsite.json").write_text(json.dumps(result, indent=2, default=str))
-    (out_dir / "realsite.md").write_text(markdown_table(rows) + "\n")
+    (out_dir / "realsite.md").write_text(markdown_table(result["table"]) + "\n\n"
+                                         + markdown_table(result["patrol_table"]) + "\n")
     return result
 
 
-__all__ = ["QUICK", "RealSiteConfig", "main", "run_real_site", "run_sim_site", "waypoints"]
+__all__ = ["CAPTURES", "QUICK", "USER", "RealSiteConfig", "main", "run_real_site", "run_sim_site", "waypoints"]

@@ -160,8 +160,12 @@ def cmd_bench_realsite(args: argparse.Namespace) -> int:
 
     from rephoto.bench import realsite
 
-    config = dataclasses.replace(realsite.QUICK if args.quick else realsite.RealSiteConfig(), baseline=args.baseline)
-    res = realsite.main(config, Path(args.out))
+    base = realsite.USER if args.capture == "targets" else realsite.RealSiteConfig()
+    config = dataclasses.replace(base, baseline=args.baseline)
+    if args.quick:
+        config = dataclasses.replace(config, targets=realsite.QUICK.targets)
+    lightings = tuple(args.lightings.split(",")) if args.lightings else None
+    res = realsite.main(config, Path(args.out), lightings, args.runs)
     print((Path(args.out) / "realsite.md").read_text())
     if "ratio_real_to_sim" in res:
         print(f"mean final E_kpa: real site {res['mean_final_real']:.2f} px, simulator site "
@@ -272,6 +276,11 @@ def register(sub: Any) -> None:
               "a kind: real patrol end to end against a separate vehicle process (capture, map without intrinsics)")
     brs.add_argument("--quick", action="store_true", help="two targets")
     brs.add_argument("--baseline", action="store_true", help="also patrol the same targets as a kind: sim mission")
+    brs.add_argument("--capture", default="site", choices=["site", "targets"],
+                     help="map photos: site (the survey planner's and the take-off area) or targets (only around "
+                          "the targets, as a user photographs; take-off from a dock away from them)")
+    brs.add_argument("--lightings", default=None, help="comma-separated patrol lightings (default dusk)")
+    brs.add_argument("--runs", type=int, default=1, help="patrols per lighting on the same map and calibration")
     brs.add_argument("--out", default="reports/bench/realsite")
 
     bp = add(bench, "rephoto", cmd_bench_rephoto, "closed-loop rephotography in the simulator: Tables I and II")

@@ -64,6 +64,21 @@ def cmd_map_update(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_map_calibrate(args: argparse.Namespace) -> int:
+    quiet_colmap(args)
+    from rephoto.mission import load_mission
+    from rephoto.sitemap import calibrate_map
+
+    sm = calibrate_map(load_mission(args.mission), args.data)
+    c = sm.calibration_summary() or {}
+    moves = ", ".join(f"{m['name']} {m['length_m']:.2f} m" for m in c.get("moves", []))
+    where = "planned from the map" if c.get("planned") else "where the drone hovered"
+    print(f"calibration stored with {sm.version}: {where}, at NED "
+          f"{[round(x, 2) for x in c.get('position_ned', [])]}, moves {moves}, residual "
+          f"{100 * c.get('residual_m', float('nan')):.1f} cm; patrols reuse it under map_policy")
+    return 0
+
+
 def cmd_map_capture(args: argparse.Namespace) -> int:
     from rephoto.mission import load_mission
     from rephoto.stage1.capture import capture, load_waypoints
@@ -103,7 +118,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    """``map build|update|capture|survey`` and ``localize``."""
+    """``map build|update|calibrate|capture|survey`` and ``localize``."""
     mp = sub.add_parser("map", help="site maps (pycolmap)").add_subparsers(dest="map_command", required=True)
     mb = add(mp, "build", cmd_map_build, "build a new map version from a folder of photos")
     mb.add_argument("--images", required=True)
@@ -114,6 +129,10 @@ def register(sub: Any) -> None:
     mu.add_argument("--mission", required=True)
     mu.add_argument("--data", default=None, help="data folder (default $REPHOTO_DATA or data/)")
     mu.add_argument("--force", action="store_true", help="rebuild even when the map is fresh")
+    mc = add(mp, "calibrate", cmd_map_calibrate, "fly the drone-frame calibration now (real sites: at a spot "
+             "planned from the map) and store it with the map; patrols reuse it")
+    mc.add_argument("--mission", required=True)
+    mc.add_argument("--data", default=None, help="data folder (default $REPHOTO_DATA or data/)")
     cp = add(mp, "capture", cmd_map_capture, "fly a waypoint file over the mission's link and save stills for a map")
     cp.add_argument("--mission", required=True, help="mission YAML (link, safety; its map need not exist yet)")
     cp.add_argument("--waypoints", required=True, help="YAML/JSON: waypoints: [{x, y, z, yaw_deg, pitch_deg}] NED")

@@ -161,7 +161,8 @@ def calibrate_in_flight(
     if calib.max_residual_m > config.max_residual_m:
         raise ConfigError(
             f"drone-frame calibration residual {calib.max_residual_m:.3f} m exceeds {config.max_residual_m} m "
-            "(a shot localized badly or the moves were not flown)"
+            "(a shot localized badly or the moves were not flown); nothing was saved: fly it again in good light "
+            "with: rephoto map calibrate --mission M"
         )
     path = save_calibration(calib, mapstore.resolve(Path(map_dir)))
     logger.info("drone-frame calibration saved to %s (s=%.4f, residual %.3f m)", path, calib.s, calib.residual_m)
