@@ -73,10 +73,19 @@ def _check_take_off(drone: Any, mission: Mission, altitude_m: float) -> None:
         raise ConfigError(f"the drone at {np.round(here, 2).tolist()} (NED) is outside safety.geofence; nothing flew")
 
 
-def take_off(drone: Any, mission: Mission, altitude_m: float, timeout_s: float) -> None:
+def _wait_ready(drone: Any, timeout_s: float) -> None:
+    """The client's bounded wait for the vehicle to be ready to arm (EKF, pre-arm checks: ArduPilot needs about
+    37 s of simulated time after a cold start), where its class has one (rephoto's Drone); a stand-in without
+    one goes straight to arming."""
+    if callable(getattr(type(drone), "wait_ready", None)):
+        drone.wait_ready(timeout_s=timeout_s)
+
+
+def take_off(drone: Any, mission: Mission, altitude_m: float, timeout_s: float, ready_timeout_s: float = 90.0) -> None:
     """Link-loss action on the vehicle, GUIDED, the speed cap (after GUIDED, which resets it; it caps the
-    climb too), arm, climb to ``altitude_m``. Refuses, before anything flies, a climb above the altitude
-    limit or the fence, or from outside the fence. Callers land in a ``finally`` around it.
+    climb too), the vehicle ready to arm (``ready_timeout_s``; VehicleNotReady carries the firmware's own
+    pre-arm reasons), arm, climb to ``altitude_m``. Refuses, before anything flies, a climb above the
+    altitude limit or the fence, or from outside the fence. Callers land in a ``finally`` around it.
 
     A vehicle already in the air (a resume while its link-loss RTL is still flying) is taken over in
     GUIDED where it is, instead of a NAV_TAKEOFF it would refuse."""
@@ -94,6 +103,7 @@ def take_off(drone: Any, mission: Mission, altitude_m: float, timeout_s: float) 
         logger.info("the vehicle is already in the air: taken over in GUIDED at %.1f m", -tel.position_ned[2])
         drone.hover()
         return
+    _wait_ready(inner, ready_timeout_s)
     drone.arm()
     drone.takeoff(altitude_m, wait=True, timeout_s=timeout_s)
 

@@ -602,18 +602,29 @@ class Drone:
             texts = [text for _, _, text in self._statustexts if text.lower().startswith("prearm")]
         return list(dict.fromkeys(reversed(texts)))[:keep][::-1]
 
-    def wait_ready(self, timeout_s: float = 90.0) -> Telemetry:
+    def wait_ready(self, timeout_s: float = 90.0, prearm_patience_s: float = 15.0) -> Telemetry:
         """Wait (``timeout_s`` wall seconds) until the vehicle could arm (see :meth:`readiness`): ArduPilot
-        SITL needs about 37 s of simulated time from a cold start. VehicleNotReady on timeout, with what was
-        missing and the vehicle's own latest pre-arm STATUSTEXTs (asked for with MAV_CMD_RUN_PREARM_CHECKS
-        when none came); LinkError when the link is lost."""
+        SITL needs about 37 s of simulated time from a cold start. VehicleNotReady on timeout, or once the
+        pre-arm checks have kept failing with a healthy EKF for ``prearm_patience_s`` of vehicle time (a low
+        battery, a spot outside the fence: waiting will not help), with what was missing and the vehicle's own
+        latest pre-arm STATUSTEXTs (asked for with MAV_CMD_RUN_PREARM_CHECKS when none came); LinkError when
+        the link is lost."""
         deadline = time.monotonic() + timeout_s
+        failing_since = math.nan  # vehicle time the pre-arm checks were first seen failing with a healthy EKF
+        waited = f"within {timeout_s:g} s"
         while True:
             ok, missing = self.readiness()
             if ok:
                 return self.telemetry()
             tel = self.telemetry()
             self._check_heartbeat(tel, "wait_ready")
+            if missing != "pre-arm checks failing":
+                failing_since = math.nan
+            elif math.isnan(failing_since):
+                failing_since = tel.time_s
+            elif tel.time_s - failing_since > prearm_patience_s:
+                waited = f"(its pre-arm checks kept failing for {prearm_patience_s:g} s with a healthy EKF)"
+                break
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
@@ -626,7 +637,7 @@ class Drone:
                     self._cond.wait_for(lambda: bool(self.prearm_texts()), 1.0)
         said = self.prearm_texts()
         says = f"; it says: {'; '.join(said)}" if said else "; it sent no PreArm message"
-        raise VehicleNotReady(f"the vehicle at {self.url} was not ready to arm within {timeout_s:g} s: {missing}{says}")
+        raise VehicleNotReady(f"the vehicle at {self.url} was not ready to arm {waited}: {missing}{says}")
 
     # ---- commands -------------------------------------------------------------------------------
 

@@ -1,14 +1,12 @@
 """The drone client on the real flight firmware: ArduPilot Copter SITL (``rephoto.sim.firmware``).
 
-One firmware process (``--speedup SPEEDUP``, in a tmp folder) serves the whole module; each flight test brings
-the vehicle to the state it needs (ready, GUIDED, airborne). Bounds are in simulated seconds where the firmware
-sets them (its pre-arm wait, FS_GCS_TIMEOUT) and in wall seconds for the client's waits. Without the binary,
-the flight tests skip with one line; the bad-binary tests run everywhere.
+Without the binary the whole module skips, with one line. One firmware process (``--speedup SPEEDUP``, in a
+tmp folder) serves the whole module; each flight test brings the vehicle to the state it needs (ready, GUIDED,
+airborne). Bounds are in simulated seconds where the firmware sets them (its pre-arm wait, FS_GCS_TIMEOUT) and
+in wall seconds for the client's waits.
 """
 
 import math
-import os
-import stat
 import threading
 import time
 
@@ -17,11 +15,11 @@ import pytest
 
 from rephoto.drone.client import Drone
 from rephoto.drone.failsafe import FS_OPT_CONTINUE_IF_LANDING, FS_OPT_GCS_CONTINUE_IF_PILOT_CONTROL
-from rephoto.errors import FirmwareError, ModeChanged, RephotoError, UnknownParameter
+from rephoto.errors import FirmwareError, ModeChanged, UnknownParameter, VehicleNotReady
 from rephoto.sim import firmware
 from rephoto.sim.firmware import Firmware, FirmwareConfig
 
-SPEEDUP = 10.0  # stable on the 2-core machine: ready in ~4.5 s wall (see the report in the commit)
+SPEEDUP = 10.0  # stable on this 2-core machine: ready ~4.3 s wall after the start (42 s simulated)
 READY_SIM_S = 60.0  # pre-arm checks pass ~42 s of simulated time after a cold start
 FS_GCS_TIMEOUT_S = 5.0  # ArduCopter's default
 
@@ -31,12 +29,14 @@ def _sim_wall(sim_s: float, margin_s: float = 5.0) -> float:
     return sim_s / SPEEDUP + margin_s
 
 
+try:
+    firmware.resolve_binary()
+except FirmwareError as _e:
+    pytest.skip(f"ArduPilot SITL not available: {_e}", allow_module_level=True)
+
+
 @pytest.fixture(scope="module")
 def fw(tmp_path_factory):
-    try:
-        firmware.resolve_binary()
-    except FirmwareError as e:
-        pytest.skip(f"ArduPilot SITL not available: {e}")
     cfg = FirmwareConfig(speedup=SPEEDUP, instance=firmware.free_instance(first=20),
                          run_dir=str(tmp_path_factory.mktemp("sitl")), udp_port=0)
     f = Firmware.start(cfg)
@@ -67,42 +67,6 @@ def _airborne(drone, alt_m=3.0):
     return drone.goto_ned(np.array([*tel.position_ned[:2], -alt_m]), timeout_s=_sim_wall(20.0), tolerance_m=0.15)
 
 
-# ---- the launcher ------------------------------------------------------------------------------
-
-
-def test_a_bad_sitl_path_is_one_typed_line(tmp_path, monkeypatch):
-    cases = {}
-    with pytest.raises(FirmwareError) as e:
-        firmware.check_binary(tmp_path / "nope")
-    cases["missing"] = str(e.value)
-    assert "not found" in cases["missing"] and "--sitl" in cases["missing"]
-    plain = tmp_path / "plain"
-    plain.write_text("#!/bin/sh\necho hi\n")
-    with pytest.raises(FirmwareError, match="not an executable"):
-        firmware.check_binary(plain)
-    plain.chmod(plain.stat().st_mode | stat.S_IXUSR)
-    with pytest.raises(FirmwareError, match="not ArduCopter"):
-        firmware.check_binary(plain)
-    monkeypatch.setenv(firmware.ENV_SITL, str(tmp_path / "from-env"))
-    with pytest.raises(FirmwareError, match=r"\$REPHOTO_ARDUPILOT_SITL") as e:
-        Firmware.start(FirmwareConfig())
-    cases["env"] = str(e.value)
-    for text in cases.values():
-        assert "\n" not in text
-    with pytest.raises(RephotoError, match="instance"):
-        FirmwareConfig(instance=-1)
-    with pytest.raises(RephotoError, match="params"):
-        FirmwareConfig(params={"bad name": 1})
-
-
-def test_the_binary_is_arducopter_sitl():
-    try:
-        path, version = firmware.check_binary()
-    except FirmwareError as e:
-        pytest.skip(f"ArduPilot SITL not available: {e}")
-    assert version.startswith("ArduCopter V4.") and os.access(path, os.X_OK)
-
-
 # ---- flying it ---------------------------------------------------------------------------------
 
 
@@ -117,6 +81,19 @@ def test_ready_within_the_firmware_pre_arm_wait(fw, drone):
     assert not tel.armed and np.all(np.isfinite(tel.position_ned))
     print(f"ready at {tel.time_s:.1f} s simulated, {wall:.1f} s wall after connect; time scale "
           f"{drone.time_scale:.1f}")
+
+
+def test_not_ready_without_gps_carries_the_firmwares_own_pre_arm_reason(fw):
+    cfg = FirmwareConfig(speedup=SPEEDUP, instance=firmware.free_instance(first=fw.config.instance + 1),
+                         udp_port=0, params={"SIM_GPS1_ENABLE": 0})  # from the extra defaults file
+    with firmware.running_firmware(cfg) as no_gps, Drone.connect(no_gps.url, timeout_s=10) as d:
+        assert d.get_param("SIM_GPS1_ENABLE") == 0
+        d.set_mode("GUIDED")  # the pre-arm checks of the mode it will arm in: GUIDED needs a position
+        t0 = time.monotonic()
+        with pytest.raises(VehicleNotReady, match=r"EKF not healthy .*CONST_POS_MODE.*PreArm: ") as e:
+            d.wait_ready(timeout_s=2.5)
+        assert time.monotonic() - t0 < 4.0 and "\n" not in str(e.value)
+        print(e.value)
 
 
 def test_guided_take_off_to_3_m(drone):

@@ -1,0 +1,44 @@
+"""The SITL launcher's checks (rephoto.sim.firmware): a bad binary is one typed line, here or without the
+firmware; the shipped one is ArduCopter SITL."""
+
+import os
+import stat
+
+import pytest
+
+from rephoto.errors import FirmwareError, RephotoError
+from rephoto.sim import firmware
+from rephoto.sim.firmware import Firmware, FirmwareConfig
+
+
+def test_a_bad_sitl_path_is_one_typed_line(tmp_path, monkeypatch):
+    cases = {}
+    with pytest.raises(FirmwareError) as e:
+        firmware.check_binary(tmp_path / "nope")
+    cases["missing"] = str(e.value)
+    assert "not found" in cases["missing"] and "--sitl" in cases["missing"]
+    plain = tmp_path / "plain"
+    plain.write_text("#!/bin/sh\necho hi\n")
+    with pytest.raises(FirmwareError, match="not an executable"):
+        firmware.check_binary(plain)
+    plain.chmod(plain.stat().st_mode | stat.S_IXUSR)
+    with pytest.raises(FirmwareError, match="not ArduCopter"):
+        firmware.check_binary(plain)
+    monkeypatch.setenv(firmware.ENV_SITL, str(tmp_path / "from-env"))
+    with pytest.raises(FirmwareError, match=r"\$REPHOTO_ARDUPILOT_SITL") as e:
+        Firmware.start(FirmwareConfig())
+    cases["env"] = str(e.value)
+    for text in cases.values():
+        assert "\n" not in text
+    with pytest.raises(RephotoError, match="instance"):
+        FirmwareConfig(instance=-1)
+    with pytest.raises(RephotoError, match="params"):
+        FirmwareConfig(params={"bad name": 1})
+
+
+def test_the_binary_is_arducopter_sitl():
+    try:
+        path, version = firmware.check_binary()
+    except FirmwareError as e:
+        pytest.skip(f"ArduPilot SITL not available: {e}")
+    assert version.startswith("ArduCopter V4.") and os.access(path, os.X_OK)
