@@ -844,7 +844,6 @@ class Drone:
         params, expected = link.mode_request(self._autopilot, self._mav_type, mode)
         deadline = time.monotonic() + timeout_s
         previous = self._want_mode(expected)
-        self._position_control = False
         try:
             self.command_long(self._d.MAV_CMD_DO_SET_MODE, params, timeout_s)
         except LinkError:

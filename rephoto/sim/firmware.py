@@ -6,7 +6,9 @@ listens on its TCP port; ``firmware.url`` (``tcp:127.0.0.1:5760+10·I``) is what
 simulation does not start until a client connects there. ``--serial1`` also sends MAVLink to a UDP port
 (``firmware.udp_url`` is the ``udpin:`` end a second client listens on). ``stop()`` ends it (SIGTERM, then
 SIGKILL, bounded). The firmware exits by itself when its parent process ends: hold it from a process that lives
-for the whole run.
+for the whole run. ``python -m rephoto.sim.firmware --sitl PATH -I N --sysid S --speedup X`` is such a process: it
+prints a READY line in the format of ``rephoto sim serve`` (``mavlink=`` and ``connect=`` the TCP URL) and runs
+until SIGTERM / SIGINT.
 
 The binary: an explicit path, else ``$REPHOTO_ARDUPILOT_SITL``, else ``<repo>/../shared/tools/ardupilot/
 arducopter``. A missing, non-executable or non-ArduCopter file is a :class:`~rephoto.errors.FirmwareError` with
@@ -26,6 +28,7 @@ conditions`) would map to its ``SIM_*`` parameters in ``FirmwareConfig.params``,
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import logging
 import math
@@ -36,13 +39,15 @@ import shutil
 import signal
 import socket
 import subprocess
+import sys
 import tempfile
+import threading
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rephoto.errors import ConfigError, FirmwareError, LinkTimeout
+from rephoto.errors import ConfigError, FirmwareError, LinkTimeout, RephotoError
 
 logger = logging.getLogger(__name__)
 
@@ -322,6 +327,84 @@ class Firmware:
         self.stop()
 
 
+# ---- the vehicle process: `python -m rephoto.sim.firmware` (what `rephoto sim serve --autopilot ardupilot` runs) --
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The firmware's options, for ``rephoto sim serve --autopilot ardupilot`` and ``python -m`` here."""
+    p.add_argument("--sitl", default=None, metavar="PATH",
+                   help=f"the arducopter SITL binary (default: ${ENV_SITL}, else {DEFAULT_SITL})")
+    p.add_argument("-I", "--instance", type=int, default=0, help="SITL instance: every port + 10·N")
+    p.add_argument("--sysid", type=int, default=1, help="the vehicle's MAVLink system id")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second")
+    p.add_argument("--home", default=None, metavar="LAT,LON,ALT,YAW_DEG", help="start location (degrees, m AMSL)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="an extra default parameter (repeatable), e.g. FS_GCS_ENABLE=1 or SIM_WIND_SPD=3")
+    p.add_argument("--udp-port", type=int, default=None, help="--serial1 UDP output port (0: none)")
+    p.add_argument("--run-dir", default=None, help="where it writes eeprom.bin and logs (default: a temp folder)")
+
+
+def config_from_args(args: argparse.Namespace) -> FirmwareConfig:
+    """FirmwareConfig from :func:`add_arguments`' options; ConfigError (one line) for a malformed one."""
+    params: dict[str, float] = {}
+    for item in args.param:
+        name, sep, value = item.partition("=")
+        try:
+            params[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ConfigError(f"--param: expected NAME=NUMBER, got {item!r}")
+    home: dict[str, float] = {}
+    if args.home:
+        parts = args.home.split(",")
+        try:
+            values = [float(x) for x in parts]
+        except ValueError:
+            values = []
+        if len(values) not in (3, 4):
+            raise ConfigError(f"--home: expected LAT,LON,ALT[,YAW_DEG], got {args.home!r}")
+        home = {"home_lat_deg": values[0], "home_lon_deg": values[1], "home_alt_m": values[2],
+                "home_yaw": math.radians(values[3]) if len(values) == 4 else 0.0}
+    return FirmwareConfig(binary=args.sitl, instance=args.instance, sysid=args.sysid, speedup=args.speedup,
+                          params=params, udp_port=args.udp_port, run_dir=args.run_dir, **home)
+
+
+def ready_line(fw: Firmware) -> str:
+    """The vehicle process's READY line, in ``rephoto.sim.serve.ReadyInfo``'s format (no camera, no truth)."""
+    return f"READY mavlink={fw.url} connect={fw.url} camera=none stream=none truth=none"
+
+
+def serve(config: FirmwareConfig, stop: threading.Event, ready: Callable[[str], None] | None = None) -> int:
+    """Run the firmware until ``stop`` is set; ``ready(line)`` once it listens. Returns its exit code;
+    FirmwareError when it exits by itself."""
+    with running_firmware(config) as fw:
+        if ready is not None:
+            ready(ready_line(fw))
+        while not stop.wait(0.2):
+            if not fw.running:
+                raise FirmwareError(f"{fw.version} exited by itself ({fw.proc.returncode}): "
+                                    f"{fw.log_tail() or 'no output'}")
+        return fw.stop()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m rephoto.sim.firmware",
+                                description="ArduPilot Copter SITL as a rephoto vehicle process")
+    add_arguments(p)
+    args = p.parse_args(argv)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        config = config_from_args(args)
+        serve(config, stop, lambda line: print(line, flush=True))
+    except RephotoError as e:
+        sys.stderr.write(f"rephoto: error: {e}\n")
+        return 2
+    return 0
+
+
 @contextlib.contextmanager
 def running_firmware(config: FirmwareConfig | None = None) -> Iterator[Firmware]:
     """``with running_firmware(cfg) as fw:`` — always stopped on exit."""
@@ -332,5 +415,10 @@ def running_firmware(config: FirmwareConfig | None = None) -> Iterator[Firmware]
         fw.stop()
 
 
-__all__ = ["DEFAULT_SITL", "ENV_SITL", "Firmware", "FirmwareConfig", "check_binary", "free_instance",
-           "resolve_binary", "running_firmware"]
+__all__ = ["DEFAULT_SITL", "ENV_SITL", "Firmware", "FirmwareConfig", "add_arguments", "check_binary",
+           "config_from_args", "free_instance", "main", "ready_line", "resolve_binary", "running_firmware", "serve"]
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    sys.exit(main())

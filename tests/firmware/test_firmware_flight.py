@@ -7,6 +7,9 @@ in wall seconds for the client's waits.
 """
 
 import math
+import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -191,3 +194,23 @@ def test_land_then_a_gcs_loss_rtl_ends_the_wait_at_once_naming_the_mode(drone):
     assert FS_GCS_TIMEOUT_S - 1.0 < delay <= FS_GCS_TIMEOUT_S + 1.0, f"RTL {delay:.2f} s after the heartbeat stopped"
     assert wall < _sim_wall(FS_GCS_TIMEOUT_S + 1.0, margin_s=2.0), "the wait ended at once, not at its 40 s"
     assert "\n" not in str(e.value)
+
+
+def test_the_vehicle_process_prints_ready_flies_a_client_and_stops_on_sigterm(fw):
+    instance = firmware.free_instance(first=fw.config.instance + 2)
+    proc = subprocess.Popen([sys.executable, "-m", "rephoto.sim.firmware", "-I", str(instance), "--sysid", "7",
+                             "--speedup", str(SPEEDUP), "--udp-port", "0", "--param", "SIM_WIND_SPD=2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline().strip()  # bounded by the process: it prints READY or exits
+        assert line.startswith("READY mavlink=tcp:127.0.0.1:"), (line, proc.stderr.read() if proc.poll() else "")
+        url = dict(p.split("=", 1) for p in line.split()[1:])["connect"]
+        assert url.endswith(f":{5760 + 10 * instance}")
+        with Drone.connect(url, timeout_s=10) as d:
+            assert d.target_system == 7 and d.get_param("SIM_WIND_SPD") == pytest.approx(2.0)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)

@@ -3,6 +3,8 @@ firmware; the shipped one is ArduCopter SITL."""
 
 import os
 import stat
+import subprocess
+import sys
 
 import pytest
 
@@ -42,3 +44,13 @@ def test_the_binary_is_arducopter_sitl():
     except FirmwareError as e:
         pytest.skip(f"ArduPilot SITL not available: {e}")
     assert version.startswith("ArduCopter V4.") and os.access(path, os.X_OK)
+
+
+def test_the_vehicle_process_refuses_a_bad_path_or_option_with_one_line_and_exit_2(tmp_path):
+    for argv, why in ((["--sitl", str(tmp_path / "nope")], "not found"), (["--param", "FS_GCS_ENABLE"], "NAME=NUMBER"),
+                      (["--home", "47.1,8.5"], "LAT,LON,ALT")):
+        out = subprocess.run([sys.executable, "-m", "rephoto.sim.firmware", *argv], capture_output=True, text=True,
+                             timeout=60, check=False)
+        assert out.returncode == 2, out.stderr
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("rephoto: error: ") and why in lines[0], out.stderr
