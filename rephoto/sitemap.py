@@ -427,23 +427,23 @@ def plan_route(plan: SitePlan, config: SiteMapConfig) -> Any:
 
 def _calibration_flight(mission: Mission, request: VehicleRequest, localizer: Any, K: Intrinsics, version: Path,
                         config: SiteMapConfig, spot: tuple[np.ndarray, float, float] | None,
-                        route: Any = None) -> dict[str, Any]:
+                        route: Any = None, mapped: tuple[Any, Any] | None = None) -> dict[str, Any]:
     """Take off from the world's vehicle, fly the calibration behind the mission's limits, land.
 
-    Without a ``spot`` (a real site) the spot and moves are planned from the map before anything takes
-    off (``calibration_plan``); NoCalibrationSpot then says what to photograph, and nothing flies."""
+    ``mapped`` (a real site's map view and NED frame, ``calibration_plan.map_frame``): the spot and moves
+    are planned from the map once the drone's position is known, before it takes off."""
     from rephoto.drone.client import Drone
     from rephoto.flightsafety import guard, land, take_off
-    from rephoto.stage1.calibration_plan import plan_for_map
+    from rephoto.stage1.calibration_plan import plan_calibration
 
     world = world_for(mission)
     timeout = mission.link.timeout_s if isinstance(mission.site, RealSite) else config.connect_timeout_s
     with world.vehicle(request) as endpoint, Drone.connect(endpoint.url, timeout_s=timeout) as link:
         drone = guard(link, mission)
         plan = None
-        if spot is None:
+        if mapped is not None:
             hover = np.asarray(drone.telemetry().position_ned, float) - np.array([0.0, 0.0, config.takeoff_alt_m])
-            plan = plan_for_map(version, mission, hover, config.calibration_plan)
+            plan = plan_calibration(*mapped, mission, hover, config.calibration_plan)
         try:
             take_off(drone, mission, config.takeoff_alt_m, config.goto_timeout_s)
             return fly_calibration(drone, localizer, K, version, config, spot, route, plan)
@@ -568,11 +568,16 @@ def _update_real(mission: Mission, status: MapStatus, photos: dict[str, Path], c
     _register_targets(version, photos, lambda: _localizer_for(version, config),
                       mission.map_policy.min_localized_ratio)
     if force or not status.fresh:
+        from rephoto.stage1.calibration_plan import map_frame, plan_calibration
+
+        mapped = map_frame(version, config.calibration_plan)
+        if mapped is not None:  # refused here, before anything connects, when the map offers no spot
+            plan_calibration(*mapped, mission, None, config.calibration_plan)
         logger.info("map %s: flying the drone-frame calibration over %s (%s)", version, mission.link.mavlink,
                     "forced" if force else status.reason)
         request = VehicleRequest("calibration", timeout_s=mission.link.timeout_s)
         with contextlib.closing(make_localizer(version, config.localize_preset)) as loc:
-            anchor = _calibration_flight(mission, request, loc, K, version, config, None)
+            anchor = _calibration_flight(mission, request, loc, K, version, config, None, mapped=mapped)
         _write_sitemap(version, mission, anchor, inputs=map_inputs(mission, config))
     return load_site_map(mission, root)
 

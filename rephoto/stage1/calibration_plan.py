@@ -306,7 +306,7 @@ def plan_calibration(view: MapView, frame: MapFrame, mission: Any, start_ned: np
         cands = clear
     full = [c for c in cands if not c.missing]
     if not full:
-        raise NoCalibrationSpot(_refusal(view, frame, cands, config))
+        raise NoCalibrationSpot(_refusal(view, frame, cands, lim, config))
     best = max(full, key=lambda c: c.score)
     plan = CalibrationPlan(view.names[best.index], tuple(float(x) for x in best.spot), best.yaw, best.pitch,
                            best.moves, best.visible, frame.rms_m)
@@ -315,7 +315,8 @@ def plan_calibration(view: MapView, frame: MapFrame, mission: Any, start_ned: np
     return plan
 
 
-def _refusal(view: MapView, frame: MapFrame, cands: list[_Candidate], config: CalibrationPlanConfig) -> str:
+def _refusal(view: MapView, frame: MapFrame, cands: list[_Candidate], lim: _Limits,
+             config: CalibrationPlanConfig) -> str:
     """One line: why no spot fits, and which region and heights to photograph."""
     ned = frame.to_ned(np.array([p.center for p in view.poses]))
     lo, hi = ned.min(0), ned.max(0)
@@ -330,22 +331,27 @@ def _refusal(view: MapView, frame: MapFrame, cands: list[_Candidate], config: Ca
                 f"{-p[2] - 1:.1f}–{-p[2] + 1:.1f} m high, a few headings each")
     else:
         why = f"no map photo pose lies inside the geofence with {config.min_visible_points} map points in view"
-        todo = "photograph a wall of the site from several positions inside the geofence, 1–2.5 m high"
+        low, high = max(lim.min_height_m, -lim.hi[2]), -lim.lo[2]
+        if high - low < 2 * step:
+            todo = (f"the geofence leaves {max(high - low, 0.0):.1f} m of height for it ({low:.1f}–{high:.1f} m, "
+                    f"{config.fence_margin_m:g} m inside the fence): widen the fence to {2 * step:g} m or more")
+        else:
+            todo = (f"photograph the targets' walls from several positions inside the geofence at heights "
+                    f"{low + step:.1f}–{high - step:.1f} m")
     return f"no spot for the drone-frame calibration in the map: {why} ({where}); {todo}, and rebuild the map"
 
 
-def plan_for_map(version: Path, mission: Any, start_ned: np.ndarray | None = None,
-                 config: CalibrationPlanConfig | None = None) -> CalibrationPlan | None:
-    """``plan_calibration`` on a map version; None when its photos carry no recorded positions (photos
-    taken by hand: the calibration is then flown where the drone hovers, as before)."""
+def map_frame(version: Path, config: CalibrationPlanConfig | None = None) -> tuple[MapView, MapFrame] | None:
+    """A map version's view and its NED frame, to plan on; None when its photos carry no recorded
+    positions (photos taken by hand: the calibration is then flown where the drone hovers, as before)."""
     view = load_map_view(version)
     frame = fit_map_frame(view, config)
     if frame is None:
         logger.info("map %s: no recorded photo positions; calibration is flown where the drone hovers", version)
         return None
-    return plan_calibration(view, frame, mission, start_ned, config)
+    return view, frame
 
 
 __all__ = ["POSITIONS_FILE", "CalibrationPlan", "CalibrationPlanConfig", "MapFrame", "MapView",
-           "NoCalibrationSpot", "fit_map_frame", "load_map_view", "plan_calibration", "plan_for_map",
+           "NoCalibrationSpot", "fit_map_frame", "load_map_view", "map_frame", "plan_calibration",
            "points_near_segment", "visible_points"]
