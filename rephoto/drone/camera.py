@@ -1,4 +1,5 @@
-"""Camera frame sources for the pipeline: an IP camera's MJPEG stream, its stills and its calibration.
+"""Camera frame sources for the pipeline: an IP camera's MJPEG stream, its stills and its calibration
+(H.264 over RTP, what a companion camera sends, is ``rephoto.drone.video``).
 
 These talk to the drone's camera over the network exactly as to a real IP camera; the simulator's
 camera service speaks the same protocol. Nothing here reads simulator state.
@@ -50,13 +51,15 @@ class _StreamEnded(Exception):
 @dataclass(frozen=True)
 class StampedFrame:
     """One received video frame: uint8 H×W×3 RGB, receive time (``time.monotonic()`` seconds), the
-    camera's capture time (``X-Capture-Time``, the camera's clock in seconds; NaN when absent) and
-    frame index (``X-Frame-Index``; -1 when absent)."""
+    camera's capture time (MJPEG: ``X-Capture-Time``, the camera's clock in seconds; RTP
+    (``drone.video``): from the RTP timestamp, on the reader's clock; NaN when unknown), frame index
+    (``X-Frame-Index``, or the RTP reader's count; -1 when absent) and RTP timestamp (-1 for MJPEG)."""
 
     rgb: np.ndarray
     received_s: float
     capture_time_s: float = math.nan
     index: int = -1
+    rtp_timestamp: int = -1
 
 
 class MjpegStream:

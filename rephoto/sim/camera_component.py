@@ -1,7 +1,8 @@
 """The simulated vehicle's MAVLink camera: component 100 (MAV_COMP_ID_CAMERA) beside the autopilot on its link.
 
 It sends its own HEARTBEAT (MAV_TYPE_CAMERA, 1 Hz of sim time), CAMERA_INFORMATION, CAMERA_SETTINGS,
-CAMERA_CAPTURE_STATUS, VIDEO_STREAM_INFORMATION and CAMERA_IMAGE_CAPTURED, and serves the camera commands
+CAMERA_CAPTURE_STATUS, VIDEO_STREAM_INFORMATION (H.264 over RTP/UDP when the camera sends it, else its MJPEG
+over HTTP) and CAMERA_IMAGE_CAPTURED, and serves the camera commands
 (image capture, zoom, camera mode, the camera REQUEST_* commands). The pixels come from the HTTP camera service
 (:class:`Camera`); a capture renders on a worker thread and never blocks the loop. Commands addressed to the
 autopilot (component 1) work too: the autopilot hands them here and answers them itself.
@@ -39,6 +40,7 @@ class Camera(Protocol):
     def stream_url(self) -> str: ...
     def capture_still(self, timeout_s: float | None = None) -> tuple[int, str]: ...
     def set_zoom(self, factor: float) -> None: ...
+    # optional: ``video_streams() -> [(kind, uri), ...]``, kind "rtpudp" | "rtsp" | "mjpeg", first announced
 
 
 _KEEP_SENT = 64  # CAMERA_IMAGE_CAPTURED messages kept for a ground station that asks for one again
@@ -261,12 +263,31 @@ class CameraComponent:
         )
 
     def _send_video_stream_information(self, s: VehicleState) -> None:
+        """The camera's first stream (H.264 over RTP/UDP when it sends one, else its MJPEG over HTTP), with
+        ``count`` saying how many it has: the autopilot answers a request with one message, and a ground
+        station that reads the first one (QGroundControl, the drone client) gets the one a real companion
+        camera would announce."""
         if self.camera is None:
             return
         d = self._d
         K = self.camera.intrinsics
+        streams = _streams(self.camera)
+        kind, uri = streams[0]
+        stream_type, encoding, name = {
+            "rtpudp": (d.VIDEO_STREAM_TYPE_RTPUDP, d.VIDEO_STREAM_ENCODING_H264, b"sim-h264"),
+            "rtsp": (d.VIDEO_STREAM_TYPE_RTSP, d.VIDEO_STREAM_ENCODING_H264, b"sim-h264"),
+        }.get(kind, (d.VIDEO_STREAM_TYPE_TCP_MPEG, d.VIDEO_STREAM_ENCODING_UNKNOWN, b"sim"))
+        fps = float(getattr(getattr(self.camera, "config", None), "fps", 0.0))
         self.mav.video_stream_information_send(
-            1, 1, d.VIDEO_STREAM_TYPE_TCP_MPEG,
-            d.VIDEO_STREAM_STATUS_FLAGS_RUNNING, 0.0, K.width, K.height, 0, 0,
-            round(math.degrees(K.hfov)), b"sim", self.camera.stream_url.encode()[:160],
+            1, len(streams), stream_type,
+            d.VIDEO_STREAM_STATUS_FLAGS_RUNNING, fps, K.width, K.height, 0, 0,
+            round(math.degrees(K.hfov)), name, uri.encode()[:160], encoding,
         )
+
+
+def _streams(camera: Camera) -> list[tuple[str, str]]:
+    """(kind, URI) of the camera's video streams, the one to announce first (a camera without
+    ``video_streams``: its MJPEG stream)."""
+    listed = getattr(camera, "video_streams", None)
+    streams = list(listed()) if callable(listed) else []
+    return streams or [("mjpeg", camera.stream_url)]

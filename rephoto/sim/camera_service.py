@@ -1,4 +1,4 @@
-"""The simulated drone camera as a network service: MJPEG over HTTP plus downloadable stills.
+"""The simulated drone camera as a network service: MJPEG over HTTP, H.264 over RTP, and stills.
 
 The vehicle process runs one ``CameraService``. A single render thread owns the renderer (an EGL
 context is bound to the thread that made it), renders at ``fps`` at the pose ``pose_fn`` reports (the
@@ -13,6 +13,13 @@ HTTP endpoints (what an IP camera on a real drone offers; no pose, no depth):
 - ``GET /snapshot.jpg``: the latest video frame (a fresh one when idle rendering is off)
 - ``GET /stills/<i>.jpg``: still number ``i`` (full quality)
 - ``GET /info``: JSON ``width, height, fx, fy, cx, cy, zoom``: datasheet and calibration values
+
+With ``CameraConfig.rtp`` the same frames also go out as H.264 over RTP/UDP with RTCP sender reports
+(``rephoto.sim.rtp_video``), what a companion camera on a real drone sends: each frame's RTP
+timestamp is its capture time on the camera's clock, and it is sent once the frame's latency has
+passed, like the MJPEG part. ``video_streams()`` lists what VIDEO_STREAM_INFORMATION announces (RTP
+first when it is on). ``truth_for_rtp(ts)`` (ground truth, scoring only) gives the vehicle time a
+frame with RTP timestamp ``ts`` was captured at.
 
 Ground truth for scoring goes through Python only: ``truth_for_still(i)`` gives the pose, intrinsics
 (and depth, with the real renderer) a still was rendered with. Pipeline code must not call it.
@@ -53,6 +60,7 @@ from rephoto.geometry import Intrinsics, Pose
 from rephoto.sim.camera_effects import CameraMotion, apply_motion_effects
 from rephoto.sim.camera_model import CameraModel, CameraModelConfig, encode_jpeg
 from rephoto.sim.conditions import CameraEffects
+from rephoto.sim.rtp_video import EncodedFrame, RtpConfig, RtpVideoSender
 
 logger = logging.getLogger(__name__)
 
@@ -65,6 +73,7 @@ _SNAPSHOT_WAIT_S = 10.0  # a snapshot may have to wait for a fresh render
 _STILL_EXPOSURE_ROUNDS = 4  # renders allowed to settle a still's exposure
 _CLOCK_POLL_S = 0.002  # how often held frames check the vehicle clock
 _LATENCY_SLACK_S = 2.0  # a held frame or still goes out at latency + this, wall time, whatever the clock
+_RTP_TRUTH_KEEP = 4096  # RTP timestamps remembered for truth_for_rtp
 
 
 @dataclass(frozen=True)
@@ -92,6 +101,8 @@ class CameraConfig:
     still_timeout_s: float = 20.0  # one still render
     max_stills: int = 1000  # oldest stills are dropped beyond this
     nominal_depth_m: float = 5.0  # scene depth for motion effects when the renderer gives no depth map
+    # H.264 over RTP/UDP beside the MJPEG stream (None: off), e.g. RtpConfig(destination="udp://127.0.0.1:5600")
+    rtp: RtpConfig | None = None
 
     def __post_init__(self) -> None:
         checks = {
@@ -143,6 +154,8 @@ class _Stats:
     effects_s: float = 0.0
     model_s: float = 0.0
     jpeg_s: float = 0.0
+    h264_frames: int = 0
+    h264_s: float = 0.0
 
     def add(self, render_s: float, effects_s: float, model_s: float, jpeg_s: float) -> None:
         self.frames += 1
@@ -160,6 +173,7 @@ class _Stats:
             "effects_ms": 1000 * self.effects_s / n,
             "model_ms": 1000 * self.model_s / n,
             "jpeg_ms": 1000 * self.jpeg_s / n,
+            "h264_ms": 1000 * self.h264_s / max(self.h264_frames, 1),
         }
 
 
@@ -332,6 +346,8 @@ class CameraService:
         self._effects = effects if effects is not None and not effects.ideal else None
         self._motion_fn = motion_fn
         self._delivery: _Delivery | None = None
+        self._rtp: RtpVideoSender | None = None
+        self._rtp_truth: dict[int, float] = {}  # RTP timestamp -> capture time (vehicle seconds)
         self._model = CameraModel(config.model)
         self._base_K = config.base_intrinsics
         self._zoom = 1.0
@@ -363,6 +379,21 @@ class CameraService:
     @property
     def stream_url(self) -> str:
         return self.url + "/stream.mjpg"
+
+    @property
+    def rtp_uri(self) -> str:
+        """Where the H.264 RTP stream goes (``udp://HOST:PORT``), ``""`` when RTP is off."""
+        return self.config.rtp.destination if self.config.rtp is not None else ""
+
+    def video_streams(self) -> list[tuple[str, str]]:
+        """(kind, URI) of each video stream, for VIDEO_STREAM_INFORMATION: ``("rtpudp", udp://...)`` first
+        when RTP is on, then ``("mjpeg", http://.../stream.mjpg)``."""
+        streams = [("rtpudp", self.rtp_uri)] if self.config.rtp is not None else []
+        return [*streams, ("mjpeg", self.stream_url)]
+
+    def camera_clock(self) -> float:
+        """The camera's clock, seconds: the vehicle's with a ``motion_fn``, else ``time.monotonic()``."""
+        return self._motion_fn().time_s if self._motion_fn is not None else time.monotonic()
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -401,6 +432,13 @@ class CameraService:
             motion_fn = self._motion_fn
             self._delivery = _Delivery(lambda: motion_fn().time_s, self._effects.latency_s)
             self._delivery.start()
+        if self.config.rtp is not None:
+            self._rtp = RtpVideoSender(self.config.rtp, self.camera_clock, fps=self.config.fps, seed=self.config.seed)
+            try:
+                self._rtp.start()
+            except CameraError:
+                self.stop()
+                raise
         self._render_thread = threading.Thread(target=self._render_loop, name="camera-render", daemon=True)
         self._render_thread.start()
         if not self._ready.wait(self.config.start_timeout_s) or self._fatal is not None:
@@ -435,10 +473,13 @@ class CameraService:
                     logger.warning("camera service: thread %s did not stop within %.1f s", t.name, timeout_s)
         if self._delivery is not None:  # after the render thread: completes what it queued
             self._delivery.stop(timeout_s)
+        if self._rtp is not None:
+            self._rtp.stop(timeout_s)
         self._server = None
         self._http_thread = None
         self._render_thread = None
         self._delivery = None
+        self._rtp = None
         self._ready.clear()
         # Fail any still requests that were never served.
         while True:
@@ -470,9 +511,19 @@ class CameraService:
         return req.index, f"{self.url}/stills/{req.index}.jpg"
 
     def stats(self) -> dict[str, float]:
-        """Video frames rendered, times the loop fell behind, mean ms per frame in each step."""
+        """Video frames rendered, times the loop fell behind, mean ms per frame in each step (and the RTP
+        sender's frames, packets and payload bytes when RTP is on)."""
+        rtp = self._rtp.stats() if self._rtp is not None else {}
         with self._lock:
-            return self._stats.summary()
+            return {**self._stats.summary(), **rtp}
+
+    def truth_for_rtp(self, rtp_timestamp: int) -> float:
+        """Ground-truth channel (scoring and benchmarks only): the vehicle time (mid-exposure) the frame
+        sent with this RTP timestamp was captured at; the camera clock's time without a ``motion_fn``."""
+        with self._lock:
+            if rtp_timestamp not in self._rtp_truth:
+                raise CameraError(f"camera service: no RTP frame with timestamp {rtp_timestamp}")
+            return self._rtp_truth[rtp_timestamp]
 
     def truth_for_still(self, index: int) -> StillTruth:
         """Ground-truth channel (scoring and benchmarks only): how still ``index`` was rendered."""
@@ -503,8 +554,9 @@ class CameraService:
                 self._watchers -= 1
 
     def _wanted(self) -> bool:
+        rtp = self._rtp is not None and self._rtp.active
         with self._lock:
-            return self.config.render_idle or self._watchers > 0
+            return self.config.render_idle or self._watchers > 0 or rtp
 
     def wait_frame(self, after_index: int, timeout_s: float) -> VideoFrame | None:
         """The first frame with index > after_index, or None on timeout or stop."""
@@ -669,11 +721,31 @@ class CameraService:
         jpeg = encode_jpeg(out, self.config.jpeg_quality)
         t4 = time.perf_counter()
         capture_s = motion.time_s if motion is not None else math.nan
+        h264 = self._encode_rtp(out, capture_s)
         with self._lock:
             self._stats.add(t1 - t0, t2 - t1, t3 - t2, t4 - t3)
-        self._deliver(capture_s, lambda: self._publish(VideoFrame(frame_index, 0.0, jpeg, capture_s)))
+            if h264 is not None:
+                self._stats.h264_frames += 1
+                self._stats.h264_s += time.perf_counter() - t4
+        frame = VideoFrame(frame_index, 0.0, jpeg, capture_s)
+        self._deliver(capture_s, lambda: self._publish(frame, h264))
 
-    def _publish(self, frame: VideoFrame) -> None:
+    def _encode_rtp(self, rgb: np.ndarray, capture_s: float) -> EncodedFrame | None:
+        """The frame as H.264 for RTP while a receiver listens (None otherwise); its truth is kept."""
+        rtp = self._rtp
+        if rtp is None or not rtp.active:
+            return None
+        encoded = rtp.encode(rgb, capture_s)
+        if encoded is not None:
+            with self._lock:
+                self._rtp_truth[encoded.rtp_timestamp] = encoded.capture_s
+                if len(self._rtp_truth) > _RTP_TRUTH_KEEP:
+                    self._rtp_truth.pop(next(iter(self._rtp_truth)))
+        return encoded
+
+    def _publish(self, frame: VideoFrame, h264: EncodedFrame | None = None) -> None:
+        if h264 is not None and self._rtp is not None:
+            self._rtp.send(h264)
         with self._frame_cond:
             self._latest = frame._replace(stamp=time.time())
             self._frame_cond.notify_all()

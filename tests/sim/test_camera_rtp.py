@@ -1,0 +1,245 @@
+"""The simulated camera's H.264 over RTP/UDP, read by ``rephoto.drone.video``, on real loopback sockets.
+
+Small frames (160×120), a synthetic render whose bright bar follows the vehicle clock, fixed seeds,
+bounded waits. Frame capture times are checked against the camera's ground-truth channel
+(``truth_for_rtp``), never against anything the stream carries.
+"""
+
+import contextlib
+import math
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from rephoto.bench.faults.udp_proxy import Impairment, UdpProxy
+from rephoto.drone.video import RtpStream, stamped_stream
+from rephoto.errors import CameraError
+from rephoto.geometry import Intrinsics, Pose, camera_pose_from_vehicle
+from rephoto.sim.camera_effects import CameraMotion
+from rephoto.sim.camera_service import CameraConfig, CameraService
+from rephoto.sim.conditions import CameraEffects
+from rephoto.sim.rtp_video import RtpConfig
+
+W, H = 160, 120
+FPS = 20.0
+BAR_PX_PER_S = 40.0  # the bar's column moves with the vehicle clock
+
+
+class VehicleClock:
+    """A vehicle clock that runs with the wall from ``start_s`` in 5 ms steps (the autopilot's turns);
+    also the camera's motion: a pose that does not move (the render draws the time)."""
+
+    def __init__(self, start_s: float = 100.0, step_s: float = 0.005) -> None:
+        self.start_s, self.step_s = start_s, step_s
+        self._t0 = time.monotonic()
+        self.pose = camera_pose_from_vehicle(np.array([0.0, 0.0, -10.0]), yaw=0.0)
+
+    def __call__(self) -> float:
+        t = time.monotonic() - self._t0
+        return self.start_s + math.floor(t / self.step_s) * self.step_s
+
+    def motion(self) -> CameraMotion:
+        return CameraMotion(self(), self.pose, np.zeros(3), np.zeros(3))
+
+
+class TimeBar:
+    """Grey texture with a white bar at a column set by the vehicle time it is rendered at."""
+
+    def __init__(self, clock: VehicleClock) -> None:
+        self.clock = clock
+        self.base = np.random.default_rng(0).integers(60, 110, size=(H, W, 3)).astype(np.uint8)
+
+    @staticmethod
+    def column(t: float) -> int:
+        return 8 + round(t * BAR_PX_PER_S) % (W - 16)
+
+    def __call__(self, pose: Pose, K: Intrinsics, index: int) -> np.ndarray:
+        img = self.base.copy()
+        x = self.column(self.clock())
+        img[:, x - 3:x + 3] = 250
+        return img
+
+
+def _port_pair() -> int:
+    """A UDP port P with P + 1 free too (RTP and RTCP)."""
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as a:
+            a.bind(("127.0.0.1", 0))
+            p = a.getsockname()[1]
+            if p >= 65534:
+                continue
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as b:
+                try:
+                    b.bind(("127.0.0.1", p + 1))
+                except OSError:
+                    continue
+            return p
+    raise RuntimeError("no free UDP port pair")
+
+
+@contextlib.contextmanager
+def camera(port: int, *, latency_s: float = 0.0, report_interval_s: float = 0.5, keyframe_s: float = 1.0,
+           on_demand: bool = True):
+    clock = VehicleClock()
+    rtp = RtpConfig(destination=f"udp://127.0.0.1:{port}", report_interval_s=report_interval_s,
+                    keyframe_interval_s=keyframe_s, on_demand=on_demand)
+    cfg = CameraConfig(site="s", lighting="l", width=W, height=H, fps=FPS, seed=5, rtp=rtp)
+    effects = CameraEffects(latency_s=latency_s) if latency_s > 0 else None
+    with CameraService(cfg, lambda: clock.pose, render_fn=TimeBar(clock), effects=effects,
+                       motion_fn=clock.motion) as svc:  # fmt: skip
+        yield svc, clock
+
+
+@contextlib.contextmanager
+def jittery(to_port: int, jitter_s: float, seed: int):
+    """Two proxies (RTP, RTCP) on ports P, P + 1 that delay each camera packet by U(0, jitter_s)."""
+    impair = Impairment(jitter_s=jitter_s, directions=("up",))
+    for _ in range(50):
+        front = UdpProxy(("127.0.0.1", to_port), impair, seed=seed)
+        try:
+            back = UdpProxy(("127.0.0.1", to_port + 1), impair, seed=seed + 1,
+                            listen=("127.0.0.1", front.port + 1))  # fmt: skip
+        except OSError:
+            front.stop()
+            continue
+        with front, back:
+            yield front.port
+        return
+    raise RuntimeError("no free proxy port pair")
+
+
+def _bar(rgb: np.ndarray) -> float:
+    """The bar's centre column (it covers x - 3 .. x + 2: centre x - 0.5)."""
+    cols = rgb.astype(float).mean(axis=(0, 2))
+    bright = np.flatnonzero(cols > 180)
+    return float(bright.mean()) + 0.5 if len(bright) else math.nan
+
+
+def test_frames_decode_and_rtp_timestamps_are_monotonic_at_90khz():
+    port = _port_pair()
+    with camera(port) as (svc, _clock), RtpStream(f"udp://127.0.0.1:{port}", timeout_s=5.0) as stream:
+        assert svc.video_streams()[0] == ("rtpudp", f"udp://127.0.0.1:{port}")
+        frames = []
+        for _ in range(12):
+            frames.append(stream.read_stamped(timeout_s=2.0, newer_than=time.monotonic()))
+        stats = stream.stats()
+    ts = np.array([f.rtp_timestamp for f in frames], dtype=np.int64)
+    steps = (np.diff(ts) + 2**31) % 2**32 - 2**31  # wrapped differences
+    assert np.all(steps > 0), f"RTP timestamps not increasing: {steps}"
+    truths = [svc.truth_for_rtp(f.rtp_timestamp) for f in frames]
+    assert np.allclose(steps / 90_000.0, np.diff(truths), atol=1.5 / 90_000), "90 kHz ticks of the capture time"
+    assert np.median(steps) == pytest.approx(90_000 / FPS, rel=0.3)
+    for f, t in zip(frames, truths, strict=True):
+        assert f.rgb.shape == (H, W, 3) and f.rgb.dtype == np.uint8
+        assert abs(_bar(f.rgb) - TimeBar.column(t)) <= 1, "the decoded frame is the one captured then"
+    assert stats["garbage"] == 0 and stats["decode_errors"] == 0
+
+
+def test_capture_time_within_20ms_under_165ms_latency_and_network_jitter():
+    """The paper preset's 165 ms camera latency, every packet (RTP and RTCP) delayed by U(0, 40 ms):
+    frame times from RTP + RTCP with the min-delay offset stay within 20 ms of the truth, and so does
+    the latency (clock at receipt − capture); taking receipt for capture would be ~185 ms off."""
+    port = _port_pair()
+    with (jittery(port, 0.04, seed=11) as cam_port, camera(cam_port, latency_s=0.165, report_interval_s=0.2)
+          as (svc, clock), RtpStream(f"udp://127.0.0.1:{port}", timeout_s=5.0, clock=clock) as stream):
+        time.sleep(3.0)  # sender reports come every 0.2 s: ~15 before the measurement
+        errors, latency_errors, latencies = [], [], []
+        for _ in range(20):
+            f = stream.read_stamped(timeout_s=2.0, newer_than=time.monotonic())
+            now_true = clock()  # the test's clock is the vehicle's: true and estimated 'now' agree
+            truth = svc.truth_for_rtp(f.rtp_timestamp)
+            errors.append(f.capture_time_s - truth)
+            latencies.append(now_true - truth)
+            latency_errors.append((now_true - f.capture_time_s) - (now_true - truth))
+        assert stream.sync.reports >= 10
+    errors_ms = np.abs(errors) * 1000
+    assert np.all(errors_ms < 20.0), f"capture-time errors {np.round(errors_ms, 1)} ms"
+    assert np.all(np.abs(latency_errors) * 1000 < 20.0)
+    assert 0.165 <= np.median(latencies) < 0.165 + 0.08, "the latency is there to be found"
+
+
+def test_a_stream_that_stops_times_out_with_a_camera_error():
+    port = _port_pair()
+    with camera(port) as (svc, _):
+        stream = RtpStream(f"udp://127.0.0.1:{port}", timeout_s=5.0)
+        stream.start()
+        try:
+            stream.read_stamped(timeout_s=2.0, newer_than=time.monotonic())
+            svc.stop()
+            time.sleep(0.2)
+            t0 = time.monotonic()
+            with pytest.raises(CameraError, match=r"no new frame within 0\.5 s"):
+                stream.read_stamped(timeout_s=0.5, newer_than=time.monotonic())
+            assert time.monotonic() - t0 < 1.5
+        finally:
+            stream.close()
+    t0 = time.monotonic()
+    with pytest.raises(CameraError, match=str(port)):  # nothing sends at all: start() gives up in time
+        RtpStream(f"udp://127.0.0.1:{port}", timeout_s=0.5).start()
+    assert time.monotonic() - t0 < 2.0
+
+
+def test_garbage_packets_do_not_crash_the_reader():
+    port = _port_pair()
+    rng = np.random.default_rng(3)
+    with camera(port, keyframe_s=0.5) as (_svc, _), RtpStream(f"udp://127.0.0.1:{port}", timeout_s=5.0) as stream:
+        first = stream.read_stamped(timeout_s=2.0, newer_than=time.monotonic())
+        ssrc = None
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for k in range(200):
+                kind = k % 5
+                if kind == 0:
+                    data = rng.bytes(int(rng.integers(0, 1500)))  # noise
+                elif kind == 1:
+                    data = b"\x80"  # too short
+                elif kind == 2:  # RTP header of another source with a random payload
+                    data = bytes([0x80, 0x60]) + rng.bytes(10) + rng.bytes(200)
+                elif kind == 3:  # the stream's own SSRC (learned from the stream) with a broken payload
+                    ssrc = ssrc or stream._ssrc
+                    data = bytes([0x80, 0xE0]) + rng.bytes(6) + int(ssrc).to_bytes(4, "big") + rng.bytes(300)
+                else:  # RTCP port: not RTCP, and an SR with a lying length
+                    s.sendto(rng.bytes(40), ("127.0.0.1", port + 1))
+                    data = bytes([0x80, 200, 0xFF, 0xFF]) + rng.bytes(24)
+                    s.sendto(data, ("127.0.0.1", port + 1))
+                    continue
+                s.sendto(data, ("127.0.0.1", port))
+        t0 = time.monotonic()
+        later = stream.read_stamped(timeout_s=3.0, newer_than=time.monotonic())  # still decoding after an IDR
+        assert time.monotonic() - t0 < 3.0
+        assert later.index > first.index and later.rgb.shape == (H, W, 3)
+        assert stream.packets_dropped >= 80
+        assert abs(_bar(later.rgb) - TimeBar.column(_svc.truth_for_rtp(later.rtp_timestamp))) <= 1
+
+
+def test_an_on_demand_camera_renders_only_while_a_receiver_reports():
+    port = _port_pair()
+    with camera(port) as (svc, _):
+        time.sleep(0.5)
+        idle = svc.stats()["frames"]
+        assert idle <= 2, "nobody listens: no rendering"
+        with stamped_stream(f"udp://127.0.0.1:{port}", timeout_s=5.0) as read:
+            rgb, t = read()
+            assert rgb.shape == (H, W, 3) and math.isfinite(t)
+        watched = svc.stats()["frames"]
+        assert watched > idle
+        time.sleep(3.6)  # the receiver timeout (3 s) after the last receiver report
+        stopped = svc.stats()["frames"]
+        time.sleep(0.5)
+        assert svc.stats()["frames"] == stopped
+
+
+def test_rtp_frames_keep_the_mjpeg_path_working():
+    """RTP on does not change the MJPEG stream; both give capture times on the vehicle clock."""
+    from rephoto.drone.camera import MjpegStream
+
+    port = _port_pair()
+    with camera(port) as (svc, clock):
+        with MjpegStream(svc.stream_url, timeout_s=5.0) as mj, RtpStream(f"udp://127.0.0.1:{port}", timeout_s=5.0,
+                                                                          clock=clock) as rtp:  # fmt: skip
+            f = mj.read_stamped(timeout_s=2.0, newer_than=time.monotonic())
+            g = rtp.read_stamped(timeout_s=2.0, newer_than=time.monotonic())
+        assert f.rgb.shape == g.rgb.shape == (H, W, 3)
+        assert abs(f.capture_time_s - g.capture_time_s) < 0.5
+        assert abs(g.capture_time_s - svc.truth_for_rtp(g.rtp_timestamp)) < 0.02
