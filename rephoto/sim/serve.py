@@ -72,6 +72,11 @@ class ServeConfig:
     conditions: str | None = None
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
+    # Who flies: "rephoto" (our vehicle emulation) or "ardupilot" (the real firmware, ArduCopter SITL at
+    # ``sitl``: None is $REPHOTO_ARDUPILOT_SITL, else ../shared/tools/ardupilot/arducopter; its -I ``instance``)
+    flight_stack: str = "rephoto"
+    sitl: str | None = None
+    instance: int = 0
     # MAVLink 2 signing: the key's file (never the key itself: this config travels as JSON on a command line).
     # None: REPHOTO_MAVLINK_KEY / REPHOTO_MAVLINK_KEY_FILE from the environment, else no signing.
     signing_key_file: str | None = None
@@ -169,6 +174,10 @@ def serve(
     Returns the ReadyInfo after a clean shutdown.
     """
     stop_event = stop_event or threading.Event()
+    if config.flight_stack == "ardupilot":
+        from rephoto.sim.firmware_vehicle import serve_firmware
+
+        return serve_firmware(config, stop_event, on_ready)
     fence, start, _ = _site_defaults(config)
     vehicle_config, wind, effects = _with_conditions(config)
     vehicle = Vehicle(vehicle_config, fence=fence, wind=wind, seed=config.seed, start_ned=start)
@@ -252,6 +261,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gcs-failsafe-timeout", type=float, default=VehicleConfig.gcs_failsafe_timeout_s)
     p.add_argument("--signing-key-file", default=None, metavar="PATH",
                    help="MAVLink 2 signing key (64 hex digits or 32 bytes); default: $REPHOTO_MAVLINK_KEY(_FILE)")
+    p.add_argument("--autopilot", default="rephoto", choices=["rephoto", "ardupilot"],
+                   help="who flies: our vehicle emulation, or the real flight firmware (ArduCopter SITL)")
+    p.add_argument("--sitl", default=None, metavar="PATH",
+                   help="the ArduCopter SITL binary (default $REPHOTO_ARDUPILOT_SITL, else ../shared/tools/ardupilot)")
+    p.add_argument("-I", "--instance", type=int, default=0, help="firmware instance: its ports + 10·N")
+    p.add_argument("--sysid", type=int, default=1, help="the vehicle's MAVLink system id")
     p.add_argument("--config-json", default=None, help=argparse.SUPPRESS)
     return p
 
@@ -277,11 +292,21 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
         conditions(args.conditions, "--conditions")
     if not math.isfinite(args.speedup) or args.speedup < 0:
         raise ConfigError(f"--speedup: must be ≥ 0, got {args.speedup}")
+    if args.autopilot == "ardupilot":
+        from rephoto.sim.firmware import check_binary
+
+        check_binary(args.sitl)  # missing, not executable or not ArduPilot: one line, before anything starts
+        if not 0 <= args.instance <= 50:
+            raise ConfigError(f"-I/--instance: 0–50, got {args.instance}")
+    if not 1 <= args.sysid <= 254:
+        raise ConfigError(f"--sysid: 1–254, got {args.sysid}")
     return ServeConfig(
         site=args.site, lighting=args.lighting, changes=tuple(args.changes), wind=WindConfig.parse(args.wind),
         mavlink=args.mavlink, camera=not args.no_camera, camera_port=args.camera_port, truth=not args.no_truth,
         truth_port=args.truth_port, speedup=args.speedup, lockstep=args.lockstep, seed=args.seed, vehicle=vehicle,
         nav_drift_m=args.nav_drift, conditions=args.conditions, signing_key_file=args.signing_key_file,
+        flight_stack=args.autopilot, sitl=args.sitl, instance=args.instance,
+        autopilot=replace(AutopilotConfig(), system_id=args.sysid),
     )
 
 

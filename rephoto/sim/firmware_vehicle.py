@@ -1,0 +1,153 @@
+"""A simulator vehicle flown by the real flight firmware: ``rephoto sim serve --autopilot ardupilot``.
+
+The firmware (ArduCopter SITL, ``rephoto.sim.firmware``) flies its own airframe (``--model +``), and our
+world stays around it: the site, lighting, changes, camera, conditions preset and ground truth are the
+simulator's, reached through the companion computer (``rephoto.sim.companion``) on the firmware's SERIAL0.
+A ground station connects to SERIAL1 (``tcp:127.0.0.1:5762+10·I``), as to a real drone's telemetry port.
+
+**Why the firmware's own physics** (``--model +``) rather than its JSON interface fed by our dynamics: the
+airframe model, motor and battery dynamics and sensor noise are the ones ArduPilot's controller gains
+(``copter.parm``) are tuned and tested against, so its EKF, position controller and failsafes behave as
+on ArduPilot's own test flights; a point-mass model of ours, driven by motor outputs, would have to be
+retuned to the same gains and could only be less real. The preset's wind is mapped onto ``SIM_WIND_*``;
+its camera effects stay the camera's; indoors its position wander drives the companion's visual
+odometry. Outdoors the firmware's simulated GNSS (``SIM_GPS1_*``: white noise, not the preset's slow
+wander) is used as it is.
+
+**Warm-up.** Pre-arm checks pass after about 37 s of simulated time. The firmware starts at
+``warm_speedup``, and once its EKF is healthy ``SIM_SPEEDUP`` is set to the configured speed; only then
+is the READY line printed.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+from rephoto.errors import ConfigError
+from rephoto.sim.autopilot import AutopilotConfig
+from rephoto.sim.companion import Companion, CompanionConfig
+from rephoto.sim.firmware import Firmware, FirmwareConfig
+from rephoto.sim.local_origin import LocalOrigin
+
+logger = logging.getLogger(__name__)
+
+GCS_PORT_OFFSET = 2  # SERIAL1: TCP 5762 (+10·I)
+WARM_SPEEDUP = 10.0  # measured stable on this 2-core machine
+WARM_TIMEOUT_S = 60.0  # wall seconds for the EKF to become healthy at WARM_SPEEDUP
+
+
+def site_params(indoor: bool, wind: Any, gcs_failsafe: bool, gcs_timeout_s: float) -> dict[str, float]:
+    """The firmware parameters of a site: the gimbal driver, the link-loss failsafe, wind and (indoors)
+    external navigation instead of GNSS."""
+    params: dict[str, float] = {
+        "MNT1_TYPE": 6,  # a MAVLink gimbal v2 device (the companion's component 154)
+        "MNT1_PITCH_MIN": -90, "MNT1_PITCH_MAX": 30,
+        "FS_GCS_ENABLE": 1 if gcs_failsafe else 0, "FS_GCS_TIMEOUT": gcs_timeout_s,
+        "SIM_WIND_SPD": wind.speed_mps, "SIM_WIND_DIR": wind.from_deg, "SIM_WIND_TURB": wind.gust_mps,
+        "SIM_WIND_T": 0 if wind.gust_mps == 0 else 1,
+    }
+    if indoor:
+        params.update({"GPS1_TYPE": 0, "VISO_TYPE": 1, "EK3_SRC1_POSXY": 6, "EK3_SRC1_VELXY": 0,
+                       "EK3_SRC1_POSZ": 1, "EK3_SRC1_VELZ": 0, "EK3_SRC1_YAW": 1})
+    return params
+
+
+def firmware_config(config: Any, origin: LocalOrigin, indoor: bool, wind: Any) -> FirmwareConfig:
+    """The FirmwareConfig of a ServeConfig: home at its start position (the NED origin is the site's)."""
+    _, start, _ = _site_defaults(config)
+    lat, lon = origin.latlon_e7(start)
+    params = site_params(indoor, wind, config.vehicle.gcs_failsafe, config.vehicle.gcs_failsafe_timeout_s)
+    return FirmwareConfig(binary=config.sitl, instance=config.instance, sysid=config.autopilot.system_id,
+                          home_lat_deg=lat / 1e7, home_lon_deg=lon / 1e7, home_alt_m=origin.alt_m - start[2],
+                          home_yaw=config.start_yaw, speedup=WARM_SPEEDUP, params=params, udp_port=0)
+
+
+def _site_defaults(config: Any) -> Any:
+    from rephoto.sim.serve import _site_defaults as defaults
+
+    return defaults(config)
+
+
+def serve_firmware(config: Any, stop_event: threading.Event, on_ready: Callable[[Any], None] | None = None) -> Any:
+    """Run the firmware, the companion, the camera and the truth channel until ``stop_event``."""
+    from rephoto.sim.serve import ReadyInfo, _with_conditions
+    from rephoto.sim.sites import get_site
+
+    if config.lockstep:
+        raise ConfigError("--lockstep: the firmware keeps its own clock (use --speedup)")
+    site = get_site(config.site)
+    vehicle, wind, effects = _with_conditions(config)
+    ap = config.autopilot
+    origin = LocalOrigin(ap.home_lat_deg, ap.home_lon_deg, ap.home_alt_m)
+    with Firmware.start(firmware_config(config, origin, site.indoor, wind)) as fw:
+        drift = vehicle.nav_drift_m
+        companion = Companion(CompanionConfig(
+            url=fw.url, system_id=ap.system_id, origin=origin, vision=site.indoor, vision_std_m=drift,
+            vision_tau_s=vehicle.nav_drift_tau_s, seed=config.seed, camera=replace(AutopilotConfig(), **_camera(ap))))
+        camera = truth = None
+        try:
+            companion.start()
+            camera = _start_camera(config, companion, effects)
+            companion.host.camera = camera
+            companion.wait_ekf(WARM_TIMEOUT_S)
+            if site.indoor:
+                companion.set_home_here()
+            companion.set_speedup(config.speedup or 1.0)
+            truth = _start_truth(config, companion, camera)
+            gcs = f"tcp:127.0.0.1:{fw.config.tcp_port + GCS_PORT_OFFSET}"
+            info = ReadyInfo(mavlink=gcs, connect=gcs, camera=camera.url if camera else "",
+                             stream=camera.stream_url if camera else "", truth=truth.url if truth else "")
+            logger.info("firmware vehicle ready (%s): %s", fw.version, info.line())
+            if on_ready is not None:
+                on_ready(info)
+            while not stop_event.wait(0.5):
+                if not fw.running:
+                    raise ConfigError(f"the firmware exited: {fw.log_tail()}")
+            return info
+        finally:
+            for part in (truth, camera):
+                if part is not None:
+                    part.stop()
+            companion.stop()
+
+
+def _camera(ap: AutopilotConfig) -> dict[str, Any]:
+    return {k: getattr(ap, k) for k in ("sensor_width_mm", "camera_vendor", "camera_model", "zoom_max",
+                                        "capture_timeout_s", "max_captures")}
+
+
+def _start_camera(config: Any, companion: Companion, effects: Any) -> Any:
+    if not config.camera:
+        return None
+    from rephoto.sim.camera_effects import camera_motion
+    from rephoto.sim.camera_service import CameraConfig, CameraService
+
+    cam_cfg = CameraConfig(site=config.site, lighting=config.lighting, changes=config.changes,
+                           width=config.camera_width, height=config.camera_height, hfov_deg=config.camera_hfov_deg,
+                           fps=config.camera_fps, port=config.camera_port, seed=config.seed)
+    companion.wait_state(20.0)
+    camera = CameraService(cam_cfg, lambda: companion.snapshot().camera_pose(), effects=effects,
+                           motion_fn=lambda: camera_motion(companion.snapshot()))
+    camera.start()
+    return camera
+
+
+def _start_truth(config: Any, companion: Companion, camera: Any) -> Any:
+    if not config.truth:
+        return None
+    from rephoto.sim.truth import TruthServer
+
+    def still(index: int) -> Any:
+        t = camera.truth_for_still(index)
+        return t.pose, t.intrinsics
+
+    truth = TruthServer(companion.snapshot, port=config.truth_port, still_fn=still if camera is not None else None)
+    truth.start()
+    return truth
+
+
+__all__ = ["firmware_config", "serve_firmware", "site_params"]
