@@ -68,6 +68,7 @@ _MAX_HELD_FRAMES = 8  # incomplete frames kept for late (reordered) packets
 _MAX_FRAME_BYTES = 16 << 20
 _POLL_S = 0.05
 _RESTART_TICKS = 5 * RTP_CLOCK_HZ  # timestamps this far back: the camera restarted its stream
+_MAX_NEWER = 3  # newer frames with their markers in: the oldest held will not complete
 _SOURCE_GONE_S = 2.0  # nothing from the stream's SSRC this long (wall s): another source may take over
 
 
@@ -255,72 +256,104 @@ class AccessUnit:
 class _Assembler:
     """RTP packets of one stream -> complete access units, in timestamp order.
 
-    A frame is complete once its marker packet has come and every sequence number from its first
-    (the one after the previous frame's marker, when that one is known) to the marker. Packets may
-    come out of order within the ``_MAX_HELD_FRAMES`` newest frames; an older frame still incomplete
-    when a newer one completes is lost, and so is a packet for a frame already handed out.
+    A frame is complete once its marker packet has come and every sequence number from the one after
+    the previous frame's marker to its own. Packets may come out of order: the oldest frame held is
+    waited for up to ``max_wait_s`` after its first packet came (or until ``_MAX_NEWER`` newer frames
+    have their markers); then, if what came is whole from its lowest sequence number (a lost frame
+    before it, say), it is handed out marked ``after_gap``; else it is lost. A packet for a frame
+    already handed out or given up is dropped.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, max_wait_s: float = 0.1) -> None:
+        self.max_wait_s = max_wait_s
         self._frames: dict[int, dict[int, RtpPacket]] = {}  # timestamp -> seq -> packet
+        self._arrived: dict[int, float] = {}  # timestamp -> when its first packet came
         self._last_ts: int | None = None
         self._last_marker_seq: int | None = None
         self._lost_since = False
         self.frames_lost = 0
         self.unsupported = 0
 
-    def push(self, pkt: RtpPacket) -> AccessUnit | None:
+    def push(self, pkt: RtpPacket, now: float) -> list[AccessUnit]:
         if self._last_ts is not None and _int32(pkt.timestamp - self._last_ts) < -_RESTART_TICKS:
             logger.info("rtp: timestamps went back %.1f s: the camera restarted its stream",
                         -_int32(pkt.timestamp - self._last_ts) / RTP_CLOCK_HZ)
             self._frames.clear()
+            self._arrived.clear()
             self._last_ts = self._last_marker_seq = None
             self._lost_since = True
         if self._last_ts is not None and _int32(pkt.timestamp - self._last_ts) <= 0:
-            return None  # late: that frame was handed out or given up
-        frame = self._frames.setdefault(pkt.timestamp, {})
-        frame[pkt.seq] = pkt
-        if len(self._frames) > _MAX_HELD_FRAMES:
-            oldest = min(self._frames, key=lambda t: _int32(t - pkt.timestamp))
-            self._drop(oldest)
-        return self._complete(pkt.timestamp)
+            return []  # late: that frame was handed out or given up
+        self._frames.setdefault(pkt.timestamp, {})[pkt.seq] = pkt
+        self._arrived.setdefault(pkt.timestamp, now)
+        while len(self._frames) > _MAX_HELD_FRAMES:
+            self._drop(self._order()[0])
+        return self.poll(now)
 
-    def _drop(self, ts: int) -> None:
-        self._frames.pop(ts, None)
-        self.frames_lost += 1
-        self._lost_since = True
+    def poll(self, now: float) -> list[AccessUnit]:
+        """The frames that can be handed out now, oldest first."""
+        out: list[AccessUnit] = []
+        while self._frames:
+            order = self._order()
+            ts = order[0]
+            run = self._run(ts, strict=True)
+            if run is None:
+                newer = sum(1 for t in order[1:] if any(p.marker for p in self._frames[t].values()))
+                if now - self._arrived[ts] < self.max_wait_s and newer < _MAX_NEWER:
+                    break  # wait for late packets
+                run = self._run(ts, strict=False)
+                if run is None:
+                    self._drop(ts)
+                    continue
+            au = self._emit(ts, run)
+            if au is not None:
+                out.append(au)
+        return out
 
-    def _complete(self, ts: int) -> AccessUnit | None:
+    def _order(self) -> list[int]:
+        ref = next(iter(self._frames))
+        return sorted(self._frames, key=lambda t: _int32(t - ref))
+
+    def _run(self, ts: int, *, strict: bool) -> list[RtpPacket] | None:
+        """The frame's packets in order if it is whole: from the one after the previous marker (strict,
+        when that one is known), else from its lowest sequence number, to its marker."""
         frame = self._frames[ts]
         marker = next((p for p in frame.values() if p.marker), None)
         if marker is None:
             return None
-        if self._last_marker_seq is not None and not self._frames_between(ts):
+        if strict and self._last_marker_seq is not None:
             first = (self._last_marker_seq + 1) & 0xFFFF
         else:
-            first = min(frame, key=lambda s: _int16(s - marker.seq))
+            first = min(frame, key=lambda q: _int16(q - marker.seq))
         n = _int16(marker.seq - first) + 1
-        if n <= 0 or n > len(frame) or any(((first + k) & 0xFFFF) not in frame for k in range(n)):
+        if n <= 0 or any(((first + k) & 0xFFFF) not in frame for k in range(n)):
             return None
-        for old in [t for t in self._frames if _int32(t - ts) < 0]:
-            self._drop(old)
-        packets = [frame[(first + k) & 0xFFFF] for k in range(n)]
+        return [frame[(first + k) & 0xFFFF] for k in range(n)]
+
+    def _drop(self, ts: int) -> None:
+        self._frames.pop(ts, None)
+        self._arrived.pop(ts, None)
+        self._last_ts = ts
+        self._last_marker_seq = None  # the next frame starts wherever its packets start
+        self.frames_lost += 1
+        self._lost_since = True
+
+    def _emit(self, ts: int, packets: list[RtpPacket]) -> AccessUnit | None:
         del self._frames[ts]
+        del self._arrived[ts]
+        first = packets[0].seq
         gap = self._lost_since or (self._last_marker_seq is not None and first != (self._last_marker_seq + 1) & 0xFFFF)
         self._lost_since = False
-        self._last_ts, self._last_marker_seq = ts, marker.seq
+        self._last_ts, self._last_marker_seq = ts, packets[-1].seq
         try:
             annexb, idr = _annexb(packets)
         except ValueError as e:
             logger.debug("rtp: dropped a frame: %s", e)
             self.unsupported += 1
+            self.frames_lost += 1
             self._lost_since = True
             return None
         return AccessUnit(ts, annexb, idr, gap)
-
-    def _frames_between(self, ts: int) -> bool:
-        """Whether frames older than ``ts`` are held (so the packets after the last marker are theirs)."""
-        return any(_int32(t - ts) < 0 for t in self._frames)
 
 
 def _annexb(packets: list[RtpPacket]) -> tuple[bytes, bool]:
@@ -604,6 +637,7 @@ class RtpStream:
                 self._drain(rtcp, self._on_rtcp)
             if rtp in ready:
                 self._drain(rtp, self._on_rtp)
+            self._decode(self._assembler.poll(time.monotonic()))  # frames whose late packets waited long enough
             if time.monotonic() >= next_rr:
                 self._send_receiver_report()
                 next_rr = time.monotonic() + self.report_interval_s
@@ -671,21 +705,23 @@ class RtpStream:
             self._garbage_in(f"dropped a packet of another source (SSRC {pkt.ssrc:08x})")
             return
         self._stats.update(pkt.seq)
-        au = self._assembler.push(pkt)
-        if au is None:
-            return
+        self._decode(self._assembler.push(pkt, time.monotonic()))
+
+    def _decode(self, units: list[AccessUnit]) -> None:
+        """Decode and publish complete frames (receive time: when the frame became whole)."""
         received = time.monotonic()
         assert self._decoder is not None
-        frames = self._decoder.decode(au)
-        if not frames:
-            self._note_error("waiting for a decodable key frame")
-            return
-        capture = self.sync.capture_time(pkt.ssrc, au.timestamp)
-        with self._cond:
-            for rgb in frames:
-                self._frame = StampedFrame(rgb, received, capture, self._count, au.timestamp)
-                self._count += 1
-            self._cond.notify_all()
+        for au in units:
+            frames = self._decoder.decode(au)
+            if not frames:
+                self._note_error("waiting for a decodable key frame")
+                continue
+            capture = self.sync.capture_time(self._ssrc or 0, au.timestamp)
+            with self._cond:
+                for rgb in frames:
+                    self._frame = StampedFrame(rgb, received, capture, self._count, au.timestamp)
+                    self._count += 1
+                self._cond.notify_all()
 
     def _send_receiver_report(self) -> None:
         sock, sender, ssrc = self._rtcp, self._sender, self._ssrc

@@ -24,7 +24,7 @@ from rephoto.sim.rtp_video import RtpConfig
 
 W, H = 160, 120
 FPS = 20.0
-BAR_PX_PER_S = 40.0  # the bar's column moves with the vehicle clock
+BAR_PX_PER_S = 100.0  # the bar's column moves with the vehicle clock: 1 px is 10 ms
 
 
 class VehicleClock:
@@ -47,8 +47,8 @@ class VehicleClock:
 class TimeBar:
     """Grey texture with a white bar at a column set by the vehicle time it is rendered at."""
 
-    def __init__(self, clock: VehicleClock) -> None:
-        self.clock = clock
+    def __init__(self, clock) -> None:
+        self.clock = clock  # () -> vehicle seconds
         self.base = np.random.default_rng(0).integers(60, 110, size=(H, W, 3)).astype(np.uint8)
 
     @staticmethod
@@ -243,3 +243,64 @@ def test_rtp_frames_keep_the_mjpeg_path_working():
         assert f.rgb.shape == g.rgb.shape == (H, W, 3)
         assert abs(f.capture_time_s - g.capture_time_s) < 0.5
         assert abs(g.capture_time_s - svc.truth_for_rtp(g.rtp_timestamp)) < 0.02
+
+
+def _shown_time(rgb: np.ndarray, near_s: float) -> float:
+    """The vehicle time the bar in ``rgb`` was drawn at, the one nearest ``near_s`` (the bar wraps)."""
+    period_px = W - 16
+    d = (_bar(rgb) - TimeBar.column(near_s) + period_px / 2) % period_px - period_px / 2
+    return near_s + d / BAR_PX_PER_S
+
+
+def test_the_patrol_reads_the_announced_rtp_stream_on_the_vehicle_clock():
+    """End to end as a patrol flies: the camera component announces the RTP stream (RTPUDP, H.264) in
+    VIDEO_STREAM_INFORMATION, ``patrol._live_stream`` opens it by its scheme, and each frame's time on
+    the vehicle clock (known from telemetry only) is within 20 ms of the time its pixels show, as is
+    the latency, under the paper preset's 165 ms."""
+    from dataclasses import replace
+
+    from rephoto.drone import link
+    from rephoto.drone.client import Drone
+    from rephoto.drone.video import vehicle_clock
+    from rephoto.patrol import PatrolConfig, _live_stream
+    from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock, running
+    from rephoto.sim.camera_effects import camera_motion
+    from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig
+
+    port = _port_pair()
+    server = link.UdpServerLink("udpin:127.0.0.1:0")
+    vehicle = Vehicle(VehicleConfig(), fence=Fence((-10.0, -10.0, -6.0), (10.0, 10.0, 0.0)), seed=1,
+                      start_ned=(0.0, 0.0, 0.0))  # fmt: skip
+    ap = Autopilot(vehicle, server, SimClock(1.0, False), None, AutopilotConfig())
+
+    def true_time() -> float:
+        return ap.snapshot().time_s
+
+    cfg = CameraConfig(site="s", lighting="l", width=W, height=H, fps=FPS, seed=5,
+                       rtp=RtpConfig(destination=f"udp://127.0.0.1:{port}", report_interval_s=0.25))
+    cam = CameraService(cfg, lambda: ap.snapshot().camera_pose(), render_fn=TimeBar(true_time),
+                        effects=CameraEffects(latency_s=0.165), motion_fn=lambda: camera_motion(ap.snapshot()))
+    errors, latency_errors, latencies = [], [], []
+    with cam, running(ap):
+        ap.camera = cam
+        with Drone.connect(link.peer_url(server.url), timeout_s=5) as drone:
+            info = drone.request_message("VIDEO_STREAM_INFORMATION", 3.0, 100)
+            assert link.text_field(info.uri) == f"udp://127.0.0.1:{port}" == drone.video_stream_uri()
+            assert info.type == drone._d.VIDEO_STREAM_TYPE_RTPUDP and info.count == 2
+            assert info.encoding == drone._d.VIDEO_STREAM_ENCODING_H264
+            live = _live_stream(drone, replace(PatrolConfig(), camera_timeout_s=5.0))
+            assert live is not None
+            clock = vehicle_clock(drone)
+            with live() as read:
+                time.sleep(1.5)
+                for _ in range(15):
+                    rgb, t_cap = read()
+                    now_est, now_true = clock(), true_time()
+                    shown = _shown_time(rgb, t_cap)
+                    errors.append(t_cap - shown)
+                    latencies.append(now_true - shown)
+                    latency_errors.append((now_est - t_cap) - (now_true - shown))
+    errors_ms, latency_errors_ms = np.abs(errors) * 1000, np.abs(latency_errors) * 1000
+    assert np.all(errors_ms < 20.0), f"capture-time errors {np.round(errors_ms, 1)} ms"
+    assert np.all(latency_errors_ms < 20.0), f"latency errors {np.round(latency_errors_ms, 1)} ms"
+    assert 0.165 <= np.median(latencies) < 0.165 + 0.08
