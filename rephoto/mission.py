@@ -116,6 +116,9 @@ class SimConditions(_Strict):
                                                      "(GNSS wander, wind, camera latency and blur); "
                                                      "default: the site's defaults and an ideal camera")
     speedup: float = Field(1.0, gt=0, le=100)
+    autopilot: Literal["rephoto", "ardupilot"] = Field(
+        "rephoto", description="who flies the simulated drone: rephoto's vehicle emulation, or the real flight "
+                               "firmware (ArduCopter SITL: $REPHOTO_ARDUPILOT_SITL, else ../shared/tools/ardupilot)")
 
 
 class Geofence(_Strict):

@@ -51,12 +51,12 @@ class CompanionConfig:
     system_id: int = 1
     origin: LocalOrigin  # the site's NED origin
     vision: bool = False  # indoors: external navigation instead of GNSS
-    vision_hz: float = 30.0
+    vision_hz: float = 20.0
     vision_std_m: float = 0.05
     vision_tau_s: float = 30.0
     gimbal_rate_deg_s: float = 60.0
     gimbal_limits_deg: tuple[float, float] = (-90.0, 30.0)
-    state_hz: float = 50.0
+    state_hz: float = 25.0  # simulated Hz: at a speedup of 10 this is 250 messages a second of each
     seed: int = 0
     camera: AutopilotConfig = field(default_factory=AutopilotConfig)  # the camera's description
     connect_timeout_s: float = 20.0
@@ -317,6 +317,8 @@ class Companion:
         elif t == "EKF_STATUS_REPORT":
             f = int(msg.flags)
             self._ekf_ok = bool(f & self._d.EKF_POS_HORIZ_ABS) and not (f & self._d.EKF_UNINITIALIZED)
+        elif t == "STATUSTEXT" and msg.get_srcComponent() == link.COMP_AUTOPILOT:
+            logger.info("firmware: %s", link.text_field(msg.text))
         elif t == "GPS_GLOBAL_ORIGIN":
             self._origin_set = True
         elif t == "GIMBAL_DEVICE_SET_ATTITUDE":

@@ -30,7 +30,7 @@ from typing import Any
 from rephoto.errors import ConfigError
 from rephoto.sim.autopilot import AutopilotConfig
 from rephoto.sim.companion import Companion, CompanionConfig
-from rephoto.sim.firmware import Firmware, FirmwareConfig
+from rephoto.sim.firmware import Firmware, FirmwareConfig, free_instance
 from rephoto.sim.local_origin import LocalOrigin
 
 logger = logging.getLogger(__name__)
@@ -46,6 +46,7 @@ def site_params(indoor: bool, wind: Any, gcs_failsafe: bool, gcs_timeout_s: floa
     params: dict[str, float] = {
         "MNT1_TYPE": 6,  # a MAVLink gimbal v2 device (the companion's component 154)
         "MNT1_PITCH_MIN": -90, "MNT1_PITCH_MAX": 30,
+        "MNT1_DEFLT_MODE": 1, "MNT1_NEUTRAL_X": 0, "MNT1_NEUTRAL_Y": 0, "MNT1_NEUTRAL_Z": 0,  # level at start
         "FS_GCS_ENABLE": 1 if gcs_failsafe else 0, "FS_GCS_TIMEOUT": gcs_timeout_s,
         "SIM_WIND_SPD": wind.speed_mps, "SIM_WIND_DIR": wind.from_deg, "SIM_WIND_TURB": wind.gust_mps,
         "SIM_WIND_T": 0 if wind.gust_mps == 0 else 1,
@@ -61,7 +62,8 @@ def firmware_config(config: Any, origin: LocalOrigin, indoor: bool, wind: Any) -
     _, start, _ = _site_defaults(config)
     lat, lon = origin.latlon_e7(start)
     params = site_params(indoor, wind, config.vehicle.gcs_failsafe, config.vehicle.gcs_failsafe_timeout_s)
-    return FirmwareConfig(binary=config.sitl, instance=config.instance, sysid=config.autopilot.system_id,
+    instance = free_instance() if config.instance is None else config.instance
+    return FirmwareConfig(binary=config.sitl, instance=instance, sysid=config.autopilot.system_id,
                           home_lat_deg=lat / 1e7, home_lon_deg=lon / 1e7, home_alt_m=origin.alt_m - start[2],
                           home_yaw=config.start_yaw, speedup=WARM_SPEEDUP, params=params, udp_port=0)
 

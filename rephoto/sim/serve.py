@@ -76,7 +76,7 @@ class ServeConfig:
     # ``sitl``: None is $REPHOTO_ARDUPILOT_SITL, else ../shared/tools/ardupilot/arducopter; its -I ``instance``)
     flight_stack: str = "rephoto"
     sitl: str | None = None
-    instance: int = 0
+    instance: int | None = 0  # None: the first free one
     # MAVLink 2 signing: the key's file (never the key itself: this config travels as JSON on a command line).
     # None: REPHOTO_MAVLINK_KEY / REPHOTO_MAVLINK_KEY_FILE from the environment, else no signing.
     signing_key_file: str | None = None

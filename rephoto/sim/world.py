@@ -217,7 +217,8 @@ class SimWorld:
             speedup=speedup, fence=None if self.fence is None else Fence(*self.fence),
             mavlink="udpin:127.0.0.1:0", truth=request.truth, seed=request.seed,
             autopilot=AutopilotConfig(capture_timeout_s=request.capture_timeout_s),
-            vehicle=VehicleConfig(gcs_failsafe_timeout_s=request.gcs_failsafe_s))
+            vehicle=VehicleConfig(gcs_failsafe_timeout_s=request.gcs_failsafe_s), flight_stack=sim.autopilot,
+            instance=None)
 
 
 def truth_recorder(poses: dict[str, Any]) -> Callable[[VehicleEndpoint], Callable[[str, str], None]]:
