@@ -181,6 +181,7 @@ def run_one(name: str, jitter_ms: float, config: VideoBenchConfig) -> dict[str, 
                         latest = sync.latest.capture_time(stream._ssrc or 0, f.rtp_timestamp)
                         rows.append((f.capture_time_s, truth, now_est, now_true, latest))
                     stats = stream.stats()
+                clock.close()
     a = np.array(rows, dtype=np.float64)
     cap_err = (a[:, 0] - a[:, 1]) * 1000
     lat_true = (a[:, 3] - a[:, 1]) * 1000

@@ -17,10 +17,11 @@ capture on alignment runs on either.
 3. the camera's wall clock relates to ``clock`` by an offset, estimated as the **minimum over recent
    sender reports of (``clock()`` when the report arrived − its NTP time)** (:class:`ClockSync`). A
    report is written when sent and is not held by the video's latency, so every delay it meets (the
-   network, a queue, this reader's scheduling, a stale telemetry extrapolation in ``clock``) only
-   adds to that difference; the smallest of many is the least delayed one, and the estimate is
-   biased late by the minimum one-way delay only (well under a millisecond on loopback or Ethernet,
-   a few on Wi-Fi). It needs nothing from the camera beyond standard RTP/RTCP and nothing from
+   network, a queue, this reader's scheduling) only adds to that difference; the smallest of many is
+   the least delayed one, and the estimate is biased late by the minimum one-way delay only (well
+   under a millisecond on loopback or Ethernet, a few on Wi-Fi). The vehicle clock it is measured
+   against (:class:`VehicleClock`) is filtered the other way round: the largest of its telemetry
+   readings, since a late one only lowers it. It needs nothing from the camera beyond standard RTP/RTCP and nothing from
    the MAVLink link beyond telemetry, so it works with any RTP camera (GStreamer, mediamtx, a camera
    manager). MAVLink TIMESYNC with the camera component would give the same offset from a round
    trip (±RTT/2) where a camera answers it; the drone client does not send it to the camera today.
@@ -752,20 +753,69 @@ class RtpStream:
 # ---- for the pipeline ---------------------------------------------------------------------------
 
 
-def vehicle_clock(drone: Any) -> Callable[[], float]:
-    """The vehicle's clock as this ground station knows it: the latest telemetry's ``time_s`` plus the
-    wall time since it came, at the measured time scale (vehicle seconds; NaN before telemetry)."""
+class VehicleClock:
+    """The vehicle's clock (vehicle seconds) as a ground station can know it, from its telemetry.
 
-    def now() -> float:
-        tel = drone.telemetry()
+    Every message of the autopilot with a ``time_boot_ms`` (LOCAL_POSITION_NED, ATTITUDE, ... at the
+    client's 20 Hz each) gives one reading, with the ``time.monotonic()`` it arrived at; the clock now
+    is the **largest** over the readings of the last ``window_s`` of (vehicle time + ``time_scale`` ×
+    the wall time since). A reading that came late (the link, a queue, the receiving thread waiting
+    for the GIL) only lowers its term, so the largest is the least delayed one: the clock is late by
+    the telemetry's minimum delay only, not by its latest message's (this is the reference the RTP
+    clock offset is measured against, so a late reading would otherwise shift every frame time).
+    ``window_s`` is short because the vehicle's rate is only known as ``time_scale`` (under a
+    simulator's speed-up it wanders). Without ``add_listener`` (a fake drone) it reads ``telemetry()``.
+    Call ``close()`` to stop listening.
+    """
+
+    def __init__(self, drone: Any, window_s: float = 0.5) -> None:
+        self._drone = drone
+        self.window_s = float(window_s)
+        self._lock = threading.Lock()
+        self._readings: collections.deque[tuple[float, float]] = collections.deque()  # (arrived, vehicle s)
+        self._listening = callable(getattr(drone, "add_listener", None))
+        if self._listening:
+            drone.add_listener(self._on_message)
+
+    def _on_message(self, direction: str, msg: Any) -> None:
+        if direction != "rx":
+            return
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if boot_ms is None or msg.get_srcComponent() != getattr(self._drone, "target_component", None):
+            return
+        if msg.get_srcSystem() != getattr(self._drone, "target_system", None):
+            return
+        now, t = time.monotonic(), float(boot_ms) / 1000.0
+        with self._lock:
+            if self._readings and t < self._readings[-1][1] - 1.0:  # the vehicle rebooted
+                self._readings.clear()
+            self._readings.append((now, t))
+            while self._readings and self._readings[0][0] < now - self.window_s:
+                self._readings.popleft()
+
+    def __call__(self) -> float:
+        now = time.monotonic()
+        scale = float(getattr(self._drone, "time_scale", 1.0))
+        with self._lock:
+            readings = [r for r in self._readings if r[0] >= now - self.window_s]
+        if readings:
+            return max(t + scale * (now - arrived) for arrived, t in readings)
+        tel = self._drone.telemetry()  # nothing heard lately (or a fake drone): the latest telemetry
         t = float(getattr(tel, "time_s", math.nan))
         received = float(getattr(tel, "received_at", math.nan))
         if not math.isfinite(t) or not math.isfinite(received):
             return t
-        scale = float(getattr(drone, "time_scale", 1.0))
-        return t + scale * max(0.0, time.monotonic() - received)
+        return t + scale * max(0.0, now - received)
 
-    return now
+    def close(self) -> None:
+        if self._listening:
+            self._drone.remove_listener(self._on_message)
+            self._listening = False
+
+
+def vehicle_clock(drone: Any) -> VehicleClock:
+    """The vehicle's clock as this ground station knows it (:class:`VehicleClock`)."""
+    return VehicleClock(drone)
 
 
 @contextlib.contextmanager

@@ -9,6 +9,7 @@ import pytest
 from rephoto.drone.video import (
     ClockSync,
     RtpPacket,
+    VehicleClock,
     _annexb,
     _Assembler,
     is_rtp_uri,
@@ -142,3 +143,49 @@ def test_clock_sync_takes_the_least_delayed_report_and_restarts_on_a_step():
     assert sync.offset_s == pytest.approx(true_offset + 10.001, abs=1e-6)
     sync.add_report(9, 3_900_000_000.0, 0, 3_900_000_000.0 + 2.0)  # a new source starts afresh
     assert sync.offset_s == pytest.approx(2.0)
+
+
+class _Msg:
+    def __init__(self, boot_ms: int, comp: int = 1) -> None:
+        self.time_boot_ms, self._comp = boot_ms, comp
+
+    def get_srcSystem(self) -> int:
+        return 1
+
+    def get_srcComponent(self) -> int:
+        return self._comp
+
+
+class _FakeDrone:
+    target_system, target_component, time_scale = 1, 1, 1.0
+
+    def __init__(self) -> None:
+        self.listeners = []
+
+    def add_listener(self, fn) -> None:
+        self.listeners.append(fn)
+
+    def remove_listener(self, fn) -> None:
+        self.listeners.remove(fn)
+
+    def hear(self, msg) -> None:
+        for fn in self.listeners:
+            fn("rx", msg)
+
+
+def test_vehicle_clock_follows_the_least_delayed_telemetry():
+    """A reading that arrives late (queueing, a busy receiving thread) does not pull the clock back;
+    readings of another component (the camera's, stamped at capture) are ignored."""
+    import time
+
+    drone = _FakeDrone()
+    clock = VehicleClock(drone, window_s=0.5)
+    offset = 100.0 - time.monotonic()  # vehicle time = monotonic + offset, at rate 1
+    drone.hear(_Msg(int((time.monotonic() + offset) * 1000)))
+    time.sleep(0.02)
+    drone.hear(_Msg(int((time.monotonic() + offset - 0.015) * 1000)))  # 15 ms late
+    drone.hear(_Msg(int((time.monotonic() + offset + 5.0) * 1000), comp=100))  # not the autopilot
+    err = clock() - (time.monotonic() + offset)
+    assert -0.003 < err < 0.002, f"clock off by {err * 1000:.1f} ms"
+    clock.close()
+    assert drone.listeners == []
