@@ -58,3 +58,7 @@ class ModeChanged(LinkError):
 
 class UnknownParameter(CommandRejected):
     """The vehicle has no parameter of that name (it never echoed a PARAM_VALUE for it)."""
+
+
+class FenceRejected(CommandRejected):
+    """The vehicle refused the geofence: its MISSION_ACK carried an error, or it did not take a FENCE_* parameter."""

@@ -3,18 +3,21 @@
 ``guard(drone, mission)`` wraps the drone in ``drone.safety.GuardedDrone`` with the mission's speed cap,
 geofence and altitude limit, so that transit, the calibration moves, a capture flight and Stages 1–2
 all go through the same limits. ``take_off(drone, mission, altitude_m)`` checks the climb against the
-altitude limit and the fence, sets the link-loss action on the vehicle, GUIDED, the speed cap, arms
-and climbs. Nothing here retries: a refused command raises, and the caller lands (``land``) or lets
-the vehicle's failsafe act.
+altitude limit and the fence, sets the link-loss failsafe and the geofence on the vehicle
+(``configure_vehicle``), GUIDED, the speed cap, arms and climbs. Nothing here retries: a refused command raises,
+and the caller lands (``land``) or lets the vehicle's failsafe act.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from rephoto.drone.failsafe import LinkLossSettings
+from rephoto.drone.fence import FenceSettings, mission_fence
 from rephoto.drone.safety import GuardedDrone, SafetyLimits
 from rephoto.errors import ConfigError, RephotoError
 from rephoto.mission import Mission
@@ -49,12 +52,45 @@ def guard(drone: Any, mission: Mission, base: SafetyLimits | None = None) -> Gua
     return GuardedDrone(inner, limits_for(mission, base))
 
 
-def configure_vehicle(drone: Any, mission: Mission, timeout_s: float = 10.0) -> None:
-    """Tell the vehicle the mission's link-loss action (ArduPilot FS_GCS_ENABLE, PX4 NAV_DLL_ACT)."""
+@dataclass(frozen=True, kw_only=True)
+class VehicleSafety:
+    """What :func:`configure_vehicle` set on the vehicle and read back."""
+
+    link_loss: LinkLossSettings
+    fence: FenceSettings | None  # None: a vehicle that takes no fence here (PX4: not yet)
+
+
+def configure_vehicle(drone: Any, mission: Mission, *, loss_timeout_s: float | None = None,
+                      timeout_s: float = 10.0) -> VehicleSafety | None:
+    """Tell the vehicle the mission's safety settings and confirm each by reading it back, before anything flies:
+
+    - the link-loss failsafe (:func:`rephoto.drone.failsafe.configure_link_loss`): ArduPilot FS_GCS_ENABLE from
+      ``safety.link_loss_action``, FS_GCS_TIMEOUT (``loss_timeout_s``; None: the mission's
+      ``safety.link_loss_timeout_s`` where it has one, else the vehicle's own, e.g. a simulator's longer one) and
+      FS_OPTIONS; PX4 NAV_DLL_ACT / COM_DL_LOSS_T;
+    - on ArduPilot, the geofence (:func:`rephoto.drone.fence.mission_fence`): ``safety.geofence`` as an
+      inclusion polygon about the vehicle's EKF origin, FENCE_ALT_MAX from the fence's top and
+      ``max_altitude_m``, FENCE_TYPE, FENCE_ACTION, FENCE_ENABLE.
+
+    A refusal raises (UnknownParameter, CommandRejected, FenceRejected, LinkTimeout: all LinkErrors). A stand-in
+    drone whose class has no ``configure_link_loss`` (a test's recorder) gets ``set_link_loss_action`` only, and
+    None is returned."""
     inner = drone.inner if isinstance(drone, GuardedDrone) else drone
-    set_action = getattr(inner, "set_link_loss_action", None)
-    if set_action is not None:
-        set_action(mission.safety.link_loss_action, timeout_s=timeout_s)
+    safety = mission.safety
+    if not callable(getattr(type(inner), "configure_link_loss", None)):
+        set_action = getattr(inner, "set_link_loss_action", None)
+        if set_action is not None:
+            set_action(safety.link_loss_action, timeout_s=timeout_s)
+        return None
+    if loss_timeout_s is None:
+        loss_timeout_s = getattr(safety, "link_loss_timeout_s", None)
+    link_loss = inner.configure_link_loss(safety.link_loss_action, loss_timeout_s=loss_timeout_s, timeout_s=timeout_s)
+    fence = None
+    if inner.autopilot == "MAV_AUTOPILOT_ARDUPILOTMEGA":
+        fence = mission_fence(inner, safety, timeout_s=timeout_s)
+    else:
+        logger.warning("the vehicle is %s: the geofence stays client-side (the guard), not uploaded", inner.autopilot)
+    return VehicleSafety(link_loss=link_loss, fence=fence)
 
 
 def _check_take_off(drone: Any, mission: Mission, altitude_m: float) -> None:
@@ -81,8 +117,10 @@ def _wait_ready(drone: Any, timeout_s: float) -> None:
         drone.wait_ready(timeout_s=timeout_s)
 
 
-def take_off(drone: Any, mission: Mission, altitude_m: float, timeout_s: float, ready_timeout_s: float = 90.0) -> None:
-    """Link-loss action on the vehicle, GUIDED, the speed cap (after GUIDED, which resets it; it caps the
+def take_off(drone: Any, mission: Mission, altitude_m: float, timeout_s: float, ready_timeout_s: float = 90.0,
+             loss_timeout_s: float | None = None) -> None:
+    """The mission's safety settings on the vehicle (:func:`configure_vehicle`: link-loss failsafe, geofence),
+    GUIDED, the speed cap (after GUIDED, which resets it; it caps the
     climb too), the vehicle ready to arm (``ready_timeout_s``; VehicleNotReady carries the firmware's own
     pre-arm reasons), arm, climb to ``altitude_m``. Refuses, before anything flies, a climb above the
     altitude limit or the fence, or from outside the fence. Callers land in a ``finally`` around it.
@@ -90,7 +128,7 @@ def take_off(drone: Any, mission: Mission, altitude_m: float, timeout_s: float, 
     A vehicle already in the air (a resume while its link-loss RTL is still flying) is taken over in
     GUIDED where it is, instead of a NAV_TAKEOFF it would refuse."""
     _check_take_off(drone, mission, altitude_m)
-    configure_vehicle(drone, mission)
+    configure_vehicle(drone, mission, loss_timeout_s=loss_timeout_s)
     tel = drone.telemetry()
     airborne = bool(getattr(tel, "armed", False)) and getattr(tel, "landed", None) is False
     drone.set_mode("GUIDED")
@@ -118,4 +156,4 @@ def land(drone: Any, timeout_s: float) -> None:
         logger.warning("landing failed (%s): the vehicle's link-loss action takes over", e)
 
 
-__all__ = ["configure_vehicle", "guard", "land", "limits_for", "take_off"]
+__all__ = ["VehicleSafety", "configure_vehicle", "guard", "land", "limits_for", "take_off"]

@@ -17,7 +17,8 @@
    sites), ``rephotograph`` (Stage 1, Stage 2, capture; an MCAP flight log per target), dense flow of
    the final photo -> warped pair -> ``change.detect_changes`` with the target's sensitivity, then one
    atomic ``Archive.save_target``. A failed target is archived as failed and the patrol goes on; a
-   battery below the floor or a lost link skips the rest (archived as ``skipped``).
+   battery below the floor, a lost link or a mode the vehicle switched to on its own (a failsafe's RTL, the
+   fence, a pilot: the target's reason names it) skips the rest (archived as ``skipped``).
 6. **Land**, finish the patrol record, write the HTML/CSV report and the index.
 
 ``PatrolSession`` holds these steps (open -> ``fly_one`` per target -> close -> result), so the CLI and
@@ -44,8 +45,9 @@ import numpy as np
 
 from rephoto.archive import Archive, TargetRecord
 from rephoto.change import ChangeConfig, compare_pair, detect_changes
+from rephoto.drone.failsafe import took_over
 from rephoto.drone.safety import GuardedDrone
-from rephoto.errors import CameraError, ConfigError, InputFileError, LinkError, RephotoError
+from rephoto.errors import CameraError, ConfigError, InputFileError, LinkError, ModeChanged, RephotoError
 from rephoto.flightsafety import land, take_off
 from rephoto.locks import exclusive_lock
 from rephoto.mission import Mission, RealSite, Target, load_mission
@@ -364,6 +366,8 @@ def _transit_and_rephotograph(veh: Vehicle, site_map: SiteMap, localizer: Any, t
     """The target's flight: its result, or why the transit failed."""
     try:
         why = _transit(veh, site_map, t, mission, config)
+    except ModeChanged as e:  # a failsafe, the fence or a pilot took the vehicle during the transit
+        why = f"transit stopped: {took_over(veh.drone, e) or e}"
     except (LinkError, ConfigError) as e:
         why = f"transit failed: {e}"
     if why is not None:
@@ -490,7 +494,9 @@ class PatrolSession:
         self.flown: list[str] = []  # target ids flown in this run
         self.archived: list[str] = []  # target ids archived in this run (flown, failed or skipped)
         self.status: str | None = None  # complete | partial, once closed
-        self.stop_reason: str | None = None  # why the rest is skipped (battery, link lost, failsafe)
+        # why the rest is skipped: battery, link lost, or the vehicle's own mode change (a failsafe, the fence, a
+        # pilot: "skipped: the vehicle switched to RTL on its own (GCS Failsafe) at t1")
+        self.stop_reason: str | None = None
         self._localized: list[bool] = []  # per target where Stage 1 ran: did it localize?
         self._outer = contextlib.ExitStack()  # the lock and the localizer
         self._inner = contextlib.ExitStack()  # the vehicle, and landing it
@@ -622,6 +628,8 @@ class PatrolSession:
             self._localized.append(bool(rec.extra["localized"]))
         if rec.status == "failed" and not _link_alive(drone):  # whatever its failure said: the rest waits for a resume
             self.stop_reason = f"skipped after the link was lost at {t.id}"
+        elif rec.status == "failed" and (mode := took_over(drone)) is not None:  # a failsafe, the fence, a pilot
+            self.stop_reason = f"skipped: {mode} at {t.id}"
         return rec
 
     # ---- finish ----------------------------------------------------------------------------------

@@ -30,7 +30,9 @@
      paper Fig. 11): a rotate step instead; after ``max_stalls`` of those, "stuck";
    - ``stuck``, too many looks without key flow, localization lost, E_kpa growing far past its best
      (wind pushing the drone off), a LinkError / CameraError, the vehicle leaving its flight mode, or
-     a spent budget: hover and return ``success=False`` with the reason.
+     a spent budget: hover and return ``success=False`` with the reason. A mode the vehicle switched to on its
+     own (ModeChanged, or a Stage seeing the mode change) is named as such: "the vehicle switched to RTL on
+     its own (GCS Failsafe)", never "link lost".
 3. **Done**, below θ: the photo kept is the best look seen (``look_is_final``: looks are stills), or a
    fresh still judged once more; with ``capture.enabled``, capture on alignment (``stage2.capture``)
    watches the live stream (``live``) at reduced resolution, steers by small latency-compensated
@@ -63,8 +65,9 @@ from typing import Any
 
 import numpy as np
 
+from rephoto.drone.failsafe import took_over
 from rephoto.drone.safety import GuardedDrone, SafetyLimits
-from rephoto.errors import CameraError, ConfigError, LinkError, check_fields
+from rephoto.errors import CameraError, ConfigError, LinkError, ModeChanged, check_fields
 from rephoto.finetune import FineTune, Record, vehicle_time
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1.calibration import DroneFrameCalibration
@@ -273,6 +276,8 @@ def rephotograph(
     coarse_res: CoarseResult | None = None
 
     def finish(success: bool, reason: str) -> RephotoResult:
+        if not success and not reason.startswith("the vehicle "):  # Stage 1 / 2 saw the mode change on their own
+            reason = took_over(drone) or reason
         return _result(drone, target, config, controller, rec, coarse_res, timings, t_wall0, t_veh0, success,
                        reason, log)
 
@@ -287,6 +292,8 @@ def rephotograph(
                         logged, calibration, target, K, K_eff, config, align, structure, rec, log=log,
                         live=_resampled(live, resample), deadline=deadline)
         return finish(*fine.run())
+    except ModeChanged as e:  # a failsafe, the fence or a pilot took the vehicle: not a lost link
+        return finish(False, took_over(drone, e) or str(e))
     except LinkError as e:
         return finish(False, f"link lost: {type(e).__name__}: {e}")
     except CameraError as e:

@@ -147,6 +147,21 @@ class CameraInfo:
         return Intrinsics(fx, fy, (self.width - 1) / 2.0, (self.height - 1) / 2.0, self.width, self.height)
 
 
+@dataclass(frozen=True, kw_only=True)
+class ModeEvent:
+    """A flight-mode change the vehicle made on its own (a failsafe, the fence, a pilot), with what it said."""
+
+    from_mode: str
+    to_mode: str
+    wanted: str | None  # the mode this client had asked for
+    texts: tuple[str, ...] = ()  # the vehicle's STATUSTEXTs from around the switch (its reason: "GCS Failsafe")
+
+    def reason(self) -> str:
+        """One line naming the mode, e.g. ``the vehicle switched to RTL on its own (GCS Failsafe)``."""
+        said = f" ({'; '.join(self.texts[-3:])})" if self.texts else ""
+        return f"the vehicle switched to {self.to_mode} on its own{said}"
+
+
 class Drone:
     """A connected vehicle. Use :meth:`connect`; close with :meth:`close` or a ``with`` block."""
 
@@ -324,6 +339,11 @@ class Drone:
                 self._listener_failed.add(id(fn))
                 logger.log(logging.ERROR if first else logging.DEBUG, "MAVLink listener %r failed on %s %s", fn,
                            direction, msg.get_type(), exc_info=first)
+
+    def send(self, method: str, *args: Any) -> None:
+        """Send one MAVLink message by its pymavlink encoder name, e.g. ``send("mission_count_send", sys, comp,
+        n, mission_type)`` (signed when signing is on; the listeners see it). LinkError when the send fails."""
+        self._send(method, *args)
 
     def _send(self, method: str, *args: Any) -> None:
         """``mav.<name>_send(*args)``: encode, send (signed when signing is on), tell the listeners."""
@@ -527,21 +547,33 @@ class Drone:
 
     def _check_mode(self, what: str) -> None:
         """ModeChanged, naming the mode, once the vehicle has switched mode on its own (a failsafe, the fence, a
-        pilot) since this client last asked for one; with the vehicle's STATUSTEXTs from around the switch."""
+        pilot) since this client last asked for one; with the vehicle's STATUSTEXTs from around the switch. The
+        exception's ``event`` is the :class:`ModeEvent`."""
+        event = self.mode_event(wait_reason_s=0.3)
+        if event is None:
+            return
+        said = f" ({'; '.join(event.texts)})" if event.texts else ""
+        err = ModeChanged(f"{what}: the vehicle switched from {event.from_mode} to {event.to_mode} on its own (this "
+                          f"client asked for {event.wanted}){said}")
+        err.event = event  # type: ignore[attr-defined]
+        raise err
+
+    def mode_event(self, wait_reason_s: float = 0.0) -> ModeEvent | None:
+        """The flight-mode change the vehicle made on its own since this client last asked for a mode (None:
+        none stands). Its reason ("GCS Failsafe") may follow the HEARTBEAT that shows the mode: up to
+        ``wait_reason_s`` after the switch is waited for a STATUSTEXT."""
         with self._cond:
             event, wanted = self._mode_event, self._wanted_mode
             if event is None:
-                return
+                return None
 
             def said() -> list[str]:
                 return [text for t, _, text in self._statustexts if t >= event[2] - 0.2]
 
-            # its reason ("GCS Failsafe") may follow the HEARTBEAT that shows the mode: wait for it, briefly
-            self._cond.wait_for(lambda: bool(said()), max(0.0, event[2] + 0.3 - time.monotonic()))
+            self._cond.wait_for(lambda: bool(said()), max(0.0, event[2] + wait_reason_s - time.monotonic()))
             texts = said()
-        reason = f" ({'; '.join(dict.fromkeys(texts[-3:]))})" if texts else ""
-        raise ModeChanged(f"{what}: the vehicle switched from {event[0]} to {event[1]} on its own (this client "
-                          f"asked for {wanted}){reason}")
+        return ModeEvent(from_mode=event[0], to_mode=event[1], wanted=wanted,
+                         texts=tuple(dict.fromkeys(texts[-3:])))
 
     def wait_for(self, predicate: Callable[[Telemetry], bool], timeout_s: float, what: str) -> Telemetry:
         """Wait until ``predicate(telemetry)``; LinkTimeout naming ``what`` after ``timeout_s``. Ends at once with

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from rephoto.drone import link
-from rephoto.errors import CommandRejected, ConfigError, UnknownParameter
+from rephoto.errors import CommandRejected, ConfigError, ModeChanged, RephotoError, UnknownParameter
 
 logger = logging.getLogger(__name__)
 
@@ -96,4 +96,54 @@ def configure_link_loss(drone: Any, action: str, loss_timeout_s: float | None = 
     return settings
 
 
-__all__ = ["LinkLossSettings", "configure_link_loss", "fs_options_for_link_loss"]
+def took_over(drone: Any, err: BaseException | None = None) -> str | None:
+    """Why the vehicle is no longer flying this client's targets, when it changed mode on its own (a failsafe, the
+    fence, a pilot): one line naming the mode, e.g. ``the vehicle switched to RTL on its own (GCS Failsafe)``,
+    from ``err`` (a ModeChanged carries its ``event``) or the drone's standing :meth:`mode_event`; a ModeChanged
+    without one says what it said. None when nothing took over (or the drone cannot tell, e.g. a test's fake)."""
+    event = getattr(err, "event", None)
+    if event is None:
+        probe = getattr(drone, "mode_event", None)
+        try:
+            event = probe() if callable(probe) else None
+        except RephotoError as e:  # a lost link: not a mode change
+            logger.debug("took_over: %s", e)
+            event = None
+    reason = getattr(event, "reason", None)
+    if callable(reason):
+        text = reason()
+        if isinstance(text, str):
+            return text
+    if isinstance(err, ModeChanged):
+        return f"the vehicle left its flight mode: {err}"
+    return None
+
+
+def exit_note(drone: Any, timeout_s: float = 1.0) -> str | None:
+    """For a short-lived command about to close its link: one line saying that the vehicle's GCS failsafe will
+    act ``FS_GCS_TIMEOUT`` s after this ground station's HEARTBEAT stops, where FS_GCS_ENABLE is set and the
+    vehicle is armed (disarmed, the firmware does nothing); None otherwise, or when the vehicle does not answer."""
+    d = link.mavlink_dialect()
+    try:
+        tel = drone.telemetry()
+        if int(drone.autopilot_id) != d.MAV_AUTOPILOT_ARDUPILOTMEGA or not tel.armed:
+            return None
+        enable = int(drone.get_param("FS_GCS_ENABLE", timeout_s))
+        if not enable:
+            return None
+        after = float(drone.get_param("FS_GCS_TIMEOUT", timeout_s))
+        try:
+            options = int(drone.get_param("FS_OPTIONS", timeout_s))
+        except UnknownParameter:
+            options = 0
+    except RephotoError as e:
+        logger.debug("exit note: %s", e)
+        return None
+    action = {v: k for k, v in link.ARDUPILOT_FS_GCS_ENABLE.items()}.get(enable, f"action {enable}")
+    landing = tel.mode == "LAND" and options & FS_OPT_CONTINUE_IF_LANDING
+    then = "; the landing goes on (FS_OPTIONS)" if landing else ""
+    return (f"note: the vehicle's link-loss failsafe (FS_GCS_ENABLE {enable}: {action}) will fire {after:g} s after "
+            f"this command exits unless another ground station keeps the link{then}")
+
+
+__all__ = ["LinkLossSettings", "configure_link_loss", "exit_note", "fs_options_for_link_loss", "took_over"]

@@ -155,8 +155,12 @@ PARAMS: dict[str, _Param] = {
     "RTL_LOIT_TIME": _Param("rtl_loiter_s", 1000.0, type="INT32"),
     "ANGLE_MAX": _Param("angle_max_deg", 100.0, type="INT16"),
     "DISARM_DELAY": _Param("disarm_delay_s", type="INT8"),
-    "FENCE_ENABLE": _Param(None, value=1.0, type="INT8"),
+    "FS_OPTIONS": _Param("fs_options", type="INT32"),
+    "GUID_TIMEOUT": _Param("velocity_timeout_s"),
+    "FENCE_ENABLE": _Param("fence_enable", type="INT8"),
+    "FENCE_TYPE": _Param("fence_type", type="INT8"),
     "FENCE_ACTION": _Param("fence_action", type="INT8"),
+    "FENCE_ALT_MAX": _Param("fence_alt_max_m"),
     "ARMING_CHECK": _Param("arming_check", type="INT32"),
 }
 
@@ -607,11 +611,11 @@ class Autopilot(TelemetryMessages):
         ack = Ack("accepted")
         if self.vehicle.mode != "GUIDED" and flags & d.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE:
             ack = self.vehicle.set_mode("GUIDED")
-        if ack.ok and math.isfinite(p[0]) and p[0] > 0:
-            ack = self.vehicle.set_speed(float(p[0]), "xy")
         if ack.ok:
             yaw = math.radians(p[3]) if math.isfinite(p[3]) else None
             ack = self.vehicle.set_position_target(target, yaw=yaw)
+        if ack.ok and math.isfinite(p[0]) and p[0] > 0:  # after the target, which restarts position control
+            ack = self.vehicle.set_speed(float(p[0]), "xy")
         for severity, text in self.vehicle.pop_messages():
             self.statustext(severity, text)
         result = self._result(ack)
@@ -648,8 +652,9 @@ class Autopilot(TelemetryMessages):
         try:
             zones = zones_from_fence_items(items, self.origin, d)
         except ConfigError as e:
-            self.statustext(SEVERITY_WARNING, f"Fence rejected: {e}"[:50])
-            return d.MAV_MISSION_INVALID
+            self.statustext(SEVERITY_WARNING, "Fence validation failed")  # as the firmware says and answers
+            logger.info("fence upload refused: %s", e)
+            return d.MAV_MISSION_ERROR
         self.vehicle.set_zones(zones)
         return d.MAV_MISSION_ACCEPTED
 

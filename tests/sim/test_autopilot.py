@@ -467,7 +467,8 @@ def test_mission_protocol_upload_download_clear_in_float_and_int_for_all_three_l
         want = (1, round(float(f32(lat + 1e-4)) * 1e7), round(float(f32(lon)) * 1e7), 10.0)
         assert (item.seq, item.x, item.y, item.z) == want
         assert len(ap.missions.lists[d.MAV_MISSION_TYPE_MISSION]) == 0, "lists are kept apart"
-        # a malformed fence (a 2-vertex polygon) is refused and leaves the vehicle's zones alone
+        # a malformed fence (a 2-vertex polygon) is refused with the firmware's MAV_MISSION_ERROR, and leaves the
+        # vehicle's zones alone
         p.mav.mission_count_send(1, 1, 2, d.MAV_MISSION_TYPE_FENCE)
         for seq in range(2):
             p.wait(lambda m, seq=seq: m.get_type() == "MISSION_REQUEST_INT" and m.seq == seq)
@@ -475,7 +476,7 @@ def test_mission_protocol_upload_download_clear_in_float_and_int_for_all_three_l
                                         1, 2, 0, 0, 0, int(lat * 1e7), int((lon + seq * 1e-4) * 1e7), 0,
                                         d.MAV_MISSION_TYPE_FENCE)
         ack = p.wait(lambda m: m.get_type() == "MISSION_ACK")
-        assert ack.type == d.MAV_MISSION_INVALID and not ap.vehicle.zones.zones
+        assert ack.type == d.MAV_MISSION_ERROR and not ap.vehicle.zones.zones
         p.mav.mission_clear_all_send(1, 1, d.MAV_MISSION_TYPE_ALL)
         assert p.wait(lambda m: m.get_type() == "MISSION_ACK").type == d.MAV_MISSION_ACCEPTED
         p.mav.mission_request_list_send(1, 1, d.MAV_MISSION_TYPE_RALLY)

@@ -138,8 +138,10 @@ def test_ground_contact_and_land():
     v = Vehicle(VehicleConfig(), fence=FENCE)
     v.set_mode("GUIDED")
     v.arm()
-    v.set_velocity_target(np.array([1.0, 0.0, 1.0]))
-    assert any("take off first" in t for t in texts(v)), "setpoints on the ground are refused"
+    texts(v)
+    ack = v.set_velocity_target(np.array([1.0, 0.0, 1.0]))
+    assert not ack.ok and "not flying" in ack.reason, "setpoints on the ground are refused"
+    assert not texts(v), "silently, as the firmware: no STATUSTEXT"
     v.run(1.0)
     assert v.state().position_ned[2] == 0.0 and v.landed
     v.takeoff(1.5)
@@ -298,9 +300,11 @@ def test_gcs_failsafe_values_are_checked_and_booleans_read_as_on_off():
 
 def test_change_speed_caps_position_moves_per_axis_until_guided_is_entered_again():
     v = flying(alt=2.0)
+    assert v.set_speed(0.5, "xy").ok  # after the take-off, before any position target: as the firmware, the
+    v.set_position_target(np.array([4.0, 0.0, -4.0]))  # first target restarts position control at the defaults
+    assert v._speed_xy == v.config.speed_xy_mps
     assert v.set_speed(0.5, "xy").ok and v.set_speed(0.3, "up").ok and v.set_speed(0.4, "down").ok
     assert not v.set_speed(0.0, "xy").ok and not v.set_speed(1.0, "sideways").ok
-    v.set_position_target(np.array([4.0, 0.0, -4.0]))
     states = record(v, 8.0)
     assert max(math.hypot(*s.velocity_ned[:2]) for s in states) < 0.5 * 1.1
     assert max(-s.velocity_ned[2] for s in states) < 0.3 * 1.15

@@ -11,6 +11,8 @@ from rephoto.errors import ConfigError
 from rephoto.sim.vehicle.config import (
     ACCEPTED,
     ARMABLE_MODES,
+    FENCE_TYPE_ALT_MAX,
+    FENCE_TYPE_POLYGON,
     MODES,
     SEVERITY_INFO,
     SEVERITY_WARNING,
@@ -86,6 +88,9 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
         self._yaw_target = self._est_yaw()
         self._yaw_rate_target = 0.0
         self._speed_xy, self._speed_up, self._speed_down = c.speed_xy_mps, c.speed_up_mps, c.speed_down_mps
+        # GUIDED position control running since the last take-off, velocity target or mode change: as Copter's
+        # pos_control_start, the first position target after those starts from the default speeds
+        self._pos_control = False
         self._rtl_phase = ""
         self._rtl_alt = 0.0
         self._rtl_loiter_until = 0.0
@@ -198,14 +203,16 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
 
     def _enter_mode(self, mode: str) -> None:
         self._mode = mode
+        self._pos_control = False
         if mode == "GUIDED":  # as Copter: entering GUIDED starts from the default speeds (DO_CHANGE_SPEED is undone)
             self._default_speeds()
         self._yaw_mode = "hold"
         self._yaw_target = self._est_yaw()
         if mode == "RTL":
             self._rtl_phase = "climb"
-            alt = max(-self._est_p()[2], min(self.config.rtl_alt_m, self.fence.ceiling_alt_m))
-            self._rtl_alt = min(alt, self.fence.ceiling_alt_m) if self.fence.enabled else alt
+            ceiling = self.ceiling_alt_m()
+            alt = max(-self._est_p()[2], min(self.config.rtl_alt_m, ceiling))
+            self._rtl_alt = min(alt, ceiling)
             self._pos_target = np.array([*self._est_p()[:2], -self._rtl_alt])
         elif mode == "LAND":
             self._pos_target = self._stopping_point()
@@ -238,15 +245,38 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
         if c.arming_check == 0:
             return ""
         p = self._est_p()
-        if self.fence.enabled and not (self.fence.contains(p) and self.zones.allows(p)):
+        if self.fence_breached(p):
             return "outside the fence"
         if c.battery_failsafe_pct > 0 and 100 * self._soc() <= c.battery_failsafe_pct:
             return "battery low"
         return ""
 
-    def fence_breached(self) -> bool:
-        """The true position is outside the fence box or an uploaded zone (with the fence enabled)."""
-        return self.fence.enabled and not (self.fence.contains(self._p) and self.zones.allows(self._p))
+    def fence_breached(self, p_ned: np.ndarray | None = None) -> bool:
+        """``p_ned`` (default: the true position) is outside the fence box, an uploaded zone or above FENCE_ALT_MAX
+        (each where enabled)."""
+        p = self._p if p_ned is None else p_ned
+        box = self.fence.enabled and not self.fence.contains(p)
+        return box or not self.active_zones().allows(p) or float(self._home[2]) - float(p[2]) > self._alt_max()
+
+    def active_zones(self) -> Zones:
+        """The uploaded zones where FENCE_ENABLE and FENCE_TYPE's polygon bit turn them on (else none)."""
+        c = self.config
+        return self.zones if c.fence_enable and c.fence_type & FENCE_TYPE_POLYGON else Zones()
+
+    def _alt_max(self) -> float:
+        """FENCE_ALT_MAX above home where FENCE_ENABLE and FENCE_TYPE's altitude bit turn it on (else inf)."""
+        c = self.config
+        return c.fence_alt_max_m if c.fence_enable and c.fence_type & FENCE_TYPE_ALT_MAX else math.inf
+
+    def ceiling_alt_m(self) -> float:
+        """The highest altitude above the ground it may fly: the box's ceiling and FENCE_ALT_MAX, less the margin."""
+        box = self.fence.ceiling_alt_m if self.fence.enabled else math.inf
+        return min(box, self._alt_max() - float(self._home[2]) - self.fence.margin_m)
+
+    def _target_outside_fence(self, p: np.ndarray) -> bool:
+        """As Copter's check_destination_within_fence: a GUIDED target outside an enabled zone or above
+        FENCE_ALT_MAX (the site's box clamps instead, see :meth:`set_position_target`)."""
+        return not self.active_zones().allows(p) or float(self._home[2]) - float(p[2]) > self._alt_max()
 
     def set_zones(self, zones: Zones) -> Ack:
         """Replace the uploaded fence zones (an empty :class:`Zones` clears them)."""
@@ -274,11 +304,13 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
             return self._reject("Takeoff: not armed", "failed")
         if not self._landed:
             return self._reject("Takeoff: already flying", "failed")
-        if self.fence.enabled and alt_m > self.fence.ceiling_alt_m:
-            self.say(SEVERITY_WARNING, f"Takeoff alt clamped to fence {self.fence.ceiling_alt_m:.1f} m")
-            alt_m = self.fence.ceiling_alt_m
+        ceiling = self.ceiling_alt_m()
+        if alt_m > ceiling:
+            self.say(SEVERITY_WARNING, f"Takeoff alt clamped to fence {ceiling:.1f} m")
+            alt_m = ceiling
         self._landed = False
         self._sub = "takeoff"
+        self._pos_control = False
         p = self._est_p()
         self._pos_target = np.array([p[0], p[1], self._home[2] - alt_m])
         self._vel_ff = np.zeros(3)
@@ -313,11 +345,13 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
         self._speed_xy, self._speed_up, self._speed_down = c.speed_xy_mps, c.speed_up_mps, c.speed_down_mps
 
     def _guided_ok(self, what: str, mode: str = "GUIDED") -> bool:
+        """Whether a target may be followed now; as the firmware, an ignored one is not announced (no STATUSTEXT:
+        a client must watch the mode, see docs/FIRMWARE.md), only logged."""
         if self._mode != mode:
-            self.say(SEVERITY_WARNING, f"{what} ignored: mode {self._mode}", key="ignored-mode")
+            logger.debug("%s ignored: mode %s", what, self._mode)
             return False
         if not self._armed or self._landed:
-            self.say(SEVERITY_WARNING, f"{what} ignored: not flying, take off first", key="ignored-ground")
+            logger.debug("%s ignored: not flying, take off first", what)
             return False
         return True
 
@@ -344,6 +378,12 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
             return self._reject("position not finite", "denied", say=False)
         if not self._guided_ok("Position target", mode):
             return Ack("temporarily_rejected", f"not flying in {mode}")
+        if mode == "GUIDED" and self._target_outside_fence(p):  # the firmware ignores it, silently
+            logger.debug("position target %s outside the fence: ignored", fmt(p))
+            return Ack("denied", "target outside the fence")
+        if mode == "GUIDED" and not self._pos_control:  # position control restarts at its default speeds
+            self._default_speeds()
+            self._pos_control = True
         if self.fence.enabled:
             q = self.fence.clamp(p)
             if np.any(np.abs(q - p) > 1e-6):
@@ -366,6 +406,7 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
         if not self._guided_ok("Velocity target"):
             return Ack("temporarily_rejected", "not flying in GUIDED")
         self._sub = "velocity"
+        self._pos_control = False
         self._vel_target = self._clamp_velocity(v)
         self._vel_time = self._t
         self._set_yaw_mode(yaw, yaw_rate)

@@ -29,6 +29,13 @@ HOLD_MODES = ("STABILIZE", "ALT_HOLD", "LOITER", "BRAKE")  # no pilot here: they
 # fallbacks, as Copter does when the first choice is unavailable.
 # FENCE_ACTION value -> the mode entered on a fence breach in flight ("": report it only).
 FENCE_ACTION_MODES: dict[int, str] = {0: "", 1: "RTL", 2: "LAND"}
+# FS_OPTIONS bits (Copter::FailsafeOption) the GCS failsafe reads
+FS_OPT_GCS_CONTINUE_IF_AUTO = 1 << 1
+FS_OPT_CONTINUE_IF_LANDING = 1 << 3
+FS_OPT_GCS_CONTINUE_IF_PILOT_CONTROL = 1 << 4
+# FENCE_TYPE bits
+FENCE_TYPE_ALT_MAX = 1
+FENCE_TYPE_POLYGON = 4
 GCS_FAILSAFE_MODES: dict[int, str] = {0: "", 1: "RTL", 2: "RTL", 3: "RTL", 4: "LAND", 5: "LAND", 6: "RTL", 7: "BRAKE"}
 
 
@@ -87,6 +94,14 @@ class VehicleConfig:
     initial_yaw: float = 0.0
     arming_check: int = 1  # ARMING_CHECK: 0 skips the pre-arm checks (fence, battery), as the bitmask's 0 does
     fence_action: int = 0  # FENCE_ACTION on a breach in flight: 0 report only, 1 RTL, 2 LAND (Copter's default is 1)
+    # FENCE_ENABLE: the uploaded zones and the altitude limit (FENCE_TYPE) on (1) or off (0); the site's box (Fence)
+    # stays either way. The firmware starts with 0 (and no fence); this vehicle starts with its site's box on.
+    fence_enable: int = 1
+    fence_type: int = 7  # FENCE_TYPE bits: 1 altitude maximum (FENCE_ALT_MAX), 2 circle (not simulated), 4 polygons
+    fence_alt_max_m: float = 100.0  # FENCE_ALT_MAX, metres above home
+    # FS_OPTIONS bits the GCS failsafe reads (Copter's default 16): 2 continue in AUTO, 8 continue a landing,
+    # 16 continue in a pilot-controlled mode (STABILIZE, ALT_HOLD, LOITER, BRAKE); other bits are kept, unread
+    fs_options: int = 16
 
     def __post_init__(self) -> None:
         positive = (
@@ -102,6 +117,7 @@ class VehicleConfig:
             "land_speed_mps",
             "velocity_timeout_s",
             "gcs_failsafe_timeout_s",
+            "fence_alt_max_m",
             "gimbal_rate_dps",
             "battery_capacity_mah",
             "nav_drift_tau_s",
@@ -121,6 +137,11 @@ class VehicleConfig:
         if self.fence_action not in FENCE_ACTION_MODES:
             raise ConfigError(f"VehicleConfig.fence_action (FENCE_ACTION): one of {sorted(FENCE_ACTION_MODES)}, "
                               f"got {self.fence_action!r}")
+        for name, ok in (("fence_enable", self.fence_enable in (0, 1)), ("fence_type", 0 <= self.fence_type <= 15),
+                         ("fs_options", 0 <= self.fs_options < 2 ** 31)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not ok:
+                raise ConfigError(f"VehicleConfig.{name} ({name.upper()}): out of range, got {value!r}")
         if self.nav_drift_order not in (1, 2):
             raise ConfigError(f"VehicleConfig.nav_drift_order: 1 or 2, got {self.nav_drift_order!r}")
         vd = self.nav_drift_vertical_m

@@ -1,11 +1,16 @@
-"""Failsafes and battery: GCS heartbeat loss (FS_GCS_ENABLE), battery warning and failsafe, current draw."""
+"""Failsafes and battery: GCS heartbeat loss (FS_GCS_ENABLE, FS_GCS_TIMEOUT, FS_OPTIONS), battery warning and
+failsafe, current draw."""
 
 from __future__ import annotations
 
 import math
 
 from rephoto.sim.vehicle.config import (
+    FS_OPT_CONTINUE_IF_LANDING,
+    FS_OPT_GCS_CONTINUE_IF_AUTO,
+    FS_OPT_GCS_CONTINUE_IF_PILOT_CONTROL,
     GCS_FAILSAFE_MODES,
+    HOLD_MODES,
     SEVERITY_CRITICAL,
     SEVERITY_WARNING,
     G,
@@ -42,13 +47,27 @@ class FailsafeMixin:
                 self._enter_mode("RTL")
 
     def _gcs_failsafe(self) -> None:
-        """The GCS heartbeat is lost: disarm on the ground, else take the FS_GCS_ENABLE action (a landing goes on)."""
+        """The GCS heartbeat is lost: as Copter's failsafe_gcs_on_event, disarm on the ground, else take the
+        FS_GCS_ENABLE action unless FS_OPTIONS lets the flight go on (a landing with CONTINUE_IF_LANDING, AUTO with
+        GCS_CONTINUE_IF_AUTO or FS_GCS_ENABLE 2, a pilot-controlled mode with GCS_CONTINUE_IF_PILOT_CONTROL)."""
         self._failsafe = "gcs"
-        mode = GCS_FAILSAFE_MODES[self.config.gcs_failsafe]
+        c = self.config
+        mode = GCS_FAILSAFE_MODES[c.gcs_failsafe]
+        opts = c.fs_options
         if self._landed:
-            self.say(SEVERITY_CRITICAL, "GCS Failsafe: disarming")
+            self.say(SEVERITY_CRITICAL, "GCS Failsafe - Disarming")
             self._armed = False
-        elif self._mode not in (mode, "LAND"):
+            return
+        landing = self._mode == "LAND" or (self._mode == "RTL" and self._rtl_phase == "land")
+        if landing and opts & FS_OPT_CONTINUE_IF_LANDING:
+            self.say(SEVERITY_CRITICAL, "GCS Failsafe - Continuing Landing")
+        elif self._mode == "AUTO" and (opts & FS_OPT_GCS_CONTINUE_IF_AUTO or c.gcs_failsafe == 2):
+            self.say(SEVERITY_CRITICAL, "GCS Failsafe - Continuing Auto")
+        elif self._mode in HOLD_MODES and opts & FS_OPT_GCS_CONTINUE_IF_PILOT_CONTROL:
+            self.say(SEVERITY_CRITICAL, "GCS Failsafe - Continuing Pilot Control")
+        elif self._mode == mode:
+            self.say(SEVERITY_CRITICAL, "GCS Failsafe")
+        else:
             self.say(SEVERITY_CRITICAL, f"GCS Failsafe: {mode}")
             self._enter_mode(mode)
 

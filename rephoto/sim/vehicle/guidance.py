@@ -108,7 +108,8 @@ class GuidanceMixin:
             kp = c.pos_kp_xy if i < 2 else c.pos_kp_z
             lag = abs(v[i]) * (c.velocity_tau_s + 1.0 / c.vel_kp)  # distance the loops lag by
             room_hi = f.max_ned[i] - f.margin_m - p[i] - lag if i < 2 else math.inf
-            room_lo = p[i] - (f.min_ned[i] + f.margin_m) - lag
+            low = f.min_ned[i] if i < 2 else max(f.min_ned[2], float(self._home[2]) - self._alt_max())
+            room_lo = p[i] - (low + f.margin_m) - lag
             speed = abs(out[i])
             if speed * speed / (2 * acc) + speed / kp < min(room_hi, room_lo) - 0.1:
                 continue  # far from both faces at this speed: nothing to limit
@@ -122,11 +123,11 @@ class GuidanceMixin:
                 if -out[i] > lim + 1e-9:
                     out[i] = -lim
                     limited = limited or ("south", "west", "ceiling")[i]
-        if self.zones.zones:
+        if self.active_zones().zones:
             limited = self._zone_limit(out, p, v, dt) or limited
         if limited and math.dist(out, v_des.tolist()) > 0.05:
             self.say(SEVERITY_WARNING, f"Fence: stopping at the {limited} limit", key="fence-" + limited)
-        inside = f.contains(self._p) and (not self.zones.zones or self.zones.allows(self._p))
+        inside = not self.fence_breached()
         if not inside and not self._fence_breached:
             self.say(SEVERITY_CRITICAL, "Fence breached at " + fmt(self._p))
             self._fence_breach_action()
@@ -142,7 +143,7 @@ class GuidanceMixin:
             return ""
         u = (out[0] / h, out[1] / h)
         lag = math.hypot(v[0], v[1]) * (c.velocity_tau_s + 1.0 / c.vel_kp)
-        room = self.zones.room(np.asarray(p), u) - self.fence.margin_m - lag
+        room = self.active_zones().room(np.asarray(p), u) - self.fence.margin_m - lag
         lim = sqrt_controller(max(room, 0.0), c.pos_kp_xy, c.accel_xy_mps2, dt)
         if h <= lim + 1e-9:
             return ""
