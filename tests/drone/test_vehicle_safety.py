@@ -63,7 +63,7 @@ def test_link_loss_land_is_set_on_the_vehicle_and_it_lands_where_it_is_not_home(
         assert modes[0] == "GUIDED" and "LAND" in modes and "RTL" not in modes, modes
         assert tel.time_s - t_stop < FS_TIMEOUT_S + 2.0 / 0.5 + 3.0, "the timeout, then LAND_SPEED"
         np.testing.assert_allclose(tel.position_ned[:2], away[:2], atol=0.3)  # straight down, not home
-        assert any("GCS Failsafe: LAND" in t for t in drone.statustexts())
+        assert "GCS Failsafe" in drone.statustexts()
 
 
 def test_link_loss_hold_brakes_and_holds_and_rtl_returns():

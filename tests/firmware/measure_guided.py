@@ -9,7 +9,7 @@ Run against any running vehicle (the same script for the firmware and for rephot
     python tests/firmware/measure_guided.py --url udpout:127.0.0.1:14600
 
 or let it start one itself: ``--firmware`` (instance ``-I 3``) or ``--ours`` (in-process, ``--nav-drift``).
-It flies, from a 5 m hover in GUIDED: a 15 m/s velocity target; a 2 cm position step; a 60 m position move at
+It flies, from a 5 m hover in GUIDED: a 2 cm position step; a 15 m/s velocity target; a 60 m position move at
 the default speeds; DO_CHANGE_SPEED 2 m/s set after a velocity target, between position targets and before GUIDED is
 entered again; a velocity target left to time out; position and velocity targets sent in BRAKE; and, after a landing
 and a second take-off, DO_CHANGE_SPEED set before the first position target. It prints one JSON object (vehicle
@@ -107,11 +107,11 @@ def airborne(drone: Drone, ready_timeout_s: float) -> None:
 
 
 def position_step(drone: Drone, rec: Recorder, step_m: float = 0.02, watch_s: float = 8.0) -> dict[str, Any]:
-    """A ``step_m`` position target north of where it holds (held there first for 4 s): does it move, how far
+    """A ``step_m`` position target north of where it holds (held there first for 6 s): does it move, how far
     beyond the step it goes, how long until it stays within ``band`` of where it ends."""
     here = drone.telemetry().position_ned.copy()
     t_hold = drone.telemetry().time_s
-    while drone.telemetry().time_s < t_hold + 4.0:
+    while drone.telemetry().time_s < t_hold + 6.0:
         drone.send_position_ned(here, 0.0)
         time.sleep(0.02)
     target = np.array([here[0] + step_m, here[1], here[2]])
@@ -224,7 +224,7 @@ def outside_guided(drone: Drone, rec: Recorder, mode: str = "BRAKE") -> dict[str
     vel_moved = float(np.linalg.norm(drone.telemetry().position_ned - here)) - pos_moved
     texts = rec.texts_since(t0)
     drone.set_mode("GUIDED")
-    return {"mode": drone.telemetry().mode if False else mode, "position_target_moved_m": round(pos_moved, 2),
+    return {"mode": mode, "position_target_moved_m": round(pos_moved, 2),
             "velocity_target_moved_m": round(vel_moved, 2), "statustexts": sorted(set(texts))[:5]}
 
 
@@ -235,11 +235,17 @@ def measure(url: str, ready_timeout_s: float = 120.0) -> dict[str, Any]:
         out: dict[str, Any] = {"autopilot": drone.autopilot, "time_scale": round(drone.time_scale, 1)}
         out["param_WPNAV_SPEED"] = drone.get_param("WPNAV_SPEED")
         out["position_step_2cm"] = position_step(drone, rec)
-        out["position_move_60m"] = move(drone, rec, (60.0, 0.0, 0.0))
         out["velocity_target_15mps"] = velocity_clamp(drone, rec)
+        out["position_move_60m"] = move(drone, rec, (60.0, 0.0, 0.0))
         out["do_change_speed_2mps"] = speed_reset(drone, rec)
         out["velocity_timeout"] = velocity_timeout(drone, rec)
         out["targets_in_brake"] = outside_guided(drone, rec)
+        drone.land(wait=True, timeout_s=60.0)
+        drone.set_mode("GUIDED")
+        drone.arm()
+        drone.takeoff(ALT_M, timeout_s=60.0)
+        raw_speed(drone, 2.0)  # after the take-off, before the first position target
+        out["do_change_speed_2mps"]["set_after_take_off"] = move(drone, rec, (10.0, 0.0, 0.0))["peak_speed_mps"]
         with contextlib.suppress(Exception):
             drone.land(wait=True, timeout_s=60.0)
         return out

@@ -276,7 +276,7 @@ def test_gcs_failsafe_takes_the_fs_gcs_enable_action(fs, mode):
     assert v.mode == "GUIDED"
     v.run(3.0)  # the heartbeat is lost after 1 s
     assert v.mode == mode and v.state().failsafe == "gcs"
-    assert f"GCS Failsafe: {mode}" in texts(v)
+    assert "GCS Failsafe" in texts(v), "the firmware's words"
     v.run(10.0)
     s = v.state()
     if mode == "LAND":  # straight down where it was, not home

@@ -27,8 +27,10 @@ HOLD_MODES = ("STABILIZE", "ALT_HOLD", "LOITER", "BRAKE")  # no pilot here: they
 # 0 off, 1 RTL, 2 RTL (its "continue in AUTO" is FS_OPTIONS now), 3 SmartRTL or RTL, 4 SmartRTL or Land, 5 Land,
 # 6 DO_LAND_START or RTL, 7 Brake or Land. There is no SmartRTL path or mission here, so 3, 4 and 6 take their
 # fallbacks, as Copter does when the first choice is unavailable.
-# FENCE_ACTION value -> the mode entered on a fence breach in flight ("": report it only).
-FENCE_ACTION_MODES: dict[int, str] = {0: "", 1: "RTL", 2: "LAND"}
+# FENCE_ACTION value -> the mode entered on a fence breach in flight ("": report it only), Copter's numbering:
+# 1 RTL or land, 2 always land, 3 SmartRTL or RTL, 4 brake or land, 5 SmartRTL or land (no SmartRTL here: its
+# fallback).
+FENCE_ACTION_MODES: dict[int, str] = {0: "", 1: "RTL", 2: "LAND", 3: "RTL", 4: "BRAKE", 5: "LAND"}
 # FS_OPTIONS bits (Copter::FailsafeOption) the GCS failsafe reads
 FS_OPT_GCS_CONTINUE_IF_AUTO = 1 << 1
 FS_OPT_CONTINUE_IF_LANDING = 1 << 3

@@ -65,11 +65,10 @@ class FailsafeMixin:
             self.say(SEVERITY_CRITICAL, "GCS Failsafe - Continuing Auto")
         elif self._mode in HOLD_MODES and opts & FS_OPT_GCS_CONTINUE_IF_PILOT_CONTROL:
             self.say(SEVERITY_CRITICAL, "GCS Failsafe - Continuing Pilot Control")
-        elif self._mode == mode:
-            self.say(SEVERITY_CRITICAL, "GCS Failsafe")
         else:
-            self.say(SEVERITY_CRITICAL, f"GCS Failsafe: {mode}")
-            self._enter_mode(mode)
+            self.say(SEVERITY_CRITICAL, "GCS Failsafe")  # the firmware's words: the mode change tells the action
+            if self._mode != mode:
+                self._enter_mode(mode)
 
     def _soc(self) -> float:
         return max(0.0, 1.0 - self._consumed_mah / self.config.battery_capacity_mah)
