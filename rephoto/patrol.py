@@ -262,8 +262,9 @@ def open_vehicle(mission: Mission, vehicle_url: str | None, config: PatrolConfig
 def _live_stream(drone: Any, config: PatrolConfig) -> Any:
     """Opens the camera's video stream (VIDEO_STREAM_INFORMATION) for capture on alignment, when it is
     on, by the URI's scheme: H.264 over RTP/UDP (``udp://``, ``rtp://`` or a port: what a companion
-    camera sends; frame times from RTP/RTCP on the vehicle's clock, the offset kept across watches),
-    else MJPEG over HTTP; None when it is off or the stream is neither (capture watches stills then)."""
+    camera sends) or RTSP (``rtsp://``), frame times from RTP/RTCP on the vehicle's clock with the clock
+    offset kept across watches; else MJPEG over HTTP; None when it is off or the stream is none of these
+    (capture watches stills then)."""
     from rephoto.drone import video
     from rephoto.drone.camera import stamped_stream
 
@@ -274,12 +275,12 @@ def _live_stream(drone: Any, config: PatrolConfig) -> Any:
     except (LinkError, AttributeError) as e:
         logger.info("patrol: no video stream (%s): capture on alignment watches stills", e)
         return None
-    if video.is_rtp_uri(uri):
+    if video.is_video_uri(uri):
         clock, sync = video.vehicle_clock(drone), video.ClockSync()
         return lambda: video.stamped_stream(uri, clock=clock, sync=sync, timeout_s=config.camera_timeout_s)
     if uri.startswith("http"):
         return lambda: stamped_stream(uri, timeout_s=config.camera_timeout_s)
-    logger.info("patrol: video stream %r is neither RTP/UDP nor MJPEG over HTTP: capture on alignment watches "
+    logger.info("patrol: video stream %r is not RTP/UDP, RTSP or MJPEG over HTTP: capture on alignment watches "
                 "stills", uri)
     return None
 

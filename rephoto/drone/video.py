@@ -6,7 +6,8 @@ listens (QGroundControl: UDP 5600) and announces it in VIDEO_STREAM_INFORMATION,
 port, RTCP on the port + 1), reassembles the H.264 access units (RFC 6184 packetization mode 1:
 single NAL units, STAP-A, FU-A), decodes them with PyAV (FFmpeg) on a background thread and keeps the
 newest frame: the same ``read`` / ``read_stamped`` / ``StampedFrame`` as ``camera.MjpegStream``, so
-capture on alignment runs on either.
+capture on alignment runs on either. ``rtsp://`` cameras are read by ``drone.rtsp.RtspStream`` (the
+same reader over RTSP with interleaved TCP); ``open_stream`` / ``stamped_stream`` pick by scheme.
 
 **When a frame was exposed**, on the caller's ``clock`` (the vehicle's clock for the pipeline, see
 :func:`vehicle_clock`), comes from the stream itself and from nothing the camera invents:
@@ -485,8 +486,9 @@ class RtpStream:
     ``uri``: where to listen (``udp://HOST:PORT``, ``rtp://HOST:PORT`` or ``PORT``; RTCP on PORT + 1).
     ``clock``: the timebase of capture times (default ``time.monotonic``; the pipeline passes
     :func:`vehicle_clock`). ``sync``: a :class:`ClockSync` to keep the offset across streams.
-    ``start()`` waits up to ``timeout_s`` for the first decoded frame; ``read`` / ``read_stamped`` as
-    ``MjpegStream``'s (receive times are ``time.monotonic()``). CameraError on timeouts.
+    ``start()`` waits up to ``timeout_s`` for the first decoded frame (and the first sender report);
+    ``read`` / ``read_stamped`` as ``MjpegStream``'s (receive times are ``time.monotonic()``).
+    CameraError on timeouts.
     """
 
     def __init__(self, uri: str, *, timeout_s: float = 10.0, clock: Callable[[], float] = time.monotonic,
@@ -545,11 +547,17 @@ class RtpStream:
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"rtp-{self.uri}", daemon=True)
         self._thread.start()
+        deadline = time.monotonic() + self.timeout_s
         try:
             self.read(timeout_s=self.timeout_s)
         except CameraError:
             self.close()
             raise
+        while self.sync.reports == 0 and time.monotonic() < deadline and not self._stop.is_set():
+            time.sleep(0.01)  # the first sender report: until then frames carry no capture time
+        if self.sync.reports == 0:
+            logger.warning("video stream %s: no RTCP sender report within %.1f s: frames carry no capture time",
+                           self.uri, self.timeout_s)
 
     def _open(self) -> None:
         host, port = listen_address(self.uri)
@@ -583,6 +591,9 @@ class RtpStream:
             if self._thread.is_alive():
                 logger.warning("video reader for %s did not stop in time", self.uri)
         self._thread = None
+        self._close_transport()
+
+    def _close_transport(self) -> None:
         for s in (self._rtp, self._rtcp):
             if s is not None:
                 s.close()
@@ -725,8 +736,8 @@ class RtpStream:
                 self._cond.notify_all()
 
     def _send_receiver_report(self) -> None:
-        sock, sender, ssrc = self._rtcp, self._sender, self._ssrc
-        if sock is None or sender is None or ssrc is None:
+        sender, ssrc = self._sender, self._ssrc
+        if sender is None or ssrc is None:
             return
         lsr, dlsr = 0, 0
         if self._last_sr is not None:
@@ -738,8 +749,15 @@ class RtpStream:
         chunk = struct.pack("!I", self._own_ssrc) + bytes((1, len(cname))) + cname + b"\x00"
         chunk += b"\x00" * (-len(chunk) % 4)
         sdes = struct.pack("!BBH", 0x81, _RTCP_SDES, len(chunk) // 4) + chunk
+        self._send_rtcp_packet(rr + sdes, sender)
+
+    def _send_rtcp_packet(self, data: bytes, to: tuple[str, int]) -> None:
+        """RTCP back to the camera: over UDP to where its sender reports come from."""
+        sock = self._rtcp
+        if sock is None:
+            return
         try:
-            sock.sendto(rr + sdes, sender)
+            sock.sendto(data, to)
         except OSError as e:
             logger.debug("video stream %s: receiver report: %s", self.uri, e)
 
@@ -818,13 +836,27 @@ def vehicle_clock(drone: Any) -> VehicleClock:
     return VehicleClock(drone)
 
 
+def is_video_uri(uri: str) -> bool:
+    """Whether this module (or ``drone.rtsp``) reads ``uri``: RTP/UDP or RTSP."""
+    return is_rtp_uri(uri) or urlsplit(uri.strip()).scheme.lower() == "rtsp"
+
+
+def open_stream(uri: str, **kwargs: Any) -> RtpStream:
+    """The reader for ``uri`` (not started): an ``RtspStream`` for ``rtsp://``, else an ``RtpStream``."""
+    if urlsplit(uri.strip()).scheme.lower() == "rtsp":
+        from rephoto.drone.rtsp import RtspStream
+
+        return RtspStream(uri, **kwargs)
+    return RtpStream(uri, **kwargs)
+
+
 @contextlib.contextmanager
 def stamped_stream(uri: str, *, clock: Callable[[], float] = time.monotonic, sync: ClockSync | None = None,
                    timeout_s: float = 10.0) -> Iterator[Callable[[], tuple[np.ndarray, float]]]:
-    """The RTP stream at ``uri`` opened for one watch: yields ``read() -> (rgb, capture time on clock)``,
-    the first frame received after each call, as ``camera.stamped_stream`` does for MJPEG; closes the
-    ports on exit (an on-demand camera stops once the receiver reports stop)."""
-    with RtpStream(uri, timeout_s=timeout_s, clock=clock, sync=sync) as stream:
+    """The RTP/UDP or RTSP stream at ``uri`` opened for one watch: yields ``read() -> (rgb, capture time
+    on clock)``, the first frame received after each call, as ``camera.stamped_stream`` does for MJPEG;
+    closes the stream on exit (an on-demand camera stops once the receiver reports stop)."""
+    with open_stream(uri, timeout_s=timeout_s, clock=clock, sync=sync) as stream:
 
         def read() -> tuple[np.ndarray, float]:
             f = stream.read_stamped(timeout_s=timeout_s, newer_than=time.monotonic())

@@ -15,11 +15,12 @@ HTTP endpoints (what an IP camera on a real drone offers; no pose, no depth):
 - ``GET /info``: JSON ``width, height, fx, fy, cx, cy, zoom``: datasheet and calibration values
 
 With ``CameraConfig.rtp`` the same frames also go out as H.264 over RTP/UDP with RTCP sender reports
-(``rephoto.sim.rtp_video``), what a companion camera on a real drone sends: each frame's RTP
-timestamp is its capture time on the camera's clock, and it is sent once the frame's latency has
-passed, like the MJPEG part. ``video_streams()`` lists what VIDEO_STREAM_INFORMATION announces (RTP
-first when it is on). ``truth_for_rtp(ts)`` (ground truth, scoring only) gives the vehicle time a
-frame with RTP timestamp ``ts`` was captured at.
+(``rephoto.sim.rtp_video``), what a companion camera on a real drone sends, and/or from an RTSP server
+(``rephoto.sim.rtsp_server``, ``RtpConfig.rtsp``): each frame's RTP timestamp is its capture time on
+the camera's clock, and it is sent once the frame's latency has passed, like the MJPEG part.
+``video_streams()`` lists what VIDEO_STREAM_INFORMATION announces (RTP/UDP, then RTSP, then MJPEG).
+``truth_for_rtp(ts)`` (ground truth, scoring only) gives the vehicle time a frame with RTP timestamp
+``ts`` was captured at.
 
 Ground truth for scoring goes through Python only: ``truth_for_still(i)`` gives the pose, intrinsics
 (and depth, with the real renderer) a still was rendered with. Pipeline code must not call it.
@@ -61,6 +62,7 @@ from rephoto.sim.camera_effects import CameraMotion, apply_motion_effects
 from rephoto.sim.camera_model import CameraModel, CameraModelConfig, encode_jpeg
 from rephoto.sim.conditions import CameraEffects
 from rephoto.sim.rtp_video import EncodedFrame, RtpConfig, RtpVideoSender
+from rephoto.sim.rtsp_server import RtspServer
 
 logger = logging.getLogger(__name__)
 
@@ -347,6 +349,7 @@ class CameraService:
         self._motion_fn = motion_fn
         self._delivery: _Delivery | None = None
         self._rtp: RtpVideoSender | None = None
+        self._rtsp: RtspServer | None = None
         self._rtp_truth: dict[int, float] = {}  # RTP timestamp -> capture time (vehicle seconds)
         self._model = CameraModel(config.model)
         self._base_K = config.base_intrinsics
@@ -382,13 +385,20 @@ class CameraService:
 
     @property
     def rtp_uri(self) -> str:
-        """Where the H.264 RTP stream goes (``udp://HOST:PORT``), ``""`` when RTP is off."""
+        """Where the H.264 RTP stream goes (``udp://HOST:PORT``), ``""`` when it is not pushed over UDP."""
         return self.config.rtp.destination if self.config.rtp is not None else ""
 
+    @property
+    def rtsp_url(self) -> str:
+        """The RTSP server's URL (``rtsp://HOST:PORT/video``), ``""`` when there is none (or not started)."""
+        return self._rtsp.url if self._rtsp is not None and self._server is not None else ""
+
     def video_streams(self) -> list[tuple[str, str]]:
-        """(kind, URI) of each video stream, for VIDEO_STREAM_INFORMATION: ``("rtpudp", udp://...)`` first
-        when RTP is on, then ``("mjpeg", http://.../stream.mjpg)``."""
-        streams = [("rtpudp", self.rtp_uri)] if self.config.rtp is not None else []
+        """(kind, URI) of each video stream, for VIDEO_STREAM_INFORMATION, first announced first:
+        ``("rtpudp", udp://...)``, ``("rtsp", rtsp://...)``, then ``("mjpeg", http://.../stream.mjpg)``."""
+        streams = [("rtpudp", self.rtp_uri)] if self.rtp_uri else []
+        if self.rtsp_url:
+            streams.append(("rtsp", self.rtsp_url))
         return [*streams, ("mjpeg", self.stream_url)]
 
     def camera_clock(self) -> float:
@@ -436,6 +446,10 @@ class CameraService:
             self._rtp = RtpVideoSender(self.config.rtp, self.camera_clock, fps=self.config.fps, seed=self.config.seed)
             try:
                 self._rtp.start()
+                if self.config.rtp.rtsp:
+                    self._rtsp = RtspServer(self._rtp, self.config.host, self.config.rtp.rtsp_port, fps=self.config.fps,
+                                            size=(self.config.width, self.config.height))
+                    self._rtsp.start()
             except CameraError:
                 self.stop()
                 raise
@@ -473,6 +487,8 @@ class CameraService:
                     logger.warning("camera service: thread %s did not stop within %.1f s", t.name, timeout_s)
         if self._delivery is not None:  # after the render thread: completes what it queued
             self._delivery.stop(timeout_s)
+        if self._rtsp is not None:
+            self._rtsp.stop(timeout_s)
         if self._rtp is not None:
             self._rtp.stop(timeout_s)
         self._server = None
@@ -480,6 +496,7 @@ class CameraService:
         self._render_thread = None
         self._delivery = None
         self._rtp = None
+        self._rtsp = None
         self._ready.clear()
         # Fail any still requests that were never served.
         while True:

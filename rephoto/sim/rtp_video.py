@@ -21,9 +21,12 @@ vehicle's time, which under ``--speedup`` runs faster than the wall); its NTP ti
 ``time.time()`` when the sender started plus the camera clock's progress since, so the camera's
 wall clock is an unsynchronised clock of its own, as on a companion computer.
 
+``add_tap`` hands every packet to another way out as well: the RTSP server (``rephoto.sim.rtsp_server``)
+interleaves them on its sessions' TCP connections; ``destination`` may then be ``""`` (no UDP push).
+
 With ``on_demand`` (the default) video is sent only while a receiver sends RTCP receiver reports
-(every RFC 3550 receiver does; a software renderer would otherwise hold a CPU core for nobody);
-sender reports go out either way. A receiver that sends no RTCP (QGroundControl's plain ``udpsrc``
+(every RFC 3550 receiver does) or an RTSP session plays: a software renderer would otherwise hold a
+CPU core for nobody. Sender reports go out either way. A receiver that sends no RTCP (QGroundControl's plain ``udpsrc``
 pipeline) needs ``on_demand`` off or the camera's ``render_idle`` on.
 """
 
@@ -39,7 +42,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Any
+from typing import Any, Protocol
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -60,8 +63,12 @@ class RtpConfig:
     """Where and how the camera sends its H.264 RTP stream."""
 
     # udp://HOST:PORT where the ground station listens (QGroundControl's default: 5600); RTCP to PORT + 1.
-    # Announced as is in VIDEO_STREAM_INFORMATION (VIDEO_STREAM_TYPE_RTPUDP).
+    # Announced as is in VIDEO_STREAM_INFORMATION (VIDEO_STREAM_TYPE_RTPUDP). "": no UDP push.
     destination: str = "udp://127.0.0.1:5600"
+    # An RTSP server (rephoto.sim.rtsp_server, RTP/RTCP interleaved on its TCP connection) on the camera's
+    # host at rtsp_port (0: any free port), announced as VIDEO_STREAM_TYPE_RTSP after the UDP stream.
+    rtsp: bool = False
+    rtsp_port: int = 0
     on_demand: bool = True  # video only while RTCP receiver reports come (sender reports always)
     receiver_timeout_s: float = 3.0  # no receiver report this long (wall s): the receiver is gone
     report_interval_s: float = 0.5  # RTCP sender reports, wall seconds (RFC 3550's reduced minimum at ~1 Mb/s)
@@ -78,9 +85,13 @@ class RtpConfig:
             "mtu": 200 <= self.mtu <= 65000,
             "crf": 0 <= self.crf <= 51,
             "payload_type": 96 <= self.payload_type <= 127,
+            "rtsp_port": 0 <= self.rtsp_port <= 65535,
         }
         check_fields(self, checks, "has a bad value")
-        parse_destination(self.destination)
+        if self.destination:
+            parse_destination(self.destination)
+        elif not self.rtsp:
+            raise ConfigError("RtpConfig: neither a destination nor rtsp: the video would go nowhere")
 
     @property
     def address(self) -> tuple[str, int]:
@@ -148,12 +159,21 @@ def ntp_timestamp(seconds: float) -> int:
     return (int(whole) & 0xFFFFFFFF) << 32 | min(0xFFFFFFFF, int((seconds - whole) * 2**32))
 
 
+class VideoTap(Protocol):
+    """Another way out for the stream's packets (the RTSP server's sessions)."""
+
+    def wants_video(self) -> bool: ...
+    def deliver(self, channel: int, data: bytes) -> None: ...  # channel 0: RTP, 1: RTCP
+
+
 class RtpVideoSender:
     """Encodes frames to H.264 and sends them as RTP; sends RTCP sender reports; hears receiver reports.
 
     ``clock()`` gives the camera's clock in seconds (thread-safe, cheap). ``encode`` runs on one thread
     (the render thread), ``send`` on one (the delivery thread, after the frame's latency); the RTCP
-    thread is the sender's own. ``keyframe_needed()`` asks the next ``encode`` for an IDR.
+    thread is the sender's own. ``request_keyframe()`` asks the next ``encode`` for an IDR; ``add_tap``
+    sends every RTP and RTCP packet through a :class:`VideoTap` as well (with or without a UDP
+    ``destination``).
     """
 
     def __init__(self, config: RtpConfig, clock: Callable[[], float], *, fps: float, seed: int = 0) -> None:
@@ -180,6 +200,22 @@ class RtpVideoSender:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._cname = f"rephoto-simcam-{self._ssrc:08x}@{socket.gethostname()}".encode()[:255]
+        self._taps: list[VideoTap] = []
+        self._dest: tuple[str, int] | None = None
+
+    def add_tap(self, tap: VideoTap) -> None:
+        self._taps.append(tap)
+
+    def request_keyframe(self) -> None:
+        with self._lock:
+            self._force_key = True
+
+    @property
+    def seq_and_timestamp(self) -> tuple[int, int]:
+        """The next RTP sequence number and the RTP time now (an RTSP PLAY's RTP-Info)."""
+        with self._lock:
+            seq = self._seq
+        return seq, self.timestamp(float(self._clock()))
 
     # ---- life cycle --------------------------------------------------------------------------
 
@@ -196,6 +232,14 @@ class RtpVideoSender:
         """Open the sockets and start the RTCP thread. CameraError if a socket cannot be opened."""
         if self._thread is not None:
             return
+        if self.config.destination:
+            self._open_udp()
+        self._ntp0 = time.time() + NTP_UNIX_OFFSET_S - float(self._clock())
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._rtcp_loop, name="camera-rtcp", daemon=True)
+        self._thread.start()
+
+    def _open_udp(self) -> None:
         host, port = self.config.address
         local = "127.0.0.1" if host in ("127.0.0.1", "localhost") else "0.0.0.0"
         try:
@@ -208,10 +252,6 @@ class RtpVideoSender:
         except OSError as e:
             self._close_sockets()
             raise CameraError(f"camera RTP: cannot open a socket towards {self.config.destination}: {e}") from e
-        self._ntp0 = time.time() + NTP_UNIX_OFFSET_S - float(self._clock())
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._rtcp_loop, name="camera-rtcp", daemon=True)
-        self._thread.start()
         logger.info("camera RTP: H.264 to %s (RTCP to port %d), SSRC %08x", self.config.destination, port + 1,
                     self._ssrc)
 
@@ -222,11 +262,10 @@ class RtpVideoSender:
             if self._thread.is_alive():
                 logger.warning("camera RTP: RTCP thread did not stop within %.1f s", timeout_s)
         self._thread = None
-        if self._rtcp_sock is not None:
-            try:
-                self._send_rtcp(self._bye())
-            except Exception:  # a clock that fails at shutdown: the receiver times out instead
-                logger.debug("camera RTCP: no BYE", exc_info=True)
+        try:
+            self._send_rtcp(self._bye())
+        except Exception:  # a clock that fails at shutdown: the receiver times out instead
+            logger.debug("camera RTCP: no BYE", exc_info=True)
         self._close_sockets()
 
     def _close_sockets(self) -> None:
@@ -238,7 +277,7 @@ class RtpVideoSender:
     @property
     def active(self) -> bool:
         """Whether video should flow: always without ``on_demand``, else while a receiver reports."""
-        if not self.config.on_demand:
+        if not self.config.on_demand or any(tap.wants_video() for tap in self._taps):
             return True
         with self._lock:
             return time.monotonic() - self._last_rr < self.config.receiver_timeout_s
@@ -305,9 +344,7 @@ class RtpVideoSender:
 
     def send(self, frame: EncodedFrame) -> None:
         """Send one encoded frame's packets now (the marker bit on its last)."""
-        sock = self._rtp_sock
-        if sock is None:
-            return
+        sock, dest = self._rtp_sock, self._dest
         payloads = [p for nal in frame.nal_units for p in packetize(nal, self.config.mtu)]
         with self._lock:
             seq0 = self._seq
@@ -316,11 +353,14 @@ class RtpVideoSender:
             marker = 0x80 if k == len(payloads) - 1 else 0
             header = struct.pack("!BBHII", 0x80, marker | self.config.payload_type, (seq0 + k) & 0xFFFF,
                                  frame.rtp_timestamp, self._ssrc)
-            try:
-                sock.sendto(header + payload, self._dest)
-            except OSError as e:  # nobody listening (ICMP unreachable), or the buffer is full: a lost packet
-                logger.debug("camera RTP: send failed: %s", e)
-                continue
+            for tap in self._taps:
+                tap.deliver(0, header + payload)
+            if sock is not None and dest is not None:
+                try:
+                    sock.sendto(header + payload, dest)
+                except OSError as e:  # nobody listening (ICMP unreachable), or the buffer is full: lost
+                    logger.debug("camera RTP: send failed: %s", e)
+                    continue
             with self._lock:
                 self._packets += 1
                 self._octets += len(payload)
@@ -351,12 +391,13 @@ class RtpVideoSender:
         return self._sr() + struct.pack("!BBHI", 0x81, _RTCP_BYE, 1, self._ssrc)
 
     def _send_rtcp(self, data: bytes) -> None:
-        sock = self._rtcp_sock
-        if sock is None:
+        for tap in self._taps:
+            tap.deliver(1, data)
+        sock, dest = self._rtcp_sock, self._dest
+        if sock is None or dest is None:
             return
-        host, port = self._dest
         try:
-            sock.sendto(data, (host, port + 1))
+            sock.sendto(data, (dest[0], dest[1] + 1))
         except OSError as e:
             logger.debug("camera RTCP: send failed: %s", e)
 
@@ -370,11 +411,13 @@ class RtpVideoSender:
                 except Exception:  # a failing clock must not end the reports for good
                     logger.exception("camera RTCP: sender report failed")
                 next_sr = now + self.config.report_interval_s
+            wait = max(0.0, min(0.1, next_sr - time.monotonic()))
             sock = self._rtcp_sock
-            if sock is None:
-                return
+            if sock is None:  # no UDP: sender reports for the taps only
+                self._stop.wait(wait)
+                continue
             try:
-                ready, _, _ = select.select([sock], [], [], max(0.0, min(0.1, next_sr - time.monotonic())))
+                ready, _, _ = select.select([sock], [], [], wait)
             except (OSError, ValueError):
                 return
             if ready:

@@ -16,75 +16,18 @@ import pytest
 from rephoto.bench.faults.udp_proxy import Impairment, UdpProxy
 from rephoto.drone.video import RtpStream, stamped_stream
 from rephoto.errors import CameraError
-from rephoto.geometry import Intrinsics, Pose, camera_pose_from_vehicle
-from rephoto.sim.camera_effects import CameraMotion
 from rephoto.sim.camera_service import CameraConfig, CameraService
 from rephoto.sim.conditions import CameraEffects
 from rephoto.sim.rtp_video import RtpConfig
-
-W, H = 160, 120
-FPS = 20.0
-BAR_PX_PER_S = 100.0  # the bar's column moves with the vehicle clock: 1 px is 10 ms
-
-
-class VehicleClock:
-    """A vehicle clock that runs with the wall from ``start_s`` in 5 ms steps (the autopilot's turns);
-    also the camera's motion: a pose that does not move (the render draws the time)."""
-
-    def __init__(self, start_s: float = 100.0, step_s: float = 0.005) -> None:
-        self.start_s, self.step_s = start_s, step_s
-        self._t0 = time.monotonic()
-        self.pose = camera_pose_from_vehicle(np.array([0.0, 0.0, -10.0]), yaw=0.0)
-
-    def __call__(self) -> float:
-        t = time.monotonic() - self._t0
-        return self.start_s + math.floor(t / self.step_s) * self.step_s
-
-    def motion(self) -> CameraMotion:
-        return CameraMotion(self(), self.pose, np.zeros(3), np.zeros(3))
-
-
-class TimeBar:
-    """Grey texture with a white bar at a column set by the vehicle time it is rendered at."""
-
-    def __init__(self, clock) -> None:
-        self.clock = clock  # () -> vehicle seconds
-        self.base = np.random.default_rng(0).integers(60, 110, size=(H, W, 3)).astype(np.uint8)
-
-    @staticmethod
-    def column(t: float) -> int:
-        return 8 + round(t * BAR_PX_PER_S) % (W - 16)
-
-    def __call__(self, pose: Pose, K: Intrinsics, index: int) -> np.ndarray:
-        img = self.base.copy()
-        x = self.column(self.clock())
-        img[:, x - 3:x + 3] = 250
-        return img
-
-
-def _port_pair() -> int:
-    """A UDP port P with P + 1 free too (RTP and RTCP)."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as a:
-            a.bind(("127.0.0.1", 0))
-            p = a.getsockname()[1]
-            if p >= 65534:
-                continue
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as b:
-                try:
-                    b.bind(("127.0.0.1", p + 1))
-                except OSError:
-                    continue
-            return p
-    raise RuntimeError("no free UDP port pair")
+from tests.sim.video_fixtures import BAR_PX_PER_S, FPS, H, TimeBar, VehicleClock, W, bar_centre, port_pair
 
 
 @contextlib.contextmanager
 def camera(port: int, *, latency_s: float = 0.0, report_interval_s: float = 0.5, keyframe_s: float = 1.0,
-           on_demand: bool = True):
+           receiver_timeout_s: float = 3.0):
     clock = VehicleClock()
     rtp = RtpConfig(destination=f"udp://127.0.0.1:{port}", report_interval_s=report_interval_s,
-                    keyframe_interval_s=keyframe_s, on_demand=on_demand)
+                    keyframe_interval_s=keyframe_s, receiver_timeout_s=receiver_timeout_s)
     cfg = CameraConfig(site="s", lighting="l", width=W, height=H, fps=FPS, seed=5, rtp=rtp)
     effects = CameraEffects(latency_s=latency_s) if latency_s > 0 else None
     with CameraService(cfg, lambda: clock.pose, render_fn=TimeBar(clock), effects=effects,
@@ -110,15 +53,8 @@ def jittery(to_port: int, jitter_s: float, seed: int):
     raise RuntimeError("no free proxy port pair")
 
 
-def _bar(rgb: np.ndarray) -> float:
-    """The bar's centre column (it covers x - 3 .. x + 2: centre x - 0.5)."""
-    cols = rgb.astype(float).mean(axis=(0, 2))
-    bright = np.flatnonzero(cols > 180)
-    return float(bright.mean()) + 0.5 if len(bright) else math.nan
-
-
 def test_frames_decode_and_rtp_timestamps_are_monotonic_at_90khz():
-    port = _port_pair()
+    port = port_pair()
     with camera(port) as (svc, _clock), RtpStream(f"udp://127.0.0.1:{port}", timeout_s=5.0) as stream:
         assert svc.video_streams()[0] == ("rtpudp", f"udp://127.0.0.1:{port}")
         frames = []
@@ -133,7 +69,7 @@ def test_frames_decode_and_rtp_timestamps_are_monotonic_at_90khz():
     assert np.median(steps) == pytest.approx(90_000 / FPS, rel=0.3)
     for f, t in zip(frames, truths, strict=True):
         assert f.rgb.shape == (H, W, 3) and f.rgb.dtype == np.uint8
-        assert abs(_bar(f.rgb) - TimeBar.column(t)) <= 1, "the decoded frame is the one captured then"
+        assert abs(bar_centre(f.rgb) - TimeBar.column(t)) <= 1, "the decoded frame is the one captured then"
     assert stats["garbage"] == 0 and stats["decode_errors"] == 0
 
 
@@ -141,7 +77,7 @@ def test_capture_time_within_20ms_under_165ms_latency_and_network_jitter():
     """The paper preset's 165 ms camera latency, every packet (RTP and RTCP) delayed by U(0, 40 ms):
     frame times from RTP + RTCP with the min-delay offset stay within 20 ms of the truth, and so does
     the latency (clock at receipt − capture); taking receipt for capture would be ~185 ms off."""
-    port = _port_pair()
+    port = port_pair()
     with (jittery(port, 0.04, seed=11) as cam_port, camera(cam_port, latency_s=0.165, report_interval_s=0.2)
           as (svc, clock), RtpStream(f"udp://127.0.0.1:{port}", timeout_s=5.0, clock=clock) as stream):
         time.sleep(3.0)  # sender reports come every 0.2 s: ~15 before the measurement
@@ -161,7 +97,7 @@ def test_capture_time_within_20ms_under_165ms_latency_and_network_jitter():
 
 
 def test_a_stream_that_stops_times_out_with_a_camera_error():
-    port = _port_pair()
+    port = port_pair()
     with camera(port) as (svc, _):
         stream = RtpStream(f"udp://127.0.0.1:{port}", timeout_s=5.0)
         stream.start()
@@ -182,7 +118,7 @@ def test_a_stream_that_stops_times_out_with_a_camera_error():
 
 
 def test_garbage_packets_do_not_crash_the_reader():
-    port = _port_pair()
+    port = port_pair()
     rng = np.random.default_rng(3)
     with camera(port, keyframe_s=0.5) as (_svc, _), RtpStream(f"udp://127.0.0.1:{port}", timeout_s=5.0) as stream:
         first = stream.read_stamped(timeout_s=2.0, newer_than=time.monotonic())
@@ -210,12 +146,12 @@ def test_garbage_packets_do_not_crash_the_reader():
         assert time.monotonic() - t0 < 3.0
         assert later.index > first.index and later.rgb.shape == (H, W, 3)
         assert stream.packets_dropped >= 80
-        assert abs(_bar(later.rgb) - TimeBar.column(_svc.truth_for_rtp(later.rtp_timestamp))) <= 1
+        assert abs(bar_centre(later.rgb) - TimeBar.column(_svc.truth_for_rtp(later.rtp_timestamp))) <= 1
 
 
 def test_an_on_demand_camera_renders_only_while_a_receiver_reports():
-    port = _port_pair()
-    with camera(port) as (svc, _):
+    port = port_pair()
+    with camera(port, receiver_timeout_s=1.0) as (svc, _):
         time.sleep(0.5)
         idle = svc.stats()["frames"]
         assert idle <= 2, "nobody listens: no rendering"
@@ -224,7 +160,7 @@ def test_an_on_demand_camera_renders_only_while_a_receiver_reports():
             assert rgb.shape == (H, W, 3) and math.isfinite(t)
         watched = svc.stats()["frames"]
         assert watched > idle
-        time.sleep(3.6)  # the receiver timeout (3 s) after the last receiver report
+        time.sleep(1.6)  # the receiver timeout (1 s) after the last receiver report
         stopped = svc.stats()["frames"]
         time.sleep(0.5)
         assert svc.stats()["frames"] == stopped
@@ -234,7 +170,7 @@ def test_rtp_frames_keep_the_mjpeg_path_working():
     """RTP on does not change the MJPEG stream; both give capture times on the vehicle clock."""
     from rephoto.drone.camera import MjpegStream
 
-    port = _port_pair()
+    port = port_pair()
     with camera(port) as (svc, clock):
         with MjpegStream(svc.stream_url, timeout_s=5.0) as mj, RtpStream(f"udp://127.0.0.1:{port}", timeout_s=5.0,
                                                                           clock=clock) as rtp:  # fmt: skip
@@ -248,7 +184,7 @@ def test_rtp_frames_keep_the_mjpeg_path_working():
 def _shown_time(rgb: np.ndarray, near_s: float) -> float:
     """The vehicle time the bar in ``rgb`` was drawn at, the one nearest ``near_s`` (the bar wraps)."""
     period_px = W - 16
-    d = (_bar(rgb) - TimeBar.column(near_s) + period_px / 2) % period_px - period_px / 2
+    d = (bar_centre(rgb) - TimeBar.column(near_s) + period_px / 2) % period_px - period_px / 2
     return near_s + d / BAR_PX_PER_S
 
 
@@ -267,7 +203,7 @@ def test_the_patrol_reads_the_announced_rtp_stream_on_the_vehicle_clock():
     from rephoto.sim.camera_effects import camera_motion
     from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig
 
-    port = _port_pair()
+    port = port_pair()
     server = link.UdpServerLink("udpin:127.0.0.1:0")
     vehicle = Vehicle(VehicleConfig(), fence=Fence((-10.0, -10.0, -6.0), (10.0, 10.0, 0.0)), seed=1,
                       start_ned=(0.0, 0.0, 0.0))  # fmt: skip
