@@ -1,6 +1,7 @@
 """``rephoto bench video``: how well the ground station knows when a video frame was exposed, over RTP.
 
-Per conditions preset (its camera: latency, exposure, rolling shutter) and network jitter, on loopback:
+Per conditions preset (its camera: latency, exposure, rolling shutter) and network jitter (and each
+preset once over RTSP, RTP interleaved on TCP), on loopback:
 the simulated autopilot (in-process, real UDP MAVLink, the drone client's telemetry) and the simulated
 camera sending H.264 over RTP/UDP with RTCP sender reports, through a proxy that delays every camera
 packet (RTP and RTCP) by U(0, jitter) when jitter > 0. The reader (``rephoto.drone.video``, on the
@@ -41,7 +42,7 @@ from rephoto.errors import ConfigError, check_fields
 
 logger = logging.getLogger(__name__)
 
-COLUMNS = ["conditions", "latency_ms", "jitter_ms", "frames", "true_latency_ms", "capture_err_median_ms",
+COLUMNS = ["conditions", "transport", "latency_ms", "jitter_ms", "frames", "true_latency_ms", "capture_err_median_ms",
            "capture_err_p95_ms", "latency_err_median_ms", "latency_err_p95_ms", "latest_sr_p95_ms",
            "receipt_err_median_ms", "sender_reports", "frames_lost"]
 
@@ -51,7 +52,8 @@ class VideoBenchConfig:
     """What ``rephoto bench video`` runs: every preset × every jitter."""
 
     conditions: tuple[str, ...] = ("calm", "gnss", "windy", "paper")
-    jitter_ms: tuple[float, ...] = (0.0, 20.0)
+    jitter_ms: tuple[float, ...] = (0.0, 20.0)  # RTP/UDP through the jitter proxies
+    rtsp: bool = True  # also each preset over RTSP (TCP interleaved, no jitter proxy)
     seconds: float = 8.0  # frames read per run, after the warm-up
     warmup_s: float = 2.0  # the reader listens this long first (a patrol's watch opens minutes into a flight)
     width: int = 320
@@ -139,11 +141,11 @@ def _textured(width: int, height: int, seed: int) -> Callable[..., np.ndarray]:
     return render
 
 
-def run_one(name: str, jitter_ms: float, config: VideoBenchConfig) -> dict[str, Any]:
-    """One preset at one jitter: the row of ``COLUMNS``."""
+def run_one(name: str, jitter_ms: float, config: VideoBenchConfig, transport: str = "udp") -> dict[str, Any]:
+    """One preset at one jitter over ``transport`` ("udp": RTP/UDP; "rtsp": RTSP, jitter 0): a row."""
     from rephoto.drone import link
     from rephoto.drone.client import Drone
-    from rephoto.drone.video import RtpStream, vehicle_clock
+    from rephoto.drone.video import open_stream, vehicle_clock
     from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock, running
     from rephoto.sim.camera_effects import camera_motion
     from rephoto.sim.camera_service import CameraConfig, CameraService
@@ -159,10 +161,11 @@ def run_one(name: str, jitter_ms: float, config: VideoBenchConfig) -> dict[str, 
     port = _port_pair()
     rows: list[tuple[float, float, float, float, float]] = []
     sync = _WithLatest()
-    with _jitter(port, jitter_ms / 1000.0, config.seed + 7) as cam_port:
+    rtsp = transport == "rtsp"
+    with _jitter(port, 0.0 if rtsp else jitter_ms / 1000.0, config.seed + 7) as cam_port:
         cfg = CameraConfig(site="synthetic", lighting="none", width=config.width, height=config.height,
                            fps=config.fps, seed=config.seed,
-                           rtp=RtpConfig(destination=f"udp://127.0.0.1:{cam_port}",
+                           rtp=RtpConfig(destination="" if rtsp else f"udp://127.0.0.1:{cam_port}", rtsp=rtsp,
                                          report_interval_s=config.report_interval_s))
         cam = CameraService(cfg, lambda: ap.snapshot().camera_pose(), effects=effects,
                             render_fn=_textured(config.width, config.height, config.seed),
@@ -171,7 +174,8 @@ def run_one(name: str, jitter_ms: float, config: VideoBenchConfig) -> dict[str, 
             ap.camera = cam
             with Drone.connect(link.peer_url(server.url), timeout_s=10) as drone:
                 clock = vehicle_clock(drone)
-                with RtpStream(f"udp://127.0.0.1:{port}", timeout_s=10.0, clock=clock, sync=sync) as stream:
+                uri = cam.rtsp_url if rtsp else f"udp://127.0.0.1:{port}"
+                with open_stream(uri, timeout_s=10.0, clock=clock, sync=sync) as stream:
                     time.sleep(config.warmup_s)
                     end = time.monotonic() + config.seconds
                     while time.monotonic() < end:
@@ -193,7 +197,8 @@ def run_one(name: str, jitter_ms: float, config: VideoBenchConfig) -> dict[str, 
         return float(np.percentile(x, q)) if len(x) else math.nan
 
     return {
-        "conditions": name, "latency_ms": 1000 * effects.latency_s, "jitter_ms": jitter_ms, "frames": len(a),
+        "conditions": name, "transport": "RTSP/TCP" if rtsp else "RTP/UDP", "latency_ms": 1000 * effects.latency_s,
+        "jitter_ms": 0.0 if rtsp else jitter_ms, "frames": len(a),
         "true_latency_ms": float(np.median(lat_true)), "capture_err_median_ms": p(cap_err, 50),
         "capture_err_p95_ms": p(cap_err, 95), "latency_err_median_ms": p(lat_err, 50),
         "latency_err_p95_ms": p(lat_err, 95), "latest_sr_p95_ms": p(latest_err, 95),
@@ -206,20 +211,23 @@ def run_one(name: str, jitter_ms: float, config: VideoBenchConfig) -> dict[str, 
 
 def main(config: VideoBenchConfig, out_dir: Path) -> dict[str, Any]:
     rows = []
-    for name in config.conditions:
-        for jitter in config.jitter_ms:
-            row = run_one(name, jitter, config)
-            rows.append(row)
-            print(f"[video] {name} (latency {row['latency_ms']:.0f} ms), jitter {jitter:g} ms: capture error "
-                  f"median {row['capture_err_median_ms']:.2f} ms, p95 {row['capture_err_p95_ms']:.2f} ms over "
-                  f"{row['frames']} frames", file=sys.stderr, flush=True)
+    runs = [(name, "udp", j) for name in config.conditions for j in config.jitter_ms]
+    runs += [(name, "rtsp", 0.0) for name in config.conditions] if config.rtsp else []
+    for name, transport, jitter in runs:
+        row = run_one(name, jitter, config, transport)
+        rows.append(row)
+        print(f"[video] {name} (latency {row['latency_ms']:.0f} ms) over {row['transport']}, jitter {jitter:g} ms: "
+              f"capture error median {row['capture_err_median_ms']:.2f} ms, p95 {row['capture_err_p95_ms']:.2f} ms "
+              f"over {row['frames']} frames", file=sys.stderr, flush=True)
     command = (f"rephoto bench video --conditions {' '.join(config.conditions)} --jitter-ms "
-               f"{' '.join(f'{j:g}' for j in config.jitter_ms)} --seconds {config.seconds:g} --out {out_dir}")
+               f"{' '.join(f'{j:g}' for j in config.jitter_ms)}{'' if config.rtsp else ' --no-rtsp'} "
+               f"--seconds {config.seconds:g} --out {out_dir}")
     json_path, md_path = write_results("video", command, rows, out_dir, columns=COLUMNS,
                                        extra={"config": asdict(config)})
     md = md_path.read_text() + (
-        f"\nH.264 over RTP/UDP on loopback, {config.width}x{config.height} at {config.fps:g} fps, sender reports every "
-        f"{config.report_interval_s:g} s, {config.warmup_s:g} s of listening before {config.seconds:g} s of frames; "
+        f"\nH.264 over RTP/UDP (and RTSP with RTP interleaved on TCP) on loopback, {config.width}x{config.height} "
+        f"at {config.fps:g} fps, sender reports every {config.report_interval_s:g} s, {config.warmup_s:g} s of "
+        f"listening before {config.seconds:g} s of frames; "
         "the vehicle clock from the drone client's telemetry. Errors are magnitudes in ms (median, p95): capture "
         "time = RTP timestamp -> RTCP sender report -> minimum-delay offset; latency adds the client's vehicle-clock "
         "error; latest_sr: the offset from the latest report alone; receipt: taking receipt for exposure.\n")
@@ -235,8 +243,8 @@ def cmd_bench_video(args: argparse.Namespace) -> int:
     config = VideoBenchConfig(
         conditions=tuple(args.conditions) if args.conditions else base.conditions,
         jitter_ms=tuple(args.jitter_ms) if args.jitter_ms else base.jitter_ms,
-        seconds=args.seconds, warmup_s=args.warmup, width=args.width, height=args.height, fps=args.fps,
-        seed=args.seed)
+        rtsp=not args.no_rtsp, seconds=args.seconds, warmup_s=args.warmup, width=args.width, height=args.height,
+        fps=args.fps, seed=args.seed)
     out = main(config, Path(args.out))
     print(Path(out["md"]).read_text())
     return 0
@@ -247,6 +255,7 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--conditions", nargs="*", default=None, help="presets (default: calm gnss windy paper)")
     p.add_argument("--jitter-ms", nargs="*", type=float, default=None,
                    help="network jitter: every camera packet U(0, J) ms late (default: 0 20)")
+    p.add_argument("--no-rtsp", action="store_true", help="RTP/UDP only (default: each preset over RTSP too)")
     p.add_argument("--seconds", type=float, default=base.seconds, help="frames read per run")
     p.add_argument("--warmup", type=float, default=base.warmup_s, help="listening before the frames are read")
     p.add_argument("--width", type=int, default=base.width)
