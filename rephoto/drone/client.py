@@ -567,8 +567,13 @@ class Drone:
             if event is None:
                 return None
 
+            # what it said about the switch: from a HEARTBEAT period before the HEARTBEAT that showed it (the text
+            # may come first) to just after
+            period = 1.0 / self._time_scale
+            first, last = event[2] - max(0.2, 1.2 * period), event[2] + max(0.5, period)
+
             def said() -> list[str]:
-                return [text for t, _, text in self._statustexts if t >= event[2] - 0.2]
+                return [text for t, _, text in self._statustexts if first <= t <= last]
 
             self._cond.wait_for(lambda: bool(said()), max(0.0, event[2] + wait_reason_s - time.monotonic()))
             texts = said()
@@ -1052,7 +1057,15 @@ class Drone:
             self.wait_for(lambda t: abs(t.gimbal_pitch - goal) < math.radians(1.0),
                           max(0.1, deadline - time.monotonic()), f"gimbal pitch {math.degrees(goal):.1f}°")
 
-    def _camera_target(self) -> int:
+    def _camera_target(self, wait_s: float = 3.0) -> int:
+        """The camera's component: the one whose HEARTBEAT says MAV_TYPE_CAMERA. A camera on a companion
+        computer is reached only through the autopilot's routing, so a command sent to the autopilot before
+        the camera's first heartbeat is never answered: wait for one (bounded), then fall back to the
+        autopilot (a vehicle that answers for its camera itself)."""
+        deadline = time.monotonic() + wait_s
+        with self._cond:
+            while self._camera_component is None and time.monotonic() < deadline:
+                self._cond.wait(max(0.0, min(0.1, deadline - time.monotonic())))
         return self._camera_component if self._camera_component is not None else self.target_component
 
     def camera_info(self, timeout_s: float = 5.0) -> CameraInfo:

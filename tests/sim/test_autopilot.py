@@ -384,6 +384,17 @@ def test_sys_status_health_prearm_and_geofence_bits_and_an_integer_arming_check(
         assert len(types) == values[0].param_count
         assert types["FS_GCS_ENABLE"] == d.MAV_PARAM_TYPE_INT8 and types["WPNAV_SPEED"] == d.MAV_PARAM_TYPE_REAL32
         assert types["RTL_ALT"] == d.MAV_PARAM_TYPE_INT32
+        # the firmware's failsafe and fence parameters, typed as ArduCopter 4.7 types them, with its defaults
+        # (FENCE_ENABLE: this vehicle starts with its site's fence on; the firmware with 0)
+        got = {m.param_id: (m.param_type, m.param_value) for m in values}
+        assert {n: got[n] for n in ("FS_OPTIONS", "FS_GCS_TIMEOUT", "GUID_TIMEOUT", "FENCE_TYPE", "FENCE_ALT_MAX",
+                                    "FENCE_ENABLE")} == {
+            "FS_OPTIONS": (d.MAV_PARAM_TYPE_INT32, 16.0), "FS_GCS_TIMEOUT": (d.MAV_PARAM_TYPE_REAL32, 5.0),
+            "GUID_TIMEOUT": (d.MAV_PARAM_TYPE_REAL32, 3.0), "FENCE_TYPE": (d.MAV_PARAM_TYPE_INT8, 7.0),
+            "FENCE_ALT_MAX": (d.MAV_PARAM_TYPE_REAL32, 100.0), "FENCE_ENABLE": (d.MAV_PARAM_TYPE_INT8, 1.0)}
+        p.mav.param_set_send(1, 1, b"FS_OPTIONS", 8, d.MAV_PARAM_TYPE_INT32)
+        echo = p.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "FS_OPTIONS")
+        assert echo.param_value == 8.0 and ap.vehicle.config.fs_options == 8
         p.close()
     with autopilot() as (ap, _url):
         p = Peer(ap.server.url)

@@ -1,6 +1,7 @@
 """Vehicle dynamics in-process, on the fixed physics step (no network)."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -126,7 +127,8 @@ def test_geofence_stops_velocity_and_clamps_position_targets():
     s = v.state()
     assert s.est_position_ned[0] <= 9.5 + 0.05
     assert s.est_position_ned[0] > 8.5
-    assert any("Fence" in t for t in texts(v))
+    assert not any("Fence" in t for t in texts(v)), "stopped short without a word, as the firmware's avoidance"
+    assert s.mode == "GUIDED" and s.failsafe == ""
     v.set_position_target(np.array([0.0, 50.0, -20.0]))
     assert any("clamped" in t for t in texts(v))
     v.run(12.0)
@@ -350,7 +352,7 @@ def test_uploaded_zones_stop_the_vehicle_at_their_boundary(zone, velocity, axis,
         far.append(v.state().position_ned[axis])
     assert max(far) < limit, "never crosses the zone boundary"
     assert max(far) > limit - 1.5, "it got close to it first"
-    assert any("zone limit" in t for t in texts(v))
+    assert not texts(v), "stopped short without a word, as the firmware's avoidance"
     assert not v.fence_breached()
 
 
@@ -365,7 +367,7 @@ def test_arming_outside_a_zone_is_refused_unless_arming_check_is_off():
     assert v.prearm_failure() == "" and v.arm().ok
 
 
-@pytest.mark.parametrize("action, mode", [(0, "GUIDED"), (1, "RTL"), (2, "LAND")])
+@pytest.mark.parametrize("action, mode", [(0, "GUIDED"), (1, "RTL"), (2, "LAND"), (4, "BRAKE")])
 def test_a_breach_in_flight_takes_the_fence_action(action, mode):
     v = flying(config=VehicleConfig(fence_action=action))
     v.set_zones(Zones((Zone(True, center=(0.0, 0.0), radius_m=5.0),)))
@@ -376,4 +378,73 @@ def test_a_breach_in_flight_takes_the_fence_action(action, mode):
     assert v.fence_breached() and any("Fence breached" in t for t in said)
     assert v.mode == mode
     with pytest.raises(ConfigError, match="FENCE_ACTION"):
-        VehicleConfig(fence_action=5)
+        VehicleConfig(fence_action=6)
+
+
+# ---- like the firmware (docs/FIRMWARE.md) -------------------------------------------------------
+
+
+@pytest.mark.parametrize("options, before, after, said", [
+    (16, "LAND", "RTL", "GCS Failsafe"),  # Copter's default FS_OPTIONS: a landing turns into an RTL
+    (24, "LAND", "LAND", "GCS Failsafe - Continuing Landing"),  # CONTINUE_IF_LANDING: it goes on
+    (16, "LOITER", "LOITER", "GCS Failsafe - Continuing Pilot Control"),
+    (0, "BRAKE", "RTL", "GCS Failsafe"),
+    (0, "GUIDED", "RTL", "GCS Failsafe"),
+])
+def test_fs_options_decide_whether_the_gcs_failsafe_acts_as_the_firmware_measured(options, before, after, said):
+    v = flying(alt=8.0, config=VehicleConfig(gcs_failsafe=1, gcs_failsafe_timeout_s=1.0, fs_options=options))
+    v.set_mode(before)
+    for _ in range(4):
+        v.gcs_heartbeat()
+        v.run(0.25)
+    texts(v)
+    v.run(2.0)  # the heartbeat is lost after 1 s
+    assert v.mode == after and v.state().failsafe == "gcs"
+    assert said in texts(v)
+
+
+def test_guided_targets_outside_the_uploaded_fence_or_above_fence_alt_max_are_ignored_as_the_firmware():
+    v = flying(alt=2.0, config=VehicleConfig(fence_alt_max_m=4.0, fence_type=5))
+    v.set_zones(Zones((Zone(True, vertices=((-5.0, -5.0), (5.0, -5.0), (5.0, 5.0), (-5.0, 5.0))),)))
+    here = v.state().est_position_ned.copy()
+    texts(v)
+    for target in (here + [8.0, 0.0, 0.0], np.array([here[0], here[1], -5.0])):
+        ack = v.set_position_target(target)
+        assert not ack.ok and "outside the fence" in ack.reason
+        v.run(3.0)
+        assert np.linalg.norm(v.state().est_position_ned - here) < 0.2, "it kept holding where it was"
+    assert not texts(v), "ignored without a word"
+    for _ in range(8):  # a velocity up stops under FENCE_ALT_MAX, less the margin
+        v.set_velocity_target(np.array([0.0, 0.0, -1.0]))
+        v.run(1.0)
+    assert 3.0 < -v.state().position_ned[2] < 4.0 and not v.fence_breached()
+    assert v.ceiling_alt_m() == pytest.approx(3.5)
+    v.config = replace(v.config, fence_enable=0)  # FENCE_ENABLE 0: the uploaded fence is off, the site's box stays
+    assert v.set_position_target(here + [8.0, 0.0, 0.0]).ok and v.ceiling_alt_m() == FENCE.ceiling_alt_m
+    for bad in ({"fence_enable": 2}, {"fence_type": 16}, {"fs_options": -1}, {"fence_alt_max_m": 0.0}):
+        with pytest.raises(ConfigError):
+            VehicleConfig(**bad)
+
+
+def test_do_change_speed_is_undone_by_the_first_position_target_after_a_velocity_target_as_the_firmware():
+    v = flying(alt=2.0)
+    default = v.config.speed_xy_mps
+    v.set_position_target(v.state().est_position_ned)
+    assert v.set_speed(1.0).ok
+    v.set_position_target(v.state().est_position_ned + [1.0, 0.0, 0.0])
+    assert v._speed_xy == 1.0, "kept between position targets"
+    v.set_velocity_target(np.zeros(3))
+    assert v.set_speed(1.0).ok
+    v.set_position_target(v.state().est_position_ned + [1.0, 0.0, 0.0])
+    assert v._speed_xy == default, "position control restarted at the default speeds"
+
+
+def test_targets_outside_guided_are_ignored_silently():
+    v = flying(alt=2.0)
+    v.set_mode("BRAKE")
+    texts(v)
+    here = v.state().est_position_ned.copy()
+    assert not v.set_position_target(here + [3.0, 0.0, 0.0]).ok
+    assert not v.set_velocity_target(np.array([2.0, 0.0, 0.0])).ok
+    v.run(3.0)
+    assert np.linalg.norm(v.state().est_position_ned - here) < 0.2 and not texts(v)

@@ -218,7 +218,7 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
             self._pos_target = self._stopping_point()
         else:
             self._hold_here()
-        self.say(SEVERITY_INFO, f"Mode {mode}")
+        logger.info("vehicle: mode %s", mode)  # no STATUSTEXT: the firmware's HEARTBEAT alone says it
 
     def arm(self, force: bool = False) -> Ack:
         if self._armed:

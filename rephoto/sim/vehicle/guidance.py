@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from rephoto.sim.vehicle.config import FENCE_ACTION_MODES, SEVERITY_CRITICAL, SEVERITY_WARNING
+from rephoto.sim.vehicle.config import FENCE_ACTION_MODES, SEVERITY_CRITICAL
 
 logger = logging.getLogger("rephoto.sim.vehicle")
 
@@ -125,8 +125,8 @@ class GuidanceMixin:
                     limited = limited or ("south", "west", "ceiling")[i]
         if self.active_zones().zones:
             limited = self._zone_limit(out, p, v, dt) or limited
-        if limited and math.dist(out, v_des.tolist()) > 0.05:
-            self.say(SEVERITY_WARNING, f"Fence: stopping at the {limited} limit", key="fence-" + limited)
+        if limited and math.dist(out, v_des.tolist()) > 0.05:  # the firmware's avoidance says nothing either
+            logger.debug("fence: stopping at the %s limit", limited)
         inside = not self.fence_breached()
         if not inside and not self._fence_breached:
             self.say(SEVERITY_CRITICAL, "Fence breached at " + fmt(self._p))
