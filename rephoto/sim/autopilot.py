@@ -613,7 +613,7 @@ class Autopilot(TelemetryMessages):
             ack = self.vehicle.set_mode("GUIDED")
         if ack.ok:
             yaw = math.radians(p[3]) if math.isfinite(p[3]) else None
-            ack = self.vehicle.set_position_target(target, yaw=yaw)
+            ack = self.vehicle.set_position_target(target, yaw=yaw, refuse_outside_fence=False)
         if ack.ok and math.isfinite(p[0]) and p[0] > 0:  # after the target, which restarts position control
             ack = self.vehicle.set_speed(float(p[0]), "xy")
         for severity, text in self.vehicle.pop_messages():

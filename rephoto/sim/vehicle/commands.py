@@ -362,11 +362,14 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
         yaw: float | None = None,
         yaw_rate: float | None = None,
         mode: str = "GUIDED",
+        refuse_outside_fence: bool = True,
     ) -> Ack:
         """GUIDED position target (shape (3,), estimate frame) with optional velocity feed-forward.
 
         Without a position, this is a velocity target. Out-of-range values are clamped and reported.
-        ``mode="AUTO"``: a mission's waypoint (position only).
+        ``mode="AUTO"``: a mission's waypoint (position only). A GUIDED target outside the uploaded fence or
+        above FENCE_ALT_MAX is ignored, as the firmware does; ``refuse_outside_fence=False`` (DO_REPOSITION, still
+        kinder than the firmware: docs/FIRMWARE.md) flies toward it and stops at the fence instead.
         """
         if position_ned is None:
             if velocity_ned is None:
@@ -378,7 +381,7 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
             return self._reject("position not finite", "denied", say=False)
         if not self._guided_ok("Position target", mode):
             return Ack("temporarily_rejected", f"not flying in {mode}")
-        if mode == "GUIDED" and self._target_outside_fence(p):  # the firmware ignores it, silently
+        if mode == "GUIDED" and refuse_outside_fence and self._target_outside_fence(p):  # the firmware ignores it
             logger.debug("position target %s outside the fence: ignored", fmt(p))
             return Ack("denied", "target outside the fence")
         if mode == "GUIDED" and not self._pos_control:  # position control restarts at its default speeds
