@@ -13,7 +13,7 @@ It flies, from a 5 m hover in GUIDED: a 2 cm position step; a 15 m/s velocity ta
 the default speeds; DO_CHANGE_SPEED 2 m/s set after a velocity target, between position targets and before GUIDED is
 entered again; a velocity target left to time out; position and velocity targets sent in BRAKE; and, after a landing
 and a second take-off, DO_CHANGE_SPEED set before the first position target. It prints one JSON object (vehicle
-seconds, metres).
+seconds, metres). With ``--failsafe``: the GCS failsafe's action under FS_OPTIONS, in LAND, BRAKE and GUIDED.
 """
 
 from __future__ import annotations
@@ -228,6 +228,39 @@ def outside_guided(drone: Drone, rec: Recorder, mode: str = "BRAKE") -> dict[str
             "velocity_target_moved_m": round(vel_moved, 2), "statustexts": sorted(set(texts))[:5]}
 
 
+def gcs_failsafe_options(url: str, ready_timeout_s: float = 120.0) -> dict[str, Any]:
+    """FS_GCS_ENABLE 1 (RTL), FS_GCS_TIMEOUT 5 s: the mode after the heartbeat stops in LAND, LOITER, BRAKE and
+    GUIDED under FS_OPTIONS 16 (Copter's default), 24 (+ CONTINUE_IF_LANDING) and 0, with what it said."""
+    out: dict[str, Any] = {}
+    for options, mode in ((16, "LAND"), (24, "LAND"), (16, "BRAKE"), (0, "BRAKE"), (0, "GUIDED")):
+        with Drone.connect(url, timeout_s=15.0) as d:
+            if not d.telemetry().armed:
+                d.wait_ready(timeout_s=ready_timeout_s)
+            d.set_param("FS_GCS_ENABLE", 1, d._d.MAV_PARAM_TYPE_INT8)
+            d.set_param("FS_GCS_TIMEOUT", 5.0)
+            d.set_param("FS_OPTIONS", options, d._d.MAV_PARAM_TYPE_INT32)
+            d.set_mode("GUIDED")
+            if not d.telemetry().armed:
+                d.arm()
+                d.takeoff(15.0, timeout_s=60.0)
+            else:
+                d.goto_ned(np.array([*d.telemetry().position_ned[:2], -15.0]), timeout_s=60.0, tolerance_m=0.3)
+            d.land() if mode == "LAND" else d.set_mode(mode)
+            d.wait_for(lambda t, m=mode: t.mode == m, 10.0, f"mode {mode}")
+            sleep_vehicle(d, 0.5)
+            mark = len(d.statustexts())
+            t0 = d.telemetry().time_s
+            d.stop_heartbeat()
+            changed = d.wait_for(lambda t, m=mode, t0=t0: t.mode != m or t.time_s > t0 + 9.0, 60.0, "the failsafe")
+            sleep_vehicle(d, 1.0)  # its words may follow the HEARTBEAT
+            out[f"FS_OPTIONS {options}, in {mode}"] = {
+                "then": changed.mode, "after_s": round(changed.time_s - t0, 1) if changed.mode != mode else None,
+                "said": [t for t in d.statustexts()[mark:] if "Failsafe" in t][:2]}
+            if changed.mode == "LAND":
+                d.wait_for(lambda t: not t.armed, 60.0, "landed")
+    return out
+
+
 def measure(url: str, ready_timeout_s: float = 120.0) -> dict[str, Any]:
     with Drone.connect(url, timeout_s=15.0, config=ClientConfig(telemetry_hz=50.0)) as drone:
         rec = Recorder(drone)
@@ -280,14 +313,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--speedup", type=float, default=10.0)
     p.add_argument("--nav-drift", type=float, default=0.0, help="--ours: position-estimate wander std (m)")
     p.add_argument("--turbulence", type=float, default=0.05, help="--ours: hover turbulence (m/s²)")
+    p.add_argument("--failsafe", action="store_true", help="the GCS failsafe under FS_OPTIONS instead")
     args = p.parse_args(argv)
     if sum(map(bool, (args.url, args.firmware, args.ours))) != 1:
         p.error("give one of --url, --firmware, --ours")
+    run = gcs_failsafe_options if args.failsafe else measure
     if args.url:
-        print(json.dumps(measure(args.url), indent=1))
+        print(json.dumps(run(args.url), indent=1))
         return 0
     with own_vehicle(args) as url:
-        print(json.dumps(measure(url), indent=1))
+        print(json.dumps(run(url), indent=1))
     return 0
 
 

@@ -223,7 +223,11 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
     def arm(self, force: bool = False) -> Ack:
         if self._armed:
             return ACCEPTED
-        if not force:
+        if not force:  # the mode and being on the ground are Copter's arm checks; then the pre-arm checks
+            if self._mode not in ARMABLE_MODES:
+                return self._reject(f"Arm: mode {self._mode} not armable")
+            if not self._landed:
+                return self._reject("Arm: not on the ground")
             reason = self.prearm_failure()
             if reason:
                 return self._reject("Arm: " + reason)
@@ -235,12 +239,11 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
         return ACCEPTED
 
     def prearm_failure(self) -> str:
-        """Why arming (unforced) would fail now, "" when it would pass. ARMING_CHECK 0 skips the pre-arm checks
-        (fence, battery); the mode and being on the ground are always required, as in Copter."""
-        if self._mode not in ARMABLE_MODES:
-            return f"mode {self._mode} not armable"
-        if not self._landed:
-            return "not on the ground"
+        """Why the pre-arm checks (SYS_STATUS's PREARM_CHECK bit) fail now, "" when they pass: the fence and the
+        battery; ARMING_CHECK 0 skips them. As the firmware, the mode is not one of them (:meth:`arm` checks it, and
+        being on the ground), and armed it is "": its SYS_STATUS keeps the result of the checks before arming."""
+        if self._armed:
+            return ""
         c = self.config
         if c.arming_check == 0:
             return ""
