@@ -9,11 +9,12 @@ Run against any running vehicle (the same script for the firmware and for rephot
     python tests/firmware/measure_guided.py --url udpout:127.0.0.1:14600
 
 or let it start one itself: ``--firmware`` (instance ``-I 3``) or ``--ours`` (in-process, ``--nav-drift``).
-It flies, from a 5 m hover in GUIDED: a 2 cm position step; a 15 m/s velocity target; a 60 m position move at
-the default speeds; DO_CHANGE_SPEED 2 m/s set after a velocity target, between position targets and before GUIDED is
-entered again; a velocity target left to time out; position and velocity targets sent in BRAKE; and, after a landing
-and a second take-off, DO_CHANGE_SPEED set before the first position target. It prints one JSON object (vehicle
-seconds, metres). With ``--failsafe``: the GCS failsafe's action under FS_OPTIONS, in LAND, BRAKE and GUIDED.
+It flies, from a 5 m hover in GUIDED: four 2 cm position steps (north and back); a 15 m/s velocity target; a
+60 m position move at the default speeds; DO_CHANGE_SPEED 2 m/s set after a velocity target, between position
+targets and before GUIDED is entered again; a velocity target left to time out; position and velocity targets sent
+in BRAKE; and, after a landing and a second take-off, DO_CHANGE_SPEED set before the first position target. It
+prints one JSON object (vehicle seconds, metres). With ``--failsafe``: the GCS failsafe's action under FS_OPTIONS,
+in LAND, BRAKE and GUIDED.
 """
 
 from __future__ import annotations
@@ -106,33 +107,42 @@ def airborne(drone: Drone, ready_timeout_s: float) -> None:
     sleep_vehicle(drone, 3.0)
 
 
-def position_step(drone: Drone, rec: Recorder, step_m: float = 0.02, watch_s: float = 8.0) -> dict[str, Any]:
-    """A ``step_m`` position target north of where it holds (held there first for 6 s): does it move, how far
-    beyond the step it goes, how long until it stays within ``band`` of where it ends."""
+def position_step(drone: Drone, rec: Recorder, step_m: float = 0.02, watch_s: float = 8.0,
+                  steps: int = 4) -> dict[str, Any]:
+    """``steps`` position targets ``step_m`` apart, north and back, each held ``watch_s`` (after 6 s holding where it
+    is): does it move, how far past the step it goes, how long until it stays within a quarter step of where it
+    ends (means over the steps)."""
     here = drone.telemetry().position_ned.copy()
     t_hold = drone.telemetry().time_s
     while drone.telemetry().time_s < t_hold + 6.0:
         drone.send_position_ned(here, 0.0)
         time.sleep(0.02)
-    target = np.array([here[0] + step_m, here[1], here[2]])
-    t0 = drone.telemetry().time_s
-    before = rec.since(t0 - 2.0)
-    while drone.telemetry().time_s < t0 + watch_s:
-        drone.send_position_ned(target, 0.0)
-        time.sleep(0.02)
-    rows = rec.since(t0)
-    base = float(np.mean(before[:, 1]))
-    n = rows[:, 1] - base
-    final = float(np.mean(n[rows[:, 0] > t0 + watch_s - 2.0]))
-    reach = rows[n >= 0.9 * step_m, 0]
-    band = 0.25 * step_m
-    out = np.abs(n - final) > band
-    settle = rows[out, 0].max() - t0 if out.any() else 0.0
-    return {"step_m": step_m, "moved_m": round(final, 4), "overshoot_m": round(float(n.max()) - final, 4),
-            "hover_noise_std_m": round(float(np.std(before[:, 1])), 4),
-            "time_to_90pct_s": round(float(reach[0] - t0), 2) if len(reach) else None,
-            f"settled_within_{band * 1000:.0f}mm_s": round(float(settle), 2),
-            "peak_speed_mps": round(float(np.max(np.hypot(rows[:, 4], rows[:, 5]))), 3)}
+    moved, over, reach, settle, noise, peak = [], [], [], [], [], []
+    for k in range(steps):
+        target = here + np.array([step_m if k % 2 == 0 else 0.0, 0.0, 0.0])
+        sign = 1.0 if k % 2 == 0 else -1.0
+        t0 = drone.telemetry().time_s
+        before = rec.since(t0 - 2.0)
+        while drone.telemetry().time_s < t0 + watch_s:
+            drone.send_position_ned(target, 0.0)
+            time.sleep(0.02)
+        rows = rec.since(t0)
+        n = sign * (rows[:, 1] - float(np.mean(before[:, 1])))
+        final = float(np.mean(n[rows[:, 0] > t0 + watch_s - 2.0]))
+        moved.append(final)
+        over.append(float(n.max()) - final)
+        hit = rows[n >= 0.9 * step_m, 0]
+        reach.append(float(hit[0] - t0) if len(hit) else math.nan)
+        out = np.abs(n - final) > 0.25 * step_m
+        settle.append(float(rows[out, 0].max() - t0) if out.any() else 0.0)
+        noise.append(float(np.std(before[:, 1])))
+        peak.append(float(np.max(np.hypot(rows[:, 4], rows[:, 5]))))
+    return {"step_m": step_m, "steps": steps, "moved_m": round(float(np.mean(moved)), 4),
+            "overshoot_m": round(float(np.mean(over)), 4), "hover_noise_std_m": round(float(np.mean(noise)), 4),
+            "time_to_90pct_s": round(float(np.nanmean(reach)), 2) if not np.all(np.isnan(reach)) else None,
+            "reached_90pct": int(np.sum(~np.isnan(reach))),
+            f"settled_within_{0.25 * step_m * 1000:.0f}mm_s": round(float(np.mean(settle)), 2),
+            "peak_speed_mps": round(float(np.mean(peak)), 3)}
 
 
 def move(drone: Drone, rec: Recorder, offset: tuple[float, float, float], timeout_s: float = 60.0) -> dict[str, Any]:
