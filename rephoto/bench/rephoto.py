@@ -58,7 +58,7 @@ MODES = ("stage1", "full", "cnn_encoder", "no_kp_loss", "no_interleave", "6dof",
 FLYING = tuple(m for m in MODES if m != "stage1")
 CHECKPOINT_MODES = {"cnn_encoder": "kadfp_cnn", "no_kp_loss": "kadfp_nokp"}  # mode -> checkpoint name
 PAPER_TRIALS = {"indoor": 12, "yard": 7, "campus": 5}
-TABLE_COLUMNS = ("conditions", "site", "mode", "trials", "mean_e_kpa", "median_e_kpa", "mean_e_kpa_ref",
+TABLE_COLUMNS = ("autopilot", "conditions", "site", "mode", "trials", "mean_e_kpa", "median_e_kpa", "mean_e_kpa_ref",
                  "success_pct", "median_pos_cm", "median_rot_deg", "median_iterations", "median_frames",
                  "median_to_capture_s", "median_flight_s", "compute_s_per_iter", "method", "controller", "note")
 TRIAL_FIELDS = ("site", "mode", "trial", "viewpoint", "lighting_target", "lighting_current", "e_kpa_stage1",
@@ -94,6 +94,13 @@ class RephotoBenchConfig:
     # in calm air once and reuses it, and in Beaufort 5 gusts its 1 m moves never settle within 5 cm
     calibration_conditions: str | None = None
     speedup: float = 1.0  # see localize_sim.SimBenchConfig.flight_speedup
+    # who flies: "rephoto" (our vehicle emulation) or "ardupilot" (the real flight firmware, ArduCopter SITL,
+    # with our world around it: rephoto.sim.firmware_vehicle); the firmware cannot be teleported, so each
+    # start is flown to in GUIDED
+    autopilot: str = "rephoto"
+    # the live video that capture on alignment watches: "mjpeg" (HTTP, each part stamped by the camera) or
+    # "rtp" (H.264 over RTP/UDP, frame times from RTP/RTCP and an estimated clock offset, as real drones send it)
+    video: str = "mjpeg"
     max_map_images: int | None = None
     seed: int = 0
 
@@ -108,6 +115,10 @@ class RephotoBenchConfig:
         conditions(self.conditions, "--conditions")
         if self.calibration_conditions is not None:
             conditions(self.calibration_conditions, "--calibration-conditions")
+        if self.video not in ("mjpeg", "rtp"):
+            raise ConfigError(f"bench rephoto: --video is mjpeg or rtp, got {self.video!r}")
+        if self.autopilot not in ("rephoto", "ardupilot"):
+            raise ConfigError(f"bench rephoto: --autopilot is rephoto or ardupilot, got {self.autopilot!r}")
 
 
 QUICK = RephotoBenchConfig(
@@ -352,7 +363,6 @@ def _flight_localizer(version: Path, preset: Any, loc: Any) -> Any:
 def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, version: Path, K: Intrinsics,
                 calib: Any, tris: np.ndarray, survey_cfg: Any, rng: np.random.Generator, out_dir: Path,
                 config: RephotoBenchConfig) -> tuple[list[dict[str, Any]], Any]:
-    from rephoto.drone.camera import stamped_stream
     from rephoto.rephotograph import RephotoConfig, TargetSpec, make_aligner, rephotograph
 
     indoor = site.name == "indoor"
@@ -362,6 +372,8 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
     reference = make_aligner(RephotoConfig(method=config.reference_method))
     rows: list[dict[str, Any]] = []
     with _airborne(site.name, lighting, config, config.conditions) as (drone, truth, info):
+        firmware = firmware_version(drone)
+        watch = _live_video(drone, info, config)
         shots: list[tuple[np.ndarray, int]] = []
         source = _still_source(drone, shots)
 
@@ -382,9 +394,7 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                                  "reason": f"needs --checkpoint {CHECKPOINT_MODES[mode]}=PATH"})
                     continue
                 rc, method = plan
-                truth.teleport(start[0], start[1], start[2])
-                drone.hover()
-                time.sleep(0.3)
+                _place(drone, truth, start, config)
                 handover: dict[str, Any] = {}
                 t_veh0 = drone.telemetry().time_s
 
@@ -394,7 +404,7 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                     _h["coarse"] = coarse
 
                 shots.clear()
-                live = (lambda: stamped_stream(info.stream)) if mode == "capture" and info.stream else None
+                live = watch if mode == "capture" else None
                 res = rephotograph(drone, source, loc, calib, spec, K, rc, aligner=aligners[mode],
                                    on_stage1=at_handover, capture=source, live=live)
                 # scored where the kept photo was taken (its still's true pose), else where the drone ended
@@ -417,7 +427,8 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                              "stage1_iterations": res.coarse.iterations if res.coarse else 0,
                              "conditions": config.conditions, "frames_evaluated": res.frames_evaluated,
                              "time_to_capture_s": res.time_to_capture_s,
-                             "safety_clamps": res.safety_clamps})
+                             "safety_clamps": res.safety_clamps, "autopilot": config.autopilot,
+                             "firmware": firmware, "video": config.video})
                 logger.info("bench rephoto %s/%d %s: %s, E_kpa %.2f -> %.2f, %.1f cm %.2f°, %d it", site.name,
                             tg.trial, mode, res.reason, res.e_kpa_stage1, e_final, d * 100, math.degrees(a),
                             res.iterations)
@@ -433,11 +444,55 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                                   "iterations": coarse.iterations, "flight_s": handover["flight_s"],
                                   "compute_s_per_iter": coarse.elapsed_s / max(coarse.iterations, 1),
                                   "method": "sfm", "controller": "pid", "final_image": "",
-                                  "conditions": config.conditions,
-                                  "note": f"scored at the handover of the {mode} flight"}
+                                  "conditions": config.conditions, "autopilot": config.autopilot,
+                                  "firmware": firmware, "note": f"scored at the handover of the {mode} flight"}
             if "stage1" in config.modes and stage1_row is not None:
                 rows.append(stage1_row)
     return rows, calib
+
+
+def _place(drone: Any, truth: Any, start: tuple[np.ndarray, float, float], config: RephotoBenchConfig,
+           settle_s: float = 0.3) -> None:
+    """Put the drone at a trial's start: teleported on our vehicle (set-up, not flight), flown there in
+    GUIDED on the firmware (by its own estimate, as a patrol arrives from transit)."""
+    p, yaw, pitch = start
+    if config.autopilot == "ardupilot":
+        drone.goto_ned(np.asarray(p, float), yaw, timeout_s=60.0, tolerance_m=0.1)
+        drone.set_gimbal_pitch(pitch, wait=True, timeout_s=10.0)
+    else:
+        truth.teleport(p, yaw, pitch)
+    drone.hover()
+    time.sleep(settle_s)
+
+
+def _live_video(drone: Any, info: Any, config: RephotoBenchConfig) -> Any:
+    """() -> a stamped stream for capture on alignment: the announced RTP stream (one clock estimate for the
+    flight) or the MJPEG one; None without a stream."""
+    from rephoto.drone.camera import stamped_stream
+
+    if config.video == "mjpeg":
+        return (lambda: stamped_stream(info.stream)) if info.stream else None
+    from rephoto.drone import video
+
+    uri = drone.video_stream_uri()
+    if not video.is_video_uri(uri):
+        raise ConfigError(f"bench rephoto --video rtp: the camera announces {uri!r}, not an RTP or RTSP stream")
+    clock, sync = video.vehicle_clock(drone), video.ClockSync()
+    return lambda: video.stamped_stream(uri, clock=clock, sync=sync)
+
+
+def firmware_version(drone: Any) -> str:
+    """The flight code's version from AUTOPILOT_VERSION (major.minor.patch and its type), '' without one."""
+    from rephoto.errors import LinkError
+
+    try:
+        m = drone.request_message("AUTOPILOT_VERSION", 3.0)
+    except (LinkError, AttributeError):
+        return ""
+    v = int(m.flight_sw_version)
+    kind = {0: "-dev", 64: "-alpha", 128: "-beta", 192: "-rc", 255: ""}.get(v & 0xFF, f"-type{v & 0xFF}")
+    commit = bytes(m.flight_custom_version).rstrip(b"\0").decode("ascii", "replace")
+    return f"{v >> 24}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}{kind}" + (f" ({commit})" if commit else "")
 
 
 @contextlib.contextmanager
@@ -447,9 +502,17 @@ def _airborne(site: str, lighting: str, config: RephotoBenchConfig, conditions: 
     from rephoto.sim.serve import ServeConfig, vehicle_process
     from rephoto.sim.truth import TruthClient
 
+    rtp = ""
+    if config.video == "rtp":
+        from rephoto.bench.video import port_pair
+
+        rtp = f"udp://127.0.0.1:{port_pair()}"
     serve = ServeConfig(site=site, lighting=lighting, mavlink="udpin:127.0.0.1:0", speedup=config.speedup,
-                        seed=config.seed + 5, conditions=conditions)
+                        seed=config.seed + 5, conditions=conditions, flight_stack=config.autopilot, instance=None,
+                        camera_rtp=rtp)
     with vehicle_process(serve, timeout_s=180) as (_proc, info), Drone.connect(info.connect, timeout_s=30) as drone:
+        if hasattr(drone, "wait_ready"):
+            drone.wait_ready(90.0)
         drone.set_mode("GUIDED")
         drone.arm()
         drone.takeoff(config.takeoff_m, wait=True, timeout_s=60)
@@ -488,10 +551,7 @@ def _calibrate(drone: Any, truth: Any, source: Any, site: Any, viewpoint: str, r
     from rephoto.stage1.calibrate_flight import calibrate_in_flight
 
     for attempt in range(attempts):
-        p, yaw, pitch = _start_pose(site, viewpoint, rng, config, survey_cfg, tris, True)
-        truth.teleport(p, yaw, pitch)
-        drone.hover()
-        time.sleep(0.5)
+        _place(drone, truth, _start_pose(site, viewpoint, rng, config, survey_cfg, tris, True), config, settle_s=0.5)
         try:
             calib = calibrate_in_flight(drone, loc, K, version, camera_source=source)
         except ConfigError as e:
@@ -522,8 +582,8 @@ def summarize(trials: Sequence[dict[str, Any]], site: str | None, mode: str) -> 
     """One table row over the trials of ``site`` (None: all sites) and ``mode``."""
     rows = [t for t in trials if t["mode"] == mode and (site is None or t["site"] == site)]
     flown = [t for t in rows if not t.get("skipped")]
-    out: dict[str, Any] = {"conditions": rows[0].get("conditions", "") if rows else "", "site": site or "all",
-                           "mode": mode, "trials": len(flown)}
+    out: dict[str, Any] = {"autopilot": _flown_by(rows), "conditions": rows[0].get("conditions", "") if rows else "",
+                           "site": site or "all", "mode": mode, "trials": len(flown)}
     if not flown:
         out["note"] = rows[0]["reason"] if rows else "not run"
         return out
@@ -544,6 +604,13 @@ def summarize(trials: Sequence[dict[str, Any]], site: str | None, mode: str) -> 
         note="at the Stage 1 handover of the same flight" if mode == "stage1" else "",
     )
     return out
+
+
+def _flown_by(rows: Sequence[dict[str, Any]]) -> str:
+    """Who flew the rows: "rephoto", or the firmware's name and version."""
+    names = sorted({f"ArduCopter {r['firmware']}" if r.get("firmware") else str(r.get("autopilot", "rephoto"))
+                    for r in rows if not r.get("skipped")})
+    return ", ".join(names)
 
 
 def tables(trials: Sequence[dict[str, Any]], sites: Sequence[str], modes: Sequence[str]) -> dict[str, list[dict]]:
@@ -597,7 +664,7 @@ def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = Fals
     command = command or ("rephoto bench rephoto" + (" --quick" if quick else ""))
     targets = TARGETS.get(config.conditions, "")
     result = {"trials": trials, "tables": tabs, "total_s": total, "targets": targets,
-              "conditions": config.conditions}
+              "conditions": config.conditions, "autopilot": config.autopilot}
     write_results("rephoto", command, tabs["table1"], out_dir, columns=TABLE_COLUMNS,
                   extra={"trials": trials, "tables": tabs, "total_s": total, "targets": targets,
                          "conditions": config.conditions}, commit=started_at)

@@ -77,7 +77,7 @@ class VideoBenchConfig:
         check_fields(self, checks)
 
 
-def _port_pair(host: str = "127.0.0.1") -> int:
+def port_pair(host: str = "127.0.0.1") -> int:
     """A UDP port P with P + 1 free too (RTP and RTCP)."""
     for _ in range(100):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as a:
@@ -158,7 +158,7 @@ def run_one(name: str, jitter_ms: float, config: VideoBenchConfig, transport: st
     vehicle = Vehicle(VehicleConfig(), fence=Fence((-20.0, -20.0, -10.0), (20.0, 20.0, 0.0)), seed=config.seed,
                       start_ned=(0.0, 0.0, 0.0))  # fmt: skip
     ap = Autopilot(vehicle, server, SimClock(1.0, False), None, AutopilotConfig())
-    port = _port_pair()
+    port = port_pair()
     rows: list[tuple[float, float, float, float, float]] = []
     sync = _WithLatest()
     rtsp = transport == "rtsp"

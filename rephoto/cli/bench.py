@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -132,7 +133,14 @@ def cmd_bench_rephoto(args: argparse.Namespace) -> int:
 
     config = bench_rephoto.QUICK if args.quick else bench_rephoto.RephotoBenchConfig()
     changes: dict = {"checkpoints": _named_checkpoints(args.checkpoint), "method": args.method,
-                     "conditions": args.conditions, "calibration_conditions": args.calibration_conditions}
+                     "conditions": args.conditions, "calibration_conditions": args.calibration_conditions,
+                     "autopilot": args.autopilot, "video": args.video}
+    if args.autopilot == "ardupilot":
+        from rephoto.sim.firmware import check_binary
+
+        check_binary(args.sitl)  # a missing or wrong binary: one line, before any map is built
+        if args.sitl:
+            os.environ["REPHOTO_ARDUPILOT_SITL"] = args.sitl  # the vehicle processes inherit it
     if args.modes:
         changes["modes"] = tuple(m.strip() for m in args.modes.split(",") if m.strip())
     if args.trials is not None:
@@ -300,6 +308,12 @@ def register(sub: Any) -> None:
                     help="fly the drone-frame calibration under this preset instead (e.g. calm, for windy)")
     bp.add_argument("--checkpoint", action="append", help="kadfp=PATH (full), kadfp_cnn=PATH, kadfp_nokp=PATH")
     bp.add_argument("--work", default=None, help="keep maps here and reuse them (default: a temporary folder)")
+    bp.add_argument("--video", default="mjpeg", choices=("mjpeg", "rtp"),
+                    help="the live video capture on alignment watches: MJPEG over HTTP, or H.264 over RTP/UDP")
+    bp.add_argument("--autopilot", default="rephoto", choices=("rephoto", "ardupilot"),
+                    help="who flies: our vehicle emulation, or the real flight firmware (ArduCopter SITL)")
+    bp.add_argument("--sitl", default=None, metavar="PATH", help="the SITL binary (default $REPHOTO_ARDUPILOT_SITL, "
+                    "else ../shared/tools/ardupilot/arducopter)")
 
     for name, (module, help) in LAZY_BENCHES.items():  # each defines its own options, loaded on use
         bench.add_parser(name, help=help, description=help, module=module)

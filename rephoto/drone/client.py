@@ -909,15 +909,28 @@ class Drone:
         if self._autopilot == self._d.MAV_AUTOPILOT_PX4:  # PX4 goes TAKEOFF, then HOLD on its own
             self._want_mode(None)
         self._position_control = False
+        home_z = self.home_z(min(timeout_s, 2.0))
         self.command_long(self._d.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, NAN, NAN, NAN, alt_m), min(timeout_s, 5.0))
         if not wait:
             return self.telemetry()
         tol = max(self.config.position_tolerance_m, 0.03 * alt_m)
         return self.wait_for(
-            lambda t: abs(-t.position_ned[2] - alt_m) < tol and abs(t.velocity_ned[2]) < self.config.settle_speed_mps,
+            lambda t: abs(home_z - t.position_ned[2] - alt_m) < tol
+            and abs(t.velocity_ned[2]) < self.config.settle_speed_mps,
             max(0.1, deadline - time.monotonic()),
             f"takeoff to {alt_m:g} m",
         )
+
+    def home_z(self, timeout_s: float = 2.0) -> float:
+        """The home's local-NED z (HOME_POSITION): NAV_TAKEOFF's altitude is above home, and home need not be
+        the EKF origin (ArduPilot sets it where the vehicle arms, or a visual-odometry companion sets it).
+        0 when the vehicle sends no HOME_POSITION."""
+        try:
+            z = float(self.request_message("HOME_POSITION", timeout_s).z)
+        except LinkError as e:
+            logger.debug("no HOME_POSITION (%s): take-off altitude above the local origin", e)
+            return 0.0
+        return z if math.isfinite(z) else 0.0
 
     def land(self, wait: bool = False, timeout_s: float = 120.0) -> None:
         """Land where it is (LAND mode); with ``wait``, until it has disarmed on the ground."""

@@ -295,7 +295,7 @@ class Companion:
                     time.sleep(0.05)
 
     def _receive(self) -> None:
-        msg = self._conn.recv_match(blocking=True, timeout=0.005)
+        msg = self._conn.recv_match(blocking=True, timeout=0.002)
         while msg is not None:
             self._handle(msg)
             msg = self._conn.recv_match(blocking=False)

@@ -15,8 +15,15 @@ odometry. Outdoors the firmware's simulated GNSS (``SIM_GPS1_*``: white noise, n
 wander) is used as it is.
 
 **Warm-up.** Pre-arm checks pass after about 37 s of simulated time. The firmware starts at
-``warm_speedup``, and once its EKF is healthy ``SIM_SPEEDUP`` is set to the configured speed; only then
-is the READY line printed.
+``WARM_SPEEDUP`` (indoors ``WARM_SPEEDUP_VISION``), and once its EKF is healthy ``SIM_SPEEDUP`` is set to the
+configured speed, at most ``MAX_SPEEDUP``; only then is the READY line printed.
+
+**Why a speed cap.** The firmware's clock runs on its own; the companion is a Python process sharing two
+cores with the pipeline. ArduPilot calls visual odometry unhealthy after about 0.3 s of simulated time
+without a VISION_POSITION_ESTIMATE, and its gimbal after a gap in GIMBAL_DEVICE_ATTITUDE_STATUS: at a
+speedup of 8 a 40 ms stall of the companion is such a gap (measured: a survey at 8× failed its pre-arm
+checks with "VisOdom: not healthy" and "Mount: not healthy"; at 10× during the warm-up, before anything
+else runs, it holds). Above ``MAX_SPEEDUP`` a run would measure our scheduler, not the flight code.
 """
 
 from __future__ import annotations
@@ -36,7 +43,9 @@ from rephoto.sim.local_origin import LocalOrigin
 logger = logging.getLogger(__name__)
 
 GCS_PORT_OFFSET = 2  # SERIAL1: TCP 5762 (+10·I)
-WARM_SPEEDUP = 10.0  # measured stable on this 2-core machine
+WARM_SPEEDUP = 10.0  # measured stable on this 2-core machine (nothing else runs during the warm-up)
+WARM_SPEEDUP_VISION = 5.0  # indoors the EKF also needs the companion's visual odometry on time
+MAX_SPEEDUP = 2.0
 WARM_TIMEOUT_S = 60.0  # wall seconds for the EKF to become healthy at WARM_SPEEDUP
 
 
@@ -65,7 +74,8 @@ def firmware_config(config: Any, origin: LocalOrigin, indoor: bool, wind: Any) -
     instance = free_instance() if config.instance is None else config.instance
     return FirmwareConfig(binary=config.sitl, instance=instance, sysid=config.autopilot.system_id,
                           home_lat_deg=lat / 1e7, home_lon_deg=lon / 1e7, home_alt_m=origin.alt_m - start[2],
-                          home_yaw=config.start_yaw, speedup=WARM_SPEEDUP, params=params, udp_port=0)
+                          home_yaw=config.start_yaw, speedup=WARM_SPEEDUP_VISION if indoor else WARM_SPEEDUP,
+                          params=params, udp_port=0)
 
 
 def _site_defaults(config: Any) -> Any:
@@ -98,7 +108,11 @@ def serve_firmware(config: Any, stop_event: threading.Event, on_ready: Callable[
             companion.wait_ekf(WARM_TIMEOUT_S)
             if site.indoor:
                 companion.set_home_here()
-            companion.set_speedup(config.speedup or 1.0)
+            speedup = min(config.speedup or 1.0, MAX_SPEEDUP)
+            if speedup < (config.speedup or 1.0):
+                logger.info("firmware vehicle: speedup %g capped at %g (see rephoto.sim.firmware_vehicle)",
+                            config.speedup, MAX_SPEEDUP)
+            companion.set_speedup(speedup)
             truth = _start_truth(config, companion, camera)
             gcs = f"tcp:127.0.0.1:{fw.config.tcp_port + GCS_PORT_OFFSET}"
             info = ReadyInfo(mavlink=gcs, connect=gcs, camera=camera.url if camera else "",
@@ -126,13 +140,11 @@ def _start_camera(config: Any, companion: Companion, effects: Any) -> Any:
     if not config.camera:
         return None
     from rephoto.sim.camera_effects import camera_motion
-    from rephoto.sim.camera_service import CameraConfig, CameraService
+    from rephoto.sim.camera_service import CameraService
+    from rephoto.sim.serve import camera_config
 
-    cam_cfg = CameraConfig(site=config.site, lighting=config.lighting, changes=config.changes,
-                           width=config.camera_width, height=config.camera_height, hfov_deg=config.camera_hfov_deg,
-                           fps=config.camera_fps, port=config.camera_port, seed=config.seed)
     companion.wait_state(20.0)
-    camera = CameraService(cam_cfg, lambda: companion.snapshot().camera_pose(), effects=effects,
+    camera = CameraService(camera_config(config), lambda: companion.snapshot().camera_pose(), effects=effects,
                            motion_fn=lambda: camera_motion(companion.snapshot()))
     camera.start()
     return camera

@@ -66,6 +66,10 @@ class ServeConfig:
     # 0.3 outdoors (GNSS without RTK). Overrides vehicle.nav_drift_m.
     nav_drift_m: float | None = None
     camera_hfov_deg: float = 70.0
+    # H.264 video as real drones send it (rephoto.sim.rtp_video): "udp://HOST:PORT" pushes RTP there (and RTCP
+    # to PORT + 1), announced first in VIDEO_STREAM_INFORMATION; ``camera_rtsp`` also serves RTSP. Off: MJPEG only
+    camera_rtp: str = ""
+    camera_rtsp: bool = False
     # A flight-conditions preset (sim.conditions: calm | gnss | windy | paper): the position estimate,
     # wind and camera effects. None: the site defaults above and an ideal camera. An explicit
     # ``wind`` or ``nav_drift_m`` still overrides the preset's.
@@ -164,6 +168,20 @@ def _with_conditions(config: ServeConfig) -> tuple[VehicleConfig, WindConfig, An
     return vehicle, wind, cam
 
 
+def camera_config(config: ServeConfig) -> Any:
+    """The camera service's config of a vehicle: the site's world, its size, and its video streams."""
+    from rephoto.sim.camera_service import CameraConfig
+
+    rtp = None
+    if config.camera_rtp or config.camera_rtsp:
+        from rephoto.sim.rtp_video import RtpConfig
+
+        rtp = RtpConfig(destination=config.camera_rtp, rtsp=config.camera_rtsp)
+    return CameraConfig(site=config.site, lighting=config.lighting, changes=config.changes, width=config.camera_width,
+                        height=config.camera_height, hfov_deg=config.camera_hfov_deg, fps=config.camera_fps,
+                        port=config.camera_port, seed=config.seed, rtp=rtp)
+
+
 def serve(
     config: ServeConfig,
     stop_event: threading.Event | None = None,
@@ -192,13 +210,9 @@ def serve(
     try:
         autopilot = Autopilot(vehicle, server, clock, None, config.autopilot)
         if config.camera:
-            from rephoto.sim.camera_service import CameraConfig, CameraService
+            from rephoto.sim.camera_service import CameraService
 
-            cam_cfg = CameraConfig(
-                site=config.site, lighting=config.lighting, changes=config.changes, width=config.camera_width,
-                height=config.camera_height, hfov_deg=config.camera_hfov_deg, fps=config.camera_fps,
-                port=config.camera_port, seed=config.seed,
-            )
+            cam_cfg = camera_config(config)
             from rephoto.sim.camera_effects import camera_motion
 
             camera = CameraService(cam_cfg, lambda: autopilot.snapshot().camera_pose(), effects=effects,
@@ -261,6 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gcs-failsafe-timeout", type=float, default=VehicleConfig.gcs_failsafe_timeout_s)
     p.add_argument("--signing-key-file", default=None, metavar="PATH",
                    help="MAVLink 2 signing key (64 hex digits or 32 bytes); default: $REPHOTO_MAVLINK_KEY(_FILE)")
+    p.add_argument("--camera-rtp", default="", metavar="udp://HOST:PORT",
+                   help="also send H.264 over RTP/UDP there (QGroundControl listens on 5600), announced first")
+    p.add_argument("--camera-rtsp", action="store_true", help="also serve H.264 over RTSP")
     p.add_argument("--autopilot", default="rephoto", choices=["rephoto", "ardupilot"],
                    help="who flies: our vehicle emulation, or the real flight firmware (ArduCopter SITL)")
     p.add_argument("--sitl", default=None, metavar="PATH",
@@ -298,6 +315,10 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
         check_binary(args.sitl)  # missing, not executable or not ArduPilot: one line, before anything starts
         if not 0 <= args.instance <= 50:
             raise ConfigError(f"-I/--instance: 0–50, got {args.instance}")
+    if args.camera_rtp:
+        from rephoto.sim.rtp_video import parse_destination
+
+        parse_destination(args.camera_rtp)
     if not 1 <= args.sysid <= 254:
         raise ConfigError(f"--sysid: 1–254, got {args.sysid}")
     return ServeConfig(
@@ -305,7 +326,8 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
         mavlink=args.mavlink, camera=not args.no_camera, camera_port=args.camera_port, truth=not args.no_truth,
         truth_port=args.truth_port, speedup=args.speedup, lockstep=args.lockstep, seed=args.seed, vehicle=vehicle,
         nav_drift_m=args.nav_drift, conditions=args.conditions, signing_key_file=args.signing_key_file,
-        flight_stack=args.autopilot, sitl=args.sitl, instance=args.instance,
+        flight_stack=args.autopilot, sitl=args.sitl, instance=args.instance, camera_rtp=args.camera_rtp,
+        camera_rtsp=args.camera_rtsp,
         autopilot=replace(AutopilotConfig(), system_id=args.sysid),
     )
 

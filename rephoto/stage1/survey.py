@@ -442,6 +442,7 @@ def survey(world: World, out_dir: Path, config: SurveyConfig | None = None,
     t0 = time.monotonic()
     with world.vehicle(request) as endpoint, Drone.connect(endpoint.url, timeout_s=30.0) as drone:
         K = drone.camera_info(timeout_s=10.0).intrinsics()
+        drone.wait_ready(timeout_s=90.0)  # EKF and pre-arm checks (the firmware's own, on ArduPilot)
         drone.set_mode("GUIDED")
         drone.arm()
         drone.takeoff(config.takeoff_alt_m, wait=True, timeout_s=config.goto_timeout_s)
