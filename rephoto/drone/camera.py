@@ -16,6 +16,7 @@ Receive times are ``time.monotonic()`` seconds.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import http.client
 import json
 import logging
@@ -62,7 +63,66 @@ class StampedFrame:
     rtp_timestamp: int = -1
 
 
-class MjpegStream:
+class LatestFrameReader:
+    """What every live-video reader shares: a reader thread keeps the newest ``StampedFrame`` under
+    ``_cond``; reads hand it out, waiting (bounded) for one newer than a given time. A subclass sets
+    ``_cond``, ``_frame``, ``_stop``, ``_thread`` and ``_last_error`` and names its source in ``_source``."""
+
+    _cond: threading.Condition
+    _frame: StampedFrame | None
+    _stop: threading.Event
+    _thread: threading.Thread | None
+    _last_error: str
+
+    @property
+    def _source(self) -> str:
+        raise NotImplementedError
+
+    def start(self) -> None:
+        raise NotImplementedError
+
+    def close(self, timeout_s: float | None = None) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> LatestFrameReader:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def read(self, *, timeout_s: float = 5.0, newer_than: float | None = None) -> tuple[np.ndarray, float]:
+        """The latest frame: (uint8 H×W×3 RGB, receive time in ``time.monotonic()`` seconds).
+
+        With ``newer_than``, waits for a frame received after that time. CameraError on timeout.
+        """
+        frame = self.read_stamped(timeout_s=timeout_s, newer_than=newer_than)
+        return frame.rgb, frame.received_s
+
+    def read_stamped(self, *, timeout_s: float = 5.0, newer_than: float | None = None) -> StampedFrame:
+        """The latest frame with its receive time, capture time and index (RGB is a copy).
+
+        With ``newer_than``, waits for a frame received after that ``time.monotonic()`` time.
+        CameraError on timeout.
+        """
+        if self._thread is None:
+            raise CameraError(f"{self._source}: read() before start()")
+        threshold = -math.inf if newer_than is None else float(newer_than)
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not (self._frame is not None and self._frame.received_s > threshold):
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._stop.is_set():
+                    raise CameraError(
+                        f"{self._source}: no {'new ' if newer_than is not None else ''}frame "
+                        f"within {timeout_s:.1f} s ({self._last_error})"
+                    )
+                self._cond.wait(remaining)
+            frame = self._frame
+        return dataclasses.replace(frame, rgb=frame.rgb.copy())
+
+
+class MjpegStream(LatestFrameReader):
     """An IP camera reader that always hands out the newest frame.
 
     ``start()`` connects and waits (up to ``timeout_s``) for the first frame; ``read()`` returns the
@@ -123,42 +183,9 @@ class MjpegStream:
                 logger.warning("camera reader for %s did not stop in time", self.url)
         self._thread = None
 
-    def __enter__(self) -> MjpegStream:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def read(self, *, timeout_s: float = 5.0, newer_than: float | None = None) -> tuple[np.ndarray, float]:
-        """The latest frame: (uint8 H×W×3 RGB, receive time in ``time.monotonic()`` seconds).
-
-        With ``newer_than``, waits for a frame received after that time. CameraError on timeout.
-        """
-        frame = self.read_stamped(timeout_s=timeout_s, newer_than=newer_than)
-        return frame.rgb, frame.received_s
-
-    def read_stamped(self, *, timeout_s: float = 5.0, newer_than: float | None = None) -> StampedFrame:
-        """The latest frame with its receive time, capture time and index (RGB is a copy).
-
-        With ``newer_than``, waits for a frame received after that ``time.monotonic()`` time.
-        CameraError on timeout.
-        """
-        if self._thread is None:
-            raise CameraError(f"camera stream {self.url}: read() before start()")
-        threshold = -np.inf if newer_than is None else float(newer_than)
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while not (self._frame is not None and self._frame.received_s > threshold):
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or self._stop.is_set():
-                    raise CameraError(
-                        f"camera stream {self.url}: no {'new ' if newer_than is not None else ''}frame "
-                        f"within {timeout_s:.1f} s ({self._last_error})"
-                    )
-                self._cond.wait(remaining)
-            frame = self._frame
-        return StampedFrame(frame.rgb.copy(), frame.received_s, frame.capture_time_s, frame.index)
+    @property
+    def _source(self) -> str:
+        return f"camera stream {self.url}"
 
     # ---- reader thread ---------------------------------------------------------------------
 

@@ -55,7 +55,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from rephoto.drone.camera import StampedFrame
+from rephoto.drone.camera import LatestFrameReader, StampedFrame
 from rephoto.errors import CameraError
 
 logger = logging.getLogger(__name__)
@@ -480,7 +480,7 @@ class _ReceiverStats:
         return struct.pack("!IIIIII", ssrc, fraction << 24 | lost, ext & 0xFFFFFFFF, 0, lsr, dlsr)
 
 
-class RtpStream:
+class RtpStream(LatestFrameReader):
     """A reader of an H.264 RTP/UDP stream that always hands out the newest frame (see the module doc).
 
     ``uri``: where to listen (``udp://HOST:PORT``, ``rtp://HOST:PORT`` or ``PORT``; RTCP on PORT + 1).
@@ -599,39 +599,9 @@ class RtpStream:
                 s.close()
         self._rtp = self._rtcp = None
 
-    def __enter__(self) -> RtpStream:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def read(self, *, timeout_s: float = 5.0, newer_than: float | None = None) -> tuple[np.ndarray, float]:
-        """The latest frame: (uint8 H×W×3 RGB, receive time in ``time.monotonic()`` seconds)."""
-        frame = self.read_stamped(timeout_s=timeout_s, newer_than=newer_than)
-        return frame.rgb, frame.received_s
-
-    def read_stamped(self, *, timeout_s: float = 5.0, newer_than: float | None = None) -> StampedFrame:
-        """The latest frame with its receive time, capture time (on ``clock``) and index (RGB is a copy).
-
-        With ``newer_than``, waits for a frame received after that ``time.monotonic()`` time.
-        CameraError on timeout.
-        """
-        if self._thread is None:
-            raise CameraError(f"video stream {self.uri}: read() before start()")
-        threshold = -math.inf if newer_than is None else float(newer_than)
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while not (self._frame is not None and self._frame.received_s > threshold):
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or self._stop.is_set():
-                    raise CameraError(
-                        f"video stream {self.uri}: no {'new ' if newer_than is not None else ''}frame within "
-                        f"{timeout_s:.1f} s ({self._last_error})"
-                    )
-                self._cond.wait(remaining)
-            f = self._frame
-        return StampedFrame(f.rgb.copy(), f.received_s, f.capture_time_s, f.index, f.rtp_timestamp)
+    @property
+    def _source(self) -> str:
+        return f"video stream {self.uri}"
 
     # ---- reader thread -----------------------------------------------------------------------
 

@@ -274,8 +274,9 @@ class Companion:
     # ---- the loop ----------------------------------------------------------------------------
 
     def _run(self) -> None:
-        period = {"heartbeat": 1.0, "gimbal": 0.1, "vision": 1.0 / self.config.vision_hz, "origin": 1.0}
-        due = dict.fromkeys(period, 0.0)
+        tasks = {self._heartbeats: 1.0, self._gimbal_status: 0.1, self._vision: 1.0 / self.config.vision_hz,
+                 self._origin: 1.0}  # what the components send, and how often (simulated seconds)
+        due = dict.fromkeys(tasks, 0.0)
         last = time.monotonic()
         while not self._stop.is_set():
             try:
@@ -283,10 +284,10 @@ class Companion:
                 now = time.monotonic()
                 self._gimbal.step((now - last) * self._clock[2])
                 last = now
-                for name, when in due.items():
+                for task, when in due.items():
                     if now >= when:
-                        due[name] = now + period[name] / max(self._clock[2], 1e-3)
-                        getattr(self, f"_{name}s")()
+                        due[task] = now + tasks[task] / max(self._clock[2], 1e-3)
+                        task()
                 if self._snapshot is not None and self.camera_component is not None:
                     self.camera_component.service(self.snapshot())
             except (OSError, LinkError) as e:
@@ -379,7 +380,7 @@ class Companion:
             self.encoder(COMP_VIO).heartbeat_send(d.MAV_TYPE_ONBOARD_CONTROLLER, d.MAV_AUTOPILOT_INVALID, 0, 0,
                                                   d.MAV_STATE_ACTIVE)
 
-    def _origins(self) -> None:
+    def _origin(self) -> None:
         """SET_GPS_GLOBAL_ORIGIN until the firmware reports it (its EKF takes it only once started): the
         EKF's local frame is then the site's NED frame."""
         if self._origin_set:
@@ -390,7 +391,7 @@ class Companion:
         self._conn.mav.command_long_send(self.config.system_id, link.COMP_AUTOPILOT, d.MAV_CMD_REQUEST_MESSAGE, 0,
                                          d.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0)
 
-    def _gimbals(self) -> None:
+    def _gimbal_status(self) -> None:
         d = self._d
         q = geometry.quaternion_xyzw(geometry.rot_y(self._gimbal.pitch))
         flags = d.GIMBAL_DEVICE_FLAGS_ROLL_LOCK | d.GIMBAL_DEVICE_FLAGS_PITCH_LOCK
@@ -399,7 +400,7 @@ class Companion:
             0, 0, boot_ms, flags, [float(q[3]), float(q[0]), float(q[1]), float(q[2])], math.nan, math.nan,
             math.nan, 0)
 
-    def _visions(self) -> None:
+    def _vision(self) -> None:
         if not self.config.vision or self._snapshot is None:
             return
         s = self.snapshot()

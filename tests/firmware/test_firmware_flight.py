@@ -15,12 +15,13 @@ import time
 
 import numpy as np
 import pytest
+from module_firmware import module_firmware
 
 from rephoto.drone.client import Drone
 from rephoto.drone.failsafe import FS_OPT_CONTINUE_IF_LANDING, FS_OPT_GCS_CONTINUE_IF_PILOT_CONTROL
 from rephoto.errors import FirmwareError, ModeChanged, UnknownParameter, VehicleNotReady
 from rephoto.sim import firmware
-from rephoto.sim.firmware import Firmware, FirmwareConfig
+from rephoto.sim.firmware import FirmwareConfig
 
 SPEEDUP = 10.0  # stable on this 2-core machine: ready ~4.3 s wall after the start (42 s simulated)
 READY_SIM_S = 60.0  # pre-arm checks pass ~42 s of simulated time after a cold start
@@ -40,14 +41,7 @@ except FirmwareError as _e:
 
 @pytest.fixture(scope="module")
 def fw(tmp_path_factory):
-    cfg = FirmwareConfig(speedup=SPEEDUP, instance=firmware.free_instance(first=20),
-                         run_dir=str(tmp_path_factory.mktemp("sitl")), udp_port=0)
-    f = Firmware.start(cfg)
-    try:
-        yield f
-    finally:
-        code = f.stop()
-        assert code in (0, -15), f"firmware exit {code}: {f.log_tail()}"
+    yield from module_firmware(tmp_path_factory, firmware.free_instance(first=20), SPEEDUP)
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from module_firmware import module_firmware
 
 from rephoto.cli import main as cli
 from rephoto.drone.client import Drone
@@ -23,7 +24,6 @@ from rephoto.errors import FenceRejected, FirmwareError, LinkTimeout, ModeChange
 from rephoto.flightsafety import configure_vehicle, take_off
 from rephoto.mission import parse_mission
 from rephoto.sim import firmware
-from rephoto.sim.firmware import Firmware, FirmwareConfig
 
 SPEEDUP = 10.0
 INSTANCE = 3  # this module's firmware: TCP 5790
@@ -51,13 +51,7 @@ def _wall(sim_s: float, margin_s: float = 5.0) -> float:
 
 @pytest.fixture(scope="module")
 def fw(tmp_path_factory):
-    cfg = FirmwareConfig(speedup=SPEEDUP, instance=INSTANCE, run_dir=str(tmp_path_factory.mktemp("sitl")), udp_port=0)
-    f = Firmware.start(cfg)
-    try:
-        yield f
-    finally:
-        code = f.stop()
-        assert code in (0, -15), f"firmware exit {code}: {f.log_tail()}"
+    yield from module_firmware(tmp_path_factory, INSTANCE, SPEEDUP)
 
 
 @contextlib.contextmanager
