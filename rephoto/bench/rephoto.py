@@ -545,24 +545,16 @@ def _calibration_flight(site: Any, lighting: str, viewpoint: str, loc: Any, vers
 
 def _calibrate(drone: Any, truth: Any, source: Any, site: Any, viewpoint: str, rng: np.random.Generator,
                config: RephotoBenchConfig, survey_cfg: Any, tris: np.ndarray, loc: Any, K: Intrinsics,
-               version: Path, attempts: int = 4) -> Any:
-    """The calibration flight from a start near ``viewpoint``; a start whose room check fails (map points
-    within reach of a 1 m move, as the pipeline refuses on a real site) is drawn again."""
-    from rephoto.stage1.calibrate_flight import calibrate_in_flight
+               version: Path) -> Any:
+    """The calibration flight from a start near ``viewpoint`` with room for its moves on the site plan (so no
+    probe against the map's points, as a simulator site's map build flies it)."""
+    from rephoto.stage1.calibrate_flight import CalibrationFlightConfig, calibrate_in_flight
 
-    for attempt in range(attempts):
-        _place(drone, truth, _start_pose(site, viewpoint, rng, config, survey_cfg, tris, True), config, settle_s=0.5)
-        try:
-            calib = calibrate_in_flight(drone, loc, K, version, camera_source=source)
-        except ConfigError as e:
-            if "no room" not in str(e) or attempt == attempts - 1:
-                raise
-            logger.info("bench rephoto %s: calibration start %d refused (%s); another start", site.name, attempt, e)
-            continue
-        logger.info("bench rephoto %s: calibration s=%.3f, residual %.1f cm", site.name, calib.s,
-                    calib.residual_m * 100)
-        return calib
-    raise AssertionError("unreachable")
+    _place(drone, truth, _start_pose(site, viewpoint, rng, config, survey_cfg, tris, True), config, settle_s=0.5)
+    calib = calibrate_in_flight(drone, loc, K, version, camera_source=source,
+                                config=CalibrationFlightConfig(room_probe_m=None))
+    logger.info("bench rephoto %s: calibration s=%.3f, residual %.1f cm", site.name, calib.s, calib.residual_m * 100)
+    return calib
 
 
 # ---- tables --------------------------------------------------------------------------------------

@@ -31,7 +31,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 from rephoto.errors import ConfigError
@@ -66,44 +66,50 @@ def site_params(indoor: bool, wind: Any, gcs_failsafe: bool, gcs_timeout_s: floa
     return params
 
 
-def firmware_config(config: Any, origin: LocalOrigin, indoor: bool, wind: Any) -> FirmwareConfig:
+@dataclass(frozen=True)
+class WorldParts:
+    """What ``rephoto.sim.serve`` has worked out of a ServeConfig for the firmware's vehicle: the start
+    position (site NED), the vehicle config (position wander), wind, camera effects, the camera's config
+    and the READY line's class."""
+
+    start_ned: tuple[float, float, float]
+    vehicle: Any
+    wind: Any
+    effects: Any
+    camera: Any
+    ready_info: type
+
+
+def firmware_config(config: Any, parts: WorldParts, origin: LocalOrigin, indoor: bool) -> FirmwareConfig:
     """The FirmwareConfig of a ServeConfig: home at its start position (the NED origin is the site's)."""
-    _, start, _ = _site_defaults(config)
-    lat, lon = origin.latlon_e7(start)
-    params = site_params(indoor, wind, config.vehicle.gcs_failsafe, config.vehicle.gcs_failsafe_timeout_s)
+    lat, lon = origin.latlon_e7(parts.start_ned)
+    params = site_params(indoor, parts.wind, config.vehicle.gcs_failsafe, config.vehicle.gcs_failsafe_timeout_s)
     instance = free_instance() if config.instance is None else config.instance
     return FirmwareConfig(binary=config.sitl, instance=instance, sysid=config.autopilot.system_id,
-                          home_lat_deg=lat / 1e7, home_lon_deg=lon / 1e7, home_alt_m=origin.alt_m - start[2],
-                          home_yaw=config.start_yaw, speedup=WARM_SPEEDUP_VISION if indoor else WARM_SPEEDUP,
-                          params=params, udp_port=0)
+                          home_lat_deg=lat / 1e7, home_lon_deg=lon / 1e7,
+                          home_alt_m=origin.alt_m - parts.start_ned[2], home_yaw=config.start_yaw,
+                          speedup=WARM_SPEEDUP_VISION if indoor else WARM_SPEEDUP, params=params, udp_port=0)
 
 
-def _site_defaults(config: Any) -> Any:
-    from rephoto.sim.serve import _site_defaults as defaults
-
-    return defaults(config)
-
-
-def serve_firmware(config: Any, stop_event: threading.Event, on_ready: Callable[[Any], None] | None = None) -> Any:
+def serve_firmware(config: Any, parts: WorldParts, stop_event: threading.Event,
+                   on_ready: Callable[[Any], None] | None = None) -> Any:
     """Run the firmware, the companion, the camera and the truth channel until ``stop_event``."""
-    from rephoto.sim.serve import ReadyInfo, _with_conditions
     from rephoto.sim.sites import get_site
 
     if config.lockstep:
         raise ConfigError("--lockstep: the firmware keeps its own clock (use --speedup)")
     site = get_site(config.site)
-    vehicle, wind, effects = _with_conditions(config)
     ap = config.autopilot
     origin = LocalOrigin(ap.home_lat_deg, ap.home_lon_deg, ap.home_alt_m)
-    with Firmware.start(firmware_config(config, origin, site.indoor, wind)) as fw:
-        drift = vehicle.nav_drift_m
+    with Firmware.start(firmware_config(config, parts, origin, site.indoor)) as fw:
         companion = Companion(CompanionConfig(
-            url=fw.url, system_id=ap.system_id, origin=origin, vision=site.indoor, vision_std_m=drift,
-            vision_tau_s=vehicle.nav_drift_tau_s, seed=config.seed, camera=replace(AutopilotConfig(), **_camera(ap))))
+            url=fw.url, system_id=ap.system_id, origin=origin, vision=site.indoor,
+            vision_std_m=parts.vehicle.nav_drift_m, vision_tau_s=parts.vehicle.nav_drift_tau_s, seed=config.seed,
+            camera=replace(AutopilotConfig(), **_camera(ap))))
         camera = truth = None
         try:
             companion.start()
-            camera = _start_camera(config, companion, effects)
+            camera = _start_camera(config, parts, companion)
             companion.host.camera = camera
             companion.wait_ekf(WARM_TIMEOUT_S)
             if site.indoor:
@@ -115,8 +121,8 @@ def serve_firmware(config: Any, stop_event: threading.Event, on_ready: Callable[
             companion.set_speedup(speedup)
             truth = _start_truth(config, companion, camera)
             gcs = f"tcp:127.0.0.1:{fw.config.tcp_port + GCS_PORT_OFFSET}"
-            info = ReadyInfo(mavlink=gcs, connect=gcs, camera=camera.url if camera else "",
-                             stream=camera.stream_url if camera else "", truth=truth.url if truth else "")
+            info = parts.ready_info(mavlink=gcs, connect=gcs, camera=camera.url if camera else "",
+                                    stream=camera.stream_url if camera else "", truth=truth.url if truth else "")
             logger.info("firmware vehicle ready (%s): %s", fw.version, info.line())
             if on_ready is not None:
                 on_ready(info)
@@ -136,15 +142,14 @@ def _camera(ap: AutopilotConfig) -> dict[str, Any]:
                                         "capture_timeout_s", "max_captures")}
 
 
-def _start_camera(config: Any, companion: Companion, effects: Any) -> Any:
+def _start_camera(config: Any, parts: WorldParts, companion: Companion) -> Any:
     if not config.camera:
         return None
     from rephoto.sim.camera_effects import camera_motion
     from rephoto.sim.camera_service import CameraService
-    from rephoto.sim.serve import camera_config
 
     companion.wait_state(20.0)
-    camera = CameraService(camera_config(config), lambda: companion.snapshot().camera_pose(), effects=effects,
+    camera = CameraService(parts.camera, lambda: companion.snapshot().camera_pose(), effects=parts.effects,
                            motion_fn=lambda: camera_motion(companion.snapshot()))
     camera.start()
     return camera
@@ -164,4 +169,4 @@ def _start_truth(config: Any, companion: Companion, camera: Any) -> Any:
     return truth
 
 
-__all__ = ["firmware_config", "serve_firmware", "site_params"]
+__all__ = ["WorldParts", "firmware_config", "serve_firmware", "site_params"]

@@ -193,9 +193,11 @@ def serve(
     """
     stop_event = stop_event or threading.Event()
     if config.flight_stack == "ardupilot":
-        from rephoto.sim.firmware_vehicle import serve_firmware
+        from rephoto.sim.firmware_vehicle import WorldParts, serve_firmware
 
-        return serve_firmware(config, stop_event, on_ready)
+        vehicle, wind, effects = _with_conditions(config)
+        parts = WorldParts(_site_defaults(config)[1], vehicle, wind, effects, camera_config(config), ReadyInfo)
+        return serve_firmware(config, parts, stop_event, on_ready)
     fence, start, _ = _site_defaults(config)
     vehicle_config, wind, effects = _with_conditions(config)
     vehicle = Vehicle(vehicle_config, fence=fence, wind=wind, seed=config.seed, start_ned=start)
