@@ -15,9 +15,10 @@ SERIAL0 TCP port:
   manager: it takes the ground station's DO_GIMBAL_MANAGER_PITCHYAW and sends GIMBAL_DEVICE_SET_ATTITUDE
   here; the gimbal slews at ``gimbal_rate_deg_s`` and reports GIMBAL_DEVICE_ATTITUDE_STATUS.
 - **Visual odometry (indoors).** No GNSS reaches an indoor drone: VISION_POSITION_ESTIMATE at
-  ``vision_hz`` with the preset's position wander (a first-order Gauss–Markov process, std and
-  correlation time of ``PositionEstimate``), and SET_GPS_GLOBAL_ORIGIN so that the EKF's local frame is
-  the site's.
+  ``vision_hz`` with the preset's position wander (``EstimateWander``, the model our own vehicle's
+  estimate wanders by: std, vertical std, correlation time and order of ``PositionEstimate``; its
+  per-metre odometry drift is not modelled here), and SET_GPS_GLOBAL_ORIGIN so that the EKF's local frame
+  is the site's.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from rephoto.sim.autopilot import AutopilotConfig
 from rephoto.sim.camera_component import CameraComponent
 from rephoto.sim.local_origin import LocalOrigin
 from rephoto.sim.vehicle import VehicleState
+from rephoto.sim.vehicle.wander import EstimateWander
 
 logger = logging.getLogger(__name__)
 
@@ -52,8 +54,10 @@ class CompanionConfig:
     origin: LocalOrigin  # the site's NED origin
     vision: bool = False  # indoors: external navigation instead of GNSS
     vision_hz: float = 20.0
-    vision_std_m: float = 0.05
+    vision_std_m: float = 0.05  # the preset's position wander (rephoto.sim.vehicle.wander), as our vehicle's
+    vision_vertical_m: float = 0.015
     vision_tau_s: float = 30.0
+    vision_order: int = 2
     gimbal_rate_deg_s: float = 60.0
     gimbal_limits_deg: tuple[float, float] = (-90.0, 30.0)
     state_hz: float = 25.0  # simulated Hz: at a speedup of 10 this is 250 messages a second of each
@@ -77,20 +81,6 @@ class _Gimbal:
     def step(self, dt: float) -> None:
         err = self.target - self.pitch
         self.pitch += math.copysign(min(abs(err), self._rate * dt), err)
-
-
-class _Wander:
-    """First-order Gauss–Markov position error: std ``std_m`` per axis, correlation time ``tau_s``."""
-
-    def __init__(self, std_m: float, tau_s: float, seed: int) -> None:
-        self._std, self._tau = std_m, max(tau_s, 1e-3)
-        self._rng = np.random.default_rng(seed)
-        self.value = self._rng.normal(0.0, std_m, 3)
-
-    def step(self, dt: float) -> np.ndarray:
-        a = math.exp(-dt / self._tau)
-        self.value = a * self.value + self._rng.normal(0.0, self._std * math.sqrt(1 - a * a), 3)
-        return self.value
 
 
 class _CameraHost:
@@ -143,7 +133,9 @@ class Companion:
         self._thread: threading.Thread | None = None
         self._gimbal = _Gimbal(math.radians(config.gimbal_rate_deg_s),
                                tuple(math.radians(x) for x in config.gimbal_limits_deg))
-        self._wander = _Wander(config.vision_std_m, config.vision_tau_s, config.seed)
+        self._wander = EstimateWander(config.vision_std_m, config.vision_vertical_m, config.vision_tau_s,
+                                      config.vision_order)
+        self._rng = np.random.default_rng([config.seed, 197])
         self._sim: Any = None
         self._est: Any = None
         self._att: Any = None
@@ -404,7 +396,7 @@ class Companion:
         if not self.config.vision or self._snapshot is None:
             return
         s = self.snapshot()
-        p = s.position_ned + self._wander.step(1.0 / self.config.vision_hz)
+        p = s.position_ned + self._wander.step(1.0 / self.config.vision_hz, self._rng.standard_normal(3))
         self.encoder(COMP_VIO).vision_position_estimate_send(
             int(s.time_s * 1e6), float(p[0]), float(p[1]), float(p[2]), float(s.roll), float(s.pitch), float(s.yaw))
 

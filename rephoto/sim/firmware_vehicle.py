@@ -104,7 +104,10 @@ def serve_firmware(config: Any, parts: WorldParts, stop_event: threading.Event,
     with Firmware.start(firmware_config(config, parts, origin, site.indoor)) as fw:
         companion = Companion(CompanionConfig(
             url=fw.url, system_id=ap.system_id, origin=origin, vision=site.indoor,
-            vision_std_m=parts.vehicle.nav_drift_m, vision_tau_s=parts.vehicle.nav_drift_tau_s, seed=config.seed,
+            vision_std_m=parts.vehicle.nav_drift_m, vision_tau_s=parts.vehicle.nav_drift_tau_s,
+            vision_vertical_m=(0.3 * parts.vehicle.nav_drift_m if parts.vehicle.nav_drift_vertical_m is None
+                               else parts.vehicle.nav_drift_vertical_m),
+            vision_order=parts.vehicle.nav_drift_order, seed=config.seed,
             camera=replace(AutopilotConfig(), **_camera(ap))))
         camera = truth = None
         try:

@@ -24,6 +24,7 @@ from rephoto.sim.vehicle.dynamics import DynamicsMixin, WindConfig
 from rephoto.sim.vehicle.failsafes import FailsafeMixin
 from rephoto.sim.vehicle.fence import Fence, Zones
 from rephoto.sim.vehicle.guidance import GuidanceMixin, fmt, wrap
+from rephoto.sim.vehicle.wander import EstimateWander
 
 logger = logging.getLogger("rephoto.sim.vehicle")
 
@@ -61,8 +62,9 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
         self._r = 0.0
         self._roll = self._pitch = 0.0
         self._roll_rate = self._pitch_rate = 0.0
-        self._nav_err = np.zeros(3)
-        self._nav_raw = np.zeros(3)  # nav_drift_order 2: the stage that drives the smooth wander
+        self._nav = EstimateWander(c.nav_drift_m, 0.3 * c.nav_drift_m if c.nav_drift_vertical_m is None
+                                   else c.nav_drift_vertical_m, c.nav_drift_tau_s, c.nav_drift_order)
+        self._nav_err = self._nav.err
         self._odo_err = np.zeros(3)  # odometry drift (nav_drift_per_m), along _odo_dir
         self._odo_dir = np.zeros(3)
         self._jitter = np.zeros(3)  # camera vibration (roll, pitch, yaw), radians

@@ -78,19 +78,7 @@ class DynamicsMixin:
     def _update_noise(self, dt: float) -> None:
         c = self.config
         n = self._normals()
-        # position-estimate error: Gauss-Markov with std nav_drift_m horizontally, nav_drift_vertical_m vertically
-        e = self._nav_err
-        k = dt / c.nav_drift_tau_s
-        q = c.nav_drift_m * math.sqrt(2 * k)
-        vertical = 0.3 * c.nav_drift_m if c.nav_drift_vertical_m is None else c.nav_drift_vertical_m
-        qz = vertical * math.sqrt(2 * k)
-        if c.nav_drift_order == 2:  # the driving stage, scaled so that the smoothed output keeps the std
-            r = self._nav_raw
-            q2, qz2 = q * math.sqrt(2.0), qz * math.sqrt(2.0)
-            r[0], r[1], r[2] = r[0] * (1 - k) + q2 * n[0], r[1] * (1 - k) + q2 * n[1], r[2] * (1 - k) + qz2 * n[2]
-            e += (r - e) * k
-        else:
-            e[0], e[1], e[2] = e[0] * (1 - k) + q * n[0], e[1] * (1 - k) + q * n[1], e[2] * (1 - k) + qz * n[2]
+        self._nav.step(dt, n)  # the position-estimate error (vehicle.wander)
         if c.nav_drift_per_m > 0:
             self._update_odometry_drift(dt, self._more_normals())
         if c.camera_jitter_deg > 0:
