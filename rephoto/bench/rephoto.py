@@ -600,8 +600,8 @@ def summarize(trials: Sequence[dict[str, Any]], site: str | None, mode: str) -> 
 
 def _flown_by(rows: Sequence[dict[str, Any]]) -> str:
     """Who flew the rows: "rephoto", or the firmware's name and version."""
-    names = sorted({f"ArduCopter {r['firmware']}" if r.get("firmware") else str(r.get("autopilot", "rephoto"))
-                    for r in rows if not r.get("skipped")})
+    names = sorted({f"ArduCopter {r.get('firmware') or 'SITL'}" if r.get("autopilot") == "ardupilot"
+                    else "rephoto" for r in rows if not r.get("skipped")})
     return ", ".join(names)
 
 
