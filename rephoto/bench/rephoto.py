@@ -511,8 +511,7 @@ def _airborne(site: str, lighting: str, config: RephotoBenchConfig, conditions: 
                         seed=config.seed + 5, conditions=conditions, flight_stack=config.autopilot, instance=None,
                         camera_rtp=rtp)
     with vehicle_process(serve, timeout_s=180) as (_proc, info), Drone.connect(info.connect, timeout_s=30) as drone:
-        if hasattr(drone, "wait_ready"):
-            drone.wait_ready(90.0)
+        drone.wait_ready(90.0)
         drone.set_mode("GUIDED")
         drone.arm()
         drone.takeoff(config.takeoff_m, wait=True, timeout_s=60)

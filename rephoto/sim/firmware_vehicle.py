@@ -31,11 +31,10 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 from rephoto.errors import ConfigError
-from rephoto.sim.autopilot import AutopilotConfig
 from rephoto.sim.companion import Companion, CompanionConfig
 from rephoto.sim.firmware import Firmware, FirmwareConfig, free_instance
 from rephoto.sim.local_origin import LocalOrigin
@@ -108,7 +107,7 @@ def serve_firmware(config: Any, parts: WorldParts, stop_event: threading.Event,
             vision_vertical_m=(0.3 * parts.vehicle.nav_drift_m if parts.vehicle.nav_drift_vertical_m is None
                                else parts.vehicle.nav_drift_vertical_m),
             vision_order=parts.vehicle.nav_drift_order, seed=config.seed,
-            camera=replace(AutopilotConfig(), **_camera(ap))))
+            camera=ap))
         camera = truth = None
         try:
             companion.start()
@@ -138,11 +137,6 @@ def serve_firmware(config: Any, parts: WorldParts, stop_event: threading.Event,
                 if part is not None:
                     part.stop()
             companion.stop()
-
-
-def _camera(ap: AutopilotConfig) -> dict[str, Any]:
-    return {k: getattr(ap, k) for k in ("sensor_width_mm", "camera_vendor", "camera_model", "zoom_max",
-                                        "capture_timeout_s", "max_captures")}
 
 
 def _start_camera(config: Any, parts: WorldParts, companion: Companion) -> Any:
