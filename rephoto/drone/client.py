@@ -189,6 +189,9 @@ class Drone:
         self._landed_state: int | None = None
         self._acks: list[tuple[int, int, int]] = []  # (serial, command, result)
         self._ack_serial = 0
+        # COMMAND_ACK names only the command: acks still owed to earlier sends of it (retries answered twice, or
+        # answered late), and until when they may come; they must not answer the next send of that command
+        self._owed_acks: dict[int, tuple[int, float]] = {}
         self._captured: list[tuple[int, Any]] = []  # (serial, CAMERA_IMAGE_CAPTURED), the last 64
         self._capture_serial = 0
         self._latest: dict[str, tuple[int, Any]] = {}  # message type -> (serial, message)
@@ -701,10 +704,13 @@ class Drone:
                 mark = self._ack_serial
             if not in_progress:
                 self._send("command_long_send", self.target_system, comp, command, min(attempt, 255), *p)
-            attempt += 1
+                attempt += 1
             try_end = deadline if in_progress else min(deadline, time.monotonic() + per_try)
-            result = self._wait_ack(command, mark, try_end)
-            if result is not None:
+            answer = self._wait_ack(command, mark, try_end)
+            if answer is not None:
+                serial, result = answer
+                if result != self._d.MAV_RESULT_IN_PROGRESS:
+                    self._owe_acks(command, attempt - 1, per_try, answered=serial)
                 if result == self._d.MAV_RESULT_ACCEPTED:
                     return
                 if result == self._d.MAV_RESULT_IN_PROGRESS:
@@ -717,14 +723,32 @@ class Drone:
                     f"{name} rejected by {self.url}: {link.enum_name('MAV_RESULT', result)}{reason}"
                 )
             if time.monotonic() >= deadline:
+                self._owe_acks(command, attempt, per_try, answered=self._ack_serial)
                 raise LinkTimeout(f"no COMMAND_ACK for {name} from {self.url} within {total:g} s")
 
-    def _wait_ack(self, command: int, mark: int, until: float) -> int | None:
+    def _owe_acks(self, command: int, sends: int, per_try: float, answered: int) -> None:
+        """``sends`` sends of ``command`` may still be answered, within a few seconds, less the answers to it
+        already in after ack ``answered``."""
+        with self._cond:
+            sends -= sum(1 for serial, cmd, _ in self._acks if serial > answered and cmd == command)
+            if sends <= 0:
+                return
+            owed, until = self._owed_acks.get(command, (0, 0.0))
+            owed = owed if until > time.monotonic() else 0
+            self._owed_acks[command] = (owed + sends, time.monotonic() + min(3.0, 2.0 * per_try + 0.5))
+
+    def _wait_ack(self, command: int, mark: int, until: float) -> tuple[int, int] | None:
+        """(serial, result) of the first answer to ``command`` after ack ``mark``, or None at ``until``."""
         with self._cond:
             while True:
                 for serial, cmd, result in self._acks:
                     if serial > mark and cmd == command:
-                        return int(result)
+                        owed, owed_until = self._owed_acks.get(cmd, (0, 0.0))
+                        if owed > 0 and owed_until > time.monotonic():  # an earlier send's answer: skip it
+                            self._owed_acks[cmd] = (owed - 1, owed_until)
+                            mark = serial
+                            continue
+                        return serial, int(result)
                 remaining = until - time.monotonic()
                 if remaining <= 0:
                     return None
@@ -937,6 +961,9 @@ class Drone:
         deadline = time.monotonic() + timeout_s
         self._want_mode("LAND")
         self.command_long(self._d.MAV_CMD_NAV_LAND, (0, 0, 0, NAN, NAN, NAN, NAN), min(timeout_s, 5.0))
+        # accepted is not yet shown: wait (bounded) for the HEARTBEAT that says LAND, so what follows reads it
+        with contextlib.suppress(LinkTimeout):
+            self.wait_for(lambda t: t.mode == "LAND" or not t.armed, min(timeout_s, 3.0), "mode LAND")
         if wait:
             self.wait_for(lambda t: not t.armed, max(0.1, deadline - time.monotonic()), "landed and disarmed")
 

@@ -69,7 +69,7 @@ def test_frames_decode_and_rtp_timestamps_are_monotonic_at_90khz():
     assert np.median(steps) == pytest.approx(90_000 / FPS, rel=0.3)
     for f, t in zip(frames, truths, strict=True):
         assert f.rgb.shape == (H, W, 3) and f.rgb.dtype == np.uint8
-        assert abs(bar_centre(f.rgb) - TimeBar.column(t)) <= 1, "the decoded frame is the one captured then"
+        assert TimeBar.distance(bar_centre(f.rgb), TimeBar.column(t)) <= 1, "the decoded frame is the one captured then"
     assert stats["garbage"] == 0 and stats["decode_errors"] == 0
 
 
@@ -146,7 +146,7 @@ def test_garbage_packets_do_not_crash_the_reader():
         assert time.monotonic() - t0 < 3.0
         assert later.index > first.index and later.rgb.shape == (H, W, 3)
         assert stream.packets_dropped >= 80
-        assert abs(bar_centre(later.rgb) - TimeBar.column(_svc.truth_for_rtp(later.rtp_timestamp))) <= 1
+        assert TimeBar.distance(bar_centre(later.rgb), TimeBar.column(_svc.truth_for_rtp(later.rtp_timestamp))) <= 1
 
 
 def test_an_on_demand_camera_renders_only_while_a_receiver_reports():

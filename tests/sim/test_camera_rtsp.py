@@ -45,7 +45,7 @@ def test_rtsp_frames_and_capture_times_under_latency():
                 f = stream.read_stamped(timeout_s=2.0, newer_than=time.monotonic())
                 truth = cam.truth_for_rtp(f.rtp_timestamp)
                 errors.append(f.capture_time_s - truth)
-                assert abs(bar_centre(f.rgb) - TimeBar.column(truth)) <= 1.5
+                assert TimeBar.distance(bar_centre(f.rgb), TimeBar.column(truth)) <= 1.5
                 assert clock() - f.capture_time_s >= 0.165 - 0.02, "the latency is seen"
             assert stream.stats()["garbage"] == 0
         time.sleep(0.3)

@@ -42,6 +42,12 @@ class TimeBar:
     def column(t: float) -> int:
         return 8 + round(t * BAR_PX_PER_S) % (W - 16)
 
+    @staticmethod
+    def distance(a: float, b: float) -> float:
+        """Columns apart on the bar's wrapping track (column 8 follows column W - 9)."""
+        d = abs(a - b) % (W - 16)
+        return min(d, W - 16 - d)
+
     def __call__(self, pose: Pose, K: Intrinsics, index: int) -> np.ndarray:
         img = self.base.copy()
         x = self.column(self.clock())
