@@ -1,7 +1,10 @@
 """``rephoto bench faults``: inject faults on loopback into real patrols and prove no archived data is lost.
 
 Every fault runs a real ``rephoto patrol --vehicle URL`` process against a separate simulated vehicle
-process (``rephoto.sim.serve``), as a user runs them; the faults sit between or around them:
+process (``rephoto.sim.serve``), as a user runs them; the faults sit between or around them.
+``--autopilot ardupilot`` makes that vehicle the real flight firmware (ArduCopter SITL, the mission's
+``sim.autopilot``): every fault applies there too, the link ones to whole MAVLink frames on its TCP port,
+``vehicle_kill`` to the firmware and its companion together; each trial records the firmware's version.
 
 =============== ====================================================================================
 fault           injected
@@ -25,7 +28,8 @@ time to recover, the targets completed, and the archived data lost: every entry 
 (``archive_check``) and compared with the checks taken before each fault; it must be 0.
 
 ``main(config, out_dir, work=None)`` writes ``faults.json`` and ``faults.md``; finished trials
-(``<work>/<fault>/trial-<i>/result.json``) are kept, so a re-run only runs what is missing.
+(``<work>/<fault>/trial-<i>/result.json``, on the firmware ``<work>/ardupilot/<fault>/...``; the map is
+shared) are kept, so a re-run only runs what is missing.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from rephoto.bench.faults.config import QUICK, FaultsConfig
+from rephoto.bench.faults.config import AUTOPILOTS, QUICK, FaultsConfig
 from rephoto.errors import ConfigError
 
 logger = logging.getLogger(__name__)
@@ -73,14 +77,15 @@ def run_fault(config: FaultsConfig, work: Path, fault: str) -> list[dict[str, An
     fn = _registry()[fault]
     config = config.for_fault(fault)
     n = trials_of(config, fault)
-    if all((work / fault / f"trial-{i}" / "result.json").is_file() for i in range(n)):
-        return [load_result(work, fault, i) for i in range(n)]
+    trials = work if config.autopilot == "rephoto" else work / config.autopilot  # one map, each its trials
+    if all((trials / fault / f"trial-{i}" / "result.json").is_file() for i in range(n)):
+        return [load_result(trials, fault, i) for i in range(n)]
     base = ensure_base(config, work)
     out = []
     for i in range(trials_of(config, fault)):
-        with trial_folder(config, base, work, fault, i) as trial:
+        with trial_folder(config, base, trials, fault, i) as trial:
             if trial is None:
-                out.append(load_result(work, fault, i))
+                out.append(load_result(trials, fault, i))
                 continue
             print(f"[faults] {fault} trial {i} ...", file=sys.stderr, flush=True)
             t0 = time.monotonic()
@@ -118,6 +123,7 @@ def judge(fault: str, trials: list[dict[str, Any]]) -> dict[str, Any]:
     recover = [t["recover_s"] for t in done if t.get("recover_s") is not None]
     row["recover_s"] = statistics.median(recover) if recover else None
     row["system"] = done[0].get("system") if done else trials[0].get("bench_error") if trials else None
+    row["flown_by"] = flown_by(done)
     if fault == "loss10":
         row["target"] = "≥ 95 % of targets ok"
         row["met"] = bool(total) and ok / total >= 0.95
@@ -129,13 +135,28 @@ def judge(fault: str, trials: list[dict[str, Any]]) -> dict[str, Any]:
     elif fault == "blackout":
         fs = [t.get("failsafe_s") for t in done]
         row["failsafe_s"] = fs
-        row["target"] = "link-loss failsafe within 6 s"
-        row["met"] = bool(done) and all(t.get("failsafe_within_6s") for t in done)
+        ll = [t.get("link_loss") or {} for t in done]
+        row["mode_after_last_heartbeat_s"] = [x.get("mode_after_last_heartbeat_s") for x in ll]
+        row["fs_gcs_timeout_s"] = [x.get("fs_gcs_timeout_s") for x in ll]
+        row["target"] = "link-loss failsafe within 6 s, its mode within FS_GCS_TIMEOUT + 1 s of the last heartbeat"
+        # a result saved before the heartbeat timing existed has no link_loss: judged on the 6 s alone
+        row["met"] = bool(done) and all(t.get("failsafe_within_6s") and (t.get("link_loss") or {}).get(
+            "within_target", "link_loss" not in t) for t in done)
+    elif fault == "vehicle_kill":
+        row["target"] = "no crash, no hang, no process of the vehicle left"
+        row["met"] = bool(done) and row["clean"] and all(t.get("no_orphans", True) for t in done)
     else:
         row["target"] = "no crash, no hang"
         row["met"] = bool(done) and row["clean"]
     row["met"] = bool(row["met"]) and lost == 0
     return row
+
+
+def flown_by(trials: list[dict[str, Any]]) -> str:
+    """Who flew the trials: "rephoto", or the firmware's name and version(s)."""
+    names = sorted({f"ArduCopter {t.get('firmware') or 'SITL'}" if t.get("autopilot") == "ardupilot"
+                    else "rephoto" for t in trials})
+    return ", ".join(names)
 
 
 def _md(rows: list[dict[str, Any]], config: FaultsConfig, run: dict[str, str]) -> str:
@@ -146,7 +167,9 @@ def _md(rows: list[dict[str, Any]], config: FaultsConfig, run: dict[str, str]) -
               "targets ok": f"{r['targets_ok']}/{r['targets']}", "archived lost": r["archived_lost"],
               "target": r["target"], "met": "yes" if r["met"] else "NO"} for r in rows]
     single = f" ({', '.join(config.single_target_faults)}: the first only)" if config.single_target_faults else ""
+    flown = ", ".join(sorted({r["flown_by"] for r in rows if r.get("flown_by")})) or config.autopilot
     head = (f"# rephoto bench faults\n\n`{run['command']}` ({run['date']}, commit {run['commit']})\n\n"
+            f"Flown by {flown} (speed-up {config.speedup:g}). "
             f"Site {config.site}, targets {', '.join(config.targets)}{single}, lighting "
             f"{config.lighting}; vehicle FS_GCS_TIMEOUT {config.gcs_failsafe_s:g} s, link-loss action "
             f"{config.link_loss_action}; seed {config.seed}. Details per trial in faults.json.\n\n")
@@ -177,11 +200,12 @@ def _details(results: dict[str, list[dict[str, Any]]]) -> str:
             if "bench_error" in t:
                 out.append(f"- bench error: {t['bench_error']}\n")
                 continue
-            out.append(f"- injected: {_brief(t['injected'])}")
+            out.append(f"- flown by: {flown_by([t])}; injected: {_brief(t['injected'])}")
             v = t.get("vehicle") or {}
             out.append(f"- vehicle (unproxied link): modes {v.get('modes_seen')}, final {v.get('final_mode')} "
                        f"armed={v.get('final_armed')}, failsafe texts {v.get('failsafe_texts')}")
-            for key in ("failsafe_s", "detect_s", "recover_s", "worker_restarted", "orphaned_workers_alive",
+            for key in ("failsafe_s", "link_loss", "detect_s", "recover_s", "worker_restarted",
+                        "orphaned_workers_alive", "killed_pids", "orphans_alive", "firmware_pids_left",
                         "resume_latest_resumed", "wall_clock_patrol", "resume_latest_right", "kills"):
                 if key in t or key in t.get("injected", {}):
                     out.append(f"- {key}: {_brief(t.get(key, t['injected'].get(key)), 300)}")
@@ -225,10 +249,24 @@ def main(config: FaultsConfig, out_dir: Path, work: Path | None = None) -> dict[
 def config_from_args(args: Any) -> FaultsConfig:
     config = QUICK if args.quick else FaultsConfig()
     faults = tuple(f.strip() for f in (args.faults or "").split(",") if f.strip())
-    changes: dict[str, Any] = {"faults": faults, "seed": args.seed}
+    changes: dict[str, Any] = {"faults": faults, "seed": args.seed, "autopilot": args.autopilot,
+                               "sitl": args.sitl, "speedup": args.speedup}
     if args.fs_gcs_timeout is not None:
         changes["gcs_failsafe_s"] = args.fs_gcs_timeout
+    if args.autopilot == "ardupilot":
+        check_firmware(args.sitl, args.speedup)
     return replace(config, **changes)
+
+
+def check_firmware(sitl: str | None, speedup: float) -> None:
+    """Before anything starts: the SITL binary is there and is ArduCopter, and the speed-up is one it flies."""
+    from rephoto.sim.firmware import check_binary
+    from rephoto.sim.firmware_vehicle import MAX_SPEEDUP
+
+    check_binary(sitl)  # missing, not executable or not ArduCopter SITL: one line
+    if speedup > MAX_SPEEDUP:
+        raise ConfigError(f"--speedup: the firmware flies at most {MAX_SPEEDUP:g}× here "
+                          f"(rephoto.sim.firmware_vehicle.MAX_SPEEDUP), got {speedup:g}")
 
 
 def cmd_bench_faults(args: Any) -> int:
@@ -244,6 +282,12 @@ def add_arguments(p: Any) -> Any:
     p.add_argument("--faults", default="", help=f"comma-separated subset of {','.join(FAULT_NAMES)}")
     p.add_argument("--work", default=None, help="work folder (default OUT/work); finished trials are kept")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--autopilot", default=FaultsConfig.autopilot, choices=list(AUTOPILOTS),
+                   help="who flies: our vehicle emulation, or the real flight firmware (ArduCopter SITL)")
+    p.add_argument("--sitl", default=None, metavar="PATH",
+                   help="the ArduCopter SITL binary (default $REPHOTO_ARDUPILOT_SITL, else ../shared/tools/ardupilot)")
+    p.add_argument("--speedup", type=float, default=FaultsConfig.speedup,
+                   help="simulated seconds per wall second (the firmware: at most 2)")
     p.add_argument("--fs-gcs-timeout", type=float, default=None, metavar="S",
                    help=f"the vehicle's link-loss failsafe timeout (default {FaultsConfig.gcs_failsafe_s:g} s)")
     return p
@@ -255,4 +299,4 @@ def add_parser(bench_subparsers: Any, add: Callable[..., Any]) -> Any:
                              "inject faults on loopback into real patrols; prove 0 archived data lost"))
 
 
-__all__ = ["FAULT_NAMES", "QUICK", "FaultsConfig", "add_parser", "judge", "main"]
+__all__ = ["FAULT_NAMES", "QUICK", "FaultsConfig", "add_parser", "flown_by", "judge", "main"]

@@ -6,6 +6,8 @@ from dataclasses import dataclass, replace
 
 from rephoto.errors import ConfigError
 
+AUTOPILOTS = ("rephoto", "ardupilot")
+
 
 @dataclass(frozen=True)
 class FaultsConfig:
@@ -29,6 +31,15 @@ class FaultsConfig:
     # full after the first entry, a worker death seen by the next target)
     single_target_faults: tuple[str, ...] = ()
     seed: int = 0
+    # who flies the trials' vehicle: "rephoto" (our vehicle emulation) or "ardupilot" (ArduCopter SITL at
+    # ``sitl``, None: $REPHOTO_ARDUPILOT_SITL, else ../shared/tools/ardupilot), as the mission's sim.autopilot;
+    # ``speedup`` is its sim.speedup (the firmware flies at most rephoto.sim.firmware_vehicle.MAX_SPEEDUP)
+    autopilot: str = "rephoto"
+    sitl: str | None = None
+    speedup: float = 1.0
+    # the ``rephoto`` command the trials run (empty: this interpreter's ``python -m rephoto.cli``); a test
+    # puts a stand-in patrol here
+    rephoto_cmd: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         lo, hi = self.kill_window_s
@@ -36,6 +47,10 @@ class FaultsConfig:
             raise ConfigError("FaultsConfig: targets, trials ≥ 1, kills ≥ 0 and a kill window 0 ≤ lo ≤ hi")
         if self.gcs_failsafe_s <= 0 or self.blackout_s <= 0 or self.patrol_timeout_s <= 0:
             raise ConfigError("FaultsConfig: gcs_failsafe_s, blackout_s and patrol_timeout_s must be > 0")
+        if self.autopilot not in AUTOPILOTS:
+            raise ConfigError(f"--autopilot: {' or '.join(AUTOPILOTS)}, got {self.autopilot!r}")
+        if not 0 < self.speedup <= 100:
+            raise ConfigError(f"--speedup: in (0, 100], got {self.speedup:g}")
 
     def for_fault(self, fault: str) -> FaultsConfig:
         return replace(self, targets=self.targets[:1]) if fault in self.single_target_faults else self
@@ -47,4 +62,4 @@ QUICK = FaultsConfig(targets=("gauge_1", "valve_1"), loss10_trials=1, kills=10, 
                                            "camera_corrupt", "vehicle_kill"))
 
 
-__all__ = ["QUICK", "FaultsConfig"]
+__all__ = ["AUTOPILOTS", "QUICK", "FaultsConfig"]

@@ -17,7 +17,8 @@ def outcome(trial: Trial, fault: str, injected: dict[str, Any], runs: list[Patro
     statuses = {k.split("/", 1)[1]: e["status"] for k, e in chk.entries.items()}
     ok = sum(1 for s in statuses.values() if s == "ok")
     return {
-        "fault": fault, "injected": injected,
+        "fault": fault, "autopilot": trial.config.autopilot, "firmware": trial.firmware,
+        "speedup": trial.config.speedup, "injected": injected,
         "patrols": [r.summary() for r in runs],
         "vehicle": monitor.summary() if monitor is not None else None,
         "targets": len(trial.config.targets), "targets_ok": ok, "statuses": statuses,

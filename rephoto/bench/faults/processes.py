@@ -1,5 +1,6 @@
-"""Process faults: the vehicle process SIGKILLed in mid-flight, the patrol's localizer worker killed,
-and the patrol itself SIGKILLed at random points and resumed (``--resume latest``), ten times."""
+"""Process faults: the vehicle process SIGKILLed in mid-flight (with the firmware it runs), the patrol's
+localizer worker killed, and the patrol itself SIGKILLed at random points and resumed (``--resume latest``),
+ten times."""
 
 from __future__ import annotations
 
@@ -36,8 +37,8 @@ def run_vehicle_kill(trial: Trial, fault: str = "vehicle_kill", after_s: float =
     def kill(_proc: Any, done: threading.Event) -> None:
         if not trial.until_airborne(mon, done) or done.wait(after_s):
             return
-        vp.proc.send_signal(signal.SIGKILL)
-        killed["t"] = time.monotonic()
+        killed.update(trial.kill_vehicle(vp))
+        killed["t"] = killed["killed_at"]
 
     first = trial.patrol(proxy.url, name="patrol-1", on_start=kill)
     detect = round(time.monotonic() - killed["t"], 1) if "t" in killed else None
@@ -49,8 +50,10 @@ def run_vehicle_kill(trial: Trial, fault: str = "vehicle_kill", after_s: float =
         second = trial.patrol(proxy2.url, name="patrol-2", resume=True)
         runs.append(second)
         recover = round(time.monotonic() - killed["t"], 1)
-    return outcome(trial, fault, {"killed": "vehicle process, SIGKILL", "after_takeoff_s": after_s,
-                                  "injected": "t" in killed}, runs, mon, before=[before],
+    gone = {k: killed.get(k) for k in ("killed_pids", "orphans_alive", "firmware_pids_left")}
+    return outcome(trial, fault, {"killed": "vehicle process and its children (the firmware), SIGKILL",
+                                  "after_takeoff_s": after_s, "injected": "t" in killed, **gone},
+                   runs, mon, before=[before], no_orphans=not killed.get("orphans_alive"),
                    system=f"first patrol: {did(first)}; it noticed in {detect} s" +
                           ("" if len(runs) < 2 else f"; resumed on a new vehicle: {did(runs[1])}"),
                    detect_s=detect, recover_s=recover,

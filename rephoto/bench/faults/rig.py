@@ -1,6 +1,12 @@
 """The test rig of every fault run: the mission, its map, a vehicle process, the proxies, a monitor and
 ``rephoto patrol`` as a separate process, exactly as a user runs them (see ``bench/realsite.py``).
 
+The vehicle is the one ``rephoto patrol`` would start for the trial's mission (``SimWorld.serve_config``):
+``sim.autopilot: ardupilot`` makes it the real firmware (ArduCopter SITL with our world around it), whose
+telemetry port is TCP; the proxy then impairs whole frames (``tcp_proxy``) and the monitor watches on a
+port of its own (SERIAL2). The map, a fixture of the bench and not under test, is always surveyed by our
+vehicle, so both autopilots patrol one map.
+
 A trial lives in its own folder (``<work>/<fault>/trial-<i>/``) with its own data root (the map is
 copied in from ``<work>/base``, built once by ``rephoto map update``), the patrol's output files and
 ``result.json``; a trial with a ``result.json`` is finished and is not run again.
@@ -31,18 +37,23 @@ from rephoto.bench.faults.camera_proxy import CameraFault, CameraProxy
 from rephoto.bench.faults.config import QUICK, FaultsConfig
 from rephoto.bench.faults.mavlink_rewrite import MavRewriter
 from rephoto.bench.faults.monitor import VehicleMonitor, airborne
-from rephoto.bench.faults.udp_proxy import Impairment, UdpProxy
+from rephoto.bench.faults.tcp_proxy import TcpProxy
+from rephoto.bench.faults.udp_proxy import Impairment, Relay, UdpProxy
 from rephoto.errors import RephotoError
 
 logger = logging.getLogger(__name__)
 
 
-def mission_dict(config: FaultsConfig, name: str = "faults") -> dict[str, Any]:
+def mission_dict(config: FaultsConfig, name: str = "faults", *, flown: bool = True) -> dict[str, Any]:
+    """The trials' mission; ``flown=False``: the map's (no autopilot or speed-up: our vehicle surveys it)."""
+    sim: dict[str, Any] = {"target_lighting": config.target_lighting, "lighting": config.lighting,
+                           "changes": list(config.changes)}
+    if flown:
+        sim.update(autopilot=config.autopilot, speedup=config.speedup)
     return {"schema_version": 1, "name": name, "site": {"kind": "sim", "name": config.site},
             "link": {"mavlink": "udpout:127.0.0.1:9", "timeout_s": 30.0},
             "targets": [{"id": t, "name": t, "viewpoint": t} for t in config.targets],
-            "sim": {"target_lighting": config.target_lighting, "lighting": config.lighting,
-                    "changes": list(config.changes)},
+            "sim": sim,
             "safety": {"max_speed_m_s": 1.0, "max_altitude_m": 4.5, "link_loss_action": config.link_loss_action,
                        "battery_floor_pct": 25}}
 
@@ -62,7 +73,7 @@ def ensure_base(config: FaultsConfig, work: Path) -> Path:
         return base
     base.mkdir(parents=True, exist_ok=True)
     mission = base / "mission.yaml"
-    mission.write_text(yaml.safe_dump(mission_dict(config), sort_keys=False))
+    mission.write_text(yaml.safe_dump(mission_dict(config, flown=False), sort_keys=False))
     t0 = time.monotonic()
     r = subprocess.run(rephoto_cmd("map", "update", "--mission", str(mission), "--data", str(base / "data")),
                        env=base_env(base / "data"), capture_output=True, text=True, timeout=1800)
@@ -162,6 +173,7 @@ class Trial:
     dir: Path
     seed: int
     cleanups: list[Callable[[], None]] = field(default_factory=list)
+    firmware: str = ""  # the flight code's version (AUTOPILOT_VERSION, read by the monitor); "" on ours
 
     @property
     def data(self) -> Path:
@@ -196,22 +208,44 @@ class Trial:
         self.cleanups.clear()
 
     # the vehicle
+    def serve_config(self, seed_offset: int = 0) -> Any:
+        """The vehicle ``rephoto patrol`` would start for the trial's mission (its ServeConfig), without truth."""
+        from rephoto.mission import load_mission
+        from rephoto.world import VehicleRequest, world_for
+
+        world: Any = world_for(load_mission(self.mission))
+        request = VehicleRequest("patrol", gcs_failsafe_s=self.config.gcs_failsafe_s,
+                                 seed=self.seed + 5 + seed_offset)
+        return replace(world.serve_config(request), sitl=self.config.sitl)
+
     def vehicle(self, seed_offset: int = 0) -> tuple[Any, Any]:
         """A fresh vehicle process (``rephoto.sim.serve``) under the patrol's conditions; (process, ReadyInfo)."""
-        from rephoto.sim.serve import ServeConfig, serve_in_subprocess
-        from rephoto.sim.vehicle import VehicleConfig
+        from rephoto.sim.serve import serve_in_subprocess
 
-        c = self.config
-        cfg = ServeConfig(site=c.site, lighting=c.lighting, changes=c.changes, mavlink="udpin:127.0.0.1:0",
-                          truth=False, seed=self.seed + 5 + seed_offset,
-                          vehicle=replace(VehicleConfig(), gcs_failsafe_timeout_s=c.gcs_failsafe_s))
-        proc, info = serve_in_subprocess(cfg, timeout_s=180.0)
+        proc, info = serve_in_subprocess(self.serve_config(seed_offset), timeout_s=180.0)
         self.cleanups.append(proc.stop)
         return proc, info
 
+    def kill_vehicle(self, proc: Any, settle_s: float = 5.0) -> dict[str, Any]:
+        """SIGKILL the vehicle process and everything it started (the firmware's ``arducopter``: a power
+        loss takes the flight controller and its companion together); which pids were killed, and which
+        of them still run ``settle_s`` later (orphans)."""
+        pids = [proc.proc.pid, *descendants(proc.proc.pid)]
+        names = {p: os.path.basename(cmdline(p).split(" ", 1)[0]) or "?" for p in pids}
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(pid, signal.SIGKILL)
+        t = time.monotonic()
+        deadline = t + settle_s
+        while any(alive(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return {"killed_at": t, "killed_pids": names,
+                "orphans_alive": [p for p in pids if alive(p)], "firmware_pids_left": firmware_pids(pids)}
+
     def proxies(self, info: Any, impair: Impairment | None = None, camera: CameraFault | None = None,
-                clock: Callable[[float], float] | None = None) -> tuple[UdpProxy, CameraProxy | None, MavRewriter]:
-        """A UDP proxy in front of the vehicle (and a camera proxy, its URLs rewritten to it)."""
+                clock: Callable[[float], float] | None = None) -> tuple[Relay, CameraProxy | None, MavRewriter]:
+        """A proxy in front of the vehicle, UDP or TCP as its telemetry port (and a camera proxy, its URLs
+        rewritten to it)."""
         cam = None
         urls: dict[str, str] = {}
         if camera is not None and info.camera:
@@ -219,13 +253,21 @@ class Trial:
             self.cleanups.append(cam.stop)
             urls = {info.camera: cam.url}
         rewriter = MavRewriter(urls, clock)
-        proxy = UdpProxy(vehicle_addr(info), impair, seed=self.seed, rewrite=rewriter).start()
+        kind = TcpProxy if info.connect.startswith("tcp:") else UdpProxy
+        proxy = kind(vehicle_addr(info), impair, seed=self.seed, rewrite=rewriter).start()
         self.cleanups.append(proxy.stop)
         return proxy, cam, rewriter
 
     def monitor(self, info: Any) -> VehicleMonitor:
-        mon = VehicleMonitor(vehicle_addr(info)).start()
+        """The unproxied watcher: on the firmware a TCP port of its own, and the firmware's version read there."""
+        host, port = vehicle_addr(info)
+        tcp = info.connect.startswith("tcp:")
+        mon = VehicleMonitor((host, port + SERIAL2_AFTER_GCS) if tcp else (host, port), tcp=tcp).start()
         self.cleanups.append(mon.stop)
+        if tcp:
+            from rephoto.bench.rephoto import firmware_version
+
+            self.firmware = firmware_version(mon)
         return mon
 
     # the patrol
@@ -236,7 +278,7 @@ class Trial:
         """Run ``rephoto patrol`` to the end (or SIGKILL it ``kill_at_s`` after start); bounded by the timeout."""
         args = ["patrol", "--mission", str(self.mission), "--vehicle", url, "--data", str(self.data),
                 "--reports", str(self.dir / "reports")] + (["--resume", "latest"] if resume else [])
-        cmd = (prefix + args) if prefix is not None else rephoto_cmd(*args)
+        cmd = prefix + args if prefix is not None else [*(self.config.rephoto_cmd or rephoto_cmd()), *args]
         out, err = self.dir / f"{name}.out", self.dir / f"{name}.err"
         timeout_s = timeout_s or self.config.patrol_timeout_s
         t0 = time.monotonic()
@@ -274,9 +316,32 @@ def _killpg(proc: subprocess.Popen) -> None:
         proc.wait(5)
 
 
+SERIAL2_AFTER_GCS = 1  # SITL: the ground station on SERIAL1 (TCP 5762+10·I), the monitor on SERIAL2 (5763+10·I)
+
+
 def vehicle_addr(info: Any) -> tuple[str, int]:
+    """(host, port) of a ReadyInfo's ``udpout:`` or ``tcp:`` URL."""
     _, host, port = info.connect.split(":")
     return host, int(port)
+
+
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (children first, then theirs)."""
+    out, todo = [], children(pid)
+    while todo:
+        out += todo
+        todo = [g for c in todo for g in children(c)]
+    return out
+
+
+def firmware_pids(among: list[int]) -> list[int]:
+    """Which of ``among`` ``pgrep -f arducopter`` still lists (other runs' firmware is not ours to judge)."""
+    try:
+        r = subprocess.run(["pgrep", "-f", "arducopter"], capture_output=True, text=True, timeout=10, check=False)
+    except (OSError, subprocess.TimeoutExpired):
+        return []
+    listed = {int(x) for x in r.stdout.split() if x.isdigit()}
+    return sorted(p for p in among if p in listed and alive(p))
 
 
 def children(pid: int) -> list[int]:

@@ -15,7 +15,8 @@ vehicle sees the proxy as its peer. Each direction ("up": ground station -> vehi
 
 Impairments apply from ``start_s`` after the proxy starts, for ``duration_s`` (None: until stopped).
 A ``rewrite(direction, datagram) -> datagram`` hook (``mavlink_rewrite.MavRewriter``) edits packets
-before they are impaired. One thread; every wait is bounded by ``poll_s``.
+before they are impaired. One thread; every wait is bounded by ``poll_s``. The impairments live in
+``Relay``, which ``tcp_proxy.TcpProxy`` (the firmware's TCP telemetry port) shares.
 """
 
 from __future__ import annotations
@@ -32,12 +33,14 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
+from rephoto.bench.faults.frames import msg_id
 from rephoto.errors import ConfigError
 
 logger = logging.getLogger(__name__)
 
 DIRECTIONS = ("up", "down")
 _MAX_DATAGRAM = 65535
+HEARTBEAT_ID = 0
 
 
 @dataclass(frozen=True)
@@ -91,63 +94,51 @@ class ProxyStats:
         return asdict(self)
 
 
-class UdpProxy:
-    """See the module doc. Use as a context manager, or ``start()`` / ``stop()``."""
+class Relay:
+    """The impairments between two peers, whatever carries the packets: a subclass receives them and calls
+    ``_on_packet(direction, packet)``, runs ``_flush`` in its loop and delivers in ``_deliver``. It also
+    notes when each ground-station HEARTBEAT went up (``heartbeats_up``): the last one the vehicle got."""
 
-    def __init__(self, vehicle: tuple[str, int], impair: Impairment | None = None, *, seed: int = 0,
-                 listen: tuple[str, int] = ("127.0.0.1", 0),
-                 rewrite: Callable[[str, bytes], bytes] | None = None, poll_s: float = 0.01) -> None:
-        self.vehicle = vehicle
+    def __init__(self, impair: Impairment | None, *, seed: int, rewrite: Callable[[str, bytes], bytes] | None,
+                 poll_s: float) -> None:
         self.impair = impair or Impairment()
         self.rewrite = rewrite
         self.poll_s = poll_s
         self.stats = ProxyStats()
+        self.heartbeats_up: list[float] = []  # monotonic send times of the HEARTBEATs passed to the vehicle
         self._rng = {d: random.Random(f"{seed}:{d}") for d in DIRECTIONS}
-        self._front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the ground station's side
-        self._front.bind(listen)
-        self._back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the vehicle's side
-        self._back.bind((listen[0], 0))
-        for s in (self._front, self._back):
-            s.setblocking(False)
-        self._gcs: tuple[str, int] | None = None
         self._queue: list[tuple[float, int, str, bytes]] = []  # (due, n, direction, data)
         self._n = itertools.count()
         self._held: dict[str, tuple[float, bytes] | None] = dict.fromkeys(DIRECTIONS)
-        self._blackout_until = -1.0
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._t0 = time.monotonic()
 
-    @property
-    def port(self) -> int:
-        return int(self._front.getsockname()[1])
-
-    @property
-    def url(self) -> str:
-        """The URL a ground station connects to (``Drone.connect``)."""
-        return f"udpout:{self._front.getsockname()[0]}:{self.port}"
-
-    def start(self) -> UdpProxy:
+    def _begin(self, name: str) -> None:
         self._t0 = time.monotonic()
         if self.impair.blackout_at_s is not None and self.impair.blackout_s > 0:
             self._schedule_blackout(self._t0 + self.impair.blackout_at_s, self.impair.blackout_s)
-        self._thread = threading.Thread(target=self._run, name="udp-proxy", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
-        return self
 
-    def stop(self, timeout_s: float = 2.0) -> None:
+    def _end(self, timeout_s: float) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
-        for s in (self._front, self._back):
-            s.close()
 
-    def __enter__(self) -> UdpProxy:
-        return self.start()
+    def _run(self) -> None:
+        raise NotImplementedError
 
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+    def _deliver(self, direction: str, data: bytes) -> bool:
+        """Send one packet on; False when it could not go (no peer)."""
+        raise NotImplementedError
+
+    def _wait_s(self) -> float:
+        """How long the loop may block: until the next queued packet is due, at most ``poll_s``."""
+        if self._queue:
+            return min(self.poll_s, max(0.0, self._queue[0][0] - time.monotonic()))
+        return self.poll_s
 
     # ---- control -------------------------------------------------------------------------------
 
@@ -164,35 +155,13 @@ class UdpProxy:
     def elapsed_s(self) -> float:
         return time.monotonic() - self._t0
 
-    # ---- the relay -----------------------------------------------------------------------------
+    def last_heartbeat_up(self, before: float) -> float | None:
+        """When the last ground-station HEARTBEAT before ``before`` (monotonic) went to the vehicle."""
+        with self._lock:
+            sent = [t for t in self.heartbeats_up if t < before]
+        return max(sent) if sent else None
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            wait = self.poll_s
-            if self._queue:
-                wait = min(wait, max(0.0, self._queue[0][0] - time.monotonic()))
-            try:
-                ready, _, _ = select.select([self._front, self._back], [], [], wait)
-            except (OSError, ValueError):
-                return
-            for sock in ready:
-                self._drain(sock)
-            self._flush(time.monotonic())
-
-    def _drain(self, sock: socket.socket) -> None:
-        for _ in range(256):
-            try:
-                data, addr = sock.recvfrom(_MAX_DATAGRAM)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError as e:  # ICMP unreachable from a peer that went away
-                logger.debug("udp proxy recv: %s", e)
-                continue
-            if sock is self._front:
-                self._gcs = addr  # the ground station's latest address
-                self._on_packet("up", data)
-            elif addr == self.vehicle or addr[1] == self.vehicle[1]:
-                self._on_packet("down", data)
+    # ---- the impairments -----------------------------------------------------------------------
 
     def _active(self, now: float) -> bool:
         t = now - self._t0
@@ -253,17 +222,94 @@ class UdpProxy:
             self._send(direction, data)
 
     def _send(self, direction: str, data: bytes) -> None:
-        if self._in_blackout(time.monotonic()):  # a delayed packet that falls into a blackout is lost too
+        now = time.monotonic()
+        if self._in_blackout(now):  # a delayed packet that falls into a blackout is lost too
             getattr(self.stats, direction).blacked_out += 1
             return
+        if not self._deliver(direction, data):
+            return
+        getattr(self.stats, direction).sent += 1
+        if direction == "up" and msg_id(data) == HEARTBEAT_ID:
+            with self._lock:
+                self.heartbeats_up.append(now)
+
+
+class UdpProxy(Relay):
+    """See the module doc. Use as a context manager, or ``start()`` / ``stop()``."""
+
+    def __init__(self, vehicle: tuple[str, int], impair: Impairment | None = None, *, seed: int = 0,
+                 listen: tuple[str, int] = ("127.0.0.1", 0),
+                 rewrite: Callable[[str, bytes], bytes] | None = None, poll_s: float = 0.01) -> None:
+        super().__init__(impair, seed=seed, rewrite=rewrite, poll_s=poll_s)
+        self.vehicle = vehicle
+        self._front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the ground station's side
+        self._front.bind(listen)
+        self._back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the vehicle's side
+        self._back.bind((listen[0], 0))
+        for s in (self._front, self._back):
+            s.setblocking(False)
+        self._gcs: tuple[str, int] | None = None
+
+    @property
+    def port(self) -> int:
+        return int(self._front.getsockname()[1])
+
+    @property
+    def url(self) -> str:
+        """The URL a ground station connects to (``Drone.connect``)."""
+        return f"udpout:{self._front.getsockname()[0]}:{self.port}"
+
+    def start(self) -> UdpProxy:
+        self._begin("udp-proxy")
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._end(timeout_s)
+        for s in (self._front, self._back):
+            s.close()
+
+    def __enter__(self) -> UdpProxy:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ---- the relay -----------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self._front, self._back], [], [], self._wait_s())
+            except (OSError, ValueError):
+                return
+            for sock in ready:
+                self._drain(sock)
+            self._flush(time.monotonic())
+
+    def _drain(self, sock: socket.socket) -> None:
+        for _ in range(256):
+            try:
+                data, addr = sock.recvfrom(_MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as e:  # ICMP unreachable from a peer that went away
+                logger.debug("udp proxy recv: %s", e)
+                continue
+            if sock is self._front:
+                self._gcs = addr  # the ground station's latest address
+                self._on_packet("up", data)
+            elif addr == self.vehicle or addr[1] == self.vehicle[1]:
+                self._on_packet("down", data)
+
+    def _deliver(self, direction: str, data: bytes) -> bool:
         with contextlib.suppress(OSError):  # a peer that went away: dropped, as UDP does
             if direction == "up":
                 self._back.sendto(data, self.vehicle)
-            elif self._gcs is not None:
+                return True
+            if self._gcs is not None:
                 self._front.sendto(data, self._gcs)
-            else:
-                return
-            getattr(self.stats, direction).sent += 1
+                return True
+        return False
 
 
-__all__ = ["DIRECTIONS", "DirectionStats", "Impairment", "ProxyStats", "UdpProxy"]
+__all__ = ["DIRECTIONS", "DirectionStats", "Impairment", "ProxyStats", "Relay", "UdpProxy"]
