@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from rephoto.sim.serve import ServeConfig, vehicle_process
+from rephoto.sim.vehicle import VehicleConfig
 
 
 def rephoto(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -58,7 +59,10 @@ def test_snapshot_writes_png_and_metric_depth(tmp_path):
 
 @pytest.mark.slow
 def test_drone_commands_against_a_running_vehicle():
-    cfg = ServeConfig(site="yard", lighting="noon", mavlink="udpin:127.0.0.1:0", camera=False, speedup=2.0)
+    # each command is a ground station of its own: the link-loss failsafe (30 simulated s here, 15 s of wall
+    # time) must outlast the gap between two of them, each a fresh interpreter, on a loaded machine
+    cfg = ServeConfig(site="yard", lighting="noon", mavlink="udpin:127.0.0.1:0", camera=False, speedup=2.0,
+                      vehicle=VehicleConfig(gcs_failsafe_timeout_s=30.0))
     with vehicle_process(cfg, timeout_s=120) as (_proc, info):
         url = ["--url", info.connect]
         status = rephoto("drone", "status", *url)
@@ -67,6 +71,7 @@ def test_drone_commands_against_a_running_vehicle():
         assert tel["armed"] is False and tel["mode"]
         up = rephoto("drone", "takeoff", *url, "--alt", "2")
         assert up.returncode == 0 and "airborne" in up.stdout, up.stderr
+        assert "will fire 30 s after this command exits" in up.stderr, "the note reads the vehicle's FS_GCS_TIMEOUT"
         move = rephoto("drone", "move", *url, "--offset", "1,0,0")
         assert move.returncode == 0, move.stderr
         land = rephoto("drone", "land", *url)
