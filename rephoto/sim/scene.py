@@ -120,6 +120,9 @@ class Site:
     bounds_max: tuple[float, float, float]
     indoor: bool
     home_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # Where the site is: latitude and longitude (degrees) and altitude (m AMSL) of its NED origin, the home
+    # and EKF origin both vehicles report (the firmware's --home, our autopilot's GLOBAL_POSITION_INT)
+    geo_origin: tuple[float, float, float] = (-35.363261, 149.165230, 584.0)
     movable: tuple[str, ...] = field(default=())  # mesh names a scene change may move or remove
 
     @functools.cached_property

@@ -129,6 +129,14 @@ class ReadyInfo:
         return cls(**{n: "" if parts.get(n, "none") == "none" else parts[n] for n in names})
 
 
+def _at_site_origin(config: ServeConfig) -> ServeConfig:
+    """``config`` with its autopilot's home at the site's geographic origin (``Site.geo_origin``)."""
+    from rephoto.sim.sites import get_site
+
+    lat, lon, alt = get_site(config.site).geo_origin
+    return replace(config, autopilot=replace(config.autopilot, home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt))
+
+
 def _site_defaults(config: ServeConfig) -> tuple[Fence, tuple[float, float, float], float]:
     """Fence, start position and nav drift: from the config, else from the site (bounds, home, indoor)."""
     start, fence, drift = config.start_ned, config.fence, config.nav_drift_m
@@ -192,6 +200,7 @@ def serve(
     Returns the ReadyInfo after a clean shutdown.
     """
     stop_event = stop_event or threading.Event()
+    config = _at_site_origin(config)
     if config.flight_stack == "ardupilot":
         from rephoto.sim.firmware_vehicle import WorldParts, serve_firmware
 

@@ -14,6 +14,7 @@ from rephoto.drone.client import ClientConfig, Drone
 from rephoto.errors import ConfigError, LinkTimeout
 from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock, running
 from rephoto.sim.serve import ServeConfig, vehicle_process
+from rephoto.sim.sites import get_site
 from rephoto.sim.truth import TruthClient
 from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig
 
@@ -43,6 +44,9 @@ def test_vehicle_process_flies_right_and_fails_safe_when_the_heartbeat_stops():
         with Drone.connect(info.connect, timeout_s=10) as drone:
             tel = drone.telemetry()
             assert tel.mode == "STABILIZE" and not tel.armed and tel.landed
+            home = drone.request_message("HOME_POSITION", 5.0)
+            lat, lon, alt = get_site(cfg.site).geo_origin  # where the site is, as the firmware's --home has it
+            assert (home.latitude / 1e7, home.longitude / 1e7, home.altitude / 1e3) == pytest.approx((lat, lon, alt))
             drone.set_mode("GUIDED")
             drone.arm()
             up = drone.takeoff(2.0, timeout_s=30)

@@ -18,6 +18,7 @@ from rephoto.drone.client import Drone
 from rephoto.errors import FirmwareError
 from rephoto.sim import firmware
 from rephoto.sim.serve import ServeConfig, vehicle_process
+from rephoto.sim.sites import get_site
 
 try:
     firmware.resolve_binary()
@@ -36,6 +37,10 @@ def test_the_firmware_flies_the_indoor_site_on_visual_odometry_with_our_camera_a
     with vehicle_process(config, timeout_s=90.0) as (_proc, info), Drone.connect(info.connect, timeout_s=15) as d:
         assert info.connect.startswith("tcp:") and info.truth
         d.wait_ready(60.0)  # indoors: the EKF on external navigation, home set by the companion
+        home = d.request_message("HOME_POSITION", 5.0)
+        lat, lon, alt = get_site("indoor").geo_origin  # the site's own place, not the firmware's default home
+        assert (home.latitude / 1e7, home.longitude / 1e7) == pytest.approx((lat, lon), abs=1e-5)
+        assert home.altitude / 1000.0 == pytest.approx(alt, abs=0.5)
         d.set_mode("GUIDED")
         d.arm()
         d.takeoff(1.5, timeout_s=30.0)

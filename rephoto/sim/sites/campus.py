@@ -294,4 +294,5 @@ def build() -> Site:
         bounds_min=(-HX, -HY, -20.0),
         bounds_max=(HX, HY, 0.0),
         indoor=False,
+        geo_origin=(47.376887, 8.541694, 408.0),
     )

@@ -230,4 +230,5 @@ def build() -> Site:
         bounds_min=(-hx + 0.4, -hy + 0.4, -H + 0.4),
         bounds_max=(hx - 0.4, hy - 0.4, 0.0),
         indoor=True,
+        geo_origin=(48.137154, 11.576124, 519.0),  # a machine hall: its floor
     )

@@ -297,8 +297,10 @@ class SiteBuilder:
     def view(self, name: str, description: str, eye, target) -> None:
         self.viewpoints[name] = aim(name, description, eye, target)
 
-    def build(self, description: str, bounds_min, bounds_max, *, indoor: bool, yaw: float = 0.0) -> Site:
-        """The finished site, optionally turned by ``yaw`` (radians, about the down axis through home)."""
+    def build(self, description: str, bounds_min, bounds_max, *, indoor: bool, geo_origin: tuple[float, float, float],
+              yaw: float = 0.0) -> Site:
+        """The finished site at ``geo_origin`` (latitude, longitude, altitude AMSL of its NED origin), optionally
+        turned by ``yaw`` (radians, about the down axis through home)."""
         site = Site(
             name=self.name,
             description=description,
@@ -309,6 +311,7 @@ class SiteBuilder:
             bounds_min=tuple(float(v) for v in bounds_min),
             bounds_max=tuple(float(v) for v in bounds_max),
             indoor=indoor,
+            geo_origin=geo_origin,
             movable=tuple(self.movable),
         )
         return rotated(site, yaw) if yaw else site

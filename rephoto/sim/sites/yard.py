@@ -183,5 +183,6 @@ def build() -> Site:
         bounds_min=(-LENGTH_M / 2, -WIDTH_M / 2, -15.0),
         bounds_max=(LENGTH_M / 2, WIDTH_M / 2 - 0.4, 0.0),
         indoor=False,
+        geo_origin=(51.339695, 12.373075, 113.0),
         yaw=-np.pi / 2,  # laid out along x above, then turned so the strip runs east-west and the façade faces south
     )
