@@ -19,6 +19,9 @@ SERIAL0 TCP port:
   estimate wanders by: std, vertical std, correlation time and order of ``PositionEstimate``; its
   per-metre odometry drift is not modelled here), and SET_GPS_GLOBAL_ORIGIN so that the EKF's local frame
   is the site's.
+- **GNSS wander (outdoors).** The same wander, as the offset of the firmware's simulated GNSS
+  (PARAM_SET of ``SIM_GPS1_GLTCH_X/Y/Z`` at ``gnss_wander_hz``, where it moved by a millimetre): a
+  simulator-only channel, so a ground station also sees these PARAM_VALUEs.
 """
 
 from __future__ import annotations
@@ -54,10 +57,14 @@ class CompanionConfig:
     origin: LocalOrigin  # the site's NED origin
     vision: bool = False  # indoors: external navigation instead of GNSS
     vision_hz: float = 20.0
-    vision_std_m: float = 0.05  # the preset's position wander (rephoto.sim.vehicle.wander), as our vehicle's
-    vision_vertical_m: float = 0.015
-    vision_tau_s: float = 30.0
-    vision_order: int = 2
+    # The preset's position wander (rephoto.sim.vehicle.wander), as our vehicle's estimate has it: indoors in
+    # the visual odometry, outdoors (``gnss_wander``) in the firmware's simulated GNSS (SIM_GPS1_GLTCH_*)
+    wander_std_m: float = 0.05
+    wander_vertical_m: float = 0.015
+    wander_tau_s: float = 30.0
+    wander_order: int = 2
+    gnss_wander: bool = False
+    gnss_wander_hz: float = 5.0  # the firmware's GNSS rate (GPS1_RATE_MS 200)
     gimbal_rate_deg_s: float = 60.0
     gimbal_limits_deg: tuple[float, float] = (-90.0, 30.0)
     state_hz: float = 25.0  # simulated Hz: at a speedup of 10 this is 250 messages a second of each
@@ -133,8 +140,9 @@ class Companion:
         self._thread: threading.Thread | None = None
         self._gimbal = _Gimbal(math.radians(config.gimbal_rate_deg_s),
                                tuple(math.radians(x) for x in config.gimbal_limits_deg))
-        self._wander = EstimateWander(config.vision_std_m, config.vision_vertical_m, config.vision_tau_s,
-                                      config.vision_order)
+        self._wander = EstimateWander(config.wander_std_m, config.wander_vertical_m, config.wander_tau_s,
+                                      config.wander_order)
+        self._glitch_sent = np.zeros(3)
         self._rng = np.random.default_rng([config.seed, 197])
         self._sim: Any = None
         self._est: Any = None
@@ -267,7 +275,8 @@ class Companion:
 
     def _run(self) -> None:
         tasks = {self._heartbeats: 1.0, self._gimbal_status: 0.1, self._vision: 1.0 / self.config.vision_hz,
-                 self._origin: 1.0}  # what the components send, and how often (simulated seconds)
+                 self._origin: 1.0, self._gnss_wander: 1.0 / self.config.gnss_wander_hz}
+        # (what the components send, and how often: simulated seconds)
         due = dict.fromkeys(tasks, 0.0)
         last = time.monotonic()
         while not self._stop.is_set():
@@ -399,6 +408,21 @@ class Companion:
         p = s.position_ned + self._wander.step(1.0 / self.config.vision_hz, self._rng.standard_normal(3))
         self.encoder(COMP_VIO).vision_position_estimate_send(
             int(s.time_s * 1e6), float(p[0]), float(p[1]), float(p[2]), float(s.roll), float(s.pitch), float(s.yaw))
+
+    def _gnss_wander(self) -> None:
+        """Outdoors: the wander as the simulated GNSS's offset (SIM_GPS1_GLTCH_X/Y: degrees of latitude and
+        longitude, Z: metres up), set by PARAM_SET where it moved by a millimetre or more. The firmware's
+        own GNSS noise (SIM_GPS1_NOISE) stays on top: a slow wander is what a real receiver adds to it."""
+        if not self.config.gnss_wander or self.config.vision or self._snapshot is None:
+            return
+        err = self._wander.step(1.0 / self.config.gnss_wander_hz, self._rng.standard_normal(3)).copy()
+        values = (*self.config.origin.offset_deg(err[0], err[1]), -err[2])
+        for axis, k, value in zip("XYZ", range(3), values, strict=True):
+            if abs(err[k] - self._glitch_sent[k]) >= 1e-3:
+                self._conn.mav.param_set_send(self.config.system_id, link.COMP_AUTOPILOT,
+                                              f"SIM_GPS1_GLTCH_{axis}".encode(), float(value),
+                                              self._d.MAV_PARAM_TYPE_REAL32)
+                self._glitch_sent[k] = err[k]
 
 
 __all__ = ["Companion", "CompanionConfig"]

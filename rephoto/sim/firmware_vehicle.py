@@ -11,8 +11,8 @@ airframe model, motor and battery dynamics and sensor noise are the ones ArduPil
 on ArduPilot's own test flights; a point-mass model of ours, driven by motor outputs, would have to be
 retuned to the same gains and could only be less real. The preset's wind is mapped onto ``SIM_WIND_*``;
 its camera effects stay the camera's; indoors its position wander drives the companion's visual
-odometry. Outdoors the firmware's simulated GNSS (``SIM_GPS1_*``: white noise, not the preset's slow
-wander) is used as it is.
+odometry, outdoors the offset of the firmware's simulated GNSS (``SIM_GPS1_GLTCH_*``, set by the
+companion) on top of its own white noise (``SIM_GPS1_NOISE``): both vehicles' estimates wander alike.
 
 **Warm-up.** Pre-arm checks pass after about 37 s of simulated time. The firmware starts at
 ``WARM_SPEEDUP`` (indoors ``WARM_SPEEDUP_VISION``), and once its EKF is healthy ``SIM_SPEEDUP`` is set to the
@@ -103,10 +103,10 @@ def serve_firmware(config: Any, parts: WorldParts, stop_event: threading.Event,
     with Firmware.start(firmware_config(config, parts, origin, site.indoor)) as fw:
         companion = Companion(CompanionConfig(
             url=fw.url, system_id=ap.system_id, origin=origin, vision=site.indoor,
-            vision_std_m=parts.vehicle.nav_drift_m, vision_tau_s=parts.vehicle.nav_drift_tau_s,
-            vision_vertical_m=(0.3 * parts.vehicle.nav_drift_m if parts.vehicle.nav_drift_vertical_m is None
+            wander_std_m=parts.vehicle.nav_drift_m, wander_tau_s=parts.vehicle.nav_drift_tau_s,
+            wander_vertical_m=(0.3 * parts.vehicle.nav_drift_m if parts.vehicle.nav_drift_vertical_m is None
                                else parts.vehicle.nav_drift_vertical_m),
-            vision_order=parts.vehicle.nav_drift_order, seed=config.seed,
+            wander_order=parts.vehicle.nav_drift_order, gnss_wander=not site.indoor, seed=config.seed,
             camera=ap))
         camera = truth = None
         try:

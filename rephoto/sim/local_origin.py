@@ -26,11 +26,15 @@ class LocalOrigin:
     lon_deg: float
     alt_m: float
 
+    def offset_deg(self, north_m: float, east_m: float) -> tuple[float, float]:
+        """Degrees of latitude and longitude that ``north_m``, ``east_m`` metres are here."""
+        return (math.degrees(north_m / EARTH_RADIUS_M),
+                math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg)))))
+
     def latlon_e7(self, p_ned: np.ndarray) -> tuple[int, int]:
         """(lat, lon) in degrees × 1e7 of the NED point ``p_ned`` (shape (3,) or (2,))."""
-        lat = self.lat_deg + math.degrees(p_ned[0] / EARTH_RADIUS_M)
-        lon = self.lon_deg + math.degrees(p_ned[1] / (EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg))))
-        return round(lat * 1e7), round(lon * 1e7)
+        dlat, dlon = self.offset_deg(p_ned[0], p_ned[1])
+        return round((self.lat_deg + dlat) * 1e7), round((self.lon_deg + dlon) * 1e7)
 
     def north_east(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
         """The inverse of :meth:`latlon_e7`: metres north and east of the origin."""
