@@ -11,6 +11,8 @@ from rephoto.errors import ConfigError
 
 def _trial(site, mode, e, ok, pos=0.03, rot=0.1, it=5, **kw):
     kw.setdefault("e_kpa_ref", e + 0.5)  # the reference method's reading of the same photo
+    kw.setdefault("e_kpa_true", e + 1.0)  # the ground truth's: not what the loop read
+    kw.setdefault("success_true", ok and e + 1.0 < 5.0)
     return {"site": site, "mode": mode, "trial": 0, "e_kpa_stage1": 9.0, "e_kpa_final": e, "success": ok,
             "pos_err_m": pos, "rot_err_deg": rot, "iterations": it, "flight_s": 20.0, "compute_s_per_iter": 0.5,
             "method": "dis", "controller": "interleaved", **kw}
@@ -50,6 +52,7 @@ def test_tables_average_per_site_and_mode_and_mark_skipped_rows():
     full = rows[("indoor", "full")]
     assert full["trials"] == 2 and full["mean_e_kpa"] == pytest.approx(3.0) and full["success_pct"] == 50.0
     assert full["median_pos_cm"] == pytest.approx(6.0)
+    assert full["mean_e_kpa_true"] == pytest.approx(4.0) and full["success_true_pct"] == 50.0  # the truth's own
     assert rows[("indoor", "stage1")]["mean_e_kpa"] == 8.0
     assert math.isnan(rows[("yard", "full")]["mean_e_kpa"]) and rows[("yard", "full")]["trials"] == 1
     t2 = {(r["site"], r["mode"]): r for r in t["table2"]}
@@ -71,7 +74,7 @@ def test_run_writes_trials_tables_and_markdown(tmp_path, monkeypatch):
     assert d["conditions"] == "calm" and "targets (calm)" in d["targets"]
     assert set(d["tables"]) == {"table1", "table2"}
     md = (out / "rephoto.md").read_text()
-    assert "Table I" in md and "Table II" in md and "| indoor | full | 1 | 1.5 | 1.5 | 2 |" in md
+    assert "Table I" in md and "Table II" in md and "| indoor | full | 1 | 2.5 | 2.5 | 100 | 1.5 | 1.5 | 2 |" in md
     assert json.loads((out / "rephoto.json").read_text())["trials"][0]["site"] == "indoor"
     with pytest.raises(ConfigError, match="unknown sites"):
         bench.run(out, sites=["moon"], quick=True)

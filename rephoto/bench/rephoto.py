@@ -27,6 +27,13 @@ one fixed reference method (``reference_method``, DIS) for every mode, since a w
 flow can report a small E_kpa for a photo that is far off. ``success``: the run reached θ (Stage 1
 alone: its first look is below θ). Writes ``rephoto.{json,md}`` into the output folder and, with ``json_out``,
 ``{"trials": [...], "tables": {...}}``; target and final images under ``<out>/images``.
+
+``e_kpa_true`` (the headline): the kept photo's E_kpa from ground truth, not from any flow the loop or
+the benchmark estimates: the mean distance between the target photo's SIFT keypoints and where the same
+surface points truly appear in the kept photo, from the two true poses and the site's geometry
+(``sim.groundtruth.keypoint_alignment_error``); ``e_kpa_stage1_true`` the same at the handover, and
+``success_true`` whether ``e_kpa_true`` is under θ. The loop keeps the photo it reads lowest; it never sees
+this score, so it cannot choose it.
 """
 
 from __future__ import annotations
@@ -58,13 +65,14 @@ MODES = ("stage1", "full", "cnn_encoder", "no_kp_loss", "no_interleave", "6dof",
 FLYING = tuple(m for m in MODES if m != "stage1")
 CHECKPOINT_MODES = {"cnn_encoder": "kadfp_cnn", "no_kp_loss": "kadfp_nokp"}  # mode -> checkpoint name
 PAPER_TRIALS = {"indoor": 12, "yard": 7, "campus": 5}
-TABLE_COLUMNS = ("autopilot", "conditions", "site", "mode", "trials", "mean_e_kpa", "median_e_kpa", "mean_e_kpa_ref",
-                 "success_pct", "median_pos_cm", "median_rot_deg", "median_iterations", "median_frames",
-                 "median_to_capture_s", "median_flight_s", "compute_s_per_iter", "method", "controller", "note")
+TABLE_COLUMNS = ("autopilot", "conditions", "site", "mode", "trials", "mean_e_kpa_true", "median_e_kpa_true",
+                 "success_true_pct", "mean_e_kpa", "median_e_kpa", "mean_e_kpa_ref", "success_pct", "median_pos_cm",
+                 "median_rot_deg", "median_iterations", "median_frames", "median_to_capture_s", "median_flight_s",
+                 "compute_s_per_iter", "method", "controller", "note")
 TRIAL_FIELDS = ("site", "mode", "trial", "viewpoint", "lighting_target", "lighting_current", "e_kpa_stage1",
-                "e_kpa_final", "e_kpa_ref", "success", "reason", "pos_err_m", "rot_err_deg", "iterations", "flight_s",
-                "compute_s_per_iter", "method", "controller", "target_image", "final_image", "conditions",
-                "frames_evaluated", "time_to_capture_s")
+                "e_kpa_final", "e_kpa_ref", "e_kpa_true", "e_kpa_stage1_true", "success_true", "success", "reason",
+                "pos_err_m", "rot_err_deg", "iterations", "flight_s", "compute_s_per_iter", "method", "controller",
+                "target_image", "final_image", "conditions", "frames_evaluated", "time_to_capture_s")
 
 
 @dataclass(frozen=True)
@@ -206,6 +214,32 @@ def _reference_e_kpa(align: Any, target_rgb: np.ndarray, final_rgb: np.ndarray |
     except RephotoError:
         return math.nan
     return float(res.e_kpa) if len(res.keyflow) else math.nan
+
+
+class _TrueScore:
+    """The true E_kpa (``groundtruth.keypoint_alignment_error``) of photos against one site's targets: their
+    SIFT keypoints (the detector the key flow uses), the true poses, the site's geometry. The loop's own
+    reading plays no part in it."""
+
+    def __init__(self, site: Any) -> None:
+        from rephoto.sim.lighting import get_lighting
+        from rephoto.sim.render import Renderer
+
+        self._renderer = Renderer(site, get_lighting("noon"))  # depth only: the lighting does not matter
+        self._keypoints: dict[int, np.ndarray] = {}
+
+    def __call__(self, target: _Target, K_target: Intrinsics, pose: Pose, K: Intrinsics) -> float:
+        from rephoto.sim.groundtruth import keypoint_alignment_error
+        from rephoto.stage2.keypoints import detect_keypoints
+
+        if target.trial not in self._keypoints:
+            self._keypoints[target.trial] = detect_keypoints(target.rgb)
+        e, _n = keypoint_alignment_error(self._renderer, target.true_pose, K_target, pose, K,
+                                         self._keypoints[target.trial])
+        return e
+
+    def close(self) -> None:
+        self._renderer.close()
 
 
 def _last_finite(values: Sequence[float]) -> float:
@@ -371,7 +405,8 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
     aligners = {m: make_aligner(p[0]) for m, p in plans.items() if p is not None}
     reference = make_aligner(RephotoConfig(method=config.reference_method))
     rows: list[dict[str, Any]] = []
-    with _airborne(site.name, lighting, config, config.conditions) as (drone, truth, info):
+    score = _TrueScore(site)
+    with contextlib.closing(score), _airborne(site.name, lighting, config, config.conditions) as (drone, truth, info):
         firmware = firmware_version(drone)
         watch = _live_video(drone, info, config)
         shots: list[tuple[np.ndarray, int]] = []
@@ -409,8 +444,10 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                                    on_stage1=at_handover, capture=source, live=live)
                 # scored where the kept photo was taken (its still's true pose), else where the drone ended
                 index = next((i for rgb, i in shots if rgb is res.final_image), None)
-                final_true = truth.still_truth(index)[0] if index is not None else truth.camera_pose()
+                final_true, final_K = truth.still_truth(index) if index is not None else (truth.camera_pose(), K)
                 d, a = geometry.pose_error(final_true, tg.true_pose)
+                e_true = score(tg, K, final_true, final_K)
+                e1_true = score(tg, K, handover["pose"], K) if "pose" in handover else math.nan
                 e_final = res.e_kpa_final if math.isfinite(res.e_kpa_final) else _last_finite(res.e_kpa_history)
                 final_path = ""
                 if res.final_image is not None:
@@ -419,6 +456,8 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                 e_ref = (res.e_kpa_final if method == config.reference_method and res.final_image is not None
                          else _reference_e_kpa(reference, tg.rgb, res.final_image))
                 rows.append({**base, "e_kpa_stage1": res.e_kpa_stage1, "e_kpa_final": e_final, "e_kpa_ref": e_ref,
+                             "e_kpa_true": e_true, "e_kpa_stage1_true": e1_true,
+                             "success_true": bool(e_true < rc.interleaved.theta),
                              "success": bool(res.success), "reason": res.reason, "pos_err_m": d,
                              "rot_err_deg": math.degrees(a), "iterations": res.iterations, "flight_s": res.flight_s,
                              "compute_s_per_iter": float(np.mean(res.compute_s_per_iter))
@@ -437,7 +476,8 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                     coarse = handover["coarse"]
                     theta = rc.interleaved.theta
                     stage1_row = {**base, "mode": "stage1", "e_kpa_stage1": res.e_kpa_stage1,
-                                  "e_kpa_final": res.e_kpa_stage1,
+                                  "e_kpa_final": res.e_kpa_stage1, "e_kpa_true": e1_true,
+                                  "success_true": bool(e1_true < theta),
                                   "e_kpa_ref": res.e_kpa_stage1 if method == config.reference_method else math.nan,
                                   "success": bool(math.isfinite(res.e_kpa_stage1) and res.e_kpa_stage1 < theta),
                                   "reason": coarse.reason, "pos_err_m": d1, "rot_err_deg": math.degrees(a1),
@@ -579,6 +619,9 @@ def summarize(trials: Sequence[dict[str, Any]], site: str | None, mode: str) -> 
         out["note"] = rows[0]["reason"] if rows else "not run"
         return out
     out.update(
+        mean_e_kpa_true=_mean([t.get("e_kpa_true", math.nan) for t in flown]),
+        median_e_kpa_true=_median([t.get("e_kpa_true", math.nan) for t in flown]),
+        success_true_pct=100.0 * sum(bool(t.get("success_true")) for t in flown) / len(flown),
         mean_e_kpa=_mean([t["e_kpa_final"] for t in flown]),
         median_e_kpa=_median([t["e_kpa_final"] for t in flown]),
         mean_e_kpa_ref=_mean([t.get("e_kpa_ref", math.nan) for t in flown]),

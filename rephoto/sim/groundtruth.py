@@ -53,3 +53,20 @@ def gt_flow(
     ok[ys, xs] = inside & seen
     flow[~ok] = 0.0
     return flow, ok
+
+
+def keypoint_alignment_error(renderer: Renderer, pose_target: Pose, K_target: Intrinsics, pose: Pose,
+                             K: Intrinsics, keypoints_xy: np.ndarray) -> tuple[float, int]:
+    """The true E_kpa of a photo taken at ``pose`` against a target photo taken at ``pose_target``: the mean
+    distance (px) between where each target keypoint (N×2, x y on the target's grid) is and where the same
+    surface point truly lands in the photo (ground-truth flow), over the keypoints that the photo sees too;
+    and how many those are. (NaN, 0) when none is. No estimated flow enters it: the loop cannot choose it."""
+    flow, valid = gt_flow(renderer, pose_target, K_target, pose, K)
+    kp = np.asarray(keypoints_xy, dtype=np.float64).reshape(-1, 2)
+    x = np.clip(np.rint(kp[:, 0]).astype(np.int64), 0, K_target.width - 1)
+    y = np.clip(np.rint(kp[:, 1]).astype(np.int64), 0, K_target.height - 1)
+    seen = valid[y, x]
+    if not seen.any():
+        return float("nan"), 0
+    d = flow[y[seen], x[seen]].astype(np.float64)
+    return float(np.linalg.norm(d, axis=1).mean()), int(seen.sum())

@@ -53,3 +53,24 @@ def test_gt_flow_matches_geometry_and_marks_occlusion():
     assert np.mean(valid[ys[visible], xs[visible]]) > 0.97
     assert not valid[ys[~inside], xs[~inside]].any()  # landing outside image b
     assert not valid[~np.isfinite(depth_a)].any()  # sky
+
+
+def test_true_keypoint_alignment_error_is_zero_at_the_target_and_the_sideways_shift_at_a_wall():
+    """A camera facing the wall (12 m ahead, its face at 11.8 m) moved 0.1 m sideways: every keypoint on the
+    wall truly moves f·0.1 / 11.8 px; at the target pose, 0 px; keypoints on the sky are not counted."""
+    from rephoto.sim.groundtruth import keypoint_alignment_error
+
+    site = make_site()
+    K = Intrinsics.from_hfov(W, H, np.radians(40))
+    target = geometry.camera_pose_from_vehicle(np.array([0.0, 0.0, -3.0]), 0.0, 0.0)
+    moved = geometry.camera_pose_from_vehicle(np.array([0.0, 0.1, -3.0]), 0.0, 0.0)
+    rng = np.random.default_rng(3)
+    on_wall = np.stack([rng.uniform(30, 95, 50), rng.uniform(30, 55, 50)], axis=1)  # left of the pillar
+    with Renderer(site, get_lighting("noon"), (), RenderConfig(msaa=0)) as r:
+        zero, n0 = keypoint_alignment_error(r, target, K, target, K, on_wall)
+        shifted, n1 = keypoint_alignment_error(r, target, K, moved, K, on_wall)
+        sky = np.array([[80.0, 2.0]])  # the wall is 6 m tall, 12 m away: the top rows see the sky
+        none, n_sky = keypoint_alignment_error(r, target, K, moved, K, sky)
+    assert n0 == n1 == 50 and zero < 1e-9
+    assert abs(shifted - K.fx * 0.1 / 11.8) < 0.02
+    assert n_sky == 0 and np.isnan(none)
