@@ -1132,9 +1132,11 @@ class Drone:
         self.command_long(self._d.MAV_CMD_SET_CAMERA_ZOOM, (self._d.ZOOM_TYPE_RANGE, percent),
                           target_component=self._camera_target())
 
-    def _await_captured(self, fresh: Callable[[], Any], deadline: float, timeout_s: float) -> Any:
+    def _await_captured(self, fresh: Callable[[], Any], deadline: float, timeout_s: float,
+                        stale: Callable[[], str] = lambda: "") -> Any:
         """The CAMERA_IMAGE_CAPTURED ``fresh`` picks; every ``capture_recheck_s`` without it, the latest one is
-        asked for again (MAV_CMD_REQUEST_MESSAGE, image -1), as on a lossy link it may have been dropped."""
+        asked for again (MAV_CMD_REQUEST_MESSAGE, image -1), as on a lossy link it may have been dropped.
+        On timeout, ``stale()`` says what arrived but was not taken."""
         d = self._d
         while True:
             wait = min(self.config.capture_recheck_s, deadline - time.monotonic())
@@ -1142,7 +1144,7 @@ class Drone:
                 if self._cond.wait_for(lambda: fresh() is not None, max(0.0, wait)):
                     return fresh()
             if time.monotonic() >= deadline:
-                raise LinkTimeout(f"no CAMERA_IMAGE_CAPTURED from {self.url} within {timeout_s:g} s")
+                raise LinkTimeout(f"no CAMERA_IMAGE_CAPTURED from {self.url} within {timeout_s:g} s{stale()}")
             self._send("command_long_send", self.target_system, self._camera_target(), d.MAV_CMD_REQUEST_MESSAGE,
                        0, float(d.MAVLINK_MSG_ID_CAMERA_IMAGE_CAPTURED), -1.0, 0, 0, 0, 0, 0)
 
@@ -1157,10 +1159,18 @@ class Drone:
         def fresh() -> Any:
             return next((m for n, m in self._captured if n > mark and not m.time_boot_ms < sent_ms), None)
 
+        def stale() -> str:  # what came but was stamped before the request: an earlier capture's answer
+            old = [m for n, m in self._captured if n > mark and m.time_boot_ms < sent_ms]
+            if not old:
+                return ""
+            ago = (sent_ms + 500.0 - old[-1].time_boot_ms) / 1000.0
+            return (f"; {len(old)} arrived stamped too early to be this one's (the latest image {old[-1].image_index}"
+                    f" {ago:.2f} s before the request by the vehicle's clock)")
+
         self._capture_seq += 1
         self.command_long(self._d.MAV_CMD_IMAGE_START_CAPTURE, (0, 0, 1, self._capture_seq),
                           min(timeout_s, 5.0), self._camera_target())
-        msg = self._await_captured(fresh, deadline, timeout_s)
+        msg = self._await_captured(fresh, deadline, timeout_s, stale)
         if msg.capture_result != 1:
             raise CameraError(f"capture failed on the vehicle (image {msg.image_index}); see its STATUSTEXT")
         url = link.text_field(msg.file_url)
