@@ -156,11 +156,14 @@ def test_firmware_options_are_checked_before_anything_starts(tmp_path):
     add_parser(sub, lambda parent, name, fn, help: parent.add_parser(name, help=help))
     cfg = config_from_args(p.parse_args(["faults", "--quick"]))
     assert (cfg.autopilot, cfg.speedup, cfg.sitl) == ("rephoto", 1.0, None)
+    assert config_from_args(p.parse_args(["faults", "--trials", "5"])).trials == 5
+    with pytest.raises(ConfigError, match="trials"):
+        config_from_args(p.parse_args(["faults", "--trials", "0"]))
     with pytest.raises(FirmwareError, match="not found"):
         config_from_args(p.parse_args(["faults", "--autopilot", "ardupilot", "--sitl", str(tmp_path / "nope")]))
     with pytest.raises(ConfigError, match="--autopilot"):
         config_from_args(argparse.Namespace(quick=True, faults="", seed=0, autopilot="px4", sitl=None, speedup=1.0,
-                                            fs_gcs_timeout=None))
+                                            fs_gcs_timeout=None, trials=None))
     r = subprocess.run([sys.executable, "-m", "rephoto.cli", "bench", "faults", "--autopilot", "ardupilot",
                         "--sitl", str(tmp_path / "nope"), "--out", str(tmp_path / "out")],
                        capture_output=True, text=True, timeout=120)

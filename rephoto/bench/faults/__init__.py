@@ -253,6 +253,8 @@ def config_from_args(args: Any) -> FaultsConfig:
                                "sitl": args.sitl, "speedup": args.speedup}
     if args.fs_gcs_timeout is not None:
         changes["gcs_failsafe_s"] = args.fs_gcs_timeout
+    if getattr(args, "trials", None) is not None:
+        changes["trials"] = args.trials
     if args.autopilot == "ardupilot":
         check_firmware(args.sitl, args.speedup)
     return replace(config, **changes)
@@ -282,6 +284,8 @@ def add_arguments(p: Any) -> Any:
     p.add_argument("--faults", default="", help=f"comma-separated subset of {','.join(FAULT_NAMES)}")
     p.add_argument("--work", default=None, help="work folder (default OUT/work); finished trials are kept")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--trials", type=int, default=None, metavar="N",
+                   help="trials per fault (default: the preset's; loss10 keeps its own)")
     p.add_argument("--autopilot", default=FaultsConfig.autopilot, choices=list(AUTOPILOTS),
                    help="who flies: our vehicle emulation, or the real flight firmware (ArduCopter SITL)")
     p.add_argument("--sitl", default=None, metavar="PATH",
