@@ -101,6 +101,8 @@ def after_last_heartbeat(trial: Trial, mon: VehicleMonitor, proxy: Relay, start:
     limit = out["fs_gcs_timeout_s"] + MARGIN_S
     sent = proxy.last_heartbeat_up(mode_t)  # a cross-check: the proxy's last one up, wall seconds
     out["mode_after_proxy_heartbeat_wall_s"] = None if sent is None else round(mode_t - sent, 3)
+    text = mon.first_after(last, ())  # the first failsafe STATUSTEXT: sent at once, finer than a 1 Hz mode
+    out["failsafe_text_after_last_heartbeat_wall_s"] = None if text is None else round(text, 3)
     return {**out, "last_heartbeat_from": "the monitor (routed on by the firmware)" if beats else "the proxy",
             "clock": "the firmware's SYSTEM_TIME" if v0 is not None and v1 is not None else "wall × speedup",
             "mode_seen": next(s.mode for s in mon.samples if s.t == mode_t),
