@@ -14,9 +14,12 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from rephoto.cli import align, bench, drone, log, mission, patrol, sim
 from rephoto.cli import map as map_group
@@ -47,7 +50,25 @@ def use_signing_key(path: str) -> None:
     os.environ.pop(signing.KEY_ENV, None)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as Ctrl-C is: every context unwinds, so a vehicle lands and child processes stop."""
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise Terminated()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    if threading.current_thread() is not threading.main_thread():
+        return _main(argv)
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     for i in range(len(argv) - 1):  # `sim serve` options belong to the vehicle process's own parser
         if argv[i : i + 2] == ["sim", "serve"]:
@@ -66,9 +87,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:  # a bad --out or input path the command did not check itself
         print(f"rephoto: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("rephoto: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        term = isinstance(e, Terminated)
+        print(f"rephoto: {'terminated (SIGTERM)' if term else 'interrupted'}", file=sys.stderr)
+        return 143 if term else 130
 
 
-__all__ = ["GROUPS", "add", "build_parser", "main", "parse_floats", "positive", "use_signing_key"]
+__all__ = ["GROUPS", "Terminated", "add", "build_parser", "main", "parse_floats", "positive", "use_signing_key"]

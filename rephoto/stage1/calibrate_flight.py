@@ -76,7 +76,7 @@ _CAMERA_AXES = {"right": (1.0, 0.0, 0.0), "up": (0.0, -1.0, 0.0), "forward": (0.
 
 def map_points(map_dir: Path) -> np.ndarray | None:
     """P×3 points of the map's model (map frame), or None when the version has no model."""
-    import pycolmap
+    from rephoto.stage1.colmap import pycolmap
 
     sparse = mapstore.resolve(Path(map_dir)) / "sparse"
     if not (sparse / "points3D.bin").is_file() and not (sparse / "points3D.txt").is_file():

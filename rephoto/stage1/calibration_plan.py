@@ -115,8 +115,7 @@ class CalibrationPlan:
 
 def load_map_view(version: Path) -> MapView:
     """The map version's photos, points and recorded positions (InputFileError when there is no model)."""
-    import pycolmap
-
+    from rephoto.stage1.colmap import pycolmap
     from rephoto.stage1.mapping import map_camera
 
     sparse = Path(version) / "sparse"

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pycolmap
 
 from rephoto.errors import InputFileError
 from rephoto.geometry import Intrinsics
 from rephoto.imageio import read_image_rgb as read_image_rgb  # re-exported: the one reader
+from rephoto.stage1.colmap import pycolmap
 
 logger = logging.getLogger(__name__)
 
@@ -140,6 +140,6 @@ def unit_descriptors(descriptors: np.ndarray) -> np.ndarray:
 
 def set_colmap_verbosity(verbose: bool) -> None:
     """COLMAP logs every step at INFO on stderr; keep warnings and errors unless ``verbose``."""
-    import pycolmap
+    from rephoto.stage1.colmap import pycolmap
 
     pycolmap.logging.minloglevel = pycolmap.logging.INFO if verbose else pycolmap.logging.WARNING

@@ -25,11 +25,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pycolmap
 
 from rephoto.errors import ConfigError, InputFileError, LocalizationFailed
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1 import mapstore
+from rephoto.stage1.colmap import pycolmap
 from rephoto.stage1.features import (
     FeatureConfig,
     colmap_camera,

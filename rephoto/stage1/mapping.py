@@ -26,7 +26,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pycolmap
 from PIL import Image
 from tqdm import tqdm
 
@@ -34,6 +33,7 @@ from rephoto.errors import ConfigError, InputFileError, RephotoError
 from rephoto.geometry import Intrinsics
 from rephoto.imageio import exif_orientation, write_upright
 from rephoto.stage1 import mapstore
+from rephoto.stage1.colmap import pycolmap
 from rephoto.stage1.features import FeatureConfig, extract, intrinsics_from_colmap, list_images, read_image_rgb
 from rephoto.stage1.retrieval import RetrievalConfig, RetrievalIndex
 
