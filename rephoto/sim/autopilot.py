@@ -499,9 +499,7 @@ class Autopilot(TelemetryMessages):
         return d.MAV_RESULT_ACCEPTED
 
     def _cmd_request_message(self, p: list[float]) -> int:
-        if int(p[0]) == self._d.MAVLINK_MSG_ID_CAMERA_IMAGE_CAPTURED:  # param 2: the image index, -1 the latest
-            return self.camera_component.resend_captured(int(p[1]) if math.isfinite(p[1]) else -1)
-        return self._request(int(p[0]))
+        return self.camera_component.answer_request(p, self._request)
 
     def _request(self, msg_id: int) -> int:
         d = self._d

@@ -160,6 +160,13 @@ class CameraComponent:
         self._pending_shots = [t + i * interval for i in range(count)]
         return d.MAV_RESULT_ACCEPTED
 
+    def answer_request(self, params: list[float], other: Callable[[int], int]) -> int:
+        """MAV_CMD_REQUEST_MESSAGE: CAMERA_IMAGE_CAPTURED again here (param 2: its index, -1 the latest), any
+        other message by ``other(msg_id)``."""
+        if int(params[0]) == self._d.MAVLINK_MSG_ID_CAMERA_IMAGE_CAPTURED:
+            return self.resend_captured(int(params[1]) if math.isfinite(params[1]) else -1)
+        return other(int(params[0]))
+
     def resend_captured(self, index: int) -> int:
         """MAV_CMD_REQUEST_MESSAGE for CAMERA_IMAGE_CAPTURED: image ``index`` again (-1: the latest), as the
         camera protocol lets a ground station recover one it missed."""

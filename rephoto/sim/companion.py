@@ -343,8 +343,8 @@ class Companion:
             return
         d = self._d
         params = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.param5), float(msg.param6), msg.param7]
-        if msg.command == d.MAV_CMD_REQUEST_MESSAGE:
-            result = self.host._request(int(params[0]))
+        if msg.command == d.MAV_CMD_REQUEST_MESSAGE and self.camera_component is not None:
+            result = self.camera_component.answer_request(params, self.host._request)
         else:
             handler = self.camera_component.commands().get(msg.command) if self.camera_component else None
             if handler is None:

@@ -54,8 +54,12 @@ def test_the_firmware_flies_the_indoor_site_on_visual_odometry_with_our_camera_a
         assert truth["gimbal_pitch"] == pytest.approx(0.0, abs=0.02)  # before: level
         assert _truth(info.truth)["gimbal_pitch"] == pytest.approx(math.radians(-10.0), abs=math.radians(1.5))
         assert d.camera_info(5.0).width == 640  # component 100, routed by the firmware
-        rgb = fetch_still(d.capture_still(timeout_s=20.0), timeout_s=10.0)
+        url = d.capture_still(timeout_s=20.0)
+        rgb = fetch_still(url, timeout_s=10.0)
         assert rgb.shape == (480, 640, 3) and rgb.std() > 10
+        # a ground station that missed the answer asks for it again (param 2: image 0), through the routing
+        again = d.request_message("CAMERA_IMAGE_CAPTURED", 5.0, target_component=100)
+        assert again.image_index == 0 and again.file_url.rstrip("\0") == url
 
 
 def test_a_sitl_path_that_is_not_the_firmware_is_one_line_and_exit_2(tmp_path):
