@@ -57,20 +57,12 @@ class TcpProxy(Relay):
     def url(self) -> str:
         return f"tcp:{self._listen.getsockname()[0]}:{self.port}"
 
-    def start(self) -> TcpProxy:
-        self._begin("tcp-proxy")
-        return self
+    thread_name = "tcp-proxy"
 
     def stop(self, timeout_s: float = 2.0) -> None:
         self._end(timeout_s)
         self._close_pair()
         self._listen.close()
-
-    def __enter__(self) -> TcpProxy:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # ---- the relay -----------------------------------------------------------------------------
 

@@ -32,6 +32,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import Self
 
 from rephoto.bench.faults.frames import msg_id
 from rephoto.errors import ConfigError
@@ -126,6 +127,21 @@ class Relay:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
+
+    thread_name = "relay"
+
+    def start(self) -> Self:
+        self._begin(self.thread_name)
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._end(timeout_s)
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
 
     def _run(self) -> None:
         raise NotImplementedError
@@ -259,20 +275,12 @@ class UdpProxy(Relay):
         """The URL a ground station connects to (``Drone.connect``)."""
         return f"udpout:{self._front.getsockname()[0]}:{self.port}"
 
-    def start(self) -> UdpProxy:
-        self._begin("udp-proxy")
-        return self
+    thread_name = "udp-proxy"
 
     def stop(self, timeout_s: float = 2.0) -> None:
         self._end(timeout_s)
         for s in (self._front, self._back):
             s.close()
-
-    def __enter__(self) -> UdpProxy:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # ---- the relay -----------------------------------------------------------------------------
 
