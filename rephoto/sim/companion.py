@@ -412,7 +412,7 @@ class Companion:
     def _gnss_wander(self) -> None:
         """Outdoors: the wander as the simulated GNSS's offset (SIM_GPS1_GLTCH_X/Y: degrees of latitude and
         longitude, Z: metres up), set by PARAM_SET where it moved by a millimetre or more. The firmware's
-        own GNSS noise (SIM_GPS1_NOISE) stays on top: a slow wander is what a real receiver adds to it."""
+        own white noise (SIM_GPS1_NOISE, 0 in copter.parm) and its 100 ms lag stay as they are."""
         if not self.config.gnss_wander or self.config.vision or self._snapshot is None:
             return
         err = self._wander.step(1.0 / self.config.gnss_wander_hz, self._rng.standard_normal(3)).copy()

@@ -12,7 +12,7 @@ on ArduPilot's own test flights; a point-mass model of ours, driven by motor out
 retuned to the same gains and could only be less real. The preset's wind is mapped onto ``SIM_WIND_*``;
 its camera effects stay the camera's; indoors its position wander drives the companion's visual
 odometry, outdoors the offset of the firmware's simulated GNSS (``SIM_GPS1_GLTCH_*``, set by the
-companion) on top of its own white noise (``SIM_GPS1_NOISE``): both vehicles' estimates wander alike.
+companion; its own ``SIM_GPS1_NOISE`` is 0): both vehicles' estimates wander alike.
 
 **Warm-up.** Pre-arm checks pass after about 37 s of simulated time. The firmware starts at
 ``WARM_SPEEDUP`` (indoors ``WARM_SPEEDUP_VISION``), and once its EKF is healthy ``SIM_SPEEDUP`` is set to the
