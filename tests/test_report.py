@@ -147,3 +147,15 @@ def test_report_names_where_the_calibration_was_flown(tmp_path):
     assert "calibration: planned from the map" in html
     assert "back 1.00 m, left 0.75 m, down 0.50 m" in html and "residual 3.1 cm (largest 4.4 cm)" in html
     assert "(2.2, 0.4, -1.55)" in html
+
+
+def test_cli_report_reads_rephoto_data_as_patrol_does(tmp_path, monkeypatch, capsys):
+    from rephoto.cli import main
+
+    _ar, pid = _archive(tmp_path / "data" / "archive")  # where a patrol with $REPHOTO_DATA keeps it
+    monkeypatch.setenv("REPHOTO_DATA", str(tmp_path / "data"))
+    monkeypatch.delenv("REPHOTO_REPORTS", raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert main(["report", "latest"]) == 0
+    page = tmp_path / "data" / "reports" / pid / "report.html"
+    assert page.is_file() and f"report: {page}" in capsys.readouterr().out

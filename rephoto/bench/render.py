@@ -145,34 +145,3 @@ def run(
     }
     write_results("render", COMMAND, rows, out_dir, columns=COLUMNS, extra=extra)
     return rows
-
-
-def save_gallery(
-    out_png: Path,
-    sites: Sequence[str] | None = None,
-    *,
-    lightings: Sequence[str] = ("noon", "night"),
-    width: int = 480,
-    height: int = 360,
-) -> Path:
-    """A PNG grid: one row per site (its first viewpoint), one column per lighting. Returns the path."""
-    from PIL import Image
-
-    from rephoto.sim.sites import get_site, site_names
-
-    names = list(sites) if sites else site_names()
-    K = Intrinsics.from_hfov(width, height, math.radians(HFOV_DEG))
-    rows = []
-    for name in names:
-        site = get_site(name)
-        pose = bench_poses(site, 1)[0] if not site.viewpoints else next(iter(site.viewpoints.values())).camera_pose()
-        with Renderer(site, get_lighting(lightings[0])) as r:
-            tiles = []
-            for lname in lightings:
-                r.set_lighting(get_lighting(lname))
-                tiles.append(r.render(pose, K, noise_seed=0).rgb)
-        rows.append(np.concatenate(tiles, axis=1))
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(np.concatenate(rows, axis=0)).save(out_png)
-    return out_png

@@ -31,7 +31,7 @@ GROUPS = (sim, drone, map_group, align, mission, log, bench, patrol)  # in the o
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rephoto", description=__doc__.splitlines()[0])
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="debug logging (-vv: COLMAP's own logging too)")
     p.add_argument("--signing-key-file", default=None, metavar="PATH",
                    help="MAVLink 2 signing key for every link this command opens, and the simulated vehicles it "
                         "starts (64 hex digits or 32 bytes; default $REPHOTO_MAVLINK_KEY(_FILE); never in a mission)")

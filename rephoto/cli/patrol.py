@@ -10,9 +10,11 @@ from rephoto.cli._common import add, quiet_colmap
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from rephoto.patrol import archive_root, reports_root
     from rephoto.report.html import build_for
 
-    page = build_for(args.run, Path(args.archive), Path(args.out))
+    archive = Path(args.archive) if args.archive else archive_root(args.data)
+    page = build_for(args.run, archive, reports_root(args.data, args.out))
     print(f"report: {page}")
     return 0
 
@@ -64,8 +66,9 @@ def register(sub: Any) -> None:
     """``report``, ``patrol``, ``fly`` and ``demo``."""
     rp = add(sub, "report", cmd_report, "HTML + CSV report of a patrol (RUN: patrol id, latest or all) and the index")
     rp.add_argument("run")
-    rp.add_argument("--archive", default="data/archive")
-    rp.add_argument("--out", default="reports")
+    rp.add_argument("--data", default=None, help="data folder (default $REPHOTO_DATA or data/), as for patrol")
+    rp.add_argument("--archive", default=None, help="archive folder (default DATA/archive)")
+    rp.add_argument("--out", default=None, help="report folder (default $REPHOTO_REPORTS or DATA/reports)")
 
     pt = add(sub, "patrol", cmd_patrol, "run a patrol of a mission: map if stale, every target, archive, report")
     pt.add_argument("--mission", required=True)

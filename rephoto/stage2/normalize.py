@@ -40,10 +40,3 @@ def normalize_gray(img: np.ndarray, cfg: NormalizeConfig = NormalizeConfig()) ->
         g = cv2.LUT(g, lut)
     clahe = cv2.createCLAHE(clipLimit=cfg.clip_limit, tileGridSize=(cfg.tiles, cfg.tiles))
     return clahe.apply(g)
-
-
-def normalize_rgb(img: np.ndarray, cfg: NormalizeConfig = NormalizeConfig()) -> np.ndarray:
-    """uint8 RGB -> RGB with the lightness channel normalised as in ``normalize_gray``."""
-    lab = cv2.cvtColor(np.asarray(img), cv2.COLOR_RGB2LAB)
-    lab[..., 0] = normalize_gray(lab[..., 0], cfg)
-    return cv2.cvtColor(lab, cv2.COLOR_LAB2RGB)

@@ -32,7 +32,6 @@ from typing import Any
 
 import yaml
 
-from rephoto.bench.faults.archive_check import check_archive
 from rephoto.bench.faults.camera_proxy import CameraFault, CameraProxy
 from rephoto.bench.faults.config import QUICK, FaultsConfig
 from rephoto.bench.faults.mavlink_rewrite import MavRewriter
@@ -373,11 +372,6 @@ def alive(pid: int) -> bool:
 def localizer_workers(patrol_pid: int) -> list[int]:
     """The patrol's spawned localizer worker(s): children running multiprocessing's ``spawn_main``."""
     return [c for c in children(patrol_pid) if "spawn_main" in cmdline(c)]
-
-
-def archive_summary(trial: Trial) -> dict[str, Any]:
-    chk = check_archive(trial.archive)
-    return chk.to_dict()
 
 
 @contextlib.contextmanager

@@ -174,10 +174,3 @@ PARAM_COUNTS: dict[tuple[str, str], tuple[int, int]] = {
     ("paper", "twins"): (1_794_496, 5_952_416),
     ("paper", "cnn"): (1_066_848, 5_224_768),
 }
-
-
-def model_preset(name: str) -> ModelConfig:
-    try:
-        return MODEL_PRESETS[name]
-    except KeyError as e:
-        raise ConfigError(f"unknown model preset {name!r}; choose one of {sorted(MODEL_PRESETS)}") from e
