@@ -403,3 +403,35 @@ def test_add_parser_wires_bench_faults_with_clis_add_helper():
     assert args.func is cmd_bench_faults and args.out == "reports/bench/faults" and args.work == "/tmp/w"
     cfg = config_from_args(args)
     assert cfg.faults == ("loss10", "blackout") and cfg.kills == 10 and cfg.targets[0] == "gauge_1"
+
+
+def test_the_link_loss_mode_is_read_from_the_heartbeat_that_changed_it_when_one_read_carries_two():
+    """One read of the vehicle's link can carry the HEARTBEAT before the change too (same arrival time): the
+    mode seen is still the link-loss mode, and its latency runs from the last ground-station heartbeat."""
+    import types
+
+    from rephoto.bench.faults.link import after_last_heartbeat
+    from rephoto.bench.faults.monitor import VehicleMonitor
+    from rephoto.drone import link
+
+    d = link.mavlink_dialect()
+    ap = d.MAVLink(None, srcSystem=1, srcComponent=1)
+    gcs = d.MAVLink(None, srcSystem=255, srcComponent=190)
+    custom = d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | d.MAV_MODE_FLAG_SAFETY_ARMED
+
+    def beat(mode: int) -> bytes:
+        return ap.heartbeat_encode(d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_ARDUPILOTMEGA, custom, mode,
+                                   d.MAV_STATE_ACTIVE).pack(ap)
+
+    mon = VehicleMonitor(("127.0.0.1", 9))
+    try:
+        mon._on_data(gcs.heartbeat_encode(d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(gcs), 10.0)
+        mon._on_data(beat(4), 12.0)  # GUIDED
+        mon._on_data(beat(4) + beat(6), 14.2)  # GUIDED, then RTL, in one read
+    finally:
+        mon._sock.close()  # never started: no thread to stop
+    trial = types.SimpleNamespace(config=types.SimpleNamespace(link_loss_action="RTL", gcs_failsafe_s=4.0, speedup=1.0))
+    proxy = types.SimpleNamespace(last_heartbeat_up=lambda before: 10.0)
+    out = after_last_heartbeat(trial, mon, proxy, start=11.0)
+    assert out["mode_seen"] == "RTL" and out["mode_after_last_heartbeat_s"] == pytest.approx(4.2)
+    assert out["within_target"] is True

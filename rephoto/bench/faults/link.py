@@ -105,7 +105,8 @@ def after_last_heartbeat(trial: Trial, mon: VehicleMonitor, proxy: Relay, start:
     out["failsafe_text_after_last_heartbeat_wall_s"] = None if text is None else round(text, 3)
     return {**out, "last_heartbeat_from": "the monitor (routed on by the firmware)" if beats else "the proxy",
             "clock": "the firmware's SYSTEM_TIME" if v0 is not None and v1 is not None else "wall × speedup",
-            "mode_seen": next(s.mode for s in mon.samples if s.t == mode_t),
+            # (one read of the link may carry the HEARTBEAT before it too, with the same arrival time)
+            "mode_seen": next(s.mode for s in mon.samples if s.t == mode_t and s.mode in modes),
             "last_heartbeat_before_blackout_s": round(start - last, 3),
             "mode_after_last_heartbeat_s": round(vehicle, 3), "mode_after_last_heartbeat_wall_s": round(wall, 3),
             "limit_s": limit, "within_target": vehicle <= limit}
