@@ -81,7 +81,7 @@ class AutopilotConfig:
         ("HOME_POSITION", 0.5),  # also sent when it changes and on request
     )
     max_stream_hz: float = 100.0
-    home_lat_deg: float = -35.363261  # ArduPilot SITL's default home (CMAC)
+    home_lat_deg: float = -35.363261  # ArduPilot SITL's default home (CMAC); `sim serve` uses the site's geo_origin
     home_lon_deg: float = 149.165230
     home_alt_m: float = 584.0
     sensor_width_mm: float = 6.4  # CAMERA_INFORMATION encodes the intrinsics on this sensor
