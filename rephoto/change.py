@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 
-from rephoto.errors import ConfigError
+from rephoto.errors import ConfigError, RephotoError
 
 log = logging.getLogger(__name__)
 
@@ -340,6 +341,34 @@ def compare_pair(
     """
     aligned, valid = warp_to_target(current_rgb, flow)
     return aligned, valid, detect_changes(target_rgb, aligned, valid, config, sensitivity)
+
+
+def align_and_compare(target_rgb: np.ndarray, current: np.ndarray, aligner: Any, config: ChangeConfig,
+                      sensitivity: float, target_id: str) -> dict[str, Any]:
+    """Dense flow target -> new photo (``aligner(target, current)``: anything with ``keyflow`` N×4,
+    ``e_kpa`` and ``flow`` H×W×2), the warped pair and the change detection: the patrol's per-target
+    analysis, and the reanalysis's. Keys, each only when found: keyflow, e_kpa, flow, aligned, valid,
+    change (ChangeResult). An alignment that fails (RephotoError) leaves the plain comparison of
+    same-sized photos."""
+    out: dict[str, Any] = {}
+    try:
+        ar = aligner(target_rgb, current)
+        flow = getattr(ar, "flow", None)
+        out["keyflow"] = np.asarray(ar.keyflow, np.float32).reshape(-1, 4)
+        out["e_kpa"] = float(getattr(ar, "e_kpa", np.nan))
+    except RephotoError as e:
+        log.warning("target %s: no alignment of the new photo (%s)", target_id, e)
+        flow = None
+    if flow is not None and flow.shape[:2] == target_rgb.shape[:2]:
+        aligned, valid, ch = compare_pair(target_rgb, current, flow, config, sensitivity)
+        out.update(flow=np.asarray(flow, np.float32), aligned=aligned, valid=valid)
+    elif current.shape == target_rgb.shape:
+        ch = detect_changes(target_rgb, current, None, config, sensitivity)
+        out.update(aligned=current)
+    else:
+        return out
+    out["change"] = ch
+    return out
 
 
 def difference_baseline(

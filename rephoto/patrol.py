@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from rephoto.archive import Archive, TargetRecord
-from rephoto.change import ChangeConfig, compare_pair, detect_changes
+from rephoto.change import ChangeConfig, align_and_compare
 from rephoto.drone.failsafe import took_over
 from rephoto.drone.safety import GuardedDrone
 from rephoto.errors import CameraError, ConfigError, InputFileError, LinkError, ModeChanged, RephotoError
@@ -327,29 +327,6 @@ def _history(res: RephotoResult) -> list[dict[str, Any]]:
     return out
 
 
-def _analyse(target_rgb: np.ndarray, current: np.ndarray, aligner: Any, t: Target,
-             config: PatrolConfig) -> dict[str, Any]:
-    """Dense flow target -> new photo, the warped pair and the change detection."""
-    out: dict[str, Any] = {}
-    try:
-        ar = aligner(target_rgb, current)
-        flow = getattr(ar, "flow", None)
-        out["keyflow"] = np.asarray(ar.keyflow, np.float32).reshape(-1, 4)
-    except RephotoError as e:
-        logger.warning("target %s: no alignment of the new photo (%s)", t.id, e)
-        flow = None
-    if flow is not None and flow.shape[:2] == target_rgb.shape[:2]:
-        aligned, valid, ch = compare_pair(target_rgb, current, flow, config.change, t.change_sensitivity)
-        out.update(flow=np.asarray(flow, np.float32), aligned=aligned, valid=valid)
-    elif current.shape == target_rgb.shape:
-        ch = detect_changes(target_rgb, current, None, config.change, t.change_sensitivity)
-        out.update(aligned=current)
-    else:
-        return out
-    out["change"] = ch
-    return out
-
-
 def _open_log(log_path: Path | None, extra: dict[str, Any]) -> Any:
     """The target's MCAP flight log (None without a path); its path goes into the record."""
     if log_path is None:
@@ -412,7 +389,8 @@ def fly_target(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, missi
     extra.update(success=res.success, reason=res.reason, iterations=res.iterations, flight_s=res.flight_s,
                  timings=res.timings, decisions=res.decisions, wall_s=time.monotonic() - t0,
                  localized=None if res.coarse is None else res.coarse.final_pose is not None)
-    analysis = _analyse(target_rgb, current, aligner, t, config) if current is not None else {}
+    analysis = (align_and_compare(target_rgb, current, aligner, config.change, t.change_sensitivity, t.id)
+                if current is not None else {})
     ch = analysis.get("change")
     keyflow = res.final_key_flow if len(res.final_key_flow) else analysis.get("keyflow")
     return TargetRecord(
