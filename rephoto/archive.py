@@ -14,7 +14,10 @@ every file is fsynced, and the folder is renamed into place in one step; JSON an
 written to a temporary file and ``os.replace``d. A patrol killed halfway therefore leaves only whole
 entries; a half-written one stays a ``.tmp-*`` folder that readers ignore and ``cleanup`` removes.
 If a kill lands between the rename and the index update, ``index()`` repairs the table from the
-entries on disk, so nothing archived is lost.
+entries on disk, so nothing archived is lost. Many processes may write to one archive: an entry is
+written, renamed and indexed under the archive's lock (``locks.exclusive_lock``, which the kernel
+drops when its holder dies), so a temporary folder that ``cleanup`` finds under that lock was left
+by a writer that died, never by another patrol's write in flight.
 """
 
 from __future__ import annotations
@@ -305,24 +308,24 @@ class Archive:
             _check_image(nm, getattr(rec, nm), rec.target_id)
         final = self.target_dir(patrol_id, rec.target_id)
         tmp = final.parent / f".tmp-{rec.target_id}-{uuid.uuid4().hex[:8]}"
-        try:
-            tmp.mkdir(parents=True)
-            meta = self._write_entry(tmp, patrol_id, rec, info)
-            self._move_into_place(tmp, final, rec.target_id)
-        except OSError as e:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise ArchiveWriteError(f"archive {self.root}: cannot archive target {rec.target_id!r} of patrol "
-                                    f"{patrol_id!r}: {e.strerror or e}; earlier entries are untouched") from e
-        try:
-            with self._lock():
+        with self._lock():  # temp folders live only under the lock: cleanup() takes only a dead writer's
+            try:
+                tmp.mkdir(parents=True)
+                meta = self._write_entry(tmp, patrol_id, rec, info)
+                self._move_into_place(tmp, final, rec.target_id)
+            except OSError as e:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise ArchiveWriteError(f"archive {self.root}: cannot archive target {rec.target_id!r} of patrol "
+                                        f"{patrol_id!r}: {e.strerror or e}; earlier entries are untouched") from e
+            try:
                 df = self._read_index()
                 df = df[~((df.patrol_id == patrol_id) & (df.target_id == rec.target_id))]
                 new = pd.DataFrame([self._row(meta, final)], columns=list(INDEX_COLUMNS))
                 df = pd.concat([df, new], ignore_index=True) if len(df) else new
                 self._write_index(df)
-        except ArchiveWriteError as e:  # the entry is whole on disk; index() adds its row later
-            log.warning("archive: %s/%s saved, but the index was not updated (%s)", patrol_id, rec.target_id, e)
-            return final
+            except ArchiveWriteError as e:  # the entry is whole on disk; index() adds its row later
+                log.warning("archive: %s/%s saved, but the index was not updated (%s)", patrol_id, rec.target_id, e)
+                return final
         log.info("archive: %s/%s saved (%s)", patrol_id, rec.target_id, rec.status)
         return final
 
@@ -518,18 +521,21 @@ class Archive:
         ``<id>``) is put back instead.
         """
         n = 0
-        for pid in self.patrols():
-            base = self.patrol_dir(pid) / "targets"
-            for p in sorted(base.iterdir()) if base.is_dir() else ():
-                if not p.is_dir():
-                    continue
-                if p.name.startswith(".old-"):
-                    tid = p.name[len(".old-") :].rsplit("-", 1)[0]
-                    if not (base / tid).exists() and (p / "meta.json").is_file():
-                        os.rename(p, base / tid)
-                        log.warning("archive: restored %s/%s from an interrupted replacement", pid, tid)
+        if not self.root.is_dir():
+            return n
+        with self._lock():  # every write in flight holds it: what is left now, a killed writer left
+            for pid in self.patrols():
+                base = self.patrol_dir(pid) / "targets"
+                for p in sorted(base.iterdir()) if base.is_dir() else ():
+                    if not p.is_dir():
                         continue
-                if p.name.startswith((".tmp-", ".old-")):
-                    shutil.rmtree(p, ignore_errors=True)
-                    n += 1
+                    if p.name.startswith(".old-"):
+                        tid = p.name[len(".old-") :].rsplit("-", 1)[0]
+                        if not (base / tid).exists() and (p / "meta.json").is_file():
+                            os.rename(p, base / tid)
+                            log.warning("archive: restored %s/%s from an interrupted replacement", pid, tid)
+                            continue
+                    if p.name.startswith((".tmp-", ".old-")):
+                        shutil.rmtree(p, ignore_errors=True)
+                        n += 1
         return n
