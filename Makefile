@@ -3,7 +3,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.rephoto-installed
 
-.PHONY: setup test lint demo bench clean serve
+.PHONY: setup test lint demo bench clean serve serve-fleet
 
 setup: $(STAMP)
 
@@ -31,6 +31,15 @@ serve: $(STAMP)
 	PREFECT_HOME=$(PREFECT_HOME_DIR) PREFECT_API_URL=http://127.0.0.1:$(PREFECT_PORT)/api \
 	PREFECT_SERVER_ANALYTICS_ENABLED=false DO_NOT_TRACK=1 REPHOTO_REPO=$(CURDIR) \
 	exec $(BIN)/python -m flows.serve
+
+# A fleet (missions/fleet.yaml): PostgreSQL (Debian's, data under data/postgres), a Prefect server on it, a
+# process work pool per dock with one worker (--limit 1), the recovery automations (flows/fleet.py).
+FLEET ?= missions/fleet.yaml
+FLEET_PORT ?= 4210
+serve-fleet: $(STAMP)
+	PREFECT_HOME=$(CURDIR)/data/prefect-fleet PREFECT_API_URL=http://127.0.0.1:$(FLEET_PORT)/api \
+	PREFECT_SERVER_ANALYTICS_ENABLED=false DO_NOT_TRACK=1 REPHOTO_REPO=$(CURDIR) \
+	exec $(BIN)/python -m flows.fleet $(FLEET)
 
 bench: $(STAMP)
 	$(BIN)/rephoto bench render --out reports/bench

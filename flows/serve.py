@@ -23,6 +23,7 @@ import time
 import urllib.request
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 POOL = "rephoto-local"
 WORKER_STOP_S = 30.0  # from SIGTERM to SIGKILL: a flow run lands its drone on SIGTERM (simulated: seconds)
@@ -96,9 +97,10 @@ def _reap() -> None:
             pass
 
 
-def spawn(cmd: list[str], env: dict[str, str]) -> subprocess.Popen:
-    """``cmd`` in a process group of its own (stopped by ``stop``), dying with this process."""
-    return subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=die_with_parent(os.getpid()))
+def spawn(cmd: list[str], env: dict[str, str], **popen: Any) -> subprocess.Popen:
+    """``cmd`` in a process group of its own (stopped by ``stop``), dying with this process. ``popen``:
+    more ``subprocess.Popen`` arguments (``user``, ``stdout``; the death signal is set after the user)."""
+    return subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=die_with_parent(os.getpid()), **popen)
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:

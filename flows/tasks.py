@@ -5,7 +5,9 @@
   but it flies (the survey, the calibration flight on a real drone): never retried. Nothing that flies is
   retried blindly; run the flow again once the cause is known.
 - ``fly``: opens the patrol (drone lock, map, vehicle, pre-flight) and takes off; never retried (it flies).
-  A crashed run is resumed with the ``resume`` parameter, which re-flies only the targets not yet archived.
+  A crashed run is resumed with the ``resume`` parameter, which re-flies only the targets not yet archived
+  (``latest``: the mission's newest unfinished patrol; a fleet's automation passes it after a crash).
+- ``pause_dock``: the vehicle cannot fly (no link, pre-flight refused): pause the dock's work queue.
 - ``fly_target``: one task run per target, named by its id, on the vehicle ``fly`` opened (in the flow's
   process, one after the other). Its state message and a table artifact hold the status and E_kpa; a
   target that flew and failed ends Failed without failing the others. Retried (``TARGET_RETRIES``) only
@@ -29,8 +31,10 @@ from prefect.cache_policies import NO_CACHE
 from prefect.states import Completed, Failed, State
 
 TARGET_RETRIES = 2
+MAX_RESUMES = 3  # resumes of one patrol before a person has to look
 TARGET_RETRY_DELAY_S = 2.0
 patrol_deps: Any = None  # a rephoto.patrol.PatrolDeps for the patrol's parts (tests put fakes here); None: real
+DEPS_ENV = "REPHOTO_PATROL_DEPS"  # 'module:callable' returning a PatrolDeps: the same, for flows a worker runs
 
 
 @task(retries=2, retry_delay_seconds=2)
@@ -46,16 +50,82 @@ def map_update(mission: str, data: str | None = None, force: bool = False) -> st
     from rephoto.mission import load_mission
     from rephoto.sitemap import update_map
 
+    deps = _deps()
+    if deps is not None and deps.site_map is not None:  # a stand-in's own map
+        return str(deps.site_map(load_mission(mission), data, None).version)
     return str(update_map(load_mission(mission), data, force=force).version)
 
 
 @task(cache_policy=NO_CACHE, persist_result=False)
 def fly(mission: str, data: str | None = None, resume: str | None = None, vehicle: str | None = None) -> Any:
     """The open PatrolSession, airborne (close it with ``land``)."""
-    from rephoto.patrol import PatrolSession, resolve_patrol
+    from rephoto.patrol import PatrolSession
 
-    resume_id = resolve_patrol(data, resume) if resume else None
-    return PatrolSession.open(mission, root=data, resume=resume_id, vehicle_url=vehicle, deps=patrol_deps)
+    resume_id = resume_id_of(mission, data, resume)
+    return PatrolSession.open(mission, root=data, resume=resume_id, vehicle_url=vehicle, deps=_deps())
+
+
+def _deps() -> Any:
+    """``patrol_deps``, else the stand-in ``$REPHOTO_PATROL_DEPS`` names, else None (the real parts)."""
+    import importlib
+    import os
+
+    spec = os.environ.get(DEPS_ENV)
+    if patrol_deps is not None or not spec:
+        return patrol_deps
+    module, _, name = spec.partition(":")
+    return getattr(importlib.import_module(module), name)()
+
+
+def resume_id_of(mission: str, data: str | None, resume: str | None) -> str | None:
+    """The patrol to resume. ``latest``: the mission's newest unfinished patrol (what a crash leaves), or a
+    new patrol when there is none; another id: that patrol. Refused once resumed MAX_RESUMES times, so a
+    crash that comes back every time stops at a person instead of looping."""
+    from rephoto.archive import Archive
+    from rephoto.errors import ConfigError
+    from rephoto.mission import load_mission
+    from rephoto.patrol import archive_root, resolve_patrol, unfinished_patrol
+
+    if not resume:
+        return None
+    if resume == "latest":
+        pid = unfinished_patrol(data, load_mission(mission).name)
+        if pid is None:
+            print("resume=latest: no unfinished patrol of this mission: a new patrol flies")
+            return None
+    else:
+        pid = resolve_patrol(data, resume)
+    resumed = len(Archive(archive_root(data)).patrol_info(pid).get("resumed_utc", []))
+    if resumed >= MAX_RESUMES:
+        raise ConfigError(f"patrol {pid} was resumed {resumed} times already; look at why it keeps stopping, "
+                          "then resume it by hand (resume=<id>) or start a new one")
+    return pid
+
+
+@task(cache_policy=NO_CACHE, persist_result=False)
+def pause_dock(why: str) -> str | None:
+    """The vehicle cannot fly: pause this run's work queue (the dock's), so later runs wait there instead
+    of each failing, and say so (a markdown artifact, a ``rephoto.dock.paused`` event). Returns the queue
+    name; None outside a deployment (nothing to pause)."""
+    from prefect import get_client
+    from prefect.artifacts import create_markdown_artifact
+    from prefect.events import emit_event
+    from prefect.runtime import deployment
+
+    if deployment.id is None:
+        return None
+    with get_client(sync_client=True) as client:
+        dep = client.read_deployment(deployment.id)
+        client.update_work_queue(dep.work_queue_id, is_paused=True)
+    pool, queue = dep.work_pool_name, dep.work_queue_name
+    create_markdown_artifact(
+        key=artifact_key(f"dock-{pool}-paused"), description=f"dock {pool} paused",
+        markdown=f"**Dock {pool} paused**: its vehicle cannot fly ({why}). Later runs wait in queue "
+                 f"`{queue}`. Once the vehicle is fixed: `prefect work-queue resume {queue} --pool {pool}`.")
+    emit_event("rephoto.dock.paused", resource={"prefect.resource.id": f"rephoto.dock.{pool}"},
+               payload={"why": why, "work_pool": pool, "work_queue": queue})
+    print(f"dock {pool}: vehicle cannot fly ({why}); queue {queue} paused")
+    return queue
 
 
 def not_started(task: Any, task_run: Any, state: State) -> bool:

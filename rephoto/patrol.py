@@ -729,10 +729,23 @@ def resolve_patrol(root: str | Path | None, patrol_id: str) -> str:
     return patrol_id
 
 
+def unfinished_patrol(root: str | Path | None, mission_name: str) -> str | None:
+    """The newest patrol of ``mission_name`` that never finished (a crash left it ``running``), or None.
+
+    What an automatic resume picks up: in an archive that several docks share, the newest patrol of the
+    archive may be another mission's, and a patrol that ended (complete, partial) has nothing to resume."""
+    archive = Archive(archive_root(root))
+    for pid in reversed(archive.patrols()):
+        info = archive.patrol_info(pid)
+        if info.get("mission") == mission_name:
+            return pid if info.get("status") == "running" else None
+    return None
+
+
 __all__ = [
     "PatrolBusy", "PatrolConfig", "PatrolDeps", "PatrolResult", "PatrolSession", "PreflightError", "TargetNotStarted",
     "Vehicle", "archive_root",
     "drone_key", "drone_lock", "fly_target", "open_vehicle", "reports_root", "resolve_patrol", "run_patrol",
-    "running_vehicle", "with_safety",
+    "running_vehicle", "unfinished_patrol", "with_safety",
     "write_report",
 ]
