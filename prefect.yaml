@@ -64,3 +64,9 @@ deployments:
     parameters: {patrol_id: latest}
     tags: [report]
     work_pool: {name: rephoto-local, work_queue_name: reports}
+  # an archived patrol analysed anew with other settings (run on demand), one task per target on Dask
+  - name: reanalyse
+    entrypoint: flows/reanalyse.py:reanalyse
+    parameters: {patrol_id: latest, method: dis}
+    tags: [reanalyse, dask]
+    work_pool: {name: rephoto-local, work_queue_name: reports}

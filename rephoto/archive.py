@@ -8,11 +8,15 @@ Layout under the archive root::
         target.png current.png aligned.png valid.png change_mask.png   (uint8 RGB / 0-255 masks)
         flow.npy (H×W×2 float32)  change_score.npy (H×W float16)  keyflow.csv (N×4)
         e_kpa.json (history)  poses.json (4×4 world->camera matrices)  meta.json (written last)
+    patrols/<patrol_id>/reanalyses/<name>/      a reanalysis with other settings (``rephoto.reanalyse``):
+        an archive of its own in this layout, holding that one patrol; the patrol's entries stay as flown
 
 Writes are atomic: a target entry is written into a hidden temporary folder beside its final place,
 every file is fsynced, and the folder is renamed into place in one step; JSON and the index are
 written to a temporary file and ``os.replace``d. A patrol killed halfway therefore leaves only whole
 entries; a half-written one stays a ``.tmp-*`` folder that readers ignore and ``cleanup`` removes.
+A reanalysis is written the same way, whole: every entry into a hidden folder, then one rename, so an
+earlier reanalysis of that name stays until the new one is complete.
 If a kill lands between the rename and the index update, ``index()`` repairs the table from the
 entries on disk, so nothing archived is lost. Many processes may write to one archive: an entry is
 written, renamed and indexed under the archive's lock (``locks.exclusive_lock``, which the kernel
@@ -401,6 +405,64 @@ class Archive:
         _fsync_dir(tmp)
         return meta
 
+    # reanalyses
+    def reanalysis_dir(self, patrol_id: str, name: str) -> Path:
+        if not _SAFE.match(name):
+            raise ConfigError(f"archive: reanalysis name {name!r} is not a safe name (letters, digits, _ . -)")
+        return self.patrol_dir(patrol_id) / "reanalyses" / name
+
+    def reanalyses(self, patrol_id: str) -> list[str]:
+        """Names of the patrol's complete reanalyses."""
+        base = self.patrol_dir(patrol_id) / "reanalyses"
+        if not base.is_dir():
+            return []
+        return sorted(p.name for p in base.iterdir() if not p.name.startswith(".") and (p / "index.csv").is_file())
+
+    def reanalysis(self, patrol_id: str, name: str) -> Archive:
+        """The reanalysis ``name`` of a patrol, as an archive holding that patrol."""
+        d = self.reanalysis_dir(patrol_id, name)
+        if not (d / "index.csv").is_file():
+            raise InputFileError(f"archive: patrol {patrol_id!r} has no reanalysis {name!r} "
+                                 f"(have: {', '.join(self.reanalyses(patrol_id)) or 'none'})")
+        return Archive(d)
+
+    def save_reanalysis(self, patrol_id: str, name: str, records: Sequence[TargetRecord],
+                        meta: dict[str, Any]) -> Path:
+        """Write a reanalysis of the patrol whole or not at all; returns its folder (an archive root).
+
+        The patrol's record (with ``meta`` under "reanalysis") and every entry go into a hidden folder
+        beside the final one, fsynced, then it is renamed into place; an earlier reanalysis of that name
+        is set aside first and removed only once the new one is in place. A write that fails removes
+        the half-written folder and raises ArchiveWriteError; what was there stays.
+        """
+        info = self.patrol_info(patrol_id)
+        final = self.reanalysis_dir(patrol_id, name)
+        tmp = final.parent / f".tmp-{name}-{uuid.uuid4().hex[:8]}"
+        with self._lock():  # temp folders live only under the lock, as save_target's
+            try:
+                final.parent.mkdir(parents=True, exist_ok=True)
+                self._write_reanalysis(Archive(tmp), patrol_id, info, records, meta)
+                self._move_into_place(tmp, final, name)
+            except (OSError, ArchiveWriteError) as e:
+                shutil.rmtree(tmp, ignore_errors=True)
+                why = e.strerror or e if isinstance(e, OSError) else e
+                raise ArchiveWriteError(f"archive {self.root}: cannot write reanalysis {name!r} of patrol "
+                                        f"{patrol_id!r}: {why}; what was there is untouched") from e
+        log.info("archive: reanalysis %s of %s saved (%d targets)", name, patrol_id, len(records))
+        return final
+
+    @staticmethod
+    def _write_reanalysis(sub: Archive, patrol_id: str, info: dict[str, Any], records: Sequence[TargetRecord],
+                          meta: dict[str, Any]) -> None:
+        """The reanalysis as an archive of its own at ``sub.root``: the patrol's record, every entry, the index."""
+        sub.new_patrol(info.get("mission", ""), site=info.get("site", ""), targets=info.get("targets", ()),
+                       meta={**info, "reanalysis": meta}, patrol_id=patrol_id)
+        for rec in records:
+            sub.save_target(patrol_id, rec)
+        sub.index()
+        (sub.root / ".lock").unlink(missing_ok=True)  # its own writers are done
+        _fsync_dir(sub.root)
+
     def load_meta(self, patrol_id: str, target_id: str) -> dict[str, Any]:
         p = self.target_dir(patrol_id, target_id) / "meta.json"
         try:
@@ -517,25 +579,32 @@ class Archive:
     def cleanup(self) -> int:
         """Remove leftover temporary folders of interrupted writes; returns how many.
 
-        An earlier entry set aside for a replacement that never landed (``.old-<id>-*`` with no
-        ``<id>``) is put back instead.
+        An earlier entry (or reanalysis) set aside for a replacement that never landed (``.old-<id>-*``
+        with no ``<id>``) is put back instead.
         """
         n = 0
         if not self.root.is_dir():
             return n
         with self._lock():  # every write in flight holds it: what is left now, a killed writer left
             for pid in self.patrols():
-                base = self.patrol_dir(pid) / "targets"
-                for p in sorted(base.iterdir()) if base.is_dir() else ():
-                    if not p.is_dir():
-                        continue
-                    if p.name.startswith(".old-"):
-                        tid = p.name[len(".old-") :].rsplit("-", 1)[0]
-                        if not (base / tid).exists() and (p / "meta.json").is_file():
-                            os.rename(p, base / tid)
-                            log.warning("archive: restored %s/%s from an interrupted replacement", pid, tid)
-                            continue
-                    if p.name.startswith((".tmp-", ".old-")):
-                        shutil.rmtree(p, ignore_errors=True)
-                        n += 1
+                for folder, whole in (("targets", "meta.json"), ("reanalyses", "index.csv")):
+                    n += self._cleanup_folder(pid, self.patrol_dir(pid) / folder, whole)
+        return n
+
+    @staticmethod
+    def _cleanup_folder(pid: str, base: Path, whole: str) -> int:
+        """``cleanup`` of one folder of entries; ``whole``: the file a complete entry holds."""
+        n = 0
+        for p in sorted(base.iterdir()) if base.is_dir() else ():
+            if not p.is_dir():
+                continue
+            if p.name.startswith(".old-"):
+                tid = p.name[len(".old-") :].rsplit("-", 1)[0]
+                if not (base / tid).exists() and (p / whole).is_file():
+                    os.rename(p, base / tid)
+                    log.warning("archive: restored %s/%s from an interrupted replacement", pid, tid)
+                    continue
+            if p.name.startswith((".tmp-", ".old-")):
+                shutil.rmtree(p, ignore_errors=True)
+                n += 1
         return n
