@@ -31,8 +31,8 @@ def cmd_reanalyse(args: argparse.Namespace) -> int:
     print(f"reanalyse {plan.patrol_id} as {plan.name!r}: {len(plan.jobs)} targets, {where}", flush=True)
 
     def done(i: int, rec: Any) -> None:
-        print(f"  {i + 1}/{len(plan.jobs)} {rec.target_id}: {rec.status} E_kpa {rec.e_kpa_final} "
-              f"change {rec.change_score}", flush=True)
+        print(f"  {i + 1}/{len(plan.jobs)} {rec.target_id}: {rec.status} E_kpa {_num(rec.e_kpa_final)} px "
+              f"change {_num(rec.change_score, 3)}", flush=True)
 
     t0 = time.monotonic()
     records = ra.run(plan, scheduler=scheduler, dask=not args.serial, n_workers=min(args.workers, 2), on_done=done)
@@ -40,6 +40,10 @@ def cmd_reanalyse(args: argparse.Namespace) -> int:
     print(f"reanalysis {res.folder} in {res.wall_s:.1f} s")
     print(f"report: {res.report}")
     return 0
+
+
+def _num(v: float | None, digits: int = 2) -> str:
+    return "n/a" if v is None or v != v else f"{v:.{digits}f}"
 
 
 def _workers(text: str) -> int:
