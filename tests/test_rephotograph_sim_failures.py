@@ -5,6 +5,10 @@ the true camera pose plus a bias, and the key flow comes from projecting fixed 3
 target and the true current camera. What is real: the link, the autopilot, wind, the fence, the
 vehicle's clock. Checked: the client-side fence and speed cap hold in flight, wind ends the loop
 within its budget with a reason, and a vehicle that stops talking ends it as "link lost".
+
+The vehicles run on a ``SPEEDUP``× clock (the flight code keeps to vehicle time, as ``rephoto map survey`` and
+the capture flights do): the test's own waits and the truth polling are scaled to it, so they cover the same
+vehicle time as in real time; the wall-time limits (the loop's budget, the asserted bounds) are as before.
 """
 
 import math
@@ -22,6 +26,7 @@ from rephoto.errors import LinkError
 
 pytestmark = pytest.mark.slow
 
+SPEEDUP = 4.0  # vehicle seconds per wall second
 K = g.Intrinsics.from_hfov(640, 480, math.radians(70.0))
 TARGET_P = np.array([1.0, 0.0, -2.0])
 TARGET_YAW = 0.0
@@ -90,7 +95,7 @@ class Recorder(threading.Thread):
                 continue
             self.p.append(np.array(s["position_ned"]))
             self.v.append(np.array(s["velocity_ned"]))
-            time.sleep(0.05)
+            time.sleep(0.05 / SPEEDUP)  # every 0.05 s of vehicle time, as in real time
 
 
 def _frame():
@@ -120,7 +125,7 @@ def _fly(info, start, config, controller, on_call=None):
             drone.takeoff(1.5, wait=True, timeout_s=60)
         truth.teleport(start, TARGET_YAW + math.radians(2.0), 0.0)
         drone.hover()
-        time.sleep(0.5)
+        time.sleep(0.5 / SPEEDUP)
         pose = LastPose(truth)
         aligner = TruthAligner(pose, target_pose, on_call=on_call)
         rec = Recorder(truth)
@@ -150,7 +155,8 @@ def _config(controller, **kw):
 def _serve(**kw):
     from rephoto.sim.serve import ServeConfig
 
-    return ServeConfig(site="yard", mavlink="udpin:127.0.0.1:0", camera=False, nav_drift_m=0.0, seed=3, **kw)
+    return ServeConfig(site="yard", mavlink="udpin:127.0.0.1:0", camera=False, nav_drift_m=0.0, seed=3,
+                       speedup=SPEEDUP, **kw)
 
 
 def test_fence_and_speed_cap_hold_in_flight_then_a_silent_vehicle_is_link_lost():
@@ -171,7 +177,7 @@ def test_fence_and_speed_cap_hold_in_flight_then_a_silent_vehicle_is_link_lost()
         assert north <= 0.7 + 0.08, north
         assert speed <= 0.25 + 0.08, speed
         assert res.safety_clamps.get("fence", 0) > 0
-        time.sleep(1.0)  # it failed: it must be hovering
+        time.sleep(1.0 / SPEEDUP)  # it failed: 1 s (vehicle time) later it must be hovering
         assert np.linalg.norm(TruthClient(info.truth).state()["velocity_ned"]) < 0.1
 
         # the vehicle stops talking (SIGSTOP) once Stage 2 has started
