@@ -23,7 +23,10 @@ pytestmark = pytest.mark.slow
 
 
 def test_real_site_patrol_from_target_photos_only_meets_theta_with_the_simulator_unimportable(tmp_path):
-    config = replace(USER, targets=("gauge_1",), other_camera="gauge_1", timeout_s=600.0)
+    # the calibration and the patrol on a 4× simulator clock (the capture flight's): the flight code keeps to
+    # vehicle time, so this only shortens the waits (measured: the patrol 120 s -> 40 s, final E_kpa 1.5 and
+    # 1.1 px); a real-time patrol is `rephoto bench realsite`'s default
+    config = replace(USER, targets=("gauge_1",), other_camera="gauge_1", timeout_s=600.0, flight_speedup=4.0)
     res = run_real_site(config, tmp_path)
     rows = res["rows"]
     assert set(rows) == {"gauge_1"}, res["stdout"]

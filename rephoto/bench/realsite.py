@@ -60,7 +60,10 @@ class RealSiteConfig:
     user_offsets_m: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.0, -0.6), (0.0, 0.6), (0.7, -0.4), (0.7, 0.4))
     user_heights_m: tuple[float, ...] = (-0.15, 0.25)
     user_extra_yaws_deg: tuple[float, ...] = (-20.0, 20.0)
-    speedup: float = 4.0  # the capture flight's simulator clock (the patrol flies in real time)
+    speedup: float = 4.0  # the capture flight's simulator clock
+    # the calibration's and the patrols' simulator clock: 1 flies them in real time, as a real drone does
+    # (the flight code keeps to vehicle time, so a faster one only shortens the wait; tests use it)
+    flight_speedup: float = 1.0
     baseline: bool = False
     timeout_s: float = 1500.0
     seed: int = 0
@@ -231,7 +234,7 @@ def _capture_and_build(config: RealSiteConfig, work: Path, env: dict[str, str], 
                           "--out", str(work / "photos")), env, config.timeout_s, "map capture")
 
     def calibrate() -> None:
-        with _serve(config, config.map_lighting, ()) as (_p, info):
+        with _serve(config, config.map_lighting, (), config.flight_speedup) as (_p, info):
             m = _write(work / "calibrate.yaml", _mission(config, "real-patrol", site, targets, _link(info)))
             _run([sys.executable, "-c", BLOCK_SIM, "map", "calibrate", "--mission", str(m)], env, config.timeout_s,
                  "map calibrate (rephoto.sim unimportable)")
@@ -258,7 +261,7 @@ def run_real_site(config: RealSiteConfig, work: Path, lightings: tuple[str, ...]
     for lighting in lightings or (config.lighting,):
         for run in range(runs):
             t0 = time.monotonic()
-            with _serve(config, lighting, config.changes) as (_p, info):
+            with _serve(config, lighting, config.changes, config.flight_speedup) as (_p, info):
                 m = _write(work / "patrol.yaml", _mission(config, "real-patrol", site, targets, _link(info)))
                 out = _run([sys.executable, "-c", BLOCK_SIM, "patrol", "--mission", str(m)], env, config.timeout_s,
                            f"patrol at {lighting}, run {run + 1} (rephoto.sim unimportable)", ok=(0, 1))
