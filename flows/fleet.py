@@ -37,9 +37,10 @@ RESTART_WINDOW_S = 600.0
 
 def fleet_env(api: str, db_url: str, repo: Path) -> dict[str, str]:
     """The environment of the server, the workers and (through them) every flow run."""
+    poll = os.environ.get("PREFECT_WORKER_QUERY_SECONDS", str(WORKER_POLL_S))
     return {**os.environ, "PREFECT_API_URL": api, "PREFECT_SERVER_DATABASE_CONNECTION_URL": db_url,
             "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "DO_NOT_TRACK": "1", "PREFECT_CLI_PROMPT": "false",
-            "PREFECT_FLOWS_HEARTBEAT_FREQUENCY": str(HEARTBEAT_S), "PREFECT_WORKER_QUERY_SECONDS": str(WORKER_POLL_S),
+            "PREFECT_FLOWS_HEARTBEAT_FREQUENCY": str(HEARTBEAT_S), "PREFECT_WORKER_QUERY_SECONDS": poll,
             "REPHOTO_REPO": str(repo)}
 
 
