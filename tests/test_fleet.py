@@ -21,6 +21,7 @@ pytest.importorskip("prefect")
 
 from rephoto.archive import Archive
 from rephoto.bench.fleet import RunningFleet, double_bookings, epoch, free_port, max_in_flight
+from rephoto.bench.soak import _proc_table, child_processes
 
 REPO = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
@@ -88,7 +89,10 @@ def fleet(request):
     tmp.chmod(0o755)
     f = _start(tmp, request.param)
     yield f
-    assert f.stop() == 0, f.text()[-3000:]
+    tree = set(child_processes(f.proc.pid))  # database, server, workers, flow runs
+    assert tree and f.stop() == 0, f.text()[-3000:]
+    time.sleep(1.0)
+    assert not tree & set(_proc_table()), "the fleet left processes running after SIGTERM"
     shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -8,7 +8,8 @@ The patrols are short: the soak benchmark's quick patrol (``soak.quick_deps``: t
 for the SfM map; take off, fly to each target, one look, archive, land, report).
 
 Measured per M: patrols per hour (completed ÷ first submit to last end), queue wait (created to
-started), CPU per patrol (every process of the fleet, server and database included, from ``wait4``),
+started), CPU per patrol (every process of the fleet, server and database included, from submit to the
+last run's end, ÷ patrols),
 the most patrols in flight at once, double bookings (runs of one dock in flight together, or refused a
 busy drone) and archive problems (``check_archive``: every entry re-read, the index against the folders).
 With ``--kill``, at the largest M the first dock's computer dies mid-patrol (its worker and flow run
@@ -94,7 +95,6 @@ class RunningFleet:
         self.proc = subprocess.Popen([sys.executable, "-m", "flows.fleet", str(fleet_file), "--db-port",
                                       str(free_port()), *db], cwd=REPO, env=self.env, stdout=self.out,
                                      stderr=subprocess.STDOUT, start_new_session=True)
-        self.rusage: Any = None
 
     def wait_ready(self, timeout_s: float = 240.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -151,18 +151,25 @@ class RunningFleet:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(p, signal.SIGKILL)
 
+    def cpu_s(self) -> float:
+        """CPU seconds the fleet's process tree has used so far: every live process's own, and that of the
+        children they reaped (Linux /proc)."""
+        from rephoto.bench.soak import child_processes
+
+        total = 0
+        for pid in [self.proc.pid, *child_processes(self.proc.pid)]:
+            with contextlib.suppress(OSError, IndexError, ValueError):
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                total += sum(int(x) for x in fields[11:15])  # utime stime cutime cstime
+        return total / os.sysconf("SC_CLK_TCK")
+
     def stop(self, timeout_s: float = 90.0) -> int:
-        """SIGTERM to the fleet's group; its exit status (the CPU of the whole tree in ``rusage``)."""
+        """SIGTERM to the fleet's group; its exit status."""
         with contextlib.suppress(ProcessLookupError):
             os.killpg(self.proc.pid, signal.SIGTERM)
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            pid, status, self.rusage = os.wait4(self.proc.pid, os.WNOHANG)
-            if pid:
-                self.proc.returncode = os.waitstatus_to_exitcode(status)
-                break
-            time.sleep(0.2)
-        else:
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
             os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait(timeout=10)
         self.out.close()
@@ -291,15 +298,16 @@ def batch(m: int, config: FleetBenchConfig, work: Path, kill: bool) -> tuple[dic
     recovery: dict[str, Any] = {}
     try:
         fleet.wait_ready()
+        cpu0 = fleet.cpu_s()
         ids = [(n, fleet.run(n)) for _ in range(config.patrols_per_vehicle) for n in names]
         for n, rid in ids:
             runs.append(_run_row(fleet.wait_state(rid, TERMINAL, config.timeout_s), n.rsplit("-quick-", 1)[0]))
+        cpu = fleet.cpu_s() - cpu0
         archive = check_archive(work / "data" / "archive")
         if kill:
             recovery = _kill_and_recover(fleet, names[0], config.timeout_s)
     finally:
         code = fleet.stop()
-    cpu = fleet.rusage.ru_utime + fleet.rusage.ru_stime if fleet.rusage is not None else None
     row = summarize(runs, cpu, archive, config.database, m)
     row["fleet_exit"] = code
     return row, recovery
