@@ -12,6 +12,10 @@ from rephoto import geometry as g
 pytestmark = pytest.mark.slow
 
 VIEWPOINT = "gauge_1"
+# The flight's vehicle clock (vehicle seconds per wall second): the flight code keeps to vehicle time. The
+# localizer then flies in a worker process, as a patrol's does (``sitemap.make_localizer``): in-process,
+# pycolmap's SIFT holds the GIL long enough to starve the heartbeat at a high speedup.
+SPEEDUP = 4.0
 
 
 def _inverse(sim):
@@ -29,6 +33,7 @@ def test_rephotograph_in_the_simulator_lowers_e_kpa(tmp_path):
     from rephoto.stage1.calibration import calibrate_from_poses
     from rephoto.stage1.coarse import CoarseConfig, still_source
     from rephoto.stage1.localize import LOCALIZE_PRESETS, Localizer
+    from rephoto.stage1.localize_worker import LocalizerProcess
     from rephoto.stage1.mapping import MapConfig, QualityGate, build_map
     from rephoto.stage2.interleaved import InterleavedConfig
 
@@ -66,17 +71,18 @@ def test_rephotograph_in_the_simulator_lowers_e_kpa(tmp_path):
     config = RephotoConfig(coarse=CoarseConfig(max_iterations=8, budget_wall_s=40.0),
                            interleaved=InterleavedConfig(theta_px=5.0), max_iterations=15, budget_wall_s=90.0,
                            settle_s=0.3)
-    serve = ServeConfig(site="indoor", lighting="overcast", mavlink="udpin:127.0.0.1:0", seed=5)
-    with vehicle_process(serve, timeout_s=180) as (_proc, info), Drone.connect(info.connect, timeout_s=30) as drone:
+    serve = ServeConfig(site="indoor", lighting="overcast", mavlink="udpin:127.0.0.1:0", seed=5, speedup=SPEEDUP)
+    with (LocalizerProcess(version, LOCALIZE_PRESETS["fast"], call_timeout_s=120.0) as flying_loc,
+          vehicle_process(serve, timeout_s=180) as (_proc, info), Drone.connect(info.connect, timeout_s=30) as drone):
         truth_client = TruthClient(info.truth)
         drone.set_mode("GUIDED")
         drone.arm()
         drone.takeoff(1.0, wait=True, timeout_s=60)
         truth_client.teleport(start, yaw0, vp.gimbal_pitch)
         drone.hover()
-        time.sleep(0.5)
+        time.sleep(0.5 / SPEEDUP)
         target = TargetSpec(VIEWPOINT, target_rgb, target_map)
-        res = rephotograph(drone, still_source(drone), loc, calib, target, K, config)
+        res = rephotograph(drone, still_source(drone), flying_loc, calib, target, K, config)
         final_true = truth_client.camera_pose()
     d0, a0 = g.pose_error(g.camera_pose_from_vehicle(start, yaw0, vp.gimbal_pitch), target_true)
     d1, a1 = g.pose_error(final_true, target_true)
