@@ -43,6 +43,7 @@ def test_selfcal_rows_on_herz_jesus_half_resolution(tmp_path):
         assert abs(r["focal_err_pct"]) < 2.5 and r["pp_err_px"] < 5.0, r  # half scale: 4 photos of 512 px
         assert np.isfinite(r["ratio_to_rephoto"]) and np.isfinite(r["ratio_deg_to_rephoto"])
         assert r["median_cm"] < 5.0 and r["median_deg"] < 0.3, r
+        assert np.isfinite(r["map_align_cm"]) and r["map_align_cm"] < 5.0, r  # as tests/stage1/test_strecha.py did
     data = json.loads((tmp_path / "localize_real.json").read_text())
     assert not math.isnan(data["selfcal_worst_ratio_cm"]) and "selfcal_meets_target" in data
     assert "ratio_deg_to_rephoto" in (tmp_path / "localize_real.md").read_text()

@@ -10,9 +10,12 @@ pytestmark = pytest.mark.skipif(not (DEFAULT_ROOT / "Herz-Jesus-P8").is_dir(), r
 
 @pytest.mark.slow
 def test_herz_jesus_half_resolution(tmp_path):
-    rows = run_real(tmp_path, ["Herz-Jesus-P8"], scale=0.5, with_baseline=False, write=False)
+    # the known-camera map only: the self-calibrated one is built and held to the same bounds by
+    # tests/test_bench_localize_selfcal.py (building it here too doubled this test's time)
+    rows = run_real(tmp_path, ["Herz-Jesus-P8"], scale=0.5, with_baseline=False, write=False, selfcal=False)
     by_light = {r["lighting"]: r for r in rows}
     assert set(by_light) == {"as_taken", "dark", "evening"}
+    assert {r["method"] for r in rows} == {"rephoto"}
     for r in rows:
         assert r["localized"] == r["queries"] == 4, r
         assert r["median_cm"] < 5.0, r
