@@ -24,8 +24,8 @@ pytestmark = pytest.mark.slow
 
 def test_real_site_patrol_from_target_photos_only_meets_theta_with_the_simulator_unimportable(tmp_path):
     # the calibration and the patrol on a 4× simulator clock (the capture flight's): the flight code keeps to
-    # vehicle time, so this only shortens the waits (measured: the patrol 120 s -> 40 s, final E_kpa 1.5 and
-    # 1.1 px); a real-time patrol is `rephoto bench realsite`'s default
+    # vehicle time, so this only shortens the waits (measured: the patrol 120 s -> 40 s; final E_kpa 1.1-3.2 px
+    # over 5 patrols at 4×, 1.5 px at 1×, against θ 5); a real-time patrol is `rephoto bench realsite`'s default
     config = replace(USER, targets=("gauge_1",), other_camera="gauge_1", timeout_s=600.0, flight_speedup=4.0)
     res = run_real_site(config, tmp_path)
     rows = res["rows"]
