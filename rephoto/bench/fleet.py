@@ -26,6 +26,7 @@ import os
 import re
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -51,6 +52,7 @@ class FleetBenchConfig:
     database: str = "postgresql"  # or sqlite
     kill: bool = True
     speedup: float = 4.0
+    autopilot: str = "rephoto"  # who flies each simulated vehicle: rephoto's emulation or the ArduPilot firmware
     timeout_s: float = 1500.0  # per M, every run to its end
 
     def __post_init__(self) -> None:
@@ -58,8 +60,10 @@ class FleetBenchConfig:
 
         if not self.vehicles or any(not 1 <= m <= len(SITES) for m in self.vehicles):
             raise ConfigError(f"--vehicles: each between 1 and {len(SITES)} (one dock per simulator site)")
-        if self.patrols_per_vehicle < 1 or self.database not in ("postgresql", "sqlite"):
-            raise ConfigError("--patrols-per-vehicle ≥ 1 and --database postgresql or sqlite")
+        if self.patrols_per_vehicle < 1 or self.database not in ("postgresql", "sqlite") or \
+                self.autopilot not in ("rephoto", "ardupilot"):
+            raise ConfigError("--patrols-per-vehicle ≥ 1, --database postgresql or sqlite, --autopilot rephoto or "
+                              "ardupilot")
 
 
 def quick_patrol_deps() -> Any:
@@ -151,14 +155,16 @@ class RunningFleet:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(p, signal.SIGKILL)
 
-    def cpu_s(self) -> float:
+    def cpu_s(self, central: bool = False) -> float:
         """CPU seconds the fleet's process tree has used so far: every live process's own, and that of the
-        children they reaped (Linux /proc)."""
+        children they reaped (Linux /proc). ``central``: only the Prefect server's and the database's."""
         from rephoto.bench.soak import child_processes
 
         total = 0
         for pid in [self.proc.pid, *child_processes(self.proc.pid)]:
             with contextlib.suppress(OSError, IndexError, ValueError):
+                if central and not _is_central(pid):
+                    continue
                 fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
                 total += sum(int(x) for x in fields[11:15])  # utime stime cutime cstime
         return total / os.sysconf("SC_CLK_TCK")
@@ -174,6 +180,16 @@ class RunningFleet:
             self.proc.wait(timeout=10)
         self.out.close()
         return self.proc.returncode
+
+
+def _is_central(pid: int) -> bool:
+    """The Prefect server or a PostgreSQL process (what a fleet shares, against what each dock runs)."""
+    cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
+    return b" server start" in cmd or b"postgres" in Path(f"/proc/{pid}/comm").read_bytes() or b"postgres:" in cmd
+
+
+def folder_mb(path: Path) -> float:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 1e6 if path.exists() else 0.0
 
 
 # ---- what one batch measured ---------------------------------------------------------------------------------
@@ -217,7 +233,7 @@ def summarize(runs: list[dict], cpu_s: float | None, archive: Any, database: str
     window = max(r["end"] for r in done) - min(r["created"] for r in runs) if done else float("nan")
     return {"vehicles": m, "database": database, "patrols": len(runs), "completed": len(done),
             "patrols_per_hour": round(3600 * len(done) / window, 1) if done else 0.0,
-            "queue_wait_median_s": round(waits[len(waits) // 2], 1) if waits else None,
+            "queue_wait_median_s": round(statistics.median(waits), 1) if waits else None,
             "queue_wait_max_s": round(waits[-1], 1) if waits else None,
             "cpu_s_per_patrol": round(cpu_s / len(runs), 1) if cpu_s is not None else None,
             "max_concurrent_patrols": max_in_flight(spans), "double_bookings": double_bookings(runs),
@@ -234,7 +250,8 @@ def write_fleet(work: Path, m: int, config: FleetBenchConfig) -> tuple[Path, lis
         spec = {"schema_version": 1, "name": f"quick-{site}", "site": {"kind": "sim", "name": site},
                 "link": {"mavlink": "udpout:127.0.0.1:9", "timeout_s": 30.0},
                 "targets": [{"id": t, "viewpoint": t} for t in SITES[site]],
-                "sim": {"target_lighting": "noon", "lighting": "noon", "speedup": config.speedup},
+                "sim": {"target_lighting": "noon", "lighting": "noon", "speedup": config.speedup,
+                        "autopilot": config.autopilot},
                 "safety": {"max_speed_m_s": 1.0, "max_altitude_m": 4.5, "battery_floor_pct": 20}}
         (work / f"quick-{site}.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
         docks.append({"id": f"dock-{site}", "vehicle": "sim", "patrols": [{"mission": f"quick-{site}.yaml"}]})
@@ -298,18 +315,22 @@ def batch(m: int, config: FleetBenchConfig, work: Path, kill: bool) -> tuple[dic
     recovery: dict[str, Any] = {}
     try:
         fleet.wait_ready()
-        cpu0 = fleet.cpu_s()
+        cpu0, central0, db0 = fleet.cpu_s(), fleet.cpu_s(central=True), folder_mb(work / "data" / "postgres")
         ids = [(n, fleet.run(n)) for _ in range(config.patrols_per_vehicle) for n in names]
         for n, rid in ids:
             runs.append(_run_row(fleet.wait_state(rid, TERMINAL, config.timeout_s), n.rsplit("-quick-", 1)[0]))
-        cpu = fleet.cpu_s() - cpu0
+        cpu, central = fleet.cpu_s() - cpu0, fleet.cpu_s(central=True) - central0
+        db_mb = folder_mb(work / "data" / "postgres") - db0
         archive = check_archive(work / "data" / "archive")
+        archive_mb = folder_mb(work / "data" / "archive")
         if kill:
             recovery = _kill_and_recover(fleet, names[0], config.timeout_s)
     finally:
         code = fleet.stop()
     row = summarize(runs, cpu, archive, config.database, m)
-    row["fleet_exit"] = code
+    n = max(1, len(runs))
+    row |= {"central_cpu_s_per_patrol": round(central / n, 1), "db_mb_per_patrol": round(db_mb / n, 2),
+            "archive_mb_per_target": round(archive_mb / max(1, len(archive.entries)), 2), "fleet_exit": code}
     return row, recovery
 
 
@@ -343,7 +364,8 @@ def main(config: FleetBenchConfig, out_dir: Path, work: Path | None = None) -> d
 
 def cmd_bench_fleet(args: argparse.Namespace) -> int:
     config = FleetBenchConfig(vehicles=tuple(args.vehicles), patrols_per_vehicle=args.patrols_per_vehicle,
-                              database=args.database, kill=not args.no_kill, speedup=args.speedup)
+                              database=args.database, kill=not args.no_kill, speedup=args.speedup,
+                              autopilot=args.autopilot)
     out = main(config, Path(args.out), Path(args.work) if args.work else None)
     print(Path(out["md"]).read_text())
     ok = out["double_bookings"] == 0 and out["archive_problems"] == 0 and out["lost"] == 0
@@ -357,7 +379,9 @@ def add_parser(bench_subparsers: Any, add: Callable[..., Any]) -> Any:
     p.add_argument("--patrols-per-vehicle", type=int, default=2)
     p.add_argument("--database", choices=("postgresql", "sqlite"), default="postgresql")
     p.add_argument("--no-kill", action="store_true", help="skip the killed-dock recovery at the largest M")
-    p.add_argument("--speedup", type=float, default=4.0, help="simulator speedup")
+    p.add_argument("--speedup", type=float, default=4.0, help="simulator speedup (the firmware: its own clock)")
+    p.add_argument("--autopilot", choices=("rephoto", "ardupilot"), default="rephoto",
+                   help="who flies each dock's simulated vehicle: rephoto's emulation or ArduPilot Copter SITL")
     p.add_argument("--out", default="reports/bench/fleet")
     p.add_argument("--work", default=None, help="an empty work folder (default OUT/work)")
     return p
