@@ -11,10 +11,12 @@ $(STAMP): pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
 	touch $@
 
+# Two at a time (pytest-xdist), then the tests that fly or time on the wall clock alone (tests/conftest.py).
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n 2 -m "not realtime"
+	$(BIN)/pytest -q -m realtime
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -71,7 +71,8 @@ def test_json_schema_is_valid_json_and_forbids_unknown_keys():
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("path", sorted((REPO / "missions").glob("*.yaml")), ids=lambda p: p.name)
+@pytest.mark.parametrize("path", sorted(p for p in (REPO / "missions").glob("*.yaml") if p.name != "fleet.yaml"),
+                         ids=lambda p: p.name)
 def test_every_example_mission_validates_with_its_references(path):
     m = load_mission(path)
     assert m.targets

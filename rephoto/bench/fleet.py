@@ -30,6 +30,7 @@ import statistics
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -42,6 +43,7 @@ import yaml
 SITES = {"indoor": ("gauge_1", "gauge_2"), "yard": ("door_1", "facade_1"), "campus": ("door_main", "statue")}
 DEPS = "rephoto.bench.fleet:quick_patrol_deps"
 TERMINAL = {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}
+READ_RETRIES = 5
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -115,11 +117,22 @@ class RunningFleet:
         return int(re.findall(rf"worker of dock {dock} started \(pid (\d+)\)", self.text())[-1])
 
     def call(self, method: str, path: str, body: dict | None = None) -> Any:
-        req = urllib.request.Request(f"{self.api}{path}", method=method, headers={"Content-Type": "application/json"},
-                                     data=None if body is None else json.dumps(body).encode())
-        with urllib.request.urlopen(req, timeout=30) as r:
-            raw = r.read()
-        return json.loads(raw) if raw else None
+        """One REST call. A read (GET, or a POST to a ``/filter``) that the server answers 503 (SQLite
+        busy under load) is asked again, up to READ_RETRIES times; anything that creates is asked once."""
+        read = method == "GET" or path.endswith("/filter")
+        for attempt in range(READ_RETRIES + 1):
+            req = urllib.request.Request(f"{self.api}{path}", method=method,
+                                         headers={"Content-Type": "application/json"},
+                                         data=None if body is None else json.dumps(body).encode())
+            try:
+                with urllib.request.urlopen(req, timeout=30) as r:
+                    raw = r.read()
+                return json.loads(raw) if raw else None
+            except urllib.error.HTTPError as e:
+                if not (read and e.code == 503 and attempt < READ_RETRIES):
+                    raise
+                time.sleep(1.0)
+        return None
 
     def deployment(self, name: str, flow: str = "patrol") -> dict:
         return self.call("GET", f"/deployments/name/{flow}/{name}")

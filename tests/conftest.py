@@ -1,0 +1,28 @@
+"""Shared by every test module: which tests run alone.
+
+Tests that fly a simulated vehicle or the firmware on the wall clock, time a link, a failsafe or a video
+stream, are marked ``realtime``. `make test` runs the others two at a time (pytest-xdist), then these
+alone: a loaded CPU delays their heartbeats, frames and timers, and what they measure with them.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+REALTIME = (
+    "drone/", "firmware/", "thirdparty/",
+    "sim/test_autopilot.py", "sim/test_camera_rtp.py", "sim/test_camera_rtsp.py", "sim/test_camera_service.py",
+    "sim/test_companion_gnss_wander.py", "sim/test_conditions.py", "sim/test_fuzz_inputs.py", "sim/test_vehicle.py",
+    "stage1/test_survey.py", "stage1/test_localize_worker.py", "stage2/test_gpu_job.py",
+    "test_bench_faults.py", "test_bench_faults_tcp.py", "test_bench_soak.py", "test_bench_video.py", "test_cli.py",
+    "test_cli_sigterm.py", "test_demo.py", "test_flightlog.py", "test_real_site.py", "test_rephotograph_sim.py",
+    "test_rephotograph_sim_failures.py", "test_sim_end_to_end.py", "test_sitemap.py", "test_world.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    tests = config.rootpath / "tests"
+    for item in items:
+        rel = item.path.relative_to(tests).as_posix() if item.path.is_relative_to(tests) else ""
+        if rel.startswith(REALTIME):
+            item.add_marker(pytest.mark.realtime)
