@@ -1,4 +1,5 @@
-"""The one exception hierarchy. Every user-facing failure is a RephotoError subclass."""
+"""The roots of rephoto's exceptions. Every user-facing failure is a RephotoError subclass: the kinds here,
+and the more specific ones modules define on them (``MissionError``, ``FleetError``, ``PatrolBusy``, …)."""
 
 
 class RephotoError(Exception):

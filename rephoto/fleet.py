@@ -35,6 +35,7 @@ from rephoto.mission import (
     _read_text,
     _read_yaml,
     _Strict,
+    check_id,
     load_mission,
 )
 
@@ -74,9 +75,7 @@ class Dock(_Strict):
     @field_validator("id")
     @classmethod
     def _id_ok(cls, v: str) -> str:
-        if not _ID.match(v):
-            raise ValueError("must be 1-64 letters, digits, '_', '.' or '-', starting with a letter or digit")
-        return v
+        return check_id(v)
 
     @field_validator("patrols")
     @classmethod

@@ -11,9 +11,12 @@ Conventions (see DESIGN.md):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from rephoto.errors import InputFileError
 
 # Constant rotation between the body FRD axes (gimbal at zero) and the OpenCV optical axes:
 # optical x = body right (y), optical y = body down (z), optical z = body forward (x).
@@ -376,3 +379,17 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> Similarity:
     var_s = (xs**2).sum() / len(src)
     s = float(np.trace(np.diag(S) @ D) / var_s)
     return Similarity(s, R, mu_d - s * R @ mu_s)
+
+
+def read_strecha_camera(path: str | Path) -> tuple[Intrinsics, Pose]:
+    """A Strecha-format camera file (``gt_cameras/<image>.txt``: width height, K, R, t rows):
+    (intrinsics, world→camera pose in metres). InputFileError naming the file when it is malformed."""
+    try:
+        rows = [ln.split() for ln in Path(path).read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+        w, h = int(rows[0][0]), int(rows[0][1])
+        K = np.array(rows[1], dtype=np.float64).reshape(3, 3)
+        R = np.array(rows[2], dtype=np.float64).reshape(3, 3)
+        t = np.array(rows[3], dtype=np.float64).reshape(3)
+    except (OSError, IndexError, ValueError) as e:
+        raise InputFileError(f"{path}: malformed camera file ({e})") from e
+    return Intrinsics.from_matrix(K, w, h), Pose(R, t)

@@ -20,6 +20,13 @@ SCHEMA_VERSION = 1
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
+def check_id(v: str) -> str:
+    """``v`` when it is an id (a target's, a dock's): 1-64 letters, digits, _ . -; else ValueError."""
+    if not _ID.match(v):
+        raise ValueError("must be 1-64 letters, digits, '_', '.' or '-', starting with a letter or digit")
+    return v
+
+
 class MissionError(ConfigError):
     """A mission file that does not validate: one ``file:line: field: message`` per problem, in ``errors``
     (sorted by line) and joined by newlines in the message."""
@@ -93,9 +100,7 @@ class Target(_Strict):
     @field_validator("id")
     @classmethod
     def _id_ok(cls, v: str) -> str:
-        if not _ID.match(v):
-            raise ValueError("must be 1-64 letters, digits, '_', '.' or '-', starting with a letter or digit")
-        return v
+        return check_id(v)
 
     @model_validator(mode="after")
     def _one_source(self) -> Target:

@@ -119,7 +119,7 @@ class RephotoConfig:
     stall_iterations: int = 8
     stall_gain: float = 0.05
     max_stalls: int = 3
-    capture_timeout_s: float = 30.0
+    capture_timeout_s: float = 30.0  # wall-clock seconds: a still is waited for on the link, not the vehicle
     # looks are stills (the default camera source): the look that meets the stop rule is the final photo,
     # so no drift comes between the judged view and the archived one. False: capture a fresh still
     # (``capture``) when the loop stops, e.g. when looks come from a video stream; that photo is judged

@@ -25,11 +25,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from rephoto.bench.common import write_results
 from rephoto.errors import InputFileError, LocalizationFailed, RephotoError
-from rephoto.geometry import Intrinsics, Pose, Similarity, umeyama
+from rephoto.geometry import Intrinsics, Pose, Similarity, read_strecha_camera, rotation_angle, umeyama
 from rephoto.stage1.features import read_image_rgb
 from rephoto.stage1.localize import LocalizeConfig, Localizer
 from rephoto.stage1.mapping import MapConfig, build_map, colmap_defaults, map_camera
@@ -44,19 +43,6 @@ COLUMNS = ("scene", "method", "lighting", "queries", "localized", "median_cm", "
            "build_s", "note")
 SELFCAL = "rephoto[selfcal]"
 SELFCAL_TARGET = 1.3  # issue 15: self-calibrated / known-camera median errors, centre and rotation
-
-
-def read_strecha_camera(path: Path) -> tuple[Intrinsics, Pose]:
-    """A ``gt_cameras/<image>.txt`` file: (intrinsics, world→camera pose in metres)."""
-    try:
-        rows = [ln.split() for ln in Path(path).read_text().splitlines() if ln.strip() and not ln.startswith("#")]
-        w, h = int(rows[0][0]), int(rows[0][1])
-        K = np.array(rows[1], dtype=np.float64).reshape(3, 3)
-        R = np.array(rows[2], dtype=np.float64).reshape(3, 3)
-        t = np.array(rows[3], dtype=np.float64).reshape(3)
-    except (OSError, IndexError, ValueError) as e:
-        raise InputFileError(f"{path}: malformed camera file ({e})") from e
-    return Intrinsics.from_matrix(K, w, h), Pose(R, t)
 
 
 def relight(image_rgb: np.ndarray, kind: str, seed: int = 0) -> np.ndarray:
@@ -75,10 +61,6 @@ def relight(image_rgb: np.ndarray, kind: str, seed: int = 0) -> np.ndarray:
     else:
         raise ValueError(f"unknown lighting {kind!r}")
     return (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-
-
-def _rot_err_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    return float(np.degrees(Rotation.from_matrix(R_a.T @ R_b).magnitude()))
 
 
 def _prepare(scene_dir: Path, work: Path, scale: float) -> tuple[dict, dict, Intrinsics, list[str], list[str]]:
@@ -144,7 +126,7 @@ def _evaluate(method: str, scene: str, map_dir: Path, loc_config: LocalizeConfig
             times.append(time.monotonic() - t0)
             est = sim.apply_pose(r.pose)
             errs_c.append(float(np.linalg.norm(est.center - gt[n].center)))
-            errs_r.append(_rot_err_deg(est.R, gt[n].R))
+            errs_r.append(float(np.degrees(rotation_angle(est.R, gt[n].R))))
         ok = len(errs_c)
         rows.append({
             "scene": scene, "method": method, "lighting": light,

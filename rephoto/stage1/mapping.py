@@ -1,4 +1,4 @@
-"""Map building, quality gate, map updates (register new images) and target registration.
+"""Map building, quality gate and map updates (register new images); target photos are registered by sitemap.
 
 ``build_map(images_dir, out_dir, config) -> Path`` builds a new version of the map rooted at
 ``out_dir`` (see ``mapstore`` for the layout) and returns the version folder. The pipeline:
@@ -41,7 +41,6 @@ logger = logging.getLogger(__name__)
 
 INDEX_FILE = "index.npz"
 RETRIEVAL_FILE = "retrieval.npz"
-TARGETS_FILE = "targets.json"
 
 
 class MapQualityError(RephotoError):
@@ -724,23 +723,3 @@ def _with_intrinsics(config: MapConfig, K: Intrinsics | None) -> MapConfig:
     from dataclasses import replace
 
     return replace(config, intrinsics=K)
-
-
-def register_targets(map_dir: Path, targets: dict[str, Path], localizer=None) -> Path:
-    """Localize target photos in the current map version and store their poses in ``targets.json``.
-
-    Every target must localize (LocalizationFailed otherwise, naming the file); returns the JSON path.
-    """
-    from rephoto.stage1.localize import Localizer
-
-    version = mapstore.resolve(Path(map_dir))
-    loc = localizer or Localizer(version)
-    if not targets:
-        raise ConfigError("register_targets: no targets given")
-    path = version / TARGETS_FILE
-    existing = mapstore.read_json(path) if path.is_file() else {}
-    for tid, img_path in targets.items():
-        res = loc.localize_path(Path(img_path))
-        existing[str(tid)] = {**res.to_json(), "image": str(img_path)}
-    mapstore.write_json(path, existing)
-    return path

@@ -6,9 +6,8 @@ import pytest
 from rephoto import geometry as g
 from rephoto.errors import InputFileError, LocalizationFailed
 from rephoto.stage1 import mapstore
-from rephoto.stage1.features import read_image_rgb
 from rephoto.stage1.localize import Localizer, localize_files
-from rephoto.stage1.mapping import MapQualityError, QualityGate, build_map, register_targets
+from rephoto.stage1.mapping import MapQualityError, QualityGate, build_map
 
 from .conftest import make_config
 from .synthetic import render, site_a, site_b, survey_poses, write_images
@@ -153,20 +152,6 @@ def test_localize_with_intrinsics_of_another_size_names_the_file(built_map, surv
     K_other = g.Intrinsics.from_hfov(640, 480, np.radians(70.0))
     with pytest.raises(InputFileError, match=rf"{p.name}.*640×480"):
         Localizer(built_map[0]).localize_path(p, K_other)
-
-
-def test_register_targets_stores_poses(map_copy, survey, tmp_path):
-    pose = survey_poses(6, offset=0.5)[2]
-    import cv2
-
-    p = tmp_path / "target_door.png"
-    cv2.imwrite(str(p), cv2.cvtColor(render(site_a(), pose), cv2.COLOR_RGB2BGR))
-    out = register_targets(map_copy, {"door": p})
-    d = json.loads(out.read_text())
-    assert d["door"]["success"] and d["door"]["image"] == str(p)
-    loc = Localizer(map_copy)
-    r = loc.localize(read_image_rgb(p))
-    assert np.allclose(d["door"]["R"], r.pose.R, atol=1e-6)
 
 
 def test_quick_features_fall_back_to_the_maps_own(built_map):

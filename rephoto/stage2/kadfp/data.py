@@ -279,18 +279,6 @@ def megadepth_pairs(
     return out
 
 
-def _read_strecha_camera(path: Path) -> tuple[geometry.Intrinsics, geometry.Pose]:
-    rows = [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
-    try:
-        w, h = (int(v) for v in rows[0].split())
-        K = np.array(rows[1].split(), dtype=np.float64).reshape(3, 3)
-        R = np.array(rows[2].split(), dtype=np.float64).reshape(3, 3)
-        t = np.array(rows[3].split(), dtype=np.float64).reshape(3)
-    except (IndexError, ValueError) as e:
-        raise InputFileError(f"camera file {path} is malformed: {e}") from e
-    return geometry.Intrinsics.from_matrix(K, w, h), geometry.Pose(R, t)
-
-
 def strecha_pairs(scene_dir: str | Path, max_gap: int = 2) -> list[PosedPair]:
     """Posed pairs from a Strecha-style scene: ``images/NNNN.jpg`` + ``gt_cameras/NNNN.jpg.txt``.
 
@@ -301,7 +289,7 @@ def strecha_pairs(scene_dir: str | Path, max_gap: int = 2) -> list[PosedPair]:
     imgs = sorted((scene / "images").glob("*.jpg"))
     cams = [(p, scene / "gt_cameras" / f"{p.name}.txt") for p in imgs]
     cams = [(p, c) for p, c in cams if c.is_file()]
-    parsed = [(p, *_read_strecha_camera(c)) for p, c in cams]
+    parsed = [(p, *geometry.read_strecha_camera(c)) for p, c in cams]
     return [
         PosedPair(pa, pb, Ka, Kb, Ta, Tb)
         for i, (pa, Ka, Ta) in enumerate(parsed)
