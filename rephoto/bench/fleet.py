@@ -44,6 +44,7 @@ SITES = {"indoor": ("gauge_1", "gauge_2"), "yard": ("door_1", "facade_1"), "camp
 DEPS = "rephoto.bench.fleet:quick_patrol_deps"
 TERMINAL = {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}
 READ_RETRIES = 5
+DB_SCHEMES = {"postgresql": "postgresql+asyncpg", "sqlite": "sqlite+aiosqlite"}  # the server's database URL
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -358,7 +359,7 @@ def main(config: FleetBenchConfig, out_dir: Path, work: Path | None = None) -> d
         rows.append(row)
         recovery = rec or recovery
         print(json.dumps(row), flush=True)
-    extra = {"config": asdict(config), "database": config.database,
+    extra = {"config": asdict(config), "database": DB_SCHEMES[config.database],
              "max_concurrent_patrols": max(r["max_concurrent_patrols"] for r in rows),
              "double_bookings": sum(r["double_bookings"] for r in rows),
              "archive_problems": sum(r["archive_problems"] for r in rows)
