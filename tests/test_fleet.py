@@ -97,8 +97,14 @@ def fleet(request):
 
 
 def test_two_docks_patrol_at_once_no_drone_is_booked_twice_and_a_dead_vehicle_pauses_only_its_dock(fleet):
+    meet = fleet.work / "standin" / "meet"
+    meet.mkdir(parents=True, exist_ok=True)
+    (meet / "expect").write_text("2")  # north and south wait for each other before their first target
     runs = {m: fleet.run(f"dock-{m}-{m}") for m in ("north", "south", "east")}
-    ends = {m: fleet.wait_state(r, {"COMPLETED", "FAILED", "CRASHED"}, 180) for m, r in runs.items()}
+    try:
+        ends = {m: fleet.wait_state(r, {"COMPLETED", "FAILED", "CRASHED"}, 180) for m, r in runs.items()}
+    finally:
+        (meet / "expect").unlink()
     assert {m: e["state"]["type"] for m, e in ends.items()} == {"north": "COMPLETED", "south": "COMPLETED",
                                                                  "east": "FAILED"}
     ar = Archive(fleet.data / "archive")
@@ -131,13 +137,17 @@ def _dead_vehicle_paused_its_dock(fleet: RunningFleet) -> None:
 def test_a_dock_that_dies_mid_patrol_resumes_by_itself_and_loses_nothing(fleet):
     if fleet.database != "postgresql":
         pytest.skip("the recovery runs on the fleet's production database (PostgreSQL)")
+    ar = Archive(fleet.data / "archive")
+    before = set(ar.patrols())
     first = fleet.run("dock-north-north")
     deadline = time.monotonic() + 120
-    while not (mine := [e for e in _flown(fleet) if e["flow_run"] == first]):
+    while not (new := sorted(set(ar.patrols()) - before)) or not ar.archived_targets(new[0]):
         assert time.monotonic() < deadline, fleet.text()[-3000:]
-        time.sleep(0.3)
+        time.sleep(0.2)
     killed_at = time.time()
-    fleet.kill_dock_computer("dock-north", {mine[0]["pid"]})  # the dock computer died
+    fleet.kill_dock_computer("dock-north", set(child_processes(fleet.worker_pid("dock-north"))))  # it died
+    kept = ar.archived_targets(new[0])  # what the dock had archived when it died
+    assert kept != set(TARGETS), "the patrol ended before the kill"
     crashed = fleet.wait_state(first, {"CRASHED", "COMPLETED", "FAILED"}, 120)
     assert crashed["state"]["type"] == "CRASHED", crashed["state"]
     deadline = time.monotonic() + 60
@@ -148,13 +158,12 @@ def test_a_dock_that_dies_mid_patrol_resumes_by_itself_and_loses_nothing(fleet):
     assert resumed["state"]["type"] == "COMPLETED" and resumed["parameters"]["resume"] == "latest"
     recovery_s = epoch(resumed["created"]) - killed_at
     assert recovery_s < 60, f"the resumed run was created {recovery_s:.0f} s after the crash"
-    ar = Archive(fleet.data / "archive")
-    pid = [p for p in ar.patrols() if ar.patrol_info(p)["mission"] == "north"][-1]
+    pid = new[0]
     info = ar.patrol_info(pid)
     assert ar.archived_targets(pid) == set(TARGETS) and info["status"] == "complete"
     assert len(info["resumed_utc"]) == 1
-    again = [e["target"] for e in _flown(fleet) if e["flow_run"] == resumed["id"]]
-    assert mine[0]["target"] not in again and set(again) | {mine[0]["target"]} == set(TARGETS)
+    again = {e["target"] for e in _flown(fleet) if e["flow_run"] == resumed["id"]}
+    assert not kept & again and again | kept == set(TARGETS)  # archived before the kill: not flown again
     rows = ar.index().query("patrol_id == @pid")
     assert sorted(rows.target_id) == sorted(TARGETS)  # nothing lost, nothing twice
     print(f"recovery: the resumed run was created {recovery_s:.0f} s after the dock died")
