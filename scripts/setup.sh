@@ -18,6 +18,13 @@ if ((${#missing[@]})); then
   fi
 fi
 
+# PostgreSQL for `make serve-fleet`: optional, so a machine without it still sets up (its tests then skip).
+if ! dpkg -s postgresql >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+  echo "setup: installing Debian's postgresql (for make serve-fleet)"
+  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql; } >/dev/null 2>&1 \
+    || echo "setup: postgresql could not be installed: the fleet's PostgreSQL tests will skip" >&2
+fi
+
 [ -x "$VENV/bin/python" ] || { echo "setup: creating $VENV"; python3 -m venv "$VENV"; }
 # torch first and pinned: a bare requirement could resolve to a multi-GB CUDA build.
 if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
