@@ -43,7 +43,7 @@ import yaml
 SITES = {"indoor": ("gauge_1", "gauge_2"), "yard": ("door_1", "facade_1"), "campus": ("door_main", "statue")}
 DEPS = "rephoto.bench.fleet:quick_patrol_deps"
 TERMINAL = {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}
-READ_RETRIES = 5
+RETRIES_503 = 6
 DB_SCHEMES = {"postgresql": "postgresql+asyncpg", "sqlite": "sqlite+aiosqlite"}  # the server's database URL
 REPO = Path(__file__).resolve().parents[2]
 
@@ -118,10 +118,9 @@ class RunningFleet:
         return int(re.findall(rf"worker of dock {dock} started \(pid (\d+)\)", self.text())[-1])
 
     def call(self, method: str, path: str, body: dict | None = None) -> Any:
-        """One REST call. A read (GET, or a POST to a ``/filter``) that the server answers 503 (SQLite
-        busy under load) is asked again, up to READ_RETRIES times; anything that creates is asked once."""
-        read = method == "GET" or path.endswith("/filter")
-        for attempt in range(READ_RETRIES + 1):
+        """One REST call. One the server answers 503 (its database busy: SQLite under load; the request
+        was rolled back, so Prefect's own client asks again too) is asked again, up to RETRIES_503 times."""
+        for attempt in range(RETRIES_503 + 1):
             req = urllib.request.Request(f"{self.api}{path}", method=method,
                                          headers={"Content-Type": "application/json"},
                                          data=None if body is None else json.dumps(body).encode())
@@ -130,9 +129,9 @@ class RunningFleet:
                     raw = r.read()
                 return json.loads(raw) if raw else None
             except urllib.error.HTTPError as e:
-                if not (read and e.code == 503 and attempt < READ_RETRIES):
+                if e.code != 503 or attempt == RETRIES_503:
                     raise
-                time.sleep(1.0)
+                time.sleep(1.0 + attempt)
         return None
 
     def deployment(self, name: str, flow: str = "patrol") -> dict:
