@@ -36,6 +36,7 @@ from rephoto.mission import (
     _read_yaml,
     _Strict,
     check_id,
+    check_some_unique,
     load_mission,
 )
 
@@ -97,12 +98,7 @@ class Fleet(_Strict):
     @field_validator("docks")
     @classmethod
     def _unique(cls, docks: tuple[Dock, ...]) -> tuple[Dock, ...]:
-        if not docks:
-            raise ValueError("give at least one dock")
-        ids = [d.id for d in docks]
-        dup = sorted({i for i in ids if ids.count(i) > 1})
-        if dup:
-            raise ValueError(f"duplicate dock ids: {', '.join(dup)}")
+        check_some_unique([d.id for d in docks], "dock")
         return docks
 
 

@@ -27,6 +27,15 @@ def check_id(v: str) -> str:
     return v
 
 
+def check_some_unique(ids: Sequence[str], what: str) -> None:
+    """ValueError unless ``ids`` (of targets, of docks) has at least one id and no id twice."""
+    if not ids:
+        raise ValueError(f"give at least one {what}")
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise ValueError(f"duplicate {what} ids: {', '.join(dup)}")
+
+
 class MissionError(ConfigError):
     """A mission file that does not validate: one ``file:line: field: message`` per problem, in ``errors``
     (sorted by line) and joined by newlines in the message."""
@@ -170,12 +179,7 @@ class Mission(_Strict):
     @field_validator("targets")
     @classmethod
     def _targets_consistent(cls, targets: tuple[Target, ...], info: ValidationInfo) -> tuple[Target, ...]:
-        if not targets:
-            raise ValueError("give at least one target")
-        ids = [t.id for t in targets]
-        dup = sorted({i for i in ids if ids.count(i) > 1})
-        if dup:
-            raise ValueError(f"duplicate target ids: {', '.join(dup)}")
+        check_some_unique([t.id for t in targets], "target")
         bad = [t.id for t in targets if t.photo is None]
         if isinstance(info.data.get("site"), RealSite) and bad:
             raise ValueError(f"targets of a real site need a photo: {', '.join(bad)}")
