@@ -137,9 +137,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parse_args(argv)
     procs: list[subprocess.Popen] = []
-    serve._prctl(serve._PR_SET_CHILD_SUBREAPER, 1)
-    for sig in serve.STOP_SIGNALS:
-        signal.signal(sig, serve._raise_stop)
+    serve.supervise()
     with ExitStack() as stack:
         try:
             return run(args, procs, stack)

@@ -143,6 +143,13 @@ def _raise_stop(signum: int, _frame: object) -> None:
     raise Stop(signum)
 
 
+def supervise() -> None:
+    """Make this process the child subreaper of its tree, and turn each of STOP_SIGNALS into ``Stop``."""
+    _prctl(_PR_SET_CHILD_SUBREAPER, 1)
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, _raise_stop)
+
+
 def _run_cli(cmd: list[str], env: dict[str, str], timeout_s: float) -> None:
     """A one-off prefect command (bounded); killed with its group when a stop signal interrupts it."""
     proc = spawn(cmd, env)
@@ -180,9 +187,7 @@ def main() -> int:
     env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "DO_NOT_TRACK": "1",
            "PREFECT_CLI_PROMPT": "false", "REPHOTO_REPO": os.environ.get("REPHOTO_REPO", os.getcwd())}
     procs: list[subprocess.Popen] = []
-    _prctl(_PR_SET_CHILD_SUBREAPER, 1)
-    for sig in STOP_SIGNALS:
-        signal.signal(sig, _raise_stop)
+    supervise()
     try:
         return serve(api, env, procs)
     except (Stop, KeyboardInterrupt) as e:
