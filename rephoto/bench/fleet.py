@@ -256,10 +256,19 @@ def summarize(runs: list[dict], cpu_s: float | None, archive: Any, database: str
 # ---- one batch -----------------------------------------------------------------------------------------------
 
 
+def dock_of(site: str) -> str:
+    return f"dock-{site}"
+
+
+def deployment_of(site: str) -> str:
+    """The patrol deployment of the site's quick mission on its dock (``flows.deploy.patrol_name``)."""
+    return f"{dock_of(site)}-quick-{site}"
+
+
 def write_fleet(work: Path, m: int, config: FleetBenchConfig) -> tuple[Path, list[str]]:
-    """M one-site missions and the fleet file of their docks; returns (fleet file, patrol deployment names)."""
-    docks, names = [], []
-    for site in list(SITES)[:m]:
+    """M one-site missions and the fleet file of their docks; returns (fleet file, the sites)."""
+    docks, sites = [], list(SITES)[:m]
+    for site in sites:
         spec = {"schema_version": 1, "name": f"quick-{site}", "site": {"kind": "sim", "name": site},
                 "link": {"mavlink": "udpout:127.0.0.1:9", "timeout_s": 30.0},
                 "targets": [{"id": t, "viewpoint": t} for t in SITES[site]],
@@ -267,20 +276,19 @@ def write_fleet(work: Path, m: int, config: FleetBenchConfig) -> tuple[Path, lis
                         "autopilot": config.autopilot},
                 "safety": {"max_speed_m_s": 1.0, "max_altitude_m": 4.5, "battery_floor_pct": 20}}
         (work / f"quick-{site}.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
-        docks.append({"id": f"dock-{site}", "vehicle": "sim", "patrols": [{"mission": f"quick-{site}.yaml"}]})
-        names.append(f"dock-{site}-quick-{site}")
+        docks.append({"id": dock_of(site), "vehicle": "sim", "patrols": [{"mission": f"quick-{site}.yaml"}]})
     path = work / "fleet.yaml"
     path.write_text(yaml.safe_dump({"schema_version": 1, "name": f"bench-{m}", "docks": docks}, sort_keys=False))
-    return path, names
+    return path, sites
 
 
-def _kill_and_recover(fleet: RunningFleet, name: str, timeout_s: float) -> dict[str, Any]:
-    """One more patrol of ``name``; once its first target is archived, its dock computer dies."""
+def _kill_and_recover(fleet: RunningFleet, site: str, timeout_s: float) -> dict[str, Any]:
+    """One more patrol of ``site``'s dock; once its first target is archived, its dock computer dies."""
     from rephoto.archive import Archive
     from rephoto.bench.faults.archive_check import check_archive, lost
     from rephoto.bench.soak import child_processes
 
-    dock = name.rsplit("-quick-", 1)[0]
+    dock, name = dock_of(site), deployment_of(site)
     ar = Archive(Path(fleet.env["REPHOTO_DATA"]) / "archive")
     before = set(ar.patrols())
     first = fleet.run(name)
@@ -292,7 +300,7 @@ def _kill_and_recover(fleet: RunningFleet, name: str, timeout_s: float) -> dict[
     archived = check_archive(ar.root)
     flows = set(child_processes(fleet.worker_pid(dock)))
     killed_at = time.time()
-    fleet.kill_dock_computer(f"{dock}", flows)
+    fleet.kill_dock_computer(dock, flows)
     crashed = fleet.wait_state(first, TERMINAL, 180)["state"]["type"]
     resumed = _resumed_run(fleet, name, first, 120)
     if resumed is None:
@@ -303,8 +311,7 @@ def _kill_and_recover(fleet: RunningFleet, name: str, timeout_s: float) -> dict[
     return {"crashed_state": crashed, "recovery_s": round(epoch(resumed["created"]) - killed_at, 1),
             "recovered": end["state"]["type"] == "COMPLETED" and info.get("status") == "complete",
             "lost": len(lost(archived, after)), "archive_problems_after_kill": len(after.problems),
-            "resumed_patrol": info.get("resumed_utc") is not None and ar.archived_targets(new[0]) == set(
-                SITES[name.rsplit("-quick-", 1)[1]])}
+            "resumed_patrol": info.get("resumed_utc") is not None and ar.archived_targets(new[0]) == set(SITES[site])}
 
 
 def _resumed_run(fleet: RunningFleet, name: str, first: str, timeout_s: float) -> dict | None:
@@ -321,7 +328,7 @@ def batch(m: int, config: FleetBenchConfig, work: Path, kill: bool) -> tuple[dic
     from rephoto.bench.faults.archive_check import check_archive
 
     work.mkdir(parents=True, exist_ok=True)
-    fleet_file, names = write_fleet(work, m, config)
+    fleet_file, sites = write_fleet(work, m, config)
     fleet = RunningFleet(fleet_file, work, {"REPHOTO_DATA": str(work / "data"), "REPHOTO_PATROL_DEPS": DEPS},
                          config.database)
     runs: list[dict] = []
@@ -329,15 +336,15 @@ def batch(m: int, config: FleetBenchConfig, work: Path, kill: bool) -> tuple[dic
     try:
         fleet.wait_ready()
         cpu0, central0, db0 = fleet.cpu_s(), fleet.cpu_s(central=True), folder_mb(work / "data" / "postgres")
-        ids = [(n, fleet.run(n)) for _ in range(config.patrols_per_vehicle) for n in names]
-        for n, rid in ids:
-            runs.append(_run_row(fleet.wait_state(rid, TERMINAL, config.timeout_s), n.rsplit("-quick-", 1)[0]))
+        ids = [(site, fleet.run(deployment_of(site))) for _ in range(config.patrols_per_vehicle) for site in sites]
+        for site, rid in ids:
+            runs.append(_run_row(fleet.wait_state(rid, TERMINAL, config.timeout_s), dock_of(site)))
         cpu, central = fleet.cpu_s() - cpu0, fleet.cpu_s(central=True) - central0
         db_mb = folder_mb(work / "data" / "postgres") - db0
         archive = check_archive(work / "data" / "archive")
         archive_mb = folder_mb(work / "data" / "archive")
         if kill:
-            recovery = _kill_and_recover(fleet, names[0], config.timeout_s)
+            recovery = _kill_and_recover(fleet, sites[0], config.timeout_s)
     finally:
         code = fleet.stop()
     row = summarize(runs, cpu, archive, config.database, m)
