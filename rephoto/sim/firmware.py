@@ -82,6 +82,9 @@ class FirmwareConfig:
     run_dir: str | None = None  # None: a fresh temporary folder, removed by stop()
     wipe: bool = True  # start from a fresh eeprom (parameters from the defaults files only)
     start_timeout_s: float = 20.0  # wall seconds for the TCP port to listen
+    # SIGKILL the firmware when the thread that started it ends (``setpriv --pdeathsig``), so a vehicle
+    # process that crashes leaves no firmware behind; only for a starter that lives as long as its process
+    die_with_parent: bool = False
 
     def __post_init__(self) -> None:
         if not (isinstance(self.instance, int) and 0 <= self.instance <= 50):
@@ -266,6 +269,8 @@ class Firmware:
                 argv.append("--wipe")
             if config.udp_out_port is not None:
                 argv.append(f"--serial1=udpclient:127.0.0.1:{config.udp_out_port}")
+            if config.die_with_parent and shutil.which("setpriv"):
+                argv = ["setpriv", "--pdeathsig", "KILL", "--", *argv]
             logger.info("starting %s: %s (in %s)", version, " ".join(argv), run_dir)
             with (run_dir / "arducopter.log").open("wb") as log:
                 proc = subprocess.Popen(argv, cwd=run_dir, stdin=subprocess.DEVNULL, stdout=log,

@@ -87,7 +87,8 @@ def firmware_config(config: Any, parts: WorldParts, origin: LocalOrigin, indoor:
     return FirmwareConfig(binary=config.sitl, instance=instance, sysid=config.autopilot.system_id,
                           home_lat_deg=lat / 1e7, home_lon_deg=lon / 1e7,
                           home_alt_m=origin.alt_m - parts.start_ned[2], home_yaw=config.start_yaw,
-                          speedup=WARM_SPEEDUP_VISION if indoor else WARM_SPEEDUP, params=params, udp_port=0)
+                          speedup=WARM_SPEEDUP_VISION if indoor else WARM_SPEEDUP, params=params, udp_port=0,
+                          die_with_parent=True)  # started by serve's main thread
 
 
 def serve_firmware(config: Any, parts: WorldParts, stop_event: threading.Event,

@@ -407,7 +407,9 @@ class VehicleProcess:
                 raise LinkTimeout(f"vehicle process gave no READY line within {timeout_s:g} s")
         if self._ready_line is None:
             self.proc.wait(5)
-            last = self.tail[-1] if self.tail else ""
+            for t in self._threads:
+                t.join(2)  # the last lines of stderr
+            last = " | ".join(list(self.tail)[-8:])
             raise LinkError(f"vehicle process exited ({self.proc.returncode}) before READY: {last}")
         return ReadyInfo.parse(self._ready_line)
 
@@ -426,20 +428,38 @@ class VehicleProcess:
         return int(self.proc.returncode)
 
 
-def serve_in_subprocess(config: ServeConfig, timeout_s: float = 60.0) -> tuple[VehicleProcess, ReadyInfo]:
-    """Start the vehicle process with ``config`` and wait for READY. The caller must ``.stop()`` it."""
+def serve_in_subprocess(config: ServeConfig, timeout_s: float = 60.0,
+                        crash_restarts: int = 1) -> tuple[VehicleProcess, ReadyInfo]:
+    """Start the vehicle process with ``config`` and wait for READY. The caller must ``.stop()`` it.
+
+    One that dies by a signal before READY (the simulator itself crashed; nothing has flown, and its
+    firmware died with it) is started again, at most ``crash_restarts`` times, with a warning holding
+    its last lines (and, from faulthandler, every thread's stack)."""
+    for attempt in range(crash_restarts + 1):
+        vp = _start_vehicle_process(config)
+        try:
+            return vp, vp.wait_ready(timeout_s)
+        except LinkError as e:
+            vp.stop()
+            if isinstance(e, LinkTimeout) or vp.proc.returncode >= 0 or attempt == crash_restarts:
+                raise
+            logger.warning("%s: starting the vehicle process again", e)
+            time.sleep(1.0)
+        except BaseException:
+            vp.stop()
+            raise
+    raise AssertionError("unreachable")
+
+
+def _start_vehicle_process(config: ServeConfig) -> VehicleProcess:
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
+    env.setdefault("PYTHONFAULTHANDLER", "1")  # a native crash prints every thread's Python stack
     proc = subprocess.Popen(
         [sys.executable, "-m", "rephoto.sim.serve", "--config-json", config.to_json()],
         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )
-    vp = VehicleProcess(proc)
-    try:
-        return vp, vp.wait_ready(timeout_s)
-    except BaseException:
-        vp.stop()
-        raise
+    return VehicleProcess(proc)
 
 
 @contextlib.contextmanager

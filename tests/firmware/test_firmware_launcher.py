@@ -5,6 +5,7 @@ import os
 import stat
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -54,3 +55,36 @@ def test_the_vehicle_process_refuses_a_bad_path_or_option_with_one_line_and_exit
         assert out.returncode == 2, out.stderr
         lines = out.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("rephoto: error: ") and why in lines[0], out.stderr
+
+
+_CRASHING_STARTER = """
+import os, signal, sys
+from rephoto.sim.firmware import Firmware, FirmwareConfig, free_instance
+fw = Firmware.start(FirmwareConfig(instance=free_instance(), udp_port=0, die_with_parent=True))
+print(fw.proc.pid, flush=True)
+os.kill(os.getpid(), signal.SIGABRT)  # a native crash of the vehicle process: no cleanup runs
+"""
+
+
+def test_a_vehicle_process_that_crashes_takes_its_firmware_with_it():
+    try:
+        firmware.check_binary()
+    except FirmwareError as e:
+        pytest.skip(f"ArduPilot SITL not available: {e}")
+    out = subprocess.run([sys.executable, "-c", _CRASHING_STARTER], capture_output=True, text=True, timeout=60,
+                         check=False)
+    assert out.returncode == -6, out.stderr
+    pid = int(out.stdout.split()[0])
+    for _ in range(50):  # the kernel's SIGKILL is at once; reaping by init can take a moment
+        if not _alive(pid):
+            break
+        time.sleep(0.1)
+    assert not _alive(pid), f"firmware {pid} outlived the process that started it"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
