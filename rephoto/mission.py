@@ -1,6 +1,7 @@
 """The patrol mission: a YAML file listing the targets to re-photograph, validated with pydantic.
 
 Errors name the file, the line and the field. Paths in a mission are relative to the mission file.
+A mission's ``rephotography:`` section is read through ``rephoto.settings``.
 ``mission_json_schema()`` is what editors use (published as missions/mission.schema.json).
 """
 
@@ -59,6 +60,8 @@ class RealSite(_Strict):
     kind: Literal["real"]
     name: str
     map_dir: Path = Field(strict=False, description="folder of the site's map (rephoto map build)")
+    indoor: bool = Field(True, description="an indoor site: θ defaults to 5 px, else 10 px (the paper's); "
+                         "taken as indoor, the stricter, unless told")
 
 
 class Link(_Strict):
@@ -155,6 +158,38 @@ class Safety(_Strict):
     battery_floor_pct: float = Field(25.0, ge=0, le=90)
 
 
+class Rephotography(_Strict):
+    """How every target is rephotographed: the one home of these settings. ``rephoto patrol`` and
+    ``rephoto bench rephoto`` both read them from here (``rephoto.settings``)."""
+
+    method: Literal["dis", "kadfp", "sift"] = Field(
+        "dis", description="Stage 2 flow: dis (OpenCV DIS), kadfp (the learned model, needs checkpoint) or sift")
+    checkpoint: Path | None = Field(None, strict=False, description="KADFP weights (method kadfp)")
+    theta_px: float | None = Field(None, gt=0, le=100, description="E_kpa threshold θ of a target without its own "
+                                   "(default 5 px on an indoor site, 10 px outdoors)")
+    controller: Literal["auto", "interleaved", "6dof"] = Field(
+        "auto", description="Stage 2: interleaved (the paper's), 6dof (PnP on the key flow) or auto (6dof where "
+        "the map has points)")
+    capture_on_alignment: bool = Field(True, description="below θ, watch the video and fire the still at the best "
+                                       "moment; false: keep the best look")
+    max_iterations: int = Field(25, ge=1, le=1000, description="Stage 2 control steps per target")
+    budget_s: float = Field(150.0, gt=0, le=3600, description="wall seconds for both stages of one target")
+    stage1_iterations: int = Field(15, ge=1, le=1000, description="Stage 1 localize-and-fly steps per target")
+    stage1_budget_s: float = Field(60.0, gt=0, le=3600, description="wall seconds for Stage 1")
+    settle_s: float = Field(0.3, ge=0, le=10, description="hover after each step before the next look (vehicle s)")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Rephotography:
+        if self.method == "kadfp" and self.checkpoint is None:
+            raise ValueError("method kadfp needs checkpoint (the weights: rephoto kadfp train)")
+        if self.method != "kadfp" and self.checkpoint is not None:
+            raise ValueError(f"checkpoint is for method kadfp, not {self.method}")
+        if self.stage1_budget_s > self.budget_s:
+            raise ValueError(f"stage1_budget_s ({self.stage1_budget_s:g}) is over budget_s ({self.budget_s:g}), "
+                             "which holds both stages")
+        return self
+
+
 class Mission(_Strict):
     schema_version: Literal[1] = Field(description="mission file format version")
     name: str
@@ -165,6 +200,7 @@ class Mission(_Strict):
     targets: tuple[Target, ...] = Field(strict=False, json_schema_extra={"minItems": 1})
     sim: SimConditions | None = None
     safety: Safety = Field(Safety(), validate_default=True)
+    rephotography: Rephotography = Rephotography()
 
     # Cross-field checks are field validators, so that errors name the field; ``info.data`` holds the
     # fields declared above (``site`` only when it validated).
@@ -441,6 +477,16 @@ def load_mission(path: str | Path, *, check_files: bool = True) -> Mission:
     return mission
 
 
+def field_lines(path: str | Path) -> dict[tuple[str, ...], int]:
+    """The 1-based line of every key a (readable) mission file sets, by location: ``("safety",
+    "max_speed_m_s") -> 27``; list items by their index as a string."""
+    path = Path(path)
+    root, _, _ = _read_yaml(_read_text(path), path)
+    if root is None:
+        return {}
+    return {tuple(str(p) for p in loc): node.start_mark.line + 1 for node, loc in _walk(root) if loc}
+
+
 def _with_lines(errors: Sequence[str], path: Path, root: yaml.Node) -> list[str]:
     """'file: field: message' errors of the reference checks, given the line of their field."""
     out = []
@@ -462,7 +508,10 @@ def _resolve_paths(m: Mission, base: Path) -> Mission:
     site = m.site
     if isinstance(site, RealSite) and not site.map_dir.is_absolute():
         site = site.model_copy(update={"map_dir": base / site.map_dir})
-    return m.model_copy(update={"targets": targets, "site": site})
+    rp = m.rephotography
+    if rp.checkpoint is not None and not rp.checkpoint.is_absolute():
+        rp = rp.model_copy(update={"checkpoint": base / rp.checkpoint})
+    return m.model_copy(update={"targets": targets, "site": site, "rephotography": rp})
 
 
 def check_references(m: Mission, path: Path) -> None:
@@ -472,6 +521,9 @@ def check_references(m: Mission, path: Path) -> None:
 
     errors = [f"{path}: targets.{i}.photo: target photo not found: {t.photo}"
               for i, t in enumerate(m.targets) if t.photo is not None and not t.photo.is_file()]
+    ckpt = m.rephotography.checkpoint
+    if ckpt is not None and not ckpt.is_file():
+        errors.append(f"{path}: rephotography.checkpoint: KADFP weights not found: {ckpt}")
     try:
         world_for(m).check(path)
     except MissionError as e:

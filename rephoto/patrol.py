@@ -73,18 +73,12 @@ class TargetNotStarted(RephotoError):
     """A transient link error before anything of this target moved: nothing of it flew, safe to retry."""
 
 
-def _default_rephoto() -> RephotoConfig:
-    from rephoto.stage1.coarse import CoarseConfig
-
-    return RephotoConfig(coarse=CoarseConfig(max_iterations=15, budget_wall_s=60.0), max_iterations=25,
-                         budget_wall_s=150.0, settle_s=0.3, capture_timeout_s=60.0)
-
-
 @dataclass(frozen=True)
 class PatrolConfig:
-    """Budgets and parts of a patrol (the per-target flight settings are ``rephoto``'s)."""
+    """Budgets and parts of a patrol. ``rephoto``, the per-target flight settings: None, the mission's
+    ``rephotography:`` section (``patrol_config``); a RephotoConfig given here is flown as it is."""
 
-    rephoto: RephotoConfig = field(default_factory=_default_rephoto)
+    rephoto: RephotoConfig | None = None
     sitemap: SiteMapConfig = field(default_factory=SiteMapConfig)
     change: ChangeConfig = field(default_factory=ChangeConfig)
     localize_preset: str = "fast"
@@ -368,7 +362,7 @@ def fly_target(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, missi
     entry = site_map.targets[t.id]
     target_rgb = _read_rgb(entry.photo)
     base = {"target_id": t.id, "name": t.name, "target_rgb": target_rgb}
-    extra: dict[str, Any] = {"theta_px": t.theta_px or config.rephoto.interleaved.theta_px,
+    extra: dict[str, Any] = {"theta_px": t.theta_px or config.rephoto.interleaved.theta,
                              "map_version": site_map.version.name, "photo": str(entry.photo), "notes": t.notes}
     t0 = time.monotonic()
     flog = _open_log(log_path, extra)
@@ -407,10 +401,24 @@ def fly_target(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, missi
 # ---- the patrol --------------------------------------------------------------------------------------
 
 
+def patrol_config(mission: Mission, config: PatrolConfig | None = None) -> PatrolConfig:
+    """What a patrol of ``mission`` flies: ``config`` (default PatrolConfig()) with the mission's
+    rephotography settings where it gives none, its still timeout, and the mission's safety caps."""
+    from rephoto.settings import rephoto_config, site_indoor
+
+    config = config or PatrolConfig()
+    if config.rephoto is None:
+        rc = rephoto_config(mission.rephotography, indoor=site_indoor(mission))
+        config = replace(config, rephoto=replace(rc, capture_timeout_s=config.camera_timeout_s))
+    return with_safety(config, mission)
+
+
 def with_safety(config: PatrolConfig, mission: Mission) -> PatrolConfig:
     """The flight settings capped by the mission's ``safety.max_speed_m_s`` (Stage 1 PID and Stage 2 steps)."""
     v = mission.safety.max_speed_m_s
     rc = config.rephoto
+    if rc is None:
+        raise ConfigError("with_safety: the config has no rephoto settings yet (patrol_config gives them)")
     ctrl = rc.coarse.controller
     xyz = replace(ctrl.xyz, output_limit=min(ctrl.xyz.output_limit, v))
     coarse = replace(rc.coarse, controller=replace(ctrl, xyz=xyz))
@@ -493,7 +501,7 @@ class PatrolSession:
         mission = load_mission(mission_path)
         if only:
             mission = mission.model_copy(update={"targets": tuple(mission.target(i) for i in only)})
-        config = with_safety(config or PatrolConfig(), mission)
+        config = patrol_config(mission, config)
         if isinstance(mission.site, RealSite) and mission.link.camera and vehicle_url is None:
             _check_camera_url(mission.link.camera, mission.link.timeout_s)  # before the calibration flight too
         session = cls(mission, Path(mission_path), config, data_root(root), drone_key(mission, vehicle_url), on_target)
@@ -743,9 +751,25 @@ def unfinished_patrol(root: str | Path | None, mission_name: str) -> str | None:
 
 
 __all__ = [
-    "PatrolBusy", "PatrolConfig", "PatrolDeps", "PatrolResult", "PatrolSession", "PreflightError", "TargetNotStarted",
-    "Vehicle", "archive_root",
-    "drone_key", "drone_lock", "fly_target", "open_vehicle", "reports_root", "resolve_patrol", "run_patrol",
-    "running_vehicle", "unfinished_patrol", "with_safety",
+    "PatrolBusy",
+    "PatrolConfig",
+    "PatrolDeps",
+    "PatrolResult",
+    "PatrolSession",
+    "PreflightError",
+    "TargetNotStarted",
+    "Vehicle",
+    "archive_root",
+    "drone_key",
+    "drone_lock",
+    "fly_target",
+    "open_vehicle",
+    "patrol_config",
+    "reports_root",
+    "resolve_patrol",
+    "run_patrol",
+    "running_vehicle",
+    "unfinished_patrol",
+    "with_safety",
     "write_report",
 ]

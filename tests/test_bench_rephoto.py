@@ -29,17 +29,18 @@ def test_config_rejects_unknown_modes_and_empty_trials():
 
 def test_mode_plans_follow_the_checkpoints_given():
     cfg = bench.RephotoBenchConfig()
-    assert bench._mode_config("cnn_encoder", True, cfg) is None and bench._mode_config("no_kp_loss", True, cfg) is None
-    rc, method = bench._mode_config("full", True, cfg)
+    assert bench._mode_config("cnn_encoder", "indoor", cfg) is None
+    assert bench._mode_config("no_kp_loss", "indoor", cfg) is None
+    rc, method = bench._mode_config("full", "indoor", cfg)
     assert method == "dis" and rc.controller == "interleaved" and rc.interleaved.interleave
     assert rc.interleaved.theta == 5.0
-    rc, _ = bench._mode_config("no_interleave", False, cfg)
+    rc, _ = bench._mode_config("no_interleave", "yard", cfg)
     assert not rc.interleaved.interleave and rc.interleaved.theta == 10.0
-    assert bench._mode_config("6dof", True, cfg)[0].controller == "6dof"
+    assert bench._mode_config("6dof", "indoor", cfg)[0].controller == "6dof"
     with_ckpt = bench.RephotoBenchConfig(checkpoints={"kadfp": "a.pt", "kadfp_cnn": "b.pt"})
-    rc, method = bench._mode_config("full", True, with_ckpt)
+    rc, method = bench._mode_config("full", "indoor", with_ckpt)
     assert method == "kadfp" and str(rc.checkpoint) == "a.pt"
-    rc, method = bench._mode_config("cnn_encoder", True, with_ckpt)
+    rc, method = bench._mode_config("cnn_encoder", "indoor", with_ckpt)
     assert method == "kadfp" and str(rc.checkpoint) == "b.pt"
 
 

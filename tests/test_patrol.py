@@ -32,6 +32,7 @@ from rephoto.patrol import (
     _preflight,
     drone_key,
     drone_lock,
+    patrol_config,
     run_patrol,
 )
 from rephoto.rephotograph import RephotoResult
@@ -348,17 +349,19 @@ def test_cli_patrol_and_fly_refuse_a_bad_mission_with_one_line_per_error(tmp_pat
 
 def test_mission_speed_limit_caps_both_stages(tmp_path):
     from rephoto.mission import load_mission
-    from rephoto.patrol import with_safety
+    from rephoto.patrol import patrol_config
 
     m = load_mission(write_mission(tmp_path, MISSION.replace("safety: {", "safety: {max_speed_m_s: 0.3, ")))
-    cfg = with_safety(PatrolConfig(), m)
+    cfg = patrol_config(m)
     assert cfg.rephoto.coarse.controller.xyz.output_limit == 0.3
     assert cfg.rephoto.interleaved.max_speed_m_s == 0.3
     if getattr(cfg.rephoto, "safety", None) is not None:
         assert cfg.rephoto.safety.max_speed_m_s == 0.3
-    fast = with_safety(PatrolConfig(), load_mission(write_mission(tmp_path, MISSION.replace(
+    fast = patrol_config(load_mission(write_mission(tmp_path, MISSION.replace(
         "safety: {", "safety: {max_speed_m_s: 5, "))))
-    assert fast.rephoto.coarse.controller.xyz.output_limit == PatrolConfig().rephoto.coarse.controller.xyz.output_limit
+    from rephoto.stage1.coarse import CoarseConfig
+
+    assert fast.rephoto.coarse.controller.xyz.output_limit == CoarseConfig().controller.xyz.output_limit
 
 
 def test_a_target_whose_flight_did_not_start_is_handed_back_for_a_retry_and_archived_only_once(tmp_path):
@@ -411,7 +414,7 @@ def test_transit_hands_a_target_back_only_while_nothing_has_moved(tmp_path):
     sm = replace(fake_site_map(tmp_path), anchor={"position_ned": [0.0, 0.0, -1.5], "yaw": 0.0})
     drone, flown = Drone(), []
     veh = Vehicle(drone, lambda: _texture(0), lambda: _texture(0))
-    args = (veh, sm, object(), m.targets[0], m, CFG, fake_fly(flown), fake_aligner, None)
+    args = (veh, sm, object(), m.targets[0], m, patrol_config(m, CFG), fake_fly(flown), fake_aligner, None)
     with pytest.raises(TargetNotStarted, match="before the transit"):
         fly_target(*args)
     assert drone.calls == [] and flown == []

@@ -91,9 +91,6 @@ class RephotoBenchConfig:
     start_offset_m: tuple[float, float] = (0.3, 0.7)
     start_yaw_deg: float = 8.0
     start_pitch_deg: float = 4.0
-    max_iterations: int = 40
-    budget_wall_s: float = 180.0
-    coarse_iterations: int = 12
     takeoff_m: float = 1.2
     # the flight-conditions preset of the vehicle (sim.conditions): calm (RTK-grade outdoors, an ideal
     # camera: the bench's world before issue 16), gnss, windy or paper
@@ -135,9 +132,6 @@ QUICK = RephotoBenchConfig(
     viewpoints={"indoor": ("gauge_1",), "yard": ("door_1",), "campus": ("door_main",)},
     target_lightings=("noon", "overcast"),
     current_lightings={"indoor": ("night",), "yard": ("dusk",), "campus": ("dusk",)},
-    max_iterations=30,
-    budget_wall_s=120.0,
-    coarse_iterations=10,
 )
 
 
@@ -171,13 +165,20 @@ def _start_pose(site: Any, viewpoint: str, rng: np.random.Generator, config: Rep
     raise RephotoError(f"bench rephoto: no clear start near {site.name}/{viewpoint}")
 
 
-def _mode_config(mode: str, site_indoor: bool, config: RephotoBenchConfig) -> tuple[Any, str] | None:
-    """(RephotoConfig, method) for a flying mode, or None when it needs a checkpoint not given."""
-    from rephoto.rephotograph import RephotoConfig
-    from rephoto.stage1.coarse import CoarseConfig
-    from rephoto.stage2.capture import CaptureConfig
-    from rephoto.stage2.interleaved import InterleavedConfig
+def patrol_rephoto_config(site: str) -> Any:
+    """The RephotoConfig ``rephoto patrol`` flies on ``site`` with a mission's default rephotography and
+    safety sections (``patrol.patrol_config``): every mode starts from it."""
+    from rephoto.mission import Mission
+    from rephoto.patrol import patrol_config
 
+    mission = Mission.model_validate({"schema_version": 1, "name": "bench", "site": {"kind": "sim", "name": site},
+                                      "targets": [{"id": "t", "sim_pose": {"x": 0, "y": 0, "z": -1}}]})
+    return patrol_config(mission).rephoto
+
+
+def _mode_config(mode: str, site: str, config: RephotoBenchConfig) -> tuple[Any, str] | None:
+    """(RephotoConfig, method) for a flying mode (the patrol's, with the mode's controller, flow method
+    and capture), or None when it needs a checkpoint not given."""
     if mode in CHECKPOINT_MODES:
         ckpt = config.checkpoints.get(CHECKPOINT_MODES[mode])
         if ckpt is None:
@@ -187,13 +188,11 @@ def _mode_config(mode: str, site_indoor: bool, config: RephotoBenchConfig) -> tu
         method, checkpoint = "kadfp", config.checkpoints["kadfp"]
     else:
         method, checkpoint = config.method, None
-    icfg = InterleavedConfig(indoor=site_indoor, interleave=mode != "no_interleave")
-    rc = RephotoConfig(coarse=CoarseConfig(max_iterations=config.coarse_iterations,
-                                           budget_wall_s=config.budget_wall_s / 2),
-                       interleaved=icfg, method=method, checkpoint=checkpoint,
-                       controller="6dof" if mode in ("6dof", "capture") else "interleaved",
-                       capture=CaptureConfig(enabled=mode == "capture"),
-                       max_iterations=config.max_iterations, budget_wall_s=config.budget_wall_s, settle_s=0.3)
+    rc = patrol_rephoto_config(site)
+    rc = replace(rc, method=method, checkpoint=checkpoint,
+                 controller="6dof" if mode in ("6dof", "capture") else "interleaved",
+                 interleaved=replace(rc.interleaved, interleave=mode != "no_interleave"),
+                 capture=replace(rc.capture, enabled=mode == "capture"))
     return rc, method
 
 
@@ -399,9 +398,8 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                 config: RephotoBenchConfig) -> tuple[list[dict[str, Any]], Any]:
     from rephoto.rephotograph import RephotoConfig, TargetSpec, make_aligner, rephotograph
 
-    indoor = site.name == "indoor"
     modes = [m for m in config.modes if m != "stage1"] or ["full"]
-    plans = {m: _mode_config(m, indoor, config) for m in modes}
+    plans = {m: _mode_config(m, site.name, config) for m in modes}
     aligners = {m: make_aligner(p[0]) for m, p in plans.items() if p is not None}
     reference = make_aligner(RephotoConfig(method=config.reference_method))
     rows: list[dict[str, Any]] = []

@@ -21,13 +21,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from rephoto.cli import align, bench, drone, log, mission, patrol, reanalyse, sim
+from rephoto.cli import align, bench, config, drone, log, mission, patrol, reanalyse, sim
 from rephoto.cli import map as map_group
 from rephoto.cli._common import add, parse_floats, positive
 from rephoto.errors import RephotoError
 
 # in the order `rephoto --help` lists them
-GROUPS = (sim, drone, map_group, align, mission, log, bench, patrol, reanalyse)
+GROUPS = (sim, drone, map_group, align, mission, config, log, bench, patrol, reanalyse)
 
 
 def build_parser() -> argparse.ArgumentParser:

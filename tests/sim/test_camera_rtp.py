@@ -199,6 +199,7 @@ def test_the_patrol_reads_the_announced_rtp_stream_on_the_vehicle_clock():
     from rephoto.drone.client import Drone
     from rephoto.drone.video import vehicle_clock
     from rephoto.patrol import PatrolConfig, _live_stream
+    from rephoto.rephotograph import RephotoConfig
     from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock, running
     from rephoto.sim.camera_effects import camera_motion
     from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig
@@ -224,7 +225,7 @@ def test_the_patrol_reads_the_announced_rtp_stream_on_the_vehicle_clock():
             assert link.text_field(info.uri) == f"udp://127.0.0.1:{port}" == drone.video_stream_uri()
             assert info.type == drone._d.VIDEO_STREAM_TYPE_RTPUDP and info.count == 2
             assert info.encoding == drone._d.VIDEO_STREAM_ENCODING_H264
-            live = _live_stream(drone, replace(PatrolConfig(), camera_timeout_s=5.0))
+            live = _live_stream(drone, replace(PatrolConfig(), camera_timeout_s=5.0, rephoto=RephotoConfig()))
             assert live is not None
             clock = vehicle_clock(drone)
             with live() as read:
