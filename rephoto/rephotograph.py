@@ -134,6 +134,8 @@ class RephotoConfig:
     # capture on alignment (stage2.capture): below θ, watch the stream, steer, and fire the still at the
     # best moment; off: the photo kept is the best look (looks are stills) or a fresh still
     capture: CaptureConfig = field(default_factory=CaptureConfig)
+    # False: Stage 2 starts where the drone is (``rephoto bench basin`` measures Stage 2's basin so)
+    stage1: bool = True
 
     def __post_init__(self) -> None:
         checks = {
@@ -282,11 +284,15 @@ def rephotograph(
                        reason, log)
 
     try:
-        coarse_res = _stage1(drone, camera_source, localizer, calibration, target, K, config, log, rec, on_stage1)
-        timings["stage1_s"] = time.monotonic() - t_wall0
-        why = _stage1_failure(coarse_res, deadline, config)
-        if why:
-            return finish(False, why)
+        if config.stage1:
+            coarse_res = _stage1(drone, camera_source, localizer, calibration, target, K, config, log, rec,
+                                 on_stage1)
+            timings["stage1_s"] = time.monotonic() - t_wall0
+            why = _stage1_failure(coarse_res, deadline, config)
+            if why:
+                return finish(False, why)
+        else:
+            timings["stage1_s"] = 0.0
         logged = log.logged_localizer(localizer, "stage2") if log is not None else localizer  # rotate steps
         fine = FineTune(drone, camera_source, lambda: resample(camera_source()), lambda: resample(raw_capture()),
                         logged, calibration, target, K, K_eff, config, align, structure, rec, log=log,

@@ -568,3 +568,13 @@ def test_the_kept_look_is_the_best_one_seen():
     res = run(drone, loc, calib, aligner, target)
     assert res.success
     assert res.e_kpa_final == pytest.approx(min(e for e in res.e_kpa_history if math.isfinite(e)))
+
+
+def test_without_stage1_stage2_starts_where_the_drone_is():
+    # a small offset (Stage 2's basin): no localize-and-fly first, and Stage 2 alone reaches θ
+    drone, loc, calib, aligner, target = _setup(offset=(0.12, -0.1, 0.05), dyaw=0.02)
+    res = run(drone, loc, calib, aligner, target, _config(stage1=False))
+    assert res.success, res.reason
+    assert res.coarse is None and res.timings["stage1_s"] == 0.0
+    assert all(stage != "stage1" for stage, _ in res.poses)  # no Stage 1 pose: it never localized to fly
+    assert res.decisions[-1] == "done" and res.e_kpa_history[-1] < 3.0

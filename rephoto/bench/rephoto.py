@@ -45,6 +45,7 @@ import math
 import shutil
 import tempfile
 import time
+import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -306,46 +307,42 @@ def _shoot_targets(shooter: PosedCamera, site: Any, idx: list[int], viewpoints: 
     return out
 
 
-def bench_site(site_name: str, work: Path, out_dir: Path, config: RephotoBenchConfig) -> list[dict[str, Any]]:
-    """All trials of one site: one dict per (trial, mode)."""
-    from rephoto.bench.localize_sim import _align, _thin
+@dataclass
+class SiteSetup:
+    """One site made ready to fly: its map, the localizer, the target photos registered in it."""
+
+    site: Any
+    version: Path
+    preset: Any
+    loc: Any
+    K: Intrinsics
+    targets: list[_Target]
+    tris: np.ndarray
+    survey_cfg: Any
+    rng: np.random.Generator
+
+
+def prepare_site(site_name: str, work: Path, out_dir: Path, config: RephotoBenchConfig) -> SiteSetup:
+    """The map (reused from ``work`` when an earlier run built it with the same settings) and the target
+    photos, one per trial, under the target lightings."""
+    from rephoto.bench.localize_sim import _align
     from rephoto.sim.sites import get_site
-    from rephoto.stage1.features import FeatureConfig
     from rephoto.stage1.localize import LOCALIZE_PRESETS, Localizer
-    from rephoto.stage1.mapping import MapConfig, QualityGate, build_map
-    from rephoto.stage1.survey import plan_waypoints, site_triangles
+    from rephoto.stage1.survey import site_triangles
 
     site = get_site(site_name)
     rng = np.random.default_rng(config.seed + sum(map(ord, site_name)))
     viewpoints = config.viewpoints.get(site_name) or tuple(sorted(site.viewpoints))[:1]
     survey_cfg = _survey_config(viewpoints)
-    n = config.trials.get(site_name, 1)
     by_lighting: dict[str, list[int]] = {}
-    for i in range(n):
+    for i in range(config.trials.get(site_name, 1)):
         by_lighting.setdefault(config.target_lightings[i % len(config.target_lightings)], []).append(i)
     t0 = time.monotonic()
-    # the map stills (and the target photos under the map's lighting) from one camera; a map left in
-    # ``work`` by an earlier run with the same settings is reused
+    # the map stills (and the target photos under the map's lighting) from one camera
     shooter = _shooter(site_name, config.map_lighting, config.seed)
     try:
         K = shooter.K
-        key = repr((viewpoints, config.map_lighting, config.max_map_images, config.seed, K))
-        cached = _cached_map(work / site_name, key)
-        if cached is not None:
-            version, truth = cached
-        else:
-            plan = _thin(plan_waypoints(site, survey_cfg), config.max_map_images)
-            images = work / site_name / "images"
-            images.mkdir(parents=True, exist_ok=True)
-            truth = {}
-            for k, wp in enumerate(plan):
-                rgb, pose = shooter.shoot(wp.camera_pose())
-                _save(rgb, images / f"{k:04d}.jpg")
-                truth[f"{k:04d}.jpg"] = pose
-            version = build_map(images, work / site_name / "map",
-                                MapConfig(intrinsics=K, features=FeatureConfig(max_num_features=2048, first_octave=0),
-                                          gate=replace(QualityGate(), min_registered_ratio=0.5)))
-            _store_map(work / site_name, key, truth)
+        version, truth = _site_map(shooter, site, survey_cfg, work / site_name, config)
         preset = LOCALIZE_PRESETS.get("fast", next(iter(LOCALIZE_PRESETS.values())))
         loc = Localizer(version, preset)
         _sim, align_rms = _align(loc, truth)  # (logged: a bad map explains bad trials)
@@ -362,20 +359,53 @@ def bench_site(site_name: str, work: Path, out_dir: Path, config: RephotoBenchCo
         finally:
             shooter.close()
     targets.sort(key=lambda t: t.trial)
-    tris = site_triangles(site)
+    return SiteSetup(site, version, preset, loc, K, targets, site_triangles(site), survey_cfg, rng)
+
+
+def _site_map(shooter: PosedCamera, site: Any, survey_cfg: Any, site_work: Path,
+              config: RephotoBenchConfig) -> tuple[Path, dict[str, Pose]]:
+    """(map version, true pose of each map image): built, or reused when its key matches."""
+    from rephoto.bench.localize_sim import _thin
+    from rephoto.stage1.features import FeatureConfig
+    from rephoto.stage1.mapping import MapConfig, QualityGate, build_map
+    from rephoto.stage1.survey import plan_waypoints
+
+    key = repr((survey_cfg.viewpoints, config.map_lighting, config.max_map_images, config.seed, shooter.K))
+    cached = _cached_map(site_work, key)
+    if cached is not None:
+        return cached
+    plan = _thin(plan_waypoints(site, survey_cfg), config.max_map_images)
+    images = site_work / "images"
+    images.mkdir(parents=True, exist_ok=True)
+    truth = {}
+    for k, wp in enumerate(plan):
+        rgb, pose = shooter.shoot(wp.camera_pose())
+        _save(rgb, images / f"{k:04d}.jpg")
+        truth[f"{k:04d}.jpg"] = pose
+    version = build_map(images, site_work / "map",
+                        MapConfig(intrinsics=shooter.K, features=FeatureConfig(max_num_features=2048, first_octave=0),
+                                  gate=replace(QualityGate(), min_registered_ratio=0.5)))
+    _store_map(site_work, key, truth)
+    return version, truth
+
+
+def bench_site(site_name: str, work: Path, out_dir: Path, config: RephotoBenchConfig) -> list[dict[str, Any]]:
+    """All trials of one site: one dict per (trial, mode)."""
+    t0 = time.monotonic()
+    s = prepare_site(site_name, work, out_dir, config)
     lightings = config.current_lightings.get(site_name, ("dusk",))
     rows: list[dict[str, Any]] = []
     calib = None
-    with _flight_localizer(version, preset, loc) as floc:
-        if config.calibration_conditions not in (None, config.conditions) and targets:
-            calib = _calibration_flight(site, lightings[0], targets[0].viewpoint, floc, version, K, tris, survey_cfg,
-                                        rng, config)
+    with _flight_localizer(s.version, s.preset, s.loc) as floc:
+        if config.calibration_conditions not in (None, config.conditions) and s.targets:
+            calib = _calibration_flight(s.site, lightings[0], s.targets[0].viewpoint, floc, s.version, s.K, s.tris,
+                                        s.survey_cfg, s.rng, config)
         for k, lighting in enumerate(lightings):
-            mine = [t for j, t in enumerate(targets) if j % len(lightings) == k]
+            mine = [t for j, t in enumerate(s.targets) if j % len(lightings) == k]
             if not mine:
                 continue
-            r, calib = _fly_trials(site, lighting, mine, floc, version, K, calib, tris, survey_cfg, rng, out_dir,
-                                   config)
+            r, calib = _fly_trials(s.site, lighting, mine, floc, s.version, s.K, calib, s.tris, s.survey_cfg, s.rng,
+                                   out_dir, config)
             rows += r
     logger.info("bench rephoto %s: %d rows in %.0f s", site_name, len(rows), time.monotonic() - t0)
     return rows
@@ -406,6 +436,7 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
     score = _TrueScore(site)
     with contextlib.closing(score), _airborne(site.name, lighting, config, config.conditions) as (drone, truth, info):
         firmware = firmware_version(drone)
+        recorded = run_settings(config, vehicle_seed(config, site.name, lighting, config.conditions))
         watch = _live_video(drone, info, config)
         shots: list[tuple[np.ndarray, int]] = []
         source = _still_source(drone, shots)
@@ -440,9 +471,7 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                 live = watch if mode == "capture" else None
                 res = rephotograph(drone, source, loc, calib, spec, K, rc, aligner=aligners[mode],
                                    on_stage1=at_handover, capture=source, live=live)
-                # scored where the kept photo was taken (its still's true pose), else where the drone ended
-                index = next((i for rgb, i in shots if rgb is res.final_image), None)
-                final_true, final_K = truth.still_truth(index) if index is not None else (truth.camera_pose(), K)
+                final_true, final_K = kept_photo_truth(shots, res, truth, K)
                 d, a = geometry.pose_error(final_true, tg.true_pose)
                 e_true = score(tg, K, final_true, final_K)
                 e1_true = score(tg, K, handover["pose"], K) if "pose" in handover else math.nan
@@ -465,7 +494,7 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                              "conditions": config.conditions, "frames_evaluated": res.frames_evaluated,
                              "time_to_capture_s": res.time_to_capture_s,
                              "safety_clamps": res.safety_clamps, "autopilot": config.autopilot,
-                             "firmware": firmware, "video": config.video})
+                             "firmware": firmware, "video": config.video, **recorded})
                 logger.info("bench rephoto %s/%d %s: %s, E_kpa %.2f -> %.2f, %.1f cm %.2f°, %d it", site.name,
                             tg.trial, mode, res.reason, res.e_kpa_stage1, e_final, d * 100, math.degrees(a),
                             res.iterations)
@@ -483,10 +512,17 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                                   "compute_s_per_iter": coarse.elapsed_s / max(coarse.iterations, 1),
                                   "method": "sfm", "controller": "pid", "final_image": "",
                                   "conditions": config.conditions, "autopilot": config.autopilot,
-                                  "firmware": firmware, "note": f"scored at the handover of the {mode} flight"}
+                                  "firmware": firmware, "note": f"scored at the handover of the {mode} flight",
+                                  **recorded}
             if "stage1" in config.modes and stage1_row is not None:
                 rows.append(stage1_row)
     return rows, calib
+
+
+def run_settings(config: RephotoBenchConfig, seed: int) -> dict[str, Any]:
+    """What changes the world of a row besides its mode, recorded in it (the commit is added by ``run``)."""
+    return {"calibration_conditions": config.calibration_conditions or config.conditions, "bench_seed": config.seed,
+            "vehicle_seed": seed, "speedup": config.speedup}
 
 
 def _place(drone: Any, truth: Any, start: tuple[np.ndarray, float, float], config: RephotoBenchConfig,
@@ -533,6 +569,12 @@ def firmware_version(drone: Any) -> str:
     return f"{v >> 24}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}{kind}" + (f" ({commit})" if commit else "")
 
 
+def vehicle_seed(config: RephotoBenchConfig, site: str, lighting: str, conditions: str) -> int:
+    """The seed of one vehicle process: its own for each site, lighting and conditions (the noise of one
+    flight is no rerun of another's), from the bench seed; recorded in every row it flies."""
+    return config.seed + 5 + zlib.crc32(f"{site}/{lighting}/{conditions}".encode()) % 100_000
+
+
 @contextlib.contextmanager
 def _airborne(site: str, lighting: str, config: RephotoBenchConfig, conditions: str) -> Iterator[tuple[Any, Any, Any]]:
     """A vehicle process under ``conditions``, connected, armed and hovering: (drone, truth, ready info)."""
@@ -540,13 +582,14 @@ def _airborne(site: str, lighting: str, config: RephotoBenchConfig, conditions: 
     from rephoto.sim.serve import ServeConfig, vehicle_process
     from rephoto.sim.truth import TruthClient
 
+    seed = vehicle_seed(config, site, lighting, conditions)
     rtp = ""
     if config.video == "rtp":
         from rephoto.bench.video import port_pair
 
         rtp = f"udp://127.0.0.1:{port_pair()}"
     serve = ServeConfig(site=site, lighting=lighting, mavlink="udpin:127.0.0.1:0", speedup=config.speedup,
-                        seed=config.seed + 5, conditions=conditions, flight_stack=config.autopilot, instance=None,
+                        seed=seed, conditions=conditions, flight_stack=config.autopilot, instance=None,
                         camera_rtp=rtp)
     with vehicle_process(serve, timeout_s=180) as (_proc, info), Drone.connect(info.connect, timeout_s=30) as drone:
         drone.wait_ready(90.0)
@@ -555,6 +598,13 @@ def _airborne(site: str, lighting: str, config: RephotoBenchConfig, conditions: 
         drone.takeoff(config.takeoff_m, wait=True, timeout_s=60)
         yield drone, TruthClient(info.truth), info
         drone.land()
+
+
+def kept_photo_truth(shots: list[tuple[np.ndarray, int]], res: Any, truth: Any,
+                     K: Intrinsics) -> tuple[Pose, Intrinsics]:
+    """Where the kept photo was truly taken (its still's true pose and intrinsics), else where the drone is."""
+    index = next((i for rgb, i in shots if rgb is res.final_image), None)
+    return truth.still_truth(index) if index is not None else (truth.camera_pose(), K)
 
 
 def _still_source(drone: Any, shots: list[tuple[np.ndarray, int]]) -> Any:
@@ -691,6 +741,8 @@ def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = Fals
     finally:
         if work_dir is None:
             shutil.rmtree(tmp, ignore_errors=True)
+    for t in trials:
+        t.setdefault("commit", started_at)
     tabs = tables(trials, sites, config.modes)
     total = time.monotonic() - t0
     command = command or ("rephoto bench rephoto" + (" --quick" if quick else ""))

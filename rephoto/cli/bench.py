@@ -20,6 +20,8 @@ from rephoto.errors import ConfigError
 # name: (the module whose ``add_parser(bench, add)`` registers it, the help it gives there); a test checks
 # that the help here is the module's
 LAZY_BENCHES = {
+    "basin": ("rephoto.bench.basin",
+              "Stage 2 alone from starts at a true E_kpa of 10-200 px: success, true E_kpa, steps"),
     "faults": ("rephoto.bench.faults", "inject faults on loopback into real patrols; prove 0 archived data lost"),
     "fleet": ("rephoto.bench.fleet",
               "short patrols over 1-3 docks at once on the PostgreSQL fleet: throughput, queue wait, recovery"),
