@@ -39,9 +39,10 @@ def test_rephotograph_in_the_simulator_lowers_e_kpa(tmp_path):
 
     t_start = time.monotonic()
     site = get_site("indoor")
-    # 12 of the viewpoint's 24 planned shots (every other one): the map aligns to NED as well (measured: RMS
-    # 0.8 mm with 12, 0.9 mm with 24; asserted < 5 cm) in a quarter of the time (render + SfM 99 s -> 20 s)
-    cfg = replace(QUICK, survey=replace(QUICK.survey, viewpoints=(VIEWPOINT,), max_viewpoints=1), max_map_images=12)
+    # 8 of the viewpoint's 24 planned shots (every third one): the map aligns to NED as well (measured: RMS
+    # 0.9 mm with 8, 0.8 mm with 12, 0.9 mm with 24; asserted < 5 cm) in a fraction of the time (render + SfM
+    # 99 s with 24 -> 20 s with 12 -> 11-14 s with 8)
+    cfg = replace(QUICK, survey=replace(QUICK.survey, viewpoints=(VIEWPOINT,), max_viewpoints=1), max_map_images=8)
     images, K, truth, _plan = _rendered(site, tmp_path, cfg)
     version = build_map(images, tmp_path / "map", MapConfig(intrinsics=K, features=cfg.map_features,
                                                             gate=replace(QualityGate(), min_registered_ratio=0.5)))
