@@ -2,7 +2,7 @@
 
 Many drone cameras serve their video over RTSP (a Siyi gimbal's ``rtsp://192.168.144.25:8554/main.264``,
 a mediamtx path on a companion computer) and announce it as VIDEO_STREAM_TYPE_RTSP. ``RtspStream`` is
-``video.RtpStream`` with RTSP 1.0 (RFC 2326) as its transport: DESCRIBE (the SDP's H.264 payload type
+``rtp.RtpStream`` with RTSP 1.0 (RFC 2326) as its transport: DESCRIBE (the SDP's H.264 payload type
 and control URL), SETUP with **RTP/AVP/TCP interleaved** (RTP on channel 0, RTCP on 1, inside the TCP
 connection: no UDP ports to open, through any NAT), PLAY, GET_PARAMETER keep-alives, TEARDOWN on
 close. The packets then go through the same reassembly, decoding and RTCP clock mapping as RTP/UDP,
@@ -10,7 +10,7 @@ and receiver reports go back on the RTCP channel.
 
 A sender report over TCP can wait behind video in the connection (or, without TCP_NODELAY on the
 camera, for an ACK: 40 ms); that only adds to its delay, which the minimum over reports
-(``video.ClockSync``) discards. Every socket wait is bounded; a stalled or
+(``rtp.ClockSync``) discards. Every socket wait is bounded; a stalled or
 closed connection is reopened after ``reconnect_delay_s`` while reads time out with a CameraError.
 Authentication (401) is not supported: the error says so.
 """
@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable
 from urllib.parse import urlsplit
 
-from rephoto.drone.video import _POLL_S, ClockSync, RtpStream
+from rephoto.drone.rtp import _POLL_S, ClockSync, RtpStream
 from rephoto.errors import CameraError
 
 logger = logging.getLogger(__name__)

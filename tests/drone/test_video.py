@@ -6,10 +6,9 @@ import struct
 import numpy as np
 import pytest
 
-from rephoto.drone.video import (
+from rephoto.drone.rtp import (
     ClockSync,
     RtpPacket,
-    VehicleClock,
     _annexb,
     _Assembler,
     is_rtp_uri,
@@ -17,6 +16,7 @@ from rephoto.drone.video import (
     parse_rtcp,
     parse_rtp,
 )
+from rephoto.drone.video import VehicleClock
 from rephoto.errors import CameraError
 
 
