@@ -17,7 +17,8 @@ Topics:
 Each JSON channel carries its own draft 2020-12 JSON Schema.
 """
 
+from rephoto.flightlog.schema import JsonKind
 from rephoto.flightlog.summary import format_summary, summarize
-from rephoto.flightlog.writer import FlightLog, JsonKind, LoggedLocalizer
+from rephoto.flightlog.writer import FlightLog, LoggedLocalizer
 
 __all__ = ["FlightLog", "JsonKind", "LoggedLocalizer", "format_summary", "summarize"]

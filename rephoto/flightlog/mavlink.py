@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from rephoto.flightlog.writer import JsonKind, json_object, timestamp
+from rephoto.flightlog.schema import JsonKind, json_object, timestamp
 
 logger = logging.getLogger(__name__)
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from rephoto import geometry
 from rephoto.errors import check_fields
-from rephoto.flightlog.writer import NUMBER, JsonKind, frame_transform, json_object, pose_in_frame
+from rephoto.flightlog.schema import NUMBER, JsonKind, frame_transform, json_object, pose_in_frame
 
 logger = logging.getLogger(__name__)
 
