@@ -23,7 +23,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -36,9 +36,7 @@ from rephoto.stage2 import motion
 from rephoto.stage2.capture import LiveStream, Photo, ScaledLook, better, capture_on_alignment, fast_aligner
 from rephoto.stage2.interleaved import Decision, decide
 from rephoto.stage2.pose_control import TargetStructure, correspondences, estimate_pose, pose_command
-
-if TYPE_CHECKING:
-    from rephoto.rephotograph import RephotoConfig, TargetSpec
+from rephoto.targetconfig import RephotoConfig, TargetSpec
 
 logger = logging.getLogger(__name__)
 

@@ -42,7 +42,7 @@ def theta_px(section: Rephotography, indoor: bool) -> float:
 
 def rephoto_config(section: Rephotography, *, indoor: bool) -> Any:
     """The ``RephotoConfig`` a patrol flies under ``section`` on an indoor or outdoor site."""
-    from rephoto.rephotograph import RephotoConfig
+    from rephoto.targetconfig import RephotoConfig
     from rephoto.stage1.coarse import CoarseConfig
     from rephoto.stage2.capture import CaptureConfig
     from rephoto.stage2.interleaved import InterleavedConfig
