@@ -26,15 +26,12 @@ from collections.abc import Mapping
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
 from rephoto import geometry
 from rephoto.errors import ConfigError
-
-if TYPE_CHECKING:
-    from rephoto.mission import Mission
 
 WORLDS = {"sim": "rephoto.sim.world:SimWorld", "real": "rephoto.realworld:RealWorld"}
 
@@ -123,7 +120,14 @@ def _load(spec: str) -> Any:
         raise ConfigError(f"the {module} world is not available here ({e})") from None
 
 
-def world_for(mission: Mission) -> World:
+class AnyMission(Protocol):
+    """What ``world_for`` reads of a ``mission.Mission`` (the mission module imports this one to check its
+    references through the World, so nothing here imports it back)."""
+
+    site: Any
+
+
+def world_for(mission: AnyMission) -> World:
     """The World of ``mission.site.kind`` (``sim``: the embedded simulator; ``real``: a real site)."""
     kind = mission.site.kind
     if kind not in WORLDS:
