@@ -105,7 +105,7 @@ def test_rendered_scene_change_against_ground_truth():
     pytest.importorskip("moderngl")
     from rephoto.bench.change import scene_changes
     from rephoto.geometry import Intrinsics
-    from rephoto.sim.changes import change_mask
+    from rephoto.sim.groundtruth import change_mask
     from rephoto.sim.lighting import get_lighting
     from rephoto.sim.render import Renderer
     from rephoto.sim.sites import get_site

@@ -36,7 +36,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -194,9 +194,9 @@ class Autopilot(TelemetryMessages):
             self._default_streams[msg_id] = hz
             self._streams[msg_id] = _Stream(1.0 / hz)
         self._streams[self._d.MAVLINK_MSG_ID_HEARTBEAT] = _Stream(1.0 / self.config.heartbeat_hz)
-        self.camera_component = CameraComponent(self)
+        self.camera_component = CameraComponent(_CameraHost(self))
         self.missions = MissionServer(self._mav, self._d, self._on_mission_upload)
-        self.mission_runner = MissionRunner(self)
+        self.mission_runner = MissionRunner(vehicle, self.missions, self._mav, self._d, self._global_to_ned)
         self._senders: dict[int, Callable[[VehicleState], None]] = {
             **self._make_senders(), **self.camera_component.senders()
         }
@@ -737,6 +737,50 @@ class Autopilot(TelemetryMessages):
 
     def _latlon(self, p_ned: np.ndarray) -> tuple[int, int]:
         return self.origin.latlon_e7(p_ned)
+
+
+class _CameraHost:
+    """The autopilot as its camera component's :class:`~rephoto.sim.camera_component.CameraHost`: the camera
+    and the capture executor are read when the component needs them (``run`` makes the executor, and
+    ``sim serve`` sets ``camera`` after construction)."""
+
+    def __init__(self, autopilot: Autopilot) -> None:
+        self._ap = autopilot
+
+    @property
+    def dialect(self) -> Any:
+        return self._ap._d
+
+    @property
+    def config(self) -> AutopilotConfig:
+        return self._ap.config
+
+    @property
+    def camera(self) -> Camera | None:
+        return self._ap.camera
+
+    @property
+    def executor(self) -> Executor | None:
+        return self._ap._executor
+
+    @property
+    def time_s(self) -> float:
+        return self._ap.vehicle.time_s
+
+    def encoder(self, component_id: int) -> Any:
+        return self._ap.server.encoder(component_id)
+
+    def say(self, severity: int, text: str, key: str | None = None) -> None:
+        self._ap.vehicle.say(severity, text, key=key)
+
+    def statustext(self, severity: int, text: str) -> None:
+        self._ap.statustext(severity, text)
+
+    def request(self, msg_id: int) -> int:
+        return self._ap._request(msg_id)
+
+    def latlon_e7(self, p_ned: np.ndarray) -> tuple[int, int]:
+        return self._ap._latlon(p_ned)
 
 
 @contextlib.contextmanager

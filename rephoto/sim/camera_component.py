@@ -6,6 +6,10 @@ over HTTP) and CAMERA_IMAGE_CAPTURED, and serves the camera commands
 (image capture, zoom, camera mode, the camera REQUEST_* commands). The pixels come from the HTTP camera service
 (:class:`Camera`); a capture renders on a worker thread and never blocks the loop. Commands addressed to the
 autopilot (component 1) work too: the autopilot hands them here and answers them itself.
+
+The component knows its system only as a :class:`CameraHost`, given at construction: the autopilot
+(``rephoto.sim.autopilot``) and the companion computer beside the real firmware (``rephoto.sim.companion``) each
+give it one. It imports neither.
 """
 
 from __future__ import annotations
@@ -14,9 +18,9 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -24,9 +28,6 @@ from rephoto import geometry
 from rephoto.drone import link
 from rephoto.geometry import Intrinsics
 from rephoto.sim.vehicle import SEVERITY_WARNING, VehicleState
-
-if TYPE_CHECKING:
-    from rephoto.sim.autopilot import Autopilot
 
 logger = logging.getLogger(__name__)
 
@@ -41,6 +42,51 @@ class Camera(Protocol):
     def capture_still(self, timeout_s: float | None = None) -> tuple[int, str]: ...
     def set_zoom(self, factor: float) -> None: ...
     # optional: ``video_streams() -> [(kind, uri), ...]``, kind "rtpudp" | "rtsp" | "mjpeg", first announced
+
+
+class CameraSettings(Protocol):
+    """The camera's description and limits the component reads (``rephoto.sim.autopilot.AutopilotConfig`` has them)."""
+
+    @property
+    def heartbeat_hz(self) -> float: ...
+    @property
+    def home_alt_m(self) -> float: ...
+    @property
+    def sensor_width_mm(self) -> float: ...
+    @property
+    def camera_vendor(self) -> str: ...
+    @property
+    def camera_model(self) -> str: ...
+    @property
+    def zoom_max(self) -> float: ...
+    @property
+    def zoom_rate_per_s(self) -> float: ...
+    @property
+    def capture_timeout_s(self) -> float: ...
+    @property
+    def max_captures(self) -> int: ...
+
+
+class CameraHost(Protocol):
+    """What the camera component needs of the system it is a component of (read when it needs them: the camera
+    and the capture executor may come and go)."""
+
+    @property
+    def dialect(self) -> Any: ...  # the MAVLink dialect module (``link.mavlink_dialect()``)
+    @property
+    def config(self) -> CameraSettings: ...
+    @property
+    def camera(self) -> Camera | None: ...
+    @property
+    def executor(self) -> Executor | None: ...  # where captures render (None: not running)
+    @property
+    def time_s(self) -> float: ...  # the vehicle's sim time
+
+    def encoder(self, component_id: int) -> Any: ...  # a MAVLink encoder sending as that component
+    def say(self, severity: int, text: str, key: str | None = None) -> None: ...  # by key: rate-limited
+    def statustext(self, severity: int, text: str) -> None: ...
+    def request(self, msg_id: int) -> int: ...  # send message ``msg_id`` now; its MAV_RESULT
+    def latlon_e7(self, p_ned: np.ndarray) -> tuple[int, int]: ...  # a NED point's latitude, longitude (degE7)
 
 
 _KEEP_SENT = 64  # CAMERA_IMAGE_CAPTURED messages kept for a ground station that asks for one again
@@ -72,12 +118,12 @@ def _wxyz(R: np.ndarray) -> list[float]:
 
 
 class CameraComponent:
-    """Component 100 of the autopilot's system. Runs on the autopilot's loop thread."""
+    """Component 100 of the host's system. Runs on the host's loop thread."""
 
-    def __init__(self, autopilot: Autopilot) -> None:
-        self._ap = autopilot
-        self._d = autopilot._d
-        self.mav = autopilot.server.encoder(link.COMP_CAMERA)
+    def __init__(self, host: CameraHost) -> None:
+        self._host = host
+        self._d = host.dialect
+        self.mav = host.encoder(link.COMP_CAMERA)
         self._captures: list[_Capture] = []
         self._pending_shots: list[float] = []
         self._image_count = 0
@@ -91,18 +137,18 @@ class CameraComponent:
 
     @property
     def camera(self) -> Camera | None:
-        return self._ap.camera
+        return self._host.camera
 
     # ---- the autopilot's hooks ----------------------------------------------------------------
 
     def commands(self) -> dict[int, Callable[[list[float]], int]]:
         d = self._d
-        ap = self._ap
+        request = self._host.request
         return {
-            d.MAV_CMD_REQUEST_CAMERA_INFORMATION: lambda p: ap._request(d.MAVLINK_MSG_ID_CAMERA_INFORMATION),
-            d.MAV_CMD_REQUEST_CAMERA_SETTINGS: lambda p: ap._request(d.MAVLINK_MSG_ID_CAMERA_SETTINGS),
-            d.MAV_CMD_REQUEST_CAMERA_CAPTURE_STATUS: lambda p: ap._request(d.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS),
-            d.MAV_CMD_REQUEST_VIDEO_STREAM_INFORMATION: lambda p: ap._request(
+            d.MAV_CMD_REQUEST_CAMERA_INFORMATION: lambda p: request(d.MAVLINK_MSG_ID_CAMERA_INFORMATION),
+            d.MAV_CMD_REQUEST_CAMERA_SETTINGS: lambda p: request(d.MAVLINK_MSG_ID_CAMERA_SETTINGS),
+            d.MAV_CMD_REQUEST_CAMERA_CAPTURE_STATUS: lambda p: request(d.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS),
+            d.MAV_CMD_REQUEST_VIDEO_STREAM_INFORMATION: lambda p: request(
                 d.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION
             ),
             d.MAV_CMD_IMAGE_START_CAPTURE: self._cmd_image_start,
@@ -117,7 +163,7 @@ class CameraComponent:
             d.MAVLINK_MSG_ID_CAMERA_INFORMATION: self._send_camera_information,
             d.MAVLINK_MSG_ID_CAMERA_SETTINGS: lambda s: self.mav.camera_settings_send(
                 int(s.time_s * 1000), d.CAMERA_MODE_IMAGE,
-                100.0 * (self._zoom - 1.0) / max(self._ap.config.zoom_max - 1.0, 1e-9), -1.0,
+                100.0 * (self._zoom - 1.0) / max(self._host.config.zoom_max - 1.0, 1e-9), -1.0,
             ),
             d.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS: lambda s: self.mav.camera_capture_status_send(
                 int(s.time_s * 1000), 1 if self._captures else 0, 0, 0.0, 0, -1.0, self._image_count
@@ -128,13 +174,13 @@ class CameraComponent:
     def step(self, dt: float) -> None:
         if self._zoom_rate != 0.0:
             z = self._zoom + self._zoom_rate * dt
-            if not 1.0 <= z <= self._ap.config.zoom_max:
+            if not 1.0 <= z <= self._host.config.zoom_max:
                 self._zoom_rate = 0.0
-            self._set_zoom(min(self._ap.config.zoom_max, max(1.0, z)))
+            self._set_zoom(min(self._host.config.zoom_max, max(1.0, z)))
 
     def service(self, s: VehicleState) -> None:
         if self.camera is not None and s.time_s >= self._next_heartbeat_s:
-            self._next_heartbeat_s = s.time_s + 1.0 / self._ap.config.heartbeat_hz
+            self._next_heartbeat_s = s.time_s + 1.0 / self._host.config.heartbeat_hz
             d = self._d
             self.mav.heartbeat_send(d.MAV_TYPE_CAMERA, d.MAV_AUTOPILOT_INVALID, 0, 0, d.MAV_STATE_ACTIVE)
         self._fire_pending_shots(s)
@@ -147,12 +193,12 @@ class CameraComponent:
         if self.camera is None:
             return d.MAV_RESULT_UNSUPPORTED
         interval, count = float(p[1]), int(p[2]) if math.isfinite(p[2]) else 1
-        limit = self._ap.config.max_captures
+        limit = self._host.config.max_captures
         if count == 0 or count > limit or interval < 0:
-            self._ap.statustext(SEVERITY_WARNING, f"Capture: count 1..{limit} only")
+            self._host.statustext(SEVERITY_WARNING, f"Capture: count 1..{limit} only")
             return d.MAV_RESULT_DENIED
         sequence = float(p[3]) if math.isfinite(p[3]) else 0.0
-        t = self._ap.vehicle.time_s
+        t = self._host.time_s
         last, at = self._last_sequence
         if sequence > 0 and sequence == last and t - at < _RESENT_WITHIN_S:
             return d.MAV_RESULT_ACCEPTED
@@ -188,13 +234,13 @@ class CameraComponent:
         if self.camera is None:
             return d.MAV_RESULT_UNSUPPORTED
         kind, value = int(p[0]), float(p[1])
-        zmax = self._ap.config.zoom_max
+        zmax = self._host.config.zoom_max
         if kind == d.ZOOM_TYPE_RANGE:
             if not 0 <= value <= 100:
-                self._ap.statustext(SEVERITY_WARNING, "Zoom range clamped to 0..100")
+                self._host.statustext(SEVERITY_WARNING, "Zoom range clamped to 0..100")
             self._set_zoom(1.0 + (zmax - 1.0) * min(100.0, max(0.0, value)) / 100.0)
         elif kind == d.ZOOM_TYPE_CONTINUOUS:
-            self._zoom_rate = 0.0 if value == 0 else math.copysign(self._ap.config.zoom_rate_per_s, value)
+            self._zoom_rate = 0.0 if value == 0 else math.copysign(self._host.config.zoom_rate_per_s, value)
         elif kind == d.ZOOM_TYPE_STEP:
             self._set_zoom(self._zoom + 0.25 * value)
         elif kind == d.ZOOM_TYPE_FOCAL_LENGTH:
@@ -205,26 +251,26 @@ class CameraComponent:
         return d.MAV_RESULT_ACCEPTED
 
     def _set_zoom(self, factor: float) -> None:
-        zmax = self._ap.config.zoom_max
+        zmax = self._host.config.zoom_max
         if not 1.0 <= factor <= zmax:
-            self._ap.vehicle.say(SEVERITY_WARNING, f"Zoom clamped to 1..{zmax:.0f}x", key="zoom-clamp")
+            self._host.say(SEVERITY_WARNING, f"Zoom clamped to 1..{zmax:.0f}x", key="zoom-clamp")
         self._zoom = min(zmax, max(1.0, factor))
         if self.camera is not None:
             self.camera.set_zoom(self._zoom)
 
     def _focal_mm(self, K: Intrinsics) -> float:
-        return encode_camera_information(K, self._ap.config.sensor_width_mm)[0]
+        return encode_camera_information(K, self._host.config.sensor_width_mm)[0]
 
     # ---- captures -----------------------------------------------------------------------------
 
     def _fire_pending_shots(self, s: VehicleState) -> None:
         while self._pending_shots and self._pending_shots[0] <= s.time_s:
             self._pending_shots.pop(0)
-            executor = self._ap._executor
+            executor = self._host.executor
             if self.camera is None or executor is None:
-                self._ap.statustext(SEVERITY_WARNING, "Capture: camera not running")
+                self._host.statustext(SEVERITY_WARNING, "Capture: camera not running")
                 continue
-            fut = executor.submit(self.camera.capture_still, self._ap.config.capture_timeout_s)
+            fut = executor.submit(self.camera.capture_still, self._host.config.capture_timeout_s)
             self._captures.append(_Capture(fut, int(s.time_s * 1000), s))
 
     def _finish_captures(self) -> None:
@@ -238,14 +284,14 @@ class CameraComponent:
                 ok = 1
             except Exception as e:  # a failed render must not stop the vehicle
                 logger.warning("still capture failed: %s", e)
-                self._ap.statustext(SEVERITY_WARNING, f"Capture failed: {e}"[:50])
+                self._host.statustext(SEVERITY_WARNING, f"Capture failed: {e}"[:50])
                 index, url, ok = -1, "", 0
             self._image_count += ok
             s = cap.state
-            lat, lon = self._ap._latlon(s.est_position_ned)
+            lat, lon = self._host.latlon_e7(s.est_position_ned)
             q = _wxyz(geometry.rot_z(s.est_yaw) @ geometry.rot_y(s.gimbal_pitch))
             fields = (cap.time_boot_ms, int(time.time() * 1e6), 0, lat, lon,
-                      int((self._ap.config.home_alt_m - s.est_position_ned[2]) * 1000),
+                      int((self._host.config.home_alt_m - s.est_position_ned[2]) * 1000),
                       int(-s.est_position_ned[2] * 1000), q, index, ok, url.encode()[:205])
             self.mav.camera_image_captured_send(*fields)
             if index >= 0:
@@ -260,7 +306,7 @@ class CameraComponent:
             return
         d = self._d
         K = self.camera.intrinsics
-        c = self._ap.config
+        c = self._host.config
         focal, width_mm, height_mm = encode_camera_information(K, c.sensor_width_mm)
         flags = d.CAMERA_CAP_FLAGS_CAPTURE_IMAGE | d.CAMERA_CAP_FLAGS_HAS_VIDEO_STREAM
         flags |= d.CAMERA_CAP_FLAGS_HAS_BASIC_ZOOM

@@ -344,24 +344,8 @@ def apply_changes(site: Site, changes: Sequence[Change]) -> Site:
 
 
 def change_mask(site: Site, changes: Sequence[Change], pose: geometry.Pose, K: geometry.Intrinsics) -> np.ndarray:
-    """Ground-truth H×W bool mask of the pixels whose visible surface the changes alter in this view.
+    """Moved to ``rephoto.sim.groundtruth.change_mask`` (it renders); this forwards there until its last caller
+    (``rephoto.bench.change``) imports it from there, and then goes (issue 26: no import cycle)."""
+    from rephoto.sim.groundtruth import change_mask as _change_mask
 
-    Renders object ids and depth of the site with and without the changes; a pixel is changed where
-    the visible object differs (by name) or its depth moves by more than 1 cm + 0.5 %. This covers
-    added, removed and moved objects with the background they reveal, and the visible decal pixels.
-    """
-    from rephoto.sim.lighting import PRESETS
-    from rephoto.sim.render import RenderConfig, Renderer
-
-    cfg = RenderConfig(msaa=0, shadows=False)
-    with Renderer(site, PRESETS["noon"], (), cfg) as before, Renderer(site, PRESETS["noon"], changes, cfg) as after:
-        d0, i0 = before.render_geometry(pose, K)
-        d1, i1 = after.render_geometry(pose, K)
-        vocab: dict[str, int] = {}
-        n0 = np.array([vocab.setdefault(n, len(vocab)) for n in before.object_names] + [-1], np.int64)
-        n1 = np.array([vocab.setdefault(n, len(vocab)) for n in after.object_names] + [-1], np.int64)
-    differs = n0[i0] != n1[i1]  # id -1 indexes the trailing -1 (empty)
-    both = np.isfinite(d0) & np.isfinite(d1)
-    moved = np.zeros_like(differs)
-    moved[both] = np.abs(d0[both] - d1[both]) > 0.01 + 0.005 * np.minimum(d0[both], d1[both])
-    return differs | moved
+    return _change_mask(site, changes, pose, K)

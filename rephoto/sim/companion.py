@@ -91,16 +91,14 @@ class _Gimbal:
 
 
 class _CameraHost:
-    """What ``CameraComponent`` needs of its host: the dialect, an encoder, the camera, the clock."""
+    """The companion as its ``CameraComponent``'s ``CameraHost``: the dialect, an encoder, the camera, the clock."""
 
     def __init__(self, companion: Companion, config: AutopilotConfig) -> None:
         self._c = companion
-        self._d = link.mavlink_dialect()
+        self.dialect = link.mavlink_dialect()
         self.config = config
         self.camera: Any = None
-        self._executor: ThreadPoolExecutor | None = None
-        self.server = self
-        self.vehicle = self
+        self.executor: ThreadPoolExecutor | None = None
 
     def encoder(self, component_id: int) -> Any:
         return self._c.encoder(component_id)
@@ -109,21 +107,21 @@ class _CameraHost:
     def time_s(self) -> float:
         return self._c.snapshot().time_s
 
-    def say(self, severity: int, text: str, key: str = "") -> None:
+    def say(self, severity: int, text: str, key: str | None = None) -> None:
         self.statustext(severity, text)
 
     def statustext(self, severity: int, text: str) -> None:
         self._c.encoder(link.COMP_CAMERA).statustext_send(severity, text.encode("utf-8", "replace")[:50])
 
-    def _request(self, msg_id: int) -> int:
+    def request(self, msg_id: int) -> int:
         component = self._c.camera_component
         sender = component.senders().get(msg_id) if component is not None else None
         if sender is None:
-            return self._d.MAV_RESULT_UNSUPPORTED
+            return self.dialect.MAV_RESULT_UNSUPPORTED
         sender(self._c.snapshot())
-        return self._d.MAV_RESULT_ACCEPTED
+        return self.dialect.MAV_RESULT_ACCEPTED
 
-    def _latlon(self, p_ned: np.ndarray) -> tuple[int, int]:
+    def latlon_e7(self, p_ned: np.ndarray) -> tuple[int, int]:
         return self._c.config.origin.latlon_e7(p_ned)
 
 
@@ -162,9 +160,9 @@ class Companion:
         """Connect to the firmware (this starts its simulation), ask for the true state, start the loop."""
         self._conn = link.connect(self.config.url, self.config.system_id, link.COMP_CAMERA,
                                   self.config.connect_timeout_s)
-        self.camera_component = CameraComponent(self.host)  # type: ignore[arg-type]
+        self.camera_component = CameraComponent(self.host)
         self.host.camera = camera
-        self.host._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="capture")
+        self.host.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="capture")
         self._heartbeats()
         if self._conn.wait_heartbeat(timeout=self.config.connect_timeout_s) is None:
             raise LinkTimeout(f"companion: no heartbeat from the firmware at {self.config.url}")
@@ -180,8 +178,8 @@ class Companion:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
-        if self.host._executor is not None:
-            self.host._executor.shutdown(wait=False, cancel_futures=True)
+        if self.host.executor is not None:
+            self.host.executor.shutdown(wait=False, cancel_futures=True)
         if self._conn is not None:
             self._conn.close()
 
@@ -344,7 +342,7 @@ class Companion:
         d = self._d
         params = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.param5), float(msg.param6), msg.param7]
         if msg.command == d.MAV_CMD_REQUEST_MESSAGE and self.camera_component is not None:
-            result = self.camera_component.answer_request(params, self.host._request)
+            result = self.camera_component.answer_request(params, self.host.request)
         else:
             handler = self.camera_component.commands().get(msg.command) if self.camera_component else None
             if handler is None:

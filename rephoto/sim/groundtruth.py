@@ -1,15 +1,21 @@
-"""Ground-truth dense flow between two simulator views, with an occlusion check.
+"""Simulator ground truth: dense flow between two views (with an occlusion check), the true E_kpa of a photo,
+and the pixels that scene changes alter in a view (``change_mask``, ``changed_pixels``).
 
 For scoring and benchmarks only: the pipeline never sees simulator ground truth.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from rephoto import geometry
 from rephoto.geometry import Intrinsics, Pose
-from rephoto.sim.render import Renderer
+from rephoto.sim.changes import Change
+from rephoto.sim.lighting import PRESETS
+from rephoto.sim.render import RenderConfig, Renderer
+from rephoto.sim.scene import Site
 
 # A point counts as visible in b when the depth b sees at its pixel agrees within this tolerance.
 REL_TOL = 0.01
@@ -70,3 +76,31 @@ def keypoint_alignment_error(renderer: Renderer, pose_target: Pose, K_target: In
         return float("nan"), 0
     d = flow[y[seen], x[seen]].astype(np.float64)
     return float(np.linalg.norm(d, axis=1).mean()), int(seen.sum())
+
+
+def changed_pixels(before: Renderer, after: Renderer, pose: Pose, K: Intrinsics) -> np.ndarray:
+    """H×W bool: the pixels whose visible surface differs between two renderers (two states of a scene) in a view.
+
+    A pixel is changed where the visible object differs (by name) or its depth moves by more than 1 cm + 0.5 %.
+    """
+    d0, i0 = before.render_geometry(pose, K)
+    d1, i1 = after.render_geometry(pose, K)
+    vocab: dict[str, int] = {}
+    n0 = np.array([vocab.setdefault(n, len(vocab)) for n in before.object_names] + [-1], np.int64)
+    n1 = np.array([vocab.setdefault(n, len(vocab)) for n in after.object_names] + [-1], np.int64)
+    differs = n0[i0] != n1[i1]  # id -1 indexes the trailing -1 (empty)
+    both = np.isfinite(d0) & np.isfinite(d1)
+    moved = np.zeros_like(differs)
+    moved[both] = np.abs(d0[both] - d1[both]) > 0.01 + 0.005 * np.minimum(d0[both], d1[both])
+    return differs | moved
+
+
+def change_mask(site: Site, changes: Sequence[Change], pose: Pose, K: Intrinsics) -> np.ndarray:
+    """Ground-truth H×W bool mask of the pixels whose visible surface the changes alter in this view.
+
+    Renders object ids and depth of the site with and without the changes (``changed_pixels``). This covers
+    added, removed and moved objects with the background they reveal, and the visible decal pixels.
+    """
+    cfg = RenderConfig(msaa=0, shadows=False)
+    with Renderer(site, PRESETS["noon"], (), cfg) as before, Renderer(site, PRESETS["noon"], changes, cfg) as after:
+        return changed_pixels(before, after, pose, K)

@@ -165,20 +165,6 @@ def _draw_changes(rng: np.random.Generator, objects: list[str], surfaces: list[s
     return specs
 
 
-def _changed(before, after, pose: Pose, K: Intrinsics) -> np.ndarray:
-    """H×W bool: pixels whose visible surface differs between two renderers (as ``change_mask``)."""
-    d0, i0 = before.render_geometry(pose, K)
-    d1, i1 = after.render_geometry(pose, K)
-    vocab: dict[str, int] = {}
-    n0 = np.array([vocab.setdefault(n, len(vocab)) for n in before.object_names] + [-1], np.int64)
-    n1 = np.array([vocab.setdefault(n, len(vocab)) for n in after.object_names] + [-1], np.int64)
-    differs = n0[i0] != n1[i1]
-    both = np.isfinite(d0) & np.isfinite(d1)
-    moved = np.zeros_like(differs)
-    moved[both] = np.abs(d0[both] - d1[both]) > 0.01 + 0.005 * np.minimum(d0[both], d1[both])
-    return differs | moved
-
-
 def pair_gt_flow(
     target_renderer, current_renderer, pose_t: Pose, K_t: Intrinsics, pose_c: Pose, K_c: Intrinsics
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -188,12 +174,12 @@ def pair_gt_flow(
     current scene differs (changed pixels in either view, looked up at the flow's end in the
     current view) the flow is marked invalid. Evaluation only.
     """
-    from rephoto.sim.groundtruth import gt_flow
+    from rephoto.sim.groundtruth import changed_pixels, gt_flow
 
     flow, valid = gt_flow(target_renderer, pose_t, K_t, pose_c, K_c)
     if current_renderer is not target_renderer:
-        valid &= ~_changed(target_renderer, current_renderer, pose_t, K_t)
-        ch_c = _changed(target_renderer, current_renderer, pose_c, K_c)
+        valid &= ~changed_pixels(target_renderer, current_renderer, pose_t, K_t)
+        ch_c = changed_pixels(target_renderer, current_renderer, pose_c, K_c)
         ys, xs = np.nonzero(valid)
         xb = np.clip(np.rint(xs + flow[ys, xs, 0]).astype(np.int64), 0, K_c.width - 1)
         yb = np.clip(np.rint(ys + flow[ys, xs, 1]).astype(np.int64), 0, K_c.height - 1)
