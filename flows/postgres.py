@@ -20,16 +20,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from flows.serve import spawn, stop
+from rephoto.errors import DatabaseError
 
 DB_USER = "prefect"
 DB_NAME = "prefect"
 START_TIMEOUT_S = 60.0
 CHECK_TIMEOUT_S = 5.0
 STOP_S = 15.0
-
-
-class DatabaseError(Exception):
-    """The database cannot be used: one line saying why."""
 
 
 def _pg_bin(name: str) -> str:

@@ -43,7 +43,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from rephoto.errors import ConfigError, InputFileError, RephotoError
+from rephoto.errors import ArchiveWriteError, ConfigError, InputFileError
 from rephoto.geometry import Pose
 from rephoto.locks import exclusive_lock
 
@@ -66,11 +66,6 @@ INDEX_COLUMNS = (
 STATUSES = ("ok", "failed", "skipped")
 _SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 _LOCK_TIMEOUT_S = 30.0
-
-
-class ArchiveWriteError(RephotoError):
-    """A write to the archive failed (disk full, file too large, I/O error); entries archived earlier
-    are untouched and the half-written one was removed (defined here: errors.py is shared)."""
 
 
 @dataclass(frozen=True)

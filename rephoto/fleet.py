@@ -24,11 +24,10 @@ from typing import Literal
 
 from pydantic import Field, ValidationError, field_validator
 
-from rephoto.errors import RephotoError
+from rephoto.errors import FleetError, RephotoError
 from rephoto.mission import (
     _ID,
     Mission,
-    MissionError,
     _format_error,
     _line_of,
     _located,
@@ -42,10 +41,6 @@ from rephoto.mission import (
 
 _CRON_FIELDS = 5
 SIM_VEHICLE = "sim"
-
-
-class FleetError(MissionError):
-    """A fleet file that does not validate: one ``file:line: field: message`` per problem."""
 
 
 def _check_cron(v: str | None) -> str | None:

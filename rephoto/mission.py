@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
-from rephoto.errors import ConfigError, InputFileError
+from rephoto.errors import ConfigError, InputFileError, MissionError
 
 SCHEMA_VERSION = 1
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -35,15 +35,6 @@ def check_some_unique(ids: Sequence[str], what: str) -> None:
     dup = sorted({i for i in ids if ids.count(i) > 1})
     if dup:
         raise ValueError(f"duplicate {what} ids: {', '.join(dup)}")
-
-
-class MissionError(ConfigError):
-    """A mission file that does not validate: one ``file:line: field: message`` per problem, in ``errors``
-    (sorted by line) and joined by newlines in the message."""
-
-    def __init__(self, errors: str | Sequence[str]) -> None:
-        self.errors = (errors,) if isinstance(errors, str) else tuple(errors)
-        super().__init__("\n".join(self.errors))
 
 
 class _Strict(BaseModel):

@@ -47,7 +47,17 @@ from rephoto.archive import Archive, TargetRecord
 from rephoto.change import ChangeConfig, align_and_compare
 from rephoto.drone.failsafe import took_over
 from rephoto.drone.safety import GuardedDrone
-from rephoto.errors import CameraError, ConfigError, InputFileError, LinkError, ModeChanged, RephotoError
+from rephoto.errors import (
+    CameraError,
+    ConfigError,
+    InputFileError,
+    LinkError,
+    ModeChanged,
+    PatrolBusy,
+    PreflightError,
+    RephotoError,
+    TargetNotStarted,
+)
 from rephoto.flightsafety import land, take_off
 from rephoto.locks import exclusive_lock
 from rephoto.mission import Mission, RealSite, Target, load_mission
@@ -59,18 +69,6 @@ logger = logging.getLogger(__name__)
 
 ENV_REPORTS = "REPHOTO_REPORTS"
 _SLUG = re.compile(r"[^A-Za-z0-9_.-]+")
-
-
-class PatrolBusy(ConfigError):
-    """Another patrol holds the drone."""
-
-
-class PreflightError(RephotoError):
-    """The drone or its camera did not answer before take-off: nothing flew."""
-
-
-class TargetNotStarted(RephotoError):
-    """A transient link error before anything of this target moved: nothing of it flew, safe to retry."""
 
 
 @dataclass(frozen=True)

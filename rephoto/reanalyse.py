@@ -32,17 +32,13 @@ from urllib.parse import urlsplit
 
 from rephoto.archive import Archive, TargetRecord
 from rephoto.change import CHANGE_PRESETS, align_and_compare
-from rephoto.errors import ConfigError, RephotoError, check_fields
+from rephoto.errors import ConfigError, RephotoError, SchedulerUnreachable, check_fields
 from rephoto.rephotograph import RephotoConfig, make_aligner
 
 log = logging.getLogger(__name__)
 
 SCHEDULER_TIMEOUT_S = 3.0  # a given scheduler must accept a connection within this
 DEFAULT_SENSITIVITY = 0.5  # the mission schema's default, for a patrol whose mission file is gone
-
-
-class SchedulerUnreachable(RephotoError):
-    """The Dask scheduler at the given address did not answer: nothing started."""
 
 
 @dataclass(frozen=True, kw_only=True)

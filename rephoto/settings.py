@@ -42,10 +42,10 @@ def theta_px(section: Rephotography, indoor: bool) -> float:
 
 def rephoto_config(section: Rephotography, *, indoor: bool) -> Any:
     """The ``RephotoConfig`` a patrol flies under ``section`` on an indoor or outdoor site."""
-    from rephoto.targetconfig import RephotoConfig
     from rephoto.stage1.coarse import CoarseConfig
     from rephoto.stage2.capture import CaptureConfig
     from rephoto.stage2.interleaved import InterleavedConfig
+    from rephoto.targetconfig import RephotoConfig
 
     return RephotoConfig(
         coarse=CoarseConfig(max_iterations=section.stage1_iterations, budget_wall_s=section.stage1_budget_s),

@@ -9,7 +9,7 @@ alone). Two ways of getting the new photo onto the target's grid:
 - ``dis``: the new photo's pose is perturbed (about 10 cm, 0.5°) and warped back with the flow of
   ``stage2.align.align_images(..., method=dis)``, with the warp's invalid areas masked.
 
-Ground truth is ``sim.changes.change_mask`` in the target view. Metrics are pixel-level precision,
+Ground truth is ``sim.groundtruth.change_mask`` in the target view. Metrics are pixel-level precision,
 recall, IoU and F1 (summed over the views), for ``rephoto.change.detect_changes`` and for plain
 absolute differencing with an Otsu threshold; ``false_alarm`` is the fraction of pixels flagged on
 the unchanged views.
@@ -29,7 +29,8 @@ from rephoto import change as change_mod
 from rephoto import geometry
 from rephoto.bench.common import write_results
 from rephoto.geometry import Intrinsics, Pose
-from rephoto.sim.changes import Change, change_mask, parse_change
+from rephoto.sim.changes import Change, parse_change
+from rephoto.sim.groundtruth import change_mask
 from rephoto.sim.lighting import get_lighting
 from rephoto.sim.render import Renderer
 from rephoto.sim.scene import Site

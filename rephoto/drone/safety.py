@@ -32,13 +32,9 @@ from typing import Any
 import numpy as np
 
 from rephoto import geometry
-from rephoto.errors import ConfigError, RephotoError
+from rephoto.errors import ConfigError, FenceViolation
 
 logger = logging.getLogger(__name__)
-
-
-class FenceViolation(RephotoError):
-    """A position setpoint outside the geofence, refused."""
 
 
 @dataclass(frozen=True)

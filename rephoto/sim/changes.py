@@ -341,11 +341,3 @@ def apply_changes(site: Site, changes: Sequence[Change]) -> Site:
                 )
             meshes.append(_decal_mesh(f"damage:{ch.target}:{ch.damage}:{i}", site.surfaces[ch.target], ch))
     return replace(site, meshes=tuple(meshes), movable=tuple(movable))
-
-
-def change_mask(site: Site, changes: Sequence[Change], pose: geometry.Pose, K: geometry.Intrinsics) -> np.ndarray:
-    """Moved to ``rephoto.sim.groundtruth.change_mask`` (it renders); this forwards there until its last caller
-    (``rephoto.bench.change``) imports it from there, and then goes (issue 26: no import cycle)."""
-    from rephoto.sim.groundtruth import change_mask as _change_mask
-
-    return _change_mask(site, changes, pose, K)

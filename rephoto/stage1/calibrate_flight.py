@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from rephoto.errors import ConfigError, LocalizationFailed
+from rephoto.errors import CalibrationShotFailed, ConfigError, LocalizationFailed
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1 import mapstore
 from rephoto.stage1.calibration import DroneFrameCalibration, frd_to_ruf, save_calibration, solve_calibration_moves
@@ -46,10 +46,6 @@ class CalibrationFlightConfig:
         if self.step_m <= 0 or self.tries_per_shot < 1:
             raise ConfigError(f"CalibrationFlightConfig: step_m > 0 and tries_per_shot ≥ 1, got "
                               f"{self.step_m}, {self.tries_per_shot}")
-
-
-class CalibrationShotFailed(LocalizationFailed):
-    """A calibration shot that did not localize, with what to do about it."""
 
 
 def _localized(source: CameraSource, localizer: Any, K: Intrinsics | None, what: str,

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from rephoto import geometry
-from rephoto.errors import ConfigError, InputFileError
+from rephoto.errors import ConfigError, InputFileError, NoCalibrationSpot
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1.mapstore import POSITIONS_FILE
 
@@ -39,10 +39,6 @@ logger = logging.getLogger(__name__)
 _AXES = ((("forward", (1.0, 0.0, 0.0)), ("back", (-1.0, 0.0, 0.0))),
          (("right", (0.0, 1.0, 0.0)), ("left", (0.0, -1.0, 0.0))),
          (("up", (0.0, 0.0, -1.0)), ("down", (0.0, 0.0, 1.0))))
-
-
-class NoCalibrationSpot(ConfigError):
-    """The map offers no spot with room and coverage for the calibration's moves."""
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -30,24 +30,18 @@ from typing import Any
 
 import numpy as np
 
-from rephoto.errors import InputFileError, LocalizationFailed, RephotoError
+from rephoto.errors import (
+    InputFileError,
+    LocalizationTimeout,
+    LocalizerWorkerDied,
+    LocalizerWorkerError,
+    RephotoError,
+)
 from rephoto.geometry import Intrinsics
 
 logger = logging.getLogger(__name__)
 
 _POLL_S = 0.05
-
-
-class LocalizerWorkerError(RephotoError):
-    """The localizer worker process died or could not start (defined here: errors.py is shared)."""
-
-
-class LocalizationTimeout(LocalizationFailed):
-    """One localization ran past ``call_timeout_s``: that image failed; the worker was replaced."""
-
-
-class LocalizerWorkerDied(LocalizerWorkerError, LocalizationFailed):
-    """The worker died during one localization: that image failed; a fresh worker serves the next call."""
 
 
 def _serve(conn: Connection, version_dir: str, config: Any) -> None:

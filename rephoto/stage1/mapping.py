@@ -29,7 +29,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from rephoto.errors import ConfigError, InputFileError, RephotoError
+from rephoto.errors import ConfigError, InputFileError, MapNeedsRebuild, MapQualityError
 from rephoto.geometry import Intrinsics
 from rephoto.imageio import exif_orientation, write_upright
 from rephoto.stage1 import mapstore
@@ -41,14 +41,6 @@ logger = logging.getLogger(__name__)
 
 INDEX_FILE = "index.npz"
 RETRIEVAL_FILE = "retrieval.npz"
-
-
-class MapQualityError(RephotoError):
-    """The reconstruction failed the quality gate (defined here: errors.py is shared and frozen)."""
-
-
-class MapNeedsRebuild(MapQualityError):
-    """Too few new images registered into the existing map: the site changed too much."""
 
 
 @dataclass(frozen=True)

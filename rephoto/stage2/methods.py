@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import torch
 
-from rephoto.errors import ConfigError, RephotoError
+from rephoto.errors import AlignmentFailed, ConfigError
 from rephoto.stage2.flowops import resize_flow
 from rephoto.stage2.fusion import DIS_PRESETS, DenseFusionConfig, dis_flow, fuse_with_dis
 from rephoto.stage2.imageio import check_rgb
@@ -35,10 +35,6 @@ from rephoto.stage2.refine import KeypointRefineConfig
 log = logging.getLogger(__name__)
 
 METHODS = ("kadfp", "dis", "sift")
-
-
-class AlignmentFailed(RephotoError):
-    """No usable correspondence between the target and the current image (e.g. too few matches)."""
 
 
 class FlowMethod(Protocol):

@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from rephoto.errors import ConfigError, InputFileError
+from rephoto.errors import CheckpointError, ConfigError
 from rephoto.stage2.kadfp.config import EncoderKind, ModelConfig
 from rephoto.stage2.kadfp.model import KADFP
 
@@ -27,10 +27,6 @@ FORMAT = "rephoto-kadfp-1"
 TRAIN_HINT = "rephoto train kadfp --preset small --out DIR"
 # The shipped weights (trained here by `rephoto train kadfp`; how, in weights/TRAINING.md beside them).
 SHIPPED = Path(__file__).resolve().parent / "weights" / "kadfp.pt"
-
-
-class CheckpointError(InputFileError):
-    """A KADFP checkpoint is missing, corrupt, or does not fit the requested model config."""
 
 
 def save_checkpoint(
