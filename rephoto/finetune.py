@@ -1,6 +1,6 @@
 """Stage 2 of one target, as the paper's algorithm reads: look, align, decide, act, until done.
 
-``FineTune(...).run()`` -> (success, reason), filling a :class:`Record`. One iteration:
+``FineTune(...).run()`` -> (success, reason, lost), filling a :class:`Record`. One iteration:
 
 1. **look** (``_look``): a frame, its key flow against the target photo and E_kpa;
 2. **decide** (``_decide``): the 6-DoF controller (PnP on the dense flow) or the paper's interleaved
@@ -42,12 +42,14 @@ logger = logging.getLogger(__name__)
 
 
 class Stop(Exception):
-    """The loop ends: ``success`` and why."""
+    """The loop ends: ``success`` and why; ``lost``: it lost the target (no view of it, stuck or pushed off),
+    which the map can still find (Stage 1 again)."""
 
-    def __init__(self, success: bool, reason: str) -> None:
+    def __init__(self, success: bool, reason: str, *, lost: bool = False) -> None:
         super().__init__(reason)
         self.success = success
         self.reason = reason
+        self.lost = lost
 
 
 @dataclass
@@ -63,6 +65,7 @@ class Record:
     iterations: int = 0
     frames_evaluated: int = 0
     stage2_t0: float = math.nan  # vehicle seconds at the Stage 1 -> Stage 2 handover
+    relocks: int = 0  # Stage 1 flown again after Stage 2 lost the target or kept a look-alike
 
 
 @dataclass
@@ -138,7 +141,8 @@ class FineTune:
     def theta(self) -> float:
         return self.icfg.theta
 
-    def run(self) -> tuple[bool, str]:
+    def run(self) -> tuple[bool, str, bool]:
+        """(success, why, lost: the target was lost, so the map may find it again)."""
         self.rec.stage2_t0 = vehicle_time(self.drone)
         try:
             while True:
@@ -150,7 +154,7 @@ class FineTune:
                 self._log_look()
                 self._act(d, cmd, look)
         except Stop as s:
-            return s.success, s.reason
+            return s.success, s.reason, s.lost
         finally:
             self._log_look()
 
@@ -196,7 +200,7 @@ class FineTune:
                     len(kf), self.c.no_flow)
         if self.c.no_flow >= self.config.max_no_flow:
             raise Stop(False, f"no key flow: {len(kf)} key flows in {self.c.no_flow} looks in a row "
-                              "(occlusion or darkness?)")
+                              "(occlusion or darkness?)", lost=True)
         motion.settle(self.drone, self.config)
         return None
 
@@ -241,7 +245,7 @@ class FineTune:
                 self.rec.decisions.append("no_pose")
                 self.rec.iterations += 1
                 raise Stop(False, f"6-DoF pose lost: {self.c.pnp_fail} looks in a row without a PnP pose "
-                                  f"({e})") from None
+                                  f"({e})", lost=True) from None
             return None, None
         self.c.pnp_fail = 0
         stalled = not improved and it + 1 - self.c.best_at >= pcfg.patience
@@ -281,7 +285,7 @@ class FineTune:
         c.best_at = it
         if c.stalls > cfg.max_stalls:
             raise Stop(False, f"stuck: E_kpa stays at {err:.2f} px (best {c.best:.2f}, θ {self.theta:g}) "
-                              f"after {cfg.max_stalls} rotation corrections")
+                              f"after {cfg.max_stalls} rotation corrections", lost=True)
         logger.info("stage 2 %s: no progress in %d looks: a rotation correction instead", self.target.id,
                     cfg.stall_iterations)
         self.rec.decisions[-1] = "rotate"
@@ -295,9 +299,10 @@ class FineTune:
             self._done(look, d)
             return
         if err > cfg.drift_factor * c.best and err > cfg.drift_min_px:
-            raise Stop(False, f"pushed off: E_kpa grew to {err:.1f} px from its best {c.best:.1f} px (wind?)")
+            raise Stop(False, f"pushed off: E_kpa grew to {err:.1f} px from its best {c.best:.1f} px (wind?)",
+                       lost=True)
         if d.kind == "stuck":
-            raise Stop(False, f"stuck: {d.reason}")
+            raise Stop(False, f"stuck: {d.reason}", lost=True)
         c.prev_kind = d.kind
         if d.kind == "move":
             c.rot_row = 0
@@ -324,7 +329,7 @@ class FineTune:
         c = self.c
         c.rot_row += 1
         if c.rot_row > self.config.max_rotations_in_row:
-            raise Stop(False, f"stuck: {c.rot_row - 1} rotations in a row did not help ({d.reason})")
+            raise Stop(False, f"stuck: {c.rot_row - 1} rotations in a row did not help ({d.reason})", lost=True)
         try:
             pose, rcmd = motion.rotate_step(self.drone, self.camera_source, self.localizer, self.calibration,
                                             self.target_state, self.K, self.config)

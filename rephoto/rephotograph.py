@@ -66,9 +66,9 @@ import numpy as np
 
 from rephoto.drone.failsafe import took_over
 from rephoto.drone.safety import GuardedDrone
-from rephoto.errors import CameraError, ConfigError, LinkError, ModeChanged
+from rephoto.errors import CameraError, ConfigError, LinkError, LocalizationFailed, ModeChanged
 from rephoto.finetune import FineTune, Record, vehicle_time
-from rephoto.geometry import Intrinsics, Pose
+from rephoto.geometry import Intrinsics, Pose, pose_error
 from rephoto.stage1.calibration import DroneFrameCalibration
 from rephoto.stage1.coarse import CameraSource, CoarseResult, fly_coarse
 from rephoto.stage2.capture import FrameSource, LiveStream
@@ -111,6 +111,7 @@ class RephotoResult:
     safety_clamps: dict[str, int] = field(default_factory=dict)
     time_to_capture_s: float = math.nan  # vehicle seconds from the Stage 2 handover to the kept photo
     frames_evaluated: int = 0  # looks, capture frames and stills aligned in Stage 2
+    relocks: int = 0  # times the map found the target again (Stage 1 anew) after Stage 2 lost it
 
 
 def make_aligner(config: RephotoConfig) -> Aligner:
@@ -191,16 +192,58 @@ def rephotograph(
         else:
             timings["stage1_s"] = 0.0
         logged = log.logged_localizer(localizer, "stage2") if log is not None else localizer  # rotate steps
-        fine = FineTune(drone, camera_source, lambda: resample(camera_source()), lambda: resample(raw_capture()),
-                        logged, calibration, target, K, K_eff, config, align, structure, rec, log=log,
-                        live=_resampled(live, resample), deadline=deadline)
-        return finish(*fine.run())
+
+        def stage2() -> tuple[bool, str, bool]:
+            return FineTune(drone, camera_source, lambda: resample(camera_source()),
+                            lambda: resample(raw_capture()), logged, calibration, target, K, K_eff, config, align,
+                            structure, rec, log=log, live=_resampled(live, resample), deadline=deadline).run()
+
+        checker = log.logged_localizer(localizer, "lookalike") if log is not None else localizer
+        success, reason, lost = stage2()
+        for relock in range(config.max_relocks + 1):
+            why = lookalike_view(checker, calibration, target, K_eff, rec.final, config) if success else ""
+            if not (why or lost):
+                break
+            if why:
+                logger.warning("rephotograph %s: %s", target.id, why)
+                rec.final = rec.best_look = None  # never the look-alike photo
+            why = why or reason
+            if log is not None:
+                log.log(f"{target.id}: {why}", level="warning", name="rephotograph")
+            if relock == config.max_relocks:
+                return finish(False, why)
+            rec.relocks += 1  # the map finds the target again: Stage 1, then Stage 2 anew
+            coarse_res = _stage1(drone, camera_source, localizer, calibration, target, K, config, log, rec, None)
+            failed = _stage1_failure(coarse_res, deadline, config)
+            if failed:
+                return finish(False, f"{why}; then {failed}")
+            success, reason, lost = stage2()
+        return finish(success, reason)
     except ModeChanged as e:  # a failsafe, the fence or a pilot took the vehicle: not a lost link
         return finish(False, took_over(drone, e) or str(e))
     except LinkError as e:
         return finish(False, f"link lost: {type(e).__name__}: {e}")
     except CameraError as e:
         return finish(False, f"camera failed: {e}")
+
+
+def lookalike_view(localizer: Any, calibration: DroneFrameCalibration, target: TargetSpec, K: Intrinsics | None,
+                   photo: Any, config: RephotoConfig) -> str:
+    """Why the kept ``photo`` (on the target's grid ``K``) is a look-alike view, not the target: localized in
+    the map, it lies more than ``config.lookalike_m`` or ``lookalike_deg`` from the target's pose; "" when it
+    is near, does not localize (nothing to tell), or the check is off."""
+    if config.lookalike_m is None or photo is None or K is None:
+        return ""
+    try:
+        pose = localizer.localize(photo.image, K).pose
+    except LocalizationFailed:
+        return ""
+    d_map, angle = pose_error(pose, target.pose)
+    d_m, deg = d_map / calibration.s, math.degrees(angle)
+    if d_m <= config.lookalike_m and deg <= config.lookalike_deg:
+        return ""
+    return (f"look-alike view: the photo at E_kpa {photo.e_kpa:.2f} px localizes {d_m:.2f} m and {deg:.1f}° from "
+            f"the target's viewpoint (over {config.lookalike_m:g} m or {config.lookalike_deg:g}°: repeated structure)")
 
 
 def _controller(config: RephotoConfig, target: TargetSpec, K_eff: Intrinsics | None, map_points: np.ndarray | None,
@@ -282,7 +325,7 @@ def _result(drone: Any, target: TargetSpec, config: RephotoConfig, controller: s
         decisions=list(rec.decisions), poses=list(rec.poses), iterations=rec.iterations, flight_s=flight,
         compute_s_per_iter=list(rec.compute), timings=dict(timings), coarse=coarse, controller=controller,
         method=config.method, safety_clamps=dict(drone.clamps) if isinstance(drone, GuardedDrone) else {},
-        time_to_capture_s=to_capture, frames_evaluated=rec.frames_evaluated,
+        time_to_capture_s=to_capture, frames_evaluated=rec.frames_evaluated, relocks=rec.relocks,
     )
 
 

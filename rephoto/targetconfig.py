@@ -79,6 +79,14 @@ class RephotoConfig:
     capture: CaptureConfig = field(default_factory=CaptureConfig)
     # False: Stage 2 starts where the drone is (``rephoto bench basin`` measures Stage 2's basin so)
     stage1: bool = True
+    # the kept photo is localized in the map once the stop rule fires: more than lookalike_m (metres, by the
+    # calibration's scale) or lookalike_deg from the target's viewpoint, it is a look-alike view (repeated
+    # structure the flow locked onto), not the target, and is not kept. Then, as when Stage 2 loses the
+    # target (no key flow, no PnP pose, stuck, pushed off), Stage 1 flies back by the map and Stage 2
+    # starts again, at most max_relocks times. lookalike_m None: no look-alike check
+    lookalike_m: float | None = 0.5
+    lookalike_deg: float = 5.0
+    max_relocks: int = 1
 
     def __post_init__(self) -> None:
         checks = {
@@ -100,6 +108,9 @@ class RephotoConfig:
             "max_stalls": self.max_stalls >= 1,
             "max_recaptures": self.max_recaptures >= 0,
             "max_pnp_failures": self.max_pnp_failures >= 1,
+            "lookalike_m": self.lookalike_m is None or self.lookalike_m > 0,
+            "lookalike_deg": self.lookalike_deg > 0,
+            "max_relocks": self.max_relocks >= 0,
         }
         check_fields(self, checks)
         if self.method not in ("kadfp", "dis", "sift"):

@@ -321,7 +321,9 @@ def test_every_evaluated_frame_is_logged_with_its_look(tmp_path):
     assert [x["success"] for x in locs[:2]] == [True, False] and locs[0]["inliers"] == 300
     assert "LocalizationFailed" in locs[1]["error"]
     assert sum(topic == "/localization/image" for topic, *_ in msgs) == len(locs) == calls[0]
-    assert {x["stage"] for x in locs} == ({"stage1", "stage2"} if "rotate" in res.decisions else {"stage1"})
+    # Stage 1's, the rotate steps', and the look-alike check of the kept photo, last
+    assert {x["stage"] for x in locs} == {"stage1", "lookalike"} | ({"stage2"} if "rotate" in res.decisions else set())
+    assert locs[-1]["stage"] == "lookalike" and locs[-1]["success"]
     assert sum(topic == "/pose/estimated" for topic, *_ in msgs) == sum(x["success"] for x in locs)
     (outcome,) = [m for topic, _, m, _ in msgs if topic == "/rephoto/outcome"]
     assert (outcome["success"], outcome["iterations"], outcome["frames_evaluated"]) == (

@@ -61,7 +61,7 @@ class PointAligner:
         if self.empty():
             return SimpleNamespace(keyflow=np.zeros((0, 4), np.float32), e_kpa=math.nan)
         uv_t, z_t = g.project(self.X, self.target, K)
-        uv_c, z_c = g.project(self.X, self.drone.camera_pose(), K)
+        uv_c, z_c = g.project(self.X, self.seen_from(), K)
         ok = (z_t > 0.1) & (z_c > 0.1)
         for uv in (uv_t, uv_c):
             ok &= (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)
@@ -69,6 +69,25 @@ class PointAligner:
         kf = np.c_[uv_t[ok], cur].astype(np.float32)
         err = float(np.linalg.norm(kf[:, 2:] - kf[:, :2], axis=1).mean()) if len(kf) else math.nan
         return SimpleNamespace(keyflow=kf, e_kpa=err)
+
+
+    def seen_from(self):
+        return self.drone.camera_pose()
+
+
+class LookalikeAligner(PointAligner):
+    """The target's points repeat ``shift_ned`` away, as windows along a façade: from nearer that copy the
+    key flow matches the copy's points, so Stage 2 alone converges there."""
+
+    def __init__(self, drone, target_pose, shift_ned, **kw):
+        super().__init__(drone, target_pose, **kw)
+        self.shift = np.asarray(shift_ned, float)
+
+    def seen_from(self):
+        d, c = self.drone, self.target.center
+        if np.linalg.norm(d.p - (c + self.shift)) < np.linalg.norm(d.p - c):
+            return g.camera_pose_from_vehicle(d.p - self.shift, d.yaw, d.gimbal)
+        return d.camera_pose()
 
 
 def frame():
@@ -131,9 +150,12 @@ def test_converges_below_theta_after_stage1(seed):
 def test_no_key_flow_fails_with_the_reason_and_hovers():
     drone, loc, calib, aligner, target = _setup()
     aligner.empty = lambda: True
-    res = run(drone, loc, calib, aligner, target, _config(max_no_flow=3))
-    assert not res.success and res.reason.startswith("no key flow")
+    res = run(drone, loc, calib, aligner, target, _config(max_no_flow=3, max_relocks=0))
+    assert not res.success and res.reason.startswith("no key flow") and res.relocks == 0
     assert res.decisions == ["no_flow"] * 3 and all(math.isnan(e) for e in res.e_kpa_history)
+    again = run(drone, loc, calib, aligner, target, _config(max_no_flow=3))  # lost: Stage 1 once more, in vain
+    assert not again.success and again.reason.startswith("no key flow") and again.relocks == 1
+    assert again.decisions == ["no_flow"] * 6
     assert math.isnan(res.e_kpa_stage1) and res.final_image is None
     assert drone.hovers > 0 and np.linalg.norm(drone.v_ned) < 0.05
 
@@ -578,3 +600,30 @@ def test_without_stage1_stage2_starts_where_the_drone_is():
     assert res.coarse is None and res.timings["stage1_s"] == 0.0
     assert all(stage != "stage1" for stage, _ in res.poses)  # no Stage 1 pose: it never localized to fly
     assert res.decisions[-1] == "done" and res.e_kpa_history[-1] < 3.0
+
+
+def _near_a_lookalike(**config):
+    drone, loc, calib, _, target = _setup()
+    shift = g.frd_to_ned(np.array([0.0, 1.2, 0.0]), 0.3)  # the next window, 1.2 m to the right
+    drone.p = target.pose.center + shift + np.array([0.1, -0.08, 0.05])
+    aligner = LookalikeAligner(drone, target.pose, shift)
+    res = run(drone, loc, calib, aligner, target, _config(stage1=False, **config))
+    return res, g.pose_error(drone.camera_pose(), target.pose)[0], loc
+
+
+def test_without_the_map_check_stage2_takes_a_lookalike_view_for_the_target():
+    res, off_m, _ = _near_a_lookalike(lookalike_m=None)
+    assert res.success and res.e_kpa_final < 3.0 and off_m > 1.0  # "aligned", 1.2 m from the viewpoint
+
+
+def test_a_lookalike_view_is_not_kept_stage1_flies_back_and_stage2_finds_the_target():
+    res, off_m, loc = _near_a_lookalike()
+    assert res.success, res.reason
+    assert off_m < 0.15 and res.coarse is not None and res.coarse.iterations >= 1  # Stage 1 flew back
+    assert res.e_kpa_final < 3.0 and loc.calls >= 3  # the check localized both kept photos
+
+
+def test_a_lookalike_view_with_no_relock_left_ends_in_a_clean_failure():
+    res, off_m, _ = _near_a_lookalike(max_relocks=0)
+    assert not res.success and res.reason.startswith("look-alike view: ") and " m and " in res.reason
+    assert res.final_image is None and off_m > 1.0  # nothing kept; the drone hovers where it was

@@ -9,8 +9,10 @@ score, inside the fence and clear of the site. Every start of a site is placed b
 that cannot be placed is one line and exit 2.
 
 The drone is put at the start (teleported on our vehicle, flown there in GUIDED on the firmware), and
-Stage 2 alone runs from there (``RephotoConfig.stage1 = False``) with the patrol's configuration per mode:
+Stage 2 runs from there (``RephotoConfig.stage1 = False``) with the patrol's configuration per mode:
 ``capture`` (the default controller, as a patrol flies it) and ``full`` (the paper's interleaved one).
+Where Stage 2 loses the target or keeps a look-alike view, the patrol's loop flies Stage 1 again by the
+map and retries (``max_relocks``): ``relocks`` counts those, and ``relocked`` the trials that needed one.
 Scored by ground truth only: the true E_kpa where the start truly was and where the kept photo was truly
 taken; ``success`` is that last one under θ. Steps are Stage 2's control steps, time its vehicle seconds.
 
@@ -47,7 +49,7 @@ MAX_LEVEL_PX = 400.0
 POS_UNIT_M = 1.0  # a start at scale s is s·(1-r) m and s·r·ROT_UNIT_RAD off, r the rotation share
 ROT_UNIT_RAD = 0.2
 COLUMNS = ("autopilot", "conditions", "site", "mode", "level_px", "trials", "success_pct", "median_start_e_kpa_true",
-           "median_e_kpa_true", "median_steps", "median_time_s", "median_pos_cm", "median_rot_deg")
+           "median_e_kpa_true", "median_steps", "relocked", "median_time_s", "median_pos_cm", "median_rot_deg")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -210,7 +212,7 @@ def _fly(setup: br.SiteSetup, target: Any, starts: list[Start], score: Any, loc:
                          "viewpoint": target.viewpoint, "start_e_kpa_true": e0, "placed_e_kpa_true": start.e_kpa_true,
                          "e_kpa_true": e1, "success": bool(math.isfinite(e1) and e1 < theta), "theta_px": theta,
                          "loop_success": bool(res.success), "reason": res.reason, "e_kpa_loop": res.e_kpa_final,
-                         "steps": res.iterations, "time_s": res.flight_s, "pos_err_m": d,
+                         "steps": res.iterations, "relocks": res.relocks, "time_s": res.flight_s, "pos_err_m": d,
                          "rot_err_deg": math.degrees(a), "method": method, "controller": res.controller, **recorded})
             logger.info("bench basin %s %s %.0f px (start %.1f): %s, true E_kpa %.2f, %d steps, %.0f s",
                         setup.site.name, mode, start.level_px, e0, res.reason, e1, res.iterations, res.flight_s)
@@ -231,6 +233,7 @@ def summarize(trials: Sequence[dict[str, Any]], site: str | None, mode: str, lev
                    median_start_e_kpa_true=br._median([t["start_e_kpa_true"] for t in rows]),
                    median_e_kpa_true=br._median([t["e_kpa_true"] for t in rows]),
                    median_steps=br._median([t["steps"] for t in rows]),
+                   relocked=sum(t.get("relocks", 0) > 0 for t in rows),
                    median_time_s=br._median([t["time_s"] for t in rows]),
                    median_pos_cm=100.0 * br._median([t["pos_err_m"] for t in rows]),
                    median_rot_deg=br._median([t["rot_err_deg"] for t in rows]))

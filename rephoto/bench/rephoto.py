@@ -492,7 +492,7 @@ def _fly_trials(site: Any, lighting: str, targets: list[_Target], loc: Any, vers
                              "method": method, "controller": res.controller, "final_image": final_path,
                              "stage1_iterations": res.coarse.iterations if res.coarse else 0,
                              "conditions": config.conditions, "frames_evaluated": res.frames_evaluated,
-                             "time_to_capture_s": res.time_to_capture_s,
+                             "time_to_capture_s": res.time_to_capture_s, "relocks": res.relocks,
                              "safety_clamps": res.safety_clamps, "autopilot": config.autopilot,
                              "firmware": firmware, "video": config.video, **recorded})
                 logger.info("bench rephoto %s/%d %s: %s, E_kpa %.2f -> %.2f, %.1f cm %.2f°, %d it", site.name,
