@@ -5,8 +5,8 @@ vehicle process under the conditions preset, and the drone-frame calibration flo
 level of true E_kpa (10, 25, 50, 100 and 200 px by default) and each trial, a start whose **true** E_kpa
 against the target photo is that level (within ``tolerance``): the viewpoint moved along a random
 direction of position *and* rotation (yaw, gimbal pitch), its size found by bisection on the ground-truth
-score, inside the fence and clear of the site. Every start of a site is placed before it flies; a level
-that cannot be placed is one line and exit 2.
+score, inside the fence and clear of the site. Every start of every site is placed before anything flies;
+a level that cannot be placed is one line and exit 2.
 
 The drone is put at the start (teleported on our vehicle, flown there in GUIDED on the firmware), and
 Stage 2 runs from there (``RephotoConfig.stage1 = False``) with the patrol's configuration per mode:
@@ -26,8 +26,6 @@ import contextlib
 import json
 import logging
 import math
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -38,7 +36,7 @@ import numpy as np
 
 from rephoto import geometry
 from rephoto.bench import rephoto as br
-from rephoto.bench.common import git_commit, write_results
+from rephoto.bench.common import git_commit, skipped_site, work_folder, write_results
 from rephoto.errors import ConfigError, RephotoError
 
 logger = logging.getLogger(__name__)
@@ -163,19 +161,26 @@ def site_starts(setup: br.SiteSetup, score: br._TrueScore, target: Any, config: 
 # ---- the flights ---------------------------------------------------------------------------------
 
 
-def bench_site(site_name: str, work: Path, out_dir: Path, config: BasinConfig) -> list[dict[str, Any]]:
-    """Every trial of one site: one row per (level, trial, mode)."""
-    bcfg = config.bench
-    setup = br.prepare_site(site_name, work, out_dir, bcfg)
+def ready_site(site_name: str, work: Path, out_dir: Path, config: BasinConfig) -> tuple[Any, Any, list[Start]]:
+    """(site setup, target, every start of the site), the starts placed before anything flies."""
+    setup = br.prepare_site(site_name, work, out_dir, config.bench)
     if not setup.targets:
         raise RephotoError(f"bench basin {site_name}: the target photo did not register in the map")
     target = setup.targets[0]
     score = br._TrueScore(setup.site)
+    with contextlib.closing(score):
+        return setup, target, site_starts(setup, score, target, config)
+
+
+def bench_site(setup: br.SiteSetup, target: Any, starts: list[Start], config: BasinConfig) -> list[dict[str, Any]]:
+    """Every trial of one site: one row per (level, trial, mode)."""
+    bcfg = config.bench
+    site_name = setup.site.name
+    score = br._TrueScore(setup.site)
     lighting = bcfg.current_lightings.get(site_name, ("dusk",))[0]
-    with contextlib.closing(score), br._flight_localizer(setup.version, setup.preset, setup.loc) as floc:
-        starts = site_starts(setup, score, target, config)  # all placed before anything flies
-        with br._airborne(site_name, lighting, bcfg, bcfg.conditions) as (drone, truth, info):
-            return _fly(setup, target, starts, score, floc, lighting, drone, truth, info, config)
+    with contextlib.closing(score), br._flight_localizer(setup.version, setup.preset, setup.loc) as floc, \
+            br._airborne(site_name, lighting, bcfg, bcfg.conditions) as (drone, truth, info):
+        return _fly(setup, target, starts, score, floc, lighting, drone, truth, info, config)
 
 
 def _fly(setup: br.SiteSetup, target: Any, starts: list[Start], score: Any, loc: Any, lighting: str, drone: Any,
@@ -253,21 +258,24 @@ def run(out_dir: Path, config: BasinConfig, *, json_out: Path | None = None, wor
         command: str = "rephoto bench basin") -> dict[str, Any]:
     out_dir = Path(out_dir)
     started_at = git_commit()
-    tmp = Path(tempfile.mkdtemp(prefix="rephoto-bench-basin-")) if work_dir is None else Path(work_dir)
     trials: list[dict[str, Any]] = []
     t0 = time.monotonic()
-    try:
-        for s in config.sites:
+    with work_folder(work_dir, "rephoto-bench-basin-") as work:
+        ready: dict[str, tuple[Any, Any, list[Start]]] = {}
+        for s in config.sites:  # every map and start first: a level that cannot be placed stops before any flight
             try:
-                trials += bench_site(s, tmp, out_dir, config)
+                ready[s] = ready_site(s, work, out_dir, config)
             except ConfigError:
                 raise
             except RephotoError as e:
                 logger.warning("bench basin %s: %s", s, e, exc_info=True)
-                trials.append({"site": s, "skipped": True, "reason": f"{type(e).__name__}: {e}"})
-    finally:
-        if work_dir is None:
-            shutil.rmtree(tmp, ignore_errors=True)
+                trials.append(skipped_site(s, e))
+        for s, (setup, target, starts) in ready.items():
+            try:
+                trials += bench_site(setup, target, starts, config)
+            except RephotoError as e:
+                logger.warning("bench basin %s: %s", s, e, exc_info=True)
+                trials.append(skipped_site(s, e))
     for t in trials:
         t.setdefault("commit", started_at)
     rows = table(trials, config)

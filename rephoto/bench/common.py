@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import platform
+import shutil
 import subprocess
+import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -66,3 +69,21 @@ def write_results(
     md_path = out_dir / f"{name}.md"
     md_path.write_text(md)
     return json_path, md_path
+
+
+@contextlib.contextmanager
+def work_folder(work_dir: Path | None, prefix: str) -> Iterator[Path]:
+    """``work_dir`` (kept: its maps are reused by the next run), else a temporary folder removed after."""
+    if work_dir is not None:
+        yield Path(work_dir)
+        return
+    tmp = Path(tempfile.mkdtemp(prefix=prefix))
+    try:
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def skipped_site(site: str, error: Exception, **row: Any) -> dict[str, Any]:
+    """The row of a site a benchmark could not run, with why."""
+    return {"site": site, **row, "skipped": True, "reason": f"{type(error).__name__}: {error}"}

@@ -42,8 +42,6 @@ import contextlib
 import json
 import logging
 import math
-import shutil
-import tempfile
 import time
 import zlib
 from collections.abc import Iterator, Sequence
@@ -54,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from rephoto import geometry
-from rephoto.bench.common import git_commit, markdown_table, write_results
+from rephoto.bench.common import git_commit, markdown_table, skipped_site, work_folder, write_results
 from rephoto.errors import ConfigError, LocalizationFailed, RephotoError
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.sim.posed_camera import PosedCamera
@@ -728,19 +726,15 @@ def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = Fals
     check_variant_checkpoints(config.checkpoints)  # a wrong file or encoder fails here, before any flight
     out_dir = Path(out_dir)
     started_at = git_commit()
-    tmp = Path(tempfile.mkdtemp(prefix="rephoto-bench-rephoto-")) if work_dir is None else Path(work_dir)
     trials: list[dict[str, Any]] = []
     t0 = time.monotonic()
-    try:
+    with work_folder(work_dir, "rephoto-bench-rephoto-") as work:
         for s in sites:
             try:
-                trials += bench_site(s, tmp, out_dir, config)
+                trials += bench_site(s, work, out_dir, config)
             except RephotoError as e:
                 logger.warning("bench rephoto %s: %s", s, e, exc_info=True)
-                trials.append({"site": s, "mode": "full", "skipped": True, "reason": f"{type(e).__name__}: {e}"})
-    finally:
-        if work_dir is None:
-            shutil.rmtree(tmp, ignore_errors=True)
+                trials.append(skipped_site(s, e, mode="full"))
     for t in trials:
         t.setdefault("commit", started_at)
     tabs = tables(trials, sites, config.modes)
