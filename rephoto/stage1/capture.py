@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from rephoto.errors import ConfigError, InputFileError
+from rephoto.errors import ConfigError, InputFileError, check_fields
 from rephoto.mission import Mission
 from rephoto.stage1.survey import IMAGES_DIR, SurveyConfig, Waypoint, fly_plan
 from rephoto.world import VehicleRequest, world_for
@@ -36,13 +36,20 @@ CAPTURE_FILE = "capture.json"
 _KEYS = {"x", "y", "z", "yaw_deg", "pitch_deg"}
 
 
-@dataclass(frozen=True)
-class CaptureConfig:
+@dataclass(frozen=True, kw_only=True)
+class PhotoFlightConfig:
+    """The waypoint photo flight of ``rephoto map capture`` (Stage 2's capture on alignment is
+    ``stage2.capture.CaptureConfig``)."""
+
     takeoff_alt_m: float = 1.5
     goto_timeout_s: float = 60.0
     capture_timeout_s: float = 30.0
     connect_timeout_s: float = 30.0
     position_tolerance_m: float = 0.1
+
+    def __post_init__(self) -> None:
+        check_fields(self, {name: getattr(self, name) > 0 for name in (
+            "takeoff_alt_m", "goto_timeout_s", "capture_timeout_s", "connect_timeout_s", "position_tolerance_m")})
 
 
 def _waypoint(entry: object, where: str) -> Waypoint:
@@ -91,12 +98,12 @@ def _record(path: Path, mission: str, records: list[dict], flight_s: float) -> N
 
 
 def capture(mission: Mission, waypoints: list[Waypoint], out_dir: str | Path,
-            config: CaptureConfig | None = None) -> Path:
+            config: PhotoFlightConfig | None = None) -> Path:
     """Fly ``waypoints`` over the mission's link and save a still at each into ``out_dir/images``."""
     from rephoto.drone.client import Drone
     from rephoto.flightsafety import guard, land, take_off
 
-    config = config or CaptureConfig()
+    config = config or PhotoFlightConfig()
     check_waypoints(mission, waypoints)
     out = Path(out_dir)
     flight = SurveyConfig(goto_timeout_s=config.goto_timeout_s, capture_timeout_s=config.capture_timeout_s,
@@ -116,4 +123,4 @@ def capture(mission: Mission, waypoints: list[Waypoint], out_dir: str | Path,
     return out
 
 
-__all__ = ["CAPTURE_FILE", "CaptureConfig", "capture", "check_waypoints", "load_waypoints"]
+__all__ = ["CAPTURE_FILE", "PhotoFlightConfig", "capture", "check_waypoints", "load_waypoints"]
