@@ -283,8 +283,9 @@ def run(out_dir: Path, config: BasinConfig, *, json_out: Path | None = None, wor
     write_results("basin", command, rows, out_dir, columns=COLUMNS,
                   extra={"trials": trials, "total_s": total, "targets": TARGETS}, commit=started_at)
     md = out_dir / "basin.md"
-    md.write_text(md.read_text().replace("### basin\n", f"### basin: Stage 2 alone from a true E_kpa level, "
-                                                      f"conditions {config.bench.conditions}\n", 1)
+    title = (f"### basin: Stage 2 from a true E_kpa level (Stage 1 again only where it lost the target), "
+             f"conditions {config.bench.conditions}\n")
+    md.write_text(md.read_text().replace("### basin\n", title, 1)
                   + f"\n{TARGETS}. Total {total:.0f} s.\n")
     result = {"trials": trials, "table": rows, "total_s": total}
     if json_out is not None:
