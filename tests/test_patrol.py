@@ -29,12 +29,12 @@ from rephoto.patrol import (
     PatrolDeps,
     PreflightError,
     Vehicle,
-    _preflight,
     drone_key,
     drone_lock,
     patrol_config,
     run_patrol,
 )
+from rephoto.patrol.vehicle import _preflight
 from rephoto.rephotograph import RephotoResult
 from rephoto.sitemap import SiteMap, TargetEntry
 from rephoto.stage1.calibration import calibrate_from_poses

@@ -190,7 +190,7 @@ def _shown_time(rgb: np.ndarray, near_s: float) -> float:
 
 def test_the_patrol_reads_the_announced_rtp_stream_on_the_vehicle_clock():
     """End to end as a patrol flies: the camera component announces the RTP stream (RTPUDP, H.264) in
-    VIDEO_STREAM_INFORMATION, ``patrol._live_stream`` opens it by its scheme, and each frame's time on
+    VIDEO_STREAM_INFORMATION, ``patrol.vehicle._live_stream`` opens it by its scheme, and each frame's time on
     the vehicle clock (known from telemetry only) is within 20 ms of the time its pixels show, as is
     the latency, under the paper preset's 165 ms."""
     from dataclasses import replace
@@ -198,7 +198,8 @@ def test_the_patrol_reads_the_announced_rtp_stream_on_the_vehicle_clock():
     from rephoto.drone import link
     from rephoto.drone.client import Drone
     from rephoto.drone.video import vehicle_clock
-    from rephoto.patrol import PatrolConfig, _live_stream
+    from rephoto.patrol import PatrolConfig
+    from rephoto.patrol.vehicle import _live_stream
     from rephoto.rephotograph import RephotoConfig
     from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock, running
     from rephoto.sim.camera_effects import camera_motion
