@@ -15,8 +15,8 @@ $(STAMP): pyproject.toml scripts/setup.sh
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
-	$(BIN)/pytest -q -n 2 --dist worksteal -m "not realtime"
-	$(BIN)/pytest -q -m realtime
+	$(BIN)/pytest -q -n 2 --dist worksteal --durations=15 -m "not realtime"
+	$(BIN)/pytest -q --durations=15 -m realtime
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
