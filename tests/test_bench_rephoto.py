@@ -29,18 +29,18 @@ def test_config_rejects_unknown_modes_and_empty_trials():
 
 def test_mode_plans_follow_the_checkpoints_given():
     cfg = bench.RephotoBenchConfig()
-    assert bench._mode_config("cnn_encoder", "indoor", cfg) is None
-    assert bench._mode_config("no_kp_loss", "indoor", cfg) is None
-    rc, method = bench._mode_config("full", "indoor", cfg)
+    assert bench.mode_config("cnn_encoder", "indoor", cfg) is None
+    assert bench.mode_config("no_kp_loss", "indoor", cfg) is None
+    rc, method = bench.mode_config("full", "indoor", cfg)
     assert method == "dis" and rc.controller == "interleaved" and rc.interleaved.interleave
     assert rc.interleaved.theta == 5.0
-    rc, _ = bench._mode_config("no_interleave", "yard", cfg)
+    rc, _ = bench.mode_config("no_interleave", "yard", cfg)
     assert not rc.interleaved.interleave and rc.interleaved.theta == 10.0
-    assert bench._mode_config("6dof", "indoor", cfg)[0].controller == "6dof"
+    assert bench.mode_config("6dof", "indoor", cfg)[0].controller == "6dof"
     with_ckpt = bench.RephotoBenchConfig(checkpoints={"kadfp": "a.pt", "kadfp_cnn": "b.pt"})
-    rc, method = bench._mode_config("full", "indoor", with_ckpt)
+    rc, method = bench.mode_config("full", "indoor", with_ckpt)
     assert method == "kadfp" and str(rc.checkpoint) == "a.pt"
-    rc, method = bench._mode_config("cnn_encoder", "indoor", with_ckpt)
+    rc, method = bench.mode_config("cnn_encoder", "indoor", with_ckpt)
     assert method == "kadfp" and str(rc.checkpoint) == "b.pt"
 
 
@@ -103,8 +103,8 @@ def test_the_reference_method_scores_every_final_photo():
     def fails(t, c):
         raise RephotoError("no flow")
 
-    assert bench._reference_e_kpa(lambda t, c: two, img, img) == 2.5
-    assert math.isnan(bench._reference_e_kpa(lambda t, c: two, img, None))  # no photo: nothing to score
-    assert math.isnan(bench._reference_e_kpa(fails, img, img))
+    assert bench.reference_e_kpa(lambda t, c: two, img, img) == 2.5
+    assert math.isnan(bench.reference_e_kpa(lambda t, c: two, img, None))  # no photo: nothing to score
+    assert math.isnan(bench.reference_e_kpa(fails, img, img))
     none = SimpleNamespace(keyflow=np.zeros((0, 4), np.float32), e_kpa=0.0)
-    assert math.isnan(bench._reference_e_kpa(lambda t, c: none, img, img))  # no key flow is not 0 px
+    assert math.isnan(bench.reference_e_kpa(lambda t, c: none, img, img))  # no key flow is not 0 px

@@ -24,7 +24,7 @@ def _inverse(sim):
 
 
 def test_rephotograph_in_the_simulator_lowers_e_kpa(tmp_path):
-    from rephoto.bench.localize_sim import QUICK, _align, _rendered, _Shooter
+    from rephoto.bench.localize_sim import QUICK, _rendered, _Shooter, align_to_truth
     from rephoto.drone.client import Drone
     from rephoto.rephotograph import RephotoConfig, TargetSpec, rephotograph
     from rephoto.sim.serve import ServeConfig, vehicle_process
@@ -47,7 +47,7 @@ def test_rephotograph_in_the_simulator_lowers_e_kpa(tmp_path):
     version = build_map(images, tmp_path / "map", MapConfig(intrinsics=K, features=cfg.map_features,
                                                             gate=replace(QualityGate(), min_registered_ratio=0.5)))
     loc = Localizer(version, LOCALIZE_PRESETS["fast"])
-    sim, rms = _align(loc, truth)
+    sim, rms = align_to_truth(loc, truth)
     assert rms < 0.05, f"map alignment {rms:.3f} m"
     to_map = _inverse(sim)
     t_map = time.monotonic() - t_start

@@ -84,9 +84,9 @@ def test_a_kadfp_checkpoint_is_found_beside_the_mission(tmp_path):
 @pytest.mark.parametrize("site", bench.SITES)
 def test_the_bench_flies_the_patrols_configuration(tmp_path, site):
     patrol = patrol_config(load_mission(_mission(tmp_path, site=site))).rephoto
-    rc, method = bench._mode_config("capture", site, bench.RephotoBenchConfig())
+    rc, method = bench.mode_config("capture", site, bench.RephotoBenchConfig())
     assert method == "dis" and rc == replace(patrol, controller="6dof")  # the default mode: everything else equal
-    full, _ = bench._mode_config("full", site, bench.QUICK)  # the quick run flies the same budgets
+    full, _ = bench.mode_config("full", site, bench.QUICK)  # the quick run flies the same budgets
     assert full == replace(patrol, controller="interleaved", capture=replace(patrol.capture, enabled=False))
 
 

@@ -36,7 +36,7 @@ import numpy as np
 
 from rephoto import geometry
 from rephoto.bench import rephoto as br
-from rephoto.bench.common import git_commit, skipped_site, work_folder, write_results
+from rephoto.bench.common import git_commit, json_default, median, skipped_site, work_folder, write_results
 from rephoto.errors import ConfigError, RephotoError
 
 logger = logging.getLogger(__name__)
@@ -135,7 +135,7 @@ def _scale_for(e: Callable[[float], float], level: float, tolerance: float, s_ma
     return None
 
 
-def site_starts(setup: br.SiteSetup, score: br._TrueScore, target: Any, config: BasinConfig) -> list[Start]:
+def site_starts(setup: br.SiteSetup, score: br.TrueScore, target: Any, config: BasinConfig) -> list[Start]:
     """Every start of one site, each level ``trials`` times; ConfigError naming the level that cannot be placed."""
     from rephoto.stage1.survey import positions_ok
 
@@ -167,7 +167,7 @@ def ready_site(site_name: str, work: Path, out_dir: Path, config: BasinConfig) -
     if not setup.targets:
         raise RephotoError(f"bench basin {site_name}: the target photo did not register in the map")
     target = setup.targets[0]
-    score = br._TrueScore(setup.site)
+    score = br.TrueScore(setup.site)
     with contextlib.closing(score):
         return setup, target, site_starts(setup, score, target, config)
 
@@ -176,10 +176,10 @@ def bench_site(setup: br.SiteSetup, target: Any, starts: list[Start], config: Ba
     """Every trial of one site: one row per (level, trial, mode)."""
     bcfg = config.bench
     site_name = setup.site.name
-    score = br._TrueScore(setup.site)
+    score = br.TrueScore(setup.site)
     lighting = bcfg.current_lightings.get(site_name, ("dusk",))[0]
-    with contextlib.closing(score), br._flight_localizer(setup.version, setup.preset, setup.loc) as floc, \
-            br._airborne(site_name, lighting, bcfg, bcfg.conditions) as (drone, truth, info):
+    with contextlib.closing(score), br.flight_localizer(setup.version, setup.preset, setup.loc) as floc, \
+            br.airborne(site_name, lighting, bcfg, bcfg.conditions) as (drone, truth, info):
         return _fly(setup, target, starts, score, floc, lighting, drone, truth, info, config)
 
 
@@ -188,13 +188,13 @@ def _fly(setup: br.SiteSetup, target: Any, starts: list[Start], score: Any, loc:
     from rephoto.rephotograph import TargetSpec, make_aligner, rephotograph
 
     bcfg = config.bench
-    plans = {m: br._mode_config(m, setup.site.name, bcfg) for m in config.modes}
+    plans = {m: br.mode_config(m, setup.site.name, bcfg) for m in config.modes}
     aligners = {m: make_aligner(p[0]) for m, p in plans.items() if p is not None}
     shots: list[tuple[np.ndarray, int]] = []
-    source = br._still_source(drone, shots)
-    calib = br._calibrate(drone, truth, source, setup.site, target.viewpoint, setup.rng, bcfg, setup.survey_cfg,
+    source = br.still_source(drone, shots)
+    calib = br.calibrate(drone, truth, source, setup.site, target.viewpoint, setup.rng, bcfg, setup.survey_cfg,
                           setup.tris, loc, setup.K, setup.version)
-    watch = br._live_video(drone, info, bcfg)
+    watch = br.live_video(drone, info, bcfg)
     recorded = {**br.run_settings(bcfg, br.vehicle_seed(bcfg, setup.site.name, lighting, bcfg.conditions)),
                 "autopilot": bcfg.autopilot, "firmware": br.firmware_version(drone), "conditions": bcfg.conditions,
                 "lighting_current": lighting}
@@ -204,7 +204,7 @@ def _fly(setup: br.SiteSetup, target: Any, starts: list[Start], score: Any, loc:
         for mode in config.modes:
             rc, method = plans[mode]  # type: ignore[misc]  (basin modes need no checkpoint)
             rc = replace(rc, stage1=False)
-            br._place(drone, truth, (start.position, start.yaw, start.pitch), bcfg)
+            br.place(drone, truth, (start.position, start.yaw, start.pitch), bcfg)
             e0 = score(target, setup.K, truth.camera_pose(), setup.K)
             shots.clear()
             res = rephotograph(drone, source, loc, calib, spec, setup.K, rc, aligner=aligners[mode], capture=source,
@@ -235,13 +235,13 @@ def summarize(trials: Sequence[dict[str, Any]], site: str | None, mode: str, lev
                            "trials": len(rows)}
     if rows:
         out.update(success_pct=100.0 * sum(t["success"] for t in rows) / len(rows),
-                   median_start_e_kpa_true=br._median([t["start_e_kpa_true"] for t in rows]),
-                   median_e_kpa_true=br._median([t["e_kpa_true"] for t in rows]),
-                   median_steps=br._median([t["steps"] for t in rows]),
+                   median_start_e_kpa_true=median([t["start_e_kpa_true"] for t in rows]),
+                   median_e_kpa_true=median([t["e_kpa_true"] for t in rows]),
+                   median_steps=median([t["steps"] for t in rows]),
                    relocked=sum(t.get("relocks", 0) > 0 for t in rows),
-                   median_time_s=br._median([t["time_s"] for t in rows]),
-                   median_pos_cm=100.0 * br._median([t["pos_err_m"] for t in rows]),
-                   median_rot_deg=br._median([t["rot_err_deg"] for t in rows]))
+                   median_time_s=median([t["time_s"] for t in rows]),
+                   median_pos_cm=100.0 * median([t["pos_err_m"] for t in rows]),
+                   median_rot_deg=median([t["rot_err_deg"] for t in rows]))
     return out
 
 
@@ -290,7 +290,7 @@ def run(out_dir: Path, config: BasinConfig, *, json_out: Path | None = None, wor
     result = {"trials": trials, "table": rows, "total_s": total}
     if json_out is not None:
         Path(json_out).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_out).write_text(json.dumps({"trials": trials}, indent=2, default=br._json_default))
+        Path(json_out).write_text(json.dumps({"trials": trials}, indent=2, default=json_default))
     return result
 
 

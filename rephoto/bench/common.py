@@ -1,9 +1,11 @@
-"""Shared output format of every benchmark: a JSON file and a markdown table beside it."""
+"""Shared output format of every benchmark: a JSON file and a markdown table beside it, and the finite-value
+statistics their tables report."""
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import platform
 import shutil
 import subprocess
@@ -82,6 +84,27 @@ def work_folder(work_dir: Path | None, prefix: str) -> Iterator[Path]:
         yield tmp
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def median(values: Sequence[float]) -> float:
+    """The median of the finite values (None and NaN left out); NaN when there are none."""
+    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    return float(np.median(v)) if v else math.nan
+
+
+def mean(values: Sequence[float]) -> float:
+    """The mean of the finite values (None and NaN left out); NaN when there are none."""
+    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    return float(np.mean(v)) if v else math.nan
+
+
+def json_default(o: Any) -> Any:
+    """``json.dumps``'s ``default`` for benchmark rows: numpy scalars and arrays as numbers and lists, else str."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
 
 
 def skipped_site(site: str, error: Exception, **row: Any) -> dict[str, Any]:

@@ -154,7 +154,8 @@ def query_poses(site_name: str, n: int, config: SimBenchConfig, rng: np.random.G
     return out
 
 
-def _thin(plan: list[Waypoint], limit: int | None) -> list[Waypoint]:
+def thin_shots(plan: list[Waypoint], limit: int | None) -> list[Waypoint]:
+    """The survey plan's shots (its capture waypoints), every k-th kept to stay within ``limit``."""
     shots = [w for w in plan if w.capture]
     if limit is None or len(shots) <= limit:
         return shots
@@ -162,7 +163,7 @@ def _thin(plan: list[Waypoint], limit: int | None) -> list[Waypoint]:
     return [shots[i] for i in keep]
 
 
-def _align(loc: Localizer, truth: dict[str, Pose]) -> tuple[Similarity, float]:
+def align_to_truth(loc: Localizer, truth: dict[str, Pose]) -> tuple[Similarity, float]:
     """Similarity SfM -> NED from the map images' centres, and its RMS residual (m)."""
     names = [n for n in loc.names if n in truth]
     sfm = np.array([-P[:3, :3].T @ P[:3, 3] for n, P in zip(loc.names, loc.poses, strict=True) if n in truth])
@@ -198,7 +199,7 @@ def _summary(site: str, lighting: str, errs: list[tuple[float, float] | None], t
 
 
 def _rendered(site: Any, work: Path, config: SimBenchConfig) -> tuple[Path, Intrinsics, dict[str, Pose], list]:
-    plan = _thin(plan_waypoints(site, config.survey), config.max_map_images)
+    plan = thin_shots(plan_waypoints(site, config.survey), config.max_map_images)
     images = work / site.name / "images"
     images.mkdir(parents=True, exist_ok=True)
     truth: dict[str, Pose] = {}
@@ -292,7 +293,7 @@ def bench_site(site_name: str, work: Path, config: SimBenchConfig) -> tuple[list
     rng = np.random.default_rng(config.seed)
     version, K, truth, shot_vp, build_s = _site_map(site, work, config)
     loc = Localizer(version, config.localize)
-    sim, align_rms = _align(loc, truth)
+    sim, align_rms = align_to_truth(loc, truth)
     map_info = {"map_images": len(shot_vp), "map_registered": len(loc.names), "map_align_cm": align_rms * 100,
                 "map_build_s": build_s}
     logger.info("bench %s: map built in %.0f s, %d/%d registered, alignment %.1f cm", site_name, build_s,
@@ -365,10 +366,9 @@ def _target_points_px(loc: Localizer, sim: Similarity, target: Pose, final: Pose
 def fly_one(site_name: str, version: Path, loc: Any, sim: Similarity, K: Intrinsics, viewpoint: str,
             config: SimBenchConfig, rng: np.random.Generator) -> dict[str, Any]:
     """One Stage-1-only rephotography flight over MAVLink; scored with the truth channel."""
-    from rephoto.drone.client import Drone
-    from rephoto.sim.serve import ServeConfig, vehicle_process
+    from rephoto.bench.flight import climb, sim_vehicle
+    from rephoto.sim.serve import ServeConfig
     from rephoto.sim.sites import get_site
-    from rephoto.sim.truth import TruthClient
     from rephoto.stage1.calibrate_flight import calibrate_in_flight
     from rephoto.stage1.coarse import CoarseConfig, fly_coarse, still_source
 
@@ -394,12 +394,9 @@ def fly_one(site_name: str, version: Path, loc: Any, sim: Similarity, K: Intrins
     cfg = ServeConfig(site=site_name, lighting=config.flight_lighting, mavlink="udpin:127.0.0.1:0",
                       speedup=config.flight_speedup, seed=config.seed + 7)
     try:
-        with vehicle_process(cfg, timeout_s=180) as (_proc, info), Drone.connect(info.connect, timeout_s=30) as drone:
+        with sim_vehicle(cfg) as (drone, truth, _info):
             try:
-                truth = TruthClient(info.truth)
-                drone.set_mode("GUIDED")
-                drone.arm()
-                drone.takeoff(1.5, wait=True, timeout_s=60)
+                climb(drone, 1.5)
                 source = still_source(drone)
                 # the target photo, taken at the viewpoint (as the original inspection photo was)
                 drone.goto_ned(vp_pos, vp.yaw, timeout_s=60)

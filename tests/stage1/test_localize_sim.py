@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from rephoto import geometry as g
-from rephoto.bench.localize_sim import QUICK, SimBenchConfig, _align, _errors, _summary, _thin, query_poses
+from rephoto.bench.localize_sim import QUICK, SimBenchConfig, _errors, _summary, align_to_truth, query_poses, thin_shots
 from rephoto.sim.sites import get_site
 from rephoto.stage1.survey import Waypoint, point_clearance, site_triangles
 
@@ -32,9 +32,9 @@ def test_query_poses_are_near_viewpoints_clear_and_reproducible():
 
 def test_thin_keeps_shots_only_and_respects_the_limit():
     wps = [Waypoint((float(i), 0.0, -1.0), 0.0, 0.0, "v", capture=i % 5 != 0) for i in range(100)]
-    shots = _thin(wps, None)
+    shots = thin_shots(wps, None)
     assert len(shots) == 80 and all(w.capture for w in shots)
-    few = _thin(wps, 30)
+    few = thin_shots(wps, 30)
     assert len(few) == 30 and few[0] == shots[0] and few[-1] == shots[-1]
 
 
@@ -48,7 +48,7 @@ def test_alignment_recovers_a_similarity_and_scores_poses_in_the_world():
         sfm = g.Pose.from_center(p.R @ Q.T, s * Q @ p.center + T)
         poses.append(sfm.matrix)
     loc = SimpleNamespace(names=list(truth), poses=np.stack(poses))
-    sim, rms = _align(loc, truth)
+    sim, rms = align_to_truth(loc, truth)
     assert rms < 1e-9 and sim.s == pytest.approx(1 / s)
     p = truth["3.jpg"]
     est = g.Pose.from_center(p.R @ Q.T, s * Q @ (p.center + [0.05, 0, 0]) + T)
@@ -69,6 +69,6 @@ def test_summary_counts_failures_and_takes_medians():
 def test_quick_preset_plans_about_sixty_map_images():
     from rephoto.stage1.survey import plan_waypoints
 
-    shots = _thin(plan_waypoints(get_site("indoor"), QUICK.survey), QUICK.max_map_images)
+    shots = thin_shots(plan_waypoints(get_site("indoor"), QUICK.survey), QUICK.max_map_images)
     assert 45 <= len(shots) <= QUICK.max_map_images
     assert len({w.viewpoint for w in shots if not w.viewpoint.startswith("link:")}) == 4

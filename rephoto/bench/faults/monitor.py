@@ -175,7 +175,7 @@ class VehicleMonitor:
         return None
 
     def request_message(self, name: str, timeout_s: float = 3.0) -> Any:
-        """The vehicle's answer to MAV_CMD_REQUEST_MESSAGE (``bench.rephoto.firmware_version`` takes it);
+        """The vehicle's answer to MAV_CMD_REQUEST_MESSAGE (``bench.flight.firmware_version`` takes it);
         LinkTimeout when none comes within ``timeout_s``. Only AUTOPILOT_VERSION is recorded."""
         d = self._d
         since = time.monotonic()

@@ -264,7 +264,7 @@ class Trial:
         mon = VehicleMonitor((host, port + SERIAL2_AFTER_GCS) if tcp else (host, port), tcp=tcp).start()
         self.cleanups.append(mon.stop)
         if tcp:
-            from rephoto.bench.rephoto import firmware_version
+            from rephoto.bench.flight import firmware_version
 
             self.firmware = firmware_version(mon)
         return mon

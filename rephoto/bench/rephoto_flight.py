@@ -1,0 +1,145 @@
+"""``rephoto bench rephoto``'s trial flight: the vehicle airborne under a conditions preset, a trial's
+start (teleported on our vehicle, flown to on the firmware), the stills and the live video the loop
+reads, the drone-frame calibration, the localizer in flight, and where the kept photo was truly taken."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+import zlib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rephoto.bench.flight import climb, sim_vehicle
+from rephoto.bench.rephoto_config import RephotoBenchConfig
+from rephoto.bench.rephoto_setup import start_pose
+from rephoto.errors import ConfigError
+from rephoto.geometry import Intrinsics, Pose
+
+logger = logging.getLogger(__name__)
+
+
+def run_settings(config: RephotoBenchConfig, seed: int) -> dict[str, Any]:
+    """What changes the world of a row besides its mode, recorded in it (the commit is added by ``run``)."""
+    return {"calibration_conditions": config.calibration_conditions or config.conditions, "bench_seed": config.seed,
+            "vehicle_seed": seed, "speedup": config.speedup}
+
+
+def place(drone: Any, truth: Any, start: tuple[np.ndarray, float, float], config: RephotoBenchConfig,
+           settle_s: float = 0.3) -> None:
+    """Put the drone at a trial's start: teleported on our vehicle (set-up, not flight), flown there in
+    GUIDED on the firmware (by its own estimate, as a patrol arrives from transit)."""
+    p, yaw, pitch = start
+    if config.autopilot == "ardupilot":
+        drone.goto_ned(np.asarray(p, float), yaw, timeout_s=60.0, tolerance_m=0.1)
+        drone.set_gimbal_pitch(pitch, wait=True, timeout_s=10.0)
+    else:
+        truth.teleport(p, yaw, pitch)
+    drone.hover()
+    time.sleep(settle_s)
+
+
+def live_video(drone: Any, info: Any, config: RephotoBenchConfig) -> Any:
+    """() -> a stamped stream for capture on alignment: the announced RTP stream (one clock estimate for the
+    flight) or the MJPEG one; None without a stream."""
+    from rephoto.drone.camera import stamped_stream
+
+    if config.video == "mjpeg":
+        return (lambda: stamped_stream(info.stream)) if info.stream else None
+    from rephoto.drone import video
+
+    uri = drone.video_stream_uri()
+    if not video.is_video_uri(uri):
+        raise ConfigError(f"bench rephoto --video rtp: the camera announces {uri!r}, not an RTP or RTSP stream")
+    clock, sync = video.vehicle_clock(drone), video.ClockSync()
+    return lambda: video.stamped_stream(uri, clock=clock, sync=sync)
+
+
+def vehicle_seed(config: RephotoBenchConfig, site: str, lighting: str, conditions: str) -> int:
+    """The seed of one vehicle process: its own for each site, lighting and conditions (the noise of one
+    flight is no rerun of another's), from the bench seed; recorded in every row it flies."""
+    return config.seed + 5 + zlib.crc32(f"{site}/{lighting}/{conditions}".encode()) % 100_000
+
+
+@contextlib.contextmanager
+def airborne(site: str, lighting: str, config: RephotoBenchConfig, conditions: str) -> Iterator[tuple[Any, Any, Any]]:
+    """A vehicle process under ``conditions``, connected, armed and hovering: (drone, truth, ready info)."""
+    from rephoto.sim.serve import ServeConfig
+
+    seed = vehicle_seed(config, site, lighting, conditions)
+    rtp = ""
+    if config.video == "rtp":
+        from rephoto.bench.video import port_pair
+
+        rtp = f"udp://127.0.0.1:{port_pair()}"
+    serve = ServeConfig(site=site, lighting=lighting, mavlink="udpin:127.0.0.1:0", speedup=config.speedup,
+                        seed=seed, conditions=conditions, flight_stack=config.autopilot, instance=None,
+                        camera_rtp=rtp)
+    with sim_vehicle(serve) as (drone, truth, info):
+        climb(drone, config.takeoff_m, ready_timeout_s=90.0)
+        yield drone, truth, info
+        drone.land()
+
+
+def kept_photo_truth(shots: list[tuple[np.ndarray, int]], res: Any, truth: Any,
+                     K: Intrinsics) -> tuple[Pose, Intrinsics]:
+    """Where the kept photo was truly taken (its still's true pose and intrinsics), else where the drone is."""
+    index = next((i for rgb, i in shots if rgb is res.final_image), None)
+    return truth.still_truth(index) if index is not None else (truth.camera_pose(), K)
+
+
+def still_source(drone: Any, shots: list[tuple[np.ndarray, int]]) -> Any:
+    """Stills over MAVLink, each recorded in ``shots`` with its index (for its true pose)."""
+    from rephoto.drone.camera import fetch_still
+
+    def source() -> np.ndarray:
+        url = drone.capture_still(timeout_s=30.0)
+        rgb = fetch_still(url, timeout_s=30.0)
+        shots.append((rgb, int(url.rstrip("/").rsplit("/", 1)[-1].split(".")[0])))
+        return rgb
+
+    return source
+
+
+def calibration_flight(site: Any, lighting: str, viewpoint: str, loc: Any, version: Path, K: Intrinsics,
+                        tris: np.ndarray, survey_cfg: Any, rng: np.random.Generator, config: RephotoBenchConfig) -> Any:
+    """The drone-frame calibration flown under ``config.calibration_conditions`` (calm air, as a user
+    calibrates once and reuses the calibration), for flights under other conditions."""
+    with airborne(site.name, lighting, config, config.calibration_conditions or config.conditions) as (
+            drone, truth, _info):
+        return calibrate(drone, truth, still_source(drone, []), site, viewpoint, rng, config, survey_cfg, tris,
+                          loc, K, version)
+
+
+def calibrate(drone: Any, truth: Any, source: Any, site: Any, viewpoint: str, rng: np.random.Generator,
+               config: RephotoBenchConfig, survey_cfg: Any, tris: np.ndarray, loc: Any, K: Intrinsics,
+               version: Path) -> Any:
+    """The calibration flight from a start near ``viewpoint`` with room for its moves on the site plan (so no
+    probe against the map's points, as a simulator site's map build flies it)."""
+    from rephoto.stage1.calibrate_flight import CalibrationFlightConfig, calibrate_in_flight
+
+    place(drone, truth, start_pose(site, viewpoint, rng, config, survey_cfg, tris, True), config, settle_s=0.5)
+    calib = calibrate_in_flight(drone, loc, K, version, camera_source=source,
+                                config=CalibrationFlightConfig(room_probe_m=None))
+    logger.info("bench rephoto %s: calibration s=%.3f, residual %.1f cm", site.name, calib.s, calib.residual_m * 100)
+    return calib
+
+
+def flight_localizer(version: Path, preset: Any, loc: Any) -> Any:
+    """In flight the localizer runs in a worker process when there is one (the client's threads keep
+    their heartbeat while SIFT holds the GIL); else the in-process one."""
+    from contextlib import nullcontext
+
+    try:
+        from rephoto.stage1.localize_worker import LocalizerProcess
+    except ImportError:
+        return nullcontext(loc)
+    return LocalizerProcess(version, preset)
+
+
+__all__ = ["airborne", "calibrate", "calibration_flight", "flight_localizer", "kept_photo_truth", "live_video",
+           "place", "run_settings", "still_source", "vehicle_seed"]
