@@ -177,7 +177,7 @@ def _registrar(root: str, photos_dir: str, base: dict, start, rounds: int) -> No
     start.wait(WAIT_S)
     for i in range(rounds):
         photos[f"new_{i}"] = _photo(Path(photos_dir), f"new_{i}", 20 + i % 200)
-        sitemap._register_targets(version, photos, _Loc(), 0.0)
+        sitemap.store._register_targets(version, photos, _Loc(), 0.0)
 
 
 def test_registering_targets_in_place_replaces_targets_json_whole(tmp_path):
@@ -186,7 +186,7 @@ def test_registering_targets_in_place_replaces_targets_json_whole(tmp_path):
     folder = tmp_path / "photos"
     folder.mkdir()
     base = {f"old_{i}": _photo(folder, f"old_{i}", 20 + i % 200) for i in range(150)}  # a big targets.json
-    sitemap._register_targets(version, {**base, **{t: _photo(folder, t, 77) for t in ("gauge_1", "gauge_2")}},
+    sitemap.store._register_targets(version, {**base, **{t: _photo(folder, t, 77) for t in ("gauge_1", "gauge_2")}},
                               _Loc(), 0.0)
     base = {**base, "gauge_1": folder / "gauge_1.png", "gauge_2": folder / "gauge_2.png"}
     ctx = mp.get_context("spawn")

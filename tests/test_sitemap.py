@@ -42,7 +42,7 @@ def fake_version(root, m, *, key=None, built=None, name_suffix=""):
     shots = [g.camera_pose_from_vehicle(np.array(p, float), 0.3) for p in ([0, 0, 0], [0, 1, 0], [0, 0, -1],
                                                                            [1, 0, 0])]
     save_calibration(calibrate_from_poses(*shots), v)
-    key = key or sitemap._json_hash(sitemap.map_inputs(m, sitemap.SiteMapConfig()))
+    key = key or sitemap.store._json_hash(sitemap.map_inputs(m, sitemap.SiteMapConfig()))
     mapstore.write_json(v / sitemap.SITEMAP_FILE, {"key": key, "built_unix": built or time.time(), "anchor": None})
     mapstore.write_text_atomic(mroot / mapstore.CURRENT, v.name + "\n")
     return v
@@ -81,7 +81,7 @@ def test_status_fresh_then_stale_by_inputs_age_and_health(tmp_path):
 def test_a_failed_build_keeps_the_good_map(tmp_path, monkeypatch):
     m = mission()
     good = fake_version(tmp_path, m, built=time.time() - 5 * 3600)  # stale: a rebuild is due
-    monkeypatch.setattr(sitemap, "target_photos", lambda mission, root=None, seed=11: {})
+    monkeypatch.setattr(sitemap.build, "target_photos", lambda mission, root=None, seed=11: {})
 
     def broken_survey(*a, **k):
         raise LocalizationFailed("survey flight: the vehicle did not answer (test)")
@@ -136,16 +136,16 @@ def test_register_targets_only_new_or_changed_photos_and_enforces_the_ratio(tmp_
         cv2.imwrite(str(p), np.full((16, 16, 3), 100 + i, np.uint8))
         photos[f"t{i}"] = p
     loc = _Loc()
-    assert sitemap._register_targets(v, photos, loc, 0.9) == (3, [])
+    assert sitemap.store._register_targets(v, photos, loc, 0.9) == (3, [])
     assert loc.calls == 3
-    sitemap._register_targets(v, photos, loc, 0.9)
+    sitemap.store._register_targets(v, photos, loc, 0.9)
     assert loc.calls == 3  # nothing changed: nothing localized again
     cv2.imwrite(str(photos["t1"]), np.full((16, 16, 3), 109, np.uint8))
-    sitemap._register_targets(v, photos, loc, 0.9)
+    sitemap.store._register_targets(v, photos, loc, 0.9)
     assert loc.calls == 4 and json.loads((v / "targets.json").read_text())["t1"]["t"][2] == 109.0
     cv2.imwrite(str(photos["t2"]), np.full((16, 16, 3), 107, np.uint8))
     with pytest.raises(LocalizationFailed, match="only 2 of 3 target photos"):
-        sitemap._register_targets(v, photos, _Loc(fail={107}), 0.9)
+        sitemap.store._register_targets(v, photos, _Loc(fail={107}), 0.9)
     assert "t2" not in json.loads((v / "targets.json").read_text())
 
 

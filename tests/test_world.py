@@ -137,9 +137,9 @@ def test_real_map_calibration_goes_stale_by_map_policy(tmp_path):
 
 def test_a_target_photo_from_another_camera_keeps_its_own_intrinsics():
     other = {"camera_source": "estimated", "focal_px": 610.0, "width": 800, "height": 600}
-    got = sitemap._photo_camera(other)
+    got = sitemap.store._photo_camera(other)
     assert (got.fx, got.cx, got.cy, got.width, got.height) == (610.0, 399.5, 299.5, 800, 600)
-    assert sitemap._photo_camera({**other, "camera_source": "map"}) is None
+    assert sitemap.store._photo_camera({**other, "camera_source": "map"}) is None
 
 
 class _Drone:
