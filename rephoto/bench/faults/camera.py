@@ -24,11 +24,9 @@ FAULTS = {
 
 
 def run_camera(trial: Trial, fault: str) -> dict[str, Any]:
-    trial.prepare()
-    _, info = trial.vehicle()
-    mon = trial.monitor(info)
     cfg = FAULTS[fault]
-    proxy, cam, rewriter = trial.proxies(info, Impairment(), camera=cfg)
+    opened = trial.open(Impairment(), camera=cfg)
+    mon, proxy, cam, rewriter = opened.monitor, opened.proxy, opened.camera, opened.rewriter
     assert cam is not None
     began: dict[str, float] = {}
 

@@ -49,11 +49,9 @@ class _Jumps:
 
 
 def run_clock(trial: Trial, fault: str = "clock_jump") -> dict[str, Any]:
-    trial.prepare()
-    _, info = trial.vehicle()
-    mon = trial.monitor(info)
     jumps = _Jumps(VEHICLE_JUMPS)
-    proxy, _, rewriter = trial.proxies(info, Impairment(), clock=jumps)
+    opened = trial.open(Impairment(), clock=jumps)
+    mon, proxy, rewriter = opened.monitor, opened.proxy, opened.rewriter
 
     def start_jumps(_proc: Any, done: threading.Event) -> None:
         if trial.until_airborne(mon, done):

@@ -74,9 +74,8 @@ def run_disk_full(trial: Trial, fault: str = "disk_full") -> dict[str, Any]:
         trial.cleanups.append(lambda: _umount(trial.archive))
     else:
         method = f"RLIMIT_FSIZE {RLIMIT_BYTES >> 10} kB on the patrol process ({why_not})"
-    _, info = trial.vehicle()
-    mon = trial.monitor(info)
-    proxy, _, _ = trial.proxies(info)
+    opened = trial.open(prepare=False)  # prepared above, its archive folder mounted
+    mon, proxy = opened.monitor, opened.proxy
     filled: dict[str, Any] = {}
 
     def fill_after_first(_proc: Any, done: threading.Event) -> None:

@@ -34,11 +34,9 @@ MARGIN_S = 1.0  # the target: the mode within FS_GCS_TIMEOUT + this of the last 
 
 def run_impaired(trial: Trial, fault: str) -> dict[str, Any]:
     """The whole patrol through a proxy with one of ``IMPAIRMENTS``."""
-    trial.prepare()
-    _, info = trial.vehicle()
-    mon = trial.monitor(info)
     impair = IMPAIRMENTS[fault]
-    proxy, _, _ = trial.proxies(info, impair)
+    opened = trial.open(impair)
+    mon, proxy = opened.monitor, opened.proxy
     run = trial.patrol(proxy.url)
     stats = proxy.stats.to_dict()
     fs = mon.first_after(0.0, ("RTL", "BRAKE"))
@@ -49,10 +47,8 @@ def run_impaired(trial: Trial, fault: str) -> dict[str, Any]:
 
 def run_blackout(trial: Trial, fault: str = "blackout") -> dict[str, Any]:
     """Blackout ``config.blackout_s`` seconds, 3 s after the vehicle is airborne in GUIDED."""
-    trial.prepare()
-    _, info = trial.vehicle()
-    mon = trial.monitor(info)
-    proxy, _, _ = trial.proxies(info, Impairment())
+    opened = trial.open(Impairment())
+    mon, proxy = opened.monitor, opened.proxy
     window: dict[str, float] = {}
 
     def inject(_proc: Any, done: threading.Event) -> None:

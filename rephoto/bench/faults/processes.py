@@ -28,10 +28,8 @@ def _resumable(trial: Trial) -> bool:
 
 def run_vehicle_kill(trial: Trial, fault: str = "vehicle_kill", after_s: float = 4.0) -> dict[str, Any]:
     """SIGKILL the vehicle ``after_s`` after take-off; then a new vehicle and ``--resume latest``."""
-    trial.prepare()
-    vp, info = trial.vehicle()
-    mon = trial.monitor(info)
-    proxy, _, _ = trial.proxies(info)
+    opened = trial.open()
+    vp, mon, proxy = opened.vehicle, opened.monitor, opened.proxy
     killed: dict[str, float] = {}
 
     def kill(_proc: Any, done: threading.Event) -> None:
@@ -62,10 +60,8 @@ def run_vehicle_kill(trial: Trial, fault: str = "vehicle_kill", after_s: float =
 
 def run_localizer_kill(trial: Trial, fault: str = "localizer_kill", after_s: float = 2.0) -> dict[str, Any]:
     """SIGKILL the patrol's localizer worker ``after_s`` after take-off."""
-    trial.prepare()
-    _, info = trial.vehicle()
-    mon = trial.monitor(info)
-    proxy, _, _ = trial.proxies(info)
+    opened = trial.open()
+    mon, proxy = opened.monitor, opened.proxy
     seen: dict[str, Any] = {}
 
     def kill(proc: Any, done: threading.Event) -> None:
@@ -99,10 +95,8 @@ def run_patrol_kill(trial: Trial, fault: str = "patrol_kill") -> dict[str, Any]:
     Before every kill the archive is checked; every entry archived before a kill must be whole and
     unchanged at the end. The orphaned localizer worker of a killed patrol must exit by itself.
     """
-    trial.prepare()
-    _, info = trial.vehicle()
-    mon = trial.monitor(info)
-    proxy, _, _ = trial.proxies(info)
+    opened = trial.open()
+    mon, proxy = opened.monitor, opened.proxy
     rng = random.Random(trial.seed)
     lo, hi = trial.config.kill_window_s
     runs, befores, kills, orphans, waits = [], [], [], [], []

@@ -163,6 +163,19 @@ def error_line(stderr: str) -> str | None:
     return pick[-1][:300] if pick else None
 
 
+@dataclass(frozen=True, kw_only=True)
+class Opening:
+    """An opened trial (``Trial.open``): the vehicle process and its ReadyInfo, the monitor, the proxy the
+    patrol connects through, the camera proxy (None without a camera fault) and the MAVLink rewriter."""
+
+    vehicle: Any
+    info: Any
+    monitor: VehicleMonitor
+    proxy: Relay
+    camera: CameraProxy | None
+    rewriter: MavRewriter
+
+
 @dataclass
 class Trial:
     """A trial's folder and the processes it started (all stopped by ``close``)."""
@@ -268,6 +281,17 @@ class Trial:
 
             self.firmware = firmware_version(mon)
         return mon
+
+    def open(self, impair: Impairment | None = None, *, camera: CameraFault | None = None,
+             clock: Callable[[float], float] | None = None, prepare: bool = True) -> Opening:
+        """Every fault run's opening: the trial's folder (``prepare``; False: the caller prepared it), a fresh
+        vehicle, the unproxied monitor and the proxies in front of the vehicle (``proxies``' arguments)."""
+        if prepare:
+            self.prepare()
+        vehicle, info = self.vehicle()
+        mon = self.monitor(info)
+        proxy, cam, rewriter = self.proxies(info, impair, camera=camera, clock=clock)
+        return Opening(vehicle=vehicle, info=info, monitor=mon, proxy=proxy, camera=cam, rewriter=rewriter)
 
     # the patrol
     def patrol(self, url: str, *, resume: bool = False, name: str = "patrol", timeout_s: float | None = None,
@@ -397,5 +421,5 @@ def load_result(work: Path, fault: str, i: int) -> dict[str, Any]:
     return json.loads((work / fault / f"trial-{i}" / "result.json").read_text())
 
 
-__all__ = ["QUICK", "FaultsConfig", "PatrolRun", "Trial", "ensure_base", "localizer_workers", "mission_dict",
+__all__ = ["QUICK", "FaultsConfig", "Opening", "PatrolRun", "Trial", "ensure_base", "localizer_workers", "mission_dict",
            "trial_folder"]
