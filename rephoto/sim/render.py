@@ -20,7 +20,8 @@ a GPU, off on llvmpipe, where it costs about ten times the frame.
 
 Projection follows OpenCV: pixel (u, v) has its centre at integer coordinates, row 0 at the top, so a
 world point drawn by the renderer lands where ``geometry.project`` puts it. Face culling is off, so
-either winding renders. Output is deterministic for the same inputs (same driver).
+either winding renders. Output is deterministic for the same inputs (same driver). The GLSL lives in
+``rephoto/sim/shaders/``; ``render_gl`` holds the GL plumbing (uniforms, vertex layout, textures).
 
 A Renderer owns one GL context: create and use it from one thread. Never fork a process that holds
 one (start workers with the ``spawn`` method).
@@ -30,31 +31,39 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from rephoto.errors import ConfigError, RenderError
+from rephoto.errors import ConfigError, RenderError, check_fields
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.sim import changes as changes_mod
-from rephoto.sim import textures
 from rephoto.sim.lighting import Lighting
-from rephoto.sim.scene import Mesh, Site
+from rephoto.sim.render_gl import (
+    ATTRS_MAIN,
+    LAYOUT_GEOM,
+    LAYOUT_MAIN,
+    LAYOUT_SHADOW,
+    Part,
+    caster_box,
+    gl_matrix,
+    light_camera,
+    load_colour_draws,
+    projection_matrix,
+    set_uniforms,
+    shader,
+    texture_array,
+    variant,
+    vertex_data,
+)
+from rephoto.sim.scene import Site
 
 log = logging.getLogger(__name__)
 
 MAX_FIXTURES = 16  # the nearest this many lit fixtures light a frame
-_FLOATS_PER_VERTEX = 14  # pos 3, normal 3, uv 2, tint 3, (emissive, specular) 2, object id 1
-_LAYOUT_MAIN = "3f 3f 2f 3f 2f 4x"  # the colour pass does not read the object id ...
-_ATTRS_MAIN = ("in_pos", "in_normal", "in_uv", "in_tint", "in_mat")  # ... but a texture layer (2nd buffer)
-_GEOM = {  # the opaque depth/id pass reads no texture coordinates
-    True: ("3f 12x 2f 20x 1f", "in_pos", "in_uv", "in_id"),
-    False: ("3f 40x 1f", "in_pos", "in_id"),
-}
-_LAYOUT_SHADOW = "3f 44x"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RenderConfig:
     """Renderer quality and range settings."""
 
@@ -73,13 +82,15 @@ class RenderConfig:
     shadow_extent_m: float = 400.0  # shadow map covers casters within this distance of the site box
 
     def __post_init__(self) -> None:
-        if (self.msaa or 0) < 0 or self.shadow_map_size < 64 or self.pcf_taps not in (1, 4):
-            raise ConfigError(
-                f"RenderConfig: msaa >= 0, shadow_map_size >= 64, pcf_taps in (1, 4); got "
-                f"{self.msaa}, {self.shadow_map_size}, {self.pcf_taps}"
-            )
-        if not 0 < self.near < self.far:
-            raise ConfigError(f"RenderConfig: need 0 < near < far, got {self.near}, {self.far}")
+        check_fields(
+            self,
+            {
+                "msaa": (self.msaa or 0) >= 0,
+                "shadow_map_size": self.shadow_map_size >= 64,
+                "pcf_taps": self.pcf_taps in (1, 4),
+                "near": 0 < self.near < self.far,
+            },
+        )
 
 
 @dataclass(frozen=True)
@@ -88,314 +99,6 @@ class Frame:
 
     rgb: np.ndarray
     depth: np.ndarray
-
-
-_GLSL_CAMERA = """
-uniform vec3 gain;              // exposure * white balance
-uniform float inv_gamma;
-// Linear scene radiance to the encoded pixel value: exposure, white balance, clipping, gamma.
-vec3 camera_response(vec3 lin) {
-    return pow(clamp(lin * gain, 0.0, 1.0), vec3(inv_gamma));
-}
-"""
-
-# Silhouette anti-aliasing for frames rendered without MSAA. The depth/id pre-pass marks the pixels
-# on the near side of a geometric edge (another object or a depth jump behind a neighbour); only
-# those are blended (up to half) with their neighbours across the edge, in proportion to the colour
-# contrast, approximating their partial coverage. Textures and flat interiors stay sharp.
-_FS_FXAA = """
-#version 330
-uniform sampler2D img;
-uniform sampler2D geo;          // (depth along the optical axis, object id + 1)
-uniform ivec2 size;
-out vec4 f_color;
-float luma(vec3 c) { return dot(c, vec3(0.299, 0.587, 0.114)); }
-// an edge pixel here: a neighbour shows another object or lies clearly behind (depth 0 = sky)
-bool edge(vec2 a, vec2 b) {
-    return (a.y != b.y || abs(a.x - b.x) > 0.03 * min(a.x, b.x)) && (b.x == 0.0 || (a.x > 0.0 && a.x < b.x));
-}
-void main() {
-    ivec2 p = ivec2(gl_FragCoord.xy);
-    ivec2 hi = size - 1;
-    ivec2 pn = min(p + ivec2(0, 1), hi), ps = max(p - ivec2(0, 1), ivec2(0));
-    ivec2 pe = min(p + ivec2(1, 0), hi), pw = max(p - ivec2(1, 0), ivec2(0));
-    vec2 g = texelFetch(geo, p, 0).xy;
-    bool ev = edge(g, texelFetch(geo, pn, 0).xy) || edge(g, texelFetch(geo, ps, 0).xy);
-    bool eh = edge(g, texelFetch(geo, pe, 0).xy) || edge(g, texelFetch(geo, pw, 0).xy);
-    vec3 c = texelFetch(img, p, 0).rgb;
-    if (!(ev || eh)) { f_color = vec4(c, 1.0); return; }
-    vec3 n = texelFetch(img, pn, 0).rgb, s = texelFetch(img, ps, 0).rgb;
-    vec3 e = texelFetch(img, pe, 0).rgb, w = texelFetch(img, pw, 0).rgb;
-    vec3 across = ev && eh ? 0.25 * (n + s + e + w) : (ev ? 0.5 * (n + s) : 0.5 * (e + w));
-    float k = clamp(abs(luma(across) - luma(c)) * 6.0, 0.0, 0.5);
-    f_color = vec4(mix(c, across, k), 1.0);
-}
-"""
-
-# Sensor noise, as its own pass over the finished image (llvmpipe pays for code behind a false branch,
-# so noise-free frames must not carry it): decode, add read + shot noise, re-encode.
-_FS_NOISE = """
-#version 330
-uniform sampler2D img;
-uniform float gamma;
-uniform uint seed; uniform float noise_read; uniform float noise_shot;
-out vec4 f_color;
-uvec3 pcg3d(uvec3 v) {
-    v = v * 1664525u + 1013904223u;
-    v.x += v.y * v.z; v.y += v.z * v.x; v.z += v.x * v.y;
-    v ^= v >> 16u;
-    v.x += v.y * v.z; v.y += v.z * v.x; v.z += v.x * v.y;
-    return v;
-}
-vec3 gauss3(uvec2 px) {
-    uvec3 a = pcg3d(uvec3(px, seed));
-    uvec3 b = pcg3d(a ^ uvec3(0x9E3779B9u, 0x85EBCA6Bu, 0xC2B2AE35u));
-    vec3 u1 = (vec3(a >> 8u) + 0.5) / 16777216.0;
-    vec3 u2 = vec3(b >> 8u) / 16777216.0;
-    return sqrt(-2.0 * log(u1)) * cos(6.28318530718 * u2);
-}
-void main() {
-    ivec2 px = ivec2(gl_FragCoord.xy);
-    vec3 lin = pow(texelFetch(img, px, 0).rgb, vec3(gamma));
-    vec3 sigma = sqrt(noise_read * noise_read + noise_shot * noise_shot * lin);
-    lin += sigma * gauss3(uvec2(px));
-    f_color = vec4(pow(clamp(lin, 0.0, 1.0), vec3(1.0 / gamma)), 1.0);
-}
-"""
-
-_VS_MAIN = """
-#version 330
-uniform mat4 mvp;
-uniform vec4 cam_z;             // third row of world_to_cam: depth along the optical axis
-uniform mat4 light_mvp;         // world -> shadow map clip space (orthographic, so affine)
-uniform float shadow_offset;    // normal offset in metres (about 1.5 shadow texels)
-uniform vec3 sun_dir;
-in vec3 in_pos; in vec3 in_normal; in vec2 in_uv; in vec3 in_tint; in vec2 in_mat; in float in_layer;
-out vec3 v_world; out vec3 v_normal; out vec2 v_uv; out vec3 v_tint; out vec2 v_mat; out float v_z;
-out vec3 v_light;
-flat out float v_layer;
-invariant gl_Position;          // bit-identical to the depth pre-pass
-void main() {
-    gl_Position = mvp * vec4(in_pos, 1.0);
-    v_z = dot(cam_z, vec4(in_pos, 1.0));
-    v_layer = in_layer;
-    // shadow-map coordinates, offset along the normal on the sun's side (affine: exact per pixel)
-    vec3 ns = dot(in_normal, sun_dir) >= 0.0 ? in_normal : -in_normal;
-    v_light = (light_mvp * vec4(in_pos + ns * shadow_offset, 1.0)).xyz * 0.5 + 0.5;
-    v_world = in_pos; v_normal = in_normal; v_uv = in_uv; v_tint = in_tint; v_mat = in_mat;
-}
-"""
-
-_FS_MAIN = """
-#version 330
-uniform sampler2DArray tex;
-uniform sampler2DShadow shadow_map;
-uniform int use_shadow;
-uniform int pcf4;
-uniform float shadow_texel;    // one texel in shadow-map uv units
-uniform vec3 sun_dir;          // toward the sun, NED
-uniform vec3 sun_rad;
-uniform vec3 amb_rad;
-uniform vec3 cam_center;
-uniform vec3 light_pos[16];
-uniform vec3 light_rad[16];
-uniform float light_r2[16];
-in vec3 v_world; in vec3 v_normal; in vec2 v_uv; in vec3 v_tint; in vec2 v_mat; in float v_z;
-in vec3 v_light;
-flat in float v_layer;
-layout(location = 0) out vec4 f_color;
-layout(location = 1) out vec2 f_geo;  // (depth, unused): evaluated at the pixel centre
-#CAMERA
-
-float lit_fraction() {
-    vec3 s = v_light;
-    if (s.x < 0.0 || s.y < 0.0 || s.x > 1.0 || s.y > 1.0) return 1.0;
-    s.z = min(s.z, 1.0);
-    if (pcf4 == 0) return texture(shadow_map, s);
-    float o = 0.75 * shadow_texel;
-    return 0.25 * (texture(shadow_map, s + vec3(-o, -o, 0.0)) + texture(shadow_map, s + vec3(o, -o, 0.0))
-                 + texture(shadow_map, s + vec3(-o, o, 0.0)) + texture(shadow_map, s + vec3(o, o, 0.0)));
-}
-
-void main() {
-    vec4 texel = texture(tex, vec3(v_uv, v_layer));
-#ifdef DECAL
-    if (texel.a < 0.004) discard;             // only decals discard: opaque draws keep early-z
-    float alpha = texel.a;
-#else
-    float alpha = 1.0;
-#endif
-    vec3 albedo = texel.rgb * texel.rgb * v_tint;  // sRGB-ish decode (gamma 2)
-    vec3 n = normalize(v_normal);
-    vec3 V = normalize(cam_center - v_world);
-    if (dot(n, V) < 0.0) n = -n;                 // double-sided
-    float ndl = max(dot(n, sun_dir), 0.0);
-    float sh = (use_shadow == 1 && ndl > 0.0) ? lit_fraction() : 1.0;
-    float hemi = 0.6 - 0.4 * n.z;                // more sky from above (NED: up is -z)
-    float shin = 48.0;
-    vec3 H = normalize(sun_dir + V);
-    vec3 col = albedo * (sun_rad * (ndl * sh) + amb_rad * hemi);
-    if (v_mat.y > 0.0) col += sun_rad * (v_mat.y * pow(max(dot(n, H), 0.0), shin) * ndl * sh);
-    // N_LIGHTS is a compile-time constant (one program per count in use): llvmpipe runs a loop with
-    // a uniform bound, or code behind a false branch, at full cost even when it does nothing.
-#if N_LIGHTS > 0
-    {
-        for (int i = 0; i < N_LIGHTS; ++i) {
-            vec3 L = light_pos[i] - v_world;
-            float d2 = max(dot(L, L), 1e-4);
-            vec3 Ln = L * inversesqrt(d2);
-            float nl = max(dot(n, Ln), 0.0);
-            col += light_rad[i] * (albedo * (nl * min(1.0, light_r2[i] / d2)));  // diffuse only
-        }
-    }
-#endif
-    col += albedo * v_mat.x;                     // emissive
-    f_color = vec4(camera_response(col), alpha);
-    f_geo = vec2(v_z, alpha);
-}
-"""
-
-_VS_GEOM = """
-#version 330
-uniform mat4 mvp;
-uniform mat4 world_to_cam;
-in vec3 in_pos; in vec2 in_uv; in float in_id;
-out float v_z; out vec2 v_uv; flat out float v_id;
-invariant gl_Position;
-void main() {
-    gl_Position = mvp * vec4(in_pos, 1.0);
-    v_z = (world_to_cam * vec4(in_pos, 1.0)).z;
-    v_uv = in_uv; v_id = in_id;
-}
-"""
-
-_FS_GEOM = """
-#version 330
-uniform sampler2DArray tex;
-in float v_z; in vec2 v_uv; flat in float v_id;
-out vec2 f_out;
-void main() {
-#ifdef DECAL
-    if (texture(tex, vec3(v_uv, 0.0)).a < 0.25) discard;
-#endif
-    f_out = vec2(v_z, v_id + 1.0);
-}
-"""
-
-_VS_SHADOW = """
-#version 330
-uniform mat4 light_mvp;
-in vec3 in_pos;
-void main() { gl_Position = light_mvp * vec4(in_pos, 1.0); }
-"""
-
-_FS_SHADOW = """
-#version 330
-void main() {}
-"""
-
-_VS_SKY = """
-#version 330
-in vec2 in_xy;
-void main() { gl_Position = vec4(in_xy, 1.0, 1.0); }   // at the far plane: drawn only where empty
-"""
-
-_FS_SKY = """
-#version 330
-uniform mat3 ray_mat;           // pixel (u, v, 1) -> world ray direction
-uniform vec3 sky_zenith; uniform vec3 sky_horizon; uniform vec3 sun_dir; uniform vec3 sun_rad;
-layout(location = 0) out vec4 f_color;
-layout(location = 1) out vec2 f_geo;
-#CAMERA
-void main() {
-    vec3 d = normalize(ray_mat * vec3(gl_FragCoord.xy - 0.5, 1.0));
-    float up = -d.z;
-    vec3 sky = up >= 0.0 ? mix(sky_horizon, sky_zenith, sqrt(up)) : sky_horizon * (1.0 + 0.5 * up);
-    float c = max(dot(d, sun_dir), 0.0);
-    sky += sun_rad * (3.0 * pow(c, 600.0) + 0.15 * pow(c, 8.0));
-    f_color = vec4(camera_response(sky), 1.0);
-    f_geo = vec2(0.0);
-}
-"""
-
-
-_FS_FETCH = """
-#version 330
-uniform sampler2DMS geo;
-out vec2 f_out;
-void main() { f_out = texelFetch(geo, ivec2(gl_FragCoord.xy), 0).xy; }  // sample 0, no blending
-"""
-
-
-def projection_matrix(K: Intrinsics, near: float, far: float) -> np.ndarray:
-    """4×4 clip-from-camera matrix for OpenCV camera coordinates (x right, y down, z forward).
-
-    Pixel centres sit at integer (u, v) and row v = 0 lands in framebuffer row 0, which
-    ``Framebuffer.read`` returns first, so images come out top row first with no flip.
-    """
-    W, H = K.width, K.height
-    return np.array(
-        [
-            [2 * K.fx / W, 0.0, 2 * (K.cx + 0.5) / W - 1.0, 0.0],
-            [0.0, 2 * K.fy / H, 2 * (K.cy + 0.5) / H - 1.0, 0.0],
-            [0.0, 0.0, (far + near) / (far - near), -2 * far * near / (far - near)],
-            [0.0, 0.0, 1.0, 0.0],
-        ]
-    )
-
-
-def _gl(m: np.ndarray) -> bytes:
-    """A numpy matrix as column-major float32 bytes for a GLSL mat uniform."""
-    return np.ascontiguousarray(np.asarray(m, dtype=np.float32).T).tobytes()
-
-
-def _set_uniforms(prog, values: dict) -> None:
-    """Set uniforms by name (bytes are written raw); names the compiler optimised away are skipped."""
-    for name, value in values.items():
-        member = prog.get(name, None)
-        if member is None:
-            continue
-        if isinstance(value, bytes):
-            # a uniform array shrinks to the elements the shader uses: write just those (float32)
-            n = member.array_length * member.dimension * 4
-            member.write(value[:n] if member.array_length > 1 or len(value) > n else value)
-        else:
-            member.value = value
-
-
-def _vertex_data(meshes: Sequence[tuple[int, Mesh]]) -> tuple[np.ndarray, np.ndarray]:
-    """Interleaved vertices (N×14 float32) and faces (M×3 int32) of several meshes with their ids."""
-    blocks, faces, offset = [], [], 0
-    for obj_id, m in meshes:
-        n = len(m.vertices)
-        mat = m.material
-        block = np.empty((n, _FLOATS_PER_VERTEX), np.float32)
-        block[:, 0:3] = m.vertices
-        block[:, 3:6] = m.normals
-        block[:, 6:8] = m.uvs
-        block[:, 8:11] = mat.tint
-        block[:, 11] = mat.emissive
-        block[:, 12] = mat.specular
-        block[:, 13] = obj_id
-        blocks.append(block)
-        faces.append(m.faces + offset)
-        offset += n
-    return np.concatenate(blocks), np.concatenate(faces).astype(np.int32)
-
-
-@dataclass
-class _Part:
-    """Meshes drawn together: a vertex buffer, its faces, and (once textures are loaded) colour draws."""
-
-    members: list[tuple[int, Mesh]]
-    vbo: object
-    ibo: object
-    vao_geom: object
-    vao_shadow: object | None
-    decal: bool
-    colour: list[tuple[object, object]] | None = None  # (index buffer, texture array) per texture size
-    layers: object = None  # per-vertex texture layer buffer
-    vaos: dict = field(default_factory=dict)  # (program key, draw index) -> vertex array
 
 
 class Renderer:
@@ -453,130 +156,85 @@ class Renderer:
     # ---- setup --------------------------------------------------------------------------------
 
     def _build(self) -> None:
+        self._build_programs()
+        self._build_parts()
         ctx = self._ctx
-        cam = _GLSL_CAMERA
+        self._dummy_tex = ctx.texture((1, 1), 4, bytes([255, 255, 255, 255]))
+        self._dummy_array = ctx.texture_array((1, 1, 1), 4, bytes([255, 255, 255, 255]))
+        self._bounds = caster_box(self.site, self.config.shadow_extent_m)
 
-        def variant(src: str, decal: bool) -> str:
-            src = src.replace("#CAMERA", cam)
-            return src.replace("#version 330", "#version 330\n#define DECAL", 1) if decal else src
-
-        # an opaque and a decal variant of each: a shader that may discard loses early depth testing
-        self._variant = variant
+    def _build_programs(self) -> None:
+        """The depth/id, shadow and full-screen programs; the colour programs are built as needed."""
+        ctx = self._ctx
         self._progs_main: dict[tuple[bool, int], object] = {}  # (decal, light count) -> program, lazily
         self._progs_geom = {
-            d: ctx.program(vertex_shader=_VS_GEOM, fragment_shader=variant(_FS_GEOM, d)) for d in (False, True)
+            d: ctx.program(vertex_shader=shader("geometry.vert"), fragment_shader=variant(shader("geometry.frag"), d))
+            for d in (False, True)
         }
-        self._prog_shadow = ctx.program(vertex_shader=_VS_SHADOW, fragment_shader=_FS_SHADOW)
-        self._prog_sky = ctx.program(vertex_shader=_VS_SKY, fragment_shader=_FS_SKY.replace("#CAMERA", cam))
-        _set_uniforms(self._progs_geom[True], {"tex": 0})
+        self._prog_shadow = ctx.program(vertex_shader=shader("shadow.vert"), fragment_shader=shader("shadow.frag"))
+        screen = shader("fullscreen.vert")
+        self._prog_sky = ctx.program(vertex_shader=screen, fragment_shader=variant(shader("sky.frag"), False))
+        set_uniforms(self._progs_geom[True], {"tex": 0})
         quad = np.array([-1, -1, 3, -1, -1, 3], np.float32)  # one triangle covering the screen
         self._quad_vbo = ctx.buffer(quad.tobytes())
         self._vao_sky = ctx.vertex_array(self._prog_sky, [(self._quad_vbo, "2f", "in_xy")])
-        self._prog_fxaa = ctx.program(vertex_shader=_VS_SKY, fragment_shader=_FS_FXAA)
+        self._prog_fxaa = ctx.program(vertex_shader=screen, fragment_shader=shader("fxaa.frag"))
         self._prog_fxaa["img"] = 3
         self._prog_fxaa["geo"] = 4
         self._vao_fxaa = ctx.vertex_array(self._prog_fxaa, [(self._quad_vbo, "2f", "in_xy")])
-        self._prog_noise = ctx.program(vertex_shader=_VS_SKY, fragment_shader=_FS_NOISE)
+        self._prog_noise = ctx.program(vertex_shader=screen, fragment_shader=shader("noise.frag"))
         self._prog_noise["img"] = 3
         self._vao_noise = ctx.vertex_array(self._prog_noise, [(self._quad_vbo, "2f", "in_xy")])
-        self._prog_fetch = ctx.program(vertex_shader=_VS_SKY, fragment_shader=_FS_FETCH)
+        self._prog_fetch = ctx.program(vertex_shader=screen, fragment_shader=shader("fetch.frag"))
         self._prog_fetch["geo"] = 2
         self._vao_fetch = ctx.vertex_array(self._prog_fetch, [(self._quad_vbo, "2f", "in_xy")])
 
+    def _build_parts(self) -> None:
+        ctx = self._ctx
         # All opaque meshes in one buffer: one draw for depth/ids and one for the shadow map. Colour
         # draws group by texture size (one texture array each) and are built on the first colour frame.
         # Decals each get their own part, drawn after the opaque geometry.
         opaque = [(i, m) for i, m in enumerate(self.site.meshes) if not changes_mod.is_decal(m) and len(m.faces)]
         decals = [(i, m) for i, m in enumerate(self.site.meshes) if changes_mod.is_decal(m)]
-        self._parts: list[_Part] = []
+        self._parts: list[Part] = []
         self.triangles = 0
         for members, decal in [(opaque, False)] + [([d], True) for d in decals]:
             if not members:
                 continue
-            data, faces = _vertex_data(members)
+            data, faces = vertex_data(members)
             self.triangles += len(faces)
             vbo, ibo = ctx.buffer(data.tobytes()), ctx.buffer(faces.tobytes())
-            geom = ctx.vertex_array(self._progs_geom[decal], [(vbo, *_GEOM[decal])], ibo)
+            geom = ctx.vertex_array(self._progs_geom[decal], [(vbo, *LAYOUT_GEOM[decal])], ibo)
             shadow = None
             if not decal:
                 cast = np.concatenate([np.full(len(m.faces), m.cast_shadow) for _, m in members])
                 if cast.any():
                     sibo = ctx.buffer(np.ascontiguousarray(faces[cast]).tobytes())
-                    shadow = ctx.vertex_array(self._prog_shadow, [(vbo, _LAYOUT_SHADOW, "in_pos")], sibo)
-            self._parts.append(_Part(members, vbo, ibo, geom, shadow, decal))
-        self._dummy_tex = ctx.texture((1, 1), 4, bytes([255, 255, 255, 255]))
-        self._dummy_array = ctx.texture_array((1, 1, 1), 4, bytes([255, 255, 255, 255]))
-        self._bounds = self._scene_box()
-
-    def _scene_box(self) -> tuple[np.ndarray, np.ndarray]:
-        """Box of the shadow casters, clipped to the site's fly box grown by ``shadow_extent_m``."""
-        casters = [m for m in self.site.meshes if m.cast_shadow and not changes_mod.is_decal(m) and len(m.vertices)]
-        if not casters:
-            return np.zeros(3), np.zeros(3)
-        lo = np.min([m.vertices.min(0) for m in casters], axis=0).astype(np.float64)
-        hi = np.max([m.vertices.max(0) for m in casters], axis=0).astype(np.float64)
-        e = self.config.shadow_extent_m
-        lo = np.maximum(lo, np.asarray(self.site.bounds_min) - e)
-        hi = np.minimum(hi, np.asarray(self.site.bounds_max) + e)
-        return lo, np.maximum(hi, lo)
+                    shadow = ctx.vertex_array(self._prog_shadow, [(vbo, LAYOUT_SHADOW, "in_pos")], sibo)
+            self._parts.append(Part(members, vbo, ibo, geom, shadow, decal))
 
     def _texture_array(self, images: list[np.ndarray], repeat: bool):
-        import moderngl
-
-        h, w = images[0].shape[:2]
-        data = b"".join(np.ascontiguousarray(im).tobytes() for im in images)
-        tex = self._ctx.texture_array((w, h, len(images)), 4, data, alignment=1)
-        tex.repeat_x = tex.repeat_y = repeat
-        tex.build_mipmaps()
-        tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
-        tex.anisotropy = self.anisotropy
+        tex = texture_array(self._ctx, images, repeat, self.anisotropy)
         self._arrays.append(tex)
         return tex
 
-    def _ensure_colour_draws(self, part: _Part) -> None:
+    def _ensure_colour_draws(self, part: Part) -> None:
         """Load a part's textures into arrays (one per image size) and build its colour draws."""
-        ctx = self._ctx
         if part.colour is None:
-            keys = sorted({m.material.texture for _, m in part.members})
-            if part.decal:
-                imgs = {k: changes_mod.decal_texture(k) for k in keys}
-            else:
-                imgs = {}
-                for k in keys:
-                    rgb = textures.get_texture(k)
-                    imgs[k] = np.dstack([rgb, np.full(rgb.shape[:2], 255, np.uint8)])
-            by_size: dict[tuple[int, int], list[str]] = {}
-            for k in keys:
-                by_size.setdefault(imgs[k].shape[:2], []).append(k)
-            layer_of: dict[str, tuple[tuple[int, int], int]] = {}
-            arrays = {}
-            for size, ks in by_size.items():
-                arrays[size] = self._texture_array([imgs[k] for k in ks], repeat=not part.decal)
-                layer_of.update({k: (size, i) for i, k in enumerate(ks)})
-            layers, faces_by_size, offset = [], {}, 0
-            for _, m in part.members:
-                size, layer = layer_of[m.material.texture]
-                layers.append(np.full(len(m.vertices), layer, np.float32))
-                faces_by_size.setdefault(size, []).append(m.faces + offset)
-                offset += len(m.vertices)
-            part.layers = ctx.buffer(np.concatenate(layers).tobytes())
-            part.colour = [
-                (ctx.buffer(np.concatenate(fs).astype(np.int32).tobytes()), arrays[size])
-                for size, fs in faces_by_size.items()
-            ]
+            load_colour_draws(self._ctx, part, self._texture_array)
 
     def _main_program(self, decal: bool, n_lights: int):
         key = (decal, n_lights)
         prog = self._progs_main.get(key)
         if prog is None:
             header = f"#version 330\n#define N_LIGHTS {n_lights}"
-            src = self._variant(_FS_MAIN, decal).replace("#version 330", header, 1)
-            prog = self._ctx.program(vertex_shader=_VS_MAIN, fragment_shader=src)
-            _set_uniforms(prog, {"tex": 0, "shadow_map": 1})
+            src = variant(shader("main.frag"), decal).replace("#version 330", header, 1)
+            prog = self._ctx.program(vertex_shader=shader("main.vert"), fragment_shader=src)
+            set_uniforms(prog, {"tex": 0, "shadow_map": 1})
             self._progs_main[key] = prog
         return prog
 
-    def _colour_draws(self, part: _Part, n_lights: int) -> list[tuple[object, object]]:
+    def _colour_draws(self, part: Part, n_lights: int) -> list[tuple[object, object]]:
         """(vertex array, texture array) pairs drawing ``part`` with the program for ``n_lights``."""
         self._ensure_colour_draws(part)
         prog = self._main_program(part.decal, n_lights)
@@ -585,7 +243,7 @@ class Renderer:
             vao = part.vaos.get((n_lights, i))
             if vao is None:
                 vao = self._ctx.vertex_array(
-                    prog, [(part.vbo, _LAYOUT_MAIN, *_ATTRS_MAIN), (part.layers, "1f", "in_layer")], ibo
+                    prog, [(part.vbo, LAYOUT_MAIN, *ATTRS_MAIN), (part.layers, "1f", "in_layer")], ibo
                 )
                 part.vaos[(n_lights, i)] = vao
             draws.append((vao, tex))
@@ -665,32 +323,14 @@ class Renderer:
             self._shadow_tex.compare_func = "<="
             self._shadow_tex.repeat_x = self._shadow_tex.repeat_y = False
             self._shadow_fbo = ctx.framebuffer(depth_attachment=self._shadow_tex)
-        # Orthographic light camera looking along the light (from the sun toward the scene).
-        f = -np.asarray(self.lighting.sun_direction, dtype=np.float64)
-        helper = np.array([1.0, 0.0, 0.0]) if abs(f[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        e1 = np.cross(helper, f)
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(f, e1)
-        Rl = np.stack([e1, e2, f])
-        lo, hi = self._bounds
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        q = corners @ Rl.T
-        qlo, qhi = q.min(0), q.max(0)
-        pad = 0.01 * max(float(np.max(qhi - qlo)), 1.0)
-        qlo, qhi = qlo - pad, qhi + pad
-        scale = 2.0 / (qhi - qlo)
-        ortho = np.eye(4)
-        ortho[:3, :3] = np.diag(scale) @ Rl
-        ortho[:3, 3] = -1.0 - qlo * scale
+        ortho, self._shadow_offset = light_camera(self.lighting.sun_direction, self._bounds, S)
         self._light_mvp = ortho
-        texel_m = float(max(qhi[0] - qlo[0], qhi[1] - qlo[1])) / S
-        self._shadow_offset = 1.5 * texel_m
         self._shadow_fbo.use()
         self._shadow_fbo.clear(depth=1.0)
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
         ctx.polygon_offset = (1.5, 4.0)
-        self._prog_shadow["light_mvp"].write(_gl(ortho))
+        self._prog_shadow["light_mvp"].write(gl_matrix(ortho))
         for p in self._parts:
             if p.vao_shadow is not None:
                 p.vao_shadow.render()
@@ -716,20 +356,36 @@ class Renderer:
         return projection_matrix(K, self.config.near, self.config.far) @ w2c, w2c
 
     def _draw_colour(self, pose: Pose, K: Intrinsics, noise_seed: int | None) -> tuple[np.ndarray, np.ndarray]:
-        ctx, L = self._ctx, self.lighting
+        """The colour frame (with its depth): uniforms, surfaces, sky, then anti-aliasing and noise."""
+        sun, sun_rad, n_lights = self._set_colour_uniforms(pose, K)
+        depth = self._draw_surfaces(pose, K, n_lights)
+        if not self.site.indoor:
+            self._draw_sky(pose, K, sun, sun_rad)
+        self._ctx.depth_func = "<"
+        final = self._post_process(K, noise_seed)
+        out = bytearray(K.width * K.height * 3)
+        final.read_into(out, components=3, alignment=1)
+        rgb = np.frombuffer(out, np.uint8).reshape(K.height, K.width, 3)
+        if depth is None:
+            depth = self._read_sample_depth(K)
+        return rgb, depth
+
+    def _set_colour_uniforms(self, pose: Pose, K: Intrinsics) -> tuple[np.ndarray, np.ndarray, int]:
+        """Draw the shadow map if needed and set the colour programs' uniforms: (sun, sun radiance, lights)."""
+        L = self.lighting
         mvp, _ = self._matrices(pose, K)
         shadows = self._shadows_active()
         if shadows:
             self._ensure_shadow_map()
         u: dict[str, object] = {
-            "mvp": _gl(mvp),
+            "mvp": gl_matrix(mvp),
             "cam_z": (*pose.R[2], pose.t[2]),
             "use_shadow": int(shadows),
             "pcf4": int(self.config.pcf_taps == 4),
         }
         if shadows:
             u.update(
-                light_mvp=_gl(self._light_mvp),
+                light_mvp=gl_matrix(self._light_mvp),
                 shadow_offset=self._shadow_offset,
                 shadow_texel=1.0 / self.config.shadow_map_size,
             )
@@ -747,21 +403,29 @@ class Renderer:
         )
         fixtures = self._fixtures(center)
         if fixtures:
-            pos = np.zeros((MAX_FIXTURES, 3), np.float32)
-            rad = np.zeros((MAX_FIXTURES, 3), np.float32)
-            r2 = np.zeros(MAX_FIXTURES, np.float32)
-            gain = L.indoor_fixture_gain if self.site.indoor else L.fixture_gain
-            for i, f in enumerate(fixtures):
-                pos[i] = f.position_ned
-                rad[i] = np.asarray(f.color) * f.intensity * gain
-                r2[i] = f.radius_m**2
-            u.update(light_pos=pos.tobytes(), light_rad=rad.tobytes(), light_r2=r2.tobytes())
+            u.update(self._fixture_uniforms(fixtures))
         cam_u = {"gain": tuple(L.exposure * np.asarray(L.white_balance)), "inv_gamma": 1.0 / L.gamma}
         for decal in (False, True):
-            _set_uniforms(self._main_program(decal, len(fixtures)), {**u, **cam_u})
-        ps = self._prog_sky
-        _set_uniforms(ps, cam_u)
+            set_uniforms(self._main_program(decal, len(fixtures)), {**u, **cam_u})
+        set_uniforms(self._prog_sky, cam_u)
+        return sun, sun_rad, len(fixtures)
 
+    def _fixture_uniforms(self, fixtures: list) -> dict[str, bytes]:
+        """The point lights' positions, radiances and squared radii, as float32 uniform arrays."""
+        pos = np.zeros((MAX_FIXTURES, 3), np.float32)
+        rad = np.zeros((MAX_FIXTURES, 3), np.float32)
+        r2 = np.zeros(MAX_FIXTURES, np.float32)
+        L = self.lighting
+        gain = L.indoor_fixture_gain if self.site.indoor else L.fixture_gain
+        for i, f in enumerate(fixtures):
+            pos[i] = f.position_ned
+            rad[i] = np.asarray(f.color) * f.intensity * gain
+            r2[i] = f.radius_m**2
+        return {"light_pos": pos.tobytes(), "light_rad": rad.tobytes(), "light_r2": r2.tobytes()}
+
+    def _draw_surfaces(self, pose: Pose, K: Intrinsics, n_lights: int) -> np.ndarray | None:
+        """Shade the meshes, opaque then decals; the depth pre-pass's depth without MSAA, else None."""
+        ctx = self._ctx
         if self._samples:
             self._fbo_ms.use()
             self._fbo_ms.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
@@ -775,7 +439,7 @@ class Renderer:
         ctx.disable(ctx.CULL_FACE)
         ctx.disable(ctx.BLEND)
         for p in self._parts:
-            draws = self._colour_draws(p, len(fixtures))
+            draws = self._colour_draws(p, n_lights)
             if p.decal:
                 ctx.enable(ctx.BLEND)
                 ctx.blend_func = (ctx.SRC_ALPHA, ctx.ONE_MINUS_SRC_ALPHA, ctx.ZERO, ctx.ONE)
@@ -786,15 +450,22 @@ class Renderer:
                 vao.render()
         ctx.disable(ctx.BLEND)
         ctx.polygon_offset = (0.0, 0.0)
-        if not self.site.indoor:
-            ps["ray_mat"].write(_gl(pose.R.T @ np.linalg.inv(K.K)))
-            ps["sky_zenith"] = tuple(L.sky_zenith)
-            ps["sky_horizon"] = tuple(L.sky_horizon)
-            ps["sun_dir"] = tuple(sun)
-            ps["sun_rad"] = tuple(sun_rad)
-            ctx.depth_func = "<="
-            self._vao_sky.render()
-        ctx.depth_func = "<"
+        return depth
+
+    def _draw_sky(self, pose: Pose, K: Intrinsics, sun: np.ndarray, sun_rad: np.ndarray) -> None:
+        """The sky gradient and sun glow, wherever no surface was drawn (at the far plane)."""
+        ps, L = self._prog_sky, self.lighting
+        ps["ray_mat"].write(gl_matrix(pose.R.T @ np.linalg.inv(K.K)))
+        ps["sky_zenith"] = tuple(L.sky_zenith)
+        ps["sky_horizon"] = tuple(L.sky_horizon)
+        ps["sun_dir"] = tuple(sun)
+        ps["sun_rad"] = tuple(sun_rad)
+        self._ctx.depth_func = "<="
+        self._vao_sky.render()
+
+    def _post_process(self, K: Intrinsics, noise_seed: int | None):
+        """Resolve MSAA, then silhouette anti-aliasing and sensor noise as asked: the finished framebuffer."""
+        ctx, L = self._ctx, self.lighting
         if self._samples:
             ctx.copy_framebuffer(self._fbo_ldr, self._fbo_ms_rgb)
         final, image = self._fbo_ldr, self._ldr
@@ -807,32 +478,26 @@ class Renderer:
             self._vao_fxaa.render()
             final, image = self._fbo_aa, self._aa
         if noise_seed is not None:
-            _set_uniforms(
-                self._prog_noise,
-                {
-                    "gamma": L.gamma,
-                    "noise_read": L.noise_read,
-                    "noise_shot": L.noise_shot,
-                    "seed": int(noise_seed) % (2**32),
-                },
-            )
+            noise = {"gamma": L.gamma, "noise_read": L.noise_read, "noise_shot": L.noise_shot}
+            set_uniforms(self._prog_noise, {**noise, "seed": int(noise_seed) % (2**32)})
             self._fbo_noisy.use()
             image.use(3)
             self._vao_noise.render()
             final = self._fbo_noisy
-        out = bytearray(K.width * K.height * 3)
-        final.read_into(out, components=3, alignment=1)
-        rgb = np.frombuffer(out, np.uint8).reshape(K.height, K.width, 3)
-        if depth is None:
-            geo = bytearray(K.width * K.height * 8)
-            self._fbo_geo.use()
-            ctx.disable(ctx.DEPTH_TEST)
-            self._ms_geo.use(2)
-            self._vao_fetch.render()
-            self._fbo_geo.read_into(geo, components=2, dtype="f4", alignment=1)
-            depth = np.frombuffer(geo, np.float32).reshape(K.height, K.width, 2)[..., 0].copy()
-            depth[depth <= 0] = np.inf
-        return rgb, depth
+        return final
+
+    def _read_sample_depth(self, K: Intrinsics) -> np.ndarray:
+        """Depth along the optical axis from sample 0 of the multisampled second target (inf on empty)."""
+        ctx = self._ctx
+        geo = bytearray(K.width * K.height * 8)
+        self._fbo_geo.use()
+        ctx.disable(ctx.DEPTH_TEST)
+        self._ms_geo.use(2)
+        self._vao_fetch.render()
+        self._fbo_geo.read_into(geo, components=2, dtype="f4", alignment=1)
+        depth = np.frombuffer(geo, np.float32).reshape(K.height, K.width, 2)[..., 0].copy()
+        depth[depth <= 0] = np.inf
+        return depth
 
     def _draw_geometry(
         self, pose: Pose, K: Intrinsics, ids: bool = True, decals: bool = True
@@ -842,7 +507,7 @@ class Renderer:
         ctx = self._ctx
         mvp, w2c = self._matrices(pose, K)
         for prog in self._progs_geom.values():
-            _set_uniforms(prog, {"mvp": _gl(mvp), "world_to_cam": _gl(w2c)})
+            set_uniforms(prog, {"mvp": gl_matrix(mvp), "world_to_cam": gl_matrix(w2c)})
         self._fbo_geo.use()
         self._fbo_geo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         ctx.enable(ctx.DEPTH_TEST)
