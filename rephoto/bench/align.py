@@ -54,69 +54,55 @@ import cv2
 import numpy as np
 
 from rephoto import geometry
+from rephoto.bench.align_methods import (
+    FUSION_VARIANTS,
+    KADFP_METHODS,
+    KADFP_VARIANTS,
+    REFERENCE_METHODS,
+    REFINE_VARIANTS,
+    GroundTruthFlow,
+    WithKeyFlow,
+    ZeroFlow,
+    build_method,
+    fusion_variant,
+    trained_sites_of,
+    with_radius,
+)
+from rephoto.bench.align_targets import (
+    DARK_RATIO,
+    GOOD_KF_PX,
+    TARGET_KF_COUNT,
+    TARGET_KF_MEDIAN_PX,
+    TARGET_SECONDS,
+    check_targets,
+    real_photo_targets,
+    verdict_le,
+)
 from rephoto.bench.common import markdown_table, write_results
 from rephoto.bench.lighting import LIGHTINGS, relight
-from rephoto.errors import ConfigError, RephotoError
+from rephoto.errors import ConfigError
 from rephoto.sim.pairs import SimPairConfig, benchmark_config, generate_sim_pairs
 from rephoto.stage2.align import KeyFlowResult, align_images
 from rephoto.stage2.flowops import sample_flow
 from rephoto.stage2.imageio import read_rgb
-from rephoto.stage2.kadfp.checkpoint import TRAIN_HINT, default_checkpoint, read_checkpoint
 from rephoto.stage2.kadfp.data import strecha_pairs
-from rephoto.stage2.kadfp.scenes import site_of, trained_sites
+from rephoto.stage2.kadfp.scenes import site_of
 from rephoto.stage2.kadfp.simpairs import load_gt_flow, load_sim_pairs
-from rephoto.stage2.kadfp.variants import variant_encoder
 from rephoto.stage2.kadfp.warps import WarpConfig, dense_flows, random_warp, warp_image
 from rephoto.stage2.keyflow import KeyFlowConfig
-from rephoto.stage2.methods import (
-    AlignmentFailed,
-    DISConfig,
-    DISMethod,
-    FlowMethod,
-    KADFPInferenceConfig,
-    KADFPMethod,
-    make_method,
-)
-from rephoto.stage2.refine import KeypointRefineConfig
+from rephoto.stage2.methods import AlignmentFailed, DISConfig, DISMethod, FlowMethod, KADFPInferenceConfig
 
 log = logging.getLogger(__name__)
 
 COMMAND = "rephoto bench align"
 REAL_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
-KADFP_VARIANTS = {
-    "kadfp": "Twins encoder, all losses (shipped)",
-    "kadfp_cnn": "CNN feature encoder",
-    "kadfp_nokp": "no keypoint loss",
-}
-REFINE_VARIANTS = {
-    "kadfp_raw": "shipped KADFP, paper's key-flow rule (no LK refinement)",
-    "dis_lk": "DIS + LK key-flow refinement",
-    "sift_lk": "SIFT + LK key-flow refinement",
-}
-# The fusion's choices (issue 18), each the shipped configuration with one part taken out; ``kadfp_prev``
-# takes out all four (the configuration before issue 18).
-FUSION_VARIANTS = {
-    "kadfp_novr": "shipped KADFP without the variational refinement of the fused flow",
-    "kadfp_gateonly": "shipped KADFP, DIS never a candidate beyond the 16-px gate (no margin)",
-    "kadfp_nodisbw": "shipped KADFP, DIS not a candidate in the backward flow",
-    "kadfp_nofallback": "shipped KADFP, key flow on LK-refined ends only (no raw-flow fallback)",
-    "kadfp_prev": "the fusion and key flow before issue 18 (none of the four)",
-}
-REFERENCE_METHODS = ("zero", "gt")  # the identity flow and the ground-truth flow (where there is one)
-KADFP_METHODS = (*KADFP_VARIANTS, "kadfp_raw")  # scored against the KADFP targets
+WORSE_TOLERANCE = 0.02  # worse_pairs: a pair is worse than its best candidate by more than this fraction
 DEFAULT_METHODS = ("dis", "sift", "kadfp", "kadfp_cnn", "kadfp_nokp", *REFINE_VARIANTS)
 COLUMNS = (
     "suite", "condition", "method", "config", "pairs", "failed", "epe_px", "epe_median_px", "out1", "out3", "out5",
     "kf_median_px", "kf_mean_px", "kf_count", "kf_good", "sampson_median_px", "seconds", "worse_pairs", "note",
 )
 REAL_LIGHTINGS = LIGHTINGS
-# Targets from the issue.
-TARGET_KF_MEDIAN_PX = 0.5
-TARGET_KF_COUNT = 200
-TARGET_SECONDS = 0.5
-DARK_RATIO = 0.8  # at dusk and night the shipped aligner must be this much better than DIS
-WORSE_TOLERANCE = 0.02  # worse_pairs: a pair is worse than its best candidate by more than this fraction
-GOOD_KF_PX = 1.0  # kf_good: key flows per pair within this of the ground truth
 # A small synthetic viewpoint change: ±3° rotation, ±7 % scale, ±4 % shift, mild bending.
 SMALL_VIEW_CHANGE = WarpConfig(
     p_tps=0.5, max_rotation=0.05, scale_range=(0.93, 1.07), max_aniso=0.02, max_shear=0.02, max_shift=0.04,
@@ -163,120 +149,6 @@ BENCH_PRESETS: dict[str, AlignBenchConfig] = {
 }
 
 
-# ---- methods ----------------------------------------------------------------------------------
-
-
-class WithKeyFlow:
-    """A flow method scored with another key-flow rule (the refinement ablations)."""
-
-    def __init__(self, method: FlowMethod, name: str, keyflow: KeyFlowConfig) -> None:
-        self.method, self.name, self.keyflow = method, name, keyflow
-
-    def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.method.flow_pair(target, current)
-
-
-class ZeroFlow:
-    """The identity flow: what alignment scores when nothing is estimated (a reference row)."""
-
-    name = "zero"
-    keyflow = KeyFlowConfig()
-
-    def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return (
-            np.zeros((*target.shape[:2], 2), np.float32),
-            np.zeros((*current.shape[:2], 2), np.float32),
-        )
-
-
-class GroundTruthFlow:
-    """The evaluation-only ground-truth flow of the pair being scored (``set_truth``): the key-flow
-    rule's floor. No backward truth, so no forward-backward check; occluded / changed pixels get a
-    flow far outside the image, so no key flow starts there. Its key flow still ends at the nearest
-    current keypoint, so its key-flow error is the keypoints' own: a keypoint found again under
-    another light, a pixel or so from where the truth puts it."""
-
-    name = "gt"
-    keyflow = KeyFlowConfig(fb_threshold=0.0)
-
-    def __init__(self) -> None:
-        self._truth: tuple[np.ndarray, np.ndarray] | None = None
-
-    def set_truth(self, gt: np.ndarray, valid: np.ndarray) -> None:
-        self._truth = (gt, valid)
-
-    def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if self._truth is None or self._truth[0].shape[:2] != target.shape[:2]:
-            raise ValueError("GroundTruthFlow: set_truth(gt, valid) for this pair first")
-        gt, valid = self._truth
-        far = np.float32(10 * max(target.shape[:2]))
-        return (
-            np.where(valid[..., None], gt, far).astype(np.float32),
-            np.zeros((*current.shape[:2], 2), np.float32),
-        )
-
-
-def _with_radius(method: FlowMethod, radius: float | None) -> FlowMethod:
-    """``method`` scored with key-flow radius ``radius`` (None: unchanged)."""
-    if radius is not None:
-        method.keyflow = replace(method.keyflow, radius=radius)
-    return method
-
-
-def fusion_variant(name: str, cfg: KADFPInferenceConfig) -> KADFPInferenceConfig:
-    """``cfg`` with the part of the fusion that ``name`` (``FUSION_VARIANTS``) takes out taken out."""
-    fuse, refine = cfg.fuse, cfg.refine
-    if fuse is None or refine is None:
-        raise ConfigError(f"{name}: a fusion variant needs a configuration with fusion and LK refinement")
-    off = {"kadfp_novr": {"variational"}, "kadfp_gateonly": {"margin"}, "kadfp_nodisbw": {"disbw"},
-           "kadfp_nofallback": {"fallback"}, "kadfp_prev": {"variational", "margin", "disbw", "fallback"}}[name]
-    fuse = replace(fuse, variational=None if "variational" in off else fuse.variational,
-                   dis_margin=0.0 if "margin" in off else fuse.dis_margin,
-                   dis_backward=fuse.dis_backward and "disbw" not in off)
-    refine = replace(refine, fallback_radius=None if "fallback" in off else refine.fallback_radius)
-    return replace(cfg, fuse=fuse, refine=refine)
-
-
-def _make(
-    name: str, checkpoints: dict[str, Path], kadfp_cfg: KADFPInferenceConfig | None = None
-) -> FlowMethod | str:
-    """The method, or a one-line reason it is skipped."""
-    if name == "zero":
-        return ZeroFlow()
-    if name == "gt":
-        return GroundTruthFlow()
-    if name == "kadfp_raw":
-        raw = replace(kadfp_cfg or KADFPInferenceConfig(), refine=None, fuse=None)
-        m = _make("kadfp", checkpoints, raw)
-        return m if isinstance(m, str) else WithKeyFlow(m, name, m.keyflow)
-    if name in FUSION_VARIANTS:
-        m = _make("kadfp", checkpoints, fusion_variant(name, kadfp_cfg or KADFPInferenceConfig()))
-        return m if isinstance(m, str) else WithKeyFlow(m, name, m.keyflow)
-    if name in ("dis_lk", "sift_lk"):
-        return WithKeyFlow(make_method(name.removesuffix("_lk")), name, KeyFlowConfig(refine=KeypointRefineConfig()))
-    if name in KADFP_VARIANTS:
-        ckpt = checkpoints.get(name) or (default_checkpoint() if name == "kadfp" else None)
-        if ckpt is None or not Path(ckpt).is_file():
-            return f"skipped: no checkpoint (train with `{TRAIN_HINT}`)"
-        try:
-            return KADFPMethod.from_checkpoint(ckpt, kadfp_cfg or KADFPInferenceConfig(),
-                                               expect_encoder=variant_encoder(name))
-        except RephotoError as e:
-            return f"skipped: {e}"
-    return make_method(name)  # ConfigError on an unknown name
-
-
-def trained_sites_of(checkpoints: dict[str, Path], built: dict[str, FlowMethod]) -> set[str]:
-    """The Strecha sites any benched KADFP checkpoint trained on: their scenes are not scored."""
-    sites: set[str] = set()
-    for name in built:
-        base = "kadfp" if name == "kadfp_raw" else name
-        if base in KADFP_VARIANTS:
-            ckpt = checkpoints.get(base) or (default_checkpoint() if base == "kadfp" else None)
-            sites |= trained_sites(read_checkpoint(ckpt)) if ckpt is not None else set()
-    return sites
-
-
 # ---- scoring ----------------------------------------------------------------------------------
 
 
@@ -318,8 +190,8 @@ def _align(
 
 
 @dataclass
-class _Tally:
-    """Accumulates one row."""
+class Tally:
+    """Accumulates one row: each pair's dense and key-flow errors, counts and seconds."""
 
     dense: list[dict[str, float]] = field(default_factory=list)
     kf_err: list[np.ndarray] = field(default_factory=list)
@@ -393,7 +265,8 @@ def sim_cases(sim_dir: Path) -> list[Case]:
     return cases
 
 
-def _resize_long(img: np.ndarray, long_side: int) -> np.ndarray:
+def resize_long(img: np.ndarray, long_side: int) -> np.ndarray:
+    """``img`` shrunk (never enlarged) so that its longer side is ``long_side``."""
     s = long_side / max(img.shape[:2])
     if s >= 1:
         return img
@@ -417,7 +290,7 @@ def real_photo_paths(real_dir: Path, n: int, skip_sites: set[str] = frozenset())
 def real_synth_cases(real_dir: Path, cfg: AlignBenchConfig, skip_sites: set[str] = frozenset()) -> list[Case]:
     cases: list[Case] = []
     for i, p in enumerate(real_photo_paths(real_dir, cfg.real_photos, skip_sites)):
-        img = _resize_long(read_rgb(p), cfg.real_long_side)
+        img = resize_long(read_rgb(p), cfg.real_long_side)
         h, w = img.shape[:2]
         rng = np.random.default_rng([cfg.seed, 11, i])
         T = random_warp(rng, h, w, cfg.real_warp)
@@ -437,7 +310,7 @@ def strecha_cases(real_dir: Path, cfg: AlignBenchConfig, skip_sites: set[str] = 
             a, b = read_rgb(pair.img_a), read_rgb(pair.img_b)
             sa = cfg.strecha_long_side / max(a.shape[:2])
             sb = cfg.strecha_long_side / max(b.shape[:2])
-            a, b = _resize_long(a, cfg.strecha_long_side), _resize_long(b, cfg.strecha_long_side)
+            a, b = resize_long(a, cfg.strecha_long_side), resize_long(b, cfg.strecha_long_side)
             Ka, Kb = pair.K_a.scaled(min(sa, 1.0)), pair.K_b.scaled(min(sb, 1.0))
             F = geometry.fundamental_from_poses(Ka, pair.pose_a, Kb, pair.pose_b)
             cases.append(("neighbours", a, b, None, None, F))
@@ -448,7 +321,7 @@ def _score(
     suite: str, cases: Sequence[Case], methods: dict[str, FlowMethod], kcfg: KeyFlowConfig | None,
     config: str = "", condition: Callable[[str], str] = str,
 ) -> list[dict[str, Any]]:
-    tallies: dict[tuple[str, str], _Tally] = defaultdict(_Tally)
+    tallies: dict[tuple[str, str], Tally] = defaultdict(Tally)
     for name, m in methods.items():
         for cond, target, current, gt, valid, F in cases:
             if isinstance(m, GroundTruthFlow):
@@ -464,7 +337,7 @@ def _score(
     return rows
 
 
-def worse_than_candidates(tallies: dict[tuple[str, str], _Tally], cond: str) -> float:
+def worse_than_candidates(tallies: dict[tuple[str, str], Tally], cond: str) -> float:
     """Pairs where the shipped KADFP's dense error exceeds by over ``WORSE_TOLERANCE`` the better of its
     two candidates, DIS and the network alone (``kadfp_raw``), on the same pair; a failed pair counts
     as worse. NaN unless all three were scored."""
@@ -485,93 +358,17 @@ def _curve(
     rows = []
     for L in cfg.curve_long_sides:
         if "dis" in names:
-            dis = _with_radius(DISMethod(DISConfig(long_side=L)), cfg.keyflow_radius)
+            dis = with_radius(DISMethod(DISConfig(long_side=L)), cfg.keyflow_radius)
             rows += _score("curve", hard, {"dis": dis}, cfg.keyflow,
                            f"long_side={L}", lambda _: "sim dusk+night")
         for v in (n for n in names if n in KADFP_VARIANTS):
             for it in cfg.curve_iters:
-                m = _make(v, checkpoints, KADFPInferenceConfig(long_side=L, iters=it))
+                m = build_method(v, checkpoints, KADFPInferenceConfig(long_side=L, iters=it))
                 if isinstance(m, str):
                     break
-                rows += _score("curve", hard, {v: _with_radius(m, cfg.keyflow_radius)}, cfg.keyflow,
+                rows += _score("curve", hard, {v: with_radius(m, cfg.keyflow_radius)}, cfg.keyflow,
                                f"long_side={L} iters={it}", lambda _: "sim dusk+night")
     return rows
-
-
-# ---- targets ----------------------------------------------------------------------------------
-
-
-def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int]) -> list[dict[str, Any]]:
-    """The issue's targets, per KADFP method (and, for reference, DIS and SIFT), from the rows.
-
-    ``met`` is None for a target whose condition was not measured; no key flow at all is a miss.
-    Beating DIS and SIFT: a lower key-flow median error than each, and at least as many key flows
-    per pair within ``GOOD_KF_PX`` of the truth (``kf_good``); open when the absolute part is met but
-    a baseline was not measured. ``sim_size`` (width, height) of the simulator pairs names what the
-    seconds were timed on.
-    """
-
-    def get(suite: str, cond: str, method: str, key: str) -> float:
-        for r in rows:
-            if (r["suite"], r["condition"], r["method"], r["config"]) == (suite, cond, method, ""):
-                return float(r[key])
-        return math.nan
-
-    def verdict(ok: bool, *inputs: float) -> bool | None:
-        return None if any(math.isnan(x) for x in inputs) else bool(ok)
-
-    out = []
-    measured = {r["method"] for r in rows if r["suite"] == "sim" and not r["note"]}
-    for m in sorted(measured - set(REFERENCE_METHODS)) + (["gt"] if "gt" in measured else []):
-        for cond in ("dusk", "night"):
-            med, n = get("sim", cond, m, "kf_median_px"), get("sim", cond, m, "kf_count")
-            good = get("sim", cond, m, "kf_good")
-            ok = med <= TARGET_KF_MEDIAN_PX and n >= TARGET_KF_COUNT
-            inputs = [n]
-            if m in KADFP_METHODS and ok:  # then a baseline that was not measured leaves it open
-                base = [(get("sim", cond, b, "kf_median_px"), get("sim", cond, b, "kf_good")) for b in ("dis", "sift")]
-                ok = all(med < b_med and good >= b_good for b_med, b_good in base)
-                inputs += [v for pair in base for v in pair]
-            what = {"gt": " (the key-flow rule's floor)"}.get(m, ", beating DIS and SIFT" if m in KADFP_METHODS else "")
-            out.append({"target": f"sim {cond}: key-flow median <= {TARGET_KF_MEDIAN_PX} px and >= "
-                        f"{TARGET_KF_COUNT} per pair" + what,
-                        "method": m, "value": f"{med:.3g} px, {n:.0f} ({good:.0f} within {GOOD_KF_PX:g} px)",
-                        "met": verdict(ok, *inputs)})
-        if m == "gt":
-            continue
-        if m == "kadfp":
-            out += real_photo_targets(get)
-        secs = [r["seconds"] for r in rows if (r["suite"], r["method"], r["config"]) == ("sim", m, "")]
-        s = float(np.median(secs)) if secs else math.nan
-        out.append({"target": f"<= {TARGET_SECONDS} s per {sim_size[0]}×{sim_size[1]} sim pair", "method": m,
-                    "value": f"{s:.3g} s", "met": verdict(s <= TARGET_SECONDS, s)})
-    return out
-
-
-def real_photo_targets(get: Callable[[str, str, str, str], float]) -> list[dict[str, Any]]:
-    """Issue 18's targets for the shipped aligner against DIS on the real photos, per lighting: median
-    dense error and key-flow error at most DIS's (at most ``DARK_RATIO`` of it at dusk and night), and
-    at least as many key flows per pair."""
-    out = []
-    for cond in LIGHTINGS:
-        ratio = DARK_RATIO if cond in ("dusk", "night") else 1.0
-        for key, what in (("epe_median_px", "median dense error"), ("kf_median_px", "key-flow error")):
-            k, d = get("real_synth", cond, "kadfp", key), get("real_synth", cond, "dis", key)
-            out.append({"target": f"real photos, {cond}: {what} <= {ratio:g}× DIS's", "method": "kadfp",
-                        "value": f"{k:.3g} vs {d:.3g} px ({k / d:.2f}×)" if d else f"{k:.3g} vs {d:.3g} px",
-                        "met": verdict_le(k, ratio * d)})
-        k, d = get("real_synth", cond, "kadfp", "kf_count"), get("real_synth", cond, "dis", "kf_count")
-        out.append({"target": f"real photos, {cond}: key flows per pair >= DIS's", "method": "kadfp",
-                    "value": f"{k:.0f} vs {d:.0f}", "met": verdict_le(d, k)})
-        w = get("real_synth", cond, "kadfp", "worse_pairs")
-        out.append({"target": f"real photos, {cond}: no pair worse than its best candidate (DIS, network)",
-                    "method": "kadfp", "value": f"{w:.0f} worse", "met": verdict_le(w, 0.0)})
-    return out
-
-
-def verdict_le(a: float, b: float) -> bool | None:
-    """a <= b, or None when either was not measured."""
-    return None if math.isnan(a) or math.isnan(b) else bool(a <= b)
 
 
 # ---- entry point ------------------------------------------------------------------------------
@@ -603,11 +400,11 @@ def run(
     built: dict[str, FlowMethod] = {}
     rows: list[dict[str, Any]] = []
     for n in names:
-        m = _make(n, ckpts)
+        m = build_method(n, ckpts)
         if isinstance(m, str):
-            rows.append({**_Tally().row("all", "-", n), "pairs": 0, "note": m})
+            rows.append({**Tally().row("all", "-", n), "pairs": 0, "note": m})
         else:
-            built[n] = _with_radius(m, cfg.keyflow_radius)
+            built[n] = with_radius(m, cfg.keyflow_radius)
     log.info("bench align: methods %s; skipped %s", list(built), [r["method"] for r in rows])
 
     sim_dir = generate_sim_pairs(out / f"simpairs_{'quick' if quick else 'full'}", cfg.sim)
@@ -622,7 +419,7 @@ def run(
             rows += _score("strecha", strecha_cases(real, cfg, skip), built, cfg.keyflow)
     elif cfg.real_photos > 0 or cfg.strecha_pairs_per_scene > 0:
         log.warning("real photos not found at %s: real_synth and strecha suites skipped", real_dir)
-        rows.append({**_Tally().row("real", "-", "-"), "pairs": 0, "note": f"skipped: no real photos at {real_dir}"})
+        rows.append({**Tally().row("real", "-", "-"), "pairs": 0, "note": f"skipped: no real photos at {real_dir}"})
     rows += _curve(sim, cfg, ckpts, list(built))
     targets = check_targets(rows, (cfg.sim.width, cfg.sim.height))
     command = COMMAND + (" --quick" if quick else "")
@@ -656,3 +453,12 @@ def tiny_config(sim: SimPairConfig | None = None) -> AlignBenchConfig:
         strecha_pairs_per_scene=0,
         curve_long_sides=(160,),
     )
+
+
+__all__ = ["BENCH_PRESETS", "COLUMNS", "COMMAND", "DARK_RATIO", "DEFAULT_METHODS", "FUSION_VARIANTS", "GOOD_KF_PX",
+           "KADFP_METHODS", "KADFP_VARIANTS", "REAL_DIR", "REAL_LIGHTINGS", "REFERENCE_METHODS", "REFINE_VARIANTS",
+           "SMALL_VIEW_CHANGE", "TARGET_KF_COUNT", "TARGET_KF_MEDIAN_PX", "TARGET_SECONDS", "WORSE_TOLERANCE",
+           "AlignBenchConfig", "Case", "GroundTruthFlow", "KADFPInferenceConfig", "Tally", "WithKeyFlow", "ZeroFlow",
+           "build_method", "check_targets", "dense_errors", "fusion_variant", "held_out_scenes", "keyflow_errors",
+           "real_photo_paths", "real_photo_targets", "real_synth_cases", "resize_long", "run", "sim_cases",
+           "strecha_cases", "tiny_config", "trained_sites_of", "verdict_le", "with_radius", "worse_than_candidates"]

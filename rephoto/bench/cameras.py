@@ -58,7 +58,7 @@ import numpy as np
 from PIL import Image
 
 from rephoto import geometry
-from rephoto.bench.align import REAL_DIR, SMALL_VIEW_CHANGE, _make, _resize_long, _Tally, real_photo_paths
+from rephoto.bench.align import REAL_DIR, SMALL_VIEW_CHANGE, Tally, build_method, real_photo_paths, resize_long
 from rephoto.bench.common import markdown_table, write_results
 from rephoto.errors import ConfigError
 from rephoto.imageio import read_image_rgb
@@ -136,7 +136,7 @@ def make_variants(full: np.ndarray, K_full: geometry.Intrinsics, long_side: int,
                   work: Path) -> list[Variant]:
     """The ``VARIANTS`` of one current photo (full resolution, ``K_full`` its intrinsics)."""
     h_o, w_o = full.shape[:2]
-    base = _resize_long(full, long_side)
+    base = resize_long(full, long_side)
     h_b, w_b = base.shape[:2]
     S_b = _pixel_scale(w_b / w_o, h_b / h_o)
     K_b = K_full.scaled(w_b / w_o, h_b / h_o)
@@ -174,7 +174,7 @@ def _to_same_pixels(res: KeyFlowResult, A: np.ndarray) -> KeyFlowResult:
 
 @dataclass
 class _Cell:
-    tally: _Tally = field(default_factory=_Tally)
+    tally: Tally = field(default_factory=Tally)
     e_kpa: list[float] = field(default_factory=list)
     own: list[np.ndarray] = field(default_factory=list)  # Sampson errors in the variant's own pixels
     grids: Counter = field(default_factory=Counter)
@@ -292,7 +292,7 @@ def _strecha_cases(strecha: Path, cfg: CamerasBenchConfig, tmp: Path) -> Iterato
         for i, pair in enumerate(strecha_pairs(strecha / scene, max_gap=1)[: cfg.pairs_per_scene]):
             log.info("bench cameras: %s pair %d (%s, %s)", scene, i, Path(pair.img_a).name, Path(pair.img_b).name)
             full_a = read_image_rgb(pair.img_a)
-            target = _resize_long(full_a, cfg.long_side)
+            target = resize_long(full_a, cfg.long_side)
             K_t = pair.K_a.scaled(target.shape[1] / full_a.shape[1], target.shape[0] / full_a.shape[0])
             work = tmp / f"{scene}_{i}"
             work.mkdir()
@@ -303,7 +303,7 @@ def _strecha_cases(strecha: Path, cfg: CamerasBenchConfig, tmp: Path) -> Iterato
 def _warped_cases(strecha: Path, cfg: CamerasBenchConfig, tmp: Path) -> Iterator[Case]:
     """Real photos against a copy bent by a known smooth warp (exact flow): the 2D check."""
     for i, p in enumerate(real_photo_paths(strecha.parent, cfg.warped_photos)):
-        img = _resize_long(read_image_rgb(p), cfg.long_side)
+        img = resize_long(read_image_rgb(p), cfg.long_side)
         h, w = img.shape[:2]
         T = random_warp(np.random.default_rng([cfg.seed, 15, i]), h, w, BENT_VIEW_CHANGE)
         current, _ = warp_image(img, T, (h, w))
@@ -332,7 +332,7 @@ def run(out_dir: str | Path, *, quick: bool = False, config: CamerasBenchConfig 
     methods: dict[str, FlowMethod] = {}
     rows: list[dict[str, Any]] = []
     for n in cfg.methods:
-        m = _make(n, {})
+        m = build_method(n, {})
         if isinstance(m, str):
             rows.append({"suite": "-", "variant": "-", "regrid": "-", "method": n, "pairs": 0, "note": m})
         else:

@@ -256,7 +256,7 @@ def test_each_fusion_variant_takes_out_its_own_part() -> None:
 
 
 def test_a_pair_counts_as_worse_only_past_the_better_candidate_on_that_pair() -> None:
-    tallies = {("night", m): bench._Tally(pair_epe=v) for m, v in (
+    tallies = {("night", m): bench.Tally(pair_epe=v) for m, v in (
         ("kadfp", [0.50, 1.00, 0.30, float("nan")]),  # the 4th failed: worse
         ("dis", [0.40, 2.00, 0.30, 0.50]),
         ("kadfp_raw", [2.00, 0.99, 0.90, 0.50]))}
