@@ -223,101 +223,135 @@ def cmd_bench_localize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _render_arguments(p: argparse.ArgumentParser) -> None:
+    """``rephoto bench render``'s options."""
+    p.add_argument("--out", default="reports/bench")
+    p.add_argument("--sites", nargs="*", default=None)
+    p.add_argument("--frames", type=int, default=30)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+
+
+def _localize_arguments(p: argparse.ArgumentParser) -> None:
+    """``rephoto bench localize``'s options."""
+    p.add_argument("--real", action="store_true", help="the Strecha scenes in ../shared/data/real")
+    p.add_argument("--sim", action="store_true", help="the simulator sites: map under one lighting, queries under all")
+    p.add_argument("--quick", action="store_true",
+                   help="--sim on one site with a small map (≤ 10 min); --real: Herz-Jesus-P8 at half scale, "
+                        "no baselines")
+    p.add_argument("--no-baseline", action="store_true", help="--real without the COLMAP-defaults maps")
+    p.add_argument("--no-selfcal", action="store_true", help="--real without the self-calibrated map")
+    p.add_argument("--sites", nargs="*", default=None)
+    p.add_argument("--scenes", nargs="*", default=None)
+    p.add_argument("--scale", type=float, default=1.0, help="image scale for the real scenes")
+    p.add_argument("--work", default=None,
+                   help="--sim work folder, kept: a rerun reuses the site maps built there")
+    p.add_argument("--queries", type=int, default=None, help="--sim queries per lighting")
+    p.add_argument("--survey", default=None,
+                   help="--sim map survey plan (dense: ~1.5× the images of default)")
+    p.add_argument("--flight-speedup", type=float, default=None, help="--sim flights' simulator speedup")
+    p.add_argument("--out", default="reports/bench")
+
+
+def _align_arguments(p: argparse.ArgumentParser) -> None:
+    """``rephoto bench align``'s options."""
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--out", default="reports/bench")
+    p.add_argument("--methods", default=None, help="comma-separated, e.g. dis,sift,kadfp")
+    p.add_argument("--checkpoint", action="append", help="NAME=PATH for kadfp, kadfp_cnn, kadfp_nokp")
+    p.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
+    p.add_argument("--skip-sites", default=None,
+                   help="comma-separated Strecha sites not to score (e.g. Herz-Jesus), beside those trained on")
+    p.add_argument("--keyflow-radius", type=float, default=None,
+                   help="score every method with this key-flow radius r (px) instead of its own (2)")
+
+
+def _cameras_arguments(p: argparse.ArgumentParser) -> None:
+    """``rephoto bench cameras``'s options."""
+    p.add_argument("--quick", action="store_true", help="one Strecha pair at 480 px (< 1 min)")
+    p.add_argument("--out", default="reports/bench")
+    p.add_argument("--methods", default=None, help="comma-separated (default kadfp,dis)")
+    p.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
+
+
+def _batch_arguments(p: argparse.ArgumentParser) -> None:
+    """``rephoto bench batch``'s options."""
+    p.add_argument("--pairs", type=int, default=None, help="pairs (default 24; --quick 6)")
+    p.add_argument("--quick", action="store_true", help="6 pairs")
+    p.add_argument("--methods", default=None, help="comma-separated (default kadfp,dis,sift)")
+    p.add_argument("--checkpoint", default=None, help="KADFP weights (default: the shipped checkpoint)")
+    p.add_argument("--out", default="reports/bench")
+    p.add_argument("--work", default=None, help="keep the pairs and each method's output here")
+    p.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
+
+
+def _change_arguments(p: argparse.ArgumentParser) -> None:
+    """``rephoto bench change``'s options."""
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--out", default="reports/bench")
+
+
+def _realsite_arguments(p: argparse.ArgumentParser) -> None:
+    """``rephoto bench realsite``'s options."""
+    p.add_argument("--quick", action="store_true", help="two targets")
+    p.add_argument("--baseline", action="store_true", help="also patrol the same targets as a kind: sim mission")
+    p.add_argument("--capture", default="site", choices=["site", "targets"],
+                   help="map photos: site (the survey planner's and the take-off area) or targets (only around "
+                        "the targets, as a user photographs; take-off from a dock away from them)")
+    p.add_argument("--lightings", default=None, help="comma-separated patrol lightings (default dusk)")
+    p.add_argument("--runs", type=int, default=1, help="patrols per lighting on the same map and calibration")
+    p.add_argument("--out", default="reports/bench/realsite")
+
+
+def _rephoto_arguments(p: argparse.ArgumentParser) -> None:
+    """``rephoto bench rephoto``'s options."""
+    p.add_argument("--quick", action="store_true", help="stage1 and full, 3 trials per site (≤ 10 min)")
+    p.add_argument("--json", default=None, help="also write {trials, tables} here")
+    p.add_argument("--out", default="reports/bench/rephoto")
+    p.add_argument("--sites", nargs="*", default=None)
+    p.add_argument("--modes", default=None, help="comma-separated, of stage1,full,cnn_encoder,no_kp_loss,"
+                   "no_interleave,6dof,capture")
+    p.add_argument("--trials", default=None, help="trials per site: N, or N,N,N for indoor,yard,campus "
+                   "(default 12,7,5; quick 3)")
+    p.add_argument("--method", default="dis", choices=("dis", "sift", "kadfp"), help="flow method without KADFP")
+    p.add_argument("--conditions", default="calm",
+                   help="flight conditions preset of the vehicle: calm | gnss | windy | paper (default calm)")
+    p.add_argument("--calibration-conditions", default=None,
+                   help="fly the drone-frame calibration under this preset instead (e.g. calm, for windy)")
+    p.add_argument("--checkpoint", action="append", help="kadfp=PATH (full), kadfp_cnn=PATH, kadfp_nokp=PATH")
+    p.add_argument("--work", default=None, help="keep maps here and reuse them (default: a temporary folder)")
+    p.add_argument("--video", default="mjpeg", choices=("mjpeg", "rtp"),
+                   help="the live video capture on alignment watches: MJPEG over HTTP, or H.264 over RTP/UDP")
+    p.add_argument("--autopilot", default="rephoto", choices=("rephoto", "ardupilot"),
+                   help="who flies: our vehicle emulation, or the real flight firmware (ArduCopter SITL)")
+    p.add_argument("--sitl", default=None, metavar="PATH", help="the SITL binary (default $REPHOTO_ARDUPILOT_SITL, "
+                   "else ../shared/tools/ardupilot/arducopter)")
+
+
 def register(sub: Any) -> None:
     """``bench render|localize|align|cameras|batch|change|realsite|rephoto`` and the ``LAZY_BENCHES``."""
     bench = sub.add_parser("bench", help="benchmarks (JSON + markdown)").add_subparsers(
         dest="bench_command", required=True, parser_class=BenchParser
     )
-    br = add(bench, "render", cmd_bench_render, "renderer milliseconds per frame, per site")
-    br.add_argument("--out", default="reports/bench")
-    br.add_argument("--sites", nargs="*", default=None)
-    br.add_argument("--frames", type=int, default=30)
-    br.add_argument("--width", type=int, default=640)
-    br.add_argument("--height", type=int, default=480)
-
-    bl = add(bench, "localize", cmd_bench_localize, "localization accuracy against ground truth")
-    bl.add_argument("--real", action="store_true", help="the Strecha scenes in ../shared/data/real")
-    bl.add_argument("--sim", action="store_true", help="the simulator sites: map under one lighting, queries under all")
-    bl.add_argument("--quick", action="store_true",
-                    help="--sim on one site with a small map (≤ 10 min); --real: Herz-Jesus-P8 at half scale, "
-                         "no baselines")
-    bl.add_argument("--no-baseline", action="store_true", help="--real without the COLMAP-defaults maps")
-    bl.add_argument("--no-selfcal", action="store_true", help="--real without the self-calibrated map")
-    bl.add_argument("--sites", nargs="*", default=None)
-    bl.add_argument("--scenes", nargs="*", default=None)
-    bl.add_argument("--scale", type=float, default=1.0, help="image scale for the real scenes")
-    bl.add_argument("--work", default=None,
-                    help="--sim work folder, kept: a rerun reuses the site maps built there")
-    bl.add_argument("--queries", type=int, default=None, help="--sim queries per lighting")
-    bl.add_argument("--survey", default=None,
-                    help="--sim map survey plan (dense: ~1.5× the images of default)")
-    bl.add_argument("--flight-speedup", type=float, default=None, help="--sim flights' simulator speedup")
-    bl.add_argument("--out", default="reports/bench")
-
-    ba = add(bench, "align", cmd_bench_align, "dense flow and key flow against ground truth (sim + real photos)")
-    ba.add_argument("--quick", action="store_true")
-    ba.add_argument("--out", default="reports/bench")
-    ba.add_argument("--methods", default=None, help="comma-separated, e.g. dis,sift,kadfp")
-    ba.add_argument("--checkpoint", action="append", help="NAME=PATH for kadfp, kadfp_cnn, kadfp_nokp")
-    ba.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
-    ba.add_argument("--skip-sites", default=None,
-                    help="comma-separated Strecha sites not to score (e.g. Herz-Jesus), beside those trained on")
-    ba.add_argument("--keyflow-radius", type=float, default=None,
-                    help="score every method with this key-flow radius r (px) instead of its own (2)")
-    bm = add(bench, "cameras", cmd_bench_cameras,
-             "align real pairs whose current photo comes from another camera (size, zoom, crop, EXIF rotation)")
-    bm.add_argument("--quick", action="store_true", help="one Strecha pair at 480 px (< 1 min)")
-    bm.add_argument("--out", default="reports/bench")
-    bm.add_argument("--methods", default=None, help="comma-separated (default kadfp,dis)")
-    bm.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
-
-    bb = add(bench, "batch", cmd_bench_batch,
-             "seconds per 640×480 pair of `rephoto align --pairs`: KADFP against DIS and SIFT in the same run")
-    bb.add_argument("--pairs", type=int, default=None, help="pairs (default 24; --quick 6)")
-    bb.add_argument("--quick", action="store_true", help="6 pairs")
-    bb.add_argument("--methods", default=None, help="comma-separated (default kadfp,dis,sift)")
-    bb.add_argument("--checkpoint", default=None, help="KADFP weights (default: the shipped checkpoint)")
-    bb.add_argument("--out", default="reports/bench")
-    bb.add_argument("--work", default=None, help="keep the pairs and each method's output here")
-    bb.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
-
-    bc = add(bench, "change", cmd_bench_change, "change detection against ground-truth masks, vs plain differencing")
-    bc.add_argument("--quick", action="store_true")
-    bc.add_argument("--out", default="reports/bench")
-
-    brs = add(bench, "realsite", cmd_bench_realsite,
-              "a kind: real patrol end to end against a separate vehicle process (capture, map without intrinsics)")
-    brs.add_argument("--quick", action="store_true", help="two targets")
-    brs.add_argument("--baseline", action="store_true", help="also patrol the same targets as a kind: sim mission")
-    brs.add_argument("--capture", default="site", choices=["site", "targets"],
-                     help="map photos: site (the survey planner's and the take-off area) or targets (only around "
-                          "the targets, as a user photographs; take-off from a dock away from them)")
-    brs.add_argument("--lightings", default=None, help="comma-separated patrol lightings (default dusk)")
-    brs.add_argument("--runs", type=int, default=1, help="patrols per lighting on the same map and calibration")
-    brs.add_argument("--out", default="reports/bench/realsite")
-
-    bp = add(bench, "rephoto", cmd_bench_rephoto, "closed-loop rephotography in the simulator: Tables I and II")
-    bp.add_argument("--quick", action="store_true", help="stage1 and full, 3 trials per site (≤ 10 min)")
-    bp.add_argument("--json", default=None, help="also write {trials, tables} here")
-    bp.add_argument("--out", default="reports/bench/rephoto")
-    bp.add_argument("--sites", nargs="*", default=None)
-    bp.add_argument("--modes", default=None, help="comma-separated, of stage1,full,cnn_encoder,no_kp_loss,"
-                    "no_interleave,6dof,capture")
-    bp.add_argument("--trials", default=None, help="trials per site: N, or N,N,N for indoor,yard,campus "
-                    "(default 12,7,5; quick 3)")
-    bp.add_argument("--method", default="dis", choices=("dis", "sift", "kadfp"), help="flow method without KADFP")
-    bp.add_argument("--conditions", default="calm",
-                    help="flight conditions preset of the vehicle: calm | gnss | windy | paper (default calm)")
-    bp.add_argument("--calibration-conditions", default=None,
-                    help="fly the drone-frame calibration under this preset instead (e.g. calm, for windy)")
-    bp.add_argument("--checkpoint", action="append", help="kadfp=PATH (full), kadfp_cnn=PATH, kadfp_nokp=PATH")
-    bp.add_argument("--work", default=None, help="keep maps here and reuse them (default: a temporary folder)")
-    bp.add_argument("--video", default="mjpeg", choices=("mjpeg", "rtp"),
-                    help="the live video capture on alignment watches: MJPEG over HTTP, or H.264 over RTP/UDP")
-    bp.add_argument("--autopilot", default="rephoto", choices=("rephoto", "ardupilot"),
-                    help="who flies: our vehicle emulation, or the real flight firmware (ArduCopter SITL)")
-    bp.add_argument("--sitl", default=None, metavar="PATH", help="the SITL binary (default $REPHOTO_ARDUPILOT_SITL, "
-                    "else ../shared/tools/ardupilot/arducopter)")
+    p = add(bench, "render", cmd_bench_render, "renderer milliseconds per frame, per site")
+    _render_arguments(p)
+    p = add(bench, "localize", cmd_bench_localize, "localization accuracy against ground truth")
+    _localize_arguments(p)
+    p = add(bench, "align", cmd_bench_align, "dense flow and key flow against ground truth (sim + real photos)")
+    _align_arguments(p)
+    p = add(bench, "cameras", cmd_bench_cameras,
+            "align real pairs whose current photo comes from another camera (size, zoom, crop, EXIF rotation)")
+    _cameras_arguments(p)
+    p = add(bench, "batch", cmd_bench_batch,
+            "seconds per 640×480 pair of `rephoto align --pairs`: KADFP against DIS and SIFT in the same run")
+    _batch_arguments(p)
+    p = add(bench, "change", cmd_bench_change, "change detection against ground-truth masks, vs plain differencing")
+    _change_arguments(p)
+    p = add(bench, "realsite", cmd_bench_realsite,
+            "a kind: real patrol end to end against a separate vehicle process (capture, map without intrinsics)")
+    _realsite_arguments(p)
+    p = add(bench, "rephoto", cmd_bench_rephoto, "closed-loop rephotography in the simulator: Tables I and II")
+    _rephoto_arguments(p)
 
     for name, (module, help) in LAZY_BENCHES.items():  # each defines its own options, loaded on use
         bench.add_parser(name, help=help, description=help, module=module)

@@ -25,7 +25,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, default_collate
 from tqdm import tqdm
 
-from rephoto.errors import ConfigError
+from rephoto.errors import ConfigError, check_fields
 from rephoto.stage2.kadfp.augment import PhotometricConfig
 from rephoto.stage2.kadfp.checkpoint import load_model, read_checkpoint, save_checkpoint
 from rephoto.stage2.kadfp.config import MODEL_PRESETS, ModelConfig, config_from_dict
@@ -70,6 +70,12 @@ class TrainConfig:
     num_workers: int = 0
     device: str = "auto"  # "auto" | "cpu" | "cuda"
     amp: bool = True  # bf16 autocast, CUDA only
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"steps": self.steps >= 0, "batch_size": self.batch_size >= 1, "lr": self.lr > 0,
+                            "weight_decay": self.weight_decay >= 0, "warmup": self.warmup >= 0,
+                            "min_lr_fraction": 0.0 <= self.min_lr_fraction <= 1.0, "clip_grad": self.clip_grad > 0,
+                            "ckpt_every": self.ckpt_every >= 1, "num_workers": self.num_workers >= 0})
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -329,28 +335,8 @@ def train(
     torch.manual_seed(cfg.seed)
     model = KADFP(cfg.model).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, eps=1e-8)
-    step = 0
-    scenes: set[str] = set()  # Strecha-style scenes trained on, by this run and the runs it started from
-    if resume and ckpt_path.is_file():
-        blob = read_checkpoint(ckpt_path)
-        if _comparable(blob.get("train_config") or {}) != _comparable(cfg.to_dict()):
-            raise ConfigError(f"{ckpt_path} was trained with a different config; use another --out or resume=False")
-        model.load_state_dict(blob["model"])
-        opt.load_state_dict(blob["optimizer"])
-        step = int(blob["step"])
-        scenes |= set(blob["extra"].get("train_scenes", []))
-        if "torch_rng" in blob["extra"]:
-            torch.set_rng_state(blob["extra"]["torch_rng"])
-        _truncate_log(log_path, step)
-        log.info("resuming %s at step %d", ckpt_path, step)
-    else:
-        if log_path.exists():
-            log_path.unlink()
-        if init is not None:
-            start, start_blob = load_model(init, cfg.model)
-            model.load_state_dict(start.state_dict())
-            scenes |= set((start_blob.get("extra") or {}).get("train_scenes", []))
-            log.info("starting from the weights of %s", init)
+    # Strecha-style scenes trained on, by this run and the runs it started from
+    step, scenes = _start_from(cfg, model, opt, ckpt_path, log_path, resume=resume, init=init)
     (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     log.info("KADFP %s encoder, %d parameters, on %s", cfg.model.encoder.value, count_parameters(model), device)
     if step >= end:
@@ -374,6 +360,46 @@ def train(
                  "train_scenes": sorted(scenes)}
         save_checkpoint(ckpt_path, model, cfg.model, step=at, optimizer=opt, train_config=cfg.to_dict(), extra=extra)
 
+    _run_steps(model, opt, loader, cfg, device, step=step, end=end, log_path=log_path, progress=progress,
+               stop=stop, save=save)
+    return ckpt_path
+
+
+def _start_from(cfg: TrainConfig, model: KADFP, opt: torch.optim.Optimizer, ckpt_path: Path, log_path: Path, *,
+                resume: bool, init: str | Path | None) -> tuple[int, set[str]]:
+    """Where a run starts: (step, scenes trained on so far). Resuming loads the checkpoint's weights,
+    optimizer and RNG state (refused if it was trained with another config) and cuts the loss log
+    back to its step; a new run removes the old log, and with ``init`` starts from those weights."""
+    step = 0
+    scenes: set[str] = set()
+    if resume and ckpt_path.is_file():
+        blob = read_checkpoint(ckpt_path)
+        if _comparable(blob.get("train_config") or {}) != _comparable(cfg.to_dict()):
+            raise ConfigError(f"{ckpt_path} was trained with a different config; use another --out or resume=False")
+        model.load_state_dict(blob["model"])
+        opt.load_state_dict(blob["optimizer"])
+        step = int(blob["step"])
+        scenes |= set(blob["extra"].get("train_scenes", []))
+        if "torch_rng" in blob["extra"]:
+            torch.set_rng_state(blob["extra"]["torch_rng"])
+        _truncate_log(log_path, step)
+        log.info("resuming %s at step %d", ckpt_path, step)
+    else:
+        if log_path.exists():
+            log_path.unlink()
+        if init is not None:
+            start, start_blob = load_model(init, cfg.model)
+            model.load_state_dict(start.state_dict())
+            scenes |= set((start_blob.get("extra") or {}).get("train_scenes", []))
+            log.info("starting from the weights of %s", init)
+    return step, scenes
+
+
+def _run_steps(model: KADFP, opt: torch.optim.Optimizer, loader: DataLoader, cfg: TrainConfig,
+               device: torch.device, *, step: int, end: int, log_path: Path, progress: bool,
+               stop: Callable[[int], bool] | None, save: Callable[[int], None]) -> None:
+    """The training steps from ``step`` to ``end``: one per batch, each logged to ``log_path``; checkpointed
+    (``save``) every ``cfg.ckpt_every`` steps, at the end, and where ``stop`` says so."""
     model.train()
     bar = tqdm(total=end, initial=step, disable=not progress, desc="train kadfp", unit="step")
     with log_path.open("a") as flog:
@@ -402,4 +428,3 @@ def train(
                 log.info("stopped at step %d on request", step)
                 break
     bar.close()
-    return ckpt_path
