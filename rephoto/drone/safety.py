@@ -32,12 +32,12 @@ from typing import Any
 import numpy as np
 
 from rephoto import geometry
-from rephoto.errors import ConfigError, FenceViolation
+from rephoto.errors import ConfigError, FenceViolation, check_fields
 
 logger = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SafetyLimits:
     """Speed cap (m/s, horizontal and vertical together), yaw-rate cap (rad/s), optional NED fence box."""
 
@@ -50,12 +50,11 @@ class SafetyLimits:
     refuse_outside: bool = False
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.max_speed_m_s) and self.max_speed_m_s > 0):
-            raise ConfigError(f"SafetyLimits.max_speed_m_s must be > 0, got {self.max_speed_m_s!r}")
-        if not (math.isfinite(self.max_yaw_rate) and self.max_yaw_rate > 0):
-            raise ConfigError(f"SafetyLimits.max_yaw_rate must be > 0, got {self.max_yaw_rate!r}")
-        if self.margin_m < 0 or self.lookahead_s < 0:
-            raise ConfigError(f"SafetyLimits: margin_m and lookahead_s ≥ 0, got {self.margin_m}, {self.lookahead_s}")
+        check_fields(self, {
+            "max_speed_m_s": math.isfinite(self.max_speed_m_s) and self.max_speed_m_s > 0,
+            "max_yaw_rate": math.isfinite(self.max_yaw_rate) and self.max_yaw_rate > 0,
+        }, "must be > 0")
+        check_fields(self, {"margin_m": self.margin_m >= 0, "lookahead_s": self.lookahead_s >= 0}, "must be ≥ 0")
         if (self.fence_min_ned is None) != (self.fence_max_ned is None):
             raise ConfigError("SafetyLimits: give both fence_min_ned and fence_max_ned, or neither")
         if self.fence_min_ned is not None:
