@@ -5,14 +5,7 @@ context is bound to the thread that made it), renders at ``fps`` at the pose ``p
 vehicle's true camera pose), passes each frame through the sensor model (``camera_model``) and
 publishes it as JPEG. Stills are requested from any thread and rendered by that same thread.
 
-HTTP endpoints (what an IP camera on a real drone offers; no pose, no depth):
-
-- ``GET /stream.mjpg``: ``multipart/x-mixed-replace`` MJPEG at ``fps`` (``cv2.VideoCapture`` reads it);
-  each part carries ``X-Frame-Index``, ``X-Timestamp`` (wall clock when sent) and, when the camera
-  knows the vehicle clock, ``X-Capture-Time`` (vehicle seconds at mid-exposure)
-- ``GET /snapshot.jpg``: the latest video frame (a fresh one when idle rendering is off)
-- ``GET /stills/<i>.jpg``: still number ``i`` (full quality)
-- ``GET /info``: JSON ``width, height, fx, fy, cx, cy, zoom``: datasheet and calibration values
+HTTP endpoints (``camera_http``): ``/stream.mjpg`` (MJPEG), ``/snapshot.jpg``, ``/stills/<i>.jpg``, ``/info``.
 
 With ``CameraConfig.rtp`` the same frames also go out as H.264 over RTP/UDP with RTCP sender reports
 (``rephoto.sim.rtp_video``), what a companion camera on a real drone sends, and/or from an RTSP server
@@ -40,143 +33,37 @@ reports frames rendered and the mean time of each step.
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import math
 import queue
-import re
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field, replace
-from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import NamedTuple
+from dataclasses import dataclass, field
+from http.server import ThreadingHTTPServer
 
 import numpy as np
 
-from rephoto.errors import CameraError, ConfigError, RenderError, RephotoError, check_fields
+from rephoto.errors import CameraError, ConfigError, RenderError, RephotoError
 from rephoto.geometry import Intrinsics, Pose
+from rephoto.sim.camera_config import CameraConfig
+from rephoto.sim.camera_delivery import Delivery
 from rephoto.sim.camera_effects import CameraMotion, apply_motion_effects
-from rephoto.sim.camera_model import CameraModel, CameraModelConfig, encode_jpeg
+from rephoto.sim.camera_frames import FrameStats, StillTruth, VideoFrame
+from rephoto.sim.camera_http import BOUNDARY, CameraHttpServer, make_handler
+from rephoto.sim.camera_model import CameraModel, encode_jpeg
+from rephoto.sim.camera_sources import RendererSource, RenderFn, Source
 from rephoto.sim.conditions import CameraEffects
-from rephoto.sim.rtp_video import EncodedFrame, RtpConfig, RtpVideoSender
+from rephoto.sim.rtp_video import EncodedFrame, RtpVideoSender
 from rephoto.sim.rtsp_server import RtspServer
+
+__all__ = ["BOUNDARY", "ZOOM_RANGE", "CameraConfig", "CameraService", "RenderFn", "StillTruth", "VideoFrame"]
 
 logger = logging.getLogger(__name__)
 
-RenderFn = Callable[[Pose, Intrinsics, int], np.ndarray]
-
-BOUNDARY = "rephotoframe"
 ZOOM_RANGE = (1.0, 4.0)
-_STILL_RE = re.compile(r"^/stills/(\d{1,9})\.jpg$")  # bounded: int() of 5000 digits raises
-_SNAPSHOT_WAIT_S = 10.0  # a snapshot may have to wait for a fresh render
 _STILL_EXPOSURE_ROUNDS = 4  # renders allowed to settle a still's exposure
-_CLOCK_POLL_S = 0.002  # how often held frames check the vehicle clock
-_LATENCY_SLACK_S = 2.0  # a held frame or still goes out at latency + this, wall time, whatever the clock
 _RTP_TRUTH_KEEP = 4096  # RTP timestamps remembered for truth_for_rtp
-
-
-@dataclass(frozen=True)
-class CameraConfig:
-    """The simulated camera: what it looks at, its sensor and its network endpoint."""
-
-    site: str
-    lighting: str
-    changes: tuple[str, ...] = ()
-    width: int = 640
-    height: int = 480
-    hfov_deg: float = 70.0
-    fps: float = 10.0
-    jpeg_quality: int = 90  # video stream
-    host: str = "127.0.0.1"
-    port: int = 0  # 0: any free port
-    seed: int = 0
-    # Render video frames while no one watches the stream (what a real camera does). Off: render only
-    # while a stream client is connected or a snapshot is asked for, which saves a CPU core on a
-    # software renderer. Stills are rendered on request either way.
-    render_idle: bool = False
-    still_jpeg_quality: int = 97
-    model: CameraModelConfig = field(default_factory=CameraModelConfig)
-    start_timeout_s: float = 120.0  # renderer start-up (site build, GL context)
-    still_timeout_s: float = 20.0  # one still render
-    max_stills: int = 1000  # oldest stills are dropped beyond this
-    nominal_depth_m: float = 5.0  # scene depth for motion effects when the renderer gives no depth map
-    # H.264 over RTP/UDP beside the MJPEG stream (None: off), e.g. RtpConfig(destination="udp://127.0.0.1:5600")
-    rtp: RtpConfig | None = None
-
-    def __post_init__(self) -> None:
-        checks = {
-            "width": self.width >= 16,
-            "height": self.height >= 16,
-            "hfov_deg": 1.0 <= self.hfov_deg <= 170.0,
-            "fps": 0.1 <= self.fps <= 120.0,
-            "jpeg_quality": 1 <= self.jpeg_quality <= 100,
-            "still_jpeg_quality": 1 <= self.still_jpeg_quality <= 100,
-            "port": 0 <= self.port <= 65535,
-            "max_stills": self.max_stills >= 1,
-            "nominal_depth_m": math.isfinite(self.nominal_depth_m) and self.nominal_depth_m > 0,
-        }
-        check_fields(self, checks, "has a bad value")
-
-    @property
-    def base_intrinsics(self) -> Intrinsics:
-        return Intrinsics.from_hfov(self.width, self.height, np.deg2rad(self.hfov_deg))
-
-
-@dataclass(frozen=True)
-class StillTruth:
-    """Ground truth of one still, for scoring only: the pose and intrinsics it was rendered with."""
-
-    index: int
-    pose: Pose
-    intrinsics: Intrinsics
-    gain: float
-    time: float  # time.time() when rendered
-    depth: np.ndarray | None = None  # float32 H×W metres along the optical axis (real renderer only)
-    capture_time_s: float = math.nan  # vehicle seconds at mid-exposure (NaN: no vehicle clock)
-
-
-class VideoFrame(NamedTuple):
-    """A published video frame: its index, ``time.time()`` when published, the JPEG, and its capture
-    time in vehicle seconds (NaN without a vehicle clock)."""
-
-    index: int
-    stamp: float
-    jpeg: bytes
-    capture_time_s: float = math.nan
-
-
-@dataclass
-class _Stats:
-    frames: int = 0
-    late: int = 0  # times the render loop fell more than a frame behind its schedule
-    render_s: float = 0.0
-    effects_s: float = 0.0
-    model_s: float = 0.0
-    jpeg_s: float = 0.0
-    h264_frames: int = 0
-    h264_s: float = 0.0
-
-    def add(self, render_s: float, effects_s: float, model_s: float, jpeg_s: float) -> None:
-        self.frames += 1
-        self.render_s += render_s
-        self.effects_s += effects_s
-        self.model_s += model_s
-        self.jpeg_s += jpeg_s
-
-    def summary(self) -> dict[str, float]:
-        n = max(self.frames, 1)
-        return {
-            "frames": self.frames,
-            "late": self.late,
-            "render_ms": 1000 * self.render_s / n,
-            "effects_ms": 1000 * self.effects_s / n,
-            "model_ms": 1000 * self.model_s / n,
-            "jpeg_ms": 1000 * self.jpeg_s / n,
-            "h264_ms": 1000 * self.h264_s / max(self.h264_frames, 1),
-        }
 
 
 @dataclass
@@ -184,139 +71,6 @@ class _StillRequest:
     done: threading.Event = field(default_factory=threading.Event)
     index: int = -1
     error: BaseException | None = None
-
-
-class _Delivery:
-    """Holds frames and still completions until the vehicle clock has passed their capture time plus
-    the latency, then runs their actions in order, on its own thread.
-
-    ``clock()`` gives vehicle seconds (polled every ``_CLOCK_POLL_S`` while anything is held; with a
-    speed-up it runs faster than the wall clock). Whatever the clock does, an action runs at most
-    ``latency_s + _LATENCY_SLACK_S`` wall seconds after it was queued, and after ``latency_s`` if the
-    clock fails. ``stop()`` runs what is still held.
-    """
-
-    def __init__(self, clock: Callable[[], float], latency_s: float) -> None:
-        self._clock = clock
-        self._latency = float(latency_s)
-        self._pending: deque[tuple[float, float, Callable[[], None]]] = deque()  # (due, queued, action)
-        self._cond = threading.Condition()
-        self._stopping = False
-        self._clock_failed = False
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> None:
-        self._stopping = False
-        self._thread = threading.Thread(target=self._run, name="camera-delivery", daemon=True)
-        self._thread.start()
-
-    def put(self, capture_s: float, action: Callable[[], None]) -> None:
-        with self._cond:
-            self._pending.append((capture_s + self._latency, time.monotonic(), action))
-            self._cond.notify_all()
-
-    def stop(self, timeout_s: float) -> None:
-        with self._cond:
-            self._stopping = True
-            self._cond.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
-            if self._thread.is_alive():
-                logger.warning("camera service: delivery thread did not stop within %.1f s", timeout_s)
-        self._thread = None
-        while True:
-            with self._cond:
-                if not self._pending:
-                    return
-                action = self._pending.popleft()[2]
-            self._run_action(action)
-
-    def _now(self) -> float | None:
-        try:
-            return float(self._clock())
-        except Exception:  # a failing clock must not hold frames forever
-            if not self._clock_failed:
-                logger.exception("camera service: vehicle clock failed; delivering by wall time")
-            self._clock_failed = True
-            return None
-
-    def _ready(self, due: float, queued: float) -> bool:
-        waited = time.monotonic() - queued
-        if waited >= self._latency + _LATENCY_SLACK_S:
-            return True
-        now = self._now()
-        return waited >= self._latency if now is None else now >= due
-
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                while not self._pending and not self._stopping:
-                    self._cond.wait(0.25)
-                if self._stopping:
-                    return
-                due, queued, action = self._pending[0]
-            if self._ready(due, queued):
-                with self._cond:
-                    self._pending.popleft()
-                self._run_action(action)
-                continue
-            with self._cond:
-                if not self._stopping:
-                    self._cond.wait(_CLOCK_POLL_S)
-
-    @staticmethod
-    def _run_action(action: Callable[[], None]) -> None:
-        try:
-            action()
-        except Exception:  # one bad publication must not stop the others
-            logger.exception("camera service: delivering a frame failed")
-
-
-class _Source:
-    """What the render thread draws with: (pose, K, index, gain) -> (rgb, depth or None, applied gain)."""
-
-    applies_gain = False  # the gain passed in is ignored; the camera model applies it digitally
-
-    def __init__(self, render_fn: RenderFn) -> None:
-        self._fn = render_fn
-
-    def __call__(
-        self, pose: Pose, K: Intrinsics, index: int, gain: float
-    ) -> tuple[np.ndarray, np.ndarray | None, float]:
-        return self._fn(pose, K, index), None, 1.0  # a plain render_fn: gain is applied digitally
-
-    def close(self) -> None:
-        pass
-
-
-class _RendererSource(_Source):
-    """The real renderer. Built inside the render thread, which then owns its GL context.
-
-    The auto-exposure gain goes into the renderer's exposure, so it multiplies the linear HDR image
-    before 8-bit quantisation (a brightened night scene is noisy, not banded).
-    """
-
-    applies_gain = True
-
-    def __init__(self, config: CameraConfig) -> None:
-        from rephoto.sim.changes import parse_change
-        from rephoto.sim.lighting import get_lighting
-        from rephoto.sim.render import Renderer
-        from rephoto.sim.sites import get_site
-
-        site = get_site(config.site)
-        self._lighting = get_lighting(config.lighting)
-        self._renderer = Renderer(site, self._lighting, [parse_change(c) for c in config.changes])
-
-    def __call__(
-        self, pose: Pose, K: Intrinsics, index: int, gain: float
-    ) -> tuple[np.ndarray, np.ndarray | None, float]:
-        self._renderer.set_lighting(replace(self._lighting, exposure=self._lighting.exposure * gain))
-        frame = self._renderer.render(pose, K)
-        return frame.rgb, frame.depth, gain
-
-    def close(self) -> None:
-        self._renderer.close()
 
 
 class CameraService:
@@ -347,7 +101,7 @@ class CameraService:
         self._render_fn_arg = render_fn
         self._effects = effects if effects is not None and not effects.ideal else None
         self._motion_fn = motion_fn
-        self._delivery: _Delivery | None = None
+        self._delivery: Delivery | None = None
         self._rtp: RtpVideoSender | None = None
         self._rtsp: RtspServer | None = None
         self._rtp_truth: dict[int, float] = {}  # RTP timestamp -> capture time (vehicle seconds)
@@ -361,7 +115,7 @@ class CameraService:
         self._truth: dict[int, StillTruth] = {}
         self._next_still = 0
         self._watchers = 0  # open stream connections and waiting snapshot requests
-        self._stats = _Stats()
+        self._stats = FrameStats()
         self._requests: queue.Queue[_StillRequest] = queue.Queue()
         self._stop = threading.Event()
         self._ready = threading.Event()
@@ -432,7 +186,7 @@ class CameraService:
         if self._render_thread is not None:
             return
         try:
-            self._server = _Server((self.config.host, self.config.port), _make_handler(self))
+            self._server = CameraHttpServer((self.config.host, self.config.port), make_handler(self))
         except OSError as e:
             raise CameraError(f"camera service: cannot listen on {self.config.host}:{self.config.port}: {e}") from e
         self._server.daemon_threads = True
@@ -440,15 +194,20 @@ class CameraService:
         self._fatal = None
         if self._motion_fn is not None and self._effects is not None and self._effects.latency_s > 0:
             motion_fn = self._motion_fn
-            self._delivery = _Delivery(lambda: motion_fn().time_s, self._effects.latency_s)
+            self._delivery = Delivery(lambda: motion_fn().time_s, self._effects.latency_s)
             self._delivery.start()
         if self.config.rtp is not None:
             self._rtp = RtpVideoSender(self.config.rtp, self.camera_clock, fps=self.config.fps, seed=self.config.seed)
             try:
                 self._rtp.start()
                 if self.config.rtp.rtsp:
-                    self._rtsp = RtspServer(self._rtp, self.config.host, self.config.rtp.rtsp_port, fps=self.config.fps,
-                                            size=(self.config.width, self.config.height))
+                    self._rtsp = RtspServer(
+                        self._rtp,
+                        self.config.host,
+                        self.config.rtp.rtsp_port,
+                        fps=self.config.fps,
+                        size=(self.config.width, self.config.height),
+                    )
                     self._rtsp.start()
             except CameraError:
                 self.stop()
@@ -612,10 +371,10 @@ class CameraService:
     # ---- render thread -------------------------------------------------------------------
 
     def _render_loop(self) -> None:
-        source: _Source | None = None
+        source: Source | None = None
         try:
             fn = self._render_fn_arg
-            source = _Source(fn) if fn is not None else _RendererSource(self.config)
+            source = Source(fn) if fn is not None else RendererSource(self.config)
             self._render_frame(source, 0, settle=True)
         except Exception as e:  # reported to start(), which raises it
             logger.debug("camera renderer failed to start", exc_info=True)
@@ -630,7 +389,7 @@ class CameraService:
             self._close_source(source)
 
     @staticmethod
-    def _close_source(source: _Source | None) -> None:
+    def _close_source(source: Source | None) -> None:
         if source is None:
             return
         try:
@@ -638,7 +397,7 @@ class CameraService:
         except Exception:  # a failing GL release must not hide why the loop ended
             logger.exception("camera renderer did not close cleanly")
 
-    def _frame_loop(self, source: _Source) -> None:
+    def _frame_loop(self, source: Source) -> None:
         period = 1.0 / self.config.fps
         frame_index = 1
         next_t = time.monotonic() + period
@@ -667,7 +426,7 @@ class CameraService:
                 next_t = now
         self._serve_stills(source, until=0.0)
 
-    def _serve_stills(self, source: _Source, until: float) -> None:
+    def _serve_stills(self, source: Source, until: float) -> None:
         """Handle still requests until monotonic time ``until`` (at least the ones already queued)."""
         while True:
             timeout = until - time.monotonic()
@@ -703,7 +462,7 @@ class CameraService:
             self._delivery.put(capture_s, action)
 
     def _render_at_pose(
-        self, source: _Source, pose: Pose, index: int, gain: float
+        self, source: Source, pose: Pose, index: int, gain: float
     ) -> tuple[np.ndarray, np.ndarray | None, float, Intrinsics]:
         K = self.intrinsics
         rgb, depth, applied = source(pose, K, index, gain)
@@ -723,7 +482,7 @@ class CameraService:
         scene_depth = depth if depth is not None else self.config.nominal_depth_m
         return apply_motion_effects(rgb, K, motion, fx.exposure_s, fx.readout_s, scene_depth)
 
-    def _render_frame(self, source: _Source, frame_index: int, *, settle: bool = False) -> None:
+    def _render_frame(self, source: Source, frame_index: int, *, settle: bool = False) -> None:
         t0 = time.perf_counter()
         pose, motion = self._sample()
         gain = self._model.gain
@@ -767,7 +526,7 @@ class CameraService:
             self._latest = frame._replace(stamp=time.time())
             self._frame_cond.notify_all()
 
-    def _render_still(self, source: _Source) -> tuple[int, float]:
+    def _render_still(self, source: Source) -> tuple[int, float]:
         """Render, expose and store the next still; returns (index, capture time in vehicle seconds)."""
         with self._lock:
             index = self._next_still
@@ -794,7 +553,7 @@ class CameraService:
         return index, capture_s
 
     def _still_metered(
-        self, source: _Source, pose: Pose, motion: CameraMotion | None, index: int, seed: tuple[int, ...]
+        self, source: Source, pose: Pose, motion: CameraMotion | None, index: int, seed: tuple[int, ...]
     ) -> tuple[np.ndarray, float, np.ndarray | None, Intrinsics]:
         """A still from a renderer that applies the gain: (uint8 H×W×3, gain, depth, K).
 
@@ -816,7 +575,7 @@ class CameraService:
         return self._model.expose(linear, target, seed, applied_gain=rendered), target, depth, K
 
     def _still_lagging(
-        self, source: _Source, pose: Pose, motion: CameraMotion | None, index: int, seed: tuple[int, ...], rounds: int
+        self, source: Source, pose: Pose, motion: CameraMotion | None, index: int, seed: tuple[int, ...], rounds: int
     ) -> tuple[np.ndarray, float, np.ndarray | None, Intrinsics]:
         """A still exposed at the running auto-exposure gain stepped at most ``rounds`` times toward
         its own image's target (a real camera's metering lags a lighting change): (rgb, gain, depth, K)."""
@@ -829,100 +588,3 @@ class CameraService:
                 break
             gain = new
         return self._model.expose(linear, gain, seed, applied_gain=applied), gain, depth, K
-
-
-def _capture_header(frame: VideoFrame) -> dict[str, str]:
-    """``X-Capture-Time`` (vehicle seconds, 6 decimals) when the frame has one."""
-    t = frame.capture_time_s
-    return {"X-Capture-Time": f"{t:.6f}"} if math.isfinite(t) else {}
-
-
-class _Server(ThreadingHTTPServer):
-    # the listen backlog: socketserver's 5 makes a burst of connections (a browser, a slow client or a
-    # scan) wait seconds in SYN retries before a frame request even gets accepted
-    request_queue_size = 128
-
-    def handle_error(self, request: object, client_address: object) -> None:
-        # a request the handler did not expect: logged (socketserver would print to stderr), never fatal
-        logger.warning("camera service: request from %s failed", client_address, exc_info=True)
-
-
-def _make_handler(service: CameraService) -> type[BaseHTTPRequestHandler]:
-    class Handler(BaseHTTPRequestHandler):
-        server_version = "rephoto-simcam/1.0"
-        timeout = 10.0  # socket timeout for reading the request and for each write
-        # a request line without a version is answered as HTTP/1.0, with a status line: never a bare
-        # HTTP/0.9 body (what http.server does by default)
-        default_request_version = "HTTP/1.0"
-
-        def log_message(self, format: str, *args: object) -> None:
-            logger.debug("http %s: " + format, self.address_string(), *args)
-
-        def do_GET(self) -> None:
-            path = self.path.split("?", 1)[0]
-            try:
-                if path == "/stream.mjpg":
-                    self._stream()
-                elif path == "/snapshot.jpg":
-                    with service.watching() as after:
-                        frame = service.wait_frame(after, _SNAPSHOT_WAIT_S)
-                    if frame is None:
-                        self._error(HTTPStatus.SERVICE_UNAVAILABLE, "no frame yet")
-                    else:
-                        self._send(
-                            frame.jpeg, "image/jpeg", {"X-Frame-Index": str(frame.index), **_capture_header(frame)}
-                        )
-                elif path == "/info":
-                    self._send(json.dumps(service.info()).encode(), "application/json")
-                elif (m := _STILL_RE.match(path)) is not None:
-                    data = service.still_jpeg(int(m.group(1)))
-                    if data is None:
-                        self._error(HTTPStatus.NOT_FOUND, f"no still {m.group(1)}")
-                    else:
-                        self._send(data, "image/jpeg")
-                else:
-                    self._error(HTTPStatus.NOT_FOUND, f"unknown path {path}")
-            except OSError:  # the client went away or stalled (broken pipe, reset, timeout)
-                logger.debug("http client %s went away", self.address_string())
-                self.close_connection = True
-
-        def _send(self, body: bytes, ctype: str, extra: dict[str, str] | None = None) -> None:
-            self.send_response(HTTPStatus.OK)
-            self.send_header("Content-Type", ctype)
-            self.send_header("Content-Length", str(len(body)))
-            self.send_header("Cache-Control", "no-store")
-            for k, v in (extra or {}).items():
-                self.send_header(k, v)
-            self.end_headers()
-            self.wfile.write(body)
-
-        def _error(self, status: HTTPStatus, message: str) -> None:
-            self.send_response(status)
-            body = (message + "\n").encode()
-            self.send_header("Content-Type", "text/plain")
-            self.send_header("Content-Length", str(len(body)))
-            self.end_headers()
-            self.wfile.write(body)
-
-        def _stream(self) -> None:
-            self.send_response(HTTPStatus.OK)
-            self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
-            self.send_header("Cache-Control", "no-store")
-            self.send_header("Connection", "close")
-            self.end_headers()
-            with service.watching() as last:
-                while not service.stopping:
-                    frame = service.wait_frame(last, 1.0)
-                    if frame is None:
-                        continue
-                    last, stamp, jpeg = frame.index, frame.stamp, frame.jpeg
-                    extra = "".join(f"{k}: {v}\r\n" for k, v in _capture_header(frame).items())
-                    head = (
-                        f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n"
-                        f"X-Frame-Index: {last}\r\nX-Timestamp: {stamp:.6f}\r\n{extra}\r\n"
-                    )
-                    self.wfile.write(head.encode() + jpeg + b"\r\n")
-                    self.wfile.flush()
-            self.close_connection = True
-
-    return Handler
