@@ -28,6 +28,7 @@ from tqdm import tqdm
 from rephoto import change as change_mod
 from rephoto import geometry
 from rephoto.bench.common import write_results
+from rephoto.errors import check_fields
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.sim.changes import Change, parse_change
 from rephoto.sim.groundtruth import change_mask
@@ -41,8 +42,10 @@ log = logging.getLogger(__name__)
 DAMAGE_CYCLE = ("graffiti", "stain", "crack")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class BenchChangeConfig:
+    """``bench change``: the sites, views per site, lightings, alignments and the image size."""
+
     sites: tuple[str, ...] = ("yard", "campus", "indoor")
     viewpoints_per_site: int = 8
     lightings: tuple[str, ...] = ("noon", "morning", "overcast", "dusk", "night")
@@ -51,6 +54,12 @@ class BenchChangeConfig:
     height: int = 360
     hfov_deg: float = 70.0
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"sites": bool(self.sites), "viewpoints_per_site": self.viewpoints_per_site >= 1,
+                            "lightings": bool(self.lightings), "alignments": bool(self.alignments),
+                            "width": self.width >= 1, "height": self.height >= 1,
+                            "hfov_deg": 0.0 < self.hfov_deg < 180.0})
 
 
 QUICK = BenchChangeConfig(sites=("yard", "indoor"), viewpoints_per_site=3, lightings=("noon", "morning", "dusk"))

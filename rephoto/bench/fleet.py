@@ -48,8 +48,10 @@ DB_SCHEMES = {"postgresql": "postgresql+asyncpg", "sqlite": "sqlite+aiosqlite"} 
 REPO = Path(__file__).resolve().parents[2]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class FleetBenchConfig:
+    """``bench fleet``: the fleet sizes, patrols per vehicle, the database, the kill, who flies."""
+
     vehicles: tuple[int, ...] = (1, 2, 3)
     patrols_per_vehicle: int = 2
     database: str = "postgresql"  # or sqlite
@@ -59,7 +61,7 @@ class FleetBenchConfig:
     timeout_s: float = 1500.0  # per M, every run to its end
 
     def __post_init__(self) -> None:
-        from rephoto.errors import ConfigError
+        from rephoto.errors import ConfigError, check_fields
 
         if not self.vehicles or any(not 1 <= m <= len(SITES) for m in self.vehicles):
             raise ConfigError(f"--vehicles: each between 1 and {len(SITES)} (one dock per simulator site)")
@@ -67,6 +69,7 @@ class FleetBenchConfig:
                 self.autopilot not in ("rephoto", "ardupilot"):
             raise ConfigError("--patrols-per-vehicle ≥ 1, --database postgresql or sqlite, --autopilot rephoto or "
                               "ardupilot")
+        check_fields(self, {"speedup": self.speedup > 0.0, "timeout_s": self.timeout_s > 0.0})
 
 
 def quick_patrol_deps() -> Any:

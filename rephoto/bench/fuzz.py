@@ -25,12 +25,19 @@ from typing import Any
 # what `add_parser` needs stays light (cli.py builds its parser on every call); the fuzzers load on use
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class FuzzConfig:
+    """How much ``bench fuzz`` throws: mutated missions, and the MAVLink and HTTP bursts."""
+
     missions: int = 1000
     seed: int = 0
     inputs: bool = True  # also the MAVLink and HTTP bursts
     rounds: int = 3  # bursts of each MAVLink/HTTP kind
+
+    def __post_init__(self) -> None:
+        from rephoto.errors import check_fields
+
+        check_fields(self, {"missions": self.missions >= 0, "rounds": self.rounds >= 0})
 
 
 def _validate(path: Path) -> tuple[int, str, str]:

@@ -37,7 +37,7 @@ import numpy as np
 
 from rephoto import geometry
 from rephoto.bench.common import write_results
-from rephoto.errors import ConfigError, LocalizationFailed, RephotoError
+from rephoto.errors import ConfigError, LocalizationFailed, RephotoError, check_fields
 from rephoto.geometry import Intrinsics, Pose, Similarity
 from rephoto.sim.posed_camera import PosedCamera
 from rephoto.stage1.features import FeatureConfig
@@ -65,8 +65,10 @@ _SOURCES = {"render": "camera-service stills rendered in-process at the survey p
             "survey": "survey flown over MAVLink (stage1.survey), true poses from the truth channel"}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SimBenchConfig:
+    """What ``bench localize --sim`` does per site: the map, the queries and the Stage-1-only flights."""
+
     map_lighting: str = "noon"
     # "render": the camera service shoots the survey plan in-process (fast); "survey": a real survey
     # flight over MAVLink (``stage1.survey.survey``), true poses from the truth channel
@@ -97,6 +99,19 @@ class SimBenchConfig:
     flight_speedup: float = 1.0
     flight_worker: bool = True
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        lo, hi = self.query_back_frac
+        check_fields(self, {
+            "max_map_images": self.max_map_images is None or self.max_map_images >= 1,
+            "min_registered_ratio": 0.0 < self.min_registered_ratio <= 1.0,
+            "queries_per_lighting": self.queries_per_lighting >= 0,
+            "query_lateral_frac": self.query_lateral_frac >= 0.0, "query_height_frac": self.query_height_frac >= 0.0,
+            "query_back_frac": 0.0 <= lo <= hi, "query_yaw_jitter": self.query_yaw_jitter >= 0.0,
+            "query_pitch_jitter": self.query_pitch_jitter >= 0.0,
+            "map_sequential_overlap": self.map_sequential_overlap >= 0,
+            "map_retrieval_pairs": self.map_retrieval_pairs >= 0, "flights": self.flights >= 0,
+            "flight_speedup": self.flight_speedup > 0.0})
 
 
 QUICK = SimBenchConfig(

@@ -35,14 +35,19 @@ from typing import Any
 import numpy as np
 import yaml
 
-from rephoto.errors import RephotoError
+from rephoto.errors import RephotoError, check_fields
 
 # the patrol runs with the simulator unimportable, as on a machine that only has the real drone
 BLOCK_SIM = "import sys; sys.modules['rephoto.sim'] = None; from rephoto.cli import main; sys.exit(main())"
 
 
-@dataclass(frozen=True)
+CAPTURES = ("site", "targets")
+
+
+@dataclass(frozen=True, kw_only=True)
 class RealSiteConfig:
+    """``bench realsite``: the site and targets, the other camera, the map photos' plan, the clocks."""
+
     site: str = "indoor"
     targets: tuple[str, ...] = ("valve_1", "gauge_1", "poster_1")
     other_camera: str = "valve_1"  # this target's photo comes from another camera
@@ -69,12 +74,17 @@ class RealSiteConfig:
     seed: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        check_fields(self, {"targets": bool(self.targets), "other_size": min(self.other_size) >= 1,
+                            "other_hfov_deg": 0.0 < self.other_hfov_deg < 180.0, "capture": self.capture in CAPTURES,
+                            "speedup": self.speedup > 0.0, "flight_speedup": self.flight_speedup > 0.0,
+                            "timeout_s": self.timeout_s > 0.0})
+
 
 QUICK = RealSiteConfig(targets=("valve_1", "gauge_1"))
 # what a user does: photos only around the targets, the dock in the hall's north-west corner (3.6 m from
 # the nearest target, clear straight legs to all three)
 USER = RealSiteConfig(capture="targets", dock_ned=(-6.5, 2.5, 0.0))
-CAPTURES = ("site", "targets")
 
 
 def _run(cmd: list[str], env: dict[str, str], timeout_s: float, what: str, ok: tuple[int, ...] = (0,)) -> str:

@@ -45,8 +45,10 @@ COLUMNS = ("patrol", "wall_s", "status", "threads", "fds", "children", "ports", 
 LEAKS = ("threads", "fds", "children", "ports")  # any growth over the first patrol is a leak
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SoakConfig:
+    """``bench soak``: how many patrols in a row, where, and how fast."""
+
     patrols: int = 20
     site: str = "indoor"
     targets: tuple[str, ...] = ("gauge_1", "valve_1")  # viewpoint names of the site

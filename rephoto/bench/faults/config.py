@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from rephoto.errors import ConfigError
+from rephoto.errors import ConfigError, check_fields
 
 AUTOPILOTS = ("rephoto", "ardupilot")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class FaultsConfig:
     """The bench's settings. ``trials`` per fault (``loss10`` gets ``loss10_trials``)."""
 
@@ -51,6 +51,7 @@ class FaultsConfig:
             raise ConfigError(f"--autopilot: {' or '.join(AUTOPILOTS)}, got {self.autopilot!r}")
         if not 0 < self.speedup <= 100:
             raise ConfigError(f"--speedup: in (0, 100], got {self.speedup:g}")
+        check_fields(self, {"link_loss_action": self.link_loss_action in ("RTL", "LAND", "HOLD")})
 
     def for_fault(self, fault: str) -> FaultsConfig:
         return replace(self, targets=self.targets[:1]) if fault in self.single_target_faults else self
