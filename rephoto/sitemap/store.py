@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import logging
@@ -25,7 +26,7 @@ from rephoto.mission import Mission, RealSite
 from rephoto.stage1 import mapstore
 from rephoto.stage1.calibrate_flight import CalibrationFlightConfig
 from rephoto.stage1.calibration import CALIBRATION_FILE, DroneFrameCalibration, load_calibration
-from rephoto.stage1.calibration_plan import CalibrationPlanConfig
+from rephoto.stage1.calibration_plan import CalibrationPlanConfig, MapFrame
 from rephoto.stage1.features import FeatureConfig
 from rephoto.stage1.survey import SURVEY_PRESETS, SurveyConfig
 from rephoto.world import world_for
@@ -119,11 +120,31 @@ class SiteMap:
         """A Localizer on this version (the worker-process variant where one exists)."""
         return make_localizer(self.version, preset)
 
+    @functools.cached_property
+    def map_frame(self) -> MapFrame | None:
+        """The SfM → local NED similarity fitted to the map photos' recorded positions (the survey's
+        telemetry, or ``rephoto map capture``'s); None without them, or when they fit the map badly."""
+        from rephoto.stage1.calibration_plan import map_frame
+
+        try:
+            mapped = map_frame(self.version)
+        except ConfigError as e:
+            logger.warning("map %s: its photos' positions are not used to fly to the targets (%s)", self.version, e)
+            return None
+        return None if mapped is None else mapped[1]
+
     def target_ned(self, target_id: str) -> tuple[np.ndarray, float, float] | None:
-        """The target's vehicle position (local NED), yaw and gimbal pitch, through the calibration and
-        its anchor; None without an anchor. Used to fly to a target before Stage 1 takes over."""
+        """The target's vehicle position (local NED), yaw and gimbal pitch; None without an anchor (a real
+        site calibrated where the drone hovers: Stage 1 flies from there). Used to fly to a target before
+        Stage 1 takes over. Through the map frame when the map's photos carry positions: fitted over the
+        whole survey, its rotation holds across the site, where the four-shot calibration's 1 m moves
+        turn a few centimetres of position wander into metres at a far target. Else through the
+        calibration and its anchor."""
         if self.anchor is None:
             return None
+        frame = self.map_frame
+        if frame is not None:
+            return frame.vehicle_at(self.targets[target_id].pose)
         from rephoto.stage1.coarse import drone_state
 
         st = drone_state(self.calibration, self.targets[target_id].pose)

@@ -75,6 +75,14 @@ class MapFrame:
     def to_sfm(self, p: np.ndarray) -> np.ndarray:
         return (np.asarray(p, dtype=np.float64) - self.t) @ self.R / self.s
 
+    def vehicle_at(self, pose: Pose) -> tuple[np.ndarray, float, float]:
+        """A map pose (world→camera, SfM) as the vehicle's local-NED position, yaw and gimbal pitch (rad,
+        positive up) that take it: the camera on a level pitch gimbal at the vehicle's position."""
+        axis = self.R @ (pose.R.T @ np.array([0.0, 0.0, 1.0]))  # optical axis in NED
+        yaw = float(np.arctan2(axis[1], axis[0]))
+        pitch = float(np.arctan2(-axis[2], np.hypot(axis[0], axis[1])))
+        return self.to_ned(pose.center), yaw, pitch
+
 
 @dataclass(frozen=True)
 class MapView:

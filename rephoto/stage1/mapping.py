@@ -513,11 +513,16 @@ def _stage_image(src: Path, dst: Path) -> None:
         write_upright(src, dst)
 
 
+# Flight records beside a folder of photos that give the vehicle's position at each: ``rephoto map capture``'s
+# and the survey flight's (``stage1.survey``); both list ``images`` with ``image`` and ``telemetry_ned``.
+FLIGHT_RECORDS = ("capture.json", "survey.json")
+
+
 def capture_positions(images_dir: Path, names: set[str]) -> dict[str, list[float]]:
-    """image name → the vehicle's local-NED position when it was taken, from the ``capture.json`` that
-    ``rephoto map capture`` writes beside its ``images/``; {} for photos without such a record."""
-    record = Path(images_dir).parent / "capture.json"
-    if not record.is_file():
+    """image name → the vehicle's local-NED position when it was taken, from the flight record that
+    ``rephoto map capture`` or the survey writes beside its ``images/``; {} for photos without one."""
+    record = next((p for p in (Path(images_dir).parent / n for n in FLIGHT_RECORDS) if p.is_file()), None)
+    if record is None:
         return {}
     try:
         images = json.loads(record.read_text()).get("images", [])

@@ -9,7 +9,7 @@ from fake_drone import KinematicDrone as FakeDrone
 from scipy.spatial.transform import Rotation
 
 from rephoto import geometry as g
-from rephoto.errors import LocalizationFailed
+from rephoto.errors import InputFileError, LocalizationFailed
 from rephoto.stage1.calibrate_flight import CalibrationShotFailed, calibrate_in_flight
 from rephoto.stage1.calibration import solve_calibration_moves
 from rephoto.stage1.calibration_plan import (
@@ -64,6 +64,30 @@ def test_the_map_frame_is_fitted_from_the_recorded_photo_positions():
     assert frame.s == pytest.approx(1 / SFM.s, rel=0.02)
     wall_ned = frame.to_ned(view.points)
     assert np.median(np.abs(wall_ned[:, 0] - 4.0)) < 0.1
+
+
+def test_the_map_frame_gives_the_vehicle_position_yaw_and_pitch_that_take_a_map_pose():
+    view = _view(_photos_around(), noise_m=0.0)
+    frame = fit_map_frame(view)
+    for p, yaw, pitch in ((np.array([1.0, 0.5, -1.6]), 0.4, -0.2), (np.array([-2.0, 3.0, -2.5]), -2.8, 0.1)):
+        pose = SFM.apply_pose(g.camera_pose_from_vehicle(p, yaw, pitch))
+        got_p, got_yaw, got_pitch = frame.vehicle_at(pose)
+        assert np.allclose(got_p, p, atol=1e-6)
+        assert got_yaw == pytest.approx(yaw, abs=1e-6) and got_pitch == pytest.approx(pitch, abs=1e-6)
+
+
+def test_a_survey_flight_record_gives_the_photos_positions(tmp_path):
+    import json
+
+    from rephoto.stage1.mapping import capture_positions
+
+    (tmp_path / "images").mkdir()
+    (tmp_path / "survey.json").write_text(json.dumps({"images": [
+        {"image": "0000.jpg", "telemetry_ned": [1.0, 2.0, -1.5]}, {"image": "0001.jpg", "telemetry_ned": [0, 0, -2]}]}))
+    assert capture_positions(tmp_path / "images", {"0000.jpg"}) == {"0000.jpg": [1.0, 2.0, -1.5]}
+    (tmp_path / "survey.json").write_text("{not json")
+    with pytest.raises(InputFileError, match="survey.json"):
+        capture_positions(tmp_path / "images", {"0000.jpg"})
 
 
 def test_photos_without_positions_give_no_frame():
