@@ -33,14 +33,14 @@ from typing import Any
 import numpy as np
 
 from rephoto.drone import link, signing
-from rephoto.errors import ConfigError, LinkError, LinkTimeout, RephotoError
+from rephoto.errors import ConfigError, LinkError, LinkTimeout, RephotoError, check_fields
 from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock
 from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig, WindConfig
 
 logger = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ServeConfig:
     """Everything the vehicle process needs. ``fence=None`` takes the site's bounds box."""
 
@@ -84,6 +84,19 @@ class ServeConfig:
     # MAVLink 2 signing: the key's file (never the key itself: this config travels as JSON on a command line).
     # None: REPHOTO_MAVLINK_KEY / REPHOTO_MAVLINK_KEY_FILE from the environment, else no signing.
     signing_key_file: str | None = None
+
+    def __post_init__(self) -> None:
+        check_fields(
+            self,
+            {
+                "camera_port": 0 <= self.camera_port <= 65535,
+                "truth_port": 0 <= self.truth_port <= 65535,
+                "speedup": math.isfinite(self.speedup) and self.speedup >= 0,
+                "nav_drift_m": self.nav_drift_m is None or (math.isfinite(self.nav_drift_m) and self.nav_drift_m >= 0),
+                "flight_stack": self.flight_stack in ("rephoto", "ardupilot"),
+                "instance": self.instance is None or self.instance >= 0,
+            },
+        )
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from rephoto import geometry
-from rephoto.errors import ConfigError
+from rephoto.errors import ConfigError, check_fields
 
 G = 9.80665
 
@@ -41,7 +41,23 @@ FENCE_TYPE_POLYGON = 4
 GCS_FAILSAFE_MODES: dict[int, str] = {0: "", 1: "RTL", 2: "RTL", 3: "RTL", 4: "LAND", 5: "LAND", 6: "RTL", 7: "BRAKE"}
 
 
-@dataclass(frozen=True)
+_POSITIVE = (  # VehicleConfig fields that must be finite and > 0
+    "dt_s", "speed_xy_mps", "speed_up_mps", "speed_down_mps", "accel_xy_mps2", "accel_z_mps2", "velocity_tau_s",
+    "yaw_rate_max_dps", "yaw_accel_dps2", "land_speed_mps", "velocity_timeout_s", "gcs_failsafe_timeout_s",
+    "fence_alt_max_m", "gimbal_rate_dps", "battery_capacity_mah", "nav_drift_tau_s",
+)  # fmt: skip
+_NON_NEGATIVE = (  # ... finite and ≥ 0
+    "nav_drift_m", "yaw_drift_deg", "turbulence_mps2", "drag_per_s", "vel_ki", "disarm_delay_s", "rtl_loiter_s",
+    "nav_drift_per_m", "camera_jitter_deg", "camera_jitter_hz", "gimbal_lag_s", "attitude_tau_s",
+)  # fmt: skip
+
+
+def _is_int(v: object) -> bool:
+    """An int, not a bool (a parameter's integer value)."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+@dataclass(frozen=True, kw_only=True)
 class VehicleConfig:
     """Dynamics and flight-controller parameters (ArduPilot-like defaults)."""
 
@@ -106,56 +122,31 @@ class VehicleConfig:
     fs_options: int = 16
 
     def __post_init__(self) -> None:
-        positive = (
-            "dt_s",
-            "speed_xy_mps",
-            "speed_up_mps",
-            "speed_down_mps",
-            "accel_xy_mps2",
-            "accel_z_mps2",
-            "velocity_tau_s",
-            "yaw_rate_max_dps",
-            "yaw_accel_dps2",
-            "land_speed_mps",
-            "velocity_timeout_s",
-            "gcs_failsafe_timeout_s",
-            "fence_alt_max_m",
-            "gimbal_rate_dps",
-            "battery_capacity_mah",
-            "nav_drift_tau_s",
+        positive = {n: math.isfinite(v := getattr(self, n)) and v > 0 for n in _POSITIVE}
+        check_fields(self, positive, "must be a positive number")
+        non_negative = {n: math.isfinite(v := getattr(self, n)) and v >= 0 for n in _NON_NEGATIVE}
+        check_fields(self, non_negative, "must be a number ≥ 0")
+        check_fields(
+            self,
+            {"fence_action": self.fence_action in FENCE_ACTION_MODES},
+            f"(FENCE_ACTION): one of {sorted(FENCE_ACTION_MODES)}",
         )
-        for name in positive:
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"VehicleConfig.{name}: must be a positive number, got {v!r}")
-        non_negative = (
-            "nav_drift_m", "yaw_drift_deg", "turbulence_mps2", "drag_per_s", "vel_ki", "disarm_delay_s", "rtl_loiter_s",
-            "nav_drift_per_m", "camera_jitter_deg", "camera_jitter_hz", "gimbal_lag_s", "attitude_tau_s",
-        )
-        for name in non_negative:
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ConfigError(f"VehicleConfig.{name}: must be a number ≥ 0, got {v!r}")
-        if self.fence_action not in FENCE_ACTION_MODES:
-            raise ConfigError(f"VehicleConfig.fence_action (FENCE_ACTION): one of {sorted(FENCE_ACTION_MODES)}, "
-                              f"got {self.fence_action!r}")
-        for name, ok in (("fence_enable", self.fence_enable in (0, 1)), ("fence_type", 0 <= self.fence_type <= 15),
-                         ("fs_options", 0 <= self.fs_options < 2 ** 31)):
+        for name, ok in (
+            ("fence_enable", self.fence_enable in (0, 1)),
+            ("fence_type", 0 <= self.fence_type <= 15),
+            ("fs_options", 0 <= self.fs_options < 2**31),
+        ):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not ok:
-                raise ConfigError(f"VehicleConfig.{name} ({name.upper()}): out of range, got {value!r}")
-        if self.nav_drift_order not in (1, 2):
-            raise ConfigError(f"VehicleConfig.nav_drift_order: 1 or 2, got {self.nav_drift_order!r}")
+            check_fields(self, {name: _is_int(value) and ok}, f"({name.upper()}) is out of range")
+        check_fields(self, {"nav_drift_order": self.nav_drift_order in (1, 2)}, "must be 1 or 2")
         vd = self.nav_drift_vertical_m
-        if vd is not None and not (math.isfinite(vd) and vd >= 0):
-            raise ConfigError(f"VehicleConfig.nav_drift_vertical_m: must be a number ≥ 0 or None, got {vd!r}")
-        if self.dt_s > 0.05:
-            raise ConfigError(f"VehicleConfig.dt_s: physics step {self.dt_s} s is too coarse (≤ 0.05 s)")
+        vd_ok = vd is None or (math.isfinite(vd) and vd >= 0)
+        check_fields(self, {"nav_drift_vertical_m": vd_ok}, "must be a number ≥ 0 or None")
+        check_fields(self, {"dt_s": self.dt_s <= 0.05}, "is too coarse a physics step (≤ 0.05 s)")
         fs = self.gcs_failsafe
-        if not (isinstance(fs, int | float) and math.isfinite(fs) and float(fs).is_integer()
-                and int(fs) in GCS_FAILSAFE_MODES):
-            raise ConfigError(f"VehicleConfig.gcs_failsafe (FS_GCS_ENABLE): one of {sorted(GCS_FAILSAFE_MODES)}, "
-                              f"got {fs!r}")
+        fs_ok = isinstance(fs, int | float) and math.isfinite(fs) and float(fs).is_integer()
+        fs_ok = fs_ok and int(fs) in GCS_FAILSAFE_MODES
+        check_fields(self, {"gcs_failsafe": fs_ok}, f"(FS_GCS_ENABLE): one of {sorted(GCS_FAILSAFE_MODES)}")
         object.__setattr__(self, "gcs_failsafe", int(fs))
 
 

@@ -7,12 +7,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rephoto.errors import ConfigError
+from rephoto.errors import ConfigError, check_fields
 from rephoto.sim.vehicle.config import SEVERITY_CRITICAL, SEVERITY_INFO, G
 from rephoto.sim.vehicle.guidance import sqrt_controller, wrap
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class WindConfig:
     """Mean wind (blowing *from* ``from_deg``, clockwise from north) plus Gauss-Markov gusts."""
 
@@ -22,12 +22,13 @@ class WindConfig:
     gust_tau_s: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("speed_mps", "from_deg", "gust_mps", "gust_tau_s"):
-            v = getattr(self, name)
-            if not math.isfinite(v):
-                raise ConfigError(f"wind: {name} must be finite, got {v!r}")
-        if self.speed_mps < 0 or self.gust_mps < 0 or self.gust_tau_s <= 0:
-            raise ConfigError(f"wind: speeds must be ≥ 0 and gust_tau_s > 0, got {self}")
+        names = ("speed_mps", "from_deg", "gust_mps", "gust_tau_s")
+        check_fields(self, {name: math.isfinite(getattr(self, name)) for name in names}, "must be finite")
+        check_fields(
+            self,
+            {"speed_mps": self.speed_mps >= 0, "gust_mps": self.gust_mps >= 0, "gust_tau_s": self.gust_tau_s > 0},
+            "must be ≥ 0 (gust_tau_s > 0)",
+        )
 
     @classmethod
     def parse(cls, spec: str | None) -> WindConfig:
