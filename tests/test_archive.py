@@ -103,12 +103,13 @@ _CHILD = textwrap.dedent(
     import numpy as np
     sys.path.insert(0, {tests!r})
     import rephoto.archive as A
+    import rephoto.archive.entry as entry
     from test_archive import _record
     ar = A.Archive({root!r})
     pid = ar.new_patrol("killme", patrol_id="20260101T000000Z-killme-0001", targets=["t1", "t2", "t3"])
     ar.save_target(pid, _record("t1", 1))
     ar.save_target(pid, _record("t2", 2))
-    real = A._write_file
+    real = entry._write_file
     count = [0]
     def slow(path, data):
         real(path, data)
@@ -116,7 +117,7 @@ _CHILD = textwrap.dedent(
         if count[0] == 3:  # third target: a few files written, meta.json not yet
             print("MID", flush=True)
             time.sleep(60)
-    A._write_file = slow
+    entry._write_file = slow
     ar.save_target(pid, _record("t3", 3))
     print("DONE", flush=True)
     """

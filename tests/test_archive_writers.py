@@ -50,9 +50,10 @@ def _arm_kill(how: str, ready) -> None:
     """Make this writer stop inside its second target and tell the parent, which then SIGKILLs it:
     ``entry`` with a few files of the entry written, ``index`` holding the index lock."""
     import rephoto.archive as A
+    import rephoto.archive.entry as entry
 
     if how == "entry":
-        real, calls = A._write_file, [0]
+        real, calls = entry._write_file, [0]
 
         def slow(path, data):
             real(path, data)
@@ -61,7 +62,7 @@ def _arm_kill(how: str, ready) -> None:
                 ready.set()
                 time.sleep(WAIT_S)
 
-        A._write_file = slow
+        entry._write_file = slow
     elif how == "index":
         real_ix, n = A.Archive._write_index, [0]
 

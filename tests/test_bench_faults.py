@@ -266,7 +266,7 @@ def test_checker_sees_index_rows_that_do_not_match_the_folders(tmp_path):
 
 
 def test_a_full_disk_never_corrupts_earlier_entries(tmp_path, monkeypatch):
-    import rephoto.archive as archive_mod
+    import rephoto.archive.entry as archive_mod
 
     ar, pid = _archive(tmp_path, 2)
     before = check_archive(ar.root)

@@ -1,28 +1,5 @@
-"""The patrol archive: every target's result per patrol, and one index table across all patrols.
-
-Layout under the archive root::
-
-    index.csv                                   one row per target per patrol (pandas)
-    patrols/<patrol_id>/patrol.json             mission, site, planned targets, start/finish, status
-    patrols/<patrol_id>/targets/<target_id>/    one entry per target:
-        target.png current.png aligned.png valid.png change_mask.png   (uint8 RGB / 0-255 masks)
-        flow.npy (H×W×2 float32)  change_score.npy (H×W float16)  keyflow.csv (N×4)
-        e_kpa.json (history)  poses.json (4×4 world->camera matrices)  meta.json (written last)
-    patrols/<patrol_id>/reanalyses/<name>/      a reanalysis with other settings (``rephoto.reanalyse``):
-        an archive of its own in this layout, holding that one patrol; the patrol's entries stay as flown
-
-Writes are atomic: a target entry is written into a hidden temporary folder beside its final place,
-every file is fsynced, and the folder is renamed into place in one step; JSON and the index are
-written to a temporary file and ``os.replace``d. A patrol killed halfway therefore leaves only whole
-entries; a half-written one stays a ``.tmp-*`` folder that readers ignore and ``cleanup`` removes.
-A reanalysis is written the same way, whole: every entry into a hidden folder, then one rename, so an
-earlier reanalysis of that name stays until the new one is complete.
-If a kill lands between the rename and the index update, ``index()`` repairs the table from the
-entries on disk, so nothing archived is lost. Many processes may write to one archive: an entry is
-written, renamed and indexed under the archive's lock (``locks.exclusive_lock``, which the kernel
-drops when its holder dies), so a temporary folder that ``cleanup`` finds under that lock was left
-by a writer that died, never by another patrol's write in flight.
-"""
+"""The archive of patrols: patrol records, target entries saved atomically under the archive's lock,
+reanalyses, the index table across patrols, and the cleanup of interrupted writes."""
 
 from __future__ import annotations
 
@@ -35,16 +12,22 @@ import shutil
 import time
 import uuid
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
-import numpy as np
 import pandas as pd
 
+from rephoto.archive.entry import (
+    _SAFE,
+    TargetRecord,
+    _check_image,
+    _fsync_dir,
+    _write_bytes_atomic,
+    _write_json_atomic,
+    read_entry,
+    write_entry,
+)
 from rephoto.errors import ArchiveWriteError, ConfigError, InputFileError
-from rephoto.geometry import Pose
 from rephoto.locks import exclusive_lock
 
 log = logging.getLogger(__name__)
@@ -63,122 +46,7 @@ INDEX_COLUMNS = (
     "archived_utc",
     "path",
 )
-STATUSES = ("ok", "failed", "skipped")
-_SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 _LOCK_TIMEOUT_S = 30.0
-
-
-@dataclass(frozen=True)
-class TargetRecord:
-    """One target's result in one patrol. Images uint8 H×W×3; masks bool H×W; flow H×W×2 float32 on
-    the target grid; keyflow N×4; e_kpa_history a list of {"stage": str, "e_kpa": float, ...} dicts;
-    poses name -> world->camera Pose (e.g. "target", "stage1", "final", "final_true")."""
-
-    target_id: str
-    target_rgb: np.ndarray | None = None
-    current_rgb: np.ndarray | None = None
-    name: str = ""
-    status: str = "ok"
-    message: str = ""
-    aligned_rgb: np.ndarray | None = None
-    valid_mask: np.ndarray | None = None
-    flow: np.ndarray | None = None
-    keyflow: np.ndarray | None = None
-    e_kpa_history: Sequence[dict[str, Any]] = ()
-    e_kpa_stage1: float | None = None
-    e_kpa_final: float | None = None
-    poses: dict[str, Pose] = field(default_factory=dict)
-    change_mask: np.ndarray | None = None
-    change_score_map: np.ndarray | None = None
-    change_score: float | None = None
-    regions: Sequence[dict[str, Any]] = ()  # {"bbox": [x, y, w, h], "area": px, "score": 0..1}
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if not _SAFE.match(self.target_id):
-            raise ConfigError(f"archive: target id {self.target_id!r} is not a safe name (letters, digits, _ . -)")
-        if self.status not in STATUSES:
-            raise ConfigError(f"archive: status {self.status!r} of target {self.target_id!r} not in {STATUSES}")
-
-
-# ---- atomic file helpers ----------------------------------------------------------------------
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``path`` whole or not at all; on failure (ENOSPC, EFBIG, ...) the temporary file goes and
-    ArchiveWriteError names ``path``; the earlier content of ``path`` stays."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as e:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise ArchiveWriteError(f"archive: cannot write {path}: {e.strerror or e}") from e
-    _fsync_dir(path.parent)
-
-
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    _write_bytes_atomic(path, json.dumps(obj, indent=2, default=_json_default).encode())
-
-
-def _json_default(v: Any) -> Any:
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, np.floating):
-        return float(v)
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, Path):
-        return str(v)
-    raise TypeError(f"not JSON serialisable: {type(v)}")
-
-
-def _write_file(path: Path, data: bytes) -> None:
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _png(img: np.ndarray) -> bytes:
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", img)
-    if not ok:
-        raise ConfigError(f"archive: cannot encode an image of shape {img.shape}")
-    return buf.tobytes()
-
-
-def _npy(a: np.ndarray) -> bytes:
-    import io
-
-    b = io.BytesIO()
-    np.save(b, a)
-    return b.getvalue()
-
-
-def _finite_or_none(v: float | None) -> float | None:
-    return None if v is None or not np.isfinite(v) else float(v)
-
-
-def _check_image(name: str, img: np.ndarray | None, target_id: str) -> None:
-    if img is not None and (img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3):
-        raise ConfigError(f"archive: {name} of target {target_id!r} must be uint8 H×W×3, got {img.dtype} {img.shape}")
-
-
-# ---- the archive -------------------------------------------------------------------------------
 
 
 class Archive:
@@ -310,7 +178,7 @@ class Archive:
         with self._lock():  # temp folders live only under the lock: cleanup() takes only a dead writer's
             try:
                 tmp.mkdir(parents=True)
-                meta = self._write_entry(tmp, patrol_id, rec, info)
+                meta = write_entry(tmp, patrol_id, rec, info)
                 self._move_into_place(tmp, final, rec.target_id)
             except OSError as e:
                 shutil.rmtree(tmp, ignore_errors=True)
@@ -345,60 +213,6 @@ class Archive:
         _fsync_dir(final.parent)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
-
-    def _write_entry(self, tmp: Path, patrol_id: str, rec: TargetRecord, info: dict[str, Any]) -> dict[str, Any]:
-        """Every file of the entry into ``tmp``, meta.json last, fsynced; returns the meta."""
-        files: dict[str, str] = {}
-
-        def put(name: str, data: bytes) -> None:
-            _write_file(tmp / name, data)
-            files[name.split(".")[0]] = name
-
-        if rec.target_rgb is not None:
-            put("target.png", _png(rec.target_rgb))
-        if rec.current_rgb is not None:
-            put("current.png", _png(rec.current_rgb))
-        if rec.aligned_rgb is not None:
-            put("aligned.png", _png(rec.aligned_rgb))
-        if rec.valid_mask is not None:
-            put("valid.png", _png(np.asarray(rec.valid_mask, bool).astype(np.uint8) * 255))
-        if rec.flow is not None:
-            put("flow.npy", _npy(np.asarray(rec.flow, np.float32)))
-        if rec.keyflow is not None:
-            kf = np.asarray(rec.keyflow, np.float64).reshape(-1, 4)
-            lines = ["x_target,y_target,x_current,y_current", *(",".join(f"{v:.3f}" for v in r) for r in kf)]
-            put("keyflow.csv", ("\n".join(lines) + "\n").encode())
-        if rec.change_mask is not None:
-            put("change_mask.png", _png(np.asarray(rec.change_mask, bool).astype(np.uint8) * 255))
-        if rec.change_score_map is not None:
-            put("change_score.npy", _npy(np.asarray(rec.change_score_map, np.float16)))
-        history = [
-            {"stage": "", "e_kpa": float(h)} if isinstance(h, int | float | np.floating) else dict(h)
-            for h in rec.e_kpa_history
-        ]
-        put("e_kpa.json", json.dumps(history, default=_json_default).encode())
-        poses = {k: p.matrix.tolist() for k, p in rec.poses.items()}
-        put("poses.json", json.dumps(poses).encode())
-        meta = {
-            "patrol_id": patrol_id,
-            "mission": info.get("mission", ""),
-            "site": info.get("site", ""),
-            "target_id": rec.target_id,
-            "name": rec.name,
-            "status": rec.status,
-            "message": rec.message,
-            "e_kpa_stage1": _finite_or_none(rec.e_kpa_stage1),
-            "e_kpa_final": _finite_or_none(rec.e_kpa_final),
-            "change_score": _finite_or_none(rec.change_score),
-            "regions": [dict(r) for r in rec.regions],
-            "n_regions": len(rec.regions),
-            "archived_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "files": files,
-            "extra": rec.extra,
-        }
-        _write_file(tmp / "meta.json", json.dumps(meta, indent=2, default=_json_default).encode())
-        _fsync_dir(tmp)
-        return meta
 
     # reanalyses
     def reanalysis_dir(self, patrol_id: str, name: str) -> Path:
@@ -470,51 +284,7 @@ class Archive:
     def load_target(self, patrol_id: str, target_id: str) -> TargetRecord:
         """Read an archived entry back (missing optional parts come back as None / empty)."""
         meta = self.load_meta(patrol_id, target_id)
-        d = self.target_dir(patrol_id, target_id)
-
-        def img(name: str) -> np.ndarray | None:
-            p = d / name
-            if not p.is_file():
-                return None
-            a = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-            if a is None:
-                raise InputFileError(f"archive: cannot read image {p}")
-            return cv2.cvtColor(a, cv2.COLOR_BGR2RGB) if a.ndim == 3 else a
-
-        def mask(name: str) -> np.ndarray | None:
-            a = img(name)
-            return None if a is None else a > 127
-
-        def npy(name: str) -> np.ndarray | None:
-            p = d / name
-            return np.load(p) if p.is_file() else None
-
-        kf = None
-        if (d / "keyflow.csv").is_file():
-            kf = np.loadtxt(d / "keyflow.csv", delimiter=",", skiprows=1, ndmin=2, dtype=np.float32).reshape(-1, 4)
-        score_map = npy("change_score.npy")
-        poses_raw = json.loads((d / "poses.json").read_text()) if (d / "poses.json").is_file() else {}
-        return TargetRecord(
-            target_id=meta["target_id"],
-            target_rgb=img("target.png"),
-            current_rgb=img("current.png"),
-            name=meta.get("name", ""),
-            status=meta.get("status", "ok"),
-            message=meta.get("message", ""),
-            aligned_rgb=img("aligned.png"),
-            valid_mask=mask("valid.png"),
-            flow=npy("flow.npy"),
-            keyflow=kf,
-            e_kpa_history=json.loads((d / "e_kpa.json").read_text()) if (d / "e_kpa.json").is_file() else [],
-            e_kpa_stage1=meta.get("e_kpa_stage1"),
-            e_kpa_final=meta.get("e_kpa_final"),
-            poses={k: Pose.from_matrix(np.array(v)) for k, v in poses_raw.items()},
-            change_mask=mask("change_mask.png"),
-            change_score_map=None if score_map is None else score_map.astype(np.float32),
-            change_score=meta.get("change_score"),
-            regions=meta.get("regions", []),
-            extra=meta.get("extra", {}),
-        )
+        return read_entry(self.target_dir(patrol_id, target_id), meta)
 
     # the index
     def _row(self, meta: dict[str, Any], folder: Path) -> dict[str, Any]:
