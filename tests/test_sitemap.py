@@ -188,3 +188,26 @@ def test_transit_routes_between_the_demo_targets_keep_clear():
             assert positions_ok(samples, site, tris, check).all()
     with pytest.raises(ConfigError, match="no clear flight path"):
         route(stops[0], np.array([0.0, 0.0, -40.0]))
+
+
+def test_target_position_through_the_map_frame_where_the_photos_carry_positions():
+    """The map frame (fitted over the whole survey) is used over a calibration whose short moves are off."""
+    from rephoto.stage1.calibration_plan import MapFrame
+
+    S = g.Similarity(2.0, g.rot_z(0.5), np.array([1.0, -2.0, 0.3]))  # NED -> SfM
+    anchor_p, anchor_yaw = np.array([1.0, 2.0, -1.5]), 0.4
+    tilted = anchor_yaw + 0.2  # the calibration's moves measured 0.2 rad off: metres at a far target
+    shots = [S.apply_pose(g.camera_pose_from_vehicle(anchor_p + g.frd_to_ned(np.array(m, float), tilted), tilted))
+             for m in ([0, 0, 0], [0, 1, 0], [0, 0, -1], [1, 0, 0])]
+    want_p, want_yaw, want_pitch = np.array([20.0, -9.0, -2.0]), -0.7, 0.1
+    target = sitemap.TargetEntry("t", None, S.apply_pose(g.camera_pose_from_vehicle(want_p, want_yaw, want_pitch)),
+                                 "")
+    sm = sitemap.SiteMap(None, None, calibrate_from_poses(*shots), {"position_ned": anchor_p.tolist(),
+                                                                    "yaw": anchor_yaw}, {"t": target}, {})
+    assert sm.map_frame is None  # no version folder, no recorded positions
+    assert np.linalg.norm(sm.target_ned("t")[0] - want_p) > 2.0
+    sm.__dict__["map_frame"] = MapFrame(1 / S.s, S.R.T, -S.R.T @ S.t / S.s, 0.0, 10)  # SfM -> NED
+    p, yaw, pitch = sm.target_ned("t")
+    np.testing.assert_allclose(p, want_p, atol=1e-6)
+    assert yaw == pytest.approx(want_yaw, abs=1e-6) and pitch == pytest.approx(want_pitch, abs=1e-6)
+

@@ -126,6 +126,8 @@ class SiteMap:
         telemetry, or ``rephoto map capture``'s); None without them, or when they fit the map badly."""
         from rephoto.stage1.calibration_plan import map_frame
 
+        if self.version is None or not (Path(self.version) / mapstore.POSITIONS_FILE).is_file():
+            return None
         try:
             mapped = map_frame(self.version)
         except ConfigError as e:
