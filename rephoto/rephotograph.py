@@ -161,70 +161,97 @@ def rephotograph(
     ConfigError before anything flies.
     """
     config = config or RephotoConfig()
-    K_eff = target.K if (target.K is not None and K is not None) else K  # the grid the key flow lives on
-    controller, structure = _controller(config, target, K_eff, map_points, localizer)
-    resample = _resampler(K, target.K)
-    align = aligner or make_aligner(config)
     if config.safety is not None and not isinstance(drone, GuardedDrone):
         drone = GuardedDrone(drone, config.safety)
-    raw_capture = capture or _still(drone, config.capture_timeout_s)
-    t_wall0 = time.monotonic()
-    deadline = t_wall0 + config.budget_wall_s
-    t_veh0 = vehicle_time(drone)
-    rec = Record()
-    timings: dict[str, float] = {}
-    coarse_res: CoarseResult | None = None
+    flight = _TargetFlight(drone, camera_source, localizer, calibration, target, K, config, log,
+                           capture=capture, aligner=aligner, map_points=map_points, live=live)
+    return flight.run(on_stage1)
 
-    def finish(success: bool, reason: str) -> RephotoResult:
+
+class _TargetFlight:
+    """One target's flight: Stage 1, then Stage 2, and again (``max_relocks``) when Stage 2 loses the target
+    or keeps a look-alike view. Set up (controller, aligner, grids) before anything flies."""
+
+    def __init__(self, drone: Any, camera_source: CameraSource, localizer: Any, calibration: DroneFrameCalibration,
+                 target: TargetSpec, K: Intrinsics | None, config: RephotoConfig, log: Any | None, *,
+                 capture: CameraSource | None, aligner: Aligner | None, map_points: np.ndarray | None,
+                 live: LiveStream | None) -> None:
+        self.drone, self.camera_source, self.localizer, self.calibration = drone, camera_source, localizer, calibration
+        self.target, self.K, self.config, self.log = target, K, config, log
+        self.K_eff = target.K if (target.K is not None and K is not None) else K  # the grid the key flow lives on
+        self.controller, self.structure = _controller(config, target, self.K_eff, map_points, localizer)
+        self.resample = _resampler(K, target.K)
+        self.align = aligner or make_aligner(config)
+        self.raw_capture = capture or _still(drone, config.capture_timeout_s)
+        self.live = live
+        self.t_wall0 = time.monotonic()
+        self.deadline = self.t_wall0 + config.budget_wall_s
+        self.t_veh0 = vehicle_time(drone)
+        self.rec = Record()
+        self.timings: dict[str, float] = {}
+        self.coarse_res: CoarseResult | None = None
+
+    def run(self, on_stage1: Callable[[CoarseResult], None] | None) -> RephotoResult:
+        """Fly it; flight failures (a mode change, the link, the camera) end in a failed result."""
+        try:
+            return self._fly(on_stage1)
+        except ModeChanged as e:  # a failsafe, the fence or a pilot took the vehicle: not a lost link
+            return self._finish(False, took_over(self.drone, e) or str(e))
+        except LinkError as e:
+            return self._finish(False, f"link lost: {type(e).__name__}: {e}")
+        except CameraError as e:
+            return self._finish(False, f"camera failed: {e}")
+
+    def _finish(self, success: bool, reason: str) -> RephotoResult:
         if not success and not reason.startswith("the vehicle "):  # Stage 1 / 2 saw the mode change on their own
-            reason = took_over(drone) or reason
-        return _result(drone, target, config, controller, rec, coarse_res, timings, t_wall0, t_veh0, success,
-                       reason, log)
+            reason = took_over(self.drone) or reason
+        return _result(self.drone, self.target, self.config, self.controller, self.rec, self.coarse_res,
+                       self.timings, self.t_wall0, self.t_veh0, success, reason, self.log)
 
-    try:
+    def _stage1(self, on_stage1: Callable[[CoarseResult], None] | None) -> str:
+        """Stage 1 by the map; why it failed, or ""."""
+        self.coarse_res = _stage1(self.drone, self.camera_source, self.localizer, self.calibration, self.target,
+                                  self.K, self.config, self.log, self.rec, on_stage1)
+        return _stage1_failure(self.coarse_res, self.deadline, self.config)
+
+    def _stage2(self) -> tuple[bool, str, bool]:
+        """Stage 2 from where the drone is: (success, reason, lost)."""
+        log, resample = self.log, self.resample
+        logged = log.logged_localizer(self.localizer, "stage2") if log is not None else self.localizer  # rotate steps
+        return FineTune(self.drone, self.camera_source, lambda: resample(self.camera_source()),
+                        lambda: resample(self.raw_capture()), logged, self.calibration, self.target, self.K,
+                        self.K_eff, self.config, self.align, self.structure, self.rec, log=log,
+                        live=_resampled(self.live, resample), deadline=self.deadline).run()
+
+    def _fly(self, on_stage1: Callable[[CoarseResult], None] | None) -> RephotoResult:
+        config, rec, log = self.config, self.rec, self.log
+        self.timings["stage1_s"] = 0.0
         if config.stage1:
-            coarse_res = _stage1(drone, camera_source, localizer, calibration, target, K, config, log, rec,
-                                 on_stage1)
-            timings["stage1_s"] = time.monotonic() - t_wall0
-            why = _stage1_failure(coarse_res, deadline, config)
+            why = self._stage1(on_stage1)
+            self.timings["stage1_s"] = time.monotonic() - self.t_wall0
             if why:
-                return finish(False, why)
-        else:
-            timings["stage1_s"] = 0.0
-        logged = log.logged_localizer(localizer, "stage2") if log is not None else localizer  # rotate steps
-
-        def stage2() -> tuple[bool, str, bool]:
-            return FineTune(drone, camera_source, lambda: resample(camera_source()),
-                            lambda: resample(raw_capture()), logged, calibration, target, K, K_eff, config, align,
-                            structure, rec, log=log, live=_resampled(live, resample), deadline=deadline).run()
-
-        checker = log.logged_localizer(localizer, "lookalike") if log is not None else localizer
-        success, reason, lost = stage2()
+                return self._finish(False, why)
+        checker = log.logged_localizer(self.localizer, "lookalike") if log is not None else self.localizer
+        success, reason, lost = self._stage2()
         for relock in range(config.max_relocks + 1):
-            why = lookalike_view(checker, calibration, target, K_eff, rec.final, config) if success else ""
+            why = (lookalike_view(checker, self.calibration, self.target, self.K_eff, rec.final, config)
+                   if success else "")
             if not (why or lost):
                 break
             if why:
-                logger.warning("rephotograph %s: %s", target.id, why)
+                logger.warning("rephotograph %s: %s", self.target.id, why)
                 rec.final = rec.best_look = None  # never the look-alike photo
             why = why or reason
             if log is not None:
-                log.log(f"{target.id}: {why}", level="warning", name="rephotograph")
+                log.log(f"{self.target.id}: {why}", level="warning", name="rephotograph")
             if relock == config.max_relocks:
-                return finish(False, why)
+                return self._finish(False, why)
             rec.relocks += 1  # the map finds the target again: Stage 1, then Stage 2 anew
-            coarse_res = _stage1(drone, camera_source, localizer, calibration, target, K, config, log, rec, None)
-            failed = _stage1_failure(coarse_res, deadline, config)
+            failed = self._stage1(None)
             if failed:
-                return finish(False, f"{why}; then {failed}")
-            success, reason, lost = stage2()
-        return finish(success, reason)
-    except ModeChanged as e:  # a failsafe, the fence or a pilot took the vehicle: not a lost link
-        return finish(False, took_over(drone, e) or str(e))
-    except LinkError as e:
-        return finish(False, f"link lost: {type(e).__name__}: {e}")
-    except CameraError as e:
-        return finish(False, f"camera failed: {e}")
+                return self._finish(False, f"{why}; then {failed}")
+            success, reason, lost = self._stage2()
+        return self._finish(success, reason)
 
 
 def lookalike_view(localizer: Any, calibration: DroneFrameCalibration, target: TargetSpec, K: Intrinsics | None,
