@@ -118,7 +118,7 @@ class SchedulerUnreachable(RephotoError):
     """The Dask scheduler at the given address did not answer: nothing started."""
 
 
-# ---- raised by rephoto.drone.safety ---------------------------------------------------------------
+# ---- raised by rephoto.drone.limits ---------------------------------------------------------------
 
 
 class FenceViolation(RephotoError):

@@ -1,6 +1,6 @@
 """A mission's ``safety`` section applied to a connected drone, for every flight that the pipeline flies.
 
-``guard(drone, mission)`` wraps the drone in ``drone.safety.GuardedDrone`` with the mission's speed cap,
+``guard(drone, mission)`` wraps the drone in ``drone.limits.GuardedDrone`` with the mission's speed cap,
 geofence and altitude limit, so that transit, the calibration moves, a capture flight and Stages 1–2
 all go through the same limits. ``take_off(drone, mission, altitude_m)`` checks the climb against the
 altitude limit and the fence, sets the link-loss failsafe and the geofence on the vehicle
@@ -18,7 +18,7 @@ import numpy as np
 
 from rephoto.drone.failsafe import LinkLossSettings
 from rephoto.drone.fence import FenceSettings, mission_fence
-from rephoto.drone.safety import GuardedDrone, SafetyLimits
+from rephoto.drone.limits import GuardedDrone, SafetyLimits
 from rephoto.errors import ConfigError, RephotoError
 from rephoto.mission import Mission
 

@@ -44,7 +44,7 @@ than the drone camera's ``K``, every frame is resampled onto the target's intrin
 homography ``K_target·K⁻¹``; the pose is unchanged) before it is aligned, and the controller works
 with ``TargetSpec.K``; the final image is that resampled still. Localization keeps the raw frame.
 
-**Safety.** Unless ``config.safety`` is None, the drone is wrapped in ``drone.safety.GuardedDrone``
+**Safety.** Unless ``config.safety`` is None, the drone is wrapped in ``drone.limits.GuardedDrone``
 for both stages: speeds above the cap are scaled down, and with a fence box every velocity that
 would leave it is stopped and every position target clipped. ``RephotoResult.safety_clamps`` counts
 what was limited.
@@ -65,7 +65,7 @@ from typing import Any
 import numpy as np
 
 from rephoto.drone.failsafe import took_over
-from rephoto.drone.safety import GuardedDrone
+from rephoto.drone.limits import GuardedDrone
 from rephoto.errors import CameraError, ConfigError, LinkError, LocalizationFailed, ModeChanged
 from rephoto.finetune import FineTune, Record, vehicle_time
 from rephoto.geometry import Intrinsics, Pose, pose_error

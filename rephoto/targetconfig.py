@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from rephoto.drone.safety import SafetyLimits
+from rephoto.drone.limits import SafetyLimits
 from rephoto.errors import ConfigError, check_fields
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1.coarse import CoarseConfig

@@ -33,7 +33,7 @@ import numpy as np
 from rephoto import geometry
 from rephoto.errors import ConfigError
 
-WORLDS = {"sim": "rephoto.sim.world:SimWorld", "real": "rephoto.realworld:RealWorld"}
+WORLDS = {"sim": "rephoto.sim.simworld:SimWorld", "real": "rephoto.realworld:RealWorld"}
 
 
 @dataclass(frozen=True)

@@ -85,10 +85,11 @@ def _vehicle_flight(site_name: str, preset: str) -> str:
             v.set_velocity_target(np.asarray(cmd[1]))
         elif cmd is not None:
             v.set_yaw(cmd[1])
-        for _ in range(int(round(duration / 0.1))):
+        for _ in range(round(duration / 0.1)):
             v.run(0.1)
             s = v.state()
-            track.append(np.concatenate([s.position_ned, s.velocity_ned, s.est_position_ned, [s.yaw, s.est_yaw, s.roll, s.pitch]]))
+            angles = [s.yaw, s.est_yaw, s.roll, s.pitch]
+            track.append(np.concatenate([s.position_ned, s.velocity_ned, s.est_position_ned, angles]))
     return _sha(np.round(np.asarray(track), 6))
 
 
@@ -110,7 +111,7 @@ def _missions(out: dict[str, str]) -> None:
     for p in sorted((REPO / "missions").glob("*.yaml")):
         try:
             seen[p.name] = repr(load_mission(p))
-        except Exception as e:  # noqa: BLE001 - a refusal is behaviour too
+        except Exception as e:  # a refusal is behaviour too
             seen[p.name] = f"{type(e).__name__}: {e}"
     out["missions"] = hashlib.sha256(json.dumps(seen, sort_keys=True).encode()).hexdigest()[:16]
 

@@ -361,7 +361,7 @@ class RecordingDrone(FakeDrone):
 
 @pytest.mark.parametrize("controller", ["interleaved", "6dof"])
 def test_speed_cap_and_fence_hold_in_both_stages(controller):
-    from rephoto.drone.safety import SafetyLimits
+    from rephoto.drone.limits import SafetyLimits
 
     target_p = np.array([2.0, 1.0, -1.5])
     target_pose = g.camera_pose_from_vehicle(target_p, 0.3, -0.1)

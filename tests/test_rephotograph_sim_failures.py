@@ -160,7 +160,7 @@ def _serve(**kw):
 
 
 def test_fence_and_speed_cap_hold_in_flight_then_a_silent_vehicle_is_link_lost():
-    from rephoto.drone.safety import SafetyLimits
+    from rephoto.drone.limits import SafetyLimits
     from rephoto.sim.serve import vehicle_process
     from rephoto.sim.truth import TruthClient
 
@@ -199,7 +199,7 @@ def test_fence_and_speed_cap_hold_in_flight_then_a_silent_vehicle_is_link_lost()
 
 
 def test_wind_gusts_end_the_loop_within_its_budget_with_a_reason():
-    from rephoto.drone.safety import SafetyLimits
+    from rephoto.drone.limits import SafetyLimits
     from rephoto.sim.serve import vehicle_process
     from rephoto.sim.vehicle import WindConfig
 

@@ -159,7 +159,7 @@ class _Drone:
 
 
 def test_take_off_sets_the_link_loss_action_and_speed_cap_and_obeys_the_altitude_limit(tmp_path):
-    from rephoto.drone.safety import GuardedDrone
+    from rephoto.drone.limits import GuardedDrone
     from rephoto.flightsafety import guard, take_off
 
     m = load_mission(_real(tmp_path), check_files=False)  # fence -5..5 m, up to 4 m; 30 m limit; 2 m/s cap

@@ -30,11 +30,11 @@ from rephoto import geometry
 from rephoto.bench.common import write_results
 from rephoto.errors import check_fields
 from rephoto.geometry import Intrinsics, Pose
-from rephoto.sim.changes import Change, parse_change
 from rephoto.sim.groundtruth import change_mask
 from rephoto.sim.lighting import get_lighting
 from rephoto.sim.render import Renderer
 from rephoto.sim.scene import Site
+from rephoto.sim.scene_changes import Change, parse_change
 from rephoto.sim.sites import get_site
 
 log = logging.getLogger(__name__)

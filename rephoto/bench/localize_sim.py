@@ -234,8 +234,8 @@ def _rendered(site: Any, work: Path, config: SimBenchConfig) -> tuple[Path, Intr
 def _surveyed(site_name: str, work: Path, config: SimBenchConfig) -> tuple[Path, Intrinsics, dict[str, Pose], list]:
     import json
 
+    from rephoto.sim.simworld import SimWorld, truth_recorder
     from rephoto.sim.truth import pose_from_json
-    from rephoto.sim.world import SimWorld, truth_recorder
     from rephoto.stage1.survey import read_camera_json, survey
 
     out = work / site_name / "survey"

@@ -94,7 +94,7 @@ def cmd_map_survey(args: argparse.Namespace) -> int:
     quiet_colmap(args)
     import dataclasses
 
-    from rephoto.sim.world import SimWorld
+    from rephoto.sim.simworld import SimWorld
     from rephoto.stage1.survey import survey, survey_preset
 
     config = survey_preset(args.preset)

@@ -9,7 +9,7 @@ import math
 import time
 
 from rephoto.drone import link
-from rephoto.drone.commands import Commands
+from rephoto.drone.command_long import Commands
 from rephoto.drone.core import DroneCore
 from rephoto.drone.telemetry import Telemetry, TelemetryPlugin
 from rephoto.errors import ConfigError, LinkError, LinkTimeout

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from rephoto.drone import link
-from rephoto.drone.commands import Commands
+from rephoto.drone.command_long import Commands
 from rephoto.drone.core import DroneCore
 from rephoto.drone.telemetry import TelemetryPlugin
 from rephoto.errors import CameraError, ConfigError, LinkError, LinkTimeout

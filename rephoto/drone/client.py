@@ -15,7 +15,7 @@ Frames: positions and velocities are local NED (metres, m/s) as LOCAL_POSITION_N
 body offsets are FRD (forward, right, down) relative to the current heading. Angles are radians.
 
 The client is a facade over small plugins, as MAVSDK arranges its own: :class:`~rephoto.drone.core.DroneCore`
-(the link, its threads and the received state), :class:`~rephoto.drone.commands.Commands` (COMMAND_LONG and its
+(the link, its threads and the received state), :class:`~rephoto.drone.command_long.Commands` (COMMAND_LONG and its
 ACK), :class:`~rephoto.drone.telemetry.TelemetryPlugin` (state, waits, readiness),
 :class:`~rephoto.drone.params.Params`, :class:`~rephoto.drone.actions.Actions` (modes, arming, take-off,
 landing), :class:`~rephoto.drone.offboard.Offboard` (setpoints and moves) and
@@ -34,7 +34,7 @@ from rephoto.drone import link, signing
 from rephoto.drone.actions import Actions
 from rephoto.drone.camera_client import CameraClient, CameraInfo
 from rephoto.drone.client_config import ClientConfig
-from rephoto.drone.commands import Commands
+from rephoto.drone.command_long import Commands
 from rephoto.drone.core import NAN, DroneCore
 from rephoto.drone.offboard import Offboard
 from rephoto.drone.params import Params

@@ -4,7 +4,7 @@
 of each kind, the COMMAND_ACKs, PARAM_VALUEs, captures and STATUSTEXTs, under one condition variable that
 every wait in the plugins sleeps on), sends the ground station's HEARTBEAT on another at 1 Hz of *vehicle*
 time, tracks the flight mode this client asked for and measures how fast the vehicle's clock runs. The
-plugins (:mod:`~rephoto.drone.telemetry`, :mod:`~rephoto.drone.commands`, ...) read and send through it;
+plugins (:mod:`~rephoto.drone.telemetry`, :mod:`~rephoto.drone.command_long`, ...) read and send through it;
 :class:`~rephoto.drone.client.Drone` is the facade over them all.
 """
 

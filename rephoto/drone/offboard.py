@@ -11,7 +11,7 @@ import numpy as np
 
 from rephoto import geometry
 from rephoto.drone import link
-from rephoto.drone.commands import Commands
+from rephoto.drone.command_long import Commands
 from rephoto.drone.core import DroneCore
 from rephoto.drone.telemetry import Telemetry, TelemetryPlugin
 from rephoto.errors import CommandRejected, ConfigError, LinkError, LinkTimeout, ModeChanged

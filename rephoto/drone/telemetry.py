@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rephoto.drone import link
-from rephoto.drone.commands import Commands
+from rephoto.drone.command_long import Commands
 from rephoto.drone.core import DroneCore
 from rephoto.drone.ekf import ekf_flag_names
 from rephoto.errors import LinkError, LinkTimeout, ModeChanged, VehicleNotReady

@@ -64,7 +64,7 @@ def with_safety(config: PatrolConfig, mission: Mission) -> PatrolConfig:
     coarse = replace(rc.coarse, controller=replace(ctrl, xyz=xyz))
     inter = replace(rc.interleaved, max_speed_m_s=min(rc.interleaved.max_speed_m_s, v))
     changes: dict[str, Any] = {"coarse": coarse, "interleaved": inter}
-    limits = getattr(rc, "safety", None)  # client-side limits (drone.safety.SafetyLimits) where they exist
+    limits = getattr(rc, "safety", None)  # client-side limits (drone.limits.SafetyLimits) where they exist
     if limits is not None:
         fence = mission.safety.geofence
         box = {} if fence is None else {"fence_min_ned": tuple(fence.min_ned), "fence_max_ned": tuple(fence.max_ned)}

@@ -15,7 +15,7 @@ import numpy as np
 from rephoto.archive import TargetRecord
 from rephoto.change import align_and_compare
 from rephoto.drone.failsafe import took_over
-from rephoto.drone.safety import GuardedDrone
+from rephoto.drone.limits import GuardedDrone
 from rephoto.errors import CameraError, ConfigError, LinkError, ModeChanged, TargetNotStarted
 from rephoto.mission import Mission, Target
 from rephoto.patrol.config import PatrolConfig

@@ -40,9 +40,9 @@ class RendererSource(Source):
     applies_gain = True
 
     def __init__(self, config: CameraConfig) -> None:
-        from rephoto.sim.changes import parse_change
         from rephoto.sim.lighting import get_lighting
         from rephoto.sim.render import Renderer
+        from rephoto.sim.scene_changes import parse_change
         from rephoto.sim.sites import get_site
 
         site = get_site(config.site)

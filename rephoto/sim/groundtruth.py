@@ -12,10 +12,10 @@ import numpy as np
 
 from rephoto import geometry
 from rephoto.geometry import Intrinsics, Pose
-from rephoto.sim.changes import Change
 from rephoto.sim.lighting import PRESETS
 from rephoto.sim.render import RenderConfig, Renderer
 from rephoto.sim.scene import Site
+from rephoto.sim.scene_changes import Change
 
 # A point counts as visible in b when the depth b sees at its pixel agrees within this tolerance.
 REL_TOL = 0.01

@@ -139,8 +139,8 @@ def _visible_surfaces(site, renderer, pose: Pose, K: Intrinsics) -> list[str]:
 
 
 def _draw_changes(rng: np.random.Generator, objects: list[str], surfaces: list[str], cfg: SimPairConfig) -> list[str]:
-    """Change specs (see ``rephoto.sim.changes``) on visible movable objects and surfaces."""
-    from rephoto.sim.changes import DAMAGE_KINDS
+    """Change specs (see ``rephoto.sim.scene_changes``) on visible movable objects and surfaces."""
+    from rephoto.sim.scene_changes import DAMAGE_KINDS
 
     options = [("remove", o) for o in objects] + [("move", o) for o in objects] + [("damage", s) for s in surfaces]
     if not options:
@@ -223,9 +223,9 @@ def generate_sim_pairs(
     """
     from tqdm import tqdm
 
-    from rephoto.sim.changes import parse_change
     from rephoto.sim.lighting import get_lighting
     from rephoto.sim.render import Renderer
+    from rephoto.sim.scene_changes import parse_change
 
     cfg = config
     out = Path(out_dir)

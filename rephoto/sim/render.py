@@ -37,7 +37,7 @@ import numpy as np
 
 from rephoto.errors import ConfigError, RenderError, check_fields
 from rephoto.geometry import Intrinsics, Pose
-from rephoto.sim import changes as changes_mod
+from rephoto.sim import scene_changes as changes_mod
 from rephoto.sim.lighting import Lighting
 from rephoto.sim.render_gl import (
     ATTRS_MAIN,

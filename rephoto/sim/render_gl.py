@@ -14,7 +14,7 @@ from importlib import resources
 import numpy as np
 
 from rephoto.geometry import Intrinsics
-from rephoto.sim import changes as changes_mod
+from rephoto.sim import scene_changes as changes_mod
 from rephoto.sim import textures
 from rephoto.sim.scene import Mesh, Site
 

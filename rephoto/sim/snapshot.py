@@ -27,9 +27,9 @@ def snapshot(
     """Render and write ``out`` (PNG) and ``out`` with suffix ``.depth.npy`` (float32 metres, inf = empty)."""
     import cv2
 
-    from rephoto.sim.changes import apply_changes, parse_change
     from rephoto.sim.lighting import get_lighting
     from rephoto.sim.render import Renderer
+    from rephoto.sim.scene_changes import apply_changes, parse_change
     from rephoto.sim.sites import get_site
 
     if out.suffix.lower() != ".png":

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from rephoto import geometry
-from rephoto.drone.safety import GuardedDrone
+from rephoto.drone.limits import GuardedDrone
 from rephoto.errors import LinkError
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1.calibration import DroneFrameCalibration

@@ -11,7 +11,7 @@ import pytest
 
 from rephoto.drone import link
 from rephoto.drone.client import ClientConfig, Drone
-from rephoto.drone.safety import GuardedDrone, SafetyLimits
+from rephoto.drone.limits import GuardedDrone, SafetyLimits
 from rephoto.errors import CommandRejected, ConfigError, LinkError, ModeChanged, UnknownParameter
 from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock, running
 from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig

@@ -86,7 +86,7 @@ def test_a_survey_flight_record_gives_the_photos_positions(tmp_path):
         {"image": "0000.jpg", "telemetry_ned": [1.0, 2.0, -1.5]}, {"image": "0001.jpg", "telemetry_ned": [0, 0, -2]}]}))
     assert capture_positions(tmp_path / "images", {"0000.jpg"}) == {"0000.jpg": [1.0, 2.0, -1.5]}
     (tmp_path / "survey.json").write_text("{not json")
-    with pytest.raises(InputFileError, match="survey.json"):
+    with pytest.raises(InputFileError, match=r"survey\.json"):
         capture_positions(tmp_path / "images", {"0000.jpg"})
 
 

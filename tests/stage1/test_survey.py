@@ -113,8 +113,8 @@ def test_default_plan_of_a_real_site_is_large_and_clear(name):
 def test_tiny_survey_flight_builds_a_map_that_localizes_a_query(tmp_path):
     from rephoto.sim.lighting import get_lighting
     from rephoto.sim.render import Renderer
+    from rephoto.sim.simworld import SimWorld, truth_recorder
     from rephoto.sim.truth import pose_from_json
-    from rephoto.sim.world import SimWorld, truth_recorder
     from rephoto.stage1.features import FeatureConfig
     from rephoto.stage1.localize import LocalizeConfig, Localizer
     from rephoto.stage1.mapping import MapConfig, QualityGate, build_map

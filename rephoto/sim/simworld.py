@@ -84,9 +84,9 @@ class SimWorld:
         """(field, message) for every name of ``names`` (field -> name, as ``mission.reference_names`` gives
         them) the simulator does not know: the site, both lightings, the wind, the conditions preset, each
         scene change and each viewpoint (the last two only on a known site)."""
-        from rephoto.sim.changes import apply_changes, parse_change
         from rephoto.sim.conditions import conditions
         from rephoto.sim.lighting import get_lighting
+        from rephoto.sim.scene_changes import apply_changes, parse_change
         from rephoto.sim.sites import get_site
         from rephoto.sim.vehicle import WindConfig
 

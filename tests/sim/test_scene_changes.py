@@ -9,11 +9,11 @@ from rephoto import geometry
 from rephoto.errors import ConfigError
 from rephoto.geometry import Intrinsics
 from rephoto.sim import scene
-from rephoto.sim.changes import Change, apply_changes, decal_texture, parse_change, prop_names
 from rephoto.sim.groundtruth import change_mask
 from rephoto.sim.lighting import get_lighting
 from rephoto.sim.render import RenderConfig, Renderer
 from rephoto.sim.scene import Material, Site, Surface
+from rephoto.sim.scene_changes import Change, apply_changes, decal_texture, parse_change, prop_names
 
 K = Intrinsics.from_hfov(160, 120, np.radians(70))
 

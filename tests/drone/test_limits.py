@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rephoto import geometry as g
-from rephoto.drone.safety import FenceViolation, GuardedDrone, SafetyLimits
+from rephoto.drone.limits import FenceViolation, GuardedDrone, SafetyLimits
 from rephoto.errors import ConfigError
 
 
