@@ -14,6 +14,9 @@ else COLMAP's 1.2 × the longer side), focal length and distortion refined by ev
 and the principal point too in the final one (kept at the image centre when it runs off,
 ``max_principal_offset``). The refined camera is written into the manifest; ``map_camera`` reads
 the camera of any map, known or self-calibrated.
+
+The settings and the pycolmap options made from them are ``colmap_options``'s, the map camera
+``mapcamera``'s; their public names are importable from here too.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import json
 import logging
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -34,67 +37,24 @@ from rephoto.geometry import Intrinsics
 from rephoto.imageio import exif_orientation, write_upright
 from rephoto.stage1 import mapstore
 from rephoto.stage1.colmap import pycolmap
-from rephoto.stage1.features import FeatureConfig, extract, intrinsics_from_colmap, list_images, read_image_rgb
-from rephoto.stage1.retrieval import RetrievalConfig, RetrievalIndex
+from rephoto.stage1.colmap_options import (
+    MAP_PRESETS,
+    MapConfig,
+    QualityGate,
+    ba_options,
+    colmap_defaults,
+    mapper_options,
+    matching_options,
+    reader_options,
+)
+from rephoto.stage1.features import extract, list_images, read_image_rgb
+from rephoto.stage1.mapcamera import MapCamera, cameras_json, load_config_intrinsics, map_camera, map_cameras
+from rephoto.stage1.retrieval import RetrievalIndex
 
 logger = logging.getLogger(__name__)
 
 INDEX_FILE = "index.npz"
 RETRIEVAL_FILE = "retrieval.npz"
-
-
-@dataclass(frozen=True)
-class QualityGate:
-    min_registered_ratio: float = 0.8
-    max_mean_reprojection_px: float = 1.5
-    min_mean_track_length: float = 2.3
-    min_points: int = 300
-    min_registered: int = 3
-
-
-@dataclass(frozen=True)
-class MapConfig:
-    features: FeatureConfig = field(default_factory=FeatureConfig)
-    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
-    gate: QualityGate = field(default_factory=QualityGate)
-    intrinsics: Intrinsics | None = None  # known camera: fixed PINHOLE, not refined
-    # self-calibration (used only when intrinsics is None): one camera per image size, refined
-    camera_model: str = "SIMPLE_RADIAL"
-    exif_focal_prior: bool = True  # seed the focal length from the photos' EXIF where present
-    refine_principal_point: bool = True  # in the final BA only
-    max_principal_offset: float = 0.05  # of the longer side: a refined principal point farther off is undone
-    exhaustive_max_images: int = 60  # above this: sequential + retrieval pairs
-    sequential_overlap: int = 8
-    retrieval_pairs: int = 12
-    min_images: int = 3
-    two_view_max_error_px: float = 2.0  # verification RANSAC threshold (COLMAP default 4)
-    abs_pose_max_error_px: float = 6.0  # mapper registration threshold (COLMAP default 12)
-    filter_max_reproj_error_px: float = 2.0  # mapper observation filter (COLMAP default 4)
-    final_ba: bool = True
-    final_ba_iterations: int = 200
-    num_threads: int = 2
-    seed: int = 0
-    register_min_ratio: float = 0.5  # map updates: below this fraction of new images -> rebuild
-
-
-def colmap_defaults(intrinsics: Intrinsics | None = None) -> MapConfig:
-    """Plain COLMAP defaults, for comparison: no contrast normalization, estimated SIMPLE_RADIAL
-    intrinsics, COLMAP's thresholds (4 px verification, 12 px registration, 4 px filter), no extra BA.
-    ``intrinsics`` only checks image sizes here; they are not used as a camera."""
-    return MapConfig(
-        features=FeatureConfig(clahe_clip=0.0),
-        intrinsics=None,
-        camera_model="SIMPLE_RADIAL",
-        two_view_max_error_px=4.0,
-        abs_pose_max_error_px=12.0,
-        filter_max_reproj_error_px=4.0,
-        refine_principal_point=False,
-        final_ba=False,
-        gate=QualityGate(max_mean_reprojection_px=4.0, min_mean_track_length=2.0),
-    )
-
-
-MAP_PRESETS: dict[str, MapConfig] = {"default": MapConfig(), "colmap_defaults": colmap_defaults()}
 
 
 # ---- helpers --------------------------------------------------------------------------------
@@ -118,22 +78,6 @@ def _check_images(images_dir: Path, names: list[str], config: MapConfig) -> dict
     return sizes
 
 
-def _reader_options(config: MapConfig, existing_camera_id: int = -1,
-                    focal_prior_px: float | None = None, size: tuple[int, int] | None = None
-                    ) -> pycolmap.ImageReaderOptions:
-    o = pycolmap.ImageReaderOptions()
-    K = config.intrinsics
-    if existing_camera_id > 0:
-        o.existing_camera_id = existing_camera_id
-    elif K is not None:
-        o.camera_model = "PINHOLE"
-        o.camera_params = f"{K.fx},{K.fy},{K.cx + 0.5},{K.cy + 0.5}"
-    else:
-        o.camera_model = config.camera_model
-        if focal_prior_px is not None and size is not None:  # else COLMAP's default, 1.2 × the longer side
-            cam = pycolmap.Camera.create_from_model_name(0, config.camera_model, focal_prior_px, *size)
-            o.camera_params = ",".join(repr(float(v)) for v in cam.params)
-    return o
 
 
 # ---- self-calibration: EXIF focal prior, one camera per image size ----------------------------
@@ -199,7 +143,7 @@ def _import_images(db_path: Path, img_dir: Path, names: list[str], sizes: dict[s
     for size, group in _size_groups(names, sizes).items():
         f = _focal_prior(img_dir, group) if config.intrinsics is None and config.exif_focal_prior else None
         pycolmap.import_images(str(db_path), str(img_dir), pycolmap.CameraMode.SINGLE, group,
-                               _reader_options(config, focal_prior_px=f, size=size))
+                               reader_options(config, focal_prior_px=f, size=size))
         if config.intrinsics is not None:
             continue
         default = 1.2 * max(size)
@@ -229,20 +173,12 @@ def _extract_into_db(db_path: Path, images_dir: Path, names: list[str], config: 
     return out
 
 
-def _matching_options(config: MapConfig) -> tuple[pycolmap.FeatureMatchingOptions, pycolmap.TwoViewGeometryOptions]:
-    m = pycolmap.FeatureMatchingOptions()
-    m.num_threads = config.num_threads
-    m.use_gpu = False
-    v = pycolmap.TwoViewGeometryOptions()
-    v.ransac.max_error = config.two_view_max_error_px
-    v.ransac.random_seed = config.seed
-    return m, v
 
 
 def _match_pairs(db_path: Path, pairs: list[tuple[str, str]], work: Path, config: MapConfig) -> None:
     pairs_file = work / "pairs.txt"
     pairs_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-    m, v = _matching_options(config)
+    m, v = matching_options(config)
     p = pycolmap.ImportedPairingOptions()
     p.match_list_path = str(pairs_file)
     pycolmap.match_image_pairs(str(db_path), m, p, v, device=pycolmap.Device.cpu)
@@ -262,56 +198,22 @@ def _pairs_for(names: list[str], descriptors: dict[str, np.ndarray], config: Map
     return sorted(pairs)
 
 
-def _mapper_options(config: MapConfig, fixed_camera: bool = False) -> pycolmap.IncrementalPipelineOptions:
-    """``fixed_camera``: hold a self-calibrated camera as it is (registering into an existing map)."""
-    o = pycolmap.IncrementalPipelineOptions()
-    o.num_threads = config.num_threads
-    o.random_seed = config.seed
-    o.multiple_models = False
-    o.min_model_size = config.gate.min_registered
-    fixed = config.intrinsics is not None or fixed_camera
-    o.ba_refine_focal_length = not fixed
-    o.ba_refine_extra_params = not fixed
-    o.ba_refine_principal_point = False
-    o.mapper.abs_pose_refine_focal_length = not fixed
-    o.mapper.abs_pose_refine_extra_params = not fixed
-    o.mapper.abs_pose_max_error = config.abs_pose_max_error_px
-    o.mapper.filter_max_reproj_error = config.filter_max_reproj_error_px
-    o.mapper.random_seed = config.seed
-    o.mapper.num_threads = config.num_threads
-    o.triangulation.random_seed = config.seed
-    o.triangulation.merge_max_reproj_error = config.filter_max_reproj_error_px
-    o.triangulation.complete_max_reproj_error = config.filter_max_reproj_error_px
-    return o
-
-
-def _ba_options(config: MapConfig, principal_point: bool) -> pycolmap.BundleAdjustmentOptions:
-    o = pycolmap.BundleAdjustmentOptions()
-    fixed = config.intrinsics is not None
-    o.refine_focal_length = not fixed
-    o.refine_extra_params = not fixed
-    o.refine_principal_point = principal_point and not fixed
-    o.print_summary = False
-    o.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    o.ceres.solver_options.max_num_iterations = config.final_ba_iterations
-    o.ceres.solver_options.num_threads = config.num_threads
-    return o
 
 
 def _final_ba(rec: pycolmap.Reconstruction, config: MapConfig) -> pycolmap.Reconstruction:
     """Global BA; a self-calibrating map also refines the principal point here, undone (then BA again
     without it) where it runs more than ``max_principal_offset`` of the longer side off the centre."""
     if config.intrinsics is not None or not config.refine_principal_point:
-        pycolmap.bundle_adjustment(rec, _ba_options(config, principal_point=False))
+        pycolmap.bundle_adjustment(rec, ba_options(config, principal_point=False))
         return rec
     backup = pycolmap.Reconstruction(rec)
-    pycolmap.bundle_adjustment(rec, _ba_options(config, principal_point=True))
+    pycolmap.bundle_adjustment(rec, ba_options(config, principal_point=True))
     off = {cid: _principal_offset(cam) for cid, cam in rec.cameras.items()}
     if max(off.values(), default=0.0) <= config.max_principal_offset:
         return rec
     logger.warning("map build: refined principal point %.1f %% of the image off the centre (> %.1f %%): kept "
                    "at the centre", 100 * max(off.values()), 100 * config.max_principal_offset)
-    pycolmap.bundle_adjustment(backup, _ba_options(config, principal_point=False))
+    pycolmap.bundle_adjustment(backup, ba_options(config, principal_point=False))
     return backup
 
 
@@ -410,95 +312,6 @@ def _write_model(rec: pycolmap.Reconstruction, version: Path) -> None:
     rec.write(str(sparse))
 
 
-def load_config_intrinsics(manifest: dict) -> Intrinsics | None:
-    """The known intrinsics a map was built with, or None (self-calibrated: see ``map_camera``)."""
-    k = manifest.get("config", {}).get("intrinsics")
-    return Intrinsics(**k) if k else None
-
-
-@dataclass(frozen=True)
-class MapCamera:
-    """A map's camera, known or self-calibrated.
-
-    ``intrinsics``: the pinhole part (OpenCV convention, pixel centres at integers); ``model`` and
-    ``params``: the COLMAP camera (COLMAP convention, the top-left pixel's centre at (0.5, 0.5)), with
-    ``distortion`` its distortion parameters (k1[, k2]; () for PINHOLE)."""
-
-    intrinsics: Intrinsics
-    model: str
-    params: tuple[float, ...]
-    distortion: tuple[float, ...] = ()
-    self_calibrated: bool = False
-
-    @classmethod
-    def known(cls, K: Intrinsics) -> MapCamera:
-        return cls(K, "PINHOLE", (K.fx, K.fy, K.cx + 0.5, K.cy + 0.5))
-
-    @classmethod
-    def from_colmap(cls, cam: pycolmap.Camera, self_calibrated: bool = True) -> MapCamera:
-        params = tuple(float(v) for v in np.asarray(cam.params))
-        distortion = tuple(params[i] for i in cam.extra_params_idxs())
-        return cls(intrinsics_from_colmap(cam), cam.model.name, params, distortion, self_calibrated)
-
-    @classmethod
-    def from_json(cls, d: dict) -> MapCamera:
-        return cls(Intrinsics(**d["intrinsics"]), d["model"], tuple(d["params"]), tuple(d.get("distortion", ())),
-                   bool(d.get("self_calibrated", False)))
-
-    def to_json(self) -> dict:
-        return {**asdict(self), "params": list(self.params), "distortion": list(self.distortion)}
-
-    @property
-    def size(self) -> tuple[int, int]:
-        return self.intrinsics.width, self.intrinsics.height
-
-    def colmap(self, camera_id: int = 1) -> pycolmap.Camera:
-        w, h = self.size
-        return pycolmap.Camera(model=self.model, width=w, height=h, params=list(self.params), camera_id=camera_id)
-
-
-def _main_camera_id(rec: pycolmap.Reconstruction) -> int:
-    """The camera of most registered images."""
-    counts: dict[int, int] = {}
-    for iid in rec.reg_image_ids():
-        cid = rec.image(iid).camera_id
-        counts[cid] = counts.get(cid, 0) + 1
-    return max(counts, key=lambda c: (counts[c], -c))
-
-
-def _cameras_json(rec: pycolmap.Reconstruction, config: MapConfig) -> dict:
-    """Manifest entries: "camera" (the map camera: most registered images) and "cameras" (one per size)."""
-    if config.intrinsics is not None:
-        cam = MapCamera.known(config.intrinsics)
-        return {"camera": cam.to_json(), "cameras": {f"{cam.size[0]}x{cam.size[1]}": cam.to_json()}}
-    cams = {cid: MapCamera.from_colmap(c) for cid, c in rec.cameras.items()}
-    return {"camera": cams[_main_camera_id(rec)].to_json(),
-            "cameras": {f"{c.size[0]}x{c.size[1]}": c.to_json() for c in cams.values()}}
-
-
-def map_cameras(version_dir: Path) -> dict[tuple[int, int], MapCamera]:
-    """Every camera of a map (a map root or a version folder), by image size (width, height)."""
-    version = mapstore.resolve(Path(version_dir))
-    manifest = mapstore.read_manifest(version)
-    if "cameras" in manifest:
-        cams = [MapCamera.from_json(d) for d in manifest["cameras"].values()]
-    elif (K := load_config_intrinsics(manifest)) is not None:  # maps built before the camera entry
-        cams = [MapCamera.known(K)]
-    else:
-        rec = pycolmap.Reconstruction(str(version / "sparse"))
-        main = _main_camera_id(rec)
-        cams = [MapCamera.from_colmap(c) for cid, c in sorted(rec.cameras.items(), key=lambda kv: kv[0] != main)]
-    return {c.size: c for c in cams}
-
-
-def map_camera(version_dir: Path) -> MapCamera:
-    """The camera of a map (a map root or a version folder): the known one it was built with, or the
-    self-calibrated one (of most of its photos, where they came in several sizes)."""
-    version = mapstore.resolve(Path(version_dir))
-    manifest = mapstore.read_manifest(version)
-    if "camera" in manifest:
-        return MapCamera.from_json(manifest["camera"])
-    return next(iter(map_cameras(version).values()))
 
 
 # ---- public API -----------------------------------------------------------------------------
@@ -562,7 +375,7 @@ def build_map(images_dir: Path, out_dir: Path, config: MapConfig | None = None) 
         logger.info("map build: incremental mapping")
         work = st / "mapper"
         work.mkdir()
-        recs = pycolmap.incremental_mapping(str(db_path), str(img_dir), str(work), _mapper_options(config))
+        recs = pycolmap.incremental_mapping(str(db_path), str(img_dir), str(work), mapper_options(config))
         rec = _largest(recs, images_dir)
         if config.final_ba:
             rec = _final_ba(rec, config)
@@ -585,11 +398,63 @@ def build_map(images_dir: Path, out_dir: Path, config: MapConfig | None = None) 
             "unregistered": sorted(set(names) - registered),
             "quality": stats,
             "config": _config_json(config),
-            **_cameras_json(rec, config),
+            **cameras_json(rec, config),
             **({"camera_priors": priors} if priors else {}),
             "build_s": time.monotonic() - t0,
         })
         return mapstore.publish(out_dir, st)
+
+
+def _check_new_images(root: Path, cur: Path, manifest: dict, images: list[Path], config: MapConfig) -> None:
+    """New images must be there, not in the map already, and of the map camera's size."""
+    if not images:
+        raise InputFileError(f"{root}: no new images given to register")
+    existing = set(manifest["images"])
+    K = config.intrinsics
+    cam_w, cam_h = (K.width, K.height) if K is not None else map_camera(cur).size
+    for p in images:
+        if p.name in existing:
+            raise InputFileError(f"{p}: an image named {p.name} is already in map {cur}")
+        im = read_image_rgb(p)
+        if (im.shape[1], im.shape[0]) != (cam_w, cam_h):
+            raise InputFileError(f"{p}: image is {im.shape[1]}×{im.shape[0]}, the map camera is "
+                                 f"{cam_w}×{cam_h} (a different camera?)")
+
+
+def _map_new_images(st: Path, cur: Path, root: Path, images: list[Path],
+                    config: MapConfig) -> tuple[pycolmap.Reconstruction, Path]:
+    """Into staging ``st``, a clone of version ``cur``: import, extract and match the new images, then
+    register them with the existing frames fixed. Returns the reconstruction and the database path."""
+    mapstore.clone_version(cur, st)
+    for f in (mapstore.MANIFEST, INDEX_FILE, RETRIEVAL_FILE):
+        (st / f).unlink(missing_ok=True)
+    img_dir = st / "images"
+    new = [p.name for p in images]
+    for p in images:
+        _stage_image(p, img_dir / p.name)
+    db_path = st / "database.db"
+    db = pycolmap.Database.open(str(db_path))
+    cam_id = next(iter(db.read_all_cameras())).camera_id
+    db.close()
+    pycolmap.import_images(str(db_path), str(img_dir), pycolmap.CameraMode.SINGLE, new,
+                           reader_options(config, existing_camera_id=cam_id))
+    descriptors = _extract_into_db(db_path, img_dir, new, config)
+    index = RetrievalIndex.load(cur / RETRIEVAL_FILE)
+    pairs: set[tuple[str, str]] = {(a, b) for i, a in enumerate(new) for b in new[i + 1 :]}
+    for a in new:
+        for b, _ in index.query(descriptors[a], config.retrieval_pairs):
+            pairs.add((a, b))
+    _match_pairs(db_path, sorted(pairs), st, config)
+    opts = mapper_options(config, fixed_camera=True)  # a self-calibrated camera stays as the map has it
+    opts.fix_existing_frames = True
+    opts.mapper.fix_existing_frames = True
+    work = st / "mapper"
+    work.mkdir()
+    recs = pycolmap.incremental_mapping(str(db_path), str(img_dir), str(work), opts,
+                                        input_path=str(st / "sparse"))
+    rec = _largest(recs, root)
+    shutil.rmtree(work, ignore_errors=True)
+    return rec, db_path
 
 
 def register_images(map_dir: Path, images: list[Path], config: MapConfig | None = None) -> Path:
@@ -607,50 +472,12 @@ def register_images(map_dir: Path, images: list[Path], config: MapConfig | None 
     if config.intrinsics is None:
         config = _with_intrinsics(config, load_config_intrinsics(manifest))
     images = [Path(p) for p in images]
-    if not images:
-        raise InputFileError(f"{root}: no new images given to register")
-    existing = set(manifest["images"])
-    K = config.intrinsics
-    cam_w, cam_h = (K.width, K.height) if K is not None else map_camera(cur).size
-    for p in images:
-        if p.name in existing:
-            raise InputFileError(f"{p}: an image named {p.name} is already in map {cur}")
-        im = read_image_rgb(p)
-        if (im.shape[1], im.shape[0]) != (cam_w, cam_h):
-            raise InputFileError(f"{p}: image is {im.shape[1]}×{im.shape[0]}, the map camera is "
-                                 f"{cam_w}×{cam_h} (a different camera?)")
+    _check_new_images(root, cur, manifest, images, config)
     pycolmap.set_random_seed(config.seed)
     t0 = time.monotonic()
     with mapstore.staging(root) as st:
-        mapstore.clone_version(cur, st)
-        for f in (mapstore.MANIFEST, INDEX_FILE, RETRIEVAL_FILE):
-            (st / f).unlink(missing_ok=True)
-        img_dir = st / "images"
         new = [p.name for p in images]
-        for p in images:
-            _stage_image(p, img_dir / p.name)
-        db_path = st / "database.db"
-        db = pycolmap.Database.open(str(db_path))
-        cam_id = next(iter(db.read_all_cameras())).camera_id
-        db.close()
-        pycolmap.import_images(str(db_path), str(img_dir), pycolmap.CameraMode.SINGLE, new,
-                               _reader_options(config, existing_camera_id=cam_id))
-        descriptors = _extract_into_db(db_path, img_dir, new, config)
-        index = RetrievalIndex.load(cur / RETRIEVAL_FILE)
-        pairs: set[tuple[str, str]] = {(a, b) for i, a in enumerate(new) for b in new[i + 1 :]}
-        for a in new:
-            for b, _ in index.query(descriptors[a], config.retrieval_pairs):
-                pairs.add((a, b))
-        _match_pairs(db_path, sorted(pairs), st, config)
-        opts = _mapper_options(config, fixed_camera=True)  # a self-calibrated camera stays as the map has it
-        opts.fix_existing_frames = True
-        opts.mapper.fix_existing_frames = True
-        work = st / "mapper"
-        work.mkdir()
-        recs = pycolmap.incremental_mapping(str(db_path), str(img_dir), str(work), opts,
-                                            input_path=str(st / "sparse"))
-        rec = _largest(recs, root)
-        shutil.rmtree(work, ignore_errors=True)
+        rec, db_path = _map_new_images(st, cur, root, images, config)
         registered = {rec.image(i).name for i in rec.reg_image_ids()}
         ok_new = [n for n in new if n in registered]
         ratio = len(ok_new) / len(new)
@@ -720,3 +547,28 @@ def _with_intrinsics(config: MapConfig, K: Intrinsics | None) -> MapConfig:
     from dataclasses import replace
 
     return replace(config, intrinsics=K)
+
+
+__all__ = [
+    "FLIGHT_RECORDS",
+    "INDEX_FILE",
+    "MAP_PRESETS",
+    "RETRIEVAL_FILE",
+    "MapCamera",
+    "MapConfig",
+    "MapNeedsRebuild",
+    "MapQualityError",
+    "QualityGate",
+    "build_map",
+    "capture_positions",
+    "check_quality",
+    "colmap_defaults",
+    "exif_focal_px",
+    "load_config_intrinsics",
+    "map_camera",
+    "map_cameras",
+    "quality",
+    "register_images",
+    "update_map",
+    "write_index",
+]
