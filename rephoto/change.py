@@ -27,12 +27,12 @@ from typing import Any
 import cv2
 import numpy as np
 
-from rephoto.errors import ConfigError, RephotoError
+from rephoto.errors import ConfigError, RephotoError, check_fields
 
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ChangeConfig:
     """Change detector settings; scales are in the cue's own units (log-intensity, SSIM)."""
 
@@ -56,13 +56,9 @@ class ChangeConfig:
     shift_tolerance_px: int = 1  # a pixel changes only if no shift of up to this many pixels explains it
 
     def __post_init__(self) -> None:
-        if self.window_sigma <= 0 or not 0 < self.illumination_scale < 1 or self.log_eps <= 0:
-            raise ConfigError(
-                f"ChangeConfig: window_sigma > 0, 0 < illumination_scale < 1, log_eps > 0; got "
-                f"{self.window_sigma}, {self.illumination_scale}, {self.log_eps}"
-            )
-        if not 0 < self.threshold_at_half < 1:
-            raise ConfigError(f"ChangeConfig: threshold_at_half must be in (0, 1), got {self.threshold_at_half}")
+        check_fields(self, {"window_sigma": self.window_sigma > 0,
+                            "illumination_scale": 0 < self.illumination_scale < 1, "log_eps": self.log_eps > 0,
+                            "threshold_at_half": 0 < self.threshold_at_half < 1})
 
 
 CHANGE_PRESETS: dict[str, ChangeConfig] = {

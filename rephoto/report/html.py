@@ -27,7 +27,7 @@ import numpy as np
 from markupsafe import Markup, escape
 
 from rephoto.archive import Archive, TargetRecord
-from rephoto.errors import InputFileError
+from rephoto.errors import InputFileError, check_fields
 from rephoto.report.csv import summary_rows, write_summary_csv
 
 log = logging.getLogger(__name__)
@@ -35,12 +35,16 @@ log = logging.getLogger(__name__)
 _TEMPLATES = Path(__file__).parent / "templates"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ReportConfig:
     image_width: int = 480  # photos are downscaled to this width (pixels) before embedding
     jpeg_quality: int = 82
     plot_width: int = 440
     plot_height: int = 180
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"image_width": self.image_width >= 1, "jpeg_quality": 1 <= self.jpeg_quality <= 100,
+                            "plot_width": self.plot_width >= 1, "plot_height": self.plot_height >= 1})
 
 
 def _env():

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from rephoto.errors import CalibrationShotFailed, ConfigError, LocalizationFailed
+from rephoto.errors import CalibrationShotFailed, ConfigError, LocalizationFailed, check_fields
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1 import mapstore
 from rephoto.stage1.calibration import DroneFrameCalibration, frd_to_ruf, save_calibration, solve_calibration_moves
@@ -26,7 +26,7 @@ from rephoto.stage1.coarse import CameraSource, still_source
 logger = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class CalibrationFlightConfig:
     step_m: float = 1.0
     tries_per_shot: int = 3  # localization attempts per shot (a fresh frame each)
@@ -43,9 +43,7 @@ class CalibrationFlightConfig:
     room_max_points: int = 3
 
     def __post_init__(self) -> None:
-        if self.step_m <= 0 or self.tries_per_shot < 1:
-            raise ConfigError(f"CalibrationFlightConfig: step_m > 0 and tries_per_shot ≥ 1, got "
-                              f"{self.step_m}, {self.tries_per_shot}")
+        check_fields(self, {"step_m": self.step_m > 0, "tries_per_shot": self.tries_per_shot >= 1})
 
 
 def _localized(source: CameraSource, localizer: Any, K: Intrinsics | None, what: str,

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from rephoto import geometry
-from rephoto.errors import ConfigError, LinkError, LocalizationFailed
+from rephoto.errors import LinkError, LocalizationFailed, check_fields
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1.calibration import DroneFrameCalibration, ruf_to_frd
 from rephoto.stage1.pid import PIDConfig, PoseController, PoseControllerConfig
@@ -47,7 +47,7 @@ def _default_controller() -> PoseControllerConfig:
     )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class CoarseConfig:
     """Gains, tolerances and budgets of the coarse flight. Times in vehicle seconds unless ``_wall``."""
 
@@ -66,14 +66,9 @@ class CoarseConfig:
     link_timeout_s: float = 3.0  # wall seconds without new telemetry while holding a setpoint: link lost
 
     def __post_init__(self) -> None:
-        if self.step_s <= 0 or self.resend_s <= 0 or self.settle_s < 0:
-            raise ConfigError(f"CoarseConfig: step_s, resend_s > 0 and settle_s ≥ 0, got {self.step_s}, "
-                              f"{self.resend_s}, {self.settle_s}")
-        if not self.link_timeout_s > 0:
-            raise ConfigError(f"CoarseConfig: link_timeout_s > 0, got {self.link_timeout_s}")
-        if self.max_iterations < 1 or self.max_failures < 1:
-            raise ConfigError(f"CoarseConfig: max_iterations and max_failures ≥ 1, got {self.max_iterations}, "
-                              f"{self.max_failures}")
+        check_fields(self, {"step_s": self.step_s > 0, "resend_s": self.resend_s > 0, "settle_s": self.settle_s >= 0,
+                            "link_timeout_s": self.link_timeout_s > 0, "max_iterations": self.max_iterations >= 1,
+                            "max_failures": self.max_failures >= 1})
 
 
 @dataclass(frozen=True)
@@ -171,6 +166,35 @@ def hold_velocity(drone: Any, v_body: np.ndarray, yaw_rate: float, duration_s: f
             time.sleep(config.poll_wall_s)
 
 
+def _nudge(drone: Any, k: int, config: CoarseConfig) -> None:
+    """After a failed look: move to the ``k``-th slightly different view (back, up, left, right, down)."""
+    d = np.array(_NUDGES_FRD[k % len(_NUDGES_FRD)]) * config.nudge_m
+    try:
+        drone.move_body(float(d[0]), float(d[1]), float(d[2]), timeout_s=config.command_timeout_s)
+    except LinkError as le:
+        logger.warning("coarse: nudge failed (%s)", le)
+
+
+def _step_toward(drone: Any, ctrl: PoseController, target: dict[str, float], state: dict[str, float],
+                 e_pitch: float, err: tuple[float, float, float], rec: dict[str, Any], prev_time: float | None,
+                 config: CoarseConfig) -> float:
+    """One PID step: the gimbal pitch where it is off, the velocity setpoint held for ``step_s``, then
+    hover and settle. Records the command in ``rec``; returns the vehicle time the step was taken at."""
+    now = drone.telemetry().time_s
+    dt = config.step_s if prev_time is None or not now > prev_time else now - prev_time
+    cmd = ctrl.step(target, state, dt)
+    v_body = body_velocity(np.array([cmd["x"], cmd["y"], cmd["z"]]), state["yaw"])
+    rec["command"] = {"v_body": v_body.tolist(), "yaw_rate": cmd["yaw"]}
+    if config.control_gimbal and err[2] > config.controller.tol_angle / 2:
+        tel_pitch = drone.telemetry().gimbal_pitch
+        base = tel_pitch if math.isfinite(tel_pitch) else state["pitch"]
+        drone.set_gimbal_pitch(base + e_pitch, wait=False)
+    hold_velocity(drone, v_body, cmd["yaw"], config.step_s, config)
+    drone.hover()
+    hold_velocity(drone, np.zeros(3), 0.0, config.settle_s, config)
+    return now
+
+
 def fly_coarse(
     drone: Any,
     camera_source: CameraSource,
@@ -224,12 +248,8 @@ def fly_coarse(
             drone.hover()
             if failures >= config.max_failures:
                 return result(False, f"localization failed {failures} times in a row: {e}", it)
-            d = np.array(_NUDGES_FRD[nudge_k % len(_NUDGES_FRD)]) * config.nudge_m
+            _nudge(drone, nudge_k, config)
             nudge_k += 1
-            try:
-                drone.move_body(float(d[0]), float(d[1]), float(d[2]), timeout_s=config.command_timeout_s)
-            except LinkError as le:
-                logger.warning("coarse: nudge failed (%s)", le)
             prev_time = None
             ctrl.reset()
             continue
@@ -245,18 +265,6 @@ def fly_coarse(
         pitch_ok = (not config.control_gimbal) or err[2] <= tol_a
         if err[0] <= tol_m and err[1] <= tol_a and pitch_ok:
             return result(True, f"within tolerance ({err[0] * 100:.1f} cm, {math.degrees(err[1]):.2f}°)", it)
-        now = drone.telemetry().time_s
-        dt = config.step_s if prev_time is None or not now > prev_time else now - prev_time
-        cmd = ctrl.step(target, state, dt)
-        v_body = body_velocity(np.array([cmd["x"], cmd["y"], cmd["z"]]), state["yaw"])
-        rec["command"] = {"v_body": v_body.tolist(), "yaw_rate": cmd["yaw"]}
-        if config.control_gimbal and err[2] > tol_a / 2:
-            tel_pitch = drone.telemetry().gimbal_pitch
-            base = tel_pitch if math.isfinite(tel_pitch) else state["pitch"]
-            drone.set_gimbal_pitch(base + e_pitch, wait=False)
-        hold_velocity(drone, v_body, cmd["yaw"], config.step_s, config)
-        drone.hover()
-        hold_velocity(drone, np.zeros(3), 0.0, config.settle_s, config)
-        prev_time = now
+        prev_time = _step_toward(drone, ctrl, target, state, e_pitch, err, rec, prev_time, config)
     return result(False, f"iteration budget of {config.max_iterations} spent (last error {err[0] * 100:.1f} cm, "
                          f"{math.degrees(err[1]):.2f}°)", config.max_iterations)

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rephoto.errors import InputFileError
+from rephoto.errors import InputFileError, check_fields
 from rephoto.geometry import Intrinsics
 from rephoto.imageio import read_image_rgb as read_image_rgb  # re-exported: the one reader
 from rephoto.stage1.colmap import pycolmap
@@ -28,7 +28,7 @@ logger = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".JPG", ".JPEG", ".PNG")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class FeatureConfig:
     max_num_features: int = 8192
     max_image_size: int = 0  # longest side in pixels for extraction; 0 = full resolution
@@ -39,6 +39,11 @@ class FeatureConfig:
     clahe_clip: float = 2.0  # 0 disables contrast normalization
     clahe_tiles: int = 8
     num_threads: int = 2
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"max_num_features": self.max_num_features >= 1, "max_image_size": self.max_image_size >= 0,
+                            "peak_threshold": self.peak_threshold >= 0, "clahe_clip": self.clahe_clip >= 0,
+                            "clahe_tiles": self.clahe_tiles >= 1})
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from rephoto.errors import ConfigError, InputFileError, LocalizationFailed
+from rephoto.errors import InputFileError, LocalizationFailed, check_fields
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1 import mapstore
 from rephoto.stage1.colmap import pycolmap
@@ -44,7 +44,7 @@ from rephoto.stage1.retrieval import RetrievalIndex
 logger = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class LocalizeConfig:
     top_k: int = 8
     match: MatchConfig = field(default_factory=MatchConfig)
@@ -69,16 +69,12 @@ class LocalizeConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.other_camera not in ("refuse", "estimate"):
-            raise ConfigError(f"LocalizeConfig.other_camera must be 'refuse' or 'estimate', got {self.other_camera!r}")
-        if self.top_k < 1:
-            raise ConfigError(f"LocalizeConfig.top_k must be ≥ 1, got {self.top_k}")
-        if self.min_inliers < 4:
-            raise ConfigError(f"LocalizeConfig.min_inliers must be ≥ 4, got {self.min_inliers}")
-        if not 0.0 <= self.min_inlier_ratio < 1.0:
-            raise ConfigError(f"LocalizeConfig.min_inlier_ratio must be in [0, 1), got {self.min_inlier_ratio}")
-        if self.ransac_max_error_px <= 0 or not 0.0 < self.ransac_confidence < 1.0:
-            raise ConfigError("LocalizeConfig: ransac_max_error_px must be > 0 and ransac_confidence in (0, 1)")
+        check_fields(self, {"other_camera": self.other_camera in ("refuse", "estimate")},
+                     how="must be 'refuse' or 'estimate'")
+        check_fields(self, {"top_k": self.top_k >= 1, "min_inliers": self.min_inliers >= 4,
+                            "min_inlier_ratio": 0.0 <= self.min_inlier_ratio < 1.0,
+                            "ransac_max_error_px": self.ransac_max_error_px > 0,
+                            "ransac_confidence": 0.0 < self.ransac_confidence < 1.0})
 
 
 # "default": quick query features, the map's own as a fallback (≈0.3–0.5 s per 640×480 query);

@@ -7,8 +7,10 @@ from dataclasses import dataclass
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from rephoto.errors import check_fields
 
-@dataclass(frozen=True)
+
+@dataclass(frozen=True, kw_only=True)
 class MatchConfig:
     max_ratio: float = 0.8
     max_distance: float = 0.7  # on unit descriptors (COLMAP's default)
@@ -17,6 +19,11 @@ class MatchConfig:
     # BLAS threads for the similarity products; one is ~2× quicker next to other work on a small CPU
     # (None: the library's default)
     blas_threads: int | None = 1
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"max_ratio": 0.0 < self.max_ratio <= 1.0, "max_distance": self.max_distance > 0,
+                            "chunk": self.chunk >= 1,
+                            "blas_threads": self.blas_threads is None or self.blas_threads >= 1})
 
 
 def match_descriptors(a: np.ndarray, b: np.ndarray, config: MatchConfig | None = None) -> np.ndarray:

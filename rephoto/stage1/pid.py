@@ -15,11 +15,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rephoto.errors import ConfigError
+from rephoto.errors import ConfigError, check_fields
 from rephoto.geometry import wrap_angle
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PIDConfig:
     kp: float = 0.8
     ki: float = 0.05
@@ -30,9 +30,8 @@ class PIDConfig:
     angular: bool = False  # wrap errors and measurement differences to [-pi, pi)
 
     def __post_init__(self) -> None:
-        for name in ("output_limit", "integral_limit", "derivative_tau"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"PIDConfig.{name} must be ≥ 0, got {getattr(self, name)}")
+        check_fields(self, {name: getattr(self, name) >= 0 for name in ("output_limit", "integral_limit",
+                                                                        "derivative_tau")})
 
 
 class PID:
@@ -86,7 +85,7 @@ class PID:
 AXES = ("x", "y", "z", "yaw", "pitch")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PoseControllerConfig:
     """Gains and tolerances for x, y, z (drone frame, metres) and yaw / gimbal pitch (radians)."""
 
@@ -98,6 +97,9 @@ class PoseControllerConfig:
     tol_xyz_m: float = 0.10
     tol_angle: float = math.radians(2.0)
     control_pitch: bool = True
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"tol_xyz_m": self.tol_xyz_m > 0, "tol_angle": self.tol_angle > 0})
 
 
 class PoseController:

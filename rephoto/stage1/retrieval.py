@@ -13,19 +13,23 @@ from pathlib import Path
 
 import numpy as np
 
-from rephoto.errors import InputFileError
+from rephoto.errors import InputFileError, check_fields
 from rephoto.stage1.features import unit_descriptors
 
 logger = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RetrievalConfig:
     num_words: int = 64
     sample_per_image: int = 1000
     max_samples: int = 100_000
     kmeans_iters: int = 20
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_fields(self, {name: getattr(self, name) >= 1 for name in (
+            "num_words", "sample_per_image", "max_samples", "kmeans_iters")})
 
 
 def _onehot(a: np.ndarray, k: int) -> np.ndarray:

@@ -36,7 +36,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rephoto import geometry
-from rephoto.errors import ConfigError, LinkError
+from rephoto.errors import ConfigError, LinkError, check_fields
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.world import SitePlan, VehicleRequest, World
 
@@ -47,7 +47,7 @@ SURVEY_FILE = "survey.json"
 IMAGES_DIR = "images"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SurveyConfig:
     """The survey pattern and the flight.
 
@@ -81,15 +81,10 @@ class SurveyConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not (self.lateral_frac and self.height_frac and self.standoff_frac and self.extra_yaw):
-            raise ConfigError("SurveyConfig: lateral_frac, height_frac, standoff_frac and extra_yaw must be non-empty")
-        if self.clearance_m < 0 or self.fence_margin_m < 0 or self.leg_step_m <= 0:
-            raise ConfigError(
-                f"SurveyConfig: clearance_m/fence_margin_m ≥ 0 and leg_step_m > 0, got "
-                f"{self.clearance_m}, {self.fence_margin_m}, {self.leg_step_m}"
-            )
-        if self.speedup <= 0:
-            raise ConfigError(f"SurveyConfig.speedup must be positive, got {self.speedup}")
+        check_fields(self, {name: bool(getattr(self, name)) for name in (
+            "lateral_frac", "height_frac", "standoff_frac", "extra_yaw")}, how="must not be empty")
+        check_fields(self, {"clearance_m": self.clearance_m >= 0, "fence_margin_m": self.fence_margin_m >= 0,
+                            "leg_step_m": self.leg_step_m > 0, "speedup": self.speedup > 0})
 
 
 SURVEY_PRESETS: dict[str, SurveyConfig] = {
