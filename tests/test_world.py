@@ -200,7 +200,7 @@ def test_every_motion_is_capped_by_the_altitude_limit_even_without_a_fence(tmp_p
 
 
 def test_waypoint_files_and_limits_are_checked_before_anything_flies(tmp_path):
-    from rephoto.stage1.capture import check_waypoints, load_waypoints
+    from rephoto.stage1.photo_flight import check_waypoints, load_waypoints
 
     m = load_mission(_real(tmp_path), check_files=False)
     bad = tmp_path / "wp.yaml"
@@ -235,7 +235,7 @@ import sys
 sys.modules['rephoto.sim'] = None
 from rephoto.mission import load_mission
 from rephoto.world import world_for
-import rephoto.patrol, rephoto.sitemap, rephoto.stage1.survey, rephoto.stage1.capture, rephoto.rephotograph
+import rephoto.patrol, rephoto.sitemap, rephoto.stage1.survey, rephoto.stage1.photo_flight, rephoto.rephotograph
 m = load_mission({str(path)!r})
 w = world_for(m)
 print(w.kind, w.plan(), sorted(w.target_photos(None)))

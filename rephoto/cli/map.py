@@ -81,7 +81,7 @@ def cmd_map_calibrate(args: argparse.Namespace) -> int:
 
 def cmd_map_capture(args: argparse.Namespace) -> int:
     from rephoto.mission import load_mission
-    from rephoto.stage1.capture import capture, load_waypoints
+    from rephoto.stage1.photo_flight import capture, load_waypoints
 
     mission = load_mission(args.mission, check_files=False)
     out = capture(mission, load_waypoints(args.waypoints), Path(args.out))

@@ -510,7 +510,7 @@ def register_images(map_dir: Path, images: list[Path], config: MapConfig | None 
         return mapstore.publish(root, st)
 
 
-def update_map(
+def register_or_rebuild(
     map_dir: Path, images: list[Path], config: MapConfig | None = None, rebuild_from: str = "new"
 ) -> tuple[Path, str]:
     """Register ``images`` into the map; when too few register (the site changed), rebuild.
@@ -569,6 +569,6 @@ __all__ = [
     "map_cameras",
     "quality",
     "register_images",
-    "update_map",
+    "register_or_rebuild",
     "write_index",
 ]

@@ -9,7 +9,7 @@ the straight legs between consecutive waypoints are checked too (a blocked leg g
 detour, or the waypoint is dropped).
 
 ``survey(world, out_dir, config) -> Path`` plans on ``world.plan()`` (a ``rephoto.world.SitePlan``:
-today only the simulator's World has one; a real site is photographed with ``stage1.capture``), takes
+today only the simulator's World has one; a real site is photographed with ``stage1.photo_flight``), takes
 the World's vehicle, flies the plan through the MAVLink client (GUIDED, ``goto_ned``, gimbal),
 captures a still at each waypoint and writes::
 

@@ -55,11 +55,11 @@ def test_retrieval_ranks_the_same_and_neighbouring_views_first(survey, built_map
 
 
 @pytest.mark.slow
-def test_update_map_rebuilds_when_the_site_changed(map_copy, tmp_path):
-    from rephoto.stage1.mapping import update_map
+def test_register_or_rebuild_rebuilds_when_the_site_changed(map_copy, tmp_path):
+    from rephoto.stage1.mapping import register_or_rebuild
 
     resurvey = write_images(site_b(), survey_poses(8), tmp_path / "resurvey", "b")
-    version, action = update_map(map_copy, resurvey, make_config())
+    version, action = register_or_rebuild(map_copy, resurvey, make_config())
     assert action == "rebuilt" and version.name == "v0002"
     m = mapstore.read_manifest(version)
     assert m["kind"] == "build" and m["parent"] == "v0001" and len(m["images"]) == 8
