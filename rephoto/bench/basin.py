@@ -191,7 +191,7 @@ def _fly(setup: br.SiteSetup, target: Any, starts: list[Start], score: Any, loc:
     plans = {m: br.mode_config(m, setup.site.name, bcfg) for m in config.modes}
     aligners = {m: make_aligner(p[0]) for m, p in plans.items() if p is not None}
     shots: list[tuple[np.ndarray, int]] = []
-    source = br.still_source(drone, shots)
+    source = br.recorded_stills(drone, shots)
     calib = br.calibrate(drone, truth, source, setup.site, target.viewpoint, setup.rng, bcfg, setup.survey_cfg,
                           setup.tris, loc, setup.K, setup.version)
     watch = br.live_video(drone, info, bcfg)

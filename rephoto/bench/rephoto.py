@@ -78,8 +78,8 @@ from rephoto.bench.rephoto_flight import (
     kept_photo_truth,
     live_video,
     place,
+    recorded_stills,
     run_settings,
-    still_source,
     vehicle_seed,
 )
 from rephoto.bench.rephoto_score import (
@@ -166,7 +166,7 @@ def fly_trials(site: Any, lighting: str, targets: list[Target], loc: Any, versio
         recorded = run_settings(config, vehicle_seed(config, site.name, lighting, config.conditions))
         watch = live_video(drone, info, config)
         shots: list[tuple[np.ndarray, int]] = []
-        source = still_source(drone, shots)
+        source = recorded_stills(drone, shots)
         if calib is None:
             calib = calibrate(drone, truth, source, site, targets[0].viewpoint, rng, config, survey_cfg, tris,
                               loc, K, version)
@@ -329,9 +329,41 @@ def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = Fals
     return result
 
 
-__all__ = ["CHECKPOINT_MODES", "FLYING", "MODES", "PAPER_TRIALS", "QUICK", "SITES", "TABLE_COLUMNS", "TARGETS",
-           "TRIAL_FIELDS", "RephotoBenchConfig", "SiteSetup", "Target", "TrueScore", "airborne", "bench_site",
-           "calibrate", "calibration_flight", "firmware_version", "flight_localizer", "fly_trials",
-           "kept_photo_truth", "last_finite", "live_video", "mode_config", "patrol_rephoto_config", "place",
-           "prepare_site", "reference_e_kpa", "run", "run_settings", "save_image", "start_pose", "still_source",
-           "summarize", "tables", "vehicle_seed"]
+__all__ = [
+    "CHECKPOINT_MODES",
+    "FLYING",
+    "MODES",
+    "PAPER_TRIALS",
+    "QUICK",
+    "SITES",
+    "TABLE_COLUMNS",
+    "TARGETS",
+    "TRIAL_FIELDS",
+    "RephotoBenchConfig",
+    "SiteSetup",
+    "Target",
+    "TrueScore",
+    "airborne",
+    "bench_site",
+    "calibrate",
+    "calibration_flight",
+    "firmware_version",
+    "flight_localizer",
+    "fly_trials",
+    "kept_photo_truth",
+    "last_finite",
+    "live_video",
+    "mode_config",
+    "patrol_rephoto_config",
+    "place",
+    "prepare_site",
+    "recorded_stills",
+    "reference_e_kpa",
+    "run",
+    "run_settings",
+    "save_image",
+    "start_pose",
+    "summarize",
+    "tables",
+    "vehicle_seed",
+]

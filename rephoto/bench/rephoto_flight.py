@@ -92,7 +92,7 @@ def kept_photo_truth(shots: list[tuple[np.ndarray, int]], res: Any, truth: Any,
     return truth.still_truth(index) if index is not None else (truth.camera_pose(), K)
 
 
-def still_source(drone: Any, shots: list[tuple[np.ndarray, int]]) -> Any:
+def recorded_stills(drone: Any, shots: list[tuple[np.ndarray, int]]) -> Any:
     """Stills over MAVLink, each recorded in ``shots`` with its index (for its true pose)."""
     from rephoto.drone.camera import fetch_still
 
@@ -111,7 +111,7 @@ def calibration_flight(site: Any, lighting: str, viewpoint: str, loc: Any, versi
     calibrates once and reuses the calibration), for flights under other conditions."""
     with airborne(site.name, lighting, config, config.calibration_conditions or config.conditions) as (
             drone, truth, _info):
-        return calibrate(drone, truth, still_source(drone, []), site, viewpoint, rng, config, survey_cfg, tris,
+        return calibrate(drone, truth, recorded_stills(drone, []), site, viewpoint, rng, config, survey_cfg, tris,
                           loc, K, version)
 
 
@@ -142,4 +142,4 @@ def flight_localizer(version: Path, preset: Any, loc: Any) -> Any:
 
 
 __all__ = ["airborne", "calibrate", "calibration_flight", "flight_localizer", "kept_photo_truth", "live_video",
-           "place", "run_settings", "still_source", "vehicle_seed"]
+           "place", "recorded_stills", "run_settings", "vehicle_seed"]

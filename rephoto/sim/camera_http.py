@@ -16,10 +16,11 @@ import math
 import re
 from contextlib import AbstractContextManager
 from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from typing import Protocol
 
 from rephoto.sim.camera_frames import VideoFrame
+from rephoto.sim.http_server import SimHttpServer
 
 logger = logging.getLogger(__name__)
 
@@ -49,14 +50,8 @@ def capture_header(frame: VideoFrame) -> dict[str, str]:
     return {"X-Capture-Time": f"{t:.6f}"} if math.isfinite(t) else {}
 
 
-class CameraHttpServer(ThreadingHTTPServer):
-    # the listen backlog: socketserver's 5 makes a burst of connections (a browser, a slow client or a
-    # scan) wait seconds in SYN retries before a frame request even gets accepted
-    request_queue_size = 128
-
-    def handle_error(self, request: object, client_address: object) -> None:
-        # a request the handler did not expect: logged (socketserver would print to stderr), never fatal
-        logger.warning("camera service: request from %s failed", client_address, exc_info=True)
+class CameraHttpServer(SimHttpServer):
+    what = "camera service"
 
 
 def make_handler(service: FrameServer) -> type[BaseHTTPRequestHandler]:

@@ -23,16 +23,23 @@ import urllib.error
 import urllib.request
 from collections.abc import Callable
 from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from typing import Any
 
 import numpy as np
 
 from rephoto.errors import ConfigError, LinkError, RephotoError
 from rephoto.geometry import Intrinsics, Pose
+from rephoto.sim.http_server import SimHttpServer
 from rephoto.sim.vehicle import VehicleState
 
+
 logger = logging.getLogger(__name__)
+
+
+class TruthHttpServer(SimHttpServer):
+    what = "truth server"
+
 
 _STILL_RE = re.compile(r"^/still/(\d+)$")
 
@@ -82,7 +89,7 @@ class TruthServer:
         self._teleport_fn = teleport_fn
         self._still_fn = still_fn
         self._host, self._port = host, port
-        self._server: ThreadingHTTPServer | None = None
+        self._server: SimHttpServer | None = None
         self._thread: threading.Thread | None = None
 
     @property
@@ -94,10 +101,9 @@ class TruthServer:
 
     def start(self) -> None:
         try:
-            self._server = ThreadingHTTPServer((self._host, self._port), _make_handler(self))
+            self._server = TruthHttpServer((self._host, self._port), _make_handler(self))
         except OSError as e:
             raise LinkError(f"truth server: cannot listen on {self._host}:{self._port}: {e}") from e
-        self._server.daemon_threads = True
         self._thread = threading.Thread(
             target=self._server.serve_forever, kwargs={"poll_interval": 0.1}, name="truth-http", daemon=True
         )
