@@ -32,8 +32,8 @@ class CalibrationFlightConfig:
     tries_per_shot: int = 3  # localization attempts per shot (a fresh frame each)
     move_timeout_s: float = 60.0
     # refuse a calibration whose largest fit residual is larger: outdoors the position estimate wanders
-    # (GNSS without RTK, 0.3 m std in the simulator) by ~0.2 m over one 1 m move, so 0.25 m refused good
-    # campus calibrations (0.258 m measured); 0.4 m still refuses a shot that localized wrongly
+    # (GNSS without RTK) by up to ~0.2 m over one 1 m move, so 0.25 m refused good campus calibrations
+    # (0.258 m measured); 0.4 m still refuses a shot that localized wrongly
     max_residual_m: float = 0.4
     # Room for the moves, checked against the map's points: a short probe move right gives the map's
     # scale, then every move's swept tube (``room_clearance_m`` around it, 25 % longer) must hold fewer
@@ -144,14 +144,19 @@ def calibrate_in_flight(
     if moves is None:
         moves = tuple((name, tuple(config.step_m * x for x in unit)) for name, unit in MOVES)
         _check_room(drone, source, localizer, K, map_dir, poses["original"], config)
-    for what, frd in moves:
+    ends = []
+    for i, (what, frd) in enumerate(moves):
+        # each move is measured from a shot just before it, where it starts: the position estimate wanders
+        # (GNSS: decimetres over the half minute of all three moves), and only the move's own seconds count
+        start = poses["original"] if i == 0 else _localized(source, localizer, K, f"before {what}", config)
         drone.move_body(*frd, timeout_s=config.move_timeout_s)
         try:
             poses[what] = _localized(source, localizer, K, what, config, f" ({_describe(frd)})")
         finally:
             drone.move_body(*(-x for x in frd), timeout_s=config.move_timeout_s)
+        ends.append(poses["original"].center + (poses[what].center - start.center))
     ruf = frd_to_ruf(np.array([m for _, m in moves], dtype=np.float64))
-    calib = solve_calibration_moves(poses["original"].center, [poses[w].center for w, _ in moves], ruf)
+    calib = solve_calibration_moves(poses["original"].center, ends, ruf)
     if calib.max_residual_m > config.max_residual_m:
         raise ConfigError(
             f"drone-frame calibration residual {calib.max_residual_m:.3f} m exceeds {config.max_residual_m} m "

@@ -178,8 +178,9 @@ def test_the_calibration_flies_the_planned_moves_and_recovers_the_frame(tmp_path
 def test_a_shot_that_does_not_localize_says_what_to_do(tmp_path):
     drone = FakeDrone([1.0, 2.0, -1.5], yaw=0.4)
     moves = (("right", (0.0, 1.0, 0.0)), ("up", (0.0, 0.0, -1.0)), ("forward", (1.0, 0.0, 0.0)))
+    # calls: the original, right, the shot before up, up
     with pytest.raises(CalibrationShotFailed, match=r"shot 'up' \(1 m up\).*6 inliers.*photograph that view.*"
                                                     r"rephoto map calibrate"):
-        calibrate_in_flight(drone, _Localizer(drone, fail_at=3), None, _map_dir(tmp_path),
+        calibrate_in_flight(drone, _Localizer(drone, fail_at=4), None, _map_dir(tmp_path),
                             lambda: np.zeros((8, 8, 3), np.uint8), moves=moves)
     assert np.allclose(drone.p, [1.0, 2.0, -1.5])  # came back from the failed shot

@@ -151,7 +151,7 @@ def test_calibration_flight_recovers_the_frame_and_saves_it(tmp_path):
 
 def test_calibration_flight_refuses_a_bad_fit(tmp_path):
     drone = FakeDrone([1.0, 2.0, -3.0], yaw=0.3)
-    loc = FakeLocalizer(drone, seed=8, noise_m=0.15)
+    loc = FakeLocalizer(drone, seed=8, noise_m=0.3)  # decimetres off at every shot
     version = tmp_path / "map"
     version.mkdir()
     (version / "manifest.json").write_text("{}")
