@@ -80,10 +80,13 @@ def _flown(fleet: RunningFleet) -> list[dict]:
     return [json.loads(line) for line in log.read_text().splitlines()] if log.is_file() else []
 
 
-@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+# The fleet's production database where this machine has one (CI has); SQLite, Prefect's default, elsewhere.
+# Both run the same flows on the same server; only the recovery test needs PostgreSQL.
+DATABASE = "sqlite" if _postgres_missing() else "postgresql"
+
+
+@pytest.fixture(scope="module", params=[DATABASE])
 def fleet(request):
-    if request.param == "postgresql" and (why := _postgres_missing()):
-        pytest.skip(f"PostgreSQL: {why}")
     # not under pytest's own temporary folder: it is closed to others, and PostgreSQL runs as 'postgres' for root
     tmp = Path(tempfile.mkdtemp(prefix=f"rephoto-fleet-{request.param}-"))
     tmp.chmod(0o755)
