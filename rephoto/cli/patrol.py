@@ -28,26 +28,40 @@ def _print_patrol(res) -> None:
         print(f"report: {res.report}")
 
 
+def _vehicle_url(args: argparse.Namespace, mission: Any = None) -> str | None:
+    """The vehicle a patrol or one target flies, the same for both commands: ``--vehicle``; else, on a
+    simulated site, a vehicle already answering at the mission's link (``rephoto sim serve``); else None
+    (a real site flies its link, a simulated one starts its own vehicle)."""
+    from rephoto.mission import RealSite, load_mission
+    from rephoto.patrol import running_vehicle
+
+    if args.vehicle is not None:
+        return args.vehicle
+    mission = mission or load_mission(args.mission)
+    if not isinstance(mission.site, RealSite) and running_vehicle(mission.link.mavlink):
+        return mission.link.mavlink
+    return None
+
+
 def cmd_patrol(args: argparse.Namespace) -> int:
     quiet_colmap(args)
     from rephoto.patrol import resolve_patrol, run_patrol
 
     resume = resolve_patrol(args.data, args.resume) if args.resume else None
-    res = run_patrol(args.mission, root=args.data, reports=args.reports, resume=resume, vehicle_url=args.vehicle)
+    url = _vehicle_url(args)
+    res = run_patrol(args.mission, root=args.data, reports=args.reports, resume=resume, vehicle_url=url)
     _print_patrol(res)
     return 0 if res.status == "complete" else 1
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
     quiet_colmap(args)
-    from rephoto.mission import RealSite, load_mission
-    from rephoto.patrol import run_patrol, running_vehicle
+    from rephoto.mission import load_mission
+    from rephoto.patrol import run_patrol
 
     mission = load_mission(args.mission)
     mission.target(args.target)
-    url = args.vehicle
-    if url is None and not isinstance(mission.site, RealSite) and running_vehicle(mission.link.mavlink):
-        url = mission.link.mavlink
+    url = _vehicle_url(args, mission)
     print(f"flying {args.target} on " + (url or "the mission's own simulated vehicle (none answered at "
                                                f"{mission.link.mavlink})"))
     res = run_patrol(args.mission, root=args.data, reports=args.reports, vehicle_url=url, only=[args.target])
@@ -73,7 +87,8 @@ def register(sub: Any) -> None:
     pt = add(sub, "patrol", cmd_patrol, "run a patrol of a mission: map if stale, every target, archive, report")
     pt.add_argument("--mission", required=True)
     pt.add_argument("--resume", default=None, metavar="PATROL_ID", help="resume a patrol (or 'latest')")
-    pt.add_argument("--vehicle", default=None, help="MAVLink URL of a running vehicle (default: the mission's sim)")
+    pt.add_argument("--vehicle", default=None, help="MAVLink URL of a running vehicle (default: on a simulated "
+                    "site, one answering at the mission's link, else the mission's own sim)")
     pt.add_argument("--data", default=None, help="data folder (default $REPHOTO_DATA or data/)")
     pt.add_argument("--reports", default=None, help="report folder (default $REPHOTO_REPORTS or DATA/reports)")
     fl = add(sub, "fly", cmd_fly, "rephotograph one target of a mission (a running vehicle at its link, else its sim)")
