@@ -30,7 +30,7 @@ Aligner = Callable[[np.ndarray, np.ndarray], Any]
 CONTROLLERS = ("auto", "interleaved", "6dof")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RephotoConfig:
     """Budgets and parts of one rephotograph. Times in vehicle seconds unless ``_wall``."""
 

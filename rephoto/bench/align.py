@@ -80,7 +80,7 @@ from rephoto.bench.align_targets import (
 )
 from rephoto.bench.common import markdown_table, write_results
 from rephoto.bench.lighting import LIGHTINGS, relight
-from rephoto.errors import ConfigError
+from rephoto.errors import check_fields
 from rephoto.sim.pairs import SimPairConfig, benchmark_config, generate_sim_pairs
 from rephoto.stage2.align import KeyFlowResult, align_images
 from rephoto.stage2.flowops import sample_flow
@@ -129,9 +129,8 @@ class AlignBenchConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.keyflow_radius is not None and not self.keyflow_radius > 0:
-            raise ConfigError(f"--keyflow-radius (AlignBenchConfig.keyflow_radius): must be > 0 px, "
-                              f"got {self.keyflow_radius:g}")
+        check_fields(self, {"keyflow_radius": self.keyflow_radius is None or self.keyflow_radius > 0},
+                     "(--keyflow-radius) must be > 0 px")
 
 
 BENCH_PRESETS: dict[str, AlignBenchConfig] = {

@@ -37,7 +37,7 @@ import numpy as np
 from rephoto import geometry
 from rephoto.bench import rephoto as br
 from rephoto.bench.common import git_commit, json_default, median, skipped_site, work_folder, write_results
-from rephoto.errors import ConfigError, RephotoError
+from rephoto.errors import ConfigError, RephotoError, check_fields
 
 logger = logging.getLogger(__name__)
 
@@ -64,16 +64,13 @@ class BasinConfig:
         bad = [lv for lv in self.levels_px if not (math.isfinite(lv) and 0 < lv <= MAX_LEVEL_PX)]
         if bad:
             raise ConfigError(f"bench basin: --levels must be in (0, {MAX_LEVEL_PX:g}] px, got {bad}")
-        if self.trials < 1:
-            raise ConfigError(f"bench basin: --trials must be ≥ 1, got {self.trials}")
         unknown = [m for m in self.modes if m not in br.FLYING or m in br.CHECKPOINT_MODES]
         if unknown or not self.modes:
             raise ConfigError(f"bench basin: --modes of capture, full, no_interleave, 6dof; got {unknown}")
         wrong = [s for s in self.sites if s not in br.SITES]
         if wrong:
             raise ConfigError(f"bench basin: unknown sites {wrong} (known: {', '.join(br.SITES)})")
-        if not 0 < self.tolerance < 1:
-            raise ConfigError(f"bench basin: tolerance must be in (0, 1), got {self.tolerance}")
+        check_fields(self, {"trials": self.trials >= 1, "tolerance": 0 < self.tolerance < 1})
 
 
 QUICK = BasinConfig(sites=("indoor",), levels_px=(10.0, 50.0, 100.0), trials=1, modes=("capture",))

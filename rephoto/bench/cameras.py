@@ -60,7 +60,7 @@ from PIL import Image
 from rephoto import geometry
 from rephoto.bench.align import REAL_DIR, SMALL_VIEW_CHANGE, Tally, build_method, real_photo_paths, resize_long
 from rephoto.bench.common import markdown_table, write_results
-from rephoto.errors import ConfigError
+from rephoto.errors import check_fields
 from rephoto.imageio import read_image_rgb
 from rephoto.stage2.align import KeyFlowResult, TargetFeatureCache, align_images
 from rephoto.stage2.kadfp.data import strecha_pairs
@@ -96,8 +96,7 @@ class CamerasBenchConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.pairs_per_scene < 1 or self.long_side < 64:
-            raise ConfigError("CamerasBenchConfig: pairs_per_scene >= 1 and long_side >= 64 required")
+        check_fields(self, {"pairs_per_scene": self.pairs_per_scene >= 1, "long_side": self.long_side >= 64})
 
 
 BENCH_PRESETS: dict[str, CamerasBenchConfig] = {

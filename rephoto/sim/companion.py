@@ -38,7 +38,7 @@ import numpy as np
 
 from rephoto import geometry
 from rephoto.drone import link
-from rephoto.errors import LinkError, LinkTimeout
+from rephoto.errors import LinkError, LinkTimeout, check_fields
 from rephoto.sim.autopilot import AutopilotConfig
 from rephoto.sim.camera_component import CameraComponent
 from rephoto.sim.local_origin import LocalOrigin
@@ -71,6 +71,17 @@ class CompanionConfig:
     seed: int = 0
     camera: AutopilotConfig = field(default_factory=AutopilotConfig)  # the camera's description
     connect_timeout_s: float = 20.0
+
+    def __post_init__(self) -> None:
+        lo, hi = self.gimbal_limits_deg
+        check_fields(self, {
+            "system_id": 1 <= self.system_id <= 255, "vision_hz": self.vision_hz > 0,
+            "wander_std_m": self.wander_std_m >= 0, "wander_vertical_m": self.wander_vertical_m >= 0,
+            "wander_tau_s": self.wander_tau_s > 0, "wander_order": self.wander_order in (1, 2),
+            "gnss_wander_hz": self.gnss_wander_hz > 0, "gimbal_rate_deg_s": self.gimbal_rate_deg_s > 0,
+            "gimbal_limits_deg": lo < hi, "state_hz": self.state_hz > 0,
+            "connect_timeout_s": self.connect_timeout_s > 0,
+        })
 
 
 class _Gimbal:

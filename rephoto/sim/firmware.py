@@ -47,7 +47,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rephoto.errors import ConfigError, FirmwareError, LinkTimeout, RephotoError
+from rephoto.errors import ConfigError, FirmwareError, LinkTimeout, RephotoError, check_fields
 
 logger = logging.getLogger(__name__)
 
@@ -87,24 +87,21 @@ class FirmwareConfig:
     die_with_parent: bool = False
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.instance, int) and 0 <= self.instance <= 50):
-            raise ConfigError(f"FirmwareConfig.instance must be an integer 0–50, got {self.instance!r}")
-        if not (isinstance(self.sysid, int) and 1 <= self.sysid <= 254):
-            raise ConfigError(f"FirmwareConfig.sysid must be an integer 1–254, got {self.sysid!r}")
-        if not (-90.0 <= self.home_lat_deg <= 90.0 and -180.0 <= self.home_lon_deg <= 180.0):
-            raise ConfigError(f"FirmwareConfig home: latitude/longitude out of range: "
-                              f"{self.home_lat_deg!r}, {self.home_lon_deg!r}")
-        for name in ("home_alt_m", "home_yaw"):
-            if not math.isfinite(getattr(self, name)):
-                raise ConfigError(f"FirmwareConfig.{name} must be finite, got {getattr(self, name)!r}")
-        if not (math.isfinite(self.speedup) and 0 < self.speedup <= 100):
-            raise ConfigError(f"FirmwareConfig.speedup must be in (0, 100], got {self.speedup!r}")
-        if not (math.isfinite(self.start_timeout_s) and self.start_timeout_s > 0):
-            raise ConfigError(f"FirmwareConfig.start_timeout_s must be positive, got {self.start_timeout_s!r}")
-        if self.udp_port is not None and not (isinstance(self.udp_port, int) and 0 <= self.udp_port <= 65535):
-            raise ConfigError(f"FirmwareConfig.udp_port must be a port number, got {self.udp_port!r}")
-        if not self.model or any(c.isspace() for c in self.model):
-            raise ConfigError(f"FirmwareConfig.model must be one word (e.g. '+'), got {self.model!r}")
+        check_fields(self, {"instance": isinstance(self.instance, int) and 0 <= self.instance <= 50},
+                     "must be an integer 0–50")
+        check_fields(self, {"sysid": isinstance(self.sysid, int) and 1 <= self.sysid <= 254},
+                     "must be an integer 1–254")
+        check_fields(self, {"home_lat_deg": -90.0 <= self.home_lat_deg <= 90.0,
+                            "home_lon_deg": -180.0 <= self.home_lon_deg <= 180.0}, "is out of range")
+        check_fields(self, {name: math.isfinite(getattr(self, name)) for name in ("home_alt_m", "home_yaw")},
+                     "must be finite")
+        check_fields(self, {"speedup": math.isfinite(self.speedup) and 0 < self.speedup <= 100}, "must be in (0, 100]")
+        check_fields(self, {"start_timeout_s": math.isfinite(self.start_timeout_s) and self.start_timeout_s > 0},
+                     "must be positive")
+        udp_ok = self.udp_port is None or (isinstance(self.udp_port, int) and 0 <= self.udp_port <= 65535)
+        check_fields(self, {"udp_port": udp_ok}, "must be a port number")
+        check_fields(self, {"model": bool(self.model) and not any(c.isspace() for c in self.model)},
+                     "must be one word (e.g. '+')")
         for name, value in self.params.items():
             if not isinstance(name, str) or not _PARAM_NAME.match(name):
                 raise ConfigError(f"FirmwareConfig.params: {name!r} is not an ArduPilot parameter name "

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from rephoto import geometry
-from rephoto.errors import ConfigError, InputFileError
+from rephoto.errors import ConfigError, InputFileError, check_fields
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.pairformat import EVAL_DIR, FORMAT, MANIFEST_NAME
 
@@ -77,13 +77,10 @@ class SimPairConfig:
                     raise ConfigError(
                         f"SimPairConfig.{field_name}: unknown lighting {n!r}; known: {', '.join(lighting_names())}"
                     )
-        if self.width < 16 or self.height < 16 or not 1.0 < self.hfov_deg < 170.0:
-            raise ConfigError(f"SimPairConfig: bad image size {self.width}×{self.height} or hfov {self.hfov_deg}")
-        if self.pairs_per_viewpoint < 1 or not 0.0 <= self.p_change <= 1.0:
-            raise ConfigError(
-                f"SimPairConfig: pairs_per_viewpoint >= 1 and p_change in [0, 1], got "
-                f"{self.pairs_per_viewpoint}, {self.p_change}"
-            )
+        check_fields(self, {
+            "width": self.width >= 16, "height": self.height >= 16, "hfov_deg": 1.0 < self.hfov_deg < 170.0,
+            "pairs_per_viewpoint": self.pairs_per_viewpoint >= 1, "p_change": 0.0 <= self.p_change <= 1.0,
+        })
 
     @property
     def intrinsics(self) -> Intrinsics:

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from rephoto import geometry
-from rephoto.errors import ConfigError, InputFileError, NoCalibrationSpot
+from rephoto.errors import ConfigError, InputFileError, NoCalibrationSpot, check_fields
 from rephoto.geometry import Intrinsics, Pose
 from rephoto.stage1.mapstore import POSITIONS_FILE
 
@@ -54,9 +54,8 @@ class CalibrationPlanConfig:
     min_frame_images: int = 4
 
     def __post_init__(self) -> None:
-        if not self.steps_m or min(self.steps_m) <= 0 or self.min_visible_points < 1 or self.clearance_m <= 0:
-            raise ConfigError(f"CalibrationPlanConfig: steps_m > 0, min_visible_points ≥ 1, clearance_m > 0; got "
-                              f"{self.steps_m}, {self.min_visible_points}, {self.clearance_m}")
+        check_fields(self, {"steps_m": bool(self.steps_m) and min(self.steps_m) > 0,
+                            "min_visible_points": self.min_visible_points >= 1, "clearance_m": self.clearance_m > 0})
 
 
 @dataclass(frozen=True)

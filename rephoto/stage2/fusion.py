@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from rephoto.errors import ConfigError
+from rephoto.errors import ConfigError, check_fields
 from rephoto.stage2.flowops import pixel_grid
 
 DIS_PRESETS = {
@@ -52,10 +52,10 @@ class VariationalConfig:
     delta: float = 5.0  # brightness-constancy weight
 
     def __post_init__(self) -> None:
-        if self.fixed_point_iterations < 1 or self.sor_iterations < 1:
-            raise ValueError("VariationalConfig: fixed_point_iterations and sor_iterations must be >= 1")
-        if min(self.alpha, self.gamma, self.delta) < 0:
-            raise ValueError("VariationalConfig: alpha, gamma and delta must be >= 0")
+        check_fields(self, {"fixed_point_iterations": self.fixed_point_iterations >= 1,
+                            "sor_iterations": self.sor_iterations >= 1}, "must be >= 1")
+        check_fields(self, {"alpha": self.alpha >= 0, "gamma": self.gamma >= 0, "delta": self.delta >= 0},
+                     "must be >= 0")
 
 
 def variational_refine(a: np.ndarray, b: np.ndarray, flow: np.ndarray, cfg: VariationalConfig) -> np.ndarray:
@@ -89,18 +89,13 @@ class DenseFusionConfig:
     variational: VariationalConfig | None = field(default_factory=lambda: VariationalConfig())
 
     def __post_init__(self) -> None:
-        if self.window < 1 or self.window % 2 == 0:
-            raise ValueError(f"DenseFusionConfig.window must be odd and >= 1, got {self.window}")
-        if not 0 <= self.dis_margin <= 1:
-            raise ValueError(f"DenseFusionConfig.dis_margin must be in [0, 1] (0: never beyond the gate), "
-                             f"got {self.dis_margin}")
-        if not self.dis_gate > 0:
-            raise ValueError(f"DenseFusionConfig.dis_gate must be > 0, got {self.dis_gate}")
-        if self.long_side < 16:
-            raise ValueError(f"DenseFusionConfig.long_side must be >= 16, got {self.long_side}")
-        for name in (self.dis_preset, self.residual_preset):
-            if name not in DIS_PRESETS:
-                raise ValueError(f"DenseFusionConfig: unknown DIS preset {name!r}; choose one of {sorted(DIS_PRESETS)}")
+        check_fields(self, {"window": self.window >= 1 and self.window % 2 == 1}, "must be odd and >= 1")
+        check_fields(self, {"dis_margin": 0 <= self.dis_margin <= 1}, "must be in [0, 1] (0: never beyond the gate)")
+        check_fields(self, {"dis_gate": self.dis_gate > 0, "long_side": self.long_side >= 16},
+                     "is out of range (dis_gate > 0, long_side >= 16)")
+        check_fields(self, {"dis_preset": self.dis_preset in DIS_PRESETS,
+                            "residual_preset": self.residual_preset in DIS_PRESETS},
+                     f"is not a DIS preset (one of {sorted(DIS_PRESETS)})")
 
 
 def warp_by_flow(img: np.ndarray, flow: np.ndarray) -> np.ndarray:

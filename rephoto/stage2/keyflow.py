@@ -27,6 +27,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial import cKDTree
 
+from rephoto.errors import check_fields
 from rephoto.stage2.flowops import check_flow, sample_flow
 from rephoto.stage2.keypoints import SiftConfig, root_sift
 from rephoto.stage2.refine import KeypointRefineConfig, refine_ends
@@ -43,11 +44,9 @@ class KeyFlowConfig:
     refine: KeypointRefineConfig | None = None  # LK refinement of the flow ends; None: the raw flow
 
     def __post_init__(self) -> None:
-        if self.endpoint not in ("keypoint", "flow"):
-            raise ValueError(f"KeyFlowConfig.endpoint must be 'keypoint' or 'flow', got {self.endpoint!r}")
+        check_fields(self, {"endpoint": self.endpoint in ("keypoint", "flow")}, "must be 'keypoint' or 'flow'")
         d = self.max_descriptor_distance
-        if d is not None and not 0 < d <= 2:
-            raise ValueError(f"KeyFlowConfig.max_descriptor_distance must be in (0, 2] or None, got {d!r}")
+        check_fields(self, {"max_descriptor_distance": d is None or 0 < d <= 2}, "must be in (0, 2] or None")
 
 
 def select_key_flow(

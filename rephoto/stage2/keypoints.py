@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from rephoto.errors import check_fields
 from rephoto.stage2.normalize import NormalizeConfig, normalize_gray
 
 
@@ -17,6 +18,10 @@ class SiftConfig:
     edge_threshold: float = 10.0
     sigma: float = 1.6
     normalize: NormalizeConfig = field(default_factory=NormalizeConfig)
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"max_keypoints": self.max_keypoints >= 1, "contrast_threshold": self.contrast_threshold > 0,
+                            "edge_threshold": self.edge_threshold > 0, "sigma": self.sigma > 0})
 
 
 def _sift(cfg: SiftConfig) -> cv2.SIFT:

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import torch
 
-from rephoto.errors import AlignmentFailed, ConfigError
+from rephoto.errors import AlignmentFailed, ConfigError, check_fields
 from rephoto.stage2.flowops import resize_flow
 from rephoto.stage2.fusion import DIS_PRESETS, DenseFusionConfig, dis_flow, fuse_with_dis
 from rephoto.stage2.imageio import check_rgb
@@ -80,6 +80,9 @@ class DISConfig:
     long_side: int | None = 640  # work resolution (long side, px); None = full size
     normalize: NormalizeConfig = field(default_factory=NormalizeConfig)
 
+    def __post_init__(self) -> None:
+        check_fields(self, {"long_side": self.long_side is None or self.long_side >= 16}, "must be >= 16 or None")
+
 
 class DISMethod:
     """OpenCV DIS optical flow on contrast-normalised grey images, both directions."""
@@ -109,6 +112,10 @@ class SIFTMatchConfig:
     ransac_threshold: float = 3.0  # px
     min_inliers: int = 8
     sift: SiftConfig = field(default_factory=SiftConfig)
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"ratio": 0 < self.ratio <= 1, "ransac_threshold": self.ransac_threshold > 0,
+                            "min_inliers": self.min_inliers >= 4})
 
 
 class SIFTMethod:
@@ -175,6 +182,10 @@ class KADFPInferenceConfig:
     # Dense refinement: per-pixel fusion of the network's flow with DIS (``stage2.fusion``) at
     # 640 px; None: the network's flow, upsampled.
     fuse: DenseFusionConfig | None = field(default_factory=DenseFusionConfig)
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"long_side": self.long_side >= 16, "iters": self.iters is None or self.iters >= 1,
+                            "device": bool(self.device), "threads": self.threads is None or self.threads >= 1})
 
 
 class KADFPMethod:

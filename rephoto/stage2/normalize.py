@@ -10,6 +10,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from rephoto.errors import check_fields
+
 
 @dataclass(frozen=True, kw_only=True)
 class NormalizeConfig:
@@ -17,6 +19,10 @@ class NormalizeConfig:
     tiles: int = 8
     target_mean: float = 0.45  # auto-gamma brings a dark image's mean brightness up to this
     dark_mean: float = 0.3  # ...when its mean is below this
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"clip_limit": self.clip_limit > 0, "tiles": self.tiles >= 1,
+                            "target_mean": 0 < self.target_mean < 1, "dark_mean": 0 <= self.dark_mean <= 1})
 
 
 def _gray(img: np.ndarray) -> np.ndarray:

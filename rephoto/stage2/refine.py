@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from rephoto.errors import check_fields
+
 
 @dataclass(frozen=True, kw_only=True)
 class KeypointRefineConfig:
@@ -25,12 +27,10 @@ class KeypointRefineConfig:
     fallback_radius: float | None = 1.5
 
     def __post_init__(self) -> None:
-        if self.window < 3 or self.window % 2 == 0:
-            raise ValueError(f"KeypointRefineConfig.window must be odd and >= 3, got {self.window}")
-        if self.pyramid_levels < 0 or self.max_iterations < 1:
-            raise ValueError("KeypointRefineConfig: pyramid_levels >= 0 and max_iterations >= 1 required")
-        if self.fallback_radius is not None and not self.fallback_radius > 0:
-            raise ValueError(f"KeypointRefineConfig.fallback_radius must be > 0 or None, got {self.fallback_radius}")
+        check_fields(self, {"window": self.window >= 3 and self.window % 2 == 1}, "must be odd and >= 3")
+        check_fields(self, {"pyramid_levels": self.pyramid_levels >= 0, "max_iterations": self.max_iterations >= 1})
+        check_fields(self, {"fallback_radius": self.fallback_radius is None or self.fallback_radius > 0},
+                     "must be > 0 or None")
 
 
 def refine_ends(

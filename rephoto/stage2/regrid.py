@@ -35,6 +35,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from rephoto.errors import check_fields
 from rephoto.stage2.flowops import check_flow, pixel_grid
 from rephoto.stage2.methods import AlignmentFailed
 
@@ -65,8 +66,9 @@ class RegridConfig:
     estimate_same_size: bool = False
 
     def __post_init__(self) -> None:
-        if not 0 < self.ratio < 1 or self.ransac_threshold <= 0 or self.min_inliers < 4:
-            raise ValueError("RegridConfig: ratio in (0, 1), ransac_threshold > 0 and min_inliers >= 4 required")
+        check_fields(self, {"ratio": 0 < self.ratio < 1, "ransac_threshold": self.ransac_threshold > 0,
+                            "min_inliers": self.min_inliers >= 4}, "is out of range (ratio in (0, 1), "
+                     "ransac_threshold > 0, min_inliers >= 4)")
 
 
 def _apply(G: np.ndarray, pts: np.ndarray) -> np.ndarray:

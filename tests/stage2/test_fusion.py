@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from rephoto.errors import ConfigError
 from rephoto.stage2.fusion import (
     DenseFusionConfig,
     VariationalConfig,
@@ -98,7 +99,7 @@ def test_kadfp_fusion_recovers_a_shift_a_random_network_misses(photo: np.ndarray
     "kw", [{"window": 4}, {"long_side": 8}, {"dis_preset": "slow"}, {"residual_preset": ""}, {"dis_gate": 0}]
 )
 def test_fusion_config_rejects_bad_values(kw: dict) -> None:
-    with pytest.raises(ValueError, match="DenseFusionConfig"):
+    with pytest.raises(ConfigError, match="DenseFusionConfig"):
         DenseFusionConfig(**kw)
 
 
@@ -130,5 +131,5 @@ def test_variational_refinement_smooths_out_a_noisy_flow(photo: np.ndarray) -> N
 
 
 def test_fusion_config_refuses_a_margin_outside_0_1() -> None:
-    with pytest.raises(ValueError, match="dis_margin"):
+    with pytest.raises(ConfigError, match="dis_margin"):
         DenseFusionConfig(dis_margin=1.5)

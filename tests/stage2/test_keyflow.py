@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from rephoto.errors import ConfigError
 from rephoto.stage2.imageio import read_rgb
 from rephoto.stage2.keyflow import KeyFlowConfig, e_kpa, select_key_flow
 from rephoto.stage2.keypoints import SiftConfig, detect_keypoints
@@ -86,7 +87,7 @@ def test_descriptor_check_drops_flow_ends_on_unlike_keypoints() -> None:
     np.testing.assert_allclose(kf[:, :2], kp_t[:1])
     paper = KeyFlowConfig(radius=1.0, fb_threshold=0.0, max_descriptor_distance=None)
     assert len(select_key_flow(_flow(), kp_t, kp_c, paper, desc_target=desc_t, desc_current=desc_c)) == 2
-    with pytest.raises(ValueError, match="max_descriptor_distance"):
+    with pytest.raises(ConfigError, match="max_descriptor_distance"):
         KeyFlowConfig(max_descriptor_distance=3.0)
 
 

@@ -4,6 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
+from rephoto.errors import ConfigError
 from rephoto.stage2.keyflow import KeyFlowConfig, select_key_flow
 from rephoto.stage2.keypoints import detect_and_describe
 from rephoto.stage2.normalize import normalize_gray
@@ -51,7 +52,7 @@ def test_refined_key_flow_survives_where_the_coarse_flow_fails_the_paper_rule(ph
 
 
 def test_refine_config_rejects_an_even_window() -> None:
-    with pytest.raises(ValueError, match="window"):
+    with pytest.raises(ConfigError, match="window"):
         KeypointRefineConfig(window=20)
 
 

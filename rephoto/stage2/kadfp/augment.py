@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from rephoto.errors import check_fields
+
 
 @dataclass(frozen=True, kw_only=True)
 class PhotometricConfig:
@@ -22,6 +24,18 @@ class PhotometricConfig:
     p_blur: float = 0.15
     p_night: float = 0.25
     night_exposure: tuple[float, float] = (0.08, 0.3)
+
+    def __post_init__(self) -> None:
+        def span(lo: float, hi: float, least: float = 0.0) -> bool:
+            return least <= lo <= hi
+
+        check_fields(self, {
+            "p_apply": 0 <= self.p_apply <= 1, "p_blur": 0 <= self.p_blur <= 1, "p_night": 0 <= self.p_night <= 1,
+            "gamma_range": span(*self.gamma_range) and self.gamma_range[0] > 0,
+            "exposure_range": span(*self.exposure_range) and self.exposure_range[0] > 0,
+            "colour_gain": 0 <= self.colour_gain < 1, "noise_std": span(*self.noise_std),
+            "night_exposure": span(*self.night_exposure) and self.night_exposure[0] > 0,
+        })
 
 
 def photometric(img: np.ndarray, rng: np.random.Generator, cfg: PhotometricConfig = PhotometricConfig()) -> np.ndarray:

@@ -22,7 +22,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-from rephoto.errors import ConfigError
+from rephoto.errors import ConfigError, check_fields
 
 
 class EncoderKind(enum.StrEnum):
@@ -48,12 +48,19 @@ class TwinsConfig:
     window: int = 7
     mlp_ratio: float = 2.0
 
+    def __post_init__(self) -> None:
+        sizes = {name: all(v >= 1 for v in getattr(self, name)) for name in ("dims", "depths", "heads", "sr_ratios")}
+        check_fields(self, {**sizes, "window": self.window >= 1, "mlp_ratio": self.mlp_ratio > 0})
+
 
 @dataclass(frozen=True, kw_only=True)
 class CnnConfig:
     """RAFT's BasicEncoder with configurable widths: stem (stride 2) and three residual layers."""
 
     dims: tuple[int, int, int] = (32, 48, 64)
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"dims": len(self.dims) == 3 and all(d >= 1 for d in self.dims)})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -85,8 +92,8 @@ class ModelConfig:
         for d, h in zip(t.dims, t.heads, strict=True):
             if d % h:
                 raise ConfigError(f"ModelConfig.twins: dim {d} not divisible by heads {h}")
-        if self.iters < 1 or self.corr_levels < 1 or self.corr_radius < 0:
-            raise ConfigError(f"ModelConfig: bad iters/corr sizes ({self.iters}, {self.corr_levels})")
+        check_fields(self, {"iters": self.iters >= 1, "corr_levels": self.corr_levels >= 1,
+                            "corr_radius": self.corr_radius >= 0})
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -34,7 +34,7 @@ import torch
 from torch.utils.data import Dataset
 
 from rephoto import geometry
-from rephoto.errors import ConfigError, InputFileError
+from rephoto.errors import ConfigError, InputFileError, check_fields
 from rephoto.stage2.imageio import read_rgb
 from rephoto.stage2.kadfp.augment import PhotometricConfig, photometric
 from rephoto.stage2.kadfp.sensor import SensorConfig, sensor_relight
@@ -57,6 +57,12 @@ class DataConfig:
     min_baseline: float = 1e-6  # posed pairs closer than this (in pose units) give no SED
     sensor: SensorConfig | None = None  # the camera model, in place of ``photometric``; None: photometric
     hold_out: tuple[str, ...] = ()  # Strecha-style scene folder names that never train ("Herz-Jesus-P8")
+
+    def __post_init__(self) -> None:
+        lo, hi = self.scale_jitter
+        check_fields(self, {"crop_hw": len(self.crop_hw) == 2 and min(self.crop_hw) >= 8,
+                            "max_keypoints": self.max_keypoints >= 1, "scale_jitter": 0 < lo <= hi,
+                            "min_baseline": self.min_baseline >= 0})
 
 
 @dataclass(frozen=True)

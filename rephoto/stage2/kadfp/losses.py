@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from rephoto import geometry
+from rephoto.errors import check_fields
 from rephoto.stage2.kadfp.corr import bilinear_sampler, coords_grid
 
 
@@ -26,6 +27,10 @@ class LossConfig:
     sed_scale: float = 20.0
     w_sed: float = 1.0
     w_bit: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"alpha_kp": self.alpha_kp >= 0, "gamma": 0 < self.gamma <= 1,
+                            "sed_scale": self.sed_scale > 0, "w_sed": self.w_sed >= 0, "w_bit": self.w_bit >= 0})
 
 
 def fundamental_torch(

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from rephoto.errors import check_fields
+
 
 class Warp:
     """Interface: ``forward(pts)`` = T, ``inverse(pts)`` = T⁻¹, both N×2 float64 -> N×2."""
@@ -105,6 +107,14 @@ class WarpConfig:
     max_shift: float = 0.12  # fraction of the image size
     tps_grid: int = 3
     tps_jitter: float = 0.06  # fraction of the image size
+
+    def __post_init__(self) -> None:
+        lo, hi = self.scale_range
+        check_fields(self, {
+            "p_tps": 0 <= self.p_tps <= 1, "max_rotation": self.max_rotation >= 0, "scale_range": 0 < lo <= hi,
+            "max_aniso": self.max_aniso >= 0, "max_shear": self.max_shear >= 0, "max_shift": self.max_shift >= 0,
+            "tps_grid": self.tps_grid >= 2, "tps_jitter": self.tps_jitter >= 0,
+        })
 
 
 def random_warp(rng: np.random.Generator, h: int, w: int, cfg: WarpConfig = WarpConfig()) -> Warp:
