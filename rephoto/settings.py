@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from rephoto.mission import Mission, RealSite, Rephotography, field_lines, load_mission
+from rephoto.sitl import DEFAULT_SITL, ENV_SITL
 
 
 def site_indoor(mission: Mission) -> bool:
@@ -67,7 +68,6 @@ class Setting:
     source: str  # default | mission FILE:LINE | environment $VAR | flag --x
 
 
-ENV_SITL = "REPHOTO_ARDUPILOT_SITL"  # as rephoto.sim.firmware reads it (the pipeline does not import it)
 
 
 def effective(mission_path: str | Path, *, data: str | None = None, reports: str | None = None,
@@ -133,7 +133,7 @@ def _place_rows(mission: Mission, data: str | None, reports: str | None, vehicle
         rows.append(Setting(name="vehicle", value=f"the mission's own simulator ({autopilot})",
                             source=src("sim", "autopilot")))
         if autopilot == "ardupilot":
-            rows.append(_chosen("sim.sitl", None, "", env, ENV_SITL, "../shared/tools/ardupilot/arducopter"))
+            rows.append(_chosen("sim.sitl", None, "", env, ENV_SITL, str(DEFAULT_SITL)))
     rows.append(Setting(name="link.camera", value=mission.link.camera, source=src("link", "camera")))
     return rows
 

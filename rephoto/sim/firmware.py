@@ -48,12 +48,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rephoto.errors import ConfigError, FirmwareError, LinkTimeout, RephotoError, check_fields
+from rephoto.sitl import DEFAULT_SITL, ENV_SITL
 
 logger = logging.getLogger(__name__)
 
-ENV_SITL = "REPHOTO_ARDUPILOT_SITL"
-_REPO = Path(__file__).resolve().parents[2]
-DEFAULT_SITL = _REPO.parent / "shared" / "tools" / "ardupilot" / "arducopter"
 TCP_BASE_PORT = 5760  # SERIAL0; -I N adds 10·N
 UDP_BASE_PORT = 14550  # where --serial1 sends by default here; + 10·N
 _PARAM_NAME = re.compile(r"^[A-Z][A-Z0-9_]{0,15}$")
