@@ -421,3 +421,48 @@ def test_transit_hands_a_target_back_only_while_nothing_has_moved(tmp_path):
     drone.fail_telemetry = False
     rec = fly_target(*args)  # a transit that moved and failed is archived as failed, never handed back
     assert drone.calls == ["goto"] and rec.status == "failed" and "transit failed" in rec.message and flown == []
+
+
+def test_the_transit_after_a_rephotographed_target_takes_out_the_drones_wander_against_the_map(tmp_path):
+    """At a target it rephotographed, the drone's estimate said it was 0.6 m east of the map's viewpoint (the
+    estimate wandered): the route to the next target is planned from where the map puts it, flown shifted."""
+    from dataclasses import replace
+
+    from rephoto.mission import load_mission
+    from rephoto.patrol import fly_target
+
+    class Drone(FakeDrone):
+        here, wander, gotos = np.zeros(3), np.zeros(3), []
+
+        def telemetry(self):
+            return SimpleNamespace(**{**vars(super().telemetry()), "position_ned": self.here})
+
+        def goto_ned(self, p, yaw, timeout_s):
+            self.gotos.append(np.asarray(p))
+            self.here = np.asarray(p)
+
+        def set_gimbal_pitch(self, pitch, wait=True, timeout_s=10.0):
+            pass
+
+    m = load_mission(write_mission(tmp_path))
+    sm = replace(fake_site_map(tmp_path), anchor={"position_ned": [0.0, 0.0, -1.5], "yaw": 0.0})
+    drone, routes, fake = Drone(), [], fake_fly([])
+
+    def fly(drone, *args, **kwargs):  # Stage 2 puts the camera at the viewpoint; the estimate is off by the wander
+        res = fake(drone, *args, **kwargs)
+        drone.here = sm.target_ned(res.target_id)[0] + drone.wander
+        return res
+
+    veh = Vehicle(drone, lambda: _texture(0), lambda: _texture(0),
+                  route=lambda a, b: routes.append((np.asarray(a), np.asarray(b))) or [b])
+    first, second = m.targets[0], m.targets[1]
+    rest = (patrol_config(m, CFG), fly, fake_aligner, None)
+    assert fly_target(veh, sm, object(), first, m, *rest).status == "ok"
+    assert np.allclose(veh.map_offset, 0.0)  # no wander yet
+    drone.wander = np.array([0.0, 0.6, 0.0])
+    fly_target(veh, sm, object(), first, m, *rest)
+    assert np.allclose(veh.map_offset, drone.wander)
+    fly_target(veh, sm, object(), second, m, *rest)
+    a, b = routes[-1]
+    assert np.allclose(a, sm.target_ned(first.id)[0]) and np.allclose(b, sm.target_ned(second.id)[0])  # on the map
+    assert np.allclose(drone.gotos[-1], sm.target_ned(second.id)[0] + drone.wander)  # flown in the drone's frame

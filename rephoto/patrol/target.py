@@ -4,6 +4,7 @@ the change analysis of the final photo, as one TargetRecord for the archive."""
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -23,6 +24,8 @@ from rephoto.patrol.vehicle import Vehicle
 from rephoto.rephotograph import RephotoResult, TargetSpec
 from rephoto.sitemap import SiteMap
 
+logger = logging.getLogger(__name__)
+
 
 def _read_rgb(path: Path) -> np.ndarray:
     from rephoto.stage1.features import read_image_rgb
@@ -35,7 +38,9 @@ def _transit(veh: Vehicle, site_map: SiteMap, t: Target, mission: Mission, confi
     where = site_map.target_ned(t.id)
     if where is None:
         return None  # no anchor (real site calibrated in place): Stage 1 flies from where it is
-    p, yaw, pitch = where
+    p_map, yaw, pitch = where
+    offset = np.zeros(3) if veh.map_offset is None else veh.map_offset  # the route is planned in the map's frame
+    p = p_map + offset  # and flown in the drone's own
     if -p[2] > mission.safety.max_altitude_m:
         return f"target at {-p[2]:.1f} m is above safety.max_altitude_m {mission.safety.max_altitude_m:g}"
     fence = mission.safety.geofence
@@ -45,11 +50,33 @@ def _transit(veh: Vehicle, site_map: SiteMap, t: Target, mission: Mission, confi
         here = np.asarray(veh.drone.telemetry().position_ned, float)
     except LinkError as e:
         raise TargetNotStarted(f"not started: no telemetry before the transit to {t.id} ({e})") from None
-    points = veh.route(here, p) if veh.route is not None else [p]  # nothing has moved up to here
+    points = veh.route(here - offset, p_map) if veh.route is not None else [p_map]  # nothing has moved up to here
     for q in points:
-        veh.drone.goto_ned(np.asarray(q), yaw, timeout_s=config.transit_timeout_s)
+        veh.drone.goto_ned(np.asarray(q) + offset, yaw, timeout_s=config.transit_timeout_s)
     veh.drone.set_gimbal_pitch(pitch, wait=True, timeout_s=10.0)
     return None
+
+
+MAX_MAP_OFFSET_M = 5.0  # a larger difference is not wander: the drone is not where the map says
+
+
+def _reanchor(veh: Vehicle, site_map: SiteMap, t: Target, res: RephotoResult) -> None:
+    """After a rephotograph that succeeded, the camera is at the target's viewpoint: where the drone's estimate
+    then says it is, against the map's position of that viewpoint, is the offset the next transit takes out."""
+    where = site_map.target_ned(t.id) if res.success else None
+    if where is None:
+        return
+    try:
+        offset = np.asarray(veh.drone.telemetry().position_ned, float) - where[0]
+    except LinkError:
+        return
+    if np.linalg.norm(offset) > MAX_MAP_OFFSET_M:
+        logger.warning("patrol: at %s the drone's estimate is %.1f m from the map's viewpoint; not used for the "
+                       "next transit", t.id, np.linalg.norm(offset))
+        return
+    logger.info("patrol: at %s the drone's estimate is %s m off the map (wander): taken out of the next transit",
+                t.id, np.round(offset, 2).tolist())
+    veh.map_offset = offset
 
 
 def _history(res: RephotoResult) -> list[dict[str, Any]]:
@@ -117,6 +144,7 @@ def fly_target(veh: Vehicle, site_map: SiteMap, localizer: Any, t: Target, missi
             flog.close()
     if isinstance(res, str):
         return TargetRecord(**base, status="failed", message=res, poses={"target": entry.pose}, extra=extra)
+    _reanchor(veh, site_map, t, res)
     current = res.final_image
     if current is None:  # a failed flight: what the drone sees where it gave up
         with contextlib.suppress(LinkError, CameraError):

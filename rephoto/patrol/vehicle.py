@@ -39,6 +39,10 @@ class Vehicle:
     own_process: bool = False
     # opens the live stream for capture on alignment (``stage2.capture.LiveStream``; None: off)
     live: Callable[[], Any] | None = None
+    # the drone's position estimate minus where the map puts it, at the last target it rephotographed (the
+    # camera was then at the target's viewpoint): the GNSS or odometry wander since the map was made, which
+    # the transit to the next target takes out (None: not known yet)
+    map_offset: np.ndarray | None = None
 
 
 def drone_key(mission: Mission, vehicle_url: str | None = None) -> str:
