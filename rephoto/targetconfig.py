@@ -45,8 +45,11 @@ class RephotoConfig:
     budget_wall_s: float = 600.0  # both stages together
     settle_s: float = 0.5  # hover after each step before the next look
     # then wait (at most still_timeout_s more) until the reported speed is below still_speed_m_s, so a
-    # look, its PnP pose and the final still all see a drone at rest rather than one still braking
-    still_speed_m_s: float = 0.02
+    # look, its PnP pose and the final still all see a drone at rest rather than one still braking. Above
+    # the noise of a GNSS velocity estimate: ArduCopter's EKF reports 1.8 / 2.9 / 4.0 cm/s (p10 / median /
+    # p90) hovering under `paper` outdoors, so 2 cm/s made nearly every step wait the whole timeout while
+    # the position wandered (a firmware patrol's flight log, yard meter_1, 2026-12-24)
+    still_speed_m_s: float = 0.05
     still_timeout_s: float = 2.0
     rotation_check: bool = True  # pass K to decide(): rotate at once when a pure rotation explains the flow
     yaw_gain: float = 0.8  # fraction of the measured yaw error turned per rotate step
