@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         except (RephotoError, DatabaseError) as e:  # bad input: one line, exit 2, nothing flies
             print(f"serve-fleet: {e}", file=sys.stderr)
             return 2
-        except (serve.Stop, KeyboardInterrupt) as e:
+        except (serve.StopSignal, KeyboardInterrupt) as e:
             print(f"serve-fleet: {e or 'SIGINT'}: stopping the workers, the server and the database",
                   file=sys.stderr, flush=True)
             return 0

@@ -33,7 +33,7 @@ _PR_SET_PDEATHSIG = 1
 _PR_SET_CHILD_SUBREAPER = 36
 
 
-class Stop(Exception):
+class StopSignal(Exception):
     """A stop signal arrived."""
 
     def __init__(self, signum: int) -> None:
@@ -140,11 +140,11 @@ def stop_orphans(wait_s: float = 5.0) -> None:
 
 
 def _raise_stop(signum: int, _frame: object) -> None:
-    raise Stop(signum)
+    raise StopSignal(signum)
 
 
 def supervise() -> None:
-    """Make this process the child subreaper of its tree, and turn each of STOP_SIGNALS into ``Stop``."""
+    """Make this process the child subreaper of its tree, and turn each of STOP_SIGNALS into ``StopSignal``."""
     _prctl(_PR_SET_CHILD_SUBREAPER, 1)
     for sig in STOP_SIGNALS:
         signal.signal(sig, _raise_stop)
@@ -156,7 +156,7 @@ def _run_cli(cmd: list[str], env: dict[str, str], timeout_s: float) -> None:
     try:
         if proc.wait(timeout=timeout_s) != 0:
             raise SystemExit(f"serve: {' '.join(cmd[1:3])} failed ({proc.returncode})")
-    except (Stop, subprocess.TimeoutExpired):
+    except (StopSignal, subprocess.TimeoutExpired):
         stop(proc, 5.0)
         raise
 
@@ -190,7 +190,7 @@ def main() -> int:
     supervise()
     try:
         return serve(api, env, procs)
-    except (Stop, KeyboardInterrupt) as e:
+    except (StopSignal, KeyboardInterrupt) as e:
         print(f"serve: {e or 'SIGINT'}: stopping the worker and the server", file=sys.stderr, flush=True)
         return 0
     finally:
