@@ -1,10 +1,12 @@
-"""Drone-frame calibration flight (paper Eq. 1–2): four shots, localized, solved, stored with the map.
+"""Drone-frame calibration flight (paper Eq. 1–2): the paper's four shots, localized, solved, stored with the map.
 
 From where the drone hovers it takes the original shot, then flies each of three body-frame moves and
 back, shooting at each offset: by default +``step_m`` right, up and forward (the paper's), or the moves a
-``CalibrationPlan`` chose from the map (± directions, shorter where room is short). The four shots are
-localized in the map and ``calibration.solve_calibration_moves`` solves M = s·R and X_o; the result goes
-into the map version folder as ``calibration.json``.
+``CalibrationPlan`` chose from the map (± directions, shorter where room is short). Each move after the first
+also gets a shot just before it, where it starts, and is measured from there: the position estimate wanders
+(GNSS), and only the move's own seconds of wander then count. The shots are localized in the map and
+``calibration.solve_calibration_moves`` solves M = s·R and X_o; the result goes into the map version folder
+as ``calibration.json``.
 """
 
 from __future__ import annotations
@@ -129,7 +131,8 @@ def calibrate_in_flight(
     config: CalibrationFlightConfig | None = None,
     moves: tuple[Move, ...] | None = None,
 ) -> DroneFrameCalibration:
-    """Fly the four calibration shots, solve Eq. 1 and save it into the map's current version.
+    """Fly the calibration shots (four, and a start shot before the second and third moves), solve Eq. 1 and
+    save it into the map's current version.
 
     ``drone``: a connected, airborne ``Drone`` in GUIDED (needs ``move_body``); ``camera_source``:
     () -> uint8 RGB H×W×3, by default stills through MAVLink; ``moves``: three independent body-frame
