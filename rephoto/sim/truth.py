@@ -33,7 +33,6 @@ from rephoto.geometry import Intrinsics, Pose
 from rephoto.sim.http_server import SimHttpServer
 from rephoto.sim.vehicle import VehicleState
 
-
 logger = logging.getLogger(__name__)
 
 
