@@ -26,11 +26,11 @@ def test_real_site_patrol_from_target_photos_only_meets_theta_with_the_simulator
     # the calibration and the patrol on a 4× simulator clock: the flight code keeps to vehicle time, so this
     # only shortens the waits (measured: the patrol 120 s -> 40 s; final E_kpa 1.1-3.2 px over 5 patrols at 4×,
     # 1.5 px at 1×, against θ 5); a real-time patrol is `rephoto bench realsite`'s default. The capture flight
-    # (waypoints and stills, no localizer) on an 8× clock, as test_survey's, and 3 of the user's 5 positions per
-    # height (8 photos, not 12: 28 pairs to match, not 66): the map still self-calibrates (f 457.3 px, 457.4
-    # with 12) and the calibration is still planned from it (measured: capture 23 s -> 12 s, build 55 s -> 36 s)
+    # (waypoints and stills, no localizer) on an 8× clock, as test_survey's, with all of the user's positions:
+    # from 8 photos (3 of 5 positions per height) the self-calibrated map once registered only 2 and was refused
+    # (a fresh-clone run, 2026-12-24), where 12 have always registered
     config = replace(USER, targets=("gauge_1",), other_camera="gauge_1", timeout_s=600.0, flight_speedup=4.0,
-                     speedup=8.0, user_offsets_m=((0.0, -0.6), (0.0, 0.6), (0.7, 0.0)))
+                     speedup=8.0)
     res = run_real_site(config, tmp_path)
     rows = res["rows"]
     assert set(rows) == {"gauge_1"}, res["stdout"]
