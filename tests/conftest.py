@@ -7,6 +7,10 @@ alone: a loaded CPU delays their heartbeats, frames and timers, and what they me
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+
 import pytest
 
 REALTIME = (
@@ -26,3 +30,18 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         rel = item.path.relative_to(tests).as_posix() if item.path.is_relative_to(tests) else ""
         if rel.startswith(REALTIME):
             item.add_marker(pytest.mark.realtime)
+
+
+_CACHE: list[str] = []
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """KADFP's ONNX exports (``stage2.kadfp.runtime``) go to a cache of this run's own, not the user's."""
+    if not os.environ.get("REPHOTO_CACHE_DIR"):
+        _CACHE.append(tempfile.mkdtemp(prefix="rephoto-test-cache-"))
+        os.environ["REPHOTO_CACHE_DIR"] = _CACHE[-1]
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    for d in _CACHE:
+        shutil.rmtree(d, ignore_errors=True)

@@ -14,7 +14,6 @@ from rephoto.errors import ConfigError
 def cmd_align(args: argparse.Namespace) -> int:
     from rephoto.stage2 import align
     from rephoto.stage2.keyflow import KeyFlowConfig
-    from rephoto.stage2.methods import KADFPInferenceConfig
 
     positional = [a for a in (args.target, args.current) if a is not None]
     if len(positional) != (0 if args.pairs is not None else 2):
@@ -33,8 +32,7 @@ def cmd_align(args: argparse.Namespace) -> int:
         Path(args.target), Path(args.current), Path(args.out), method=args.method,
         checkpoint=Path(args.checkpoint) if args.checkpoint else None,
         cfg=KeyFlowConfig() if args.no_refine else None,
-        kadfp=KADFPInferenceConfig(fuse=None) if args.no_fuse else None,
-        K_target=Ks[0], K_current=Ks[1],
+        kadfp=_kadfp_config(args), K_target=Ks[0], K_current=Ks[1],
     )
     if not result.aligned:
         print(f"not aligned ({args.method}): {result.reason}; wrote {args.out}", file=sys.stderr)
@@ -43,16 +41,21 @@ def cmd_align(args: argparse.Namespace) -> int:
     return 0
 
 
+def _kadfp_config(args: argparse.Namespace) -> Any:
+    from rephoto.stage2.methods import KADFPInferenceConfig
+
+    return KADFPInferenceConfig(runtime=args.runtime, **({"fuse": None} if args.no_fuse else {}))
+
+
 def _align_batch(args: argparse.Namespace) -> int:
     from rephoto.stage2.batch import align_pairs
     from rephoto.stage2.keyflow import KeyFlowConfig
-    from rephoto.stage2.methods import KADFPInferenceConfig
 
     if args.target_intrinsics or args.current_intrinsics:
         raise ConfigError("--pairs: give intrinsics per pair in the file (target_intrinsics, current_intrinsics)")
     s = align_pairs(args.pairs, args.out, method=args.method, checkpoint=args.checkpoint,
                     cfg=KeyFlowConfig() if args.no_refine else None,
-                    kadfp=KADFPInferenceConfig(fuse=None) if args.no_fuse else None)
+                    kadfp=_kadfp_config(args))
     for r in s["rows"]:
         e = "-" if r["e_kpa"] is None else f"{r['e_kpa']:.2f} px"
         print(f"{r['name']}: {'aligned' if r['aligned'] else 'not aligned'}, E_kpa {e}, {r['n_keyflow']} key flows")
@@ -122,6 +125,9 @@ def register(sub: Any) -> None:
                          "refinement at keypoints that KADFP uses by default")
     al.add_argument("--no-fuse", action="store_true",
                     help="KADFP's dense flow as the network gives it, without the per-pixel fusion with DIS")
+    al.add_argument("--runtime", default="auto", choices=["auto", "torch", "onnxruntime"],
+                    help="where KADFP's network runs (default auto: ONNX Runtime when installed, from an export "
+                         "of the checkpoint made at first use and cached, else torch)")
     for who in ("target", "current"):
         al.add_argument(f"--{who}-intrinsics", default=None, metavar="FX,FY,CX,CY",
                         help=f"the {who} camera's intrinsics in its photo's pixels (give both: the current photo "

@@ -25,7 +25,6 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from rephoto.errors import check_fields
 from rephoto.stage2.flowops import check_flow, sample_flow
@@ -111,6 +110,39 @@ def select_key_flow(
     return np.concatenate([kp_t[idx], cur], axis=1).astype(np.float32)
 
 
+def nearest_within(points: np.ndarray, queries: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
+    """(distance, index) of the nearest of ``points`` (N×2) to each of ``queries`` (M×2) among those
+    within ``bound`` px; ``inf`` and index 0 where there is none. Exact: points are bucketed into
+    cells of ``bound`` px and each query looks in its 3×3 cells (no scipy import, ~1 ms a 640×480 pair)."""
+    points = np.asarray(points, np.float64).reshape(-1, 2)
+    queries = np.asarray(queries, np.float64).reshape(-1, 2)
+    dist = np.full(len(queries), np.inf)
+    idx = np.zeros(len(queries), np.intp)
+    if not (bound > 0) or len(points) == 0 or len(queries) == 0:
+        return dist, idx
+    cp = np.floor(points / bound).astype(np.int64)
+    cq = np.floor(np.nan_to_num(queries, nan=-1e12) / bound).clip(-(2**40), 2**40).astype(np.int64)
+    lo = min(cp[:, 1].min(), cq[:, 1].min()) - 1
+    span = max(cp[:, 1].max(), cq[:, 1].max()) - lo + 2
+    key = (cp[:, 0] * span) + (cp[:, 1] - lo)
+    order = np.argsort(key, kind="stable")
+    keys = key[order]
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            qk = (cq[:, 0] + dx) * span + (cq[:, 1] + dy - lo)
+            start = np.searchsorted(keys, qk, "left")
+            count = np.searchsorted(keys, qk, "right") - start
+            for k in range(int(count.max(initial=0))):
+                has = np.flatnonzero(count > k)
+                j = order[start[has] + k]
+                d = np.hypot(queries[has, 0] - points[j, 0], queries[has, 1] - points[j, 1])
+                better = (d < dist[has]) | ((d == dist[has]) & (j < idx[has]))
+                dist[has[better]], idx[has[better]] = d[better], j[better]
+    far = dist > bound
+    dist[far], idx[far] = np.inf, 0
+    return dist, idx
+
+
 def _passes(
     ends: np.ndarray,
     lk: tuple[np.ndarray, np.ndarray, KeypointRefineConfig] | None,
@@ -124,7 +156,7 @@ def _passes(
     ``cfg.radius`` of a keypoint and, with ``flow_bw``, back to within ``cfg.fb_threshold`` of its
     start (the backward end refined by LK too when ``lk`` = (grey target, grey current, config)).
     ``flow_bw`` is already checked."""
-    dist, nn = cKDTree(kp_c).query(ends, k=1)
+    dist, nn = nearest_within(kp_c, ends, cfg.radius)
     ok = (dist <= cfg.radius) if tracked is None else tracked & (dist <= cfg.radius)
     if flow_bw is not None and cfg.fb_threshold > 0:
         h2, w2 = flow_bw.shape[:2]

@@ -13,24 +13,25 @@ import logging
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import cv2
 import numpy as np
-import torch
 
 from rephoto.errors import AlignmentFailed, ConfigError, check_fields
 from rephoto.stage2.flowops import resize_flow
 from rephoto.stage2.fusion import DIS_PRESETS, DenseFusionConfig, dis_flow, fuse_with_dis
 from rephoto.stage2.imageio import check_rgb
+from rephoto.stage2.kadfp import runtime
 from rephoto.stage2.kadfp.checkpoint import default_checkpoint, load_model
 from rephoto.stage2.kadfp.config import EncoderKind
-from rephoto.stage2.kadfp.model import KADFP
-from rephoto.stage2.kadfp.padder import InputPadder
 from rephoto.stage2.keyflow import KeyFlowConfig
 from rephoto.stage2.keypoints import SiftConfig, detect_and_describe
 from rephoto.stage2.normalize import NormalizeConfig, normalize_gray
 from rephoto.stage2.refine import KeypointRefineConfig
+
+if TYPE_CHECKING:  # torch is imported only where the torch runtime runs (``kadfp.runtime``)
+    from rephoto.stage2.kadfp.model import KADFP
 
 log = logging.getLogger(__name__)
 
@@ -167,15 +168,24 @@ class SIFTMethod:
 @dataclass(frozen=True, kw_only=True)
 class KADFPInferenceConfig:
     # The network runs at this long side; its flow is upsampled (and fused with DIS at 640 px). With
-    # the fusion, the shipped 224 px and 4 GRU iterations (None: the model config's, 6) beat 320 px
-    # and 5 on dense EPE on the training pairs and on the benchmark, in ~15 % less time (the curve in
-    # docs/BENCHMARKS.md); the network alone is coarser at 224 px. It was trained on 144×192 crops.
+    # the fusion, 224 px beat 320 px on dense EPE on the training pairs and on the benchmark, in ~15 %
+    # less time (the curve in docs/BENCHMARKS.md); the network alone is coarser at 224 px. It was
+    # trained on 144×192 crops.
     long_side: int = 224
-    iters: int | None = 4
+    # GRU iterations (None: the model config's, 6). Two, since issue 27: with the fusion, the real-photo
+    # benchmark's median dense error is level with four's or lower under every lighting, at ~0.1 s less
+    # per pair (docs/KADFP_SPEED.md); the fusion's DIS residual and variational refinement take the
+    # flow the rest of the way.
+    iters: int | None = 2
     device: str = "cpu"
-    # torch intra-op threads while running (None: leave as is). One by default: next to the
-    # simulator and other work on a small shared CPU, more threads spin and run several times slower.
-    threads: int | None = 1
+    # Intra-op threads of the network (None: half the CPUs this process may run on, at least one;
+    # ``kadfp.runtime.default_threads``): DIS and SIFT run beside it on the rest.
+    threads: int | None = None
+    # ``auto``: ONNX Runtime on the CPU where it is installed (an export of the checkpoint, made at first
+    # use and cached; no torch import once it is), else torch. ``kadfp.runtime``.
+    runtime: str = "auto"
+    # Where the ONNX exports are kept (None: ``kadfp.runtime.cache_dir()``).
+    export_dir: str | None = None
     # Lucas–Kanade refinement of the flow ends at keypoints (the network's 224 px flow is a few px
     # off at 640×480); None: the paper's key-flow rule on the raw flow.
     refine: KeypointRefineConfig | None = field(default_factory=KeypointRefineConfig)
@@ -186,17 +196,22 @@ class KADFPInferenceConfig:
     def __post_init__(self) -> None:
         check_fields(self, {"long_side": self.long_side >= 16, "iters": self.iters is None or self.iters >= 1,
                             "device": bool(self.device), "threads": self.threads is None or self.threads >= 1})
+        check_fields(self, {"runtime": self.runtime in runtime.RUNTIMES}, f"must be one of {runtime.RUNTIMES}")
 
 
 class KADFPMethod:
-    """The learned dense flow. Build from a checkpoint (``from_checkpoint``) or a model in memory."""
+    """The learned dense flow. Build from a checkpoint (``from_checkpoint``), or from a torch model in
+    memory (``KADFPMethod(model, cfg)``; ``net=`` a ``kadfp.runtime`` network instead)."""
 
     name = "kadfp"
 
-    def __init__(self, model: KADFP, cfg: KADFPInferenceConfig = KADFPInferenceConfig()) -> None:
-        self.model, self.cfg = model.eval(), cfg
-        self.device = torch.device(cfg.device)
-        self.model.to(self.device)
+    def __init__(self, model: KADFP | None = None, cfg: KADFPInferenceConfig = KADFPInferenceConfig(),
+                 *, net: runtime.TorchNet | runtime.OnnxNet | None = None) -> None:
+        if (model is None) == (net is None):
+            raise ValueError("KADFPMethod: give a model or a net, not both")
+        self.cfg = cfg
+        self.net = net if net is not None else runtime.TorchNet(model, cfg.iters, cfg.device, cfg.threads)
+        self.model = getattr(self.net, "model", None)  # the torch model (None under ONNX Runtime)
         self.keyflow = KeyFlowConfig(refine=cfg.refine)
 
     @classmethod
@@ -205,30 +220,24 @@ class KADFPMethod:
         *, expect_encoder: EncoderKind | None = None,
     ) -> KADFPMethod:
         """Raises CheckpointError (naming the training command) if missing or corrupt, or (with
-        ``expect_encoder``) trained with another feature encoder."""
+        ``expect_encoder``) trained with another feature encoder; ConfigError for a runtime that is not
+        installed. Under ONNX Runtime the checkpoint is exported at the first pair of each size."""
+        if runtime.resolve_runtime(cfg.runtime, cfg.device) == "onnxruntime":
+            if checkpoint is None:
+                load_model(None)  # its CheckpointError, naming the training command
+            return cls(cfg=cfg, net=runtime.OnnxNet(checkpoint, cfg.iters, cfg.threads, cfg.export_dir,
+                                                    expect_encoder=expect_encoder))
         model, _ = load_model(checkpoint, device=cfg.device, expect_encoder=expect_encoder)
         return cls(model, cfg)
 
     def flow_small(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Both flows between two same-size uint8 RGB images h×w×3 (h×w×2 each, float32)."""
-        x = torch.from_numpy(np.stack([a, b])).permute(0, 3, 1, 2).float().div_(255.0).to(self.device)
-        padder = InputPadder(x.shape)
-        (x,) = padder.pad_tensors(x)
-        x1, x2 = x[:1], x[1:]
-        prev = torch.get_num_threads()
-        if self.cfg.threads:
-            torch.set_num_threads(self.cfg.threads)
-        try:
-            with torch.inference_mode():
-                fw, bw = self.model.forward_both(x1, x2, iters=self.cfg.iters, all_preds=False)
-        finally:
-            torch.set_num_threads(prev)
-        flow = padder.unpad(torch.cat([fw["flow"], bw["flow"]])).permute(0, 2, 3, 1).cpu().numpy()
-        return flow[0].astype(np.float32), flow[1].astype(np.float32)
+        return self.net(a, b)
 
     def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         target, current = check_rgb(target, "target"), check_rgb(current, "current")
         hw = _work_size(target.shape[:2], self.cfg.long_side)
+        runtime.check_size(hw)
         fuse = self.cfg.fuse
         if fuse is None:
             fw, bw = self.flow_small(_resize_to(target, hw), _resize_to(current, hw))

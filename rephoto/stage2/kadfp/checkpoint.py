@@ -12,14 +12,16 @@ import os
 import pickle
 import zipfile
 from pathlib import Path
-from typing import Any
-
-import torch
-from torch import nn
+from typing import TYPE_CHECKING, Any
 
 from rephoto.errors import CheckpointError, ConfigError
 from rephoto.stage2.kadfp.config import EncoderKind, ModelConfig
-from rephoto.stage2.kadfp.model import KADFP
+
+if TYPE_CHECKING:  # torch is imported where a checkpoint is read or written: finding the shipped one needs none
+    import torch
+    from torch import nn
+
+    from rephoto.stage2.kadfp.model import KADFP
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +42,8 @@ def save_checkpoint(
     extra: dict[str, Any] | None = None,
 ) -> Path:
     """Write atomically (temp file + rename), so a crash never leaves a half-written checkpoint."""
+    import torch
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     blob = {
@@ -64,6 +68,8 @@ def read_checkpoint(path: str | Path | None) -> dict[str, Any]:
     p = Path(path)
     if not p.is_file():
         raise CheckpointError(f"KADFP checkpoint {p} does not exist; train one with `{TRAIN_HINT}`")
+    import torch
+
     try:
         blob = torch.load(p, map_location="cpu", weights_only=True)
     except (RuntimeError, pickle.UnpicklingError, EOFError, OSError, ValueError, zipfile.BadZipFile, IndexError,
@@ -85,6 +91,8 @@ def load_model(
     If ``model_config`` is given it must match the stored one, and ``expect_encoder`` the stored
     feature encoder, else CheckpointError.
     """
+    from rephoto.stage2.kadfp.model import KADFP
+
     blob = read_checkpoint(path)
     try:
         stored = ModelConfig.from_dict(blob.get("model_config"))
