@@ -10,7 +10,7 @@ after the other. Per method: ``median_pair_s``, the median per-pair wall time in
 model in memory; from the run's ``batch.json``), ``median_align_s`` (the same without reading the
 images and writing the outputs), ``model_load_s``, ``mean_pair_s_all_in``, the process
 wall time (start-up and model load included) over the pairs, and each median as a ratio to DIS's and
-SIFT's. The issue's target: KADFP ≤ 0.5 s per pair in batch mode. Writes ``batch.{json,md}``.
+SIFT's. Issue 27's target: KADFP ≤ 0.25 s per pair in batch mode. Writes ``batch.{json,md}``.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ COMMAND = "rephoto bench batch"
 METHODS = ("kadfp", "dis", "sift")
 SCENES = ("fountain-P11", "entry-P10")  # Strecha scenes the shipped weights never saw
 REAL_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
-TARGET_PAIR_S = 0.5
+TARGET_PAIR_S = 0.25  # issue 27 (issue 4 asked for 0.5)
 COLUMNS = ("method", "pairs", "aligned", "median_pair_s", "median_align_s", "model_load_s", "mean_pair_s_all_in",
            "wall_s", "ratio_to_dis", "ratio_to_sift", "meets_target")
 
