@@ -406,6 +406,7 @@ class FineTune:
                           decision="watch" if math.isfinite(e) else "no_flow",
                           frame=self.rec.frames_evaluated + watched[0], t_ns=t_ns)
 
+        self._servo_goal = motion.ServoGoal(ccfg.servo_gain, ccfg.max_step_m, ccfg.deadband_m)
         with (self.live() if self.live is not None else looks) as frames:  # the stream is open for the watch
             out = capture_on_alignment(
                 lambda: vehicle_time(self.drone), frames, self._still,
@@ -421,8 +422,8 @@ class FineTune:
         self._keep(out.best, f"captured on alignment at {out.best.e_kpa:.2f} px ({out.reason})")
 
     def _servo(self, look: ScaledLook, t_cap: float) -> None:
-        """A small correction from a fast look: where the camera was at ``t_cap`` (the reported position
-        then, from the reported velocity) plus a fraction of the seen error, as a position setpoint."""
+        """A small correction from a fast look: the setpoint moves a fraction of the way to where the look
+        sees the viewpoint (``motion.ServoGoal``: where the drone was at ``t_cap`` plus the seen error)."""
         ccfg = self.config.capture
         try:
             cmd = self._pose_command(look, seed=self.rec.frames_evaluated, keep_pose=False)
@@ -432,20 +433,23 @@ class FineTune:
         if here is None:
             return
         tel = self.drone.telemetry()
-        v = np.asarray(getattr(tel, "velocity_ned", np.zeros(3)), np.float64)
         lag = float(np.clip(tel.time_s - t_cap, 0.0, 1.0)) if math.isfinite(t_cap) else 0.0
-        d = np.asarray(cmd.d_body, np.float64) * (ccfg.servo_gain / max(self.pcfg.gain, 1e-6))
-        n = float(np.linalg.norm(d))
-        if n > ccfg.max_step_m:
-            d *= ccfg.max_step_m / n
-        d_yaw = ccfg.servo_gain * cmd.error_yaw
-        motion.set_gimbal_by(self.drone, ccfg.servo_gain * cmd.e_pitch, self.pcfg.min_pitch_rad)
-        if n < ccfg.deadband_m and abs(d_yaw) < self.pcfg.tol_angle:
+        p_then = motion.position_then(self.drone, t_cap, lag)
+        if p_then is None:
             return
         p, yaw = here
-        logger.debug("stage 2 servo: seen %.1f cm (frd %s), yaw %.2f°, lag %.2f s, step %s", cmd.error_m * 100,
-                     np.round(cmd.error_frd * 100, 1), math.degrees(cmd.error_yaw), lag, np.round(d * 100, 1))
-        goal = motion.compensated_goal(p, v, lag, d, yaw)
+        step = np.asarray(cmd.d_body, np.float64)  # the seen error's direction in the body frame (the step
+        n = float(np.linalg.norm(step))              # is capped; the error's size is cmd.error_m)
+        error_ned = geometry.frd_to_ned(step * (cmd.error_m / n), yaw) if n > 0 else np.zeros(3)
+        d_yaw = ccfg.servo_gain * cmd.error_yaw
+        motion.set_gimbal_by(self.drone, ccfg.servo_gain * cmd.e_pitch, self.pcfg.min_pitch_rad)
+        goal = self._servo_goal.update(p_then, error_ned)
+        if goal is None and abs(d_yaw) < self.pcfg.tol_angle:
+            return
+        goal = self._servo_goal.goal if goal is None else goal
+        logger.debug("stage 2 servo: seen %.1f cm (frd %s), yaw %.2f°, lag %.2f s, goal %s cm from here",
+                     cmd.error_m * 100, np.round(cmd.error_frd * 100, 1), math.degrees(cmd.error_yaw), lag,
+                     np.round((goal - p) * 100, 1))
         if self.log is not None:
             self.log.command("position_capture", position_ned=goal.tolist(), yaw=yaw + d_yaw, lag_s=lag,
                              error_m=cmd.error_m, e_kpa=look.e_kpa)

@@ -214,6 +214,7 @@ class Drone:
     request_message = _via("_commands", Commands.request_message)
 
     telemetry = _via("_telemetry", TelemetryPlugin.telemetry)
+    position_at = _via("_telemetry", TelemetryPlugin.position_at)
     statustexts = _via("_telemetry", TelemetryPlugin.statustexts)
     mode_event = _via("_telemetry", TelemetryPlugin.mode_event)
     wait_for = _via("_telemetry", TelemetryPlugin.wait_for)

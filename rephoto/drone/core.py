@@ -24,6 +24,8 @@ from rephoto.drone.client_config import ClientConfig
 from rephoto.drone.ekf import ekf_healthy
 from rephoto.errors import LinkError
 
+POSITION_HISTORY_LEN = 500  # 10 s of LOCAL_POSITION_NED at 50 Hz
+
 logger = logging.getLogger(__name__)
 
 NAN = float("nan")
@@ -53,6 +55,10 @@ class DroneCore:
         self.hb_time = -math.inf
         self.pos: Any = None
         self.pos_time = -math.inf
+        # (vehicle seconds, x, y, z) of recent LOCAL_POSITION_NEDs: where the drone said it was when a camera
+        # frame was taken (TelemetryPlugin.position_at)
+        self.pos_history: collections.deque[tuple[float, float, float, float]] = collections.deque(
+            maxlen=POSITION_HISTORY_LEN)
         self.att: Any = None
         self.gimbal = NAN
         self.sys: Any = None
@@ -216,6 +222,7 @@ class DroneCore:
                 self._on_mode(link.mode_string(msg), now)
             elif t == "LOCAL_POSITION_NED":
                 self.pos, self.pos_time = msg, now
+                self._record_position(msg)
                 self._update_time_scale(now, msg.time_boot_ms / 1000.0)
             elif t == "ATTITUDE":
                 self.att = msg
@@ -278,6 +285,12 @@ class DroneCore:
             previous, self.wanted_mode, self.mode_switch = self.wanted_mode, mode, None
             self.position_control = False
         return previous
+
+    def _record_position(self, msg: Any) -> None:
+        t = msg.time_boot_ms / 1000.0
+        if self.pos_history and t < self.pos_history[-1][0]:  # the vehicle rebooted: its old times mean nothing
+            self.pos_history.clear()
+        self.pos_history.append((t, float(msg.x), float(msg.y), float(msg.z)))
 
     def _update_time_scale(self, wall: float, vehicle_s: float) -> None:
         ref = self.scale_ref

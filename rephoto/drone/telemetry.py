@@ -95,6 +95,16 @@ class TelemetryPlugin:
             received_at=pos_time,
         )
 
+    def position_at(self, time_s: float) -> np.ndarray:
+        """Where the vehicle reported itself (local NED, (3,)) at vehicle time ``time_s``, interpolated between
+        the LOCAL_POSITION_NEDs around it; NaN when ``time_s`` is not within the recent history."""
+        with self._core.cond:
+            hist = list(self._core.pos_history)
+        if len(hist) < 2 or not math.isfinite(time_s) or not hist[0][0] <= time_s <= hist[-1][0]:
+            return np.full(3, NAN)
+        a = np.asarray(hist, np.float64)
+        return np.array([np.interp(time_s, a[:, 0], a[:, k]) for k in (1, 2, 3)])
+
     def statustexts(self) -> list[str]:
         """Every STATUSTEXT received so far (oldest first, the last ``statustext_keep``)."""
         with self._core.cond:

@@ -6,7 +6,8 @@ ports, so a ground station on another port reaches them. ``Companion`` is that, 
 SERIAL0 TCP port:
 
 - **Truth.** The firmware's simulated airframe sends its true state (SIM_STATE: attitude quaternion,
-  latitude/longitude as integers, altitude, velocity); with the firmware's estimate (LOCAL_POSITION_NED,
+  latitude/longitude as integers, read below their 1.1 cm quantum by ``DequantizedPosition``, altitude,
+  velocity); with the firmware's estimate (LOCAL_POSITION_NED,
   ATTITUDE) it becomes a ``VehicleState``, the same snapshot our own vehicle gives, so the camera and
   the ground-truth channel work unchanged.
 - **Camera, component 100.** Our ``CameraComponent`` (heartbeat, CAMERA_INFORMATION, captures) with the
@@ -42,6 +43,7 @@ from rephoto.errors import LinkError, LinkTimeout, check_fields
 from rephoto.sim.autopilot import AutopilotConfig
 from rephoto.sim.camera_component import CameraComponent
 from rephoto.sim.local_origin import LocalOrigin
+from rephoto.sim.sim_state_position import DequantizedPosition
 from rephoto.sim.vehicle import VehicleState
 from rephoto.sim.vehicle.wander import EstimateWander
 
@@ -154,6 +156,8 @@ class Companion:
         self._glitch_sent = np.zeros(3)
         self._rng = np.random.default_rng([config.seed, 197])
         self._sim: Any = None
+        self._true_ne = DequantizedPosition(config.origin)
+        self._sim_ne = (0.0, 0.0)
         self._est: Any = None
         self._att: Any = None
         self._hb: Any = None
@@ -264,7 +268,7 @@ class Companion:
         if sim is None:
             return None
         o = self.config.origin
-        n, e = o.north_east(sim.lat_int / 1e7, sim.lon_int / 1e7) if sim.lat_int else o.north_east(sim.lat, sim.lon)
+        n, e = self._sim_ne if sim.lat_int else o.north_east(sim.lat, sim.lon)
         p = np.array([n, e, o.alt_m - sim.alt])
         R = geometry.matrix_from_quaternion_xyzw(np.array([sim.q2, sim.q3, sim.q4, sim.q1]))
         roll, pitch, yaw = geometry.euler_from_ned_frd(R)
@@ -315,6 +319,8 @@ class Companion:
         t = msg.get_type()
         if t == "SIM_STATE":
             self._sim = msg
+            if msg.lat_int:  # below SIM_STATE's 1e-7° integers (sim_state_position)
+                self._sim_ne = self._true_ne.update(msg.lat_int, msg.lon_int, msg.vn, msg.ve, self._clock[0])
             with self._lock:
                 self._snapshot = self._state()
         elif t == "ATTITUDE":

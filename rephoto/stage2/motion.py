@@ -51,6 +51,49 @@ def compensated_goal(p_now: np.ndarray, v_now: np.ndarray, lag_s: float, d_body:
     return np.asarray(p_now, np.float64) - back + geometry.frd_to_ned(np.asarray(d_body, np.float64), yaw)
 
 
+def position_then(drone: Any, t_frame: float, lag_s: float) -> np.ndarray | None:
+    """Where the drone reported itself when a frame was taken (NED, (3,)): from its position history where
+    it keeps one (``position_at``), else now minus velocity × lag; None without a reported position."""
+    at = getattr(drone, "position_at", None)
+    if at is not None and math.isfinite(t_frame):
+        p = np.asarray(at(t_frame), np.float64)
+        if np.all(np.isfinite(p)):
+            return p
+    here = reported_pose(drone)
+    if here is None:
+        return None
+    v = np.asarray(getattr(drone.telemetry(), "velocity_ned", np.zeros(3)), np.float64)
+    return compensated_goal(here[0], v, lag_s, np.zeros(3), here[1])
+
+
+class ServoGoal:
+    """The capture servo's position setpoint: a running average of where the target viewpoint is seen to be.
+
+    Each fast look gives an estimate of the viewpoint in the drone's frame: where the drone reported itself
+    when the frame was taken plus the whole error seen in it. The setpoint moves ``gain`` of the way to each
+    estimate (at most ``max_step_m``), from the last setpoint, not from where the drone is now: a flight
+    controller that follows small, frequent new targets slowly (ArduCopter's shapes each one from rest) then
+    still gets there, where re-basing each step on the current position would stall it short of the target.
+    """
+
+    def __init__(self, gain: float, max_step_m: float, deadband_m: float) -> None:
+        self.gain, self.max_step_m, self.deadband_m = gain, max_step_m, deadband_m
+        self.goal: np.ndarray | None = None
+
+    def update(self, p_then: np.ndarray, error_ned: np.ndarray) -> np.ndarray | None:
+        """The new setpoint for a look (NED, (3,)), or None when it would move less than the deadband."""
+        seen = np.asarray(p_then, np.float64) + np.asarray(error_ned, np.float64)
+        base = np.asarray(p_then, np.float64) if self.goal is None else self.goal
+        step = self.gain * (seen - base)
+        n = float(np.linalg.norm(step))
+        if n > self.max_step_m:
+            step *= self.max_step_m / n
+        if self.goal is not None and n < self.deadband_m:
+            return None
+        self.goal = base + step
+        return self.goal
+
+
 def safe_hover(drone: Any) -> bool:
     """Hover; False (logged) when even that fails, e.g. because the link is what failed."""
     try:

@@ -1,11 +1,11 @@
-"""Stage 2's motion helpers: the latency-compensated goal."""
+"""Stage 2's motion helpers: the latency-compensated goal, where the drone was, the capture servo's setpoint."""
 
 import math
 
 import numpy as np
 import pytest
 
-from rephoto.stage2.motion import compensated_goal
+from rephoto.stage2.motion import ServoGoal, compensated_goal, position_then
 
 
 def test_a_late_frame_steps_from_where_the_drone_was_when_it_was_captured():
@@ -20,3 +20,60 @@ def test_no_lag_or_no_velocity_is_the_plain_step():
     assert compensated_goal(p, np.zeros(3), 0.3, d, 0.0) == pytest.approx([0.0, 0.05, -1.0])
     assert compensated_goal(p, np.full(3, np.nan), 0.3, d, 0.0) == pytest.approx([0.0, 0.05, -1.0])
     assert compensated_goal(p, np.ones(3), -1.0, d, 0.0) == pytest.approx([0.0, 0.05, -1.0])
+
+
+class _History:
+    """A drone whose telemetry history says it was at x = time_s metres north."""
+
+    def position_at(self, t):
+        return np.array([t, 0.0, -1.0]) if 0.0 <= t <= 10.0 else np.full(3, np.nan)
+
+    def telemetry(self):
+        class T:
+            position_ned = np.array([10.0, 0.0, -1.0])
+            velocity_ned = np.array([1.0, 0.0, 0.0])
+            yaw = 0.0
+        return T()
+
+
+def test_where_the_drone_was_comes_from_its_history_else_from_its_velocity():
+    drone = _History()
+    assert position_then(drone, 4.0, 6.0) == pytest.approx([4.0, 0.0, -1.0])  # the history, not 10 - 1·6
+    assert position_then(drone, 12.0, 0.5) == pytest.approx([9.5, 0.0, -1.0])  # outside it: now - v·lag
+
+
+def _servo_flight(law, follow: float, drift_m: float, looks: int = 60) -> float:
+    """A drone that covers ``follow`` of the way to its latest setpoint per look, whose estimate drifts
+    ``drift_m`` per look (the viewpoint moves that much in its frame); the mean error over the last 20 looks."""
+    x, target, goal, errors = np.zeros(3), np.array([0.10, 0.05, 0.0]), None, []
+    for _ in range(looks):
+        error = target - x
+        errors.append(float(np.linalg.norm(error)))
+        goal = law(x, error, goal)
+        x = x + follow * (goal - x)
+        target = target + np.array([drift_m, 0.0, 0.0])
+    return float(np.mean(errors[-20:]))
+
+
+def test_the_servo_goal_reaches_a_slow_follower_that_a_step_from_here_leaves_short():
+    servo = ServoGoal(gain=0.5, max_step_m=0.1, deadband_m=0.0)
+
+    def running(x, error, goal):
+        return servo.update(x, error)
+
+    def from_here(x, error, goal):  # the old law: each step from where the drone is now
+        return x + 0.5 * error
+
+    slow_new, slow_old = _servo_flight(running, 0.3, 0.005), _servo_flight(from_here, 0.3, 0.005)
+    assert slow_new < 0.7 * slow_old, (slow_new, slow_old)
+    assert slow_new < 0.025
+    servo = ServoGoal(gain=0.5, max_step_m=0.1, deadband_m=0.0)
+    assert _servo_flight(running, 1.0, 0.0) < 1e-4  # a drone that arrives at once: the same end
+
+
+def test_the_servo_goal_is_capped_and_holds_inside_its_deadband():
+    servo = ServoGoal(gain=1.0, max_step_m=0.05, deadband_m=0.004)
+    first = servo.update(np.zeros(3), np.array([0.3, 0.0, 0.0]))
+    assert first == pytest.approx([0.05, 0.0, 0.0])
+    assert servo.update(np.zeros(3), np.array([0.052, 0.0, 0.0])) is None  # 2 mm from the setpoint
+    assert servo.goal == pytest.approx([0.05, 0.0, 0.0])

@@ -1,0 +1,31 @@
+"""Where the drone reported itself at a given vehicle time (the position history of LOCAL_POSITION_NED)."""
+
+import collections
+import threading
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from rephoto.drone.core import DroneCore
+from rephoto.drone.telemetry import TelemetryPlugin
+
+
+def _core_with(times):
+    core = SimpleNamespace(cond=threading.Condition(), pos_history=collections.deque(maxlen=500))
+    for t in times:
+        DroneCore._record_position(core, SimpleNamespace(time_boot_ms=int(t * 1000), x=2.0 * t, y=-t, z=-1.0))
+    return core
+
+
+def test_a_time_between_two_reports_is_interpolated_and_outside_them_is_nan():
+    plugin = TelemetryPlugin(_core_with([1.0, 1.02, 1.04, 1.06]), commands=None)
+    assert plugin.position_at(1.03) == pytest.approx([2.06, -1.03, -1.0])
+    assert np.isnan(plugin.position_at(0.9)).all()
+    assert np.isnan(plugin.position_at(1.2)).all()
+    assert np.isnan(plugin.position_at(float("nan"))).all()
+
+
+def test_a_vehicle_clock_that_goes_back_forgets_the_old_reports():
+    core = _core_with([5.0, 5.02, 0.1, 0.12])  # a reboot between the second and the third
+    assert [t for t, *_ in core.pos_history] == [0.1, 0.12]
