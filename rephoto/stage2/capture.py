@@ -9,9 +9,11 @@ of archiving the look that happened to stop the loop, this stage:
    times a second;
 2. hands each fast look to ``servo`` (when given): a small latency-compensated correction that
    steers from what the camera sees rather than from the drifting estimate;
-3. **fires a still** when a fast look is at or under min(``trigger_frac``·θ, ``trigger_px``), the
-   best since the last still and better than the best photo kept so far, at most every
-   ``min_still_interval_s``, and **confirms** it at full resolution;
+3. **fires a still** when a fast look is at or under min(``trigger_frac``·θ, ``trigger_px``), or under
+   ``improve_frac`` of the best photo kept so far, the best since the last still and better than that
+   best photo, at most every ``min_still_interval_s``, and **confirms** it at full resolution. The
+   second rule is for a drone that cannot hold still to a pixel (ArduCopter's GNSS hover wanders 2 cm/s
+   under ``paper``): it never reaches the absolute trigger, but passes closer than its best photo;
 4. stops once a confirmed still is at or under min(``good_frac``·θ, ``good_px``), after
    ``max_stills`` stills, or when ``window_s`` vehicle seconds are spent.
 
@@ -52,6 +54,7 @@ class CaptureConfig:
     # min(good_frac·θ, good_px): outdoors θ is 10 px, but a good photo is a pixel off, not two
     trigger_frac: float = 0.6
     trigger_px: float = 3.0
+    improve_frac: float = 0.8  # also fire at a fast look under this fraction of the best photo's E_kpa
     good_frac: float = 0.2
     good_px: float = 1.0
     max_stills: int = 6
@@ -68,7 +71,7 @@ class CaptureConfig:
             "max_stills": self.max_stills >= 1, "min_still_interval_s": self.min_still_interval_s >= 0,
             "servo_gain": 0 < self.servo_gain <= 1.0, "deadband_m": self.deadband_m >= 0,
             "max_step_m": self.max_step_m > 0, "trigger_px": self.trigger_px > 0,
-            "good_px": 0 <= self.good_px <= self.trigger_px,
+            "good_px": 0 <= self.good_px <= self.trigger_px, "improve_frac": 0 <= self.improve_frac < 1.0,
         }
         check_fields(self, checks)
 
@@ -185,8 +188,10 @@ def capture_on_alignment(
             servo(look, t_cap)
         now = vehicle_time()
         ready = now - last_still >= config.min_still_interval_s
-        promising = best is None or not math.isfinite(best.e_kpa) or e < best.e_kpa  # it may beat the best
-        if e <= trigger and e <= best_since_still and promising and ready:
+        unknown = best is None or not math.isfinite(best.e_kpa)
+        promising = unknown or e < best.e_kpa  # it may beat the best
+        closer = not unknown and e <= config.improve_frac * best.e_kpa
+        if (e <= trigger or closer) and e <= best_since_still and promising and ready:
             photo = still()
             stills += 1
             last_still, best_since_still = now, math.inf

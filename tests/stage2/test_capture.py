@@ -75,6 +75,20 @@ def test_a_worse_still_never_replaces_the_best_photo():
     assert out.stills == 3 and out.best is not None and out.best.e_kpa == pytest.approx(1.3)
 
 
+def test_a_drone_that_never_reaches_the_trigger_still_fires_where_it_passes_closer_than_its_best():
+    clock = Clock(0.25)
+    fast, still, _ = _scripted([5.2, 4.9, 4.0, 4.6, 3.1, 5.0], clock)  # never ≤ 3 px, the outdoor trigger
+    seen_before = Photo(np.zeros((8, 8, 3), np.uint8), np.zeros((20, 4), np.float32), 5.5, 0.0)
+    cfg = CaptureConfig(enabled=True, window_s=1.5, min_still_interval_s=0.0, improve_frac=0.8)
+    out = capture_on_alignment(clock.now, clock.frame, still, fast, 10.0, cfg, best=seen_before)
+    assert out.stills == 2 and out.best is not None and out.best.e_kpa == pytest.approx(3.1)  # 4.0 ≤ 0.8·5.5,
+    # then 3.1 ≤ 0.8·4.0; 4.9 and 4.6 were not under 0.8 of the best
+    never = CaptureConfig(enabled=True, window_s=1.5, min_still_interval_s=0.0, improve_frac=0.0)
+    clock = Clock(0.25)
+    fast, still, _ = _scripted([5.2, 4.9, 4.0, 4.6, 3.1, 5.0], clock)
+    assert capture_on_alignment(clock.now, clock.frame, still, fast, 10.0, never, best=seen_before).stills == 0
+
+
 def test_no_still_fires_above_the_trigger_and_the_window_is_bounded():
     clock = Clock(0.5)
     fast, still, seen = _scripted([4.5] * 100, clock)
