@@ -153,6 +153,7 @@ class Companion:
                                tuple(math.radians(x) for x in config.gimbal_limits_deg))
         self._wander = EstimateWander(config.wander_std_m, config.wander_vertical_m, config.wander_tau_s,
                                       config.wander_order)
+        self._wander.settle(np.random.default_rng([config.seed, 198]))  # as our vehicle's: already stationary
         self._glitch_sent = np.zeros(3)
         self._rng = np.random.default_rng([config.seed, 197])
         self._sim: Any = None
@@ -254,6 +255,11 @@ class Companion:
             raise LinkError("companion: no SIM_STATE from the firmware yet")
         return replace(s, time_s=boot + (time.monotonic() - mono) * rate, gimbal_pitch=self._gimbal.pitch)
 
+    def _firmware_time(self) -> float:
+        """Now on the firmware's clock (the last ATTITUDE's boot time, extrapolated at its rate)."""
+        boot, mono, rate = self._clock
+        return boot + (time.monotonic() - mono) * rate
+
     def _note_clock(self, boot_s: float) -> None:
         now = time.monotonic()
         b0, m0, rate = self._clock
@@ -320,7 +326,8 @@ class Companion:
         if t == "SIM_STATE":
             self._sim = msg
             if msg.lat_int:  # below SIM_STATE's 1e-7° integers (sim_state_position)
-                self._sim_ne = self._true_ne.update(msg.lat_int, msg.lon_int, msg.vn, msg.ve, self._clock[0])
+                self._sim_ne = self._true_ne.update(msg.lat_int, msg.lon_int, msg.vn, msg.ve,
+                                                    self._firmware_time())
             with self._lock:
                 self._snapshot = self._state()
         elif t == "ATTITUDE":

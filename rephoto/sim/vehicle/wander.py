@@ -3,6 +3,10 @@
 A Gauss–Markov process per axis with std ``horizontal_m`` (``vertical_m`` vertically) and correlation time
 ``tau_s``. With ``order`` 2 a first stage drives a second, scaled so that the output keeps the std: smooth at
 short lags, as a GNSS or visual-odometry error is (``PositionEstimate.smooth`` in ``rephoto.sim.conditions``).
+
+A receiver's error does not start at zero when the drone takes off: :meth:`settle` runs the process to its
+stationary state first. Started from zero, a second-order wander moves at a fraction of its rate for the first
+τ (measured under ``paper``: 0.9 cm in 1 s on our vehicle, against the 1.45 cm of its stationary state).
 """
 
 from __future__ import annotations
@@ -20,6 +24,13 @@ class EstimateWander:
         self.horizontal_m, self.vertical_m, self.tau_s, self.order = horizontal_m, vertical_m, tau_s, order
         self.err = np.zeros(3)
         self._raw = np.zeros(3)  # order 2: the stage that drives the smooth wander
+
+    def settle(self, rng: np.random.Generator, taus: float = 5.0, steps_per_tau: int = 50) -> np.ndarray:
+        """Run the wander for ``taus`` correlation times from ``rng``'s normals: a draw from its stationary state."""
+        dt = self.tau_s / steps_per_tau
+        for n in rng.standard_normal((int(taus * steps_per_tau), 3)):
+            self.step(dt, n)
+        return self.err
 
     def step(self, dt: float, n: Sequence[float]) -> np.ndarray:
         k = dt / self.tau_s

@@ -1,0 +1,35 @@
+"""The position estimate's wander starts stationary: a receiver's error does not start at zero at take-off."""
+
+import numpy as np
+
+from rephoto.sim.vehicle.wander import EstimateWander
+
+
+def _first_seconds(settled: bool, seeds: int = 60, dt: float = 0.05, seconds: float = 10.0):
+    """Per seed: |err| at the start, and the median 1 s change of the wander over its first ``seconds``."""
+    starts, rates = [], []
+    for seed in range(seeds):
+        w = EstimateWander(0.75, 0.25, 60.0, order=2)
+        if settled:
+            w.settle(np.random.default_rng([seed, 2]))
+        rng = np.random.default_rng(seed)
+        starts.append(float(np.hypot(*w.err[:2])))
+        xs = np.array([w.step(dt, rng.standard_normal(3))[:2].copy() for _ in range(int(seconds / dt))])
+        k = int(round(1.0 / dt))
+        rates.append(float(np.median(np.hypot(*(xs[k:] - xs[:-k]).T))))
+    return np.array(starts), np.array(rates)
+
+
+def test_a_settled_wander_starts_at_its_stationary_size_and_rate():
+    starts, rates = _first_seconds(settled=True)
+    zero_starts, zero_rates = _first_seconds(settled=False)
+    # stationary: |err| of a 2-D Gaussian with a 0.75 m std per axis has a median of 0.75·sqrt(2 ln 2) = 0.88 m
+    assert 0.6 < float(np.median(starts)) < 1.2 and float(np.max(zero_starts)) < 0.05
+    # its rate (about 1.45 cm in 1 s once stationary) from the first second on; from zero it is far slower
+    assert 0.010 < float(np.median(rates)) < 0.020
+    assert float(np.median(zero_rates)) < 0.5 * float(np.median(rates))
+
+
+def test_settling_is_seeded():
+    a, b = EstimateWander(0.3, 0.1, 30.0, 2), EstimateWander(0.3, 0.1, 30.0, 2)
+    assert np.array_equal(a.settle(np.random.default_rng(5)), b.settle(np.random.default_rng(5)))
