@@ -15,14 +15,13 @@ arducopter``. A missing, non-executable or non-ArduCopter file is a :class:`~rep
 one line.
 
 Physics: ``--model +`` is the firmware's own quadcopter. A flight-conditions preset (:mod:`rephoto.sim.
-conditions`) would map to its ``SIM_*`` parameters in ``FirmwareConfig.params``, not yet wired:
+conditions`) reaches it through :mod:`rephoto.sim.firmware_vehicle` and :mod:`rephoto.sim.companion`:
 
 - wind: ``WindConfig.speed_mps`` -> ``SIM_WIND_SPD`` (m/s), ``from_deg`` -> ``SIM_WIND_DIR`` (degrees, the
-  direction it blows from), ``gust_mps`` -> ``SIM_WIND_TURB`` (m/s) with ``gust_tau_s`` -> ``SIM_WIND_T`` /
-  ``SIM_WIND_TC`` (the turbulence time constant), indoors none;
-- position estimate: the outdoor GNSS wander -> ``SIM_GPS_NOISE`` / ``SIM_GPS_DRIFTALT`` (m), ``SIM_GPS_HDG``;
-  RTK -> ``SIM_GPS_TYPE`` with a small ``SIM_GPS_NOISE``; indoors the firmware needs external navigation
-  (``VISO_TYPE``, ``EK3_SRC1_POSXY`` = 6) fed by a companion, which ``--model +`` does not give;
+  direction it blows from), ``gust_mps`` -> ``SIM_WIND_TURB`` (m/s), indoors none;
+- position estimate: outdoors the preset's GNSS wander is the offset of the firmware's simulated GNSS
+  (``SIM_GPS1_GLTCH_*``, set by the companion); indoors there is no GNSS (``GPS1_TYPE`` 0) and the EKF
+  navigates from the companion's visual odometry (``VISO_TYPE`` 1, ``EK3_SRC1_POSXY`` 6);
 - the camera effects belong to the camera component, not the firmware.
 """
 

@@ -173,9 +173,8 @@ class KADFPInferenceConfig:
     # trained on 144×192 crops.
     long_side: int = 224
     # GRU iterations (None: the model config's, 6). Two, since issue 27: with the fusion, the real-photo
-    # benchmark's median dense error is level with four's or lower under every lighting, at ~0.1 s less
-    # per pair (docs/KADFP_SPEED.md); the fusion's DIS residual and variational refinement take the
-    # flow the rest of the way.
+    # benchmark's median dense error is 0.91-0.99 of four's under five lightings and 1.014 / 1.021 under
+    # none / overcast, at ~0.07 s less per pair (docs/BENCHMARKS.md, "KADFP fast enough to fly").
     iters: int | None = 2
     device: str = "cpu"
     # Intra-op threads of the network (None: half the CPUs this process may run on, at least one;
