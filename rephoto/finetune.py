@@ -443,7 +443,7 @@ class FineTune:
         error_ned = geometry.frd_to_ned(step * (cmd.error_m / n), yaw) if n > 0 else np.zeros(3)
         d_yaw = ccfg.servo_gain * cmd.error_yaw
         motion.set_gimbal_by(self.drone, ccfg.servo_gain * cmd.e_pitch, self.pcfg.min_pitch_rad)
-        goal = self._servo_goal.update(p_then, error_ned)
+        goal = self._servo_goal.update(p_then, error_ned, t_cap, tel.time_s)
         if goal is None and abs(d_yaw) < self.pcfg.tol_angle:
             return
         goal = self._servo_goal.goal if goal is None else goal

@@ -10,7 +10,8 @@ One vehicle process as ``rephoto bench rephoto`` flies it (``bench.rephoto_fligh
    the law gets the error the camera would have seen ``--lag-s`` ago (target minus the true position then)
    and sends a position setpoint: ``from_here`` is the old law (half the error from where the drone reports
    itself now, less velocity × lag), ``running`` is ``stage2.motion.ServoGoal`` (its setpoint moves half the
-   way to where the drone was then plus the error). The mean true error of the last 8 s of 15.
+   way to where the drone was then plus the error, and leads by the drift it tracks). The mean true error
+   of the last 8 s of 15.
 """
 
 from __future__ import annotations
@@ -54,17 +55,17 @@ def _servo(drone, truth, law: str, lag_s: float) -> float:
     while time.monotonic() < end:
         now, true = time.monotonic(), np.asarray(truth.state()["position_ned"])
         tel = drone.telemetry()
-        seen_at.append((now, true, np.asarray(tel.position_ned)))
+        seen_at.append((now, true, np.asarray(tel.position_ned), tel.time_s))
         while len(seen_at) > 1 and seen_at[1][0] <= now - lag_s:
             seen_at.popleft()
-        _, true_then, reported_then = seen_at[0]
+        _, true_then, reported_then, t_then = seen_at[0]
         error = target - true_then
         error[2] = 0.0
         p, v = np.asarray(tel.position_ned), np.asarray(tel.velocity_ned)
         if law == "from_here":
             setpoint = compensated_goal(p, v, lag_s, 0.5 * error, 0.0)
         else:
-            setpoint = goal.update(reported_then, error)
+            setpoint = goal.update(reported_then, error, t_then, tel.time_s)
             setpoint = goal.goal if setpoint is None else setpoint
         drone.send_position_ned(setpoint)
         errors.append(float(np.linalg.norm((target - true)[:2])))

@@ -67,24 +67,42 @@ def position_then(drone: Any, t_frame: float, lag_s: float) -> np.ndarray | None
 
 
 class ServoGoal:
-    """The capture servo's position setpoint: a running average of where the target viewpoint is seen to be.
+    """The capture servo's position setpoint: where the target viewpoint is seen to be, tracked.
 
     Each fast look gives an estimate of the viewpoint in the drone's frame: where the drone reported itself
     when the frame was taken plus the whole error seen in it. The setpoint moves ``gain`` of the way to each
     estimate (at most ``max_step_m``), from the last setpoint, not from where the drone is now: a flight
-    controller that follows small, frequent new targets slowly (ArduCopter's shapes each one from rest) then
-    still gets there, where re-basing each step on the current position would stall it short of the target.
+    controller that answers small, frequent new targets slowly (ArduCopter's position loop, P = 1/s) then still
+    gets there, where re-basing each step on the current position left it short.
+
+    The viewpoint moves in the drone's frame as its position estimate wanders (a GNSS error is smooth, its
+    rate bounded: ``sim.conditions``), so the estimates are tracked with a velocity (an alpha-beta filter,
+    ``drift_gain``, from the ``drift_after``-th look on, at most ``max_drift_m_s``), and the setpoint leads by
+    that velocity over the frame's age plus ``lead_s``, the controller's own lag.
     """
 
-    def __init__(self, gain: float, max_step_m: float, deadband_m: float) -> None:
+    def __init__(self, gain: float, max_step_m: float, deadband_m: float, *, drift_gain: float = 0.1,
+                 drift_after: int = 3, lead_s: float = 1.0, max_drift_m_s: float = 0.05) -> None:
         self.gain, self.max_step_m, self.deadband_m = gain, max_step_m, deadband_m
+        self.drift_gain, self.drift_after, self.lead_s, self.max_drift_m_s = (drift_gain, drift_after, lead_s,
+                                                                              max_drift_m_s)
         self.goal: np.ndarray | None = None
+        self.drift = np.zeros(3)  # the viewpoint's velocity in the drone's frame (m/s)
+        self._seen: np.ndarray | None = None  # the tracked viewpoint at ``_t``
+        self._t = math.nan
+        self._looks = 0
 
-    def update(self, p_then: np.ndarray, error_ned: np.ndarray) -> np.ndarray | None:
-        """The new setpoint for a look (NED, (3,)), or None when it would move less than the deadband."""
+    def update(self, p_then: np.ndarray, error_ned: np.ndarray, t_frame: float = math.nan,
+               t_now: float = math.nan) -> np.ndarray | None:
+        """The new setpoint for a look (NED, (3,)), or None when it would move less than the deadband.
+        ``t_frame``, ``t_now``: the frame's capture time and now (vehicle s); without them, no drift."""
         seen = np.asarray(p_then, np.float64) + np.asarray(error_ned, np.float64)
+        self._track(np.asarray(p_then, np.float64), seen, t_frame)
+        assert self._seen is not None
+        ahead = (t_now - t_frame if math.isfinite(t_now - t_frame) else 0.0) + self.lead_s
+        aim = self._seen + self.drift * max(0.0, ahead)
         base = np.asarray(p_then, np.float64) if self.goal is None else self.goal
-        step = self.gain * (seen - base)
+        step = aim - base
         n = float(np.linalg.norm(step))
         if n > self.max_step_m:
             step *= self.max_step_m / n
@@ -92,6 +110,23 @@ class ServoGoal:
             return None
         self.goal = base + step
         return self.goal
+
+    def _track(self, p_then: np.ndarray, seen: np.ndarray, t: float) -> None:
+        dt = t - self._t
+        if self._seen is None:
+            self._seen = p_then.copy()
+        elif math.isfinite(dt) and 0.0 < dt < 2.0:
+            self._seen = self._seen + self.drift * dt
+        residual = seen - self._seen
+        self._seen = self._seen + self.gain * residual
+        self._looks += 1
+        if self._looks > self.drift_after and math.isfinite(dt) and 0.0 < dt < 2.0:
+            self.drift = self.drift + self.drift_gain * residual / dt
+            speed = float(np.linalg.norm(self.drift))
+            if speed > self.max_drift_m_s:
+                self.drift *= self.max_drift_m_s / speed
+        if math.isfinite(t):
+            self._t = t
 
 
 def safe_hover(drone: Any) -> bool:

@@ -46,10 +46,10 @@ def _servo_flight(law, follow: float, drift_m: float, looks: int = 60) -> float:
     """A drone that covers ``follow`` of the way to its latest setpoint per look, whose estimate drifts
     ``drift_m`` per look (the viewpoint moves that much in its frame); the mean error over the last 20 looks."""
     x, target, goal, errors = np.zeros(3), np.array([0.10, 0.05, 0.0]), None, []
-    for _ in range(looks):
+    for k in range(looks):
         error = target - x
         errors.append(float(np.linalg.norm(error)))
-        goal = law(x, error, goal)
+        goal = law(x, error, goal, 0.4 * k)  # a look every 0.4 s
         x = x + follow * (goal - x)
         target = target + np.array([drift_m, 0.0, 0.0])
     return float(np.mean(errors[-20:]))
@@ -58,10 +58,10 @@ def _servo_flight(law, follow: float, drift_m: float, looks: int = 60) -> float:
 def test_the_servo_goal_reaches_a_slow_follower_that_a_step_from_here_leaves_short():
     servo = ServoGoal(gain=0.5, max_step_m=0.1, deadband_m=0.0)
 
-    def running(x, error, goal):
-        return servo.update(x, error)
+    def running(x, error, goal, t):
+        return servo.update(x, error)  # without times: no drift tracked
 
-    def from_here(x, error, goal):  # the old law: each step from where the drone is now
+    def from_here(x, error, goal, t):  # the old law: each step from where the drone is now
         return x + 0.5 * error
 
     slow_new, slow_old = _servo_flight(running, 0.3, 0.005), _servo_flight(from_here, 0.3, 0.005)
@@ -77,3 +77,19 @@ def test_the_servo_goal_is_capped_and_holds_inside_its_deadband():
     assert first == pytest.approx([0.05, 0.0, 0.0])
     assert servo.update(np.zeros(3), np.array([0.052, 0.0, 0.0])) is None  # 2 mm from the setpoint
     assert servo.goal == pytest.approx([0.05, 0.0, 0.0])
+
+
+def test_tracking_the_viewpoints_drift_takes_out_most_of_a_slow_followers_lag():
+    plain, tracked = ServoGoal(gain=0.5, max_step_m=0.1, deadband_m=0.0), ServoGoal(0.5, 0.1, 0.0)
+
+    def untimed(x, error, goal, t):
+        return plain.update(x, error)
+
+    def timed(x, error, goal, t):
+        return tracked.update(x, error, t, t)
+
+    lagging, leading = _servo_flight(untimed, 0.3, 0.005, looks=80), _servo_flight(timed, 0.3, 0.005, looks=80)
+    assert leading < 0.4 * lagging, (leading, lagging)  # 5 mm a look of estimate wander: 2.2 cm -> 0.4 cm
+    assert float(np.linalg.norm(tracked.drift)) == pytest.approx(0.005 / 0.4, rel=0.2)
+    still = ServoGoal(0.5, 0.1, 0.0)
+    assert _servo_flight(lambda x, e, g, t: still.update(x, e, t, t), 0.3, 0.0) < 1e-4  # no wander: no drift
