@@ -406,7 +406,8 @@ class FineTune:
                           decision="watch" if math.isfinite(e) else "no_flow",
                           frame=self.rec.frames_evaluated + watched[0], t_ns=t_ns)
 
-        self._servo_goal = motion.ServoGoal(ccfg.servo_gain, ccfg.max_step_m, ccfg.deadband_m)
+        self._servo_goal = motion.ServoGoal(ccfg.servo_gain, ccfg.max_step_m, ccfg.deadband_m,
+                                            drift_gain=ccfg.servo_drift_gain, lead_s=ccfg.servo_lead_s)
         with (self.live() if self.live is not None else looks) as frames:  # the stream is open for the watch
             out = capture_on_alignment(
                 lambda: vehicle_time(self.drone), frames, self._still,

@@ -61,6 +61,10 @@ class CaptureConfig:
     min_still_interval_s: float = 0.6
     servo: bool = True
     servo_gain: float = 0.5  # fraction of the seen position / yaw error corrected per fast look
+    # the viewpoint's drift in the drone's frame (its estimate wanders): tracked with this gain, and the
+    # setpoint leads by it over the frame's age plus servo_lead_s (stage2.motion.ServoGoal)
+    servo_drift_gain: float = 0.1
+    servo_lead_s: float = 1.0
     deadband_m: float = 0.004  # smaller corrections are not sent
     max_step_m: float = 0.1
 
@@ -70,6 +74,7 @@ class CaptureConfig:
             "trigger_frac": 0 < self.trigger_frac <= 1.0, "good_frac": 0 <= self.good_frac <= self.trigger_frac,
             "max_stills": self.max_stills >= 1, "min_still_interval_s": self.min_still_interval_s >= 0,
             "servo_gain": 0 < self.servo_gain <= 1.0, "deadband_m": self.deadband_m >= 0,
+            "servo_drift_gain": 0 <= self.servo_drift_gain <= 1.0, "servo_lead_s": 0 <= self.servo_lead_s <= 5.0,
             "max_step_m": self.max_step_m > 0, "trigger_px": self.trigger_px > 0,
             "good_px": 0 <= self.good_px <= self.trigger_px, "improve_frac": 0 <= self.improve_frac < 1.0,
         }

@@ -97,10 +97,9 @@ class ServoGoal:
         """The new setpoint for a look (NED, (3,)), or None when it would move less than the deadband.
         ``t_frame``, ``t_now``: the frame's capture time and now (vehicle s); without them, no drift."""
         seen = np.asarray(p_then, np.float64) + np.asarray(error_ned, np.float64)
-        self._track(np.asarray(p_then, np.float64), seen, t_frame)
-        assert self._seen is not None
+        tracked = self._track(np.asarray(p_then, np.float64), seen, t_frame)
         ahead = (t_now - t_frame if math.isfinite(t_now - t_frame) else 0.0) + self.lead_s
-        aim = self._seen + self.drift * max(0.0, ahead)
+        aim = tracked + self.drift * max(0.0, ahead)
         base = np.asarray(p_then, np.float64) if self.goal is None else self.goal
         step = aim - base
         n = float(np.linalg.norm(step))
@@ -111,14 +110,17 @@ class ServoGoal:
         self.goal = base + step
         return self.goal
 
-    def _track(self, p_then: np.ndarray, seen: np.ndarray, t: float) -> None:
+    def _track(self, p_then: np.ndarray, seen: np.ndarray, t: float) -> np.ndarray:
+        """The viewpoint tracked to this look (NED, (3,)): predicted by the drift, moved ``gain`` to ``seen``."""
         dt = t - self._t
         if self._seen is None:
-            self._seen = p_then.copy()
+            predicted = p_then.copy()
         elif math.isfinite(dt) and 0.0 < dt < 2.0:
-            self._seen = self._seen + self.drift * dt
-        residual = seen - self._seen
-        self._seen = self._seen + self.gain * residual
+            predicted = self._seen + self.drift * dt
+        else:
+            predicted = self._seen
+        residual = seen - predicted
+        self._seen = predicted + self.gain * residual
         self._looks += 1
         if self._looks > self.drift_after and math.isfinite(dt) and 0.0 < dt < 2.0:
             self.drift = self.drift + self.drift_gain * residual / dt
@@ -127,6 +129,7 @@ class ServoGoal:
                 self.drift *= self.max_drift_m_s / speed
         if math.isfinite(t):
             self._t = t
+        return self._seen
 
 
 def safe_hover(drone: Any) -> bool:
