@@ -15,7 +15,7 @@ def _first_seconds(settled: bool, seeds: int = 60, dt: float = 0.05, seconds: fl
         rng = np.random.default_rng(seed)
         starts.append(float(np.hypot(*w.err[:2])))
         xs = np.array([w.step(dt, rng.standard_normal(3))[:2].copy() for _ in range(int(seconds / dt))])
-        k = int(round(1.0 / dt))
+        k = round(1.0 / dt)
         rates.append(float(np.median(np.hypot(*(xs[k:] - xs[:-k]).T))))
     return np.array(starts), np.array(rates)
 
