@@ -438,7 +438,8 @@ def test_gps_raw_vfr_hud_and_attitude_quaternion_stream_by_default_and_follow_me
         count = {t: sum(m.get_type() == t for m in msgs) for t in ("GPS_RAW_INT", "VFR_HUD", "ATTITUDE_QUATERNION")}
         assert all(n >= 5 for n in count.values()), count
         gps = next(m for m in msgs if m.get_type() == "GPS_RAW_INT")
-        assert gps.fix_type == d.GPS_FIX_TYPE_3D_FIX and gps.satellites_visible > 0 and gps.lat == -353632610
+        assert gps.fix_type == d.GPS_FIX_TYPE_3D_FIX and gps.satellites_visible > 0
+        assert abs(gps.lat - -353632610) <= 15  # the estimate: the origin within its wander (3 cm std)
         q = next(m for m in msgs if m.get_type() == "ATTITUDE_QUATERNION")
         assert math.isclose(q.q1 ** 2 + q.q2 ** 2 + q.q3 ** 2 + q.q4 ** 2, 1.0, rel_tol=1e-5)
         p.mav.command_long_send(1, 1, d.MAV_CMD_SET_MESSAGE_INTERVAL, 0, d.MAVLINK_MSG_ID_GPS_RAW_INT, 50000, 0, 0,

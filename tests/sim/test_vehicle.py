@@ -418,7 +418,8 @@ def test_guided_targets_outside_the_uploaded_fence_or_above_fence_alt_max_are_ig
         v.set_velocity_target(np.array([0.0, 0.0, -1.0]))
         v.run(1.0)
     assert 3.0 < -v.state().position_ned[2] < 4.0 and not v.fence_breached()
-    assert v.ceiling_alt_m() == pytest.approx(3.5)
+    assert v.ceiling_alt_m() == pytest.approx(3.5, abs=0.05)  # FENCE_ALT_MAX less the margin, above the
+    # estimated home (as ArduPilot's: the estimate's wander, a centimetre or two vertically)
     v.config = replace(v.config, fence_enable=0)  # FENCE_ENABLE 0: the uploaded fence is off, the site's box stays
     assert v.set_position_target(here + [8.0, 0.0, 0.0]).ok and v.ceiling_alt_m() == FENCE.ceiling_alt_m
     for bad in ({"fence_enable": 2}, {"fence_type": 16}, {"fs_options": -1}, {"fence_alt_max_m": 0.0}):
