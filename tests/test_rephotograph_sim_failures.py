@@ -212,6 +212,6 @@ def test_wind_gusts_end_the_loop_within_its_budget_with_a_reason():
           f"{[round(e, 1) for e in res.e_kpa_history]}")
     assert res.iterations <= 15 and wall < 90
     assert res.reason and (res.success or res.reason.startswith(
-        ("pushed off", "iteration budget", "stuck", "time budget", "no key flow")))
+        ("pushed off", "iteration budget", "stuck", "time budget", "no key flow", "look-alike view")))
     lo, hi = limits.box
     assert all(np.all(p >= lo - 0.3) and np.all(p <= hi + 0.3) for p in rec.p)
