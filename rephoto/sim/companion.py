@@ -42,6 +42,7 @@ from rephoto.drone import link
 from rephoto.errors import LinkError, LinkTimeout, check_fields
 from rephoto.sim.autopilot import AutopilotConfig
 from rephoto.sim.camera_component import CameraComponent
+from rephoto.sim.firmware_clock import FirmwareClock
 from rephoto.sim.local_origin import LocalOrigin
 from rephoto.sim.sim_state_position import DequantizedPosition
 from rephoto.sim.vehicle import VehicleState
@@ -162,7 +163,7 @@ class Companion:
         self._est: Any = None
         self._att: Any = None
         self._hb: Any = None
-        self._clock = (0.0, time.monotonic(), 1.0)  # (boot s, monotonic s, sim s per wall s)
+        self._clock = FirmwareClock()
         self._ekf_ok = False
         self._origin_set = False
         self._snapshot: VehicleState | None = None
@@ -243,6 +244,8 @@ class Companion:
         """SIM_SPEEDUP: the firmware's clock rate (a warm-up runs faster than the patrol)."""
         self._conn.mav.param_set_send(self.config.system_id, link.COMP_AUTOPILOT, b"SIM_SPEEDUP", float(speedup),
                                       self._d.MAV_PARAM_TYPE_REAL32)
+        with self._lock:
+            self._clock.restart(speedup)
 
     # ---- the true state ----------------------------------------------------------------------
 
@@ -250,24 +253,10 @@ class Companion:
         """The latest true state, its time extrapolated to now on the firmware's clock."""
         with self._lock:
             s = self._snapshot
-            boot, mono, rate = self._clock
+            now = self._clock.now(time.monotonic())
         if s is None:
             raise LinkError("companion: no SIM_STATE from the firmware yet")
-        return replace(s, time_s=boot + (time.monotonic() - mono) * rate, gimbal_pitch=self._gimbal.pitch)
-
-    def _firmware_time(self) -> float:
-        """Now on the firmware's clock (the last ATTITUDE's boot time, extrapolated at its rate)."""
-        boot, mono, rate = self._clock
-        return boot + (time.monotonic() - mono) * rate
-
-    def _note_clock(self, boot_s: float) -> None:
-        now = time.monotonic()
-        b0, m0, rate = self._clock
-        if now - m0 > 0.2 and boot_s > b0:  # the firmware's rate, smoothed (speedup changes at run time)
-            rate = 0.7 * rate + 0.3 * (boot_s - b0) / (now - m0)
-            self._clock = (boot_s, now, rate)
-        elif boot_s < b0 or m0 == 0.0:
-            self._clock = (boot_s, now, rate)
+        return replace(s, time_s=now, gimbal_pitch=self._gimbal.pitch)
 
     def _state(self) -> VehicleState | None:
         sim, est, att, hb = self._sim, self._est, self._att, self._hb
@@ -283,7 +272,7 @@ class Companion:
         armed = bool(hb.base_mode & self._d.MAV_MODE_FLAG_SAFETY_ARMED) if hb is not None else False
         mode = link.mode_string(hb) if hb is not None else ""
         return VehicleState(
-            time_s=self._clock[0], position_ned=p, velocity_ned=np.array([sim.vn, sim.ve, sim.vd]),
+            time_s=self._clock.latest_boot_s, position_ned=p, velocity_ned=np.array([sim.vn, sim.ve, sim.vd]),
             est_position_ned=est_p, est_velocity_ned=est_v, roll=roll, pitch=pitch, yaw=yaw,
             est_yaw=float(att.yaw) if att is not None else yaw, roll_rate=float(sim.xgyro),
             pitch_rate=float(sim.ygyro), yaw_rate=float(sim.zgyro), gimbal_pitch=self._gimbal.pitch, armed=armed,
@@ -302,11 +291,11 @@ class Companion:
             try:
                 self._receive()
                 now = time.monotonic()
-                self._gimbal.step((now - last) * self._clock[2])
+                self._gimbal.step((now - last) * self._clock.rate)
                 last = now
                 for task, when in due.items():
                     if now >= when:
-                        due[task] = now + tasks[task] / max(self._clock[2], 1e-3)
+                        due[task] = now + tasks[task] / max(self._clock.rate, 1e-3)
                         task()
                 if self._snapshot is not None and self.camera_component is not None:
                     self.camera_component.service(self.snapshot())
@@ -327,13 +316,13 @@ class Companion:
             self._sim = msg
             if msg.lat_int:  # below SIM_STATE's 1e-7° integers (sim_state_position)
                 self._sim_ne = self._true_ne.update(msg.lat_int, msg.lon_int, msg.vn, msg.ve,
-                                                    self._firmware_time())
+                                                    self._clock.latest_boot_s)
             with self._lock:
                 self._snapshot = self._state()
         elif t == "ATTITUDE":
             self._att = msg
             with self._lock:
-                self._note_clock(msg.time_boot_ms / 1000.0)
+                self._clock.note(msg.time_boot_ms / 1000.0, time.monotonic())
         elif t == "LOCAL_POSITION_NED":
             self._est = msg
         elif t == "HEARTBEAT" and msg.get_srcComponent() == link.COMP_AUTOPILOT:
@@ -388,7 +377,8 @@ class Companion:
                     | d.GIMBAL_DEVICE_CAP_FLAGS_HAS_PITCH_LOCK)
             name = self.config.camera.camera_vendor.encode()[:32]
             self.encoder(link.COMP_GIMBAL).gimbal_device_information_send(
-                int(self._clock[0] * 1000), name, b"SimGimbal", b"", 1, 1, 1, caps, 0, 0.0, 0.0, lo, hi, 0.0, 0.0)
+                int(self._clock.latest_boot_s * 1000), name, b"SimGimbal", b"", 1, 1, 1, caps, 0, 0.0, 0.0, lo, hi,
+                0.0, 0.0)
             result = d.MAV_RESULT_ACCEPTED
         self.encoder(link.COMP_GIMBAL).command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(),
                                                         msg.get_srcComponent())
@@ -418,7 +408,7 @@ class Companion:
         d = self._d
         q = geometry.quaternion_xyzw(geometry.rot_y(self._gimbal.pitch))
         flags = d.GIMBAL_DEVICE_FLAGS_ROLL_LOCK | d.GIMBAL_DEVICE_FLAGS_PITCH_LOCK
-        boot_ms = int(self._clock[0] * 1000)
+        boot_ms = int(self._clock.latest_boot_s * 1000)
         self.encoder(link.COMP_GIMBAL).gimbal_device_attitude_status_send(
             0, 0, boot_ms, flags, [float(q[3]), float(q[0]), float(q[1]), float(q[2])], math.nan, math.nan,
             math.nan, 0)
