@@ -34,7 +34,9 @@ def test_real_site_patrol_from_target_photos_only_meets_theta_with_the_simulator
     res = run_real_site(config, tmp_path)
     rows = res["rows"]
     assert set(rows) == {"gauge_1"}, res["stdout"]
-    assert rows["gauge_1"]["status"] == "ok", res["stdout"]
+    summary = Path(res["report"]).with_name("summary.csv") if res["report"] else None
+    why = summary.read_text() if summary is not None and summary.is_file() else res["stdout"]
+    assert rows["gauge_1"]["status"] == "ok", why  # the report's message says why a target failed
     assert rows["gauge_1"]["e_kpa_final"] < 5.0  # indoor θ
     version = next((tmp_path / "map" / "versions").glob("v*"))
     manifest = json.loads((version / "manifest.json").read_text())
