@@ -41,7 +41,7 @@ from rephoto.sim.vehicle.config import (
 )
 from rephoto.sim.vehicle.dynamics import WindConfig
 from rephoto.sim.vehicle.fence import Fence, Zone, Zones
-from rephoto.sim.vehicle.guidance import sqrt_controller
+from rephoto.sim.vehicle.shaping import sqrt_controller
 
 __all__ = [
     "ACCEPTED", "ARMABLE_MODES", "FENCE_ACTION_MODES", "GCS_FAILSAFE_MODES", "HOLD_MODES", "MODES",

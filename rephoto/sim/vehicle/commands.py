@@ -24,6 +24,7 @@ from rephoto.sim.vehicle.dynamics import DynamicsMixin, WindConfig
 from rephoto.sim.vehicle.failsafes import FailsafeMixin
 from rephoto.sim.vehicle.fence import Fence, Zones
 from rephoto.sim.vehicle.guidance import GuidanceMixin, fmt, wrap
+from rephoto.sim.vehicle.shaping import HorizontalShaper
 from rephoto.sim.vehicle.wander import EstimateWander
 
 logger = logging.getLogger("rephoto.sim.vehicle")
@@ -87,6 +88,8 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
         self._vel_target = np.zeros(3)
         self._vel_ff = np.zeros(3)
         self._vel_time = 0.0
+        self._shaper = HorizontalShaper(c.accel_xy_mps2, c.jerk_xy_mps3)
+        self._shaping = False  # the shaper's desired point is the one the position loop follows
         self._yaw_mode = "hold"  # hold | angle | rate
         self._yaw_target = self._est_yaw()
         self._yaw_rate_target = 0.0

@@ -42,7 +42,8 @@ GCS_FAILSAFE_MODES: dict[int, str] = {0: "", 1: "RTL", 2: "RTL", 3: "RTL", 4: "L
 
 
 _POSITIVE = (  # VehicleConfig fields that must be finite and > 0
-    "dt_s", "speed_xy_mps", "speed_up_mps", "speed_down_mps", "accel_xy_mps2", "accel_z_mps2", "velocity_tau_s",
+    "dt_s", "speed_xy_mps", "speed_up_mps", "speed_down_mps", "accel_xy_mps2", "jerk_xy_mps3", "accel_z_mps2",
+    "velocity_tau_s",
     "yaw_rate_max_dps", "yaw_accel_dps2", "land_speed_mps", "velocity_timeout_s", "gcs_failsafe_timeout_s",
     "fence_alt_max_m", "gimbal_rate_dps", "battery_capacity_mah", "nav_drift_tau_s",
 )  # fmt: skip
@@ -66,6 +67,8 @@ class VehicleConfig:
     speed_up_mps: float = 2.5  # WPNAV_SPEED_UP
     speed_down_mps: float = 1.5  # WPNAV_SPEED_DN
     accel_xy_mps2: float = 2.5  # WPNAV_ACCEL
+    jerk_xy_mps3: float = 5.0  # PSC_JERK_XY: GUIDED position targets are shaped as Copter's (vehicle.shaping)
+    shape_position_targets: bool = True  # False: the bare P loop (the vehicle before that shaping)
     accel_z_mps2: float = 1.5
     velocity_tau_s: float = 0.2  # first-order response of the velocity reference
     pos_kp_xy: float = 1.0  # PSC_POSXY_P

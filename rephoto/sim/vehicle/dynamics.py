@@ -9,7 +9,8 @@ import numpy as np
 
 from rephoto.errors import ConfigError, check_fields
 from rephoto.sim.vehicle.config import SEVERITY_CRITICAL, SEVERITY_INFO, G
-from rephoto.sim.vehicle.guidance import sqrt_controller, wrap
+from rephoto.sim.vehicle.guidance import wrap
+from rephoto.sim.vehicle.shaping import sqrt_controller
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -8,20 +8,9 @@ import math
 import numpy as np
 
 from rephoto.sim.vehicle.config import FENCE_ACTION_MODES, SEVERITY_CRITICAL
+from rephoto.sim.vehicle.shaping import sqrt_controller
 
 logger = logging.getLogger("rephoto.sim.vehicle")
-
-
-def sqrt_controller(error: float, p: float, accel: float, dt: float) -> float:
-    """ArduPilot's sqrt_controller: linear near zero, constant-deceleration profile far away."""
-    if accel <= 0:
-        out = error * p
-    else:
-        linear = accel / (p * p)
-        a = abs(error)
-        out = math.copysign(math.sqrt(2.0 * accel * (a - linear / 2.0)), error) if a > linear else error * p
-    # never ask for more than closes the error in one step
-    return max(-abs(error) / dt, min(abs(error) / dt, out))
 
 
 def wrap(a: float) -> float:
@@ -53,9 +42,30 @@ class GuidanceMixin:
                 return self._land_velocity(dt)
         if mode == "GUIDED":
             limits = (self._speed_xy, self._speed_up, self._speed_down)
+            if c.shape_position_targets and self._sub == "position":
+                return self._shaped_velocity(limits, dt) + self._vel_ff
         else:
             limits = (c.speed_xy_mps, c.speed_up_mps, c.speed_down_mps)
+        self._shaping = False
         return self._position_velocity(self._pos_target, limits, dt) + self._vel_ff
+
+    def _shaped_velocity(self, limits: tuple[float, float, float], dt: float) -> np.ndarray:
+        """GUIDED position control as Copter's: the P loop follows the shaped desired point, its velocity fed
+        forward (vehicle.shaping); the shaper starts where the vehicle is, moving as its reference moves."""
+        sh = self._shaper
+        if not self._shaping:
+            p = self._est_p()
+            sh.reset((float(p[0]), float(p[1])), (float(self._v_ref[0]), float(self._v_ref[1])))
+            self._shaping = True
+        sh.step((float(self._pos_target[0]), float(self._pos_target[1])), limits[0], dt)
+        desired = np.array([sh.p[0], sh.p[1], self._pos_target[2]])
+        v = self._position_velocity(desired, limits, dt)
+        v[0] += sh.v[0]
+        v[1] += sh.v[1]
+        h = math.hypot(v[0], v[1])
+        if h > limits[0]:
+            v[:2] *= limits[0] / h
+        return v
 
     def _position_velocity(self, target: np.ndarray, limits: tuple[float, float, float], dt: float) -> np.ndarray:
         """Desired velocity toward ``target`` under (horizontal, climb, descent) speed ``limits``."""
