@@ -55,3 +55,26 @@ def test_the_vehicle_answers_a_5_cm_target_later_than_its_bare_loop_and_still_ar
     shaped, shaped_left = _half_time(True)
     assert shaped > bare + 0.1  # measured: 1.0 against 0.84 s (ArduCopter SITL, paper, yard: 0.8–1.4 s)
     assert max(bare_left, shaped_left) < 0.005
+
+
+def test_a_position_target_after_a_velocity_target_starts_the_shaper_where_the_vehicle_is():
+    cfg = VehicleConfig(nav_drift_m=0.0, turbulence_mps2=0.0)
+    v = Vehicle(cfg, fence=Fence((-20.0, -20.0, -6.0), (20.0, 20.0, 0.0)), seed=0)
+    assert v.set_mode("GUIDED").ok and v.arm().ok and v.takeoff(2.0).ok
+    v.run(8.0)
+    p0 = v.state().est_position_ned.copy()
+    assert v.set_position_target(p0 + [1.0, 0.0, 0.0], yaw=0.0).ok
+    v.run(5.0)  # the shaper's point is now 1 m north
+    assert v.set_velocity_target(np.array([0.0, 1.0, 0.0])).ok
+    v.run(2.0)  # 2 m east, still under velocity control (its timeout is 3 s)
+    here, moving = v.state().est_position_ned.copy(), v.state().velocity_ned.copy()
+    assert v.set_position_target(here, yaw=0.0).ok
+    v.step()
+    assert np.linalg.norm(np.subtract(v._shaper.p, here[:2])) < 0.01  # not the old point, 2 m away
+    assert np.linalg.norm(np.subtract(v._shaper.v, moving[:2])) < 0.1  # and moving as the vehicle moves
+    track = []
+    for _ in range(round(6.0 / cfg.dt_s)):
+        v.step()
+        track.append(v.state().est_position_ned[:2] - here[:2])
+    assert max(float(np.linalg.norm(t)) for t in track) < 0.7  # it brakes (jerk-limited) and comes back
+    assert float(np.linalg.norm(track[-1])) < 0.02

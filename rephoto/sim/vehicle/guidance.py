@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from rephoto.sim.vehicle.config import FENCE_ACTION_MODES, SEVERITY_CRITICAL
-from rephoto.sim.vehicle.shaping import sqrt_controller
+from rephoto.sim.vehicle.shaping import leash_length, limit_length, sqrt_controller
 
 logger = logging.getLogger("rephoto.sim.vehicle")
 
@@ -28,6 +28,8 @@ class GuidanceMixin:
         """Desired velocity (3,) NED for this step, from the mode and its targets."""
         c = self.config
         mode = self._mode
+        if not (c.shape_position_targets and mode == "GUIDED" and self._sub == "position"):
+            self._shaping = False  # the next position target starts the shaper afresh, where the vehicle is
         if mode == "GUIDED" and self._sub == "velocity":
             if self._t - self._vel_time > c.velocity_timeout_s:
                 logger.debug("velocity setpoint timed out after %.1f s: stopping", c.velocity_timeout_s)
@@ -46,25 +48,22 @@ class GuidanceMixin:
                 return self._shaped_velocity(limits, dt) + self._vel_ff
         else:
             limits = (c.speed_xy_mps, c.speed_up_mps, c.speed_down_mps)
-        self._shaping = False
         return self._position_velocity(self._pos_target, limits, dt) + self._vel_ff
 
     def _shaped_velocity(self, limits: tuple[float, float, float], dt: float) -> np.ndarray:
         """GUIDED position control as Copter's: the P loop follows the shaped desired point, its velocity fed
-        forward (vehicle.shaping); the shaper starts where the vehicle is, moving as its reference moves."""
-        sh = self._shaper
+        forward (vehicle.shaping). The shaper starts where the vehicle is, moving as its reference moves, and its
+        point is kept within the position loop's leash of the vehicle (held by the fence, say, it waits)."""
+        c, sh = self.config, self._shaper
+        p = self._est_p()
         if not self._shaping:
-            p = self._est_p()
             sh.reset((float(p[0]), float(p[1])), (float(self._v_ref[0]), float(self._v_ref[1])))
             self._shaping = True
         sh.step((float(self._pos_target[0]), float(self._pos_target[1])), limits[0], dt)
+        sh.leash((float(p[0]), float(p[1])), leash_length(limits[0], c.pos_kp_xy, c.accel_xy_mps2))
         desired = np.array([sh.p[0], sh.p[1], self._pos_target[2]])
         v = self._position_velocity(desired, limits, dt)
-        v[0] += sh.v[0]
-        v[1] += sh.v[1]
-        h = math.hypot(v[0], v[1])
-        if h > limits[0]:
-            v[:2] *= limits[0] / h
+        v[0], v[1] = limit_length(v[0] + sh.v[0], v[1] + sh.v[1], limits[0])
         return v
 
     def _position_velocity(self, target: np.ndarray, limits: tuple[float, float, float], dt: float) -> np.ndarray:
