@@ -288,8 +288,10 @@ class DroneCore:
 
     def _record_position(self, msg: Any) -> None:
         t = msg.time_boot_ms / 1000.0
-        if self.pos_history and t < self.pos_history[-1][0]:  # the vehicle rebooted: its old times mean nothing
-            self.pos_history.clear()
+        if self.pos_history and t < self.pos_history[-1][0]:
+            if t > self.pos_history[-1][0] - 1.0:
+                return  # a late or repeated message (UDP, a second link): the history keeps its order
+            self.pos_history.clear()  # the vehicle rebooted: its old times mean nothing
         self.pos_history.append((t, float(msg.x), float(msg.y), float(msg.z)))
 
     def _update_time_scale(self, wall: float, vehicle_s: float) -> None:

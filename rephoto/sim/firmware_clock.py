@@ -17,37 +17,50 @@ MIN_BASELINE_S = 0.5  # two readings closer than this give no rate
 
 
 class FirmwareClock:
-    """``note(boot_s, mono_s)`` for each message's boot time as it is read; ``now(mono_s)`` the boot time then."""
+    """``note(boot_s, mono_s)`` for each message's boot time as it is read; ``now(mono_s)`` the boot time then.
+
+    ``now`` never goes back (a reboot of the firmware aside). Until a rate has been measured (at the start, or
+    after ``restart``) it extrapolates the newest reading only, at the rate it was given."""
 
     def __init__(self, rate: float = 1.0, *, recent_s: float = 0.5, rate_window_s: float = 4.0) -> None:
         self.rate = float(rate)  # firmware seconds per monotonic second
         self.recent_s = float(recent_s)
         self.rate_window_s = float(rate_window_s)
         self._readings: collections.deque[tuple[float, float]] = collections.deque()  # (mono, boot)
+        self._measured = False  # the rate comes from readings, not from what it was told
+        self._latest = 0.0
+        self._last_now = 0.0
 
     @property
     def latest_boot_s(self) -> float:
         """The boot time of the newest reading (0 before one): the time of a message read with it."""
-        return self._readings[-1][1] if self._readings else 0.0
+        return self._latest
 
     def restart(self, rate: float) -> None:
         """The rate was changed on purpose (SIM_SPEEDUP): readings at the old rate no longer tell the new one."""
         self.rate = float(rate)
-        self._readings.clear()
+        while len(self._readings) > 1:
+            self._readings.popleft()
+        self._measured = False
 
     def note(self, boot_s: float, mono_s: float) -> None:
-        if self._readings and boot_s < self._readings[-1][1]:
-            self._readings.clear()  # the firmware restarted (its boot clock went back)
+        if self._readings and boot_s < self._readings[-1][1]:  # the firmware restarted (its boot clock went back)
+            self._readings.clear()
+            self._measured = False
+            self._last_now = 0.0
         self._readings.append((mono_s, boot_s))
+        self._latest = boot_s
         while self._readings[0][0] < mono_s - self.rate_window_s:
             self._readings.popleft()
         self._update_rate()
 
     def now(self, mono_s: float) -> float:
         if not self._readings:
-            return 0.0
-        recent = [r for r in self._readings if r[0] >= mono_s - self.recent_s] or [self._readings[-1]]
-        return max(boot + (mono_s - mono) * self.rate for mono, boot in recent)
+            return self._last_now
+        recent = [r for r in self._readings if r[0] >= mono_s - self.recent_s] if self._measured else []
+        recent = recent or [self._readings[-1]]
+        self._last_now = max(self._last_now, max(boot + (mono_s - mono) * self.rate for mono, boot in recent))
+        return self._last_now
 
     def _least_late(self, readings: list[tuple[float, float]]) -> tuple[float, float]:
         return max(readings, key=lambda r: r[1] - self.rate * r[0])
@@ -61,3 +74,4 @@ class FirmwareClock:
         m1, b1 = self._least_late([r for r in self._readings if r[0] >= mid])
         if m1 - m0 >= MIN_BASELINE_S and b1 > b0:
             self.rate = (b1 - b0) / (m1 - m0)
+            self._measured = True

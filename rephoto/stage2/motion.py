@@ -77,7 +77,7 @@ class ServoGoal:
 
     The viewpoint moves in the drone's frame as its position estimate wanders (a GNSS error is smooth, its
     rate bounded: ``sim.conditions``), so the estimates are tracked with a velocity (an alpha-beta filter,
-    ``drift_gain``, from the ``drift_after``-th look on, at most ``max_drift_m_s``), and the setpoint leads by
+    ``drift_gain``, after the first ``drift_after`` looks, at most ``max_drift_m_s``), and the setpoint leads by
     that velocity over the frame's age plus ``lead_s``, the controller's own lag.
     """
 

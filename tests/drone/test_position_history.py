@@ -29,3 +29,8 @@ def test_a_time_between_two_reports_is_interpolated_and_outside_them_is_nan():
 def test_a_vehicle_clock_that_goes_back_forgets_the_old_reports():
     core = _core_with([5.0, 5.02, 0.1, 0.12])  # a reboot between the second and the third
     assert [t for t, *_ in core.pos_history] == [0.1, 0.12]
+
+
+def test_a_late_or_repeated_report_is_dropped_not_taken_for_a_reboot():
+    core = _core_with([5.0, 5.02, 5.04, 5.02, 5.06])
+    assert [t for t, *_ in core.pos_history] == [5.0, 5.02, 5.04, 5.06]

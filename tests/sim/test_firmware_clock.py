@@ -46,10 +46,23 @@ def test_a_restarted_firmware_starts_the_clock_again():
     assert clock.now(4.1) == pytest.approx(0.6, abs=1e-6)
 
 
-def test_a_speedup_change_takes_the_rate_asked():
+def test_a_speedup_change_takes_the_rate_asked_and_the_clock_goes_on_from_where_it_was():
     clock = FirmwareClock()
     for k in range(100):
         clock.note(0.04 * k, 0.04 * k)
     clock.restart(10.0)
+    assert clock.now(3.96) == pytest.approx(3.96) and clock.latest_boot_s == pytest.approx(3.96)  # not 0
     clock.note(4.0, 4.0)
-    assert clock.now(4.1) == pytest.approx(5.0, abs=1e-6)
+    assert clock.now(4.1) == pytest.approx(5.0, abs=1e-6)  # the newest reading at the rate asked
+
+
+def test_the_clock_never_goes_back_between_readings():
+    clock = FirmwareClock()
+    rng = np.random.default_rng(5)
+    last, t = 0.0, 0.0
+    for k in range(2000):  # 40 ms messages, read 0–300 ms late
+        t = max(t, 0.04 * k + rng.uniform(0.0, 0.3))
+        clock.note(100.0 + 0.04 * k, t)
+        now = clock.now(t)
+        assert now >= last
+        last = now

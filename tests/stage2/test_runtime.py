@@ -147,3 +147,17 @@ def test_with_an_export_cached_kadfp_runs_without_importing_torch(tmp_path: Path
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "(48, 64, 2) False"
+
+
+def test_auto_takes_onnxruntime_only_where_an_export_can_be_made_or_torch_is_absent(monkeypatch) -> None:
+    real = runtime.importlib.util.find_spec
+    if real("onnxruntime") is None:
+        pytest.skip("onnxruntime not installed")
+    missing: set[str] = set()
+    monkeypatch.setattr(runtime.importlib.util, "find_spec", lambda n, *a: None if n in missing else real(n))
+    missing.add("onnx")  # torch but no exporter: torch runs it
+    assert runtime.resolve_runtime("auto") == "torch"
+    missing.add("torch")  # neither: only a cached export can run, under onnxruntime
+    assert runtime.resolve_runtime("auto") == "onnxruntime"
+    with pytest.raises(ConfigError, match="making one needs torch"):
+        runtime.export_onnx("none.pt", "none.onnx", (32, 32), 1)

@@ -63,12 +63,14 @@ def runtime_installed(name: str) -> bool:
 
 
 def resolve_runtime(name: str, device: str = "cpu") -> str:
-    """``auto``: ONNX Runtime on the CPU where it is installed, else torch. A named runtime that is not
-    installed is a ConfigError (one line)."""
+    """``auto``: ONNX Runtime on the CPU where it is installed and can be given an export (torch and onnx make
+    one; without torch only a cached export runs), else torch. A named runtime that is not installed is a
+    ConfigError (one line)."""
     if name not in RUNTIMES:
         raise ConfigError(f"KADFP runtime {name!r}: choose one of {', '.join(RUNTIMES)}")
     if name == "auto":
-        return "onnxruntime" if device == "cpu" and runtime_installed("onnxruntime") else "torch"
+        exportable = runtime_installed("onnx") or not runtime_installed("torch")
+        return "onnxruntime" if device == "cpu" and runtime_installed("onnxruntime") and exportable else "torch"
     if not runtime_installed(name):
         raise ConfigError(f"KADFP runtime {name} is not installed (pip install {name}); or run with --runtime torch")
     if name == "onnxruntime" and device != "cpu":
@@ -172,9 +174,10 @@ class TorchNet:
 def export_onnx(checkpoint: str | Path, dst: str | Path, hw: tuple[int, int], iters: int | None) -> dict[str, Any]:
     """Export the checkpoint's ``forward_both`` at padded size ``hw`` and ``iters`` to ``dst`` (+ ``.json``),
     checked against the torch model on ``test_pair``; CheckpointError (nothing kept) if they differ."""
-    if not runtime_installed("onnx"):
-        raise ConfigError("exporting KADFP for onnxruntime needs the onnx package (pip install onnx); "
-                          "or run with --runtime torch")
+    for needed in ("torch", "onnx"):
+        if not runtime_installed(needed):
+            raise ConfigError(f"no KADFP export is cached for this checkpoint and size, and making one needs "
+                              f"{needed} (pip install {needed}); or run with --runtime torch")
     import torch
 
     from rephoto.stage2.kadfp.checkpoint import load_model
