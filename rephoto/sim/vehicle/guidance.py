@@ -12,6 +12,11 @@ from rephoto.sim.vehicle.shaping import leash_length, limit_length, sqrt_control
 
 logger = logging.getLogger("rephoto.sim.vehicle")
 
+# the shaped point cruises below the speed limit, leaving the position loop room to catch up without the
+# limit's clip kinking the velocity (a jerk of 18 m/s³ at the end of a 60 m move with it at the limit); the
+# firmware cruised at 9.0 m/s under its WPNAV_SPEED of 10 (docs/FIRMWARE.md)
+SHAPED_SPEED_FRAC = 0.9
+
 
 def wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
@@ -59,7 +64,7 @@ class GuidanceMixin:
         if not self._shaping:
             sh.reset((float(p[0]), float(p[1])), (float(self._v_ref[0]), float(self._v_ref[1])))
             self._shaping = True
-        sh.step((float(self._pos_target[0]), float(self._pos_target[1])), limits[0], dt)
+        sh.step((float(self._pos_target[0]), float(self._pos_target[1])), SHAPED_SPEED_FRAC * limits[0], dt)
         sh.leash((float(p[0]), float(p[1])), leash_length(limits[0], c.pos_kp_xy, c.accel_xy_mps2))
         desired = np.array([sh.p[0], sh.p[1], self._pos_target[2]])
         v = self._position_velocity(desired, limits, dt)
