@@ -12,8 +12,10 @@ slope between the least-late readings of the two halves of the last ``rate_windo
 from __future__ import annotations
 
 import collections
+import itertools
 
 MIN_BASELINE_S = 0.5  # two readings closer than this give no rate
+RATE_EVERY_S = 0.25  # the rate is measured again this often, not on every message (250 a second at 10×)
 
 
 class FirmwareClock:
@@ -30,6 +32,7 @@ class FirmwareClock:
         self._measured = False  # the rate comes from readings, not from what it was told
         self._latest = 0.0
         self._last_now = 0.0
+        self._rate_at = -float("inf")  # when the rate was last measured (monotonic s)
 
     @property
     def latest_boot_s(self) -> float:
@@ -42,23 +45,27 @@ class FirmwareClock:
         while len(self._readings) > 1:
             self._readings.popleft()
         self._measured = False
+        self._rate_at = -float("inf")
 
     def note(self, boot_s: float, mono_s: float) -> None:
         if self._readings and boot_s < self._readings[-1][1]:  # the firmware restarted (its boot clock went back)
             self._readings.clear()
             self._measured = False
             self._last_now = 0.0
+            self._rate_at = -float("inf")
         self._readings.append((mono_s, boot_s))
         self._latest = boot_s
         while self._readings[0][0] < mono_s - self.rate_window_s:
             self._readings.popleft()
-        self._update_rate()
+        if mono_s - self._rate_at >= RATE_EVERY_S:
+            self._rate_at = mono_s
+            self._update_rate()
 
     def now(self, mono_s: float) -> float:
         if not self._readings:
             return self._last_now
-        recent = [r for r in self._readings if r[0] >= mono_s - self.recent_s] if self._measured else []
-        recent = recent or [self._readings[-1]]
+        recent = list(itertools.takewhile(lambda r: r[0] >= mono_s - self.recent_s, reversed(self._readings)))
+        recent = recent if self._measured and recent else [self._readings[-1]]
         self._last_now = max(self._last_now, max(boot + (mono_s - mono) * self.rate for mono, boot in recent))
         return self._last_now
 

@@ -33,7 +33,8 @@ class GuidanceMixin:
         """Desired velocity (3,) NED for this step, from the mode and its targets."""
         c = self.config
         mode = self._mode
-        if not (c.shape_position_targets and mode == "GUIDED" and self._sub == "position"):
+        shaped = c.shape_position_targets and mode == "GUIDED" and self._sub == "position"
+        if not shaped:
             self._shaping = False  # the next position target starts the shaper afresh, where the vehicle is
         if mode == "GUIDED" and self._sub == "velocity":
             if self._t - self._vel_time > c.velocity_timeout_s:
@@ -49,7 +50,7 @@ class GuidanceMixin:
                 return self._land_velocity(dt)
         if mode == "GUIDED":
             limits = (self._speed_xy, self._speed_up, self._speed_down)
-            if c.shape_position_targets and self._sub == "position":
+            if shaped:
                 return self._shaped_velocity(limits, dt) + self._vel_ff
         else:
             limits = (c.speed_xy_mps, c.speed_up_mps, c.speed_down_mps)
