@@ -11,6 +11,6 @@ def test_bench_video_measures_the_paper_latency_and_writes_json_and_markdown(tmp
     out = main(config, tmp_path)
     (row,) = json.loads((tmp_path / "video.json").read_text())["rows"]
     assert set(COLUMNS) <= set(row) and row["transport"] == "RTP/UDP" and row["frames"] >= 5
-    assert row["true_latency_ms"] >= 165.0 and row["receipt_err_median_ms"] >= 165.0
+    assert row["true_latency_ms"] >= 160.0 and row["receipt_err_median_ms"] >= 160.0
     assert row["capture_err_p95_ms"] < 20.0 and row["latency_err_p95_ms"] < 20.0
-    assert "| paper | RTP/UDP | 165 |" in (tmp_path / "video.md").read_text() and out["md"].endswith("video.md")
+    assert "| paper | RTP/UDP | 160 |" in (tmp_path / "video.md").read_text() and out["md"].endswith("video.md")

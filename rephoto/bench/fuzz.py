@@ -113,7 +113,7 @@ def fuzz_camera(config: FuzzConfig) -> tuple[list[dict[str, Any]], list[dict[str
     from rephoto.bench import fuzz_inputs as fi
     from rephoto.sim.camera_service import CameraConfig, CameraService
 
-    cfg = CameraConfig(site="synthetic", lighting="none", width=96, height=72, fps=20.0, seed=1)
+    cfg = CameraConfig(site="synthetic", lighting="none", ev100=15.0, width=96, height=72, fps=20.0, seed=1)
     render = lambda pose, K, i: np.full((72, 96, 3), i % 250, np.uint8)  # noqa: E731
     rows: dict[str, dict[str, Any]] = {}
     failures = []

@@ -163,7 +163,7 @@ def run_one(name: str, jitter_ms: float, config: VideoBenchConfig, transport: st
     sync = _WithLatest()
     rtsp = transport == "rtsp"
     with _jitter(port, 0.0 if rtsp else jitter_ms / 1000.0, config.seed + 7) as cam_port:
-        cfg = CameraConfig(site="synthetic", lighting="none", width=config.width, height=config.height,
+        cfg = CameraConfig(site="synthetic", lighting="none", ev100=15.0, width=config.width, height=config.height,
                            fps=config.fps, seed=config.seed,
                            rtp=RtpConfig(destination="" if rtsp else f"udp://127.0.0.1:{cam_port}", rtsp=rtsp,
                                          report_interval_s=config.report_interval_s))

@@ -40,6 +40,9 @@ class CameraConfig:
     nominal_depth_m: float = 5.0  # scene depth for motion effects when the renderer gives no depth map
     # H.264 over RTP/UDP beside the MJPEG stream (None: off), e.g. RtpConfig(destination="udp://127.0.0.1:5600")
     rtp: RtpConfig | None = None
+    # the scene's exposure value at ISO 100 for the auto-exposure's shutter (None: the site's under the
+    # lighting preset, ``Lighting.ev100``); for a camera whose frames come from a test's render function
+    ev100: float | None = None
 
     def __post_init__(self) -> None:
         checks = {

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
+
+import numpy as np
 
 logger = logging.getLogger("rephoto.sim.camera_service")
 
@@ -18,15 +21,21 @@ class Delivery:
     """Holds frames and still completions until the vehicle clock has passed their capture time plus
     the latency, then runs their actions in order, on its own thread.
 
+    With ``jitter_s`` each item's latency is ``latency_s`` plus a uniform draw in [0, ``jitter_s``]
+    (seeded), never due before the item queued ahead of it: a video link delivers in order.
+
     ``clock()`` gives vehicle seconds (polled every ``_CLOCK_POLL_S`` while anything is held; with a
     speed-up it runs faster than the wall clock). Whatever the clock does, an action runs at most
     ``latency_s + _LATENCY_SLACK_S`` wall seconds after it was queued, and after ``latency_s`` if the
     clock fails. ``stop()`` runs what is still held.
     """
 
-    def __init__(self, clock: Callable[[], float], latency_s: float) -> None:
+    def __init__(self, clock: Callable[[], float], latency_s: float, jitter_s: float = 0.0, seed: int = 0) -> None:
         self._clock = clock
         self._latency = float(latency_s)
+        self._jitter = float(jitter_s)
+        self._rng = np.random.default_rng([seed, 31])
+        self._last_due = -math.inf
         self._pending: deque[tuple[float, float, Callable[[], None]]] = deque()  # (due, queued, action)
         self._cond = threading.Condition()
         self._stopping = False
@@ -40,7 +49,9 @@ class Delivery:
 
     def put(self, capture_s: float, action: Callable[[], None]) -> None:
         with self._cond:
-            self._pending.append((capture_s + self._latency, time.monotonic(), action))
+            due = capture_s + self._latency + (self._jitter * float(self._rng.random()) if self._jitter else 0.0)
+            self._last_due = due = max(due, self._last_due)
+            self._pending.append((due, time.monotonic(), action))
             self._cond.notify_all()
 
     def stop(self, timeout_s: float) -> None:

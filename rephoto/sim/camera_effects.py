@@ -31,7 +31,7 @@ from rephoto.geometry import Intrinsics, Pose
 from rephoto.sim.vehicle import VehicleState
 
 FAR_M = 1e3  # depth given to sky and invalid depth-map pixels
-MIN_SHIFT_PX = 0.1  # below this largest displacement an effect returns its input unchanged
+MIN_SHIFT_PX = 1.0 / 32.0  # below this largest displacement (the remap's resolution) an effect does nothing
 MAX_BLUR_SAMPLES = 27  # sub-exposures averaged for motion blur (a power of 3: 2 remaps per factor 3)
 _MAX_STRIDE = 4
 

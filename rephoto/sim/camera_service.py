@@ -101,6 +101,7 @@ class CameraService:
         self._render_fn_arg = render_fn
         self._effects = effects if effects is not None and not effects.ideal else None
         self._motion_fn = motion_fn
+        self._ev100 = _scene_ev(config) if self._effects is not None and self._effects.f_number > 0 else math.nan
         self._delivery: Delivery | None = None
         self._rtp: RtpVideoSender | None = None
         self._rtsp: RtspServer | None = None
@@ -194,7 +195,8 @@ class CameraService:
         self._fatal = None
         if self._motion_fn is not None and self._effects is not None and self._effects.latency_s > 0:
             motion_fn = self._motion_fn
-            self._delivery = Delivery(lambda: motion_fn().time_s, self._effects.latency_s)
+            self._delivery = Delivery(lambda: motion_fn().time_s, self._effects.latency_s,
+                                      self._effects.latency_jitter_s, self.config.seed)
             self._delivery.start()
         if self.config.rtp is not None:
             self._rtp = RtpVideoSender(self.config.rtp, self.camera_clock, fps=self.config.fps, seed=self.config.seed)
@@ -473,14 +475,19 @@ class CameraService:
         return rgb, depth, applied, K
 
     def _moved(
-        self, rgb: np.ndarray, depth: np.ndarray | None, K: Intrinsics, motion: CameraMotion | None
+        self, rgb: np.ndarray, depth: np.ndarray | None, K: Intrinsics, motion: CameraMotion | None,
+        still: bool = False,
     ) -> np.ndarray:
-        """Motion blur and rolling shutter on a render (optics and readout, before sensor noise)."""
+        """Motion blur over the auto-exposure's shutter and rolling shutter on a render (optics and
+        readout, before sensor noise)."""
         fx = self._effects
-        if motion is None or fx is None or (fx.exposure_s == 0 and fx.readout_s == 0):
+        if motion is None or fx is None:
+            return rgb
+        exposure_s = fx.exposure_for(self._ev100, still)
+        if exposure_s == 0 and fx.readout_s == 0:
             return rgb
         scene_depth = depth if depth is not None else self.config.nominal_depth_m
-        return apply_motion_effects(rgb, K, motion, fx.exposure_s, fx.readout_s, scene_depth)
+        return apply_motion_effects(rgb, K, motion, exposure_s, fx.readout_s, scene_depth)
 
     def _render_frame(self, source: Source, frame_index: int, *, settle: bool = False) -> None:
         t0 = time.perf_counter()
@@ -538,7 +545,7 @@ class CameraService:
             out, gain, depth, K = self._still_lagging(source, pose, motion, index, seed, rounds)
         elif not source.applies_gain:
             rgb, depth, _, K = self._render_at_pose(source, pose, -1 - index, 1.0)
-            out, gain = self._model.still(self._moved(rgb, depth, K, motion), seed)
+            out, gain = self._model.still(self._moved(rgb, depth, K, motion, still=True), seed)
         else:
             out, gain, depth, K = self._still_metered(source, pose, motion, index, seed)
         jpeg = encode_jpeg(out, self.config.still_jpeg_quality)
@@ -565,7 +572,7 @@ class CameraService:
         for _ in range(_STILL_EXPOSURE_ROUNDS):
             rendered = target
             rgb, depth, _, K = self._render_at_pose(source, pose, -1 - index, rendered)
-            rgb = self._moved(rgb, depth, K, motion)
+            rgb = self._moved(rgb, depth, K, motion, still=True)
             linear = self._model.linearize(rgb)
             target = self._model.converged_gain(linear, start=rendered, applied_gain=rendered)
             clipped = float(np.mean(rgb[::4, ::4].max(axis=2) >= 254))
@@ -581,10 +588,21 @@ class CameraService:
         its own image's target (a real camera's metering lags a lighting change): (rgb, gain, depth, K)."""
         gain = self._model.gain
         rgb, depth, applied, K = self._render_at_pose(source, pose, -1 - index, gain)
-        linear = self._model.linearize(self._moved(rgb, depth, K, motion))
+        linear = self._model.linearize(self._moved(rgb, depth, K, motion, still=True))
         for _ in range(rounds):
             new = self._model.next_gain(self._model.meter(linear, gain / applied), gain)
             if new == gain:
                 break
             gain = new
         return self._model.expose(linear, gain, seed, applied_gain=applied), gain, depth, K
+
+
+def _scene_ev(config: CameraConfig) -> float:
+    """The exposure value (ISO 100) the camera meters on its site under its lighting."""
+    if config.ev100 is not None:
+        return float(config.ev100)
+    from rephoto.sim.lighting import get_lighting
+    from rephoto.sim.sites import get_site
+
+    lighting = get_lighting(config.lighting)
+    return lighting.ev100_indoor if get_site(config.site).indoor else lighting.ev100

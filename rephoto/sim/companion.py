@@ -66,6 +66,7 @@ class CompanionConfig:
     wander_vertical_m: float = 0.015
     wander_tau_s: float = 30.0
     wander_order: int = 2
+    wander_fast: tuple[float, float, float] = (0.0, 0.0, 1.0)  # its fast part: std, vertical std, τ (s)
     gnss_wander: bool = False
     gnss_wander_hz: float = 5.0  # the firmware's GNSS rate (GPS1_RATE_MS 200)
     gimbal_rate_deg_s: float = 60.0
@@ -81,6 +82,7 @@ class CompanionConfig:
             "system_id": 1 <= self.system_id <= 255, "vision_hz": self.vision_hz > 0,
             "wander_std_m": self.wander_std_m >= 0, "wander_vertical_m": self.wander_vertical_m >= 0,
             "wander_tau_s": self.wander_tau_s > 0, "wander_order": self.wander_order in (1, 2),
+            "wander_fast": min(self.wander_fast) >= 0 and self.wander_fast[2] > 0,
             "gnss_wander_hz": self.gnss_wander_hz > 0, "gimbal_rate_deg_s": self.gimbal_rate_deg_s > 0,
             "gimbal_limits_deg": lo < hi, "state_hz": self.state_hz > 0,
             "connect_timeout_s": self.connect_timeout_s > 0,
@@ -153,7 +155,7 @@ class Companion:
         self._gimbal = _Gimbal(math.radians(config.gimbal_rate_deg_s),
                                tuple(math.radians(x) for x in config.gimbal_limits_deg))
         self._wander = EstimateWander(config.wander_std_m, config.wander_vertical_m, config.wander_tau_s,
-                                      config.wander_order)
+                                      config.wander_order, *config.wander_fast)
         self._wander.settle(np.random.default_rng([config.seed, 198]))  # as our vehicle's: already stationary
         self._glitch_sent = np.zeros(3)
         self._rng = np.random.default_rng([config.seed, 197])
@@ -417,9 +419,13 @@ class Companion:
         if not self.config.vision or self._snapshot is None:
             return
         s = self.snapshot()
-        p = s.position_ned + self._wander.step(1.0 / self.config.vision_hz, self._rng.standard_normal(3))
+        p = s.position_ned + self._step_wander(1.0 / self.config.vision_hz)
         self.encoder(COMP_VIO).vision_position_estimate_send(
             int(s.time_s * 1e6), float(p[0]), float(p[1]), float(p[2]), float(s.roll), float(s.pitch), float(s.yaw))
+
+    def _step_wander(self, dt: float) -> np.ndarray:
+        fast = self._rng.standard_normal(3) if self._wander.fast is not None else None
+        return self._wander.step(dt, self._rng.standard_normal(3), fast)
 
     def _gnss_wander(self) -> None:
         """Outdoors: the wander as the simulated GNSS's offset (SIM_GPS1_GLTCH_X/Y: degrees of latitude and
@@ -427,7 +433,7 @@ class Companion:
         own white noise (SIM_GPS1_NOISE, 0 in copter.parm) and its 100 ms lag stay as they are."""
         if not self.config.gnss_wander or self.config.vision or self._snapshot is None:
             return
-        err = self._wander.step(1.0 / self.config.gnss_wander_hz, self._rng.standard_normal(3)).copy()
+        err = self._step_wander(1.0 / self.config.gnss_wander_hz).copy()
         values = (*self.config.origin.offset_deg(err[0], err[1]), -err[2])
         for axis, k, value in zip("XYZ", range(3), values, strict=True):
             if abs(err[k] - self._glitch_sent[k]) >= 1e-3:

@@ -108,6 +108,7 @@ def serve_firmware(config: Any, parts: WorldParts, stop_event: threading.Event,
             wander_vertical_m=(0.3 * parts.vehicle.nav_drift_m if parts.vehicle.nav_drift_vertical_m is None
                                else parts.vehicle.nav_drift_vertical_m),
             wander_order=parts.vehicle.nav_drift_order, gnss_wander=not site.indoor, seed=config.seed,
+            wander_fast=(parts.vehicle.nav_fast_m, parts.vehicle.nav_fast_vertical_m, parts.vehicle.nav_fast_tau_s),
             camera=ap))
         camera = truth = None
         try:

@@ -49,6 +49,11 @@ class Lighting:
     noise_read: float = 0.002  # sensor noise sigma, linear full-scale units
     noise_shot: float = 0.004  # signal-dependent part: sigma² = read² + shot² · signal
     shadows: bool = True  # sun shadows (also needs RenderConfig.shadows)
+    # the scene's exposure value at ISO 100, outdoors and indoors, that a camera's auto-exposure meters
+    # (the standard EV table: full sun 15, light overcast 13, heavy overcast 12, just after sunset 9–11,
+    # floodlit buildings 3–5, offices and work areas 7–8); sets the shutter time (CameraEffects.exposure_for)
+    ev100: float = 15.0
+    ev100_indoor: float = 7.5
 
     def __post_init__(self) -> None:
         n = math.sqrt(sum(c * c for c in self.sun_direction))
@@ -67,6 +72,7 @@ PRESETS: dict[str, Lighting] = {
     "noon": Lighting(name="noon"),
     "morning": Lighting(
         name="morning",
+        ev100=13.0,
         sun_direction=sun_direction(100.0, 22.0),
         sun_color=(1.0, 0.82, 0.62),
         sun_intensity=0.9,
@@ -79,6 +85,7 @@ PRESETS: dict[str, Lighting] = {
     ),
     "overcast": Lighting(
         name="overcast",
+        ev100=12.0,
         sun_direction=sun_direction(160.0, 45.0),
         sun_color=(0.95, 0.97, 1.0),
         sun_intensity=0.12,
@@ -92,6 +99,7 @@ PRESETS: dict[str, Lighting] = {
     ),
     "dusk": Lighting(
         name="dusk",
+        ev100=10.0,
         sun_direction=sun_direction(290.0, 5.0),
         sun_color=(1.0, 0.55, 0.3),
         sun_intensity=0.55,
@@ -107,6 +115,8 @@ PRESETS: dict[str, Lighting] = {
     ),
     "night": Lighting(
         name="night",
+        ev100=5.0,
+        ev100_indoor=5.8,  # the hall on its night lighting: 0.3 of its fixtures (−1.7 EV)
         sun_direction=sun_direction(200.0, 35.0),  # the moon
         sun_color=(0.6, 0.7, 1.0),
         sun_intensity=0.03,

@@ -181,7 +181,8 @@ def _with_conditions(config: ServeConfig) -> tuple[VehicleConfig, WindConfig, An
     vehicle = replace(
         vehicle, nav_drift_m=pos.horizontal_m if config.nav_drift_m is None else config.nav_drift_m,
         nav_drift_vertical_m=pos.vertical_m if config.nav_drift_m is None else None, nav_drift_tau_s=pos.tau_s,
-        nav_drift_per_m=pos.drift_per_m, nav_drift_order=2 if pos.smooth else 1, camera_jitter_deg=cam.jitter_deg,
+        nav_drift_per_m=pos.drift_per_m, nav_drift_order=2 if pos.smooth else 1, nav_fast_m=pos.fast_m,
+        nav_fast_vertical_m=pos.fast_vertical_m, nav_fast_tau_s=pos.fast_tau_s, camera_jitter_deg=cam.jitter_deg,
         camera_jitter_hz=cam.jitter_hz,
         gimbal_lag_s=cam.gimbal_lag_s,
     )

@@ -39,7 +39,8 @@ def test_serve_applies_a_preset_by_site_and_an_explicit_wind_wins():
     vehicle, wind, cam = _with_conditions(ServeConfig(site="yard", conditions="paper"))
     assert vehicle.nav_drift_m == pytest.approx(0.75) and vehicle.nav_drift_tau_s == 60.0
     assert vehicle.nav_drift_order == 2
-    assert wind.speed_mps == 2.5 and cam.latency_s == pytest.approx(0.165)
+    assert wind.speed_mps == 2.5 and cam.latency_s == pytest.approx(0.16) and cam.latency_jitter_s > 0
+    assert vehicle.nav_fast_m == pytest.approx(0.04) and vehicle.nav_fast_tau_s == 1.0  # the GNSS fast part
     vehicle, wind, _ = _with_conditions(ServeConfig(site="indoor", conditions="paper"))
     assert vehicle.nav_drift_per_m == pytest.approx(0.01) and wind == WindConfig()
     _, wind, _ = _with_conditions(ServeConfig(site="yard", conditions="paper", wind=WindConfig(speed_mps=1.0)))
@@ -137,3 +138,56 @@ def test_a_setpoint_step_does_not_jerk_the_camera_through_the_gimbal_lag():
             v.step()
             worst = max(worst, *np.abs(np.degrees(v.state().camera_residual[:2])))
     assert worst < 1.5  # degrees; the instantaneous tilt of a step left 67° for one physics step
+
+
+def test_gusts_are_taken_at_the_flight_height():
+    """MIL-F-8785C at 3 m: L_u ≈ 23 m (τ ≈ 9 s at Beaufort 2's 2.5 m/s), L_w = 3 m, σ_w ≈ 0.51 σ_u."""
+    from rephoto.sim.conditions import dryden_at
+
+    paper = conditions("paper").wind
+    assert paper.gust_tau_s == pytest.approx(22.7 / 2.5, rel=0.02)
+    assert paper.vertical == pytest.approx((0.51 * 0.8, 3.0 / 2.5), rel=0.02)
+    high = dryden_at(2.5, 270.0, 0.8, height_m=30.0)
+    assert high.gust_tau_s > 3 * paper.gust_tau_s and high.vertical[0] > paper.vertical[0]
+
+
+def test_the_vehicle_feels_the_vertical_gust_of_its_preset():
+    wind = conditions("windy").wind
+    v = Vehicle(VehicleConfig(nav_drift_m=0.0), fence=FENCE, wind=wind, seed=7)
+    zs = []
+    for _ in range(3000):
+        v._update_noise(0.01)
+        zs.append(v._gust[2])
+    z = np.array(zs[500:])
+    assert 0.6 * wind.vertical[0] < z.std() < 1.5 * wind.vertical[0]
+
+
+def test_the_auto_exposure_lengthens_the_shutter_with_the_dark():
+    from rephoto.sim.camera_config import CameraConfig
+    from rephoto.sim.camera_service import _scene_ev
+    from rephoto.sim.lighting import get_lighting
+
+    cam = conditions("paper").camera
+    noon, dusk, night = (cam.exposure_for(get_lighting(n).ev100, still=False) for n in ("noon", "dusk", "night"))
+    assert noon == pytest.approx(2.2**2 / 2**15) and dusk == pytest.approx(2.2**2 / 2**10)
+    assert night == pytest.approx(1 / 30)
+    assert cam.exposure_for(get_lighting("night").ev100, still=True) == pytest.approx(1 / 15)
+    assert CameraEffects(exposure_s=0.01).exposure_for(5.0, still=True) == 0.01  # no f-number: a fixed shutter
+    assert _scene_ev(CameraConfig(site="indoor", lighting="night")) == pytest.approx(5.8)
+    assert _scene_ev(CameraConfig(site="yard", lighting="dusk")) == 10.0
+    with pytest.raises(ConfigError, match="f-number"):
+        CameraEffects(f_number=64.0)
+
+
+def test_each_frame_gets_its_own_latency_and_frames_stay_in_order():
+    from rephoto.sim.camera_delivery import Delivery
+
+    now = [0.0]
+    d = Delivery(lambda: now[0], latency_s=0.16, jitter_s=0.08, seed=3)
+    dues = []
+    for i in range(400):
+        d.put(i * 0.01, lambda: None)
+        dues.append(d._pending[-1][0] - i * 0.01)
+    dues = np.array(dues)
+    assert dues.min() >= 0.16 and np.all(np.diff(dues + np.arange(400) * 0.01) >= 0)
+    assert np.ptp(dues) > 0.05, "the latency varies frame to frame"

@@ -64,7 +64,8 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
         self._roll = self._pitch = 0.0
         self._roll_rate = self._pitch_rate = 0.0
         self._nav = EstimateWander(c.nav_drift_m, 0.3 * c.nav_drift_m if c.nav_drift_vertical_m is None
-                                   else c.nav_drift_vertical_m, c.nav_drift_tau_s, c.nav_drift_order)
+                                   else c.nav_drift_vertical_m, c.nav_drift_tau_s, c.nav_drift_order,
+                                   c.nav_fast_m, c.nav_fast_vertical_m, c.nav_fast_tau_s)
         self._nav.settle(np.random.default_rng([seed, 2]))  # the receiver was on before take-off
         self._nav_err = self._nav.err
         self._odo_err = np.zeros(3)  # odometry drift (nav_drift_per_m), along _odo_dir

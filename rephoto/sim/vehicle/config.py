@@ -45,11 +45,12 @@ _POSITIVE = (  # VehicleConfig fields that must be finite and > 0
     "dt_s", "speed_xy_mps", "speed_up_mps", "speed_down_mps", "accel_xy_mps2", "jerk_xy_mps3", "accel_z_mps2",
     "velocity_tau_s",
     "yaw_rate_max_dps", "yaw_accel_dps2", "land_speed_mps", "velocity_timeout_s", "gcs_failsafe_timeout_s",
-    "fence_alt_max_m", "gimbal_rate_dps", "battery_capacity_mah", "nav_drift_tau_s",
+    "fence_alt_max_m", "gimbal_rate_dps", "battery_capacity_mah", "nav_drift_tau_s", "nav_fast_tau_s",
 )  # fmt: skip
 _NON_NEGATIVE = (  # ... finite and ≥ 0
     "nav_drift_m", "yaw_drift_deg", "turbulence_mps2", "drag_per_s", "vel_ki", "disarm_delay_s", "rtl_loiter_s",
     "nav_drift_per_m", "camera_jitter_deg", "camera_jitter_hz", "gimbal_lag_s", "attitude_tau_s",
+    "nav_fast_m", "nav_fast_vertical_m",
 )  # fmt: skip
 
 
@@ -90,6 +91,10 @@ class VehicleConfig:
     # first-order stage of the same time constant (smooth: its rate is bounded, about nav_drift_m / tau
     # per second, as a GNSS fix's is by its Doppler velocity), with the same stationary std
     nav_drift_order: int = 1
+    # the wander's fast smooth part (per-axis std horizontally / vertically, time constant): see vehicle.wander
+    nav_fast_m: float = 0.0
+    nav_fast_vertical_m: float = 0.0
+    nav_fast_tau_s: float = 1.0
     # what the gimbal leaves in the image: vibration (std, bandwidth) and a lag on body roll/pitch rates
     camera_jitter_deg: float = 0.0
     camera_jitter_hz: float = 8.0

@@ -21,15 +21,26 @@ class WindConfig:
     from_deg: float = 0.0
     gust_mps: float = 0.0  # standard deviation of each horizontal gust component
     gust_tau_s: float = 2.0
+    # the vertical gust's std and time constant (None: 0.3 × gust_mps, gust_tau_s); see conditions.dryden_at
+    gust_vertical_mps: float | None = None
+    gust_vertical_tau_s: float | None = None
 
     def __post_init__(self) -> None:
         names = ("speed_mps", "from_deg", "gust_mps", "gust_tau_s")
         check_fields(self, {name: math.isfinite(getattr(self, name)) for name in names}, "must be finite")
         check_fields(
             self,
-            {"speed_mps": self.speed_mps >= 0, "gust_mps": self.gust_mps >= 0, "gust_tau_s": self.gust_tau_s > 0},
+            {"speed_mps": self.speed_mps >= 0, "gust_mps": self.gust_mps >= 0, "gust_tau_s": self.gust_tau_s > 0,
+             "gust_vertical_mps": self.gust_vertical_mps is None or 0 <= self.gust_vertical_mps < math.inf,
+             "gust_vertical_tau_s": self.gust_vertical_tau_s is None or 0 < self.gust_vertical_tau_s < math.inf},
             "must be ≥ 0 (gust_tau_s > 0)",
         )
+
+    @property
+    def vertical(self) -> tuple[float, float]:
+        """(std, time constant) of the vertical gust."""
+        std = 0.3 * self.gust_mps if self.gust_vertical_mps is None else self.gust_vertical_mps
+        return std, self.gust_tau_s if self.gust_vertical_tau_s is None else self.gust_vertical_tau_s
 
     @classmethod
     def parse(cls, spec: str | None) -> WindConfig:
@@ -80,7 +91,8 @@ class DynamicsMixin:
     def _update_noise(self, dt: float) -> None:
         c = self.config
         n = self._normals()
-        self._nav.step(dt, n)  # the position-estimate error (vehicle.wander)
+        # the position-estimate error (vehicle.wander); its fast part from the extras' stream
+        self._nav.step(dt, n, self._more_normals() if self._nav.fast is not None else None)
         if c.nav_drift_per_m > 0:
             self._update_odometry_drift(dt, self._more_normals())
         if c.camera_jitter_deg > 0:
@@ -97,7 +109,10 @@ class DynamicsMixin:
             g = self._gust
             k = dt / self.wind.gust_tau_s
             q = self.wind.gust_mps * math.sqrt(2 * k)
-            g[0], g[1], g[2] = g[0] * (1 - k) + q * n[3], g[1] * (1 - k) + q * n[4], g[2] * (1 - k) + 0.3 * q * n[5]
+            sz, tz = self.wind.vertical
+            kz = min(1.0, dt / tz)
+            g[0], g[1], g[2] = g[0] * (1 - k) + q * n[3], g[1] * (1 - k) + q * n[4], g[2] * (1 - kz) + sz * math.sqrt(
+                2 * kz) * n[5]
         if c.turbulence_mps2 > 0:
             t = self._turb
             k = dt / 1.0
