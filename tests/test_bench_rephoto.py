@@ -108,3 +108,30 @@ def test_the_reference_method_scores_every_final_photo():
     assert math.isnan(bench.reference_e_kpa(fails, img, img))
     none = SimpleNamespace(keyflow=np.zeros((0, 4), np.float32), e_kpa=0.0)
     assert math.isnan(bench.reference_e_kpa(lambda t, c: none, img, img))  # no key flow is not 0 px
+
+
+class _Truth:
+    """The truth channel of a vehicle whose estimate is 0.8 m north and 0.3 m east of it, heading 2° right."""
+
+    def state(self):
+        return {"position_ned": [10.0, 0.0, -2.0], "est_position_ned": [10.8, 0.3, -2.1],
+                "yaw": 0.5, "est_yaw": 0.5 + math.radians(2.0)}
+
+
+def test_a_transit_start_ends_where_the_estimate_is_wrong_by_its_error():
+    import numpy as np
+
+    from rephoto.bench.rephoto_flight import transit_end
+
+    viewpoint = (np.array([3.0, 4.0, -1.5]), 1.0, -0.1)
+    p, yaw, pitch = transit_end(_Truth(), viewpoint)
+    assert np.allclose(p, [2.2, 3.7, -1.4]) and yaw == pytest.approx(1.0 - math.radians(2.0)) and pitch == -0.1
+    # an end inside the site's geometry is pulled toward the viewpoint until it is clear
+    near, _, _ = transit_end(_Truth(), viewpoint, clear=lambda q: np.linalg.norm(q - viewpoint[0]) < 0.5)
+    assert 0.0 < np.linalg.norm(near - viewpoint[0]) < 0.5
+
+
+def test_the_start_kind_is_checked_and_transit_is_the_default():
+    assert bench.RephotoBenchConfig().start == "transit"
+    with pytest.raises(ConfigError, match="--start is transit or near"):
+        bench.RephotoBenchConfig(start="far")

@@ -91,7 +91,7 @@ from rephoto.bench.rephoto_score import (
     summarize,
     tables,
 )
-from rephoto.bench.rephoto_setup import SiteSetup, Target, prepare_site, save_image, start_pose
+from rephoto.bench.rephoto_setup import SiteSetup, Target, clear_of, prepare_site, save_image, start_pose
 from rephoto.errors import ConfigError, RephotoError
 from rephoto.geometry import Intrinsics
 
@@ -142,6 +142,7 @@ class _Flight:
     plans: dict[str, tuple[Any, str] | None]
     aligners: dict[str, Any]
     modes: list[str]
+    clear: Any  # (true position) -> whether the drone fits there
     recorded: dict[str, Any]
     firmware: str
     out_dir: Path
@@ -172,7 +173,8 @@ def fly_trials(site: Any, lighting: str, targets: list[Target], loc: Any, versio
                               loc, K, version)
         flight = _Flight(site=site, lighting=lighting, drone=drone, truth=truth, source=source, shots=shots,
                          watch=watch, loc=loc, calib=calib, K=K, score=score, reference=reference, plans=plans,
-                         aligners=aligners, modes=modes, recorded=recorded, firmware=firmware, out_dir=out_dir,
+                         aligners=aligners, modes=modes, clear=clear_of(site, tris, survey_cfg), recorded=recorded,
+                         firmware=firmware, out_dir=out_dir,
                          config=config)
         for tg in targets:
             rows += _fly_target(flight, tg, start_pose(site, tg.viewpoint, rng, config, survey_cfg, tris))
@@ -212,7 +214,7 @@ def _fly_mode(fl: _Flight, tg: Target, spec: Any, start: tuple[np.ndarray, float
 
     rc, method = plan
     drone, truth, K, config = fl.drone, fl.truth, fl.K, fl.config
-    place(drone, truth, start, config)
+    place(drone, truth, start, config, clear=fl.clear)
     handover: dict[str, Any] = {}
     t_veh0 = drone.telemetry().time_s
 

@@ -35,6 +35,11 @@ class RephotoBenchConfig:
     method: str = "dis"  # the flow method of ``full`` / ``no_interleave`` / ``6dof`` without a KADFP checkpoint
     reference_method: str = "dis"  # scores every mode's final photo (``e_kpa_ref``)
     checkpoints: dict[str, str] = field(default_factory=dict)  # kadfp | kadfp_cnn | kadfp_nokp -> path
+    # where a trial starts: "transit", where the drone's own estimate puts the viewpoint (as a patrol's
+    # transit arrives, off by the position estimate's wander and the heading's error), or "near", a random
+    # clear pose start_offset_m from the viewpoint, ±start_yaw_deg and ±start_pitch_deg (the tables before
+    # issue 24)
+    start: str = "transit"
     start_offset_m: tuple[float, float] = (0.3, 0.7)
     start_yaw_deg: float = 8.0
     start_pitch_deg: float = 4.0
@@ -67,6 +72,8 @@ class RephotoBenchConfig:
         conditions(self.conditions, "--conditions")
         if self.calibration_conditions is not None:
             conditions(self.calibration_conditions, "--calibration-conditions")
+        if self.start not in ("transit", "near"):
+            raise ConfigError(f"bench rephoto: --start is transit or near, got {self.start!r}")
         if self.video not in ("mjpeg", "rtp"):
             raise ConfigError(f"bench rephoto: --video is mjpeg or rtp, got {self.video!r}")
         if self.autopilot not in ("rephoto", "ardupilot"):

@@ -9,6 +9,7 @@ import logging
 import time
 import zlib
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -26,21 +27,43 @@ logger = logging.getLogger(__name__)
 def run_settings(config: RephotoBenchConfig, seed: int) -> dict[str, Any]:
     """What changes the world of a row besides its mode, recorded in it (the commit is added by ``run``)."""
     return {"calibration_conditions": config.calibration_conditions or config.conditions, "bench_seed": config.seed,
-            "vehicle_seed": seed, "speedup": config.speedup}
+            "vehicle_seed": seed, "speedup": config.speedup, "start": config.start}
 
 
 def place(drone: Any, truth: Any, start: tuple[np.ndarray, float, float], config: RephotoBenchConfig,
-           settle_s: float = 0.3) -> None:
-    """Put the drone at a trial's start: teleported on our vehicle (set-up, not flight), flown there in
-    GUIDED on the firmware (by its own estimate, as a patrol arrives from transit)."""
+           settle_s: float = 0.3, clear: Any = None) -> None:
+    """Put the drone at a trial's start: flown there in GUIDED on the firmware, by its own estimate, as a
+    patrol's transit arrives; on our vehicle teleported (set-up, not flight) to where such a flight ends.
+
+    With ``config.start`` "transit" that is where the estimate puts ``start`` (the viewpoint), truly off by the
+    estimate's error; with "near", ``start`` itself on our vehicle. ``clear(p)``: whether a true position is
+    free of the site's geometry (a transit end inside it is pulled toward the viewpoint)."""
     p, yaw, pitch = start
     if config.autopilot == "ardupilot":
         drone.goto_ned(np.asarray(p, float), yaw, timeout_s=60.0, tolerance_m=0.1)
         drone.set_gimbal_pitch(pitch, wait=True, timeout_s=10.0)
+    elif config.start == "transit":
+        truth.teleport(*transit_end(truth, start, clear))
     else:
         truth.teleport(p, yaw, pitch)
     drone.hover()
     time.sleep(settle_s)
+
+
+Start = tuple[np.ndarray, float, float]  # (position NED, yaw, gimbal pitch)
+
+
+def transit_end(truth: Any, start: Start, clear: Any = None) -> Start:
+    """The true pose where a flight to ``start`` by the vehicle's own estimate ends: the position less the
+    estimate's error now, the heading less the heading's error (the gimbal's pitch is its own)."""
+    p, yaw, pitch = start
+    s = truth.state()
+    err = np.asarray(s["est_position_ned"], float) - np.asarray(s["position_ned"], float)
+    for _ in range(8):
+        if clear is None or clear(np.asarray(p, float) - err):
+            break
+        err = err * 0.7
+    return np.asarray(p, float) - err, float(yaw) - (float(s["est_yaw"]) - float(s["yaw"])), float(pitch)
 
 
 def live_video(drone: Any, info: Any, config: RephotoBenchConfig) -> Any:
@@ -122,7 +145,8 @@ def calibrate(drone: Any, truth: Any, source: Any, site: Any, viewpoint: str, rn
     probe against the map's points, as a simulator site's map build flies it)."""
     from rephoto.stage1.calibrate_flight import CalibrationFlightConfig, calibrate_in_flight
 
-    place(drone, truth, start_pose(site, viewpoint, rng, config, survey_cfg, tris, True), config, settle_s=0.5)
+    place(drone, truth, start_pose(site, viewpoint, rng, config, survey_cfg, tris, True), replace(config, start="near"),
+          settle_s=0.5)
     calib = calibrate_in_flight(drone, loc, K, version, camera_source=source,
                                 config=CalibrationFlightConfig(room_probe_m=None))
     logger.info("bench rephoto %s: calibration s=%.3f, residual %.1f cm", site.name, calib.s, calib.residual_m * 100)
@@ -142,4 +166,4 @@ def flight_localizer(version: Path, preset: Any, loc: Any) -> Any:
 
 
 __all__ = ["airborne", "calibrate", "calibration_flight", "flight_localizer", "kept_photo_truth", "live_video",
-           "place", "recorded_stills", "run_settings", "vehicle_seed"]
+           "place", "recorded_stills", "run_settings", "transit_end", "vehicle_seed"]

@@ -55,11 +55,15 @@ def survey_config(viewpoints: Sequence[str]) -> Any:
 
 def start_pose(site: Any, viewpoint: str, rng: np.random.Generator, config: RephotoBenchConfig, survey_cfg: Any,
                 tris: np.ndarray, room_for_calibration: bool = False) -> tuple[np.ndarray, float, float]:
-    """A clear (position NED, yaw, gimbal pitch) near the viewpoint."""
+    """A clear (position NED, yaw, gimbal pitch) near the viewpoint; with ``config.start`` "transit" (and not
+    for the calibration's room), the viewpoint itself: the drone is sent there by its own estimate
+    (``rephoto_flight.place``)."""
     from rephoto.stage1.survey import positions_ok
 
     vp = site.viewpoints[viewpoint]
     c = np.asarray(vp.position_ned, float)
+    if config.start == "transit" and not room_for_calibration:
+        return c, float(vp.yaw), float(vp.gimbal_pitch)
     lo, hi = config.start_offset_m
     for _ in range(300):
         off = rng.normal(size=3) * np.array([1.0, 1.0, 0.5])
@@ -72,6 +76,13 @@ def start_pose(site: Any, viewpoint: str, rng: np.random.Generator, config: Reph
         if np.all(positions_ok(np.array(pts), site, tris, survey_cfg)):
             return p, yaw, pitch
     raise RephotoError(f"bench rephoto: no clear start near {site.name}/{viewpoint}")
+
+
+def clear_of(site: Any, tris: np.ndarray, survey_cfg: Any) -> Any:
+    """(position NED) -> whether the drone fits there, clear of the site's geometry."""
+    from rephoto.stage1.survey import positions_ok
+
+    return lambda p: bool(np.all(positions_ok(np.asarray(p, float)[None], site, tris, survey_cfg)))
 
 
 def _cached_map(site_work: Path, key: str) -> tuple[Path, dict[str, Pose]] | None:
@@ -200,4 +211,4 @@ def _site_map(shooter: PosedCamera, site: Any, survey_cfg: Any, site_work: Path,
     return version, truth
 
 
-__all__ = ["SiteSetup", "Target", "prepare_site", "save_image", "start_pose", "survey_config"]
+__all__ = ["SiteSetup", "Target", "clear_of", "prepare_site", "save_image", "start_pose", "survey_config"]

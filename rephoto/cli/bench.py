@@ -138,7 +138,7 @@ def cmd_bench_rephoto(args: argparse.Namespace) -> int:
     config = bench_rephoto.QUICK if args.quick else bench_rephoto.RephotoBenchConfig()
     changes: dict = {"checkpoints": _named_checkpoints(args.checkpoint), "method": args.method,
                      "conditions": args.conditions, "calibration_conditions": args.calibration_conditions,
-                     "autopilot": args.autopilot, "video": args.video}
+                     "autopilot": args.autopilot, "video": args.video, "start": args.start}
     if args.autopilot == "ardupilot":
         from rephoto.sim.firmware import check_binary
 
@@ -322,6 +322,9 @@ def _rephoto_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--work", default=None, help="keep maps here and reuse them (default: a temporary folder)")
     p.add_argument("--video", default="mjpeg", choices=("mjpeg", "rtp"),
                    help="the live video capture on alignment watches: MJPEG over HTTP, or H.264 over RTP/UDP")
+    p.add_argument("--start", default="transit", choices=("transit", "near"),
+                   help="where trials start: where the drone's own estimate puts the viewpoint, as a patrol's "
+                   "transit arrives (default), or 0.3-0.7 m and ±8° from it (the tables before issue 24)")
     p.add_argument("--autopilot", default="rephoto", choices=("rephoto", "ardupilot"),
                    help="who flies: our vehicle emulation, or the real flight firmware (ArduCopter SITL)")
     p.add_argument("--sitl", default=None, metavar="PATH", help="the SITL binary (default $REPHOTO_ARDUPILOT_SITL, "

@@ -37,6 +37,9 @@ Sources of the figures (± read as 2σ):
   0.15 ms at noon, 4.7 ms at dusk, 27 ms in a lit hall, and the longest shutter at night: 1/30 s on
   video (its frame period at 30 fps) and 1/15 s on stills (assumed: the auto program's slowest before it
   raises ISO). Blur and rolling shutter are computed on every frame from the camera's motion.
+- **Command and telemetry delay.** A telemetry radio's one-way latency is tens of milliseconds
+  (SiK / RFD900-class radios at their air rates; DJI does not publish its control link's): 40 ms
+  + U(0, 20 ms) each way is assumed for every preset but ``calm``.
 - **Rolling shutter.** Consumer drone CMOS sensors read out top to bottom in tens of milliseconds
   (Pix4D's rolling-shutter correction targets DJI/GoPro cameras); 30 ms is used.
 - **Vibration.** DJI gimbal angular vibration range ±0.02° (Mavic Pro class), ±0.007° (Mavic 3).
@@ -134,7 +137,8 @@ class CameraEffects:
 
 @dataclass(frozen=True)
 class FlightConditions:
-    """One named preset: position estimate indoors and outdoors, wind outdoors, camera."""
+    """One named preset: position estimate indoors and outdoors, wind outdoors, camera, and the radio's
+    one-way delay (+ a uniform jitter) on every MAVLink packet, commands and telemetry (``rephoto.sim.radio``)."""
 
     name: str
     indoor: PositionEstimate
@@ -142,6 +146,13 @@ class FlightConditions:
     wind: WindConfig = field(default_factory=WindConfig)
     camera: CameraEffects = field(default_factory=CameraEffects)
     note: str = ""
+    link_delay_s: float = 0.0
+    link_jitter_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check("link", {"link_delay_s": self.link_delay_s, "link_jitter_s": self.link_jitter_s})
+        if self.link_delay_s + self.link_jitter_s > 1.0:
+            raise ConfigError(f"conditions: link delay + jitter ≤ 1 s, got {self.link_delay_s} + {self.link_jitter_s}")
 
     def position(self, indoor: bool) -> PositionEstimate:
         return self.indoor if indoor else self.outdoor
@@ -160,6 +171,7 @@ _OCUSYNC1 = CameraEffects(latency_s=0.16, latency_jitter_s=0.01, f_number=2.2, r
                           gimbal_lag_s=0.005, still_exposure_rounds=1)  # the Mavic Pro: f/2.2
 _OCUSYNC2 = CameraEffects(latency_s=0.12, latency_jitter_s=0.01, f_number=2.8, readout_s=0.03, jitter_deg=0.005,
                           gimbal_lag_s=0.005, still_exposure_rounds=1)  # the Mavic 2 Pro: f/2.8
+_RADIO = {"link_delay_s": 0.04, "link_jitter_s": 0.02}
 FLIGHT_HEIGHT_M = 3.0  # the height the gusts are taken at: the sites' targets fly 1–5 m up
 _FT = 0.3048
 
@@ -181,19 +193,21 @@ PRESETS: dict[str, FlightConditions] = {
         note="RTK-grade outdoors, beacons indoors, no wind, an ideal camera: the benchmarks' old world"),
     "gnss": FlightConditions(
         "gnss", indoor=_VISION, outdoor=_GNSS, camera=_OCUSYNC2,
-        note="GNSS hover (±1.5 m / ±0.5 m), vision positioning indoors, no wind, a real camera pipeline"),
+        note="GNSS hover (±1.5 m / ±0.5 m), vision positioning indoors, no wind, a real camera pipeline",
+        **_RADIO),
     "windy": FlightConditions(
         "windy", indoor=_VISION, outdoor=_GNSS,
         wind=dryden_at(8.0, 270.0, 3.0),
         camera=CameraEffects(
             latency_s=0.16, latency_jitter_s=0.08, f_number=2.2, readout_s=0.03, jitter_deg=0.01, gimbal_lag_s=0.01,
             still_exposure_rounds=1),
-        note="Beaufort 5: 8 m/s from the west with 3 m/s gusts, GNSS hover, 200 ms latency"),
+        note="Beaufort 5: 8 m/s from the west with 3 m/s gusts, GNSS hover, 200 ms latency", **_RADIO),
     "paper": FlightConditions(
         "paper", indoor=_VISION_VIO, outdoor=_GNSS,
         wind=dryden_at(2.5, 270.0, 0.8),
         camera=_OCUSYNC1,
-        note="the paper's Mavic Pro: GNSS outdoors, VIO indoors, Beaufort 2 light wind, OcuSync 1.0 latency"),
+        note="the paper's Mavic Pro: GNSS outdoors, VIO indoors, Beaufort 2 light wind, OcuSync 1.0 latency",
+        **_RADIO),
 }
 
 

@@ -28,6 +28,7 @@ else runs, it holds). Above ``MAX_SPEEDUP`` a run would measure our scheduler, n
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 from collections.abc import Callable
@@ -38,6 +39,7 @@ from rephoto.errors import ConfigError
 from rephoto.sim.companion import Companion, CompanionConfig
 from rephoto.sim.firmware import Firmware, FirmwareConfig, free_instance
 from rephoto.sim.local_origin import LocalOrigin
+from rephoto.sim.radio import radio_link
 
 logger = logging.getLogger(__name__)
 
@@ -77,6 +79,7 @@ class WorldParts:
     effects: Any
     camera: Any
     ready_info: type
+    link: tuple[float, float] = (0.0, 0.0)  # the radio's one-way delay and jitter (rephoto.sim.radio)
 
 
 def firmware_config(config: Any, parts: WorldParts, origin: LocalOrigin, indoor: bool) -> FirmwareConfig:
@@ -111,6 +114,7 @@ def serve_firmware(config: Any, parts: WorldParts, stop_event: threading.Event,
             wander_fast=(parts.vehicle.nav_fast_m, parts.vehicle.nav_fast_vertical_m, parts.vehicle.nav_fast_tau_s),
             camera=ap))
         camera = truth = None
+        radio = contextlib.ExitStack()
         try:
             companion.start()
             camera = _start_camera(config, parts, companion)
@@ -125,6 +129,7 @@ def serve_firmware(config: Any, parts: WorldParts, stop_event: threading.Event,
             companion.set_speedup(speedup)
             truth = _start_truth(config, companion, camera)
             gcs = f"tcp:127.0.0.1:{fw.config.tcp_port + GCS_PORT_OFFSET}"
+            gcs = radio.enter_context(radio_link(gcs, *parts.link, seed=config.seed))
             info = parts.ready_info(mavlink=gcs, connect=gcs, camera=camera.url if camera else "",
                                     stream=camera.stream_url if camera else "", truth=truth.url if truth else "")
             logger.info("firmware vehicle ready (%s): %s", fw.version, info.line())
@@ -135,6 +140,7 @@ def serve_firmware(config: Any, parts: WorldParts, stop_event: threading.Event,
                     raise ConfigError(f"the firmware exited: {fw.log_tail()}")
             return info
         finally:
+            radio.close()
             for part in (truth, camera):
                 if part is not None:
                     part.stop()

@@ -35,6 +35,7 @@ import numpy as np
 from rephoto.drone import link, signing
 from rephoto.errors import ConfigError, LinkError, LinkTimeout, RephotoError, check_fields
 from rephoto.sim.autopilot import Autopilot, AutopilotConfig, SimClock
+from rephoto.sim.radio import radio_link
 from rephoto.sim.vehicle import Fence, Vehicle, VehicleConfig, WindConfig
 
 logger = logging.getLogger(__name__)
@@ -190,6 +191,16 @@ def _with_conditions(config: ServeConfig) -> tuple[VehicleConfig, WindConfig, An
     return vehicle, wind, cam
 
 
+def link_delay(config: ServeConfig) -> tuple[float, float]:
+    """(one-way delay, jitter) of the radio under ``config.conditions``: (0, 0) without a preset."""
+    if config.conditions is None:
+        return 0.0, 0.0
+    from rephoto.sim.conditions import conditions
+
+    cond = conditions(config.conditions)
+    return cond.link_delay_s, cond.link_jitter_s
+
+
 def camera_config(config: ServeConfig) -> Any:
     """The camera service's config of a vehicle: the site's world, its size, and its video streams."""
     from rephoto.sim.camera_service import CameraConfig
@@ -219,7 +230,8 @@ def serve(
         from rephoto.sim.firmware_vehicle import WorldParts, serve_firmware
 
         vehicle, wind, effects = _with_conditions(config)
-        parts = WorldParts(_site_defaults(config)[1], vehicle, wind, effects, camera_config(config), ReadyInfo)
+        parts = WorldParts(_site_defaults(config)[1], vehicle, wind, effects, camera_config(config), ReadyInfo,
+                           link_delay(config))
         return serve_firmware(config, parts, stop_event, on_ready)
     fence, start, _ = _site_defaults(config)
     vehicle_config, wind, effects = _with_conditions(config)
@@ -232,6 +244,7 @@ def serve(
         logger.info("MAVLink 2 signing on: unsigned packets are refused")
     camera = None
     truth = None
+    radio = contextlib.ExitStack()
     try:
         autopilot = Autopilot(vehicle, server, clock, None, config.autopilot)
         if config.camera:
@@ -260,7 +273,7 @@ def serve(
             truth.start()
         info = ReadyInfo(
             mavlink=server.url,
-            connect=link.peer_url(server.url),
+            connect=radio.enter_context(radio_link(link.peer_url(server.url), *link_delay(config), seed=config.seed)),
             camera=camera.url if camera is not None else "",
             stream=camera.stream_url if camera is not None else "",
             truth=truth.url if truth is not None else "",
@@ -271,6 +284,7 @@ def serve(
         autopilot.run(stop_event)
         return info
     finally:
+        radio.close()
         if truth is not None:
             truth.stop()
         if camera is not None:
