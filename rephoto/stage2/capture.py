@@ -9,9 +9,12 @@ of archiving the look that happened to stop the loop, this stage:
    times a second;
 2. hands each fast look to ``servo`` (when given): a small latency-compensated correction that
    steers from what the camera sees rather than from the drifting estimate;
-3. **fires a still** when a fast look is at or under min(``trigger_frac``·θ, ``trigger_px``), or under
-   ``improve_frac`` of the best photo kept so far, the best since the last still and better than that
-   best photo, at most every ``min_still_interval_s``, and **confirms** it at full resolution. The
+3. **fires a still** when a fast look, **predicted to the still's exposure** (``ShiftPredictor``: the key
+   flow's mean shift over the last ``predict_window_s`` of looks, extrapolated from the frame's capture
+   time by its age plus ``still_lead_s``; a drone whose estimate wanders a few cm/s moves a pixel or two
+   between the frame it decides on and the still it fires), is at or under min(``trigger_frac``·θ,
+   ``trigger_px``), or under ``improve_frac`` of the best photo kept so far, the best since the last still
+   and better than that best photo, at most every ``min_still_interval_s``, and **confirms** it at full resolution. The
    second rule is for a drone that cannot hold still to a pixel (ArduCopter's GNSS hover wanders 2 cm/s
    under ``paper``): it never reaches the absolute trigger, but passes closer than its best photo;
 4. stops once a confirmed still is at or under min(``good_frac``·θ, ``good_px``), after
@@ -67,6 +70,11 @@ class CaptureConfig:
     servo_lead_s: float = 1.0
     deadband_m: float = 0.004  # smaller corrections are not sent
     max_step_m: float = 0.1
+    # judge each fast look as it will be when the still is exposed: its shift extrapolated over the last
+    # predict_window_s of looks, still_lead_s past now (the command's trip to the camera and its shutter)
+    predict: bool = True
+    predict_window_s: float = 0.5
+    still_lead_s: float = 0.1
 
     def __post_init__(self) -> None:
         checks = {
@@ -77,6 +85,7 @@ class CaptureConfig:
             "servo_drift_gain": 0 <= self.servo_drift_gain <= 1.0, "servo_lead_s": 0 <= self.servo_lead_s <= 5.0,
             "max_step_m": self.max_step_m > 0, "trigger_px": self.trigger_px > 0,
             "good_px": 0 <= self.good_px <= self.trigger_px, "improve_frac": 0 <= self.improve_frac < 1.0,
+            "predict_window_s": 0 < self.predict_window_s <= 5.0, "still_lead_s": 0 <= self.still_lead_s <= 5.0,
         }
         check_fields(self, checks)
 
@@ -108,6 +117,34 @@ class CaptureOutcome:
     frames_evaluated: int
     stills: int
     reason: str
+
+
+class ShiftPredictor:
+    """A look's E_kpa predicted at a later time from how the image moves.
+
+    Each look's key flow has a mean shift d (px, (2,)); over the looks of the last ``window_s`` (by capture
+    time) d is fitted by a line, and ``predict`` moves the look's shift along it: E_kpa − |d| + |d + v·Δt|
+    (the part of E_kpa the shift does not explain, rotation and scale, is kept). Fewer than three looks, or
+    a frame without a capture time, leave E_kpa as it is."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self._seen: list[tuple[float, np.ndarray]] = []
+
+    def predict(self, keyflow: np.ndarray, e_kpa: float, t_cap: float, t_at: float) -> float:
+        kf = np.asarray(keyflow, np.float64).reshape(-1, 4)
+        if not (len(kf) and math.isfinite(t_cap) and math.isfinite(t_at)):
+            return e_kpa
+        d = np.mean(kf[:, 2:4] - kf[:, :2], axis=0)
+        self._seen = [(t, x) for t, x in self._seen if t_cap - self.window_s <= t < t_cap] + [(t_cap, d)]
+        if len(self._seen) < 3:
+            return e_kpa
+        t = np.array([t for t, _ in self._seen])
+        x = np.array([x for _, x in self._seen])
+        tc = t - t.mean()
+        v = (tc[:, None] * (x - x.mean(axis=0))).sum(axis=0) / max(float(tc @ tc), 1e-9)
+        ahead = d + v * (t_at - t_cap)
+        return max(0.0, e_kpa - float(np.linalg.norm(d)) + float(np.linalg.norm(ahead)))
 
 
 def better(a: Photo | None, b: Photo | None) -> Photo | None:
@@ -177,6 +214,7 @@ def capture_on_alignment(
     evaluated = stills = 0
     best_since_still = math.inf
     last_still = -math.inf
+    predictor = ShiftPredictor(config.predict_window_s) if config.predict else None
     reason = f"watched {config.window_s:g} s"
     while vehicle_time() - t0 < config.window_s:
         rgb, t_cap = frames()
@@ -192,6 +230,8 @@ def capture_on_alignment(
         if servo is not None:
             servo(look, t_cap)
         now = vehicle_time()
+        if predictor is not None:  # as it will be when the still is exposed
+            e = predictor.predict(look.keyflow, e, t_cap, now + config.still_lead_s)
         ready = now - last_still >= config.min_still_interval_s
         unknown = best is None or not math.isfinite(best.e_kpa)
         promising = unknown or e < best.e_kpa  # it may beat the best

@@ -141,3 +141,40 @@ def test_outdoors_the_pixel_ceilings_hold_where_θ_is_loose():
 def test_capture_config_names_a_bad_field():
     with pytest.raises(ConfigError, match="good_frac"):
         CaptureConfig(good_frac=0.9, trigger_frac=0.5)
+
+
+def test_the_shift_predictor_extrapolates_the_image_motion_and_keeps_the_rest():
+    from rephoto.stage2.capture import ShiftPredictor
+
+    p = ShiftPredictor(window_s=0.5)
+    for k in range(5):  # the image moving 10 px/s along x, a 1 px rotation residual on top
+        x = 2.0 + 1.0 * k
+        e = p.predict(np.array([[0.0, 0.0, x, 0.0]] * 10), x + 1.0, 0.1 * k, 0.1 * k + 0.3)
+    assert e == pytest.approx(6.0 + 3.0 + 1.0)
+    assert ShiftPredictor(0.5).predict(np.array([[0, 0, 4.0, 0]]), 4.0, math.nan, 1.0) == 4.0  # no capture time
+
+
+def _passing(predict: bool) -> float:
+    """A drone sweeping through the viewpoint at 20 px/s; frames 0.2 s old, stills exposed 0.1 s after firing:
+    the E_kpa of the one still fired."""
+    t = [0.0]
+    shift = lambda s: 6.0 - 20.0 * s  # noqa: E731
+
+    def frame():
+        t[0] += 0.1
+        return np.zeros((8, 8, 3), np.uint8), t[0] - 0.2
+
+    def fast(_rgb):
+        x = shift(t[0] - 0.2)
+        return ScaledLook(np.array([[0.0, 0.0, x, 0.0]] * 20), abs(x), None, None)
+
+    def still():
+        return Photo(np.zeros((8, 8, 3), np.uint8), np.zeros((20, 4), np.float32), abs(shift(t[0] + 0.1)), t[0])
+
+    cfg = CaptureConfig(window_s=2.0, max_stills=1, min_still_interval_s=0.0, predict=predict, still_lead_s=0.1)
+    out = capture_on_alignment(lambda: t[0], frame, still, fast, 5.0, cfg)
+    return out.best.e_kpa
+
+
+def test_a_still_fired_on_the_predicted_look_is_closer_than_one_fired_on_the_late_frame():
+    assert _passing(predict=True) == pytest.approx(2.0) and _passing(predict=False) == pytest.approx(4.0)
