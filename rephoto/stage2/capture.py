@@ -51,7 +51,7 @@ class CaptureConfig:
     """Constants of capture on alignment (vehicle seconds; fractions of θ)."""
 
     enabled: bool = True
-    window_s: float = 12.0
+    window_s: float = 20.0  # outdoors a wandering drone passes the viewpoint now and then: time to catch it
     fast_scale: float = 0.5
     # fire a still at or under min(trigger_frac·θ, trigger_px); stop once one is at or under
     # min(good_frac·θ, good_px): outdoors θ is 10 px, but a good photo is a pixel off, not two
@@ -60,7 +60,7 @@ class CaptureConfig:
     improve_frac: float = 0.8  # also fire at a fast look under this fraction of the best photo's E_kpa
     good_frac: float = 0.2
     good_px: float = 1.0
-    max_stills: int = 6
+    max_stills: int = 8
     min_still_interval_s: float = 0.6
     servo: bool = True
     servo_gain: float = 0.5  # fraction of the seen position / yaw error corrected per fast look
