@@ -111,8 +111,8 @@ class DynamicsMixin:
             q = self.wind.gust_mps * math.sqrt(2 * k)
             sz, tz = self.wind.vertical
             kz = min(1.0, dt / tz)
-            g[0], g[1], g[2] = g[0] * (1 - k) + q * n[3], g[1] * (1 - k) + q * n[4], g[2] * (1 - kz) + sz * math.sqrt(
-                2 * kz) * n[5]
+            g[0], g[1] = g[0] * (1 - k) + q * n[3], g[1] * (1 - k) + q * n[4]
+            g[2] = g[2] * (1 - kz) + sz * math.sqrt(2 * kz) * n[5]
         if c.turbulence_mps2 > 0:
             t = self._turb
             k = dt / 1.0
