@@ -104,3 +104,7 @@ def test_the_config_refuses_what_cannot_run():
         basin.BasinConfig(trials=0)
     with pytest.raises(ConfigError, match="tolerance"):
         basin.BasinConfig(tolerance=1.5)
+
+
+def test_basin_starts_are_put_where_they_were_placed_not_where_a_transit_would_end():
+    assert basin.BasinConfig().bench.start == "near"

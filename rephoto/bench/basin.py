@@ -57,8 +57,9 @@ class BasinConfig:
     trials: int = 3  # per site, mode and level
     modes: tuple[str, ...] = MODES
     tolerance: float = 0.15  # a start's true E_kpa within ±15 % of its level
+    # start "near": each start is put where it was placed (its level), not where a transit would end
     bench: br.RephotoBenchConfig = field(default_factory=lambda: replace(
-        br.QUICK, trials={s: 1 for s in br.SITES}, target_lightings=("noon",)))
+        br.QUICK, trials={s: 1 for s in br.SITES}, target_lightings=("noon",), start="near"))
 
     def __post_init__(self) -> None:
         bad = [lv for lv in self.levels_px if not (math.isfinite(lv) and 0 < lv <= MAX_LEVEL_PX)]
