@@ -135,3 +135,38 @@ def test_the_start_kind_is_checked_and_transit_is_the_default():
     assert bench.RephotoBenchConfig().start == "transit"
     with pytest.raises(ConfigError, match="--start is transit or near"):
         bench.RephotoBenchConfig(start="far")
+
+
+class _Reseeding(_Truth):
+    """A truth channel that records what the bench asks of it, in order."""
+
+    def __init__(self):
+        self.calls = []
+
+    def reseed(self, seed):
+        self.calls.append(("reseed", seed))
+
+    def state(self):
+        self.calls.append(("state",))
+        return super().state()
+
+    def teleport(self, p, yaw, pitch):
+        self.calls.append(("teleport",))
+
+
+def test_each_trial_draws_its_own_seed_before_its_start_is_read():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from rephoto.bench.rephoto_flight import place, trial_seed
+
+    cfg = bench.RephotoBenchConfig()
+    seeds = {trial_seed(cfg, "yard", "dusk", "paper", t, m) for t in range(5) for m in ("full", "capture")}
+    assert len(seeds) == 10  # every trial and mode its own
+    assert trial_seed(cfg, "yard", "dusk", "paper", 1, "full") == trial_seed(cfg, "yard", "dusk", "paper", 1, "full")
+    assert trial_seed(bench.RephotoBenchConfig(seed=1), "yard", 1) != trial_seed(cfg, "yard", 1)
+    truth = _Reseeding()
+    drone = SimpleNamespace(hover=lambda: None)
+    place(drone, truth, (np.zeros(3), 0.0, 0.0), cfg, settle_s=0.0, seed=42)
+    assert truth.calls == [("reseed", 42), ("state",), ("teleport",)]  # the start's error is the trial's own

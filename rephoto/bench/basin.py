@@ -202,7 +202,8 @@ def _fly(setup: br.SiteSetup, target: Any, starts: list[Start], score: Any, loc:
         for mode in config.modes:
             rc, method = plans[mode]  # type: ignore[misc]  (basin modes need no checkpoint)
             rc = replace(rc, stage1=False)
-            br.place(drone, truth, (start.position, start.yaw, start.pitch), bcfg)
+            seed = br.trial_seed(bcfg, setup.site.name, lighting, bcfg.conditions, start.level_px, k, mode)
+            br.place(drone, truth, (start.position, start.yaw, start.pitch), bcfg, seed=seed)
             e0 = score(target, setup.K, truth.camera_pose(), setup.K)
             shots.clear()
             res = rephotograph(drone, source, loc, calib, spec, setup.K, rc, aligner=aligners[mode], capture=source,
@@ -216,7 +217,8 @@ def _fly(setup: br.SiteSetup, target: Any, starts: list[Start], score: Any, loc:
                          "e_kpa_true": e1, "success": bool(math.isfinite(e1) and e1 < theta), "theta_px": theta,
                          "loop_success": bool(res.success), "reason": res.reason, "e_kpa_loop": res.e_kpa_final,
                          "steps": res.iterations, "relocks": res.relocks, "time_s": res.flight_s, "pos_err_m": d,
-                         "rot_err_deg": math.degrees(a), "method": method, "controller": res.controller, **recorded})
+                         "rot_err_deg": math.degrees(a), "method": method, "controller": res.controller,
+                         "trial_seed": seed, **recorded})
             logger.info("bench basin %s %s %.0f px (start %.1f): %s, true E_kpa %.2f, %d steps, %.0f s",
                         setup.site.name, mode, start.level_px, e0, res.reason, e1, res.iterations, res.flight_s)
     return rows

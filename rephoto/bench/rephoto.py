@@ -80,6 +80,7 @@ from rephoto.bench.rephoto_flight import (
     place,
     recorded_stills,
     run_settings,
+    trial_seed,
     vehicle_seed,
 )
 from rephoto.bench.rephoto_score import (
@@ -214,7 +215,8 @@ def _fly_mode(fl: _Flight, tg: Target, spec: Any, start: tuple[np.ndarray, float
 
     rc, method = plan
     drone, truth, K, config = fl.drone, fl.truth, fl.K, fl.config
-    place(drone, truth, start, config, clear=fl.clear)
+    seed = trial_seed(config, fl.site.name, fl.lighting, config.conditions, tg.trial, tg.viewpoint, mode)
+    place(drone, truth, start, config, clear=fl.clear, seed=seed)
     handover: dict[str, Any] = {}
     t_veh0 = drone.telemetry().time_s
 
@@ -250,7 +252,7 @@ def _fly_mode(fl: _Flight, tg: Target, spec: Any, start: tuple[np.ndarray, float
            "conditions": config.conditions, "frames_evaluated": res.frames_evaluated,
            "time_to_capture_s": res.time_to_capture_s, "relocks": res.relocks,
            "safety_clamps": res.safety_clamps, "autopilot": config.autopilot,
-           "firmware": fl.firmware, "video": config.video, **fl.recorded}
+           "firmware": fl.firmware, "video": config.video, "trial_seed": seed, **fl.recorded}
     logger.info("bench rephoto %s/%d %s: %s, E_kpa %.2f -> %.2f, %.1f cm %.2f°, %d it", fl.site.name,
                 tg.trial, mode, res.reason, res.e_kpa_stage1, e_final, d * 100, math.degrees(a),
                 res.iterations)
@@ -367,5 +369,6 @@ __all__ = [
     "start_pose",
     "summarize",
     "tables",
+    "trial_seed",
     "vehicle_seed",
 ]

@@ -31,14 +31,18 @@ def run_settings(config: RephotoBenchConfig, seed: int) -> dict[str, Any]:
 
 
 def place(drone: Any, truth: Any, start: tuple[np.ndarray, float, float], config: RephotoBenchConfig,
-           settle_s: float = 0.3, clear: Any = None) -> None:
+           settle_s: float = 0.3, clear: Any = None, seed: int | None = None) -> None:
     """Put the drone at a trial's start: flown there in GUIDED on the firmware, by its own estimate, as a
     patrol's transit arrives; on our vehicle teleported (set-up, not flight) to where such a flight ends.
+    ``seed``: the trial's own noise (``trial_seed``), drawn first, so that the estimate's error at the start
+    is the trial's.
 
     With ``config.start`` "transit" that is where the estimate puts ``start`` (the viewpoint), truly off by the
     estimate's error; with "near", ``start`` itself on our vehicle. ``clear(p)``: whether a true position is
     free of the site's geometry (a transit end inside it is pulled toward the viewpoint)."""
     p, yaw, pitch = start
+    if seed is not None:
+        truth.reseed(seed)
     if config.autopilot == "ardupilot":
         drone.goto_ned(np.asarray(p, float), yaw, timeout_s=60.0, tolerance_m=0.1)
         drone.set_gimbal_pitch(pitch, wait=True, timeout_s=10.0)
@@ -86,6 +90,12 @@ def vehicle_seed(config: RephotoBenchConfig, site: str, lighting: str, condition
     """The seed of one vehicle process: its own for each site, lighting and conditions (the noise of one
     flight is no rerun of another's), from the bench seed; recorded in every row it flies."""
     return config.seed + 5 + zlib.crc32(f"{site}/{lighting}/{conditions}".encode()) % 100_000
+
+
+def trial_seed(config: RephotoBenchConfig, *key: object) -> int:
+    """The seed of one trial's noise (wander, heading error, gusts), from the bench seed and the trial's
+    ``key`` (site, lighting, trial, mode...): each trial an independent sample, recorded in its row."""
+    return config.seed + zlib.crc32("/".join(map(str, key)).encode()) % 1_000_000_007
 
 
 @contextlib.contextmanager
@@ -166,4 +176,4 @@ def flight_localizer(version: Path, preset: Any, loc: Any) -> Any:
 
 
 __all__ = ["airborne", "calibrate", "calibration_flight", "flight_localizer", "kept_photo_truth", "live_video",
-           "place", "recorded_stills", "run_settings", "transit_end", "vehicle_seed"]
+           "place", "recorded_stills", "run_settings", "transit_end", "trial_seed", "vehicle_seed"]

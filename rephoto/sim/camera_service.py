@@ -103,6 +103,7 @@ class CameraService:
         self._motion_fn = motion_fn
         self._ev100 = _scene_ev(config) if self._effects is not None and self._effects.f_number > 0 else math.nan
         self._delivery: Delivery | None = None
+        self._still_delivery: Delivery | None = None  # stills, after their download (``still_link_mbps``)
         self._rtp: RtpVideoSender | None = None
         self._rtsp: RtspServer | None = None
         self._rtp_truth: dict[int, float] = {}  # RTP timestamp -> capture time (vehicle seconds)
@@ -198,6 +199,10 @@ class CameraService:
             self._delivery = Delivery(lambda: motion_fn().time_s, self._effects.latency_s,
                                       self._effects.latency_jitter_s, self.config.seed)
             self._delivery.start()
+        if self._motion_fn is not None and self._effects is not None and self._effects.still_link_mbps > 0:
+            motion_fn = self._motion_fn
+            self._still_delivery = Delivery(lambda: motion_fn().time_s, self._effects.latency_s, 0.0, self.config.seed)
+            self._still_delivery.start()
         if self.config.rtp is not None:
             self._rtp = RtpVideoSender(self.config.rtp, self.camera_clock, fps=self.config.fps, seed=self.config.seed)
             try:
@@ -246,8 +251,9 @@ class CameraService:
                 t.join(timeout_s)
                 if t.is_alive():
                     logger.warning("camera service: thread %s did not stop within %.1f s", t.name, timeout_s)
-        if self._delivery is not None:  # after the render thread: completes what it queued
-            self._delivery.stop(timeout_s)
+        for d in (self._delivery, self._still_delivery):  # after the render thread: completes what it queued
+            if d is not None:
+                d.stop(timeout_s)
         if self._rtsp is not None:
             self._rtsp.stop(timeout_s)
         if self._rtp is not None:
@@ -255,7 +261,7 @@ class CameraService:
         self._server = None
         self._http_thread = None
         self._render_thread = None
-        self._delivery = None
+        self._delivery = self._still_delivery = None
         self._rtp = None
         self._rtsp = None
         self._ready.clear()
@@ -443,7 +449,7 @@ class CameraService:
                 req.error = e
                 req.done.set()
             else:
-                self._deliver(capture_s, req.done.set)
+                self._deliver_still(req.index, capture_s, req.done.set)
             if self._stop.is_set():
                 return
 
@@ -462,6 +468,16 @@ class CameraService:
             action()
         else:
             self._delivery.put(capture_s, action)
+
+    def _deliver_still(self, index: int, capture_s: float, action: Callable[[], None]) -> None:
+        """Complete a still once it has downloaded: its latency plus its JPEG's bytes at the still link's rate
+        (``CameraEffects.still_download_s``), on a queue of its own (the live video goes on meanwhile)."""
+        if self._still_delivery is None or self._effects is None or not math.isfinite(capture_s):
+            self._deliver(capture_s, action)
+            return
+        with self._lock:
+            size = len(self._stills.get(index, b""))
+        self._still_delivery.put(capture_s + self._effects.still_download_s(size), action)
 
     def _render_at_pose(
         self, source: Source, pose: Pose, index: int, gain: float

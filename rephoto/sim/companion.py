@@ -159,6 +159,7 @@ class Companion:
         self._wander.settle(np.random.default_rng([config.seed, 198]))  # as our vehicle's: already stationary
         self._glitch_sent = np.zeros(3)
         self._rng = np.random.default_rng([config.seed, 197])
+        self._reseed: int | None = None  # a trial's fresh seed (``reseed``), for the companion's thread
         self._sim: Any = None
         self._true_ne = DequantizedPosition(config.origin)
         self._sim_ne = (0.0, 0.0)
@@ -423,7 +424,16 @@ class Companion:
         self.encoder(COMP_VIO).vision_position_estimate_send(
             int(s.time_s * 1e6), float(p[0]), float(p[1]), float(p[2]), float(s.roll), float(s.pitch), float(s.yaw))
 
+    def reseed(self, seed: int) -> None:
+        """Benchmarks: the wander drawn anew from its stationary state, and its noise from ``seed``, for the
+        next trial (applied by the companion's own thread at its next wander step)."""
+        self._reseed = int(seed)
+
     def _step_wander(self, dt: float) -> np.ndarray:
+        if self._reseed is not None:
+            seed, self._reseed = self._reseed, None
+            self._wander.settle(np.random.default_rng([seed, 198]))
+            self._rng = np.random.default_rng([seed, 197])
         fast = self._rng.standard_normal(3) if self._wander.fast is not None else None
         return self._wander.step(dt, self._rng.standard_normal(3), fast)
 

@@ -100,7 +100,9 @@ class CameraEffects:
     ``jitter_deg`` / ``jitter_hz``: vibration the gimbal does not remove (std, bandwidth);
     ``gimbal_lag_s``: the gimbal's residual of body roll and pitch rates (gusts show in the image);
     ``still_exposure_rounds``: metering rounds a still gets from the running auto-exposure
-    (0: converged on its own image, the ideal camera; 1: the exposure lags a lighting change).
+    (0: converged on its own image, the ideal camera; 1: the exposure lags a lighting change);
+    ``still_link_mbps``: the rate a still downloads at over the link once exposed (0: at once), so that a
+    still arrives its latency plus its JPEG's size over this rate after its exposure.
     """
 
     latency_s: float = 0.0
@@ -114,6 +116,7 @@ class CameraEffects:
     f_number: float = 0.0  # the lens's aperture for the auto-exposure (0: the fixed ``exposure_s``)
     max_video_exposure_s: float = 1.0 / 30.0
     max_still_exposure_s: float = 1.0 / 15.0
+    still_link_mbps: float = 0.0
 
     def __post_init__(self) -> None:
         _check("camera", {f.name: getattr(self, f.name) for f in fields(self)})
@@ -129,6 +132,10 @@ class CameraEffects:
             return self.exposure_s
         longest = self.max_still_exposure_s if still else self.max_video_exposure_s
         return float(min(max(self.f_number**2 / 2.0**ev100, 1.0 / 8000.0), longest))
+
+    def still_download_s(self, size_bytes: int) -> float:
+        """The time a still of ``size_bytes`` takes over the still link (0 without one)."""
+        return 8.0 * size_bytes / (self.still_link_mbps * 1e6) if self.still_link_mbps > 0 else 0.0
 
     @property
     def ideal(self) -> bool:
@@ -167,10 +174,12 @@ _VISION = PositionEstimate(horizontal_m=0.15, vertical_m=0.05, tau_s=20.0, drift
 _VISION_VIO = PositionEstimate(horizontal_m=0.15, vertical_m=0.05, tau_s=20.0, drift_per_m=0.01, **_VIO_FAST)
 _GNSS = PositionEstimate(horizontal_m=0.75, vertical_m=0.25, tau_s=60.0, fast_m=0.04, fast_vertical_m=0.013,
                          fast_tau_s=1.0)
+# A still's download: assumed, not measured: the share of the video link left beside the live video, 4 Mbit/s
+# on OcuSync 1.0 and 8 on OcuSync 2.0 (a 640×480 JPEG still of ~150 kB then takes ~0.3 s and ~0.15 s).
 _OCUSYNC1 = CameraEffects(latency_s=0.16, latency_jitter_s=0.01, f_number=2.2, readout_s=0.03, jitter_deg=0.01,
-                          gimbal_lag_s=0.005, still_exposure_rounds=1)  # the Mavic Pro: f/2.2
+                          gimbal_lag_s=0.005, still_exposure_rounds=1, still_link_mbps=4.0)  # the Mavic Pro: f/2.2
 _OCUSYNC2 = CameraEffects(latency_s=0.12, latency_jitter_s=0.01, f_number=2.8, readout_s=0.03, jitter_deg=0.005,
-                          gimbal_lag_s=0.005, still_exposure_rounds=1)  # the Mavic 2 Pro: f/2.8
+                          gimbal_lag_s=0.005, still_exposure_rounds=1, still_link_mbps=8.0)  # the Mavic 2 Pro: f/2.8
 _RADIO = {"link_delay_s": 0.04, "link_jitter_s": 0.02}
 FLIGHT_HEIGHT_M = 3.0  # the height the gusts are taken at: the sites' targets fly 1–5 m up
 _FT = 0.3048
@@ -200,7 +209,7 @@ PRESETS: dict[str, FlightConditions] = {
         wind=dryden_at(8.0, 270.0, 3.0),
         camera=CameraEffects(
             latency_s=0.16, latency_jitter_s=0.08, f_number=2.2, readout_s=0.03, jitter_deg=0.01, gimbal_lag_s=0.01,
-            still_exposure_rounds=1),
+            still_exposure_rounds=1, still_link_mbps=4.0),
         note="Beaufort 5: 8 m/s from the west with 3 m/s gusts, GNSS hover, 200 ms latency", **_RADIO),
     "paper": FlightConditions(
         "paper", indoor=_VISION_VIO, outdoor=_GNSS,

@@ -169,7 +169,8 @@ def _start_truth(config: Any, companion: Companion, camera: Any) -> Any:
         t = camera.truth_for_still(index)
         return t.pose, t.intrinsics
 
-    truth = TruthServer(companion.snapshot, port=config.truth_port, still_fn=still if camera is not None else None)
+    truth = TruthServer(companion.snapshot, port=config.truth_port, still_fn=still if camera is not None else None,
+                        reseed_fn=companion.reseed)
     truth.start()
     return truth
 

@@ -269,7 +269,8 @@ def serve(
                 return t.pose, t.intrinsics
 
             truth = TruthServer(autopilot.snapshot, port=config.truth_port, teleport_fn=teleport,
-                                still_fn=still if camera is not None else None)
+                                still_fn=still if camera is not None else None,
+                                reseed_fn=lambda seed: autopilot.call_in_loop(lambda: vehicle.reseed(seed)))
             truth.start()
         info = ReadyInfo(
             mavlink=server.url,

@@ -9,6 +9,8 @@ A tiny HTTP JSON server on its own loopback port (``--truth-port``):
 - ``POST /teleport`` ``{"position_ned": [n, e, d], "yaw": rad, "gimbal_pitch": rad}``: simulator
   control for benchmarks (start a trial at a given pose). The vehicle is put there at rest and
   holds; teleport an armed, flying vehicle (a disarmed one in the air falls, as it would).
+- ``POST /reseed`` ``{"seed": int}``: simulator control for benchmarks (each trial its own noise: the
+  vehicle's noise streams and its estimate's wander drawn anew from ``seed``).
 
 :class:`TruthClient` reads it.
 """
@@ -83,8 +85,10 @@ class TruthServer:
         port: int = 0,
         teleport_fn: Callable[[np.ndarray, float | None, float | None], None] | None = None,
         still_fn: Callable[[int], tuple[Pose, Intrinsics]] | None = None,
+        reseed_fn: Callable[[int], None] | None = None,
     ) -> None:
         self._state_fn = state_fn
+        self._reseed_fn = reseed_fn
         self._teleport_fn = teleport_fn
         self._still_fn = still_fn
         self._host, self._port = host, port
@@ -136,6 +140,12 @@ class TruthServer:
             pitch = body.get("gimbal_pitch")
             self._teleport_fn(p, None if yaw is None else float(yaw), None if pitch is None else float(pitch))
             return state_to_json(self._state_fn())
+        if path == "/reseed" and self._reseed_fn is not None:
+            seed = body["seed"]
+            if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+                raise ValueError(f"reseed: seed must be an integer ≥ 0, got {seed!r}")
+            self._reseed_fn(seed)
+            return {"seed": seed}
         raise KeyError(path)
 
 
@@ -219,3 +229,7 @@ class TruthClient:
         if gimbal_pitch is not None:
             body["gimbal_pitch"] = float(gimbal_pitch)
         return self._call("/teleport", body)
+
+    def reseed(self, seed: int) -> None:
+        """A fresh noise stream for the next trial (``POST /reseed``); LinkError where the vehicle has none."""
+        self._call("/reseed", {"seed": int(seed)})

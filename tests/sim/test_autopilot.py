@@ -294,7 +294,8 @@ def test_parameters_read_and_set():
 def test_truth_channel_serves_the_true_state_and_pose_and_teleports():
     v = Vehicle(VehicleConfig(nav_drift_m=0.2), fence=FENCE, seed=0)
     v.run(5.0)
-    srv = TruthServer(v.state, teleport_fn=lambda p, yaw, pitch: v.teleport(p, yaw, pitch))
+    seeds: list[int] = []
+    srv = TruthServer(v.state, teleport_fn=lambda p, yaw, pitch: v.teleport(p, yaw, pitch), reseed_fn=seeds.append)
     srv.start()
     url = srv.url
     try:
@@ -307,6 +308,12 @@ def test_truth_channel_serves_the_true_state_and_pose_and_teleports():
         st = c.state()
         assert np.allclose(st["position_ned"], [1.0, 2.0, -3.0]) and st["yaw"] == pytest.approx(math.pi / 2)
         assert np.allclose(c.camera_pose().center, [1.0, 2.0, -3.0])
+        c.reseed(12)
+        assert seeds == [12]
+        for bad in (-1, 1.5, True, "7"):
+            with pytest.raises(LinkError, match="400"):
+                c._call("/reseed", {"seed": bad})
+        assert seeds == [12]
         with pytest.raises(LinkError, match="404"):
             c._call("/nope")
     finally:

@@ -406,6 +406,28 @@ def test_still_waits_for_its_latency():
         assert 0.3 <= time.monotonic() - t0 < 2.3 + 1.0
 
 
+def test_a_still_arrives_after_its_download_while_the_video_goes_on():
+    """A still completes at capture + latency + its JPEG's bytes over the still link; the video is not held."""
+    clock = MotionBox(5.0)
+    effects = CameraEffects(latency_s=0.1, still_link_mbps=0.01)  # 10 kbit/s: a few kB take seconds
+    with CameraService(_cfg(render_idle=True), PoseBox(), render_fn=BarRenderer(), effects=effects,
+                       motion_fn=clock) as svc:  # fmt: skip
+        result: list = []
+        worker = threading.Thread(target=lambda: result.append(svc.capture_still(timeout_s=10.0)))
+        worker.start()
+        assert _wait_for(lambda: svc.still_jpeg(0) is not None, 5.0)
+        download = effects.still_download_s(len(svc.still_jpeg(0)))
+        assert download > 1.0
+        clock.set_time(5.0 + 0.1 + 0.5 * download)
+        time.sleep(0.3)
+        assert not result  # exposed and past its latency, still downloading
+        before = svc.stats()["frames"]
+        assert _wait_for(lambda: svc.stats()["frames"] > before + 2, 3.0)  # the video is not held
+        clock.set_time(5.0 + 0.1 + download + 0.01)
+        worker.join(2.0)
+        assert result and result[0][0] == 0
+
+
 def _bar_width(rgb: np.ndarray) -> float:
     """Width of the bright bar in px: its area over its peak, above the textured background."""
     prof = rgb.astype(float).mean(axis=(0, 2))

@@ -51,3 +51,20 @@ def test_indoors_or_without_it_nothing_is_sent():
         for _ in range(20):
             c._gnss_wander()
         assert sink.sends == 0, kw
+
+
+def test_a_reseed_gives_the_next_trial_a_wander_of_its_own_on_the_companions_thread():
+    a, _ = _companion(gnss_wander=True)
+    b, _ = _companion(gnss_wander=True)
+    for _ in range(30):
+        b._gnss_wander()  # another history
+    a.reseed(9)
+    b.reseed(9)
+    assert a._reseed == 9  # applied at the next wander step, not from the caller's thread
+    a._gnss_wander()
+    b._gnss_wander()
+    assert a._reseed is None and np.allclose(a._wander.err, b._wander.err)
+    c, _ = _companion(gnss_wander=True)
+    c.reseed(10)
+    c._gnss_wander()
+    assert not np.allclose(c._wander.err, a._wander.err)

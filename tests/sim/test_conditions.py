@@ -191,3 +191,15 @@ def test_each_frame_gets_its_own_latency_and_frames_stay_in_order():
     dues = np.array(dues)
     assert dues.min() >= 0.16 and np.all(np.diff(dues + np.arange(400) * 0.01) >= 0)
     assert np.ptp(dues) > 0.05, "the latency varies frame to frame"
+
+
+def test_a_still_downloads_at_its_link_rate_under_the_real_presets():
+    from rephoto.sim.conditions import CameraEffects
+
+    assert CameraEffects().still_download_s(150_000) == 0.0
+    assert CameraEffects(still_link_mbps=4.0).still_download_s(150_000) == pytest.approx(0.3)
+    for name in ("gnss", "windy", "paper"):
+        assert conditions(name).camera.still_link_mbps > 0
+    assert conditions("calm").camera.still_link_mbps == 0
+    with pytest.raises(ConfigError, match="still_link_mbps"):
+        CameraEffects(still_link_mbps=-1.0)

@@ -233,6 +233,28 @@ def test_same_seed_same_flight():
     assert not np.array_equal(a.state().position_ned, c.state().position_ned)
 
 
+def test_a_reseed_draws_the_next_trials_noise_afresh_and_repeatably():
+    """Each trial its own sample: after ``reseed(k)`` the estimate's error is a fresh stationary draw, the
+    same for the same ``k`` whatever flew before, other for another ``k``; the vehicle keeps holding."""
+    cfg = VehicleConfig(nav_drift_m=0.3, nav_drift_order=2, yaw_drift_deg=2.0)
+
+    def error_after(v: Vehicle, seed: int) -> np.ndarray:
+        v.reseed(seed)
+        v.run(1.0)
+        s = v.state()
+        return np.r_[s.est_position_ned - s.position_ned, s.est_yaw - s.yaw]
+
+    a, b = flying(config=cfg, seed=1), flying(config=cfg, seed=2)
+    b.run(3.0)  # another history before the reseed
+    ea, eb = error_after(a, 77), error_after(b, 77)
+    assert np.allclose(ea, eb, atol=0.02)
+    ec = error_after(a, 78)
+    assert np.linalg.norm(ec[:2] - ea[:2]) > 0.02 or abs(ec[3] - ea[3]) > 1e-3
+    draws = np.array([error_after(a, k)[:2] for k in range(100, 124)])
+    assert 0.1 < float(draws.std()) < 0.6  # stationary draws, of the wander's 0.3 m std
+    assert a.state().mode == "GUIDED" and not a.state().landed
+
+
 def test_bad_inputs_are_rejected_without_raising():
     v = flying()
     assert not v.set_position_target(np.array([np.nan, 0.0, -2.0])).ok

@@ -502,6 +502,19 @@ class Vehicle(DynamicsMixin, GuidanceMixin, FailsafeMixin):
         self._landed = bool(self._p[2] >= -1e-6)
         self._hold_here()
 
+    def reseed(self, seed: int) -> None:
+        """Simulator control (benchmarks): a fresh noise stream from ``seed`` for the next trial, the
+        position estimate's wander and the heading's error drawn anew from their stationary states (a
+        trial is then an independent sample, not the continuation of the one before)."""
+        self._rng = np.random.default_rng(seed)
+        self._extra_rng = np.random.default_rng([seed, 1])
+        self._noise, self._noise_i, self._extra, self._extra_i = [], 0, [], 0
+        self._nav.settle(np.random.default_rng([seed, 2]))
+        c = self.config
+        self._yaw_err = math.radians(c.yaw_drift_deg) * float(np.random.default_rng([seed, 3]).standard_normal())
+        if not self._landed:
+            self._hold_here()
+
     def _reject(self, text: str, result: str = "failed", say: bool = True) -> Ack:
         if say:
             self.say(SEVERITY_WARNING, text)

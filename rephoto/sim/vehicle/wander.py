@@ -52,7 +52,13 @@ class EstimateWander:
                      if fast_m > 0 or fast_vertical_m > 0 else None)
 
     def settle(self, rng: np.random.Generator, taus: float = 5.0, steps_per_tau: int = 50) -> np.ndarray:
-        """Run the wander for ``taus`` correlation times from ``rng``'s normals: a draw from its stationary state."""
+        """Run the wander for ``taus`` correlation times from zero on ``rng``'s normals: a draw from its
+        stationary state that owes nothing to where it was."""
+        self._slow[:] = 0.0
+        self._raw[:] = 0.0
+        if self.fast is not None:
+            self.fast.raw[:] = 0.0
+            self.fast.err[:] = 0.0
         dt = self.tau_s / steps_per_tau
         for n in rng.standard_normal((int(taus * steps_per_tau), 3)):
             self._step_slow(dt, n)
