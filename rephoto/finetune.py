@@ -35,6 +35,7 @@ from rephoto.stage1.coarse import drone_state, hold_velocity
 from rephoto.stage2 import motion
 from rephoto.stage2.capture import LiveStream, Photo, ScaledLook, better, capture_on_alignment, fast_aligner
 from rephoto.stage2.interleaved import Decision, decide
+from rephoto.stage2.latency import horizontal_shift, with_capture_times
 from rephoto.stage2.pose_control import TargetStructure, correspondences, estimate_pose, pose_command
 from rephoto.targetconfig import RephotoConfig, TargetSpec
 
@@ -66,6 +67,7 @@ class Record:
     frames_evaluated: int = 0
     stage2_t0: float = math.nan  # vehicle seconds at the Stage 1 -> Stage 2 handover
     relocks: int = 0  # Stage 1 flown again after Stage 2 lost the target or kept a look-alike
+    video_latency_s: float = math.nan  # the live video's latency taken for frames without capture times
 
 
 @dataclass
@@ -408,10 +410,15 @@ class FineTune:
 
         self._servo_goal = motion.ServoGoal(ccfg.servo_gain, ccfg.max_step_m, ccfg.deadband_m,
                                             drift_gain=ccfg.servo_drift_gain, lead_s=ccfg.servo_lead_s)
+        fast = fast_aligner(self.align, self.target.image, ccfg.fast_scale)
         with (self.live() if self.live is not None else looks) as frames:  # the stream is open for the watch
+            if self.live is not None:  # frames without capture times: their latency given or probed
+                shift = horizontal_shift(fast, self.icfg.min_points)
+                frames, self.rec.video_latency_s = with_capture_times(
+                    frames, self.drone, shift, _focal(self.K, self.target.image), ccfg.latency,
+                    lambda: vehicle_time(self.drone))
             out = capture_on_alignment(
-                lambda: vehicle_time(self.drone), frames, self._still,
-                fast_aligner(self.align, self.target.image, ccfg.fast_scale), self.theta, ccfg, best=best,
+                lambda: vehicle_time(self.drone), frames, self._still, fast, self.theta, ccfg, best=best,
                 servo=self._servo if ccfg.servo and self.structure is not None else None,
                 min_points=self.icfg.min_points, on_look=on_look)
         self.rec.frames_evaluated += out.frames_evaluated
@@ -455,6 +462,11 @@ class FineTune:
             self.log.command("position_capture", position_ned=goal.tolist(), yaw=yaw + d_yaw, lag_s=lag,
                              error_m=cmd.error_m, e_kpa=look.e_kpa)
         self.drone.send_position_ned(goal, float(geometry.wrap_angle(yaw + d_yaw)))
+
+
+def _focal(K: Intrinsics | None, frame: np.ndarray) -> float:
+    """The focal length (px): the intrinsics', else a 80° field of view's across the frame."""
+    return K.fx if K is not None else 0.6 * frame.shape[1]
 
 
 def _center(K: Intrinsics | None, frame: np.ndarray) -> tuple[float, float]:

@@ -112,6 +112,7 @@ class RephotoResult:
     time_to_capture_s: float = math.nan  # vehicle seconds from the Stage 2 handover to the kept photo
     frames_evaluated: int = 0  # looks, capture frames and stills aligned in Stage 2
     relocks: int = 0  # times the map found the target again (Stage 1 anew) after Stage 2 lost it
+    video_latency_s: float = math.nan  # the live video's latency taken for frames without capture times
 
 
 def make_aligner(config: RephotoConfig) -> Aligner:
@@ -353,6 +354,7 @@ def _result(drone: Any, target: TargetSpec, config: RephotoConfig, controller: s
         compute_s_per_iter=list(rec.compute), timings=dict(timings), coarse=coarse, controller=controller,
         method=config.method, safety_clamps=dict(drone.clamps) if isinstance(drone, GuardedDrone) else {},
         time_to_capture_s=to_capture, frames_evaluated=rec.frames_evaluated, relocks=rec.relocks,
+        video_latency_s=rec.video_latency_s,
     )
 
 

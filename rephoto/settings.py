@@ -46,6 +46,7 @@ def rephoto_config(section: Rephotography, *, indoor: bool) -> Any:
     from rephoto.stage1.coarse import CoarseConfig
     from rephoto.stage2.capture import CaptureConfig
     from rephoto.stage2.interleaved import InterleavedConfig
+    from rephoto.stage2.latency import LatencyConfig
     from rephoto.targetconfig import RephotoConfig
 
     return RephotoConfig(
@@ -54,7 +55,8 @@ def rephoto_config(section: Rephotography, *, indoor: bool) -> Any:
         controller=section.controller, method=section.method,
         checkpoint=None if section.checkpoint is None else str(section.checkpoint),
         max_iterations=section.max_iterations, budget_wall_s=section.budget_s, settle_s=section.settle_s,
-        capture=CaptureConfig(enabled=section.capture_on_alignment),
+        capture=CaptureConfig(enabled=section.capture_on_alignment,
+                              latency=LatencyConfig(latency_s=section.video_latency_s)),
     )
 
 

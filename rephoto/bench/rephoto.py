@@ -252,7 +252,8 @@ def _fly_mode(fl: _Flight, tg: Target, spec: Any, start: tuple[np.ndarray, float
            "conditions": config.conditions, "frames_evaluated": res.frames_evaluated,
            "time_to_capture_s": res.time_to_capture_s, "relocks": res.relocks,
            "safety_clamps": res.safety_clamps, "autopilot": config.autopilot,
-           "firmware": fl.firmware, "video": config.video, "trial_seed": seed, **fl.recorded}
+           "firmware": fl.firmware, "video": config.video, "video_latency_s": res.video_latency_s,
+           "trial_seed": seed, **fl.recorded}
     logger.info("bench rephoto %s/%d %s: %s, E_kpa %.2f -> %.2f, %.1f cm %.2f°, %d it", fl.site.name,
                 tg.trial, mode, res.reason, res.e_kpa_stage1, e_final, d * 100, math.degrees(a),
                 res.iterations)

@@ -57,6 +57,7 @@ class RephotoBenchConfig:
     autopilot: str = "rephoto"
     # the live video that capture on alignment watches: "mjpeg" (HTTP, each part stamped by the camera) or
     # "rtp" (H.264 over RTP/UDP, frame times from RTP/RTCP and an estimated clock offset, as real drones send it)
+    # or "unstamped" (MJPEG without capture times, as most cameras send it: the loop estimates the latency)
     video: str = "mjpeg"
     max_map_images: int | None = None
     seed: int = 0
@@ -74,8 +75,8 @@ class RephotoBenchConfig:
             conditions(self.calibration_conditions, "--calibration-conditions")
         if self.start not in ("transit", "near"):
             raise ConfigError(f"bench rephoto: --start is transit or near, got {self.start!r}")
-        if self.video not in ("mjpeg", "rtp"):
-            raise ConfigError(f"bench rephoto: --video is mjpeg or rtp, got {self.video!r}")
+        if self.video not in ("mjpeg", "rtp", "unstamped"):
+            raise ConfigError(f"bench rephoto: --video is mjpeg, rtp or unstamped, got {self.video!r}")
         if self.autopilot not in ("rephoto", "ardupilot"):
             raise ConfigError(f"bench rephoto: --autopilot is rephoto or ardupilot, got {self.autopilot!r}")
         lo, hi = self.start_offset_m

@@ -75,7 +75,7 @@ def live_video(drone: Any, info: Any, config: RephotoBenchConfig) -> Any:
     flight) or the MJPEG one; None without a stream."""
     from rephoto.drone.camera import stamped_stream
 
-    if config.video == "mjpeg":
+    if config.video in ("mjpeg", "unstamped"):
         return (lambda: stamped_stream(info.stream)) if info.stream else None
     from rephoto.drone import video
 
@@ -111,7 +111,7 @@ def airborne(site: str, lighting: str, config: RephotoBenchConfig, conditions: s
         rtp = f"udp://127.0.0.1:{port_pair()}"
     serve = ServeConfig(site=site, lighting=lighting, mavlink="udpin:127.0.0.1:0", speedup=config.speedup,
                         seed=seed, conditions=conditions, flight_stack=config.autopilot, instance=None,
-                        camera_rtp=rtp)
+                        camera_rtp=rtp, camera_stamps=config.video != "unstamped")
     with sim_vehicle(serve) as (drone, truth, info):
         climb(drone, config.takeoff_m, ready_timeout_s=90.0)
         yield drone, truth, info

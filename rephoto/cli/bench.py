@@ -320,8 +320,9 @@ def _rephoto_arguments(p: argparse.ArgumentParser) -> None:
                    help="fly the drone-frame calibration under this preset instead (e.g. calm, for windy)")
     p.add_argument("--checkpoint", action="append", help="kadfp=PATH (full), kadfp_cnn=PATH, kadfp_nokp=PATH")
     p.add_argument("--work", default=None, help="keep maps here and reuse them (default: a temporary folder)")
-    p.add_argument("--video", default="mjpeg", choices=("mjpeg", "rtp"),
-                   help="the live video capture on alignment watches: MJPEG over HTTP, or H.264 over RTP/UDP")
+    p.add_argument("--video", default="mjpeg", choices=("mjpeg", "rtp", "unstamped"),
+                   help="the live video capture on alignment watches: MJPEG over HTTP (each part stamped), H.264 "
+                        "over RTP/UDP, or MJPEG without capture times (the loop estimates the latency)")
     p.add_argument("--start", default="transit", choices=("transit", "near"),
                    help="where trials start: where the drone's own estimate puts the viewpoint, as a patrol's "
                    "transit arrives (default), or 0.3-0.7 m and ±8° from it (the tables before issue 24)")

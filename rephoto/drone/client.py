@@ -215,6 +215,7 @@ class Drone:
 
     telemetry = _via("_telemetry", TelemetryPlugin.telemetry)
     position_at = _via("_telemetry", TelemetryPlugin.position_at)
+    yaw_at = _via("_telemetry", TelemetryPlugin.yaw_at)
     statustexts = _via("_telemetry", TelemetryPlugin.statustexts)
     mode_event = _via("_telemetry", TelemetryPlugin.mode_event)
     wait_for = _via("_telemetry", TelemetryPlugin.wait_for)

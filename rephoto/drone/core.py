@@ -34,6 +34,15 @@ _MODE_FLAGS = 0x7F  # HEARTBEAT.base_mode without MAV_MODE_FLAG_SAFETY_ARMED
 _UNSET = ""  # the mode this client wants before the first HEARTBEAT names the one it starts in
 
 
+def _record(history: collections.deque[Any], t: float, values: tuple[float, ...]) -> None:
+    """Append a report at vehicle time ``t`` to a time-ordered history."""
+    if history and t < history[-1][0]:
+        if t > history[-1][0] - 1.0:
+            return  # a late or repeated message (UDP, a second link): the history keeps its order
+        history.clear()  # the vehicle rebooted: its old times mean nothing
+    history.append((t, *values))
+
+
 class DroneCore:
     """The link to one vehicle and its received state (read under :attr:`cond`), shared by the plugins."""
 
@@ -59,6 +68,9 @@ class DroneCore:
         # frame was taken (TelemetryPlugin.position_at)
         self.pos_history: collections.deque[tuple[float, float, float, float]] = collections.deque(
             maxlen=POSITION_HISTORY_LEN)
+        # (vehicle seconds, yaw) of recent ATTITUDEs: the heading when a frame was taken (``yaw_at``; the video's
+        # latency is estimated from it where frames carry no capture time: stage2.latency)
+        self.yaw_history: collections.deque[tuple[float, float]] = collections.deque(maxlen=POSITION_HISTORY_LEN)
         self.att: Any = None
         self.gimbal = NAN
         self.sys: Any = None
@@ -226,6 +238,7 @@ class DroneCore:
                 self._update_time_scale(now, msg.time_boot_ms / 1000.0)
             elif t == "ATTITUDE":
                 self.att = msg
+                _record(self.yaw_history, msg.time_boot_ms / 1000.0, (float(msg.yaw),))
                 if self.pos is None:  # no position yet (ArduPilot before its EKF origin): the clock from here
                     self._update_time_scale(now, msg.time_boot_ms / 1000.0)
             elif t == "EKF_STATUS_REPORT":
@@ -287,12 +300,7 @@ class DroneCore:
         return previous
 
     def _record_position(self, msg: Any) -> None:
-        t = msg.time_boot_ms / 1000.0
-        if self.pos_history and t < self.pos_history[-1][0]:
-            if t > self.pos_history[-1][0] - 1.0:
-                return  # a late or repeated message (UDP, a second link): the history keeps its order
-            self.pos_history.clear()  # the vehicle rebooted: its old times mean nothing
-        self.pos_history.append((t, float(msg.x), float(msg.y), float(msg.z)))
+        _record(self.pos_history, msg.time_boot_ms / 1000.0, (float(msg.x), float(msg.y), float(msg.z)))
 
     def _update_time_scale(self, wall: float, vehicle_s: float) -> None:
         ref = self.scale_ref

@@ -9,6 +9,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -104,6 +105,21 @@ class TelemetryPlugin:
             return np.full(3, NAN)
         a = np.asarray(hist, np.float64)
         return np.array([np.interp(time_s, a[:, 0], a[:, k]) for k in (1, 2, 3)])
+
+    def yaw_at(self, time_s: Any) -> Any:
+        """The heading the vehicle reported (rad) at vehicle time ``time_s`` (a float or an array of them),
+        interpolated between the ATTITUDEs around it (unwrapped across ±π); NaN where ``time_s`` is not within
+        the recent history."""
+        with self._core.cond:
+            hist = list(self._core.yaw_history)
+        t = np.asarray(time_s, np.float64)
+        if len(hist) < 2:
+            out = np.full(t.shape, NAN)
+        else:
+            a = np.asarray(hist, np.float64)
+            inside = (t >= a[0, 0]) & (t <= a[-1, 0])  # NaN times are outside
+            out = np.where(inside, np.interp(t, a[:, 0], np.unwrap(a[:, 1])), NAN)
+        return float(out) if out.ndim == 0 else out
 
     def statustexts(self) -> list[str]:
         """Every STATUSTEXT received so far (oldest first, the last ``statustext_keep``)."""

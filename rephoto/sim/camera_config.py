@@ -43,6 +43,9 @@ class CameraConfig:
     # the scene's exposure value at ISO 100 for the auto-exposure's shutter (None: the site's under the
     # lighting preset, ``Lighting.ev100``); for a camera whose frames come from a test's render function
     ev100: float | None = None
+    # send each MJPEG part's capture time (``X-Capture-Time``, vehicle seconds): a companion that stamps its
+    # frames; off, a camera that does not (most MJPEG servers), whose latency the pipeline estimates itself
+    capture_stamps: bool = True
 
     def __post_init__(self) -> None:
         checks = {

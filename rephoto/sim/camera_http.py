@@ -43,11 +43,14 @@ class FrameServer(Protocol):
 
     def info(self) -> dict[str, float | int]: ...
 
+    @property
+    def capture_stamps(self) -> bool: ...
 
-def capture_header(frame: VideoFrame) -> dict[str, str]:
-    """``X-Capture-Time`` (vehicle seconds, 6 decimals) when the frame has one."""
+
+def capture_header(frame: VideoFrame, stamps: bool = True) -> dict[str, str]:
+    """``X-Capture-Time`` (vehicle seconds, 6 decimals) when the frame has one and the camera sends them."""
     t = frame.capture_time_s
-    return {"X-Capture-Time": f"{t:.6f}"} if math.isfinite(t) else {}
+    return {"X-Capture-Time": f"{t:.6f}"} if stamps and math.isfinite(t) else {}
 
 
 class CameraHttpServer(SimHttpServer):
@@ -77,7 +80,8 @@ def make_handler(service: FrameServer) -> type[BaseHTTPRequestHandler]:
                         self._error(HTTPStatus.SERVICE_UNAVAILABLE, "no frame yet")
                     else:
                         self._send(
-                            frame.jpeg, "image/jpeg", {"X-Frame-Index": str(frame.index), **capture_header(frame)}
+                            frame.jpeg, "image/jpeg",
+                            {"X-Frame-Index": str(frame.index), **capture_header(frame, service.capture_stamps)}
                         )
                 elif path == "/info":
                     self._send(json.dumps(service.info()).encode(), "application/json")
@@ -123,7 +127,7 @@ def make_handler(service: FrameServer) -> type[BaseHTTPRequestHandler]:
                     if frame is None:
                         continue
                     last, stamp, jpeg = frame.index, frame.stamp, frame.jpeg
-                    extra = "".join(f"{k}: {v}\r\n" for k, v in capture_header(frame).items())
+                    extra = "".join(f"{k}: {v}\r\n" for k, v in capture_header(frame, service.capture_stamps).items())
                     head = (
                         f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n"
                         f"X-Frame-Index: {last}\r\nX-Timestamp: {stamp:.6f}\r\n{extra}\r\n"

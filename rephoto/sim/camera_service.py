@@ -294,6 +294,10 @@ class CameraService:
             raise CameraError(f"camera service: still failed: {req.error}") from req.error
         return req.index, f"{self.url}/stills/{req.index}.jpg"
 
+    @property
+    def capture_stamps(self) -> bool:
+        return self.config.capture_stamps
+
     def stats(self) -> dict[str, float]:
         """Video frames rendered, times the loop fell behind, mean ms per frame in each step (and the RTP
         sender's frames, packets and payload bytes when RTP is on)."""

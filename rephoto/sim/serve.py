@@ -71,6 +71,7 @@ class ServeConfig:
     # to PORT + 1), announced first in VIDEO_STREAM_INFORMATION; ``camera_rtsp`` also serves RTSP. Off: MJPEG only
     camera_rtp: str = ""
     camera_rtsp: bool = False
+    camera_stamps: bool = True  # MJPEG parts carry their capture time (off: the pipeline estimates the latency)
     # A flight-conditions preset (sim.conditions: calm | gnss | windy | paper): the position estimate,
     # wind and camera effects. None: the site defaults above and an ideal camera. An explicit
     # ``wind`` or ``nav_drift_m`` still overrides the preset's.
@@ -212,7 +213,7 @@ def camera_config(config: ServeConfig) -> Any:
         rtp = RtpConfig(destination=config.camera_rtp, rtsp=config.camera_rtsp)
     return CameraConfig(site=config.site, lighting=config.lighting, changes=config.changes, width=config.camera_width,
                         height=config.camera_height, hfov_deg=config.camera_hfov_deg, fps=config.camera_fps,
-                        port=config.camera_port, seed=config.seed, rtp=rtp)
+                        port=config.camera_port, seed=config.seed, rtp=rtp, capture_stamps=config.camera_stamps)
 
 
 def serve(
@@ -318,6 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-rtp", default="", metavar="udp://HOST:PORT",
                    help="also send H.264 over RTP/UDP there (QGroundControl listens on 5600), announced first")
     p.add_argument("--camera-rtsp", action="store_true", help="also serve H.264 over RTSP")
+    p.add_argument("--no-capture-stamps", action="store_true",
+                   help="MJPEG parts without their capture time, as most cameras send them")
     p.add_argument("--autopilot", default="rephoto", choices=["rephoto", "ardupilot"],
                    help="who flies: our vehicle emulation, or the real flight firmware (ArduCopter SITL)")
     p.add_argument("--sitl", default=None, metavar="PATH",
@@ -367,7 +370,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
         truth_port=args.truth_port, speedup=args.speedup, lockstep=args.lockstep, seed=args.seed, vehicle=vehicle,
         nav_drift_m=args.nav_drift, conditions=args.conditions, signing_key_file=args.signing_key_file,
         flight_stack=args.autopilot, sitl=args.sitl, instance=args.instance, camera_rtp=args.camera_rtp,
-        camera_rtsp=args.camera_rtsp,
+        camera_rtsp=args.camera_rtsp, camera_stamps=not args.no_capture_stamps,
         autopilot=replace(AutopilotConfig(), system_id=args.sysid),
     )
 

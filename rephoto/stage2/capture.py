@@ -30,13 +30,14 @@ import logging
 import math
 from collections.abc import Callable
 from contextlib import AbstractContextManager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
 import numpy as np
 
 from rephoto.errors import CameraError, LinkError, RephotoError, check_fields
+from rephoto.stage2.latency import LatencyConfig
 
 logger = logging.getLogger(__name__)
 
@@ -75,6 +76,8 @@ class CaptureConfig:
     predict: bool = True
     predict_window_s: float = 0.5
     still_lead_s: float = 0.1
+    # a stream whose frames carry no capture time: its latency, given or estimated (stage2.latency)
+    latency: LatencyConfig = field(default_factory=LatencyConfig)
 
     def __post_init__(self) -> None:
         checks = {

@@ -34,3 +34,17 @@ def test_a_vehicle_clock_that_goes_back_forgets_the_old_reports():
 def test_a_late_or_repeated_report_is_dropped_not_taken_for_a_reboot():
     core = _core_with([5.0, 5.02, 5.04, 5.02, 5.06])
     assert [t for t, *_ in core.pos_history] == [5.0, 5.02, 5.04, 5.06]
+
+
+def test_the_heading_history_interpolates_across_pi_and_takes_arrays():
+    core = SimpleNamespace(cond=threading.Condition(), yaw_history=collections.deque(maxlen=500))
+    from rephoto.drone.core import _record
+
+    for t, yaw in ((1.0, 3.10), (1.05, -3.10), (1.10, -3.05)):  # through +π to −π: a small turn right
+        _record(core.yaw_history, t, (yaw,))
+    plugin = TelemetryPlugin(core, commands=None)
+    mid = plugin.yaw_at(1.025)
+    assert mid == pytest.approx(np.pi, abs=0.01), "not the way round through 0"
+    got = plugin.yaw_at(np.array([0.5, 1.0, 1.2]))
+    assert np.isnan(got[0]) and got[1] == pytest.approx(3.10) and np.isnan(got[2])
+    assert np.isnan(plugin.yaw_at(float("nan")))

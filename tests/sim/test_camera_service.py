@@ -382,6 +382,14 @@ def test_stream_parts_carry_capture_time(service):
     with MjpegStream(plain.stream_url, timeout_s=5.0) as cam:  # no motion_fn: no capture time
         frame = cam.read_stamped(timeout_s=5.0)
     assert np.isnan(frame.capture_time_s) and frame.index >= 0 and frame.rgb.shape == (H, W, 3)
+    # a camera that does not stamp its frames (most MJPEG servers): none, though it knows the clock
+    with CameraService(_cfg(capture_stamps=False), PoseBox(), render_fn=BarRenderer(), effects=effects,
+                       motion_fn=MotionBox(12.345678)) as svc:  # fmt: skip
+        with MjpegStream(svc.stream_url, timeout_s=5.0) as cam:
+            frame = cam.read_stamped(timeout_s=5.0)
+        assert np.isnan(frame.capture_time_s) and frame.index >= 0
+        with urllib.request.urlopen(svc.url + "/snapshot.jpg", timeout=5) as r:
+            assert "X-Capture-Time" not in r.headers
 
 
 def test_still_waits_for_its_latency():
