@@ -25,6 +25,8 @@ LAZY_BENCHES = {
     "faults": ("rephoto.bench.faults", "inject faults on loopback into real patrols; prove 0 archived data lost"),
     "fleet": ("rephoto.bench.fleet",
               "short patrols over 1-3 docks at once on the PostgreSQL fleet: throughput, queue wait, recovery"),
+    "latency": ("rephoto.bench.latency",
+                "the video's latency found by a heading probe where frames carry no capture time"),
     "fuzz": ("rephoto.bench.fuzz", "fuzzed missions, MAVLink and HTTP input: refused cleanly, never a crash"),
     "soak": ("rephoto.bench.soak", "patrols in a row in one process: leaked threads, fds, children, ports; archive"),
     "video": ("rephoto.bench.video", "video frame times over H.264 RTP/UDP vs the truth, per conditions preset"),

@@ -40,7 +40,7 @@ class LatencyConfig:
 
     latency_s: float | None = None
     prior_s: float = 0.2
-    probe_deg: float = 1.0
+    probe_deg: float = 1.5
     probe_period_s: float = 1.2
     probe_cycles: int = 2
     max_s: float = 0.8
@@ -65,41 +65,55 @@ class LatencyFit:
     r2: float
     looks: int
 
-    def plausible(self, focal_px: float, min_r2: float) -> bool:
-        return 0.5 * focal_px <= abs(self.slope_px) <= 2.0 * focal_px and self.r2 >= min_r2
+    def plausible(self, focal_px: float, min_r2: float, max_s: float) -> bool:
+        """A turn to the right moves the scene left by about f per radian (the slope −f, within a factor of
+        2; ``estimate_latency``'s ``slope_range``), the fit explains most of the motion, and the lag is not the
+        end of the search."""
+        return (-2.0 * focal_px <= self.slope_px <= -0.5 * focal_px and self.r2 >= min_r2
+                and self.latency_s < 0.95 * max_s)
 
 
 def estimate_latency(arrivals: np.ndarray, shifts: np.ndarray, yaw_at: Callable[[np.ndarray], np.ndarray],
-                     max_s: float, step_s: float = 0.005) -> LatencyFit | None:
+                     max_s: float, step_s: float = 0.005,
+                     position_at: Callable[[np.ndarray], np.ndarray] | None = None,
+                     slope_range: tuple[float, float] = (-math.inf, math.inf)) -> LatencyFit | None:
     """The lag L (s) at which ``shifts`` (px, horizontal image shift at each arrival) best follow
     ``yaw_at(arrivals − L)`` (vectorized; NaN outside its history) by a line with an offset and a trend (the
-    position's slow wander); None with fewer than six looks at every lag."""
+    position's slow wander), and with ``position_at`` (N×3, NED) the reported position at the same lag (a gust's
+    push shows in the image too). Only fits whose heading slope (px/rad) is within ``slope_range`` count; None
+    when none does, or with fewer than eight looks at every lag."""
     t = np.asarray(arrivals, np.float64)
     dx = np.asarray(shifts, np.float64)
-    best: LatencyFit | None = None
-    best_rms = math.inf
-    for lag in np.arange(0.0, max_s + 1e-9, step_s):
-        yaw = np.asarray(yaw_at(t - lag), np.float64).reshape(t.shape)
-        ok = np.isfinite(yaw) & np.isfinite(dx)
-        if ok.sum() < 6:
-            continue
-        tt, y, d = t[ok], yaw[ok], dx[ok]
-        A = np.c_[np.ones(len(tt)), tt - tt.mean(), y - y.mean()]
-        coef, *_ = np.linalg.lstsq(A, d, rcond=None)
-        resid = d - A @ coef
-        rms = float(np.sqrt(np.mean(resid**2)))
-        if rms < best_rms:
-            var = float(np.var(d))
-            best_rms = rms
-            best = LatencyFit(float(lag), float(coef[2]), 1.0 - rms**2 / var if var > 0 else 0.0, int(ok.sum()))
-    return best
+    fits = [_fit_at(float(lag), t, dx, yaw_at, position_at) for lag in np.arange(0.0, max_s + 1e-9, step_s)]
+    fits = [f for f in fits if f is not None and slope_range[0] <= f[1].slope_px <= slope_range[1]]
+    return min(fits, key=lambda f: f[0])[1] if fits else None
+
+
+def _fit_at(lag: float, t: np.ndarray, dx: np.ndarray, yaw_at: Callable[[np.ndarray], np.ndarray],
+            position_at: Callable[[np.ndarray], np.ndarray] | None) -> tuple[float, LatencyFit] | None:
+    """(rms residual, fit) of the shifts against the heading (and position) ``lag`` before each arrival."""
+    cols = [np.asarray(yaw_at(t - lag), np.float64).reshape(len(t), 1)]
+    if position_at is not None:
+        cols.append(np.asarray(position_at(t - lag), np.float64).reshape(len(t), 3))
+    X = np.hstack(cols)
+    ok = np.all(np.isfinite(X), axis=1) & np.isfinite(dx)
+    if ok.sum() < 8:
+        return None
+    tt, x, d = t[ok], X[ok], dx[ok]
+    A = np.c_[x - x.mean(axis=0), np.ones(len(tt)), tt - tt.mean()]
+    coef, *_ = np.linalg.lstsq(A, d, rcond=None)
+    rms = float(np.sqrt(np.mean((d - A @ coef) ** 2)))
+    var = float(np.var(d))
+    return rms, LatencyFit(lag, float(coef[0]), 1.0 - rms**2 / var if var > 0 else 0.0, int(ok.sum()))
 
 
 def probe_latency(vehicle_time: Callable[[], float], frames: Callable[[], tuple[np.ndarray, float]],
                   horizontal_shift: Callable[[np.ndarray], float | None], turn_to: Callable[[float], None],
-                  yaw_at: Callable[[np.ndarray], np.ndarray], focal_px: float, config: LatencyConfig) -> float:
+                  yaw_at: Callable[[np.ndarray], np.ndarray], focal_px: float, config: LatencyConfig,
+                  position_at: Callable[[np.ndarray], np.ndarray] | None = None) -> float:
     """Turn ±``probe_deg`` (``turn_to(offset_rad)``, from the heading held) while watching ``frames``, and
-    return the stream's latency: the fit's when it is plausible, else ``config.prior_s`` (logged)."""
+    return the stream's latency: the fit's (``estimate_latency``) when it is plausible, else ``config.prior_s``
+    (logged)."""
     amp = math.radians(config.probe_deg)
     duration = config.probe_period_s * config.probe_cycles
     t0 = vehicle_time()
@@ -118,8 +132,9 @@ def probe_latency(vehicle_time: Callable[[], float], frames: Callable[[], tuple[
         if dx is not None and math.isfinite(dx):
             arrivals.append(arrived)
             shifts.append(dx)
-    fit = estimate_latency(np.array(arrivals), np.array(shifts), yaw_at, config.max_s, config.step_s)
-    if fit is None or not fit.plausible(focal_px, config.min_r2):
+    fit = estimate_latency(np.array(arrivals), np.array(shifts), yaw_at, config.max_s, config.step_s, position_at,
+                           slope_range=(-2.0 * focal_px, -0.5 * focal_px))
+    if fit is None or not fit.plausible(focal_px, config.min_r2, config.max_s):
         logger.warning("stage 2: the video's latency did not show in a heading probe (%s); assuming %.2f s",
                        fit, config.prior_s)
         return config.prior_s
@@ -184,8 +199,10 @@ def _probe(frames: Callable[[], tuple[np.ndarray, float]], drone: Any, shift: Ca
     def turn_to(offset: float) -> None:
         drone.send_position_ned(p, float(yaw + offset))
 
+    at = getattr(drone, "position_at", None)
+    positions = None if at is None else (lambda ts: np.array([at(float(t)) for t in ts]))
     try:
-        return probe_latency(vehicle_time, frames, shift, turn_to, yaw_at, focal_px, config)
+        return probe_latency(vehicle_time, frames, shift, turn_to, yaw_at, focal_px, config, positions)
     finally:
         turn_to(0.0)
 

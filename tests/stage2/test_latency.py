@@ -69,7 +69,7 @@ def test_the_fit_reads_the_slope_as_the_focal_length_and_a_still_drone_falls_bac
     dx = np.array([-F * w.yaw_at(ti - 0.2) for ti in t])
     fit = estimate_latency(t, dx, w.yaw_at, 0.8)
     assert fit is not None and fit.latency_s == pytest.approx(0.2, abs=0.01)
-    assert fit.slope_px == pytest.approx(-F, rel=0.05) and fit.plausible(F, 0.6)
+    assert fit.slope_px == pytest.approx(-F, rel=0.05) and fit.plausible(F, 0.6, 0.8)
     still = _World(0.2)
     still.turn_to = lambda offset: None  # the drone does not turn: nothing to read the latency from
     cfg = LatencyConfig(prior_s=0.25)
