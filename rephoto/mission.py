@@ -165,7 +165,7 @@ class Rephotography(_Strict):
                                        "moment; false: keep the best look")
     video_latency_s: float | None = Field(
         None, ge=0, le=2, description="the live video's latency (s, exposure to arrival) where its frames carry no "
-        "capture time; default: estimated in flight by turning a degree either way")
+        "capture time; default: estimated in flight by turning 1.5° either way")
     max_iterations: int = Field(25, ge=1, le=1000, description="Stage 2 control steps per target")
     budget_s: float = Field(150.0, gt=0, le=3600, description="wall seconds for both stages of one target")
     stage1_iterations: int = Field(15, ge=1, le=1000, description="Stage 1 localize-and-fly steps per target")

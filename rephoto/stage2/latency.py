@@ -7,7 +7,7 @@ and the still's prediction would then steer by where the drone was, not where it
 
 The heading gives the latency away. Turning the camera by Δψ moves every image point sideways by about
 f·Δψ pixels whatever the scene's depth, and the vehicle reports its heading (ATTITUDE, on its own clock,
-20 Hz) with an error that changes only over tens of seconds. So while watching, the drone turns a degree
+20 Hz) with an error that changes only over tens of seconds. So while watching, the drone turns 1.5°
 either way (``probe_latency``), and the latency is the lag L at which the image's horizontal shift, measured
 by the key flow at each frame's arrival, best follows the reported heading at arrival − L
 (``estimate_latency``): a line fitted per lag on a grid, the lag of the least residual. It is accepted when
@@ -41,9 +41,9 @@ class LatencyConfig:
     latency_s: float | None = None
     prior_s: float = 0.2
     probe_deg: float = 1.5
-    probe_period_s: float = 1.2
+    probe_period_s: float = 1.6
     probe_cycles: int = 2
-    max_s: float = 0.8
+    max_s: float = 0.6  # under half the probe's period: a lag of half a period would read the turn reversed
     step_s: float = 0.005
     min_r2: float = 0.6
 
@@ -52,7 +52,7 @@ class LatencyConfig:
             "latency_s": self.latency_s is None or 0.0 <= self.latency_s <= 2.0,
             "prior_s": 0.0 <= self.prior_s <= 2.0, "probe_deg": 0.1 <= self.probe_deg <= 5.0,
             "probe_period_s": 0.2 <= self.probe_period_s <= 10.0, "probe_cycles": 1 <= self.probe_cycles <= 10,
-            "max_s": 0.05 <= self.max_s <= 2.0, "step_s": 0.001 <= self.step_s <= 0.1,
+            "max_s": 0.05 <= self.max_s < 0.5 * self.probe_period_s, "step_s": 0.001 <= self.step_s <= 0.1,
             "min_r2": 0.0 <= self.min_r2 < 1.0})
 
 

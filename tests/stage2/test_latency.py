@@ -101,3 +101,36 @@ def test_latency_settings_are_checked_and_reach_the_mission():
     rc = rephoto_config(Rephotography(video_latency_s=0.21), indoor=True)
     assert rc.capture.latency.latency_s == 0.21
     assert rephoto_config(Rephotography(), indoor=True).capture.latency.latency_s is None
+
+
+def test_a_gusts_push_is_fitted_away_and_a_wrong_way_or_absent_response_is_refused():
+    """The image also moves with the drone's position (a gust pushes it): given the reported positions the fit
+    still finds the lag; a slope of the wrong sign (a scene moving right on a right turn) is no answer."""
+    w = _World(0.15, seed=2)
+    rng = np.random.default_rng(5)
+    push = np.cumsum(rng.normal(0, 0.01, 400))  # m east, a random walk at the 0.01 s steps below
+    t_grid = 10.0 + 0.01 * np.arange(400)
+    for k in range(36):
+        w.turn_to(math.radians(1.5) if (k // 6) % 2 else -math.radians(1.5))
+        w.frames()
+    east_at = lambda t: np.interp(t, t_grid, push)  # noqa: E731
+    t = np.arange(10.9, 13.5, 0.1)
+    dx = np.array([-F * w.yaw_at(ti - 0.15) - 150.0 * east_at(ti - 0.15) for ti in t])
+    positions = lambda ts: np.c_[np.zeros(len(ts)), east_at(np.asarray(ts)), np.zeros(len(ts))]  # noqa: E731
+    fit = estimate_latency(t, dx, w.yaw_at, 0.8, position_at=positions)
+    assert fit is not None and fit.latency_s == pytest.approx(0.15, abs=0.01) and fit.r2 > 0.99
+    # a scene moving right on a right turn is no camera's: refused at every lag short of the probe's half period
+    assert estimate_latency(t, -dx, w.yaw_at, 0.5, position_at=positions, slope_range=(-2 * F, -0.5 * F)) is None
+    noise = np.random.default_rng(1).normal(0, 3.0, len(t))
+    fit = estimate_latency(t, noise, w.yaw_at, 0.6, position_at=positions)
+    assert fit is None or not fit.plausible(F, 0.6, 0.6)  # nothing in the image followed the turn
+
+
+def test_the_latency_bench_summarizes_each_site_and_counts_the_probes_that_fitted():
+    from rephoto.bench.latency import summarize
+
+    trials = [{"autopilot": "rephoto", "conditions": "paper", "site": "yard", "estimated_s": e, "true_s": 0.1,
+               "err_ms": (e - 0.1) * 1000.0, "probe_wall_s": 3.5} for e in (0.11, 0.08, math.nan)]
+    (row,) = summarize(trials)
+    assert row["probes"] == 3 and row["fitted"] == 2
+    assert row["median_abs_err_ms"] == pytest.approx(15.0) and row["max_abs_err_ms"] == pytest.approx(20.0)
