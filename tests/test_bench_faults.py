@@ -23,8 +23,8 @@ from rephoto.bench.faults import FAULT_NAMES, judge
 from rephoto.bench.faults.archive_check import check_archive, lost
 from rephoto.bench.faults.camera_proxy import CameraFault, CameraProxy, corrupt_jpeg
 from rephoto.bench.faults.mavlink_rewrite import MavRewriter
-from rephoto.bench.faults.udp_proxy import Impairment, UdpProxy
 from rephoto.drone import link
+from rephoto.netem.udp_proxy import Impairment, UdpProxy
 
 N = 400
 

@@ -13,10 +13,10 @@ import time
 
 import pytest
 
-from rephoto.bench.faults.frames import Framer, msg_id
-from rephoto.bench.faults.tcp_proxy import TcpProxy
-from rephoto.bench.faults.udp_proxy import Impairment
 from rephoto.drone import link
+from rephoto.netem.frames import Framer, msg_id
+from rephoto.netem.tcp_proxy import TcpProxy
+from rephoto.netem.udp_proxy import Impairment
 
 
 def _frames(n: int, start: int = 0) -> list[bytes]:

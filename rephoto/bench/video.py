@@ -101,7 +101,7 @@ def _jitter(to_port: int, jitter_s: float, seed: int) -> Iterator[int]:
     if jitter_s <= 0:
         yield to_port
         return
-    from rephoto.bench.faults.udp_proxy import Impairment, UdpProxy
+    from rephoto.netem.udp_proxy import Impairment, UdpProxy
 
     impair = Impairment(jitter_s=jitter_s, directions=("up",))
     for _ in range(100):

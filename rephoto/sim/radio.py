@@ -1,7 +1,7 @@
 """The radio between the ground station and the vehicle: each packet late by the preset's one-way delay.
 
 ``radio_link(connect, delay_s, jitter_s, seed)`` wraps a vehicle's ground-station URL (``udpout:`` for our
-vehicle, ``tcp:`` for the firmware's SERIAL1) in a relay (``rephoto.bench.faults``' UDP or TCP proxy: whole
+vehicle, ``tcp:`` for the firmware's SERIAL1) in a relay (``rephoto.netem``'s UDP or TCP proxy: whole
 MAVLink frames) that holds every packet, both ways, ``delay_s`` plus a uniform draw in [0, ``jitter_s``], and
 yields the URL a ground station connects to instead. Without delay it yields ``connect`` itself. Commands,
 their acknowledgements and telemetry all come late, as over a real telemetry radio
@@ -22,8 +22,8 @@ def radio_link(connect: str, delay_s: float, jitter_s: float = 0.0, seed: int = 
     if delay_s <= 0 and jitter_s <= 0:
         yield connect
         return
-    from rephoto.bench.faults.tcp_proxy import TcpProxy
-    from rephoto.bench.faults.udp_proxy import Impairment, UdpProxy
+    from rephoto.netem.tcp_proxy import TcpProxy
+    from rephoto.netem.udp_proxy import Impairment, UdpProxy
 
     scheme, _, rest = connect.partition(":")
     host, _, port = rest.rpartition(":")

@@ -13,9 +13,9 @@ import time
 import numpy as np
 import pytest
 
-from rephoto.bench.faults.udp_proxy import Impairment, UdpProxy
 from rephoto.drone.video import RtpStream, stamped_stream
 from rephoto.errors import CameraError
+from rephoto.netem.udp_proxy import Impairment, UdpProxy
 from rephoto.sim.camera_service import CameraConfig, CameraService
 from rephoto.sim.conditions import CameraEffects
 from rephoto.sim.rtp_video import RtpConfig

@@ -11,7 +11,7 @@ from typing import Any
 from rephoto.bench.faults.camera_proxy import CameraFault
 from rephoto.bench.faults.outcome import did, outcome
 from rephoto.bench.faults.rig import Trial
-from rephoto.bench.faults.udp_proxy import Impairment
+from rephoto.netem.udp_proxy import Impairment
 
 FAULTS = {
     # two 8 s stalls of stills, 20 s apart, from 2 s after take-off; the first two streams opened

@@ -21,7 +21,7 @@ from rephoto.archive import Archive
 from rephoto.bench.faults.archive_check import check_archive
 from rephoto.bench.faults.outcome import did, outcome
 from rephoto.bench.faults.rig import Trial, patrol_id, resumed_id, wait_landed
-from rephoto.bench.faults.udp_proxy import Impairment
+from rephoto.netem.udp_proxy import Impairment
 
 VEHICLE_JUMPS = ((2.0, 30.0), (10.0, 0.0), (18.0, -20.0), (26.0, 0.0))  # (s after take-off, offset s)
 WALL_OFFSET_S = -86400.0

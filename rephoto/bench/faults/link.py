@@ -19,7 +19,7 @@ from typing import Any
 from rephoto.bench.faults.monitor import VehicleMonitor
 from rephoto.bench.faults.outcome import did, outcome
 from rephoto.bench.faults.rig import Trial
-from rephoto.bench.faults.udp_proxy import Impairment, Relay
+from rephoto.netem.udp_proxy import Impairment, Relay
 
 IMPAIRMENTS = {
     "loss10": Impairment(drop=0.10),

@@ -36,9 +36,9 @@ from rephoto.bench.faults.camera_proxy import CameraFault, CameraProxy
 from rephoto.bench.faults.config import QUICK, FaultsConfig
 from rephoto.bench.faults.mavlink_rewrite import MavRewriter
 from rephoto.bench.faults.monitor import VehicleMonitor, airborne
-from rephoto.bench.faults.tcp_proxy import TcpProxy
-from rephoto.bench.faults.udp_proxy import Impairment, Relay, UdpProxy
 from rephoto.errors import RephotoError
+from rephoto.netem.tcp_proxy import TcpProxy
+from rephoto.netem.udp_proxy import Impairment, Relay, UdpProxy
 
 logger = logging.getLogger(__name__)
 

@@ -34,8 +34,8 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Self
 
-from rephoto.bench.faults.frames import msg_id
 from rephoto.errors import ConfigError
+from rephoto.netem.frames import msg_id
 
 logger = logging.getLogger(__name__)
 

@@ -20,8 +20,8 @@ import socket
 import time
 from collections.abc import Callable
 
-from rephoto.bench.faults.frames import Framer
-from rephoto.bench.faults.udp_proxy import Impairment, Relay
+from rephoto.netem.frames import Framer
+from rephoto.netem.udp_proxy import Impairment, Relay
 
 logger = logging.getLogger(__name__)
 
