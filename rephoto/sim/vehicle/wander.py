@@ -26,16 +26,20 @@ class _FastWander:
     """A smooth (two-stage) Gauss–Markov wander with std ``std`` (3,) per axis, stepped exactly."""
 
     def __init__(self, std: np.ndarray, tau_s: float) -> None:
-        self.std, self.tau_s = std, tau_s
+        self.std, self.tau_s = [float(x) for x in std], tau_s
         self.raw = np.zeros(3)
         self.err = np.zeros(3)
 
     def step(self, dt: float, n: Sequence[float]) -> np.ndarray:
+        """Advance ``dt`` s on three normals, in place (per axis, in scalars: this runs every physics step)."""
         a = math.exp(-dt / self.tau_s)
         # the raw stage's std is sqrt(2)·std: two cascaded first-order stages of one τ halve the variance
-        self.raw = self.raw * a + self.std * math.sqrt(2.0 * (1.0 - a * a)) * np.asarray(n[:3], float)
-        self.err += (self.raw - self.err) * (1.0 - a)
-        return self.err
+        q = math.sqrt(2.0 * (1.0 - a * a))
+        raw, err, std = self.raw, self.err, self.std
+        for k in range(3):
+            raw[k] = raw[k] * a + std[k] * q * n[k]
+            err[k] += (raw[k] - err[k]) * (1.0 - a)
+        return err
 
 
 class EstimateWander:
@@ -78,7 +82,10 @@ class EstimateWander:
         return self._total()
 
     def _total(self) -> np.ndarray:
-        self.err[:] = self._slow if self.fast is None else self._slow + self.fast.err
+        if self.fast is None:
+            self.err[:] = self._slow
+        else:
+            np.add(self._slow, self.fast.err, out=self.err)
         return self.err
 
     def _step_slow(self, dt: float, n: Sequence[float]) -> None:
