@@ -64,13 +64,10 @@ def _renders(out: dict[str, str]) -> dict[str, tuple]:
 
 
 def _vehicle_flight(site_name: str, preset: str) -> str:
-    from rephoto.sim.serve import ServeConfig, _at_site_origin, _site_defaults, _with_conditions
-    from rephoto.sim.vehicle import Vehicle
+    from rephoto.sim.serve import ServeConfig, vehicle_of
 
-    config = _at_site_origin(ServeConfig(site=site_name, conditions=preset, seed=5))
-    fence, start, _ = _site_defaults(config)
-    vehicle_config, wind, _ = _with_conditions(config)
-    v = Vehicle(vehicle_config, fence=fence, wind=wind, seed=config.seed, start_ned=start)
+    v, _ = vehicle_of(ServeConfig(site=site_name, conditions=preset, seed=5))
+    start = v.state().position_ned.copy()
     v.run(40.0)  # the estimate settles, as pre-arm waits for it
     v.set_mode("GUIDED")
     v.arm()

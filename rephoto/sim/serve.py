@@ -192,6 +192,15 @@ def _with_conditions(config: ServeConfig) -> tuple[VehicleConfig, WindConfig, An
     return vehicle, wind, cam
 
 
+def vehicle_of(config: ServeConfig) -> tuple[Vehicle, Any]:
+    """The vehicle ``serve`` flies for ``config`` (at the site's origin, under its preset, seeded) and the
+    camera effects of that preset."""
+    config = _at_site_origin(config)
+    fence, start, _ = _site_defaults(config)
+    vehicle_config, wind, effects = _with_conditions(config)
+    return Vehicle(vehicle_config, fence=fence, wind=wind, seed=config.seed, start_ned=start), effects
+
+
 def link_delay(config: ServeConfig) -> tuple[float, float]:
     """(one-way delay, jitter) of the radio under ``config.conditions``: (0, 0) without a preset."""
     if config.conditions is None:
@@ -234,9 +243,7 @@ def serve(
         parts = WorldParts(_site_defaults(config)[1], vehicle, wind, effects, camera_config(config), ReadyInfo,
                            link_delay(config))
         return serve_firmware(config, parts, stop_event, on_ready)
-    fence, start, _ = _site_defaults(config)
-    vehicle_config, wind, effects = _with_conditions(config)
-    vehicle = Vehicle(vehicle_config, fence=fence, wind=wind, seed=config.seed, start_ned=start)
+    vehicle, effects = vehicle_of(config)
     clock = SimClock(config.speedup, config.lockstep)
     key = signing.load_key(config.signing_key_file)
     server = link.UdpServerLink(config.mavlink, config.autopilot.system_id, config.autopilot.component_id,
