@@ -394,7 +394,25 @@ class FineTune:
         ccfg = self.config.capture
         looks = contextlib.nullcontext(lambda: (self.look_source(), vehicle_time(self.drone)))
         best = self.rec.best_look if self.config.look_is_final else None
+        fast = fast_aligner(self.align, self.target.image, ccfg.fast_scale)
+        with (self.live() if self.live is not None else looks) as frames:  # the stream is open for the watch
+            if self.live is not None:  # frames without capture times: their latency given or probed
+                frames, self.rec.video_latency_s = with_capture_times(
+                    frames, self.drone, horizontal_shift(fast, self.icfg.min_points),
+                    _focal(self.K, self.target.image), ccfg.latency, lambda: vehicle_time(self.drone))
+            out = capture_on_alignment(
+                lambda: vehicle_time(self.drone), frames, self._still, fast, self.theta, ccfg, best=best,
+                servo=self._capture_servo(), min_points=self.icfg.min_points, on_look=self._capture_logger())
+        self.rec.frames_evaluated += out.frames_evaluated
+        logger.info("stage 2 %s: capture on alignment: %s, %d frames, %d stills", self.target.id, out.reason,
+                    out.frames_evaluated, out.stills)
+        if out.best is None or not out.best.e_kpa < self.theta:
+            self.rec.final = out.best
+            raise Stop(False, f"capture on alignment: no photo under θ {self.theta:g} ({out.reason})")
+        self._keep(out.best, f"captured on alignment at {out.best.e_kpa:.2f} px ({out.reason})")
 
+    def _capture_logger(self) -> Callable[[np.ndarray, float, int], None]:
+        """``on_look`` for one watch: each capture frame and its E_kpa into the flight log."""
         watched = [0]  # capture frames logged so far (Record counts them when the watch ends)
 
         def on_look(frame: np.ndarray, e: float, key_flows: int) -> None:
@@ -408,28 +426,18 @@ class FineTune:
                           decision="watch" if math.isfinite(e) else "no_flow",
                           frame=self.rec.frames_evaluated + watched[0], t_ns=t_ns)
 
-        self._servo_goal = motion.ServoGoal(ccfg.servo_gain, ccfg.max_step_m, ccfg.deadband_m,
-                                            drift_gain=ccfg.servo_drift_gain, lead_s=ccfg.servo_lead_s)
-        fast = fast_aligner(self.align, self.target.image, ccfg.fast_scale)
-        with (self.live() if self.live is not None else looks) as frames:  # the stream is open for the watch
-            if self.live is not None:  # frames without capture times: their latency given or probed
-                shift = horizontal_shift(fast, self.icfg.min_points)
-                frames, self.rec.video_latency_s = with_capture_times(
-                    frames, self.drone, shift, _focal(self.K, self.target.image), ccfg.latency,
-                    lambda: vehicle_time(self.drone))
-            out = capture_on_alignment(
-                lambda: vehicle_time(self.drone), frames, self._still, fast, self.theta, ccfg, best=best,
-                servo=self._servo if ccfg.servo and self.structure is not None else None,
-                min_points=self.icfg.min_points, on_look=on_look)
-        self.rec.frames_evaluated += out.frames_evaluated
-        logger.info("stage 2 %s: capture on alignment: %s, %d frames, %d stills", self.target.id, out.reason,
-                    out.frames_evaluated, out.stills)
-        if out.best is None or not out.best.e_kpa < self.theta:
-            self.rec.final = out.best
-            raise Stop(False, f"capture on alignment: no photo under θ {self.theta:g} ({out.reason})")
-        self._keep(out.best, f"captured on alignment at {out.best.e_kpa:.2f} px ({out.reason})")
+        return on_look
 
-    def _servo(self, look: ScaledLook, t_cap: float) -> None:
+    def _capture_servo(self) -> Callable[[ScaledLook, float], None] | None:
+        """``servo`` for one watch, with its own tracked viewpoint; None when it is off or there is no map."""
+        ccfg = self.config.capture
+        if not ccfg.servo or self.structure is None:
+            return None
+        tracker = motion.ServoGoal(ccfg.servo_gain, ccfg.max_step_m, ccfg.deadband_m,
+                                   drift_gain=ccfg.servo_drift_gain, lead_s=ccfg.servo_lead_s)
+        return lambda look, t_cap: self._servo(tracker, look, t_cap)
+
+    def _servo(self, tracker: motion.ServoGoal, look: ScaledLook, t_cap: float) -> None:
         """A small correction from a fast look: the setpoint moves a fraction of the way to where the look
         sees the viewpoint (``motion.ServoGoal``: where the drone was at ``t_cap`` plus the seen error)."""
         ccfg = self.config.capture
@@ -451,10 +459,10 @@ class FineTune:
         error_ned = geometry.frd_to_ned(step * (cmd.error_m / n), yaw) if n > 0 else np.zeros(3)
         d_yaw = ccfg.servo_gain * cmd.error_yaw
         motion.set_gimbal_by(self.drone, ccfg.servo_gain * cmd.e_pitch, self.pcfg.min_pitch_rad)
-        goal = self._servo_goal.update(p_then, error_ned, t_cap, tel.time_s)
+        goal = tracker.update(p_then, error_ned, t_cap, tel.time_s)
         if goal is None and abs(d_yaw) < self.pcfg.tol_angle:
             return
-        goal = self._servo_goal.goal if goal is None else goal
+        goal = tracker.goal if goal is None else goal
         logger.debug("stage 2 servo: seen %.1f cm (frd %s), yaw %.2f°, lag %.2f s, goal %s cm from here",
                      cmd.error_m * 100, np.round(cmd.error_frd * 100, 1), math.degrees(cmd.error_yaw), lag,
                      np.round((goal - p) * 100, 1))
