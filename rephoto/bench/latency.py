@@ -5,7 +5,8 @@ take-off spot; its first still is the target. Then ``probes`` times over the MJP
 (``stage2.latency``, what capture on alignment runs when a stream sends no capture times) estimates the
 latency from frames whose stamps it is not shown. Each probe is scored against the frames' true age in the
 pipeline's clock (the vehicle time the client knows at arrival less the camera's stamp): the latency the
-loop should take. Writes ``latency.json`` and ``latency.md``.
+loop should take, beside the baselines: the receipt taken for the exposure, and the fixed prior. Writes
+``latency.json`` and ``latency.md``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ logger = logging.getLogger(__name__)
 
 _UNFITTED_S = 2.0
 COLUMNS = ("autopilot", "conditions", "site", "probes", "fitted", "median_abs_err_ms", "max_abs_err_ms",
-           "median_true_ms", "median_probe_s")
+           "median_true_ms", "prior_abs_err_ms", "err_vs_receipt", "err_vs_prior", "median_probe_s")
 
 
 def _probe_once(drone: Any, watch: Any, shift: Callable[[np.ndarray], float | None], focal_px: float) -> dict[str, Any]:
@@ -78,16 +79,22 @@ def bench_site(site: str, conditions: str, autopilot: str, probes: int) -> list[
 
 
 def summarize(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per autopilot, preset and site: the probes' median and largest error, beside the two baselines a
+    stream without stamps leaves: the receipt taken for the exposure (an error of the whole true age) and the
+    fixed prior (``LatencyConfig.prior_s``), as ratios."""
+    from rephoto.stage2.latency import LatencyConfig
+
     out = []
     keys = sorted({(t["autopilot"], t["conditions"], t["site"]) for t in trials})
     for autopilot, conditions, site in keys:
         ts = [t for t in trials if (t["autopilot"], t["conditions"], t["site"]) == (autopilot, conditions, site)]
         errs = [abs(t["err_ms"]) for t in ts if math.isfinite(t["err_ms"])]
+        err, true = median(errs), 1000.0 * median([t["true_s"] for t in ts])
+        prior = median([abs(1000.0 * (LatencyConfig().prior_s - t["true_s"])) for t in ts])
         out.append({"autopilot": autopilot, "conditions": conditions, "site": site, "probes": len(ts),
-                    "fitted": len(errs), "median_abs_err_ms": median(errs),
-                    "max_abs_err_ms": max(errs) if errs else math.nan,
-                    "median_true_ms": 1000.0 * median([t["true_s"] for t in ts]),
-                    "median_probe_s": median([t["probe_wall_s"] for t in ts])})
+                    "fitted": len(errs), "median_abs_err_ms": err, "max_abs_err_ms": max(errs) if errs else math.nan,
+                    "median_true_ms": true, "prior_abs_err_ms": prior, "err_vs_receipt": err / true,
+                    "err_vs_prior": err / prior, "median_probe_s": median([t["probe_wall_s"] for t in ts])})
     return out
 
 

@@ -205,6 +205,20 @@ def _probe(frames: Callable[[], tuple[np.ndarray, float]], drone: Any, shift: Ca
         return probe_latency(vehicle_time, frames, shift, turn_to, yaw_at, focal_px, config, positions)
     finally:
         turn_to(0.0)
+        _settle_heading(drone, yaw, vehicle_time, frames)
+
+
+def _settle_heading(drone: Any, yaw: float, vehicle_time: Callable[[], float],
+                    frames: Callable[[], tuple[np.ndarray, float]], tolerance_rad: float = math.radians(0.1),
+                    timeout_s: float = 1.5) -> None:
+    """Watch (frames read and dropped) until the reported heading is back within ``tolerance_rad`` of ``yaw``,
+    at most ``timeout_s`` vehicle seconds: the watch that follows starts from a held heading."""
+    t0 = vehicle_time()
+    while vehicle_time() - t0 < timeout_s:
+        here = float(getattr(drone.telemetry(), "yaw", math.nan))
+        if math.isfinite(here) and abs(math.remainder(here - yaw, math.tau)) <= tolerance_rad:
+            return
+        frames()
 
 
 __all__ = ["LatencyConfig", "LatencyFit", "estimate_latency", "horizontal_shift", "probe_latency", "restamped",

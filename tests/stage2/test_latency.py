@@ -134,3 +134,19 @@ def test_the_latency_bench_summarizes_each_site_and_counts_the_probes_that_fitte
     (row,) = summarize(trials)
     assert row["probes"] == 3 and row["fitted"] == 2
     assert row["median_abs_err_ms"] == pytest.approx(15.0) and row["max_abs_err_ms"] == pytest.approx(20.0)
+    assert row["err_vs_receipt"] == pytest.approx(0.15) and row["err_vs_prior"] == pytest.approx(15.0 / 100.0)
+
+
+def test_after_the_probe_the_watch_waits_for_the_heading_but_not_forever():
+    from rephoto.stage2.latency import _settle_heading
+
+    w = _World(0.2)
+    w.yaw = math.radians(1.5)  # the probe's last turn, not yet undone
+    drone = SimpleNamespace(telemetry=lambda: SimpleNamespace(yaw=w.yaw))
+    t0 = w.t
+    _settle_heading(drone, 0.0, w.clock, w.frames)
+    assert abs(w.yaw) <= math.radians(0.1) and w.t - t0 < 1.0  # back within 0.1°, a few frames later
+    stuck = SimpleNamespace(telemetry=lambda: SimpleNamespace(yaw=0.3))  # a heading that never comes back
+    t0 = w.t
+    _settle_heading(stuck, 0.0, w.clock, w.frames)
+    assert 1.5 <= w.t - t0 < 1.7
