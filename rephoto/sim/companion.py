@@ -425,14 +425,15 @@ class Companion:
             int(s.time_s * 1e6), float(p[0]), float(p[1]), float(p[2]), float(s.roll), float(s.pitch), float(s.yaw))
 
     def reseed(self, seed: int) -> None:
-        """Benchmarks: the wander drawn anew from its stationary state, and its noise from ``seed``, for the
-        next trial (applied by the companion's own thread at its next wander step)."""
+        """Benchmarks: the wander's noise from ``seed`` from now on, for the next trial (applied by the
+        companion's own thread at its next wander step). Its state goes on where it is: a new stationary draw
+        would move the GNSS fix or the odometry by up to a metre at once, which the firmware's EKF takes for
+        a glitch, where our vehicle's estimate (and the teleport after it) has no filter to upset."""
         self._reseed = int(seed)
 
     def _step_wander(self, dt: float) -> np.ndarray:
         if self._reseed is not None:
             seed, self._reseed = self._reseed, None
-            self._wander.settle(np.random.default_rng([seed, 198]))
             self._rng = np.random.default_rng([seed, 197])
         fast = self._rng.standard_normal(3) if self._wander.fast is not None else None
         return self._wander.step(dt, self._rng.standard_normal(3), fast)

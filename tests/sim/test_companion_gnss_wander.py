@@ -53,18 +53,19 @@ def test_indoors_or_without_it_nothing_is_sent():
         assert sink.sends == 0, kw
 
 
-def test_a_reseed_gives_the_next_trial_a_wander_of_its_own_on_the_companions_thread():
+def test_a_reseed_gives_the_next_trial_noise_of_its_own_without_moving_the_fix():
     a, _ = _companion(gnss_wander=True)
     b, _ = _companion(gnss_wander=True)
     for _ in range(30):
-        b._gnss_wander()  # another history
+        a._gnss_wander()
+        b._gnss_wander()
+    before = a._wander.err.copy()
     a.reseed(9)
-    b.reseed(9)
     assert a._reseed == 9  # applied at the next wander step, not from the caller's thread
     a._gnss_wander()
     b._gnss_wander()
-    assert a._reseed is None and np.allclose(a._wander.err, b._wander.err)
-    c, _ = _companion(gnss_wander=True)
-    c.reseed(10)
-    c._gnss_wander()
-    assert not np.allclose(c._wander.err, a._wander.err)
+    assert a._reseed is None and np.linalg.norm(a._wander.err - before) < 0.05, "no jump the EKF would reject"
+    for _ in range(200):  # from there on its own noise
+        a._gnss_wander()
+        b._gnss_wander()
+    assert np.linalg.norm(a._wander.err - b._wander.err) > 0.01
