@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -28,6 +29,8 @@ import numpy as np
 from rephoto.errors import check_fields
 
 logger = logging.getLogger(__name__)
+
+_WALL_SLACK_S = 10.0  # a probe ends this long after its vehicle-time length in wall time, whatever the clock does
 
 
 @dataclass(frozen=True)
@@ -116,11 +119,11 @@ def probe_latency(vehicle_time: Callable[[], float], frames: Callable[[], tuple[
     (logged)."""
     amp = math.radians(config.probe_deg)
     duration = config.probe_period_s * config.probe_cycles
-    t0 = vehicle_time()
+    t0, wall_end = vehicle_time(), time.monotonic() + duration + config.max_s + _WALL_SLACK_S
     arrivals: list[float] = []
     shifts: list[float] = []
     offset = math.nan
-    while (now := vehicle_time()) - t0 < duration + config.max_s:
+    while (now := vehicle_time()) - t0 < duration + config.max_s and time.monotonic() < wall_end:
         phase = ((now - t0) / config.probe_period_s) % 1.0
         want = 0.0 if now - t0 >= duration else (amp if phase < 0.5 else -amp)
         if want != offset:
@@ -213,8 +216,8 @@ def _settle_heading(drone: Any, yaw: float, vehicle_time: Callable[[], float],
                     timeout_s: float = 1.5) -> None:
     """Watch (frames read and dropped) until the reported heading is back within ``tolerance_rad`` of ``yaw``,
     at most ``timeout_s`` vehicle seconds: the watch that follows starts from a held heading."""
-    t0 = vehicle_time()
-    while vehicle_time() - t0 < timeout_s:
+    t0, wall_end = vehicle_time(), time.monotonic() + timeout_s + _WALL_SLACK_S
+    while vehicle_time() - t0 < timeout_s and time.monotonic() < wall_end:
         here = float(getattr(drone.telemetry(), "yaw", math.nan))
         if math.isfinite(here) and abs(math.remainder(here - yaw, math.tau)) <= tolerance_rad:
             return

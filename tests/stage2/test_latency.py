@@ -4,6 +4,7 @@ the reported heading by the latency."""
 from __future__ import annotations
 
 import math
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -150,3 +151,15 @@ def test_after_the_probe_the_watch_waits_for_the_heading_but_not_forever():
     t0 = w.t
     _settle_heading(stuck, 0.0, w.clock, w.frames)
     assert 1.5 <= w.t - t0 < 1.7
+
+
+def test_a_stopped_vehicle_clock_does_not_hold_the_probe(monkeypatch):
+    import rephoto.stage2.latency as lat
+
+    monkeypatch.setattr(lat, "_WALL_SLACK_S", 0.2)
+    w = _World(0.2)
+    frozen = lambda: 10.0  # noqa: E731  (telemetry stopped, the stream goes on)
+    t0 = time.monotonic()
+    cfg = LatencyConfig(prior_s=0.25, probe_period_s=0.4, probe_cycles=1, max_s=0.15)
+    got = probe_latency(frozen, w.frames, w.shift, w.turn_to, w.yaw_at, F, cfg)
+    assert got == 0.25 and time.monotonic() - t0 < 0.4 + 0.15 + 0.2 + 0.5
