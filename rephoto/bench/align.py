@@ -78,6 +78,7 @@ from rephoto.bench.align_targets import (
     real_photo_targets,
     verdict_le,
 )
+from rephoto.bench.align_warps import SMALL_VIEW_CHANGE, WARP_CLASSES, view_change
 from rephoto.bench.common import markdown_table, write_results
 from rephoto.bench.lighting import LIGHTINGS, relight
 from rephoto.errors import check_fields
@@ -88,7 +89,7 @@ from rephoto.stage2.imageio import read_rgb
 from rephoto.stage2.kadfp.data import strecha_pairs
 from rephoto.stage2.kadfp.scenes import site_of
 from rephoto.stage2.kadfp.simpairs import load_gt_flow, load_sim_pairs
-from rephoto.stage2.kadfp.warps import WarpConfig, dense_flows, random_warp, warp_image
+from rephoto.stage2.kadfp.warps import Warp, WarpConfig, dense_flows, random_warp, warp_image
 from rephoto.stage2.keyflow import KeyFlowConfig
 from rephoto.stage2.methods import AlignmentFailed, DISConfig, DISMethod, FlowMethod, KADFPInferenceConfig
 
@@ -103,11 +104,9 @@ COLUMNS = (
     "kf_median_px", "kf_mean_px", "kf_count", "kf_good", "sampson_median_px", "seconds", "worse_pairs", "note",
 )
 REAL_LIGHTINGS = LIGHTINGS
-# A small synthetic viewpoint change: ±3° rotation, ±7 % scale, ±4 % shift, mild bending.
-SMALL_VIEW_CHANGE = WarpConfig(
-    p_tps=0.5, max_rotation=0.05, scale_range=(0.93, 1.07), max_aniso=0.02, max_shear=0.02, max_shift=0.04,
-    tps_grid=3, tps_jitter=0.01,
-)
+SUITES = ("sim", "real_synth", "real_warps", "strecha", "curve")
+WARP_LIGHTINGS = ("none", "overcast", "shadow_soft", "shadow", "shadow_deep", "white_balance_4000k", "white_balance",
+                  "white_balance_2500k", "dusk", "night")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -117,6 +116,11 @@ class AlignBenchConfig:
     real_long_side: int = 640
     real_lightings: tuple[str, ...] = REAL_LIGHTINGS
     real_warp: WarpConfig = field(default_factory=lambda: SMALL_VIEW_CHANGE)
+    # ``real_warps``: larger viewpoint changes (``bench.align_warps``) × lightings at several strengths
+    warp_photos: int = 8  # real photos (0: skip the suite)
+    warp_classes: tuple[str, ...] = WARP_CLASSES
+    warp_lightings: tuple[str, ...] = WARP_LIGHTINGS
+    suites: tuple[str, ...] = SUITES  # which suites run (``--suites``)
     strecha_pairs_per_scene: int = 9  # neighbouring pairs per Strecha scene (0: skip the suite)
     strecha_long_side: int = 640
     curve_long_sides: tuple[int, ...] = (160, 224, 320, 480)
@@ -131,6 +135,9 @@ class AlignBenchConfig:
     def __post_init__(self) -> None:
         check_fields(self, {"keyflow_radius": self.keyflow_radius is None or self.keyflow_radius > 0},
                      "(--keyflow-radius) must be > 0 px")
+        unknown = sorted(set(self.suites) - set(SUITES))
+        check_fields(self, {"suites": not unknown}, f"(--suites): unknown {', '.join(unknown)}; choose from "
+                     f"{', '.join(SUITES)}")
 
 
 BENCH_PRESETS: dict[str, AlignBenchConfig] = {
@@ -140,6 +147,7 @@ BENCH_PRESETS: dict[str, AlignBenchConfig] = {
         sim=benchmark_config(quick=True),
         real_photos=4,
         real_long_side=480,
+        warp_photos=2,
         strecha_pairs_per_scene=1,
         strecha_long_side=512,
         curve_long_sides=(160, 224),
@@ -286,17 +294,33 @@ def real_photo_paths(real_dir: Path, n: int, skip_sites: set[str] = frozenset())
     return (turns + sorted((real_dir / "sacre_coeur" / "mapping").glob("*.jpg")))[:n]
 
 
+def _warped_cases(img: np.ndarray, T: Warp, lightings: Sequence[str], rng: np.random.Generator,
+                  label: Callable[[str], str] = str) -> list[Case]:
+    """``img`` as the target against its warp by ``T`` under each lighting, with the exact flow."""
+    h, w = img.shape[:2]
+    warped, _ = warp_image(img, T, (h, w))
+    fw, vfw, _, _ = dense_flows(T, (h, w), (h, w))
+    return [(label(kind), img, relight(warped, kind, rng), fw, vfw, None) for kind in lightings]
+
+
 def real_synth_cases(real_dir: Path, cfg: AlignBenchConfig, skip_sites: set[str] = frozenset()) -> list[Case]:
     cases: list[Case] = []
     for i, p in enumerate(real_photo_paths(real_dir, cfg.real_photos, skip_sites)):
         img = resize_long(read_rgb(p), cfg.real_long_side)
-        h, w = img.shape[:2]
         rng = np.random.default_rng([cfg.seed, 11, i])
-        T = random_warp(rng, h, w, cfg.real_warp)
-        warped, _ = warp_image(img, T, (h, w))
-        fw, vfw, _, _ = dense_flows(T, (h, w), (h, w))
-        for kind in cfg.real_lightings:
-            cases.append((kind, img, relight(warped, kind, rng), fw, vfw, None))
+        cases += _warped_cases(img, random_warp(rng, *img.shape[:2], cfg.real_warp), cfg.real_lightings, rng)
+    return cases
+
+
+def real_warp_cases(real_dir: Path, cfg: AlignBenchConfig, skip_sites: set[str] = frozenset()) -> list[Case]:
+    """Each of ``warp_photos`` held-out photos under each warp class and lighting; condition ``class/lighting``."""
+    cases: list[Case] = []
+    for i, p in enumerate(real_photo_paths(real_dir, cfg.warp_photos, skip_sites)):
+        img = resize_long(read_rgb(p), cfg.real_long_side)
+        for j, kind in enumerate(cfg.warp_classes):
+            rng = np.random.default_rng([cfg.seed, 13, i, j])
+            T = view_change(rng, *img.shape[:2], kind)
+            cases += _warped_cases(img, T, cfg.warp_lightings, rng, lambda light, k=kind: f"{k}/{light}")
     return cases
 
 
@@ -318,8 +342,9 @@ def strecha_cases(real_dir: Path, cfg: AlignBenchConfig, skip_sites: set[str] = 
 
 def _score(
     suite: str, cases: Sequence[Case], methods: dict[str, FlowMethod], kcfg: KeyFlowConfig | None,
-    config: str = "", condition: Callable[[str], str] = str,
+    config: str = "", labels: Callable[[str], Sequence[str]] = lambda c: (c,),
 ) -> list[dict[str, Any]]:
+    """One row per label × method; each case counts in every row ``labels`` gives its condition."""
     tallies: dict[tuple[str, str], Tally] = defaultdict(Tally)
     for name, m in methods.items():
         for cond, target, current, gt, valid, F in cases:
@@ -327,13 +352,22 @@ def _score(
                 if gt is None:
                     continue
                 m.set_truth(gt, valid)
-            tallies[(condition(cond), name)].add(_align(m, target, current, kcfg), gt, valid, F)
-    order = list(dict.fromkeys(condition(c[0]) for c in cases))
+            result = _align(m, target, current, kcfg)
+            for label in labels(cond):
+                tallies[(label, name)].add(result, gt, valid, F)
+    order = list(dict.fromkeys(label for c in cases for label in labels(c[0])))
     rows = [tallies[(c, name)].row(suite, c, name, config) for c in order for name in methods if (c, name) in tallies]
     for r in rows:
         if r["method"] == "kadfp":
             r["worse_pairs"] = worse_than_candidates(tallies, r["condition"])
     return rows
+
+
+def warp_labels(cond: str) -> tuple[str, str, str]:
+    """A ``real_warps`` case counts in its own row, its warp class's (``rotation/*``) and its lighting's
+    (``*/night``)."""
+    kind, light = cond.split("/", 1)
+    return cond, f"{kind}/*", f"*/{light}"
 
 
 def worse_than_candidates(tallies: dict[tuple[str, str], Tally], cond: str) -> float:
@@ -348,6 +382,26 @@ def worse_than_candidates(tallies: dict[tuple[str, str], Tally], cond: str) -> f
     return float(np.sum(~(fused <= best * (1 + WORSE_TOLERANCE))))
 
 
+def _real_suites(real: Path | None, cfg: AlignBenchConfig, skip: set[str],
+                 built: dict[str, FlowMethod]) -> list[dict[str, Any]]:
+    """The suites on real photos that ``cfg.suites`` names; one "skipped" row when there are none."""
+    wanted = {"real_synth": cfg.real_photos, "real_warps": cfg.warp_photos, "strecha": cfg.strecha_pairs_per_scene}
+    wanted = {k: n for k, n in wanted.items() if k in cfg.suites and n > 0}
+    if not wanted:
+        return []
+    if real is None or not real.is_dir():
+        log.warning("real photos not found at %s: the suites %s skipped", real, ", ".join(wanted))
+        return [{**Tally().row("real", "-", "-"), "pairs": 0, "note": f"skipped: no real photos at {real}"}]
+    rows = []
+    if "real_synth" in wanted:
+        rows += _score("real_synth", real_synth_cases(real, cfg, skip), built, cfg.keyflow)
+    if "real_warps" in wanted:
+        rows += _score("real_warps", real_warp_cases(real, cfg, skip), built, cfg.keyflow, labels=warp_labels)
+    if "strecha" in wanted:
+        rows += _score("strecha", strecha_cases(real, cfg, skip), built, cfg.keyflow)
+    return rows
+
+
 def _curve(
     cases: Sequence[Case], cfg: AlignBenchConfig, checkpoints: dict[str, Path], names: Sequence[str]
 ) -> list[dict[str, Any]]:
@@ -359,14 +413,14 @@ def _curve(
         if "dis" in names:
             dis = with_radius(DISMethod(DISConfig(long_side=L)), cfg.keyflow_radius)
             rows += _score("curve", hard, {"dis": dis}, cfg.keyflow,
-                           f"long_side={L}", lambda _: "sim dusk+night")
+                           f"long_side={L}", lambda _: ("sim dusk+night",))
         for v in (n for n in names if n in KADFP_VARIANTS):
             for it in cfg.curve_iters:
                 m = build_method(v, checkpoints, KADFPInferenceConfig(long_side=L, iters=it))
                 if isinstance(m, str):
                     break
                 rows += _score("curve", hard, {v: with_radius(m, cfg.keyflow_radius)}, cfg.keyflow,
-                               f"long_side={L} iters={it}", lambda _: "sim dusk+night")
+                               f"long_side={L} iters={it}", lambda _: ("sim dusk+night",))
     return rows
 
 
@@ -406,20 +460,16 @@ def run(
             built[n] = with_radius(m, cfg.keyflow_radius)
     log.info("bench align: methods %s; skipped %s", list(built), [r["method"] for r in rows])
 
-    sim_dir = generate_sim_pairs(out / f"simpairs_{'quick' if quick else 'full'}", cfg.sim)
-    sim = sim_cases(sim_dir)
-    rows += _score("sim", sim, built, cfg.keyflow)
+    sim: list[Case] = []
+    if {"sim", "curve"} & set(cfg.suites):
+        sim = sim_cases(generate_sim_pairs(out / f"simpairs_{'quick' if quick else 'full'}", cfg.sim))
+    if "sim" in cfg.suites:
+        rows += _score("sim", sim, built, cfg.keyflow)
     real = Path(real_dir) if real_dir is not None else None
     skip = trained_sites_of(ckpts, built) | set(cfg.skip_sites)
-    if real is not None and real.is_dir():
-        if cfg.real_photos > 0:
-            rows += _score("real_synth", real_synth_cases(real, cfg, skip), built, cfg.keyflow)
-        if cfg.strecha_pairs_per_scene > 0:
-            rows += _score("strecha", strecha_cases(real, cfg, skip), built, cfg.keyflow)
-    elif cfg.real_photos > 0 or cfg.strecha_pairs_per_scene > 0:
-        log.warning("real photos not found at %s: real_synth and strecha suites skipped", real_dir)
-        rows.append({**Tally().row("real", "-", "-"), "pairs": 0, "note": f"skipped: no real photos at {real_dir}"})
-    rows += _curve(sim, cfg, ckpts, list(built))
+    rows += _real_suites(real, cfg, skip, built)
+    if "curve" in cfg.suites:
+        rows += _curve(sim, cfg, ckpts, list(built))
     targets = check_targets(rows, (cfg.sim.width, cfg.sim.height))
     command = COMMAND + (" --quick" if quick else "")
     if tuple(methods) != DEFAULT_METHODS:
@@ -429,6 +479,8 @@ def run(
         command += f" --keyflow-radius {cfg.keyflow_radius:g}"
     if cfg.skip_sites:
         command += " --skip-sites " + ",".join(cfg.skip_sites)
+    if cfg.suites != SUITES:
+        command += " --suites " + ",".join(cfg.suites)
     held = [p.name for p in held_out_scenes(real, skip)] if real is not None and real.is_dir() else []
     extra = {"targets": targets, "strecha_scenes_scored": held, "sites_trained_on": sorted(skip),
              "seconds_total": round(time.perf_counter() - t_start, 1),
@@ -449,6 +501,7 @@ def tiny_config(sim: SimPairConfig | None = None) -> AlignBenchConfig:
         BENCH_PRESETS["quick"],
         sim=sim or replace(benchmark_config(quick=True), sites=("yard",), max_viewpoints=1, width=160, height=120),
         real_photos=0,
+        warp_photos=0,
         strecha_pairs_per_scene=0,
         curve_long_sides=(160,),
     )
@@ -456,8 +509,10 @@ def tiny_config(sim: SimPairConfig | None = None) -> AlignBenchConfig:
 
 __all__ = ["BENCH_PRESETS", "COLUMNS", "COMMAND", "DARK_RATIO", "DEFAULT_METHODS", "FUSION_VARIANTS", "GOOD_KF_PX",
            "KADFP_METHODS", "KADFP_VARIANTS", "REAL_DIR", "REAL_LIGHTINGS", "REFERENCE_METHODS", "REFINE_VARIANTS",
-           "SMALL_VIEW_CHANGE", "TARGET_KF_COUNT", "TARGET_KF_MEDIAN_PX", "TARGET_SECONDS", "WORSE_TOLERANCE",
-           "AlignBenchConfig", "Case", "GroundTruthFlow", "KADFPInferenceConfig", "Tally", "WithKeyFlow", "ZeroFlow",
-           "build_method", "check_targets", "dense_errors", "fusion_variant", "held_out_scenes", "keyflow_errors",
-           "real_photo_paths", "real_photo_targets", "real_synth_cases", "resize_long", "run", "sim_cases",
-           "strecha_cases", "tiny_config", "trained_sites_of", "verdict_le", "with_radius", "worse_than_candidates"]
+           "SMALL_VIEW_CHANGE", "SUITES", "TARGET_KF_COUNT", "TARGET_KF_MEDIAN_PX", "TARGET_SECONDS",
+           "WARP_LIGHTINGS", "WORSE_TOLERANCE", "AlignBenchConfig", "Case", "GroundTruthFlow",
+           "KADFPInferenceConfig", "Tally", "WithKeyFlow", "ZeroFlow", "build_method", "check_targets",
+           "dense_errors", "fusion_variant", "held_out_scenes", "keyflow_errors", "real_photo_paths",
+           "real_photo_targets", "real_synth_cases", "real_warp_cases", "resize_long", "run", "sim_cases",
+           "strecha_cases", "tiny_config", "trained_sites_of", "verdict_le", "warp_labels", "with_radius",
+           "worse_than_candidates"]

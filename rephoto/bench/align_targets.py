@@ -59,7 +59,7 @@ def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int]) -> 
         if m == "gt":
             continue
         if m == "kadfp":
-            out += real_photo_targets(get)
+            out += real_photo_targets(get) + warp_targets(rows, get)
         secs = [r["seconds"] for r in rows if (r["suite"], r["method"], r["config"]) == ("sim", m, "")]
         s = float(np.median(secs)) if secs else math.nan
         out.append({"target": f"<= {TARGET_SECONDS} s per {sim_size[0]}×{sim_size[1]} sim pair", "method": m,
@@ -88,10 +88,29 @@ def real_photo_targets(get: Callable[[str, str, str, str], float]) -> list[dict[
     return out
 
 
+def warp_targets(rows: Sequence[dict[str, Any]], get: Callable[[str, str, str, str], float]) -> list[dict[str, Any]]:
+    """Issue 27's targets on the ``real_warps`` suite, per warp class (``rotation/*``) and per lighting
+    (``*/night``) measured: median dense error at most DIS's (``DARK_RATIO`` of it at dusk and night), and
+    no pair worse than the better of the fusion's two candidates."""
+    groups = [r["condition"] for r in rows if r["suite"] == "real_warps" and r["method"] == "kadfp"
+              and "*" in r["condition"]]
+    out = []
+    for cond in dict.fromkeys(groups):
+        ratio = DARK_RATIO if cond in ("*/dusk", "*/night") else 1.0
+        k, d = get("real_warps", cond, "kadfp", "epe_median_px"), get("real_warps", cond, "dis", "epe_median_px")
+        out.append({"target": f"real warps, {cond}: median dense error <= {ratio:g}× DIS's", "method": "kadfp",
+                    "value": f"{k:.3g} vs {d:.3g} px ({k / d:.2f}×)" if d else f"{k:.3g} vs {d:.3g} px",
+                    "met": verdict_le(k, ratio * d)})
+        w = get("real_warps", cond, "kadfp", "worse_pairs")
+        out.append({"target": f"real warps, {cond}: no pair worse than its best candidate (DIS, network)",
+                    "method": "kadfp", "value": f"{w:.0f} worse", "met": verdict_le(w, 0.0)})
+    return out
+
+
 def verdict_le(a: float, b: float) -> bool | None:
     """a <= b, or None when either was not measured."""
     return None if math.isnan(a) or math.isnan(b) else bool(a <= b)
 
 
 __all__ = ["DARK_RATIO", "GOOD_KF_PX", "TARGET_KF_COUNT", "TARGET_KF_MEDIAN_PX", "TARGET_SECONDS", "check_targets",
-           "real_photo_targets", "verdict_le"]
+           "real_photo_targets", "verdict_le", "warp_targets"]

@@ -99,8 +99,10 @@ def cmd_bench_align(args: argparse.Namespace) -> int:
     checkpoints = _named_checkpoints(args.checkpoint)
     methods = tuple(args.methods.split(",")) if args.methods else align.DEFAULT_METHODS
     preset = align.BENCH_PRESETS["quick" if args.quick else "full"]
-    config = replace(preset, keyflow_radius=args.keyflow_radius,
-                     skip_sites=tuple(s for s in (args.skip_sites or "").split(",") if s))
+    suites = tuple(s for s in (args.suites or "").split(",") if s) or preset.suites
+    config = replace(preset, keyflow_radius=args.keyflow_radius, suites=suites,
+                     skip_sites=tuple(s for s in (args.skip_sites or "").split(",") if s),
+                     warp_photos=preset.warp_photos if args.warp_photos is None else args.warp_photos)
     align.run(Path(args.out), methods=methods, checkpoints=checkpoints, quick=args.quick, config=config,
               real_dir=Path(args.real_dir) if args.real_dir else align.REAL_DIR)
     print((Path(args.out) / "align.md").read_text())
@@ -262,6 +264,10 @@ def _align_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--methods", default=None, help="comma-separated, e.g. dis,sift,kadfp")
     p.add_argument("--checkpoint", action="append", help="NAME=PATH for kadfp, kadfp_cnn, kadfp_nokp")
     p.add_argument("--real-dir", default=None, help="folder of real photos (default ../shared/data/real)")
+    p.add_argument("--suites", default=None,
+                   help="comma-separated, from sim,real_synth,real_warps,strecha,curve (default: all)")
+    p.add_argument("--warp-photos", type=int, default=None,
+                   help="real photos in the real_warps suite (default 8; --quick 2)")
     p.add_argument("--skip-sites", default=None,
                    help="comma-separated Strecha sites not to score (e.g. Herz-Jesus), beside those trained on")
     p.add_argument("--keyflow-radius", type=float, default=None,

@@ -50,6 +50,25 @@ class AffineWarp(Warp):
         return (pts - self.M[:, 2]) @ A_inv.T
 
 
+@dataclass(frozen=True)
+class HomographyWarp(Warp):
+    """x' ~ H x (3×3, homogeneous): a plane seen from another camera; its inverse is exact."""
+
+    H: np.ndarray
+
+    @staticmethod
+    def _apply(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+        q = pts @ H[:, :2].T + H[:, 2]
+        return q[:, :2] / q[:, 2:3]
+
+    def forward(self, pts: np.ndarray) -> np.ndarray:
+        return self._apply(self.H, pts)
+
+    def inverse(self, pts: np.ndarray) -> np.ndarray:
+        return self._apply(np.linalg.inv(self.H), pts)
+
+
 def _tps_kernel(r2: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(r2 > 0, 0.5 * r2 * np.log(r2), 0.0)
