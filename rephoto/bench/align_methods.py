@@ -34,7 +34,8 @@ FUSION_VARIANTS = {
     "kadfp_gateonly": "shipped KADFP, DIS never a candidate beyond the 16-px gate (no margin)",
     "kadfp_nodisbw": "shipped KADFP, DIS not a candidate in the backward flow",
     "kadfp_nofallback": "shipped KADFP, key flow on LK-refined ends only (no raw-flow fallback)",
-    "kadfp_prev": "the fusion and key flow before issue 18 (none of the four)",
+    "kadfp_nonoise": "shipped KADFP, sensor noise not discounted in the census (issue 27)",
+    "kadfp_prev": "the fusion and key flow before issue 18 (none of the five)",
 }
 REFERENCE_METHODS = ("zero", "gt")  # the identity flow and the ground-truth flow (where there is one)
 KADFP_METHODS = (*KADFP_VARIANTS, "kadfp_raw")  # scored against the KADFP targets
@@ -103,10 +104,12 @@ def fusion_variant(name: str, cfg: KADFPInferenceConfig) -> KADFPInferenceConfig
     if fuse is None or refine is None:
         raise ConfigError(f"{name}: a fusion variant needs a configuration with fusion and LK refinement")
     off = {"kadfp_novr": {"variational"}, "kadfp_gateonly": {"margin"}, "kadfp_nodisbw": {"disbw"},
-           "kadfp_nofallback": {"fallback"}, "kadfp_prev": {"variational", "margin", "disbw", "fallback"}}[name]
+           "kadfp_nofallback": {"fallback"}, "kadfp_nonoise": {"noise"},
+           "kadfp_prev": {"variational", "margin", "disbw", "fallback", "noise"}}[name]
     fuse = replace(fuse, variational=None if "variational" in off else fuse.variational,
                    dis_margin=0.0 if "margin" in off else fuse.dis_margin,
-                   dis_backward=fuse.dis_backward and "disbw" not in off)
+                   dis_backward=fuse.dis_backward and "disbw" not in off,
+                   noise=None if "noise" in off else fuse.noise)
     refine = replace(refine, fallback_radius=None if "fallback" in off else refine.fallback_radius)
     return replace(cfg, fuse=fuse, refine=refine)
 

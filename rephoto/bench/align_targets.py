@@ -58,13 +58,13 @@ def check_targets(rows: Sequence[dict[str, Any]], sim_size: tuple[int, int]) -> 
                         "met": verdict(ok, *inputs)})
         if m == "gt":
             continue
-        if m == "kadfp":
-            out += real_photo_targets(get) + warp_targets(rows, get)
         secs = [r["seconds"] for r in rows if (r["suite"], r["method"], r["config"]) == ("sim", m, "")]
         s = float(np.median(secs)) if secs else math.nan
         out.append({"target": f"<= {TARGET_SECONDS} s per {sim_size[0]}×{sim_size[1]} sim pair", "method": m,
                     "value": f"{s:.3g} s", "met": verdict(s <= TARGET_SECONDS, s)})
-    return out
+    if any(r["method"] == "kadfp" and r["suite"] in ("sim", "real_synth") and not r["note"] for r in rows):
+        out += real_photo_targets(get)
+    return out + warp_targets(rows, get)
 
 
 def real_photo_targets(get: Callable[[str, str, str, str], float]) -> list[dict[str, Any]]:

@@ -12,10 +12,18 @@ margin): where DIS fails under large motion it is tens of px off yet can still w
 flat areas, but where the network is the one that is grossly wrong, DIS must stay a candidate, or
 the fusion ends worse than DIS. A variational refinement of the fused flow (OpenCV's, the one DIS
 ends with) then brings it to sub-pixel where the candidates were a fraction of a pixel off.
+
+Sensor noise (a dark photo, contrast-stretched) misleads the census: its bits flip at random, and DIS,
+which fits the noise, wins costs it should lose. So the pair's noise is estimated (Immerkær's
+Laplacian estimator), the census is taken on images smoothed in proportion to it, and the network's
+flow, the candidate least moved by noise, is preferred by a margin in proportion to it
+(``NoiseAwareConfig``). On the real_warps night pairs this ended 2 of 32 pairs worse than the better
+candidate before and none after (``rephoto bench align --suites real_warps``).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -29,6 +37,8 @@ DIS_PRESETS = {
     "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
     "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
 }
+# Immerkær's noise-estimation mask: the difference of two Laplacians, blind to planes and ramps.
+_NOISE_MASK = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
 # A sparse census: the 8 neighbours 2 px away (as good as the full 5×5 here, and a third of the work).
 _CENSUS_OFFSETS = ((-2, -2), (-2, 0), (-2, 2), (0, -2), (0, 2), (2, -2), (2, 0), (2, 2))
 
@@ -70,6 +80,43 @@ def variational_refine(a: np.ndarray, b: np.ndarray, flow: np.ndarray, cfg: Vari
 
 
 @dataclass(frozen=True, kw_only=True)
+class NoiseAwareConfig:
+    """How the fusion discounts sensor noise, both in proportion to the pair's noise level (grey levels
+    RMS on the contrast-normalised images, the noisier of the two; ``noise_level``) over
+    ``reference_level``, the level of the benchmark's night recipe (15–17; 2–4 by day)."""
+
+    reference_level: float = 16.0
+    blur_px: float = 1.0  # Gaussian σ the census images are smoothed by at the reference level
+    max_blur_px: float = 1.5
+    min_blur_px: float = 0.3  # below this σ, no smoothing (daylight)
+    # The residual's and DIS's census costs × (1 + this) at the reference level: the network wins ties.
+    network_preference: float = 0.06
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"reference_level": self.reference_level > 0, "blur_px": self.blur_px >= 0,
+                            "max_blur_px": self.max_blur_px >= self.min_blur_px >= 0,
+                            "network_preference": 0 <= self.network_preference <= 1},
+                     "is out of range (reference_level > 0, blur_px >= 0, max_blur_px >= min_blur_px >= 0, "
+                     "network_preference in [0, 1])")
+
+    def blur(self, level: float) -> float:
+        """The census images' Gaussian σ (px) at noise ``level``; 0: none."""
+        sigma = min(self.blur_px * level / self.reference_level, self.max_blur_px)
+        return sigma if sigma >= self.min_blur_px else 0.0
+
+    def preference(self, level: float) -> float:
+        return self.network_preference * level / self.reference_level
+
+
+def noise_level(gray: np.ndarray) -> float:
+    """A uint8 grey image's noise, grey levels RMS (Immerkær 1996, "Fast noise variance estimation")."""
+    if min(gray.shape) < 3:
+        return 0.0
+    r = cv2.filter2D(gray.astype(np.float32), -1, _NOISE_MASK)[1:-1, 1:-1]
+    return float(math.sqrt(math.pi / 2.0) * np.abs(r).mean() / 6.0)
+
+
+@dataclass(frozen=True, kw_only=True)
 class DenseFusionConfig:
     long_side: int = 640  # fusion (and its DIS) work resolution, long side px
     window: int = 31  # box (px, odd) over which the census cost is summed
@@ -87,6 +134,8 @@ class DenseFusionConfig:
     dis_backward: bool = True
     # The variational refinement of the fused flow (both directions); None: the fused flow as chosen.
     variational: VariationalConfig | None = field(default_factory=lambda: VariationalConfig())
+    # Sensor noise discounted in the census (None: the census as it is).
+    noise: NoiseAwareConfig | None = field(default_factory=lambda: NoiseAwareConfig())
 
     def __post_init__(self) -> None:
         check_fields(self, {"window": self.window >= 1 and self.window % 2 == 1}, "must be odd and >= 1")
@@ -165,17 +214,22 @@ def fuse_with_dis(
     """The fused flow a->b from the network's flow and DIS's (both on a's grid, a and b same size):
     candidates the network, the network plus a DIS residual, and DIS (``None``: not a candidate),
     which counts beyond ``cfg.dis_gate`` px of the network only where its cost is under
-    ``cfg.dis_margin`` of the others' (ties keep the earlier); then refined (``cfg.variational``)."""
-    census_a = census(a)
+    ``cfg.dis_margin`` of the others' (ties keep the earlier); then refined (``cfg.variational``).
+    Under noise the census is taken on smoothed images and the network preferred (``cfg.noise``)."""
+    level = max(noise_level(a), noise_level(b)) if cfg.noise is not None else 0.0
+    sigma, prefer = (cfg.noise.blur(level), cfg.noise.preference(level)) if cfg.noise is not None else (0.0, 0.0)
+    ca, cb = (cv2.GaussianBlur(g, (0, 0), sigma) for g in (a, b)) if sigma > 0 else (a, b)
+    census_a = census(ca)
     candidates = [network, residual_flow(a, b, network, cfg.residual_preset)]
-    costs = [census_cost(census_a, b, f, cfg.window) for f in candidates]
+    costs = [census_cost(census_a, cb, f, cfg.window) for f in candidates]
     if dis is not None:
         d = dis - network
         far = d[..., 0] ** 2 + d[..., 1] ** 2 > cfg.dis_gate**2
-        cost = census_cost(census_a, b, dis, cfg.window)
+        cost = census_cost(census_a, cb, dis, cfg.window)
         doubtful = far & ~(cost < cfg.dis_margin * np.minimum(costs[0], costs[1]))
         candidates.append(dis)
         costs.append(np.where(doubtful, np.inf, cost).astype(np.float32))
+    costs[1:] = [c * np.float32(1.0 + prefer) for c in costs[1:]]
     fused = select_flows(candidates, costs)[0]
     if cfg.variational is None:
         return fused

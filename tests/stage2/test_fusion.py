@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -8,11 +10,14 @@ import torch
 from rephoto.errors import ConfigError
 from rephoto.stage2.fusion import (
     DenseFusionConfig,
+    NoiseAwareConfig,
     VariationalConfig,
     census,
     census_cost,
+    dis_flow,
     fuse_flows,
     fuse_with_dis,
+    noise_level,
     residual_flow,
     variational_refine,
     warp_by_flow,
@@ -133,3 +138,41 @@ def test_variational_refinement_smooths_out_a_noisy_flow(photo: np.ndarray) -> N
 def test_fusion_config_refuses_a_margin_outside_0_1() -> None:
     with pytest.raises(ConfigError, match="dis_margin"):
         DenseFusionConfig(dis_margin=1.5)
+
+
+def test_noise_level_reads_added_gaussian_noise(photo: np.ndarray) -> None:
+    grey = cv2.cvtColor(photo, cv2.COLOR_RGB2GRAY)
+    noisy = np.clip(grey + np.random.default_rng(0).normal(0.0, 16.0, grey.shape), 0, 255).astype(np.uint8)
+    assert noise_level(grey) < 4.0
+    assert abs(noise_level(noisy) - 16.0) < 2.5
+
+
+def test_under_noise_the_fusion_leans_on_the_network(photo: np.ndarray) -> None:
+    """A dark, noisy current photo (contrast-stretched, as normalisation does): DIS fits the noise and
+    still wins plain census costs; discounting the noise keeps more of the network's (better) flow."""
+    T = AffineWarp(np.array([[1.0, 0.0, SHIFT[0]], [0.0, 1.0, SHIFT[1]]]))
+    current, _ = warp_image(photo, T, photo.shape[:2])
+    rng = np.random.default_rng(0)
+    dark = np.clip(current * 0.05 + rng.normal(0.0, 2.0, current.shape), 0, 255).astype(np.uint8)
+    a, b = normalize_gray(photo), normalize_gray(dark)
+    true = np.broadcast_to(np.array(SHIFT, np.float32), (*photo.shape[:2], 2))
+    network = true + cv2.GaussianBlur(rng.normal(0.0, 3.0, true.shape).astype(np.float32), (0, 0), 8)
+    dis = dis_flow(a, b, "medium")
+    cfg = DenseFusionConfig(window=15, variational=None)
+    inner = (slice(20, -20), slice(20, -20))
+
+    def err(flow: np.ndarray) -> float:
+        return float(np.linalg.norm(flow - true, axis=-1)[inner].mean())
+
+    assert noise_level(b) > 10.0
+    aware = err(fuse_with_dis(a, b, network, dis, cfg))
+    plain = err(fuse_with_dis(a, b, network, dis, replace(cfg, noise=None)))
+    assert aware < 0.75 * plain, (aware, plain)
+    assert err(network) < err(dis)  # the premise: here the network is the better candidate
+
+
+def test_noise_config_refuses_bad_values() -> None:
+    with pytest.raises(ConfigError, match="NoiseAwareConfig"):
+        NoiseAwareConfig(network_preference=2.0)
+    with pytest.raises(ConfigError, match="NoiseAwareConfig"):
+        NoiseAwareConfig(min_blur_px=2.0, max_blur_px=1.0)
