@@ -27,6 +27,8 @@ LAZY_BENCHES = {
               "short patrols over 1-3 docks at once on the PostgreSQL fleet: throughput, queue wait, recovery"),
     "latency": ("rephoto.bench.latency",
                 "the video's latency found by a heading probe where frames carry no capture time"),
+    "night": ("rephoto.bench.night",
+              "DIS's key-flow survival at dusk and night: the simulator's camera against real photos"),
     "fuzz": ("rephoto.bench.fuzz", "fuzzed missions, MAVLink and HTTP input: refused cleanly, never a crash"),
     "soak": ("rephoto.bench.soak", "patrols in a row in one process: leaked threads, fds, children, ports; archive"),
     "video": ("rephoto.bench.video", "video frame times over H.264 RTP/UDP vs the truth, per conditions preset"),

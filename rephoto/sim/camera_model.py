@@ -128,7 +128,8 @@ class CameraModel:
         return float(np.clip(gain * 2.0**step, c.gain_min, c.gain_max))
 
     def expose(
-        self, linear: np.ndarray, gain: float, seed: int | Sequence[int], *, applied_gain: float = 1.0
+        self, linear: np.ndarray, gain: float, seed: int | Sequence[int], *, applied_gain: float = 1.0,
+        iso_gain: float = 1.0,
     ) -> np.ndarray:
         """Capture ``linear`` (float32 H×W×3) at total ``gain`` with shot and read noise -> uint8 H×W×3.
 
@@ -138,11 +139,14 @@ class CameraModel:
         analog gain at the full shutter (the same photons, amplified). Shot noise (Poisson, in its
         Gaussian limit) and read noise are drawn per pixel and channel in electrons at the sensor,
         then amplified with the signal.
+
+        ``iso_gain`` (≥ 1): the sensor gain the scene's darkness needs beyond the longest shutter
+        (``CameraEffects.iso_gain``): the same image from that many times fewer photons.
         """
         c = self.config
         rng = np.random.default_rng(seed)
-        shutter, analog = min(gain, 1.0), max(gain, 1.0)
-        electrons = linear * np.float32(c.full_well_e * shutter / applied_gain)
+        shutter, analog = min(gain, 1.0), max(gain, 1.0) * iso_gain
+        electrons = linear * np.float32(c.full_well_e * shutter / (applied_gain * iso_gain))
         sigma = np.sqrt(electrons + np.float32(c.read_noise_e**2))
         # Standard normal deviates by inverse CDF of 16-bit uniforms: exact quantiles, ~3x faster
         # than Generator.standard_normal on this machine.
@@ -158,7 +162,8 @@ class CameraModel:
 
     # ---- frames --------------------------------------------------------------------------
 
-    def process(self, rgb: np.ndarray, seed: int | Sequence[int], *, applied_gain: float = 1.0) -> np.ndarray:
+    def process(self, rgb: np.ndarray, seed: int | Sequence[int], *, applied_gain: float = 1.0,
+                iso_gain: float = 1.0) -> np.ndarray:
         """One video frame at the current ``gain``: uint8 H×W×3 render -> uint8 H×W×3; then adapt.
 
         ``applied_gain``: 1 when ``rgb`` is at base exposure; ``self.gain`` when the renderer was
@@ -166,7 +171,7 @@ class CameraModel:
         """
         linear = self.linearize(rgb)
         gain = self.gain
-        out = self.expose(linear, gain, seed, applied_gain=applied_gain)
+        out = self.expose(linear, gain, seed, applied_gain=applied_gain, iso_gain=iso_gain)
         self.gain = self.next_gain(self.meter(linear, gain / applied_gain), gain)
         return out
 
@@ -181,7 +186,7 @@ class CameraModel:
         return gain
 
     def still(
-        self, rgb: np.ndarray, seed: int | Sequence[int], *, applied_gain: float = 1.0
+        self, rgb: np.ndarray, seed: int | Sequence[int], *, applied_gain: float = 1.0, iso_gain: float = 1.0
     ) -> tuple[np.ndarray, float]:
         """A still exposed at the gain converged on its own image: (uint8 H×W×3, gain).
 
@@ -190,7 +195,7 @@ class CameraModel:
         """
         linear = self.linearize(rgb)
         gain = self.converged_gain(linear, applied_gain=applied_gain)
-        return self.expose(linear, gain, seed, applied_gain=applied_gain), gain
+        return self.expose(linear, gain, seed, applied_gain=applied_gain, iso_gain=iso_gain), gain
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:

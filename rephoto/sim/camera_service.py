@@ -494,6 +494,10 @@ class CameraService:
             raise RenderError(f"render_fn returned {got}, expected uint8 {expected}")
         return rgb, depth, applied, K
 
+    def _iso_gain(self, still: bool) -> float:
+        """The sensor gain the scene's darkness needs beyond the longest shutter (1 without effects)."""
+        return self._effects.iso_gain(self._ev100, still) if self._effects is not None else 1.0
+
     def _moved(
         self, rgb: np.ndarray, depth: np.ndarray | None, K: Intrinsics, motion: CameraMotion | None,
         still: bool = False,
@@ -517,7 +521,8 @@ class CameraService:
         t1 = time.perf_counter()
         rgb = self._moved(rgb, depth, K, motion)
         t2 = time.perf_counter()
-        out = self._model.process(rgb, (self.config.seed, 0, frame_index), applied_gain=applied)
+        out = self._model.process(rgb, (self.config.seed, 0, frame_index), applied_gain=applied,
+                                  iso_gain=self._iso_gain(still=False))
         if settle:  # power-on metering: start the stream near the right exposure
             self._model.gain = self._model.converged_gain(self._model.linearize(rgb), start=gain, applied_gain=applied)
         t3 = time.perf_counter()
@@ -565,7 +570,8 @@ class CameraService:
             out, gain, depth, K = self._still_lagging(source, pose, motion, index, seed, rounds)
         elif not source.applies_gain:
             rgb, depth, _, K = self._render_at_pose(source, pose, -1 - index, 1.0)
-            out, gain = self._model.still(self._moved(rgb, depth, K, motion, still=True), seed)
+            out, gain = self._model.still(self._moved(rgb, depth, K, motion, still=True), seed,
+                                          iso_gain=self._iso_gain(still=True))
         else:
             out, gain, depth, K = self._still_metered(source, pose, motion, index, seed)
         jpeg = encode_jpeg(out, self.config.still_jpeg_quality)
@@ -599,7 +605,8 @@ class CameraService:
             darker = target < rendered * 2.0**-self.config.model.tolerance_stops
             if target <= 2.0 * rendered and not (darker and clipped > 0.005):
                 break
-        return self._model.expose(linear, target, seed, applied_gain=rendered), target, depth, K
+        iso = self._iso_gain(still=True)
+        return self._model.expose(linear, target, seed, applied_gain=rendered, iso_gain=iso), target, depth, K
 
     def _still_lagging(
         self, source: Source, pose: Pose, motion: CameraMotion | None, index: int, seed: tuple[int, ...], rounds: int
@@ -614,7 +621,8 @@ class CameraService:
             if new == gain:
                 break
             gain = new
-        return self._model.expose(linear, gain, seed, applied_gain=applied), gain, depth, K
+        iso = self._iso_gain(still=True)
+        return self._model.expose(linear, gain, seed, applied_gain=applied, iso_gain=iso), gain, depth, K
 
 
 def _scene_ev(config: CameraConfig) -> float:

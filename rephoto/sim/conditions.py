@@ -36,7 +36,9 @@ Sources of the figures (± read as 2σ):
   standard EV table), N²/2^EV at ISO 100 with the Mavic Pro's f/2.2 (Mavic 2 Pro f/2.8), then the gain:
   0.15 ms at noon, 4.7 ms at dusk, 27 ms in a lit hall, and the longest shutter at night: 1/30 s on
   video (its frame period at 30 fps) and 1/15 s on stills (assumed: the auto program's slowest before it
-  raises ISO). Blur and rolling shutter are computed on every frame from the camera's motion.
+  raises ISO). Beyond it the sensor gain rises (ISO 450 on video at EV 5, f/2.2), and the image is made
+  of that many times fewer photons: the sensor model's shot noise grows with it (``iso_gain``). Blur and
+  rolling shutter are computed on every frame from the camera's motion.
 - **Command and telemetry delay.** A telemetry radio's one-way latency is tens of milliseconds
   (SiK / RFD900-class radios at their air rates; DJI does not publish its control link's): 40 ms
   + U(0, 20 ms) each way is assumed for every preset but ``calm``.
@@ -132,6 +134,13 @@ class CameraEffects:
             return self.exposure_s
         longest = self.max_still_exposure_s if still else self.max_video_exposure_s
         return float(min(max(self.f_number**2 / 2.0**ev100, 1.0 / 8000.0), longest))
+
+    def iso_gain(self, ev100: float, still: bool) -> float:
+        """The sensor gain (ISO / 100) the auto-exposure adds once the shutter is at its longest: the
+        exposure N²/2^EV needs over the shutter it gets; 1 with the fixed ``exposure_s`` or an unknown EV."""
+        if self.f_number == 0 or not math.isfinite(ev100):
+            return 1.0
+        return max(1.0, self.f_number**2 / 2.0**ev100 / self.exposure_for(ev100, still))
 
     def still_download_s(self, size_bytes: int) -> float:
         """The time a still of ``size_bytes`` takes over the still link (0 without one)."""

@@ -142,3 +142,11 @@ def test_short_shutter_keeps_noise_low_on_bright_scenes():
     bright = model.expose(flat * 4.0, 0.25, seed=1).astype(float)  # 4x the light, 1/4 the shutter
     assert bright.mean() == pytest.approx(model.expose(flat, 1.0, seed=2).astype(float).mean(), abs=1.0)
     assert bright.std() == pytest.approx(at_base, rel=0.25)
+
+
+def test_a_dark_scene_s_sensor_gain_makes_the_same_image_from_fewer_photons():
+    model = CameraModel(CameraModelConfig(vignetting=0.0))
+    linear = model.linearize(np.full((64, 64, 3), 120, np.uint8))
+    base, dark = (model.expose(linear, 1.0, seed=3, iso_gain=g).astype(np.float64) for g in (1.0, 4.5))
+    assert abs(base.mean() - dark.mean()) < 2.0  # the same brightness ...
+    assert dark.std() > 1.8 * base.std()  # ... from 4.5 times fewer photons: about √4.5 the shot noise

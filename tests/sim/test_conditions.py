@@ -173,6 +173,11 @@ def test_the_auto_exposure_lengthens_the_shutter_with_the_dark():
     assert night == pytest.approx(1 / 30)
     assert cam.exposure_for(get_lighting("night").ev100, still=True) == pytest.approx(1 / 15)
     assert CameraEffects(exposure_s=0.01).exposure_for(5.0, still=True) == 0.01  # no f-number: a fixed shutter
+    # past the longest shutter the gain rises: ISO 450 on video at EV 5, f/2.2; none by day or without an f-number
+    assert cam.iso_gain(get_lighting("night").ev100, still=False) == pytest.approx(2.2**2 / 2**5 * 30)
+    assert cam.iso_gain(get_lighting("night").ev100, still=True) == pytest.approx(2.2**2 / 2**5 * 15)
+    assert cam.iso_gain(get_lighting("dusk").ev100, still=False) == 1.0
+    assert CameraEffects(exposure_s=0.01).iso_gain(5.0, still=False) == 1.0
     assert _scene_ev(CameraConfig(site="indoor", lighting="night")) == pytest.approx(5.8)
     assert _scene_ev(CameraConfig(site="yard", lighting="dusk")) == 10.0
     with pytest.raises(ConfigError, match="f-number"):
