@@ -204,6 +204,19 @@ def fuse_flows(
     return select_flows(candidates, [census_cost(census_a, b, f, cfg.window) for f in candidates])
 
 
+def _noise_discount(
+    a: np.ndarray, b: np.ndarray, noise: NoiseAwareConfig | None
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """The images the census reads (smoothed under noise) and the network's preference at the pair's noise."""
+    if noise is None:
+        return a, b, 0.0
+    level = max(noise_level(a), noise_level(b))
+    sigma = noise.blur(level)
+    if sigma > 0:
+        a, b = (cv2.GaussianBlur(g, (0, 0), sigma) for g in (a, b))
+    return a, b, noise.preference(level)
+
+
 def fuse_with_dis(
     a: np.ndarray,
     b: np.ndarray,
@@ -216,9 +229,7 @@ def fuse_with_dis(
     which counts beyond ``cfg.dis_gate`` px of the network only where its cost is under
     ``cfg.dis_margin`` of the others' (ties keep the earlier); then refined (``cfg.variational``).
     Under noise the census is taken on smoothed images and the network preferred (``cfg.noise``)."""
-    level = max(noise_level(a), noise_level(b)) if cfg.noise is not None else 0.0
-    sigma, prefer = (cfg.noise.blur(level), cfg.noise.preference(level)) if cfg.noise is not None else (0.0, 0.0)
-    ca, cb = (cv2.GaussianBlur(g, (0, 0), sigma) for g in (a, b)) if sigma > 0 else (a, b)
+    ca, cb, prefer = _noise_discount(a, b, cfg.noise)
     census_a = census(ca)
     candidates = [network, residual_flow(a, b, network, cfg.residual_preset)]
     costs = [census_cost(census_a, cb, f, cfg.window) for f in candidates]
