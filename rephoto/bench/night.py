@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from rephoto.bench.common import git_commit, median, write_results
+from rephoto.errors import CameraError
 
 log = logging.getLogger(__name__)
 
@@ -116,8 +117,6 @@ def _settled_frame(cam: Any) -> Any:
     for _ in range(SETTLE_FRAMES):
         frame = cam.wait_frame(index, FRAME_WAIT_S)
         if frame is None:
-            from rephoto.errors import CameraError
-
             raise CameraError(f"bench night: no video frame within {FRAME_WAIT_S:.0f} s")
         index = frame.index
     return frame
