@@ -45,3 +45,24 @@ def test_counts_per_pair_against_its_own_noon() -> None:
     by = {r["lighting"]: r for r in recs}
     assert by["dusk"]["survival"] == 1.0 and by["dusk"]["kf_noon"] > 100
     assert by["night"]["survival"] < 0.8
+
+
+def test_the_loop_s_camera_makes_the_simulator_s_night_noisier(monkeypatch: pytest.MonkeyPatch) -> None:
+    """One campus pair through the real renderer and camera service: the night frame is the noisier one
+    after contrast normalisation, and more so for the sensor gain its EV asks (fewer photons)."""
+    from dataclasses import replace
+
+    from rephoto.sim.conditions import CameraEffects
+    from rephoto.sim.sites import get_site
+    from rephoto.stage2.fusion import noise_level
+    from rephoto.stage2.normalize import normalize_gray
+
+    cfg = replace(night.QUICK, sites=("campus",), pairs=1, methods=("dis",))
+    (pair,) = night.sim_pairs(cfg)
+    assert pair["target"].shape == (480, 640, 3) and set(pair["current"]) == {"noon", "dusk", "night"}
+    level = {k: noise_level(normalize_gray(v)) for k, v in pair["current"].items()}
+    assert level["night"] > 3 * level["noon"], level
+    pose = night.current_poses(get_site("campus"), cfg, np.random.default_rng([cfg.seed, 19, 0]))[0][2]
+    monkeypatch.setattr(CameraEffects, "iso_gain", lambda self, ev100, still: 1.0)
+    (as_before,) = night.sim_frames("campus", "night", [pose], cfg)
+    assert level["night"] > 1.5 * noise_level(normalize_gray(as_before)), level
