@@ -101,10 +101,7 @@ class TelemetryPlugin:
         the LOCAL_POSITION_NEDs around it; NaN when ``time_s`` is not within the recent history."""
         with self._core.cond:
             hist = list(self._core.pos_history)
-        if len(hist) < 2 or not math.isfinite(time_s) or not hist[0][0] <= time_s <= hist[-1][0]:
-            return np.full(3, NAN)
-        a = np.asarray(hist, np.float64)
-        return np.array([np.interp(time_s, a[:, 0], a[:, k]) for k in (1, 2, 3)])
+        return _interpolated(hist, np.float64(time_s), 3)
 
     def yaw_at(self, time_s: Any) -> Any:
         """The heading the vehicle reported (rad) at vehicle time ``time_s`` (a float or an array of them),
@@ -112,13 +109,7 @@ class TelemetryPlugin:
         the recent history."""
         with self._core.cond:
             hist = list(self._core.yaw_history)
-        t = np.asarray(time_s, np.float64)
-        if len(hist) < 2:
-            out = np.full(t.shape, NAN)
-        else:
-            a = np.asarray(hist, np.float64)
-            inside = (t >= a[0, 0]) & (t <= a[-1, 0])  # NaN times are outside
-            out = np.where(inside, np.interp(t, a[:, 0], np.unwrap(a[:, 1])), NAN)
+        out = _interpolated(hist, np.asarray(time_s, np.float64), 1, unwrap=True)[..., 0]
         return float(out) if out.ndim == 0 else out
 
     def statustexts(self) -> list[str]:
@@ -265,3 +256,16 @@ class TelemetryPlugin:
         said = self.prearm_texts()
         says = f"; it says: {'; '.join(said)}" if said else "; it sent no PreArm message"
         raise VehicleNotReady(f"the vehicle at {self._core.url} was not ready to arm {waited}: {missing}{says}")
+
+
+def _interpolated(hist: list[tuple[float, ...]], t: np.ndarray, k: int, unwrap: bool = False) -> np.ndarray:
+    """The ``k`` values of a time-ordered history [(t, v1, ..., vk)] at times ``t`` (shape S), linearly
+    interpolated (angles unwrapped first with ``unwrap``): shape S + (k,); NaN outside the history or with
+    fewer than two reports."""
+    if len(hist) < 2:
+        return np.full((*t.shape, k), NAN)
+    a = np.asarray(hist, np.float64)
+    values = np.unwrap(a[:, 1:], axis=0) if unwrap else a[:, 1:]
+    inside = ((t >= a[0, 0]) & (t <= a[-1, 0]))[..., None]  # NaN times are outside
+    out = np.stack([np.interp(t, a[:, 0], values[:, j]) for j in range(k)], axis=-1)
+    return np.where(inside, out, NAN)
