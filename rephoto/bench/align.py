@@ -30,8 +30,9 @@ Each method is scored with its own key-flow rule (``method.keyflow``): the KADFP
 their flow ends at keypoints by Lucas–Kanade (``stage2.refine``), DIS and SIFT use the paper's rule.
 The ablations of that refinement (``REFINE_VARIANTS``): ``kadfp_raw`` (the shipped weights, the
 paper's rule on the raw flow), ``dis_lk`` and ``sift_lk`` (the baselines with the same refinement).
-The fusion's ablations (``FUSION_VARIANTS``): the shipped KADFP with one of its four parts taken
-out, and ``kadfp_prev`` with all four.
+The fusion's ablations (``FUSION_VARIANTS``): the shipped KADFP with one of its parts taken out,
+``kadfp_prev`` with the four of issue 18, and ``kadfp_bwvr`` with the backward flow's variational
+refinement put back.
 ``seconds`` is the median wall-clock time of ``align_images`` per pair (flow both ways, SIFT
 keypoints in both images, key-flow selection). A method that raises ``AlignmentFailed`` on a pair
 counts in ``failed`` and adds no dense error and zero key flows for that pair.

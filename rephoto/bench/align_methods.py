@@ -27,14 +27,15 @@ REFINE_VARIANTS = {
     "dis_lk": "DIS + LK key-flow refinement",
     "sift_lk": "SIFT + LK key-flow refinement",
 }
-# The fusion's choices (issue 18), each the shipped configuration with one part taken out; ``kadfp_prev``
-# takes out all four (the configuration before issue 18).
+# The fusion's choices (issues 18, 27), each the shipped configuration with one part taken out; ``kadfp_prev``
+# takes out issue 18's four (the configuration before issue 18); ``kadfp_bwvr`` puts one back.
 FUSION_VARIANTS = {
     "kadfp_novr": "shipped KADFP without the variational refinement of the fused flow",
     "kadfp_gateonly": "shipped KADFP, DIS never a candidate beyond the 16-px gate (no margin)",
     "kadfp_nodisbw": "shipped KADFP, DIS not a candidate in the backward flow",
     "kadfp_nofallback": "shipped KADFP, key flow on LK-refined ends only (no raw-flow fallback)",
     "kadfp_nonoise": "shipped KADFP, sensor noise not discounted in the census (issue 27)",
+    "kadfp_bwvr": "shipped KADFP, the backward flow refined variationally too (as before issue 27's speed-up)",
     "kadfp_prev": "the fusion and key flow before issue 18 (none of the five)",
 }
 REFERENCE_METHODS = ("zero", "gt")  # the identity flow and the ground-truth flow (where there is one)
@@ -99,10 +100,13 @@ def with_radius(method: FlowMethod, radius: float | None) -> FlowMethod:
 
 
 def fusion_variant(name: str, cfg: KADFPInferenceConfig) -> KADFPInferenceConfig:
-    """``cfg`` with the part of the fusion that ``name`` (``FUSION_VARIANTS``) takes out taken out."""
+    """``cfg`` with the part of the fusion that ``name`` (``FUSION_VARIANTS``) takes out taken out (or, for
+    ``kadfp_bwvr``, put in)."""
     fuse, refine = cfg.fuse, cfg.refine
     if fuse is None or refine is None:
         raise ConfigError(f"{name}: a fusion variant needs a configuration with fusion and LK refinement")
+    if name == "kadfp_bwvr":
+        return replace(cfg, fuse=replace(fuse, backward_variational=True))
     off = {"kadfp_novr": {"variational"}, "kadfp_gateonly": {"margin"}, "kadfp_nodisbw": {"disbw"},
            "kadfp_nofallback": {"fallback"}, "kadfp_nonoise": {"noise"},
            "kadfp_prev": {"variational", "margin", "disbw", "fallback", "noise"}}[name]

@@ -146,7 +146,8 @@ def align_images(
     key flows give a result with ``aligned`` False and a ``reason``.
 
     ``cfg`` None: the method's own key-flow rule (``method.keyflow``). The SIFT keypoints are found
-    on a second thread while the flow runs (OpenCV and torch both release the GIL);
+    on a second thread while the flow runs (OpenCV and torch both release the GIL), after KADFP's DIS
+    runs there (``KADFPMethod.queue``);
     ``target_features`` (``image_features(target, cfg)``) skips the target's, for a target aligned
     against many views.
     """
@@ -155,15 +156,18 @@ def align_images(
     target, current = check_rgb(target, "target"), check_rgb(current, "current")
     t0 = time.perf_counter()
     measure = regrid.choose(target.shape[:2], current.shape[:2], K_target, K_current, rcfg)
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        found_t = None if target_features is not None else pool.submit(image_features, target, cfg)
-        found_c = pool.submit(image_features, current, cfg)
+    fit = measure is None or not measure.identity or rcfg.estimate_same_size  # a grid fitted to the SIFT
+    with ThreadPoolExecutor(max_workers=1) as side:
+        # KADFP's DIS runs go first on the second thread: the SIFT keypoints are needed only at the end
+        queued = method.queue(target, current, side) if isinstance(method, KADFPMethod) and not fit else None
+        found_t = None if target_features is not None else side.submit(image_features, target, cfg)
+        found_c = side.submit(image_features, current, cfg)
         grid = measure
-        if measure is None or not measure.identity or rcfg.estimate_same_size:  # fit one to the SIFT
+        if fit:
             ft = target_features if found_t is None else found_t.result()
             grid = _fitted_grid(ft, found_c.result(), target.shape[:2], current.shape[:2], rcfg, measure)
         on_grid = grid.warp(current)
-        fw, bw = method.flow_pair(target, on_grid)
+        fw, bw = method.flow_pair(target, on_grid) if queued is None else method.finish(queued, side)
         ft = target_features if found_t is None else found_t.result()
         fc = found_c.result()
     fg = fc if grid.identity else _features_on_grid(fc, grid, on_grid, cfg)

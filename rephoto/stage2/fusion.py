@@ -132,8 +132,12 @@ class DenseFusionConfig:
     # photo pair rose from 968 to 978 (none), 743 to 771 (shadow), 344 to 348 (night; bench align's
     # ``kadfp_nodisbw`` ablation).
     dis_backward: bool = True
-    # The variational refinement of the fused flow (both directions); None: the fused flow as chosen.
+    # The variational refinement of the fused flow; None: the fused flow as chosen.
     variational: VariationalConfig | None = field(default_factory=lambda: VariationalConfig())
+    # ...of the backward flow too. The backward flow is read only at keypoints, where the key-flow rule
+    # refines its ends by LK (``stage2.keyflow``), so without it the key flows per pair stay level, at
+    # ~70 ms less per look (docs/BENCHMARKS.md, "KADFP fast enough to fly").
+    backward_variational: bool = False
     # Sensor noise discounted in the census (None: the census as it is).
     noise: NoiseAwareConfig | None = field(default_factory=lambda: NoiseAwareConfig())
 

@@ -10,8 +10,8 @@ runs the network at 224 px and fuses its flow per pixel with DIS at 640 px (``st
 from __future__ import annotations
 
 import logging
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
@@ -234,26 +234,59 @@ class KADFPMethod:
         return self.net(a, b)
 
     def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with ThreadPoolExecutor(max_workers=1) as side:
+            return self.finish(self.queue(target, current, side), side)
+
+    def queue(self, target: np.ndarray, current: np.ndarray, side: Executor) -> QueuedPair:
+        """Check the pair and queue its DIS runs on ``side``, a one-worker executor (``finish``).
+
+        A caller with work of its own for ``side`` (``align_images``: the SIFT keypoints, needed only
+        once the flow is done) queues it after this, so that the fusion need not wait for DIS."""
         target, current = check_rgb(target, "target"), check_rgb(current, "current")
         hw = _work_size(target.shape[:2], self.cfg.long_side)
         runtime.check_size(hw)
         fuse = self.cfg.fuse
         if fuse is None:
-            fw, bw = self.flow_small(_resize_to(target, hw), _resize_to(current, hw))
-            return _lift(fw, bw, hw, target, current)
+            return QueuedPair(target, current, hw)
         hw_f = _work_size(target.shape[:2], fuse.long_side)
         a = normalize_gray(_resize_to(target, hw_f))
         b = normalize_gray(_resize_to(current, hw_f))
-        with ThreadPoolExecutor(max_workers=1) as pool:  # DIS beside the network, then the two fusions side by side
-            dis_fw = pool.submit(dis_flow, a, b, fuse.dis_preset)
-            dis_bw = pool.submit(dis_flow, b, a, fuse.dis_preset) if fuse.dis_backward else None
-            fw, bw = self.flow_small(_resize_to(target, hw), _resize_to(current, hw))
-            back_dis = None if dis_bw is None else dis_bw.result()
-            back = pool.submit(fuse_with_dis, b, a, resize_flow(bw, hw_f, hw, hw_f), back_dis, fuse)
-            fw = fuse_with_dis(a, b, resize_flow(fw, hw_f, hw, hw_f), dis_fw.result(), fuse)
-            bw = back.result()
-        return _lift(fw, bw, hw_f, target, current)
+        dis_fw = side.submit(dis_flow, a, b, fuse.dis_preset)
+        dis_bw = side.submit(dis_flow, b, a, fuse.dis_preset) if fuse.dis_backward else None
+        return QueuedPair(target, current, hw, hw_f, a, b, dis_fw, dis_bw)
 
+    def finish(self, q: QueuedPair, side: Executor) -> tuple[np.ndarray, np.ndarray]:
+        """Both flows of a ``queue``d pair: the network on this thread while DIS runs on ``side``, then the
+        two fusions side by side (the backward one here too, when ``side`` has not reached it yet)."""
+        fw, bw = self.flow_small(_resize_to(q.target, q.hw), _resize_to(q.current, q.hw))
+        fuse = self.cfg.fuse
+        if fuse is None or q.dis_fw is None:
+            return _lift(fw, bw, q.hw, q.target, q.current)
+        bw = resize_flow(bw, q.hw_f, q.hw, q.hw_f)
+        back_cfg = fuse if fuse.backward_variational else replace(fuse, variational=None)
+
+        def fuse_back() -> np.ndarray:
+            return fuse_with_dis(q.b, q.a, bw, None if q.dis_bw is None else q.dis_bw.result(), back_cfg)
+
+        back = side.submit(fuse_back)
+        fw = fuse_with_dis(q.a, q.b, resize_flow(fw, q.hw_f, q.hw, q.hw_f), q.dis_fw.result(), fuse)
+        bw = fuse_back() if back.cancel() else back.result()
+        return _lift(fw, bw, q.hw_f, q.target, q.current)
+
+
+@dataclass(frozen=True)
+class QueuedPair:
+    """A pair checked and resized for KADFP, its DIS runs queued (``KADFPMethod.queue``); without
+    fusion only the first three fields are set."""
+
+    target: np.ndarray
+    current: np.ndarray
+    hw: tuple[int, int]  # the network's work size
+    hw_f: tuple[int, int] = (0, 0)  # the fusion's
+    a: np.ndarray | None = None  # contrast-normalised grey images at hw_f
+    b: np.ndarray | None = None
+    dis_fw: Future | None = None
+    dis_bw: Future | None = None
 
 def make_method(
     name: str, checkpoint: str | Path | None = None, kadfp: KADFPInferenceConfig | None = None

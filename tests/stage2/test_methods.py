@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import dataclasses
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -82,6 +84,40 @@ def test_kadfp_method_with_tiny_random_model(photo: np.ndarray) -> None:
     assert m.keyflow.refine is not None  # KADFP's key flow is LK-refined by default...
     assert KADFPMethod(m.model, KADFPInferenceConfig(refine=None)).keyflow.refine is None  # ...or the paper's rule
     assert DISMethod.keyflow.refine is None and SIFTMethod.keyflow.refine is None
+
+
+def test_kadfp_backward_flow_skips_the_variational_refinement(photo: np.ndarray) -> None:
+    """The backward flow (read only at keypoints, LK-refined there) is not refined variationally by default:
+    the forward flow is the same with or without it, the backward one is not."""
+    torch.manual_seed(0)
+    model = KADFP(MODEL_PRESETS["tiny"])
+    shifted = np.roll(photo, (3, -4), axis=(0, 1))
+    shipped = KADFPMethod(model)
+    fuse = shipped.cfg.fuse
+    assert fuse is not None and not fuse.backward_variational
+    both = KADFPMethod(model, KADFPInferenceConfig(fuse=dataclasses.replace(fuse, backward_variational=True)))
+    fw, bw = shipped.flow_pair(photo, shifted)
+    fw2, bw2 = both.flow_pair(photo, shifted)
+    np.testing.assert_array_equal(fw, fw2)
+    assert np.abs(bw - bw2).max() > 1e-3
+
+
+def test_kadfp_queued_beside_other_work_gives_the_same_flows(photo: np.ndarray) -> None:
+    """``queue`` + ``finish`` on a lane shared with other work (as ``align_images`` runs it) equals
+    ``flow_pair``, and the pair's DIS runs are queued ahead of work queued after them."""
+    torch.manual_seed(0)
+    m = KADFPMethod(KADFP(MODEL_PRESETS["tiny"]))
+    shifted = np.roll(photo, (2, 5), axis=(0, 1))
+    order: list[str] = []
+    with ThreadPoolExecutor(max_workers=1) as side:
+        q = m.queue(photo, shifted, side)
+        side.submit(order.append, "other").result()
+        assert q.dis_fw is not None and q.dis_fw.done() and q.dis_bw is not None and q.dis_bw.done()
+        fw, bw = m.finish(q, side)
+    ref_fw, ref_bw = m.flow_pair(photo, shifted)
+    np.testing.assert_array_equal(fw, ref_fw)
+    np.testing.assert_array_equal(bw, ref_bw)
+    assert order == ["other"]
 
 
 def test_kadfp_without_checkpoint_names_training_command(tmp_path: Path, monkeypatch) -> None:
