@@ -90,6 +90,23 @@ def test_cli_refuses_a_bad_checkpoint_name_in_one_line(capsys):
     assert main(["bench", "rephoto", "--quick", "--modes", "full,raft", "--out", "/nonexistent/x"]) == 2
 
 
+def test_patrol_lightings_are_checked_and_set_every_site_against_noon_targets(capsys, monkeypatch):
+    from rephoto.cli import main
+
+    assert main(["bench", "rephoto", "--quick", "--lightings", "dusk,sunset", "--out", "/nonexistent/x"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown lightings ['sunset']" in err and err.count("\n") == 1
+    with pytest.raises(ConfigError, match="at least one lighting"):
+        bench.RephotoBenchConfig(current_lightings={"indoor": ()})
+    seen = {}
+    monkeypatch.setattr(bench, "run", lambda out, **kw: seen.update(kw) or (_ for _ in ()).throw(SystemExit(0)))
+    with pytest.raises(SystemExit):
+        main(["bench", "rephoto", "--quick", "--lightings", "shadow,white_balance", "--out", "/nonexistent/x"])
+    config = seen["config"]
+    assert config.current_lightings == dict.fromkeys(bench.SITES, ("shadow", "white_balance"))
+    assert config.target_lightings == ("noon",)
+
+
 def test_the_reference_method_scores_every_final_photo():
     from types import SimpleNamespace
 

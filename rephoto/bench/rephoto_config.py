@@ -69,8 +69,16 @@ class RephotoBenchConfig:
         if any(n < 1 for n in self.trials.values()):
             raise ConfigError(f"bench rephoto: trials per site must be ≥ 1, got {self.trials}")
         from rephoto.sim.conditions import conditions
+        from rephoto.sim.lighting import lighting_names
 
         conditions(self.conditions, "--conditions")
+        known = lighting_names()
+        unknown = sorted({n for ns in (*self.current_lightings.values(), self.target_lightings, (self.map_lighting,))
+                          for n in ns} - set(known))
+        if unknown:
+            raise ConfigError(f"bench rephoto: unknown lightings {unknown} (--lightings; known: {', '.join(known)})")
+        if not all(self.current_lightings.values()) or not self.target_lightings:
+            raise ConfigError("bench rephoto: every site needs at least one lighting (--lightings)")
         if self.calibration_conditions is not None:
             conditions(self.calibration_conditions, "--calibration-conditions")
         if self.start not in ("transit", "near"):

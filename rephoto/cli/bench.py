@@ -153,6 +153,10 @@ def cmd_bench_rephoto(args: argparse.Namespace) -> int:
             os.environ["REPHOTO_ARDUPILOT_SITL"] = args.sitl  # the vehicle processes inherit it
     if args.modes:
         changes["modes"] = tuple(m.strip() for m in args.modes.split(",") if m.strip())
+    if args.lightings:
+        lightings = tuple(n.strip() for n in args.lightings.split(",") if n.strip())
+        changes["current_lightings"] = dict.fromkeys(bench_rephoto.SITES, lightings)
+        changes["target_lightings"] = ("noon",)
     if args.trials is not None:
         counts = [int(v) for v in parse_floats(args.trials, (1, len(bench_rephoto.SITES)), "--trials")]
         changes["trials"] = dict(zip(bench_rephoto.SITES, counts * (len(bench_rephoto.SITES) // len(counts)),
@@ -324,6 +328,9 @@ def _rephoto_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", default=None, help="trials per site: N, or N,N,N for indoor,yard,campus "
                    "(default 12,7,5; quick 3)")
     p.add_argument("--method", default="dis", choices=("dis", "sift", "kadfp"), help="flow method without KADFP")
+    p.add_argument("--lightings", default=None,
+                   help="comma-separated patrol lightings, the same at every site, against target photos at noon "
+                        "(default: the preset's, e.g. night indoors and dusk outdoors with --quick)")
     p.add_argument("--conditions", default="calm",
                    help="flight conditions preset of the vehicle: calm | gnss | windy | paper (default calm)")
     p.add_argument("--calibration-conditions", default=None,

@@ -133,6 +133,21 @@ PRESETS: dict[str, Lighting] = {
         noise_shot=0.012,
         shadows=True,
     ),
+    # The cast-shadow and white-balance lightings of a patrol against a noon target (issue 27). Late
+    # afternoon: the sun low in the west, so long shadows fall across what the noon photo showed lit,
+    # and the sky's share of the light is smaller (deeper shadows). Indoors the hall keeps its fixtures.
+    "shadow": Lighting(
+        name="shadow",
+        ev100=14.0,
+        sun_direction=sun_direction(250.0, 25.0),
+        sun_color=(1.0, 0.9, 0.78),
+        sun_intensity=1.0,
+        ambient_color=(0.7, 0.8, 1.0),
+        ambient_intensity=0.16,
+    ),
+    # Noon light, the camera balanced for daylight under 3200 K light: red up, blue down (the gains of
+    # ``bench.lighting``'s white_balance recipe, 0.95 overall).
+    "white_balance": Lighting(name="white_balance", white_balance=(1.19, 0.95, 0.65)),
 }
 
 

@@ -179,6 +179,32 @@ def test_sun_shadows_fall_away_from_sun():
     assert 6.5 + 1.2 < X[:, 0].max() < 6.5 + 1.7
 
 
+def test_the_shadow_and_white_balance_lightings_change_what_a_noon_photo_shows():
+    """``shadow``: the late-afternoon sun from the west-south-west casts the crate's shadow east-north-east,
+    1/tan(25°) = 2.1 m long, where noon's fell north; ``white_balance``: noon's frame, redder and less blue."""
+    site = make_site()
+    pose = geometry.camera_pose_from_vehicle(np.array([6.0, -2.0, -9.0]), 0.0, -np.pi / 2)
+    Kd = Intrinsics.from_hfov(W, H, np.radians(60))
+    with Renderer(site, get_lighting("shadow"), (), FAST) as r:
+        f_on = r.render(pose, Kd)
+        ground = r.render_ids(pose, Kd) == r.object_names.index("ground")
+        r.set_lighting(get_lighting("noon"))
+        noon = r.render(pose, Kd).rgb.astype(float)
+        r.set_lighting(get_lighting("white_balance"))
+        wb = r.render(pose, Kd).rgb.astype(float)
+    with Renderer(site, get_lighting("shadow"), (), RenderConfig(shadows=False)) as r:
+        f_off = r.render(pose, Kd)
+    dark = ground & (f_on.rgb.mean(2) < 0.7 * f_off.rgb.mean(2))
+    ys, xs = np.nonzero(dark)
+    assert len(ys) > 100
+    X = geometry.backproject(np.stack([xs, ys], 1).astype(float), f_on.depth[ys, xs], pose, Kd)
+    assert np.mean(X[:, 1] > -1.6) > 0.95  # east of the crate's east face (y = -1.5), up to AA
+    reach = np.hypot(X[:, 0] - 6.0, X[:, 1] + 2.0).max()  # from the crate's centre
+    assert 0.5 + 1.6 < reach < 0.71 + 2.5
+    ratio = lambda img: img[..., 0].mean() / img[..., 2].mean()  # noqa: E731
+    assert ratio(wb) > 1.25 * ratio(noon)  # (1.19 / 0.65) ** (1 / 2.2) = 1.32 after the gamma
+
+
 def test_non_casting_mesh_casts_no_shadow():
     canopy = scene.quad(
         "canopy", [[2, -3, -3], [2, 3, -3], [4, 3, -3], [4, -3, -3]], Material("gravel"), cast_shadow=False
