@@ -331,6 +331,26 @@ def test_resume_after_a_kill_flies_only_the_missing_targets(tmp_path):
     assert len(ar.index()) == 3 and "resumed_utc" in ar.patrol_info(pid)
 
 
+def test_cli_patrol_reads_the_mission_once_and_flies_what_it_read(tmp_path, monkeypatch):
+    import rephoto.mission
+    import rephoto.patrol
+    from rephoto.cli import main
+
+    loads, flown = [], {}
+    real_load = rephoto.mission.load_mission
+    monkeypatch.setattr(rephoto.mission, "load_mission", lambda p: loads.append(p) or real_load(p))
+
+    def fly(path, **kw):
+        flown.update(kw)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(rephoto.patrol, "run_patrol", fly)
+    good = write_mission(tmp_path)
+    with pytest.raises(SystemExit):
+        main(["patrol", "--mission", str(good), "--vehicle", "udpin:127.0.0.1:1", "--data", str(tmp_path / "d")])
+    assert len(loads) == 1 and flown["mission"].name == real_load(good).name
+
+
 def test_cli_patrol_and_fly_refuse_a_bad_mission_with_one_line_per_error(tmp_path, capsys):
     from rephoto.cli import main
 

@@ -45,11 +45,14 @@ def _vehicle_url(args: argparse.Namespace, mission: Any = None) -> str | None:
 
 def cmd_patrol(args: argparse.Namespace) -> int:
     quiet_colmap(args)
+    from rephoto.mission import load_mission
     from rephoto.patrol import resolve_patrol, run_patrol
 
     resume = resolve_patrol(args.data, args.resume) if args.resume else None
-    url = _vehicle_url(args)
-    res = run_patrol(args.mission, root=args.data, reports=args.reports, resume=resume, vehicle_url=url)
+    mission = load_mission(args.mission)  # read once: what is checked is what flies
+    url = _vehicle_url(args, mission)
+    res = run_patrol(args.mission, root=args.data, reports=args.reports, resume=resume, vehicle_url=url,
+                     mission=mission)
     _print_patrol(res)
     return 0 if res.status == "complete" else 1
 
@@ -64,7 +67,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
     url = _vehicle_url(args, mission)
     print(f"flying {args.target} on " + (url or "the mission's own simulated vehicle (none answered at "
                                                f"{mission.link.mavlink})"))
-    res = run_patrol(args.mission, root=args.data, reports=args.reports, vehicle_url=url, only=[args.target])
+    res = run_patrol(args.mission, root=args.data, reports=args.reports, vehicle_url=url, only=[args.target],
+                     mission=mission)
     _print_patrol(res)
     return 0 if res.rows and res.rows[0]["status"] == "ok" else 1
 

@@ -109,10 +109,10 @@ class PatrolSession:
     def open(cls, mission_path: str | Path, *, root: str | Path | None = None, resume: str | None = None,
              vehicle_url: str | None = None, config: PatrolConfig | None = None, deps: PatrolDeps | None = None,
              on_target: Callable[[str, TargetRecord], None] | None = None,
-             only: list[str] | None = None) -> PatrolSession:
+             only: list[str] | None = None, mission: Mission | None = None) -> PatrolSession:
         """Everything up to the take-off; see ``run_patrol`` for the arguments. Raises MissionError,
         PatrolBusy or PreflightError before anything flies (and then holds nothing)."""
-        mission = load_mission(mission_path)
+        mission = mission or load_mission(mission_path)
         if only:
             mission = mission.model_copy(update={"targets": tuple(mission.target(i) for i in only)})
         config = patrol_config(mission, config)
@@ -304,16 +304,18 @@ def run_patrol(
     report: bool = True,
     on_target: Callable[[str, TargetRecord], None] | None = None,
     only: list[str] | None = None,
+    mission: Mission | None = None,
 ) -> PatrolResult:
     """Run (or resume) a patrol of the mission at ``mission_path``; see the module doc.
 
     ``root``: data folder (maps, archive, locks; default ``$REPHOTO_DATA`` or ``data/``);
     ``reports``: where the HTML/CSV go; ``vehicle_url``: fly a running vehicle instead of starting the
-    mission's own simulator; ``only``: fly just these target ids (``rephoto fly``). Raises
+    mission's own simulator; ``only``: fly just these target ids (``rephoto fly``); ``mission``: the
+    mission at ``mission_path`` already loaded (``load_mission``), so that it is read once. Raises
     MissionError, PatrolBusy or PreflightError before anything flies.
     """
     with PatrolSession.open(mission_path, root=root, resume=resume, vehicle_url=vehicle_url, config=config,
-                            deps=deps, on_target=on_target, only=only) as session:
+                            deps=deps, on_target=on_target, only=only, mission=mission) as session:
         for t in session.todo:
             session.fly_one(t)
     return session.result(report=report, reports=reports)
