@@ -4,6 +4,7 @@ ground-truth flow."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import replace
 from pathlib import Path
 
@@ -148,10 +149,10 @@ def build_method(
     return make_method(name)  # ConfigError on an unknown name
 
 
-def trained_sites_of(checkpoints: dict[str, Path], built: dict[str, FlowMethod]) -> set[str]:
-    """The Strecha sites any benched KADFP checkpoint trained on: their scenes are not scored."""
+def trained_sites_of(checkpoints: dict[str, Path], methods: Iterable[str]) -> set[str]:
+    """The Strecha sites any KADFP checkpoint among ``methods`` (names) trained on: their scenes are not scored."""
     sites: set[str] = set()
-    for name in built:
+    for name in methods:
         base = "kadfp" if name == "kadfp_raw" else name
         if base in KADFP_VARIANTS:
             ckpt = checkpoints.get(base) or (default_checkpoint() if base == "kadfp" else None)

@@ -164,7 +164,7 @@ def _trained_sites() -> set[str]:
     """The Strecha sites the shipped KADFP trained on: kept out, as ``bench align`` keeps them."""
     from rephoto.bench.align_methods import trained_sites_of
 
-    return trained_sites_of({}, dict.fromkeys(["kadfp"]))  # type: ignore[arg-type]  # only the names are read
+    return trained_sites_of({}, ["kadfp"])
 
 
 def day_night_counts(real_dir: Path, methods: dict[str, Any]) -> list[dict[str, Any]]:
