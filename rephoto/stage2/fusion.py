@@ -184,15 +184,21 @@ def select_flows(candidates: list[np.ndarray], costs: list[np.ndarray]) -> tuple
     """(flow H×W×2, index H×W uint8): at each pixel the candidate of least cost (ties keep the earlier)."""
     if not candidates or len(candidates) != len(costs):
         raise ValueError("select_flows: need one cost per candidate, and at least one candidate")
-    fused = np.array(candidates[0], np.float32)
+    fused = np.array(candidates[0], np.float32, order="C")
     best = np.array(costs[0], np.float32)
     choice = np.zeros(best.shape, np.uint8)
+    as_pixels = _flow_pixels(fused)  # each pixel's (dx, dy) as one 8-byte word: one copy per pixel, not two
     for i, (flow, cost) in enumerate(zip(candidates[1:], costs[1:], strict=True), start=1):
         better = cost < best
-        np.copyto(fused, flow, where=better[..., None])
-        choice[better] = i
+        np.copyto(as_pixels, _flow_pixels(np.ascontiguousarray(flow, np.float32)), where=better)
+        np.copyto(choice, np.uint8(i), where=better)
         np.minimum(best, cost, out=best)
     return fused, choice
+
+
+def _flow_pixels(flow: np.ndarray) -> np.ndarray:
+    """A C-contiguous float32 H×W×2 flow viewed as H×W 8-byte words (writes go through to ``flow``)."""
+    return flow.view(np.int64)[..., 0]
 
 
 def fuse_flows(

@@ -19,6 +19,7 @@ from rephoto.stage2.fusion import (
     fuse_with_dis,
     noise_level,
     residual_flow,
+    select_flows,
     variational_refine,
     warp_by_flow,
 )
@@ -67,6 +68,18 @@ def test_fuse_flows_keeps_the_right_candidate_in_each_half(photo: np.ndarray) ->
     err = np.linalg.norm(fused - true, axis=-1)[10:-10, 10:-10]
     assert (err < 1e-6).mean() > 0.9
     assert (choice[:, :100] == 0).mean() > 0.9 and (choice[:, -100:] == 1).mean() > 0.9
+
+
+def test_select_flows_keeps_the_least_cost_candidate_per_pixel_and_the_earlier_on_ties() -> None:
+    rng = np.random.default_rng(3)
+    flows = [rng.normal(size=(5, 7, 2)).astype(np.float32) for _ in range(3)]
+    costs = [rng.integers(0, 4, (5, 7)).astype(np.float32) for _ in range(3)]  # many ties
+    costs[2][0, 0] = np.inf
+    fused, choice = select_flows(flows, costs)
+    want = np.argmin(np.stack(costs), axis=0)  # the first of equal minima
+    np.testing.assert_array_equal(choice, want)
+    np.testing.assert_array_equal(fused, np.take_along_axis(np.stack(flows), want[None, ..., None], axis=0)[0])
+    assert fused.dtype == np.float32 and choice[0, 0] != 2
 
 
 def test_residual_flow_corrects_an_offset_flow(photo: np.ndarray) -> None:
