@@ -134,9 +134,10 @@ class DenseFusionConfig:
     dis_backward: bool = True
     # The variational refinement of the fused flow; None: the fused flow as chosen.
     variational: VariationalConfig | None = field(default_factory=lambda: VariationalConfig())
-    # ...of the backward flow too. The backward flow is read only at keypoints, where the key-flow rule
-    # refines its ends by LK (``stage2.keyflow``), so without it the key flows per pair stay level, at
-    # ~70 ms less per look (docs/BENCHMARKS.md, "KADFP fast enough to fly").
+    # ...of the backward flow too. The backward flow is read only by forward-backward checks: the key
+    # flow's (whose ends LK refines, ``stage2.keyflow``) and the 6-DoF controller's at its map points.
+    # Without it the key flows per real pair stay within 1.5 % and the points passing the 6-DoF check
+    # within 1.4 points, at ~70 ms less per look (docs/BENCHMARKS.md, "KADFP fast enough to fly").
     backward_variational: bool = False
     # Sensor noise discounted in the census (None: the census as it is).
     noise: NoiseAwareConfig | None = field(default_factory=lambda: NoiseAwareConfig())
