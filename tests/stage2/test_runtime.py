@@ -59,6 +59,51 @@ def test_onnx_export_matches_torch_at_an_odd_size_and_is_reused(tmp_path: Path) 
     np.testing.assert_allclose(again[0], got[0], atol=1e-5)
 
 
+class _Counting:
+    """An ONNX session (or any callable holder of ``run``) that counts its runs."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.runs = inner, 0
+
+    def run(self, *args):
+        self.runs += 1
+        return self.inner.run(*args)
+
+
+@onnx_only
+def test_the_first_images_encodings_are_reused_while_it_comes_back(tmp_path: Path) -> None:
+    """Stage 2 aligns one target against every look: each look encodes only the current view, and the flows
+    are those of a network that encodes both."""
+    ckpt = _ckpt(tmp_path / "a.pt", 1)
+    a, b = _pair(48, 64)
+    c = np.ascontiguousarray(np.roll(b, 2, axis=1))
+    net = runtime.OnnxNet(ckpt, iters=2, threads=1, export_dir=tmp_path / "cache")
+    encoder, refine = net.sessions((48, 64))
+    counting = _Counting(encoder)
+    net._sessions[(48, 64)] = (counting, refine)
+    first, second = net(a, b), net(a, c)
+    assert counting.runs == 3  # a once, b, c
+    fresh = runtime.OnnxNet(ckpt, iters=2, threads=1, export_dir=tmp_path / "cache")
+    for got, want in ((first, fresh(a, b)), (second, fresh(a, c))):
+        np.testing.assert_allclose(got[0], want[0], atol=1e-6)
+        np.testing.assert_allclose(got[1], want[1], atol=1e-6)
+    net(c, a)  # another first image: encoded
+    assert counting.runs == 5
+    torch.manual_seed(0)
+    tnet = runtime.TorchNet(KADFP(TINY), iters=2, threads=1)
+    calls = []
+    encode = tnet.model.encode
+    tnet.model.encode = lambda x: calls.append(x.shape) or encode(x)
+    t1, t2 = tnet(a, b), tnet(a, c)
+    assert len(calls) == 3
+    with torch.inference_mode():
+        x1, x2 = (torch.from_numpy(x) for x in runtime.to_input(a, c))
+        fw, bw = tnet.model.forward_both(x1, x2, iters=2, all_preds=False)
+    np.testing.assert_allclose(t2[0], runtime.from_output(fw["flow"].numpy(), bw["flow"].numpy(), (48, 64))[0],
+                               atol=1e-5)
+    assert np.abs(t1[0] - t2[0]).max() > 0  # a new current view, a new flow
+
+
 @onnx_only
 def test_an_export_of_another_checkpoint_is_refused_in_one_line(tmp_path: Path, capsys, monkeypatch) -> None:
     first, second = _ckpt(tmp_path / "first.pt", 1), _ckpt(tmp_path / "second.pt", 2)

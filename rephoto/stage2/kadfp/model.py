@@ -65,10 +65,24 @@ class KADFP(nn.Module):
         """Flows 1->2 and 2->1 (two dicts as ``forward``), encoding each image only once."""
         self._check(image1, image2)
         B = image1.shape[0]
-        x = 2.0 * torch.cat([image1, image2], dim=0) - 1.0
-        fmaps = self.fnet(x).float()
-        f_swapped = torch.cat([fmaps[B:], fmaps[:B]], dim=0)
-        out = self._refine(fmaps, f_swapped, self.cnet(x), iters, None, all_preds)
+        fmaps, ctx = self.encode(torch.cat([image1, image2], dim=0))
+        return self.refine_both(fmaps[:B], fmaps[B:], ctx[:B], ctx[B:], iters, all_preds)
+
+    def encode(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(feature map, context) of B×3×H×W images in [0, 1], each image on its own: what ``refine_both``
+        takes, so that an image seen again (a target aligned against many views) need not be encoded again."""
+        x = 2.0 * image - 1.0
+        return self.fnet(x).float(), self.cnet(x)
+
+    def refine_both(
+        self, fmap1: torch.Tensor, fmap2: torch.Tensor, ctx1: torch.Tensor, ctx2: torch.Tensor,
+        iters: int | None = None, all_preds: bool | None = None,
+    ) -> tuple[dict[str, torch.Tensor | list[torch.Tensor]], dict[str, torch.Tensor | list[torch.Tensor]]]:
+        """``forward_both`` from the two images' encodings (``encode``)."""
+        B = fmap1.shape[0]
+        fmaps = torch.cat([fmap1, fmap2], dim=0)
+        f_swapped = torch.cat([fmap2, fmap1], dim=0)
+        out = self._refine(fmaps, f_swapped, torch.cat([ctx1, ctx2], dim=0), iters, None, all_preds)
 
         def half(sl: slice) -> dict[str, torch.Tensor | list[torch.Tensor]]:
             return {

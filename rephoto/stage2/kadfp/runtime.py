@@ -1,10 +1,13 @@
 """Where KADFP's network runs: the torch model, or its ONNX export under ONNX Runtime.
 
 Both take two same-size uint8 RGB images h×w×3 and return both flows (h×w×2 float32 each, the
-network's ``forward_both`` at ``iters`` GRU iterations), padding to the network's stride inside.
+network's ``forward_both`` at ``iters`` GRU iterations), padding to the network's stride inside. The
+first image's encodings are kept for the next calls (``EncodingCache``): Stage 2 aligns one target
+photo against every look, so each look encodes only the current view.
 
 The ONNX export is made from the torch checkpoint at first use, one per padded input size (the
-Twins encoder's windows fix the graph's shapes when traced), into a cache keyed by the checkpoint's
+Twins encoder's windows fix the graph's shapes when traced), as two graphs: the encoder of one image,
+and the correlation and update loop from two images' encodings. It goes into a cache keyed by the checkpoint's
 SHA-256: ``$REPHOTO_CACHE_DIR`` or ``$XDG_CACHE_HOME/rephoto`` (default ``~/.cache/rephoto``), under
 ``kadfp-onnx/``. Each export is checked against the torch model on a seeded test pair before it is
 kept, and records what it was made from in a JSON beside it; a file whose record does not match the
@@ -25,6 +28,7 @@ import os
 import platform
 import threading
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +41,7 @@ log = logging.getLogger(__name__)
 RUNTIMES = ("auto", "torch", "onnxruntime")
 STRIDE = 8  # the network's output stride: inputs are padded to a multiple of it
 MIN_SIDE = 2 * STRIDE  # the smallest image side (px, at the network's work size) it can flow
-EXPORT_FORMAT = "rephoto-kadfp-onnx-1"
+EXPORT_FORMAT = "rephoto-kadfp-onnx-2"  # 2: an encoder graph and a refinement graph
 OPSET = 17
 # Largest flow difference (px) allowed between an export and its torch checkpoint on the test pair;
 # the two agree to ~1e-4 px in float32.
@@ -138,6 +142,30 @@ def test_pair(hw: tuple[int, int], seed: int = 0) -> tuple[np.ndarray, np.ndarra
     return np.ascontiguousarray(img[:h, :w]), np.ascontiguousarray(img[3 : 3 + h, 2 : 2 + w])
 
 
+class EncodingCache:
+    """The network's encodings of the last ``size`` first images, by content (a uint8 image's bytes and
+    shape): a target aligned against every look is encoded once. Capture on alignment alternates the
+    target and its reduced copy, hence two."""
+
+    def __init__(self, size: int = 2) -> None:
+        self.size = size
+        self._entries: list[tuple[tuple, Any]] = []  # most recent last
+        self._lock = threading.Lock()
+
+    def get(self, img: np.ndarray, encode: Callable[[], Any]) -> Any:
+        img = np.ascontiguousarray(img)
+        key = (img.shape, img.dtype.str, hashlib.blake2b(img.data, digest_size=16).digest())
+        with self._lock:
+            for i, (k, value) in enumerate(self._entries):
+                if k == key:
+                    self._entries.append(self._entries.pop(i))
+                    return value
+        value = encode()
+        with self._lock:
+            self._entries = [*self._entries, (key, value)][-self.size:]
+        return value
+
+
 # ---- torch -----------------------------------------------------------------------------------------
 
 
@@ -153,6 +181,7 @@ class TorchNet:
         self.device = torch.device(device)
         self.model.to(self.device)
         self.threads = threads or default_threads()
+        self.encodings = EncodingCache()
 
     def __call__(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         import torch
@@ -162,7 +191,9 @@ class TorchNet:
         torch.set_num_threads(self.threads)
         try:
             with torch.inference_mode():
-                fw, bw = self.model.forward_both(x1, x2, iters=self.iters, all_preds=False)
+                f1, c1 = self.encodings.get(a, lambda: self.model.encode(x1))
+                f2, c2 = self.model.encode(x2)
+                fw, bw = self.model.refine_both(f1, f2, c1, c2, iters=self.iters, all_preds=False)
         finally:
             torch.set_num_threads(prev)
         return from_output(fw["flow"].cpu().numpy(), bw["flow"].cpu().numpy(), a.shape[:2])
@@ -171,9 +202,15 @@ class TorchNet:
 # ---- ONNX Runtime ----------------------------------------------------------------------------------
 
 
+def encoder_path(path: Path) -> Path:
+    """The encoder graph beside an export's refinement graph ``path``."""
+    return path.with_name(f"{path.stem}.encoder.onnx")
+
+
 def export_onnx(checkpoint: str | Path, dst: str | Path, hw: tuple[int, int], iters: int | None) -> dict[str, Any]:
-    """Export the checkpoint's ``forward_both`` at padded size ``hw`` and ``iters`` to ``dst`` (+ ``.json``),
-    checked against the torch model on ``test_pair``; CheckpointError (nothing kept) if they differ."""
+    """Export the checkpoint at padded size ``hw`` and ``iters`` as two graphs, the encoder of one image
+    (``encoder_path(dst)``) and ``refine_both`` (``dst``, + ``.json``), checked together against the torch
+    ``forward_both`` on ``test_pair``; CheckpointError (nothing kept) if they differ."""
     for needed in ("torch", "onnx"):
         if not runtime_installed(needed):
             raise ConfigError(f"no KADFP export is cached for this checkpoint and size, and making one needs "
@@ -185,46 +222,68 @@ def export_onnx(checkpoint: str | Path, dst: str | Path, hw: tuple[int, int], it
     model, blob = load_model(checkpoint)
     n_iters = int(model.cfg.iters if iters is None else iters)
 
-    class Both(torch.nn.Module):
+    class Encode(torch.nn.Module):
         def __init__(self) -> None:
             super().__init__()
             self.net = model
 
-        def forward(self, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            fw, bw = self.net.forward_both(x1, x2, iters=n_iters, all_preds=False)
+        def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            return self.net.encode(x)
+
+    class Refine(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.net = model
+
+        def forward(self, f1: torch.Tensor, f2: torch.Tensor, c1: torch.Tensor,
+                    c2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            fw, bw = self.net.refine_both(f1, f2, c1, c2, iters=n_iters, all_preds=False)
             return fw["flow"], bw["flow"]
 
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f"{dst.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    tag = f"{os.getpid()}.{threading.get_ident()}.tmp"
+    tmp, tmp_enc = dst.with_name(f"{dst.name}.{tag}"), dst.with_name(f"{encoder_path(dst).name}.{tag}")
     a, b = test_pair(hw)
     x1, x2 = (torch.from_numpy(x) for x in to_input(a, b))
     prev = torch.get_num_threads()
     try:
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore")  # the tracer's notes on Python-int shapes: the size is fixed here
-            torch.onnx.export(Both().eval(), (x1, x2), str(tmp), dynamo=False, opset_version=OPSET,
-                              input_names=["image1", "image2"], output_names=["flow_fw", "flow_bw"])
+            (f1, c1), (f2, c2) = model.eval().encode(x1), model.encode(x2)
+            torch.onnx.export(Encode().eval(), (x1,), str(tmp_enc), dynamo=False, opset_version=OPSET,
+                              input_names=["image"], output_names=["fmap", "ctx"])
+            torch.onnx.export(Refine().eval(), (f1, f2, c1, c2), str(tmp), dynamo=False, opset_version=OPSET,
+                              input_names=["fmap1", "fmap2", "ctx1", "ctx2"], output_names=["flow_fw", "flow_bw"])
         torch.set_num_threads(default_threads())
         with torch.inference_mode():
-            want = Both().eval()(x1, x2)
-        got = _session(tmp, default_threads()).run(None, {"image1": x1.numpy(), "image2": x2.numpy()})
-        diff = max(float(np.abs(g - w.numpy()).max()) for g, w in zip(got, want, strict=True))
+            want = [f["flow"].numpy() for f in model.forward_both(x1, x2, iters=n_iters, all_preds=False)]
+        enc = _session(tmp_enc, default_threads())
+        got = _flows(_session(tmp, default_threads()), enc.run(None, {"image": x1.numpy()}),
+                     enc.run(None, {"image": x2.numpy()}))
+        diff = max(float(np.abs(g - w).max()) for g, w in zip(got, want, strict=True))
         if not diff <= EXPORT_TOLERANCE_PX:
             raise CheckpointError(f"KADFP export of {checkpoint} does not match its checkpoint: flows differ by "
                                   f"{diff:.3g} px (tolerance {EXPORT_TOLERANCE_PX} px); run with --runtime torch")
         record = {"format": EXPORT_FORMAT, "checkpoint_sha256": file_sha256(checkpoint), "size": list(hw),
                   "iters": n_iters, "requested_iters": iters, "encoder": model.cfg.encoder.value,
                   "step": int(blob.get("step", -1)), "max_diff_px": diff, "opset": OPSET,
-                  "torch": torch.__version__}
+                  "torch": torch.__version__, "graphs": {"encoder": encoder_path(dst).name, "refine": dst.name}}
+        os.replace(tmp_enc, encoder_path(dst))
         dst.with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
-        os.replace(tmp, dst)
+        os.replace(tmp, dst)  # last: the refinement graph's presence marks a whole export
     finally:
         torch.set_num_threads(prev)
         tmp.unlink(missing_ok=True)
+        tmp_enc.unlink(missing_ok=True)
     log.info("exported KADFP %s at %d×%d, %d iterations, to %s (max diff %.2g px)", checkpoint, hw[1], hw[0],
              n_iters, dst, diff)
     return record
+
+
+def _flows(refine: Any, encoded1: list[np.ndarray], encoded2: list[np.ndarray]) -> list[np.ndarray]:
+    """Both flows from the refinement graph's session and the two images' encodings (fmap, ctx)."""
+    return refine.run(None, {"fmap1": encoded1[0], "fmap2": encoded2[0], "ctx1": encoded1[1], "ctx2": encoded2[1]})
 
 
 def _session(path: Path, threads: int, *, optimized: bool = False, save: Path | None = None) -> Any:
@@ -255,8 +314,9 @@ def _optimized_path(path: Path) -> Path:
 
 
 class OnnxNet:
-    """The checkpoint's network under ONNX Runtime: one session per padded input size, exported on
-    first use (``export_onnx``) into ``export_dir`` (default ``cache_dir()``)."""
+    """The checkpoint's network under ONNX Runtime: two sessions (encoder, refinement) per padded input
+    size, exported on first use (``export_onnx``) into ``export_dir`` (default ``cache_dir()``); the first
+    image's encodings are reused while it comes back (``EncodingCache``)."""
 
     runtime = "onnxruntime"
 
@@ -272,12 +332,15 @@ class OnnxNet:
         self.threads = threads or default_threads()
         self.export_dir = Path(export_dir) if export_dir is not None else cache_dir()
         self.expect_encoder = None if expect_encoder is None else str(getattr(expect_encoder, "value", expect_encoder))
-        self._sessions: dict[tuple[int, int], Any] = {}
+        self._sessions: dict[tuple[int, int], tuple[Any, Any]] = {}
         self._lock = threading.Lock()
+        self.encodings = EncodingCache()
 
     def path_for(self, hw: tuple[int, int]) -> Path:
+        """The export's refinement graph (its record beside it as ``.json``, its encoder ``encoder_path``)."""
         it = "cfg" if self.iters is None else str(self.iters)
-        return self.export_dir / f"kadfp-{self.sha256[:16]}-{hw[0]}x{hw[1]}-it{it}.onnx"
+        fmt = EXPORT_FORMAT.rsplit("-", 1)[1]  # a cache of another format is not read
+        return self.export_dir / f"kadfp-{self.sha256[:16]}-{hw[0]}x{hw[1]}-it{it}-f{fmt}.onnx"
 
     def _check_record(self, path: Path, hw: tuple[int, int]) -> None:
         try:
@@ -295,30 +358,34 @@ class OnnxNet:
             raise CheckpointError(f"KADFP checkpoint {self.checkpoint} has a {rec.get('encoder')} feature encoder, "
                                   f"expected {self.expect_encoder}")
 
-    def session(self, hw: tuple[int, int]) -> Any:
+    def sessions(self, hw: tuple[int, int]) -> tuple[Any, Any]:
+        """(encoder, refinement) sessions at padded size ``hw``, exported first if need be."""
         with self._lock:
-            s = self._sessions.get(hw)
-            if s is not None:
-                return s
-            path = self.path_for(hw)
-            if not path.is_file():
-                export_onnx(self.checkpoint, path, hw, self.iters)
-            self._check_record(path, hw)
-            try:
-                opt = _optimized_path(path)
-                if opt.is_file():  # the graph passes are done: loads in ~0.03 s instead of ~0.3 s
-                    s = _session(opt, self.threads, optimized=True)
-                else:
-                    tmp = opt.with_name(f"{opt.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-                    s = _session(path, self.threads, save=tmp)
-                    os.replace(tmp, opt)
-            except Exception as e:  # ONNX Runtime raises its own, unexported classes
-                raise CheckpointError(f"exported KADFP model {path} cannot be loaded ({type(e).__name__}); "
-                                      "delete it to export again") from None
-            self._sessions[hw] = s
+            pair = self._sessions.get(hw)
+            if pair is None:
+                path = self.path_for(hw)
+                if not path.is_file():
+                    export_onnx(self.checkpoint, path, hw, self.iters)
+                self._check_record(path, hw)
+                pair = self._sessions[hw] = (self._load(encoder_path(path)), self._load(path))
+            return pair
+
+    def _load(self, path: Path) -> Any:
+        try:
+            opt = _optimized_path(path)
+            if opt.is_file():  # the graph passes are done: loads in ~0.03 s instead of ~0.3 s
+                return _session(opt, self.threads, optimized=True)
+            tmp = opt.with_name(f"{opt.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+            s = _session(path, self.threads, save=tmp)
+            os.replace(tmp, opt)
             return s
+        except Exception as e:  # ONNX Runtime raises its own, unexported classes
+            raise CheckpointError(f"exported KADFP model {path} cannot be loaded ({type(e).__name__}); "
+                                  "delete it to export again") from None
 
     def __call__(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x1, x2 = to_input(a, b)
-        fw, bw = self.session(tuple(x1.shape[-2:])).run(None, {"image1": x1, "image2": x2})
+        encoder, refine = self.sessions(tuple(x1.shape[-2:]))
+        encoded1 = self.encodings.get(a, lambda: encoder.run(None, {"image": x1}))
+        fw, bw = _flows(refine, encoded1, encoder.run(None, {"image": x2}))
         return from_output(fw, bw, a.shape[:2])
