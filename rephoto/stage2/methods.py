@@ -288,6 +288,7 @@ class QueuedPair:
     dis_fw: Future | None = None
     dis_bw: Future | None = None
 
+
 def make_method(
     name: str, checkpoint: str | Path | None = None, kadfp: KADFPInferenceConfig | None = None
 ) -> FlowMethod:

@@ -145,10 +145,10 @@ def test_pair(hw: tuple[int, int], seed: int = 0) -> tuple[np.ndarray, np.ndarra
 class EncodingCache:
     """The network's encodings of the last ``size`` first images, by content (a uint8 image's bytes and
     shape): a target aligned against every look is encoded once. Capture on alignment alternates the
-    target and its reduced copy, hence two."""
+    target and its reduced copy, hence two; 0 keeps none."""
 
     def __init__(self, size: int = 2) -> None:
-        self.size = size
+        self.size = max(0, size)
         self._entries: list[tuple[tuple, Any]] = []  # most recent last
         self._lock = threading.Lock()
 
@@ -162,7 +162,7 @@ class EncodingCache:
                     return value
         value = encode()
         with self._lock:
-            self._entries = [*self._entries, (key, value)][-self.size:]
+            self._entries = [*self._entries, (key, value)][-self.size:] if self.size else []
         return value
 
 
