@@ -96,12 +96,13 @@ class TelemetryPlugin:
             received_at=pos_time,
         )
 
-    def position_at(self, time_s: float) -> np.ndarray:
-        """Where the vehicle reported itself (local NED, (3,)) at vehicle time ``time_s``, interpolated between
-        the LOCAL_POSITION_NEDs around it; NaN when ``time_s`` is not within the recent history."""
+    def position_at(self, time_s: Any) -> np.ndarray:
+        """Where the vehicle reported itself (local NED) at vehicle time ``time_s``: (3,) for a float, S×3 for
+        S of them, interpolated between the LOCAL_POSITION_NEDs around it; NaN where ``time_s`` is not within
+        the recent history."""
         with self._core.cond:
             hist = list(self._core.pos_history)
-        return _interpolated(hist, np.float64(time_s), 3)
+        return _interpolated(hist, np.asarray(time_s, np.float64), 3)
 
     def yaw_at(self, time_s: Any) -> Any:
         """The heading the vehicle reported (rad) at vehicle time ``time_s`` (a float or an array of them),

@@ -202,10 +202,9 @@ def _probe(frames: Callable[[], tuple[np.ndarray, float]], drone: Any, shift: Ca
     def turn_to(offset: float) -> None:
         drone.send_position_ned(p, float(yaw + offset))
 
-    at = getattr(drone, "position_at", None)
-    positions = None if at is None else (lambda ts: np.array([at(float(t)) for t in ts]))
-    try:
-        return probe_latency(vehicle_time, frames, shift, turn_to, yaw_at, focal_px, config, positions)
+    try:  # the reported positions, for every lag tried at once (S×3 for S times)
+        return probe_latency(vehicle_time, frames, shift, turn_to, yaw_at, focal_px, config,
+                             getattr(drone, "position_at", None))
     finally:
         turn_to(0.0)
         _settle_heading(drone, yaw, vehicle_time, frames)

@@ -24,6 +24,9 @@ def test_a_time_between_two_reports_is_interpolated_and_outside_them_is_nan():
     assert np.isnan(plugin.position_at(0.9)).all()
     assert np.isnan(plugin.position_at(1.2)).all()
     assert np.isnan(plugin.position_at(float("nan"))).all()
+    many = plugin.position_at(np.array([1.03, 0.9, 1.05]))  # the heading probe asks for every lag at once
+    assert many.shape == (3, 3) and many[0] == pytest.approx([2.06, -1.03, -1.0]) and np.isnan(many[1]).all()
+    assert many[2] == pytest.approx([2.1, -1.05, -1.0])
 
 
 def test_a_vehicle_clock_that_goes_back_forgets_the_old_reports():
