@@ -62,6 +62,18 @@ def test_tables_average_per_site_and_mode_and_mark_skipped_rows():
     assert ("indoor", "stage1") not in t2
 
 
+def test_trials_under_several_patrol_lightings_get_a_row_per_lighting_over_all_sites():
+    trials = [_trial("indoor", "capture", 1.0, True, lighting_current="shadow"),
+              _trial("yard", "capture", 3.0, True, lighting_current="shadow"),
+              _trial("yard", "capture", 2.0, False, lighting_current="overcast"),
+              _trial("yard", "stage1", 9.0, False, lighting_current="overcast")]
+    rows = {r["lighting"]: r for r in bench.tables(trials, ["indoor", "yard"], ("stage1", "capture"))["lightings"]}
+    assert set(rows) == {"shadow", "overcast"} and rows["shadow"]["trials"] == 2
+    assert rows["shadow"]["mean_e_kpa_true"] == pytest.approx(3.0) and rows["overcast"]["success_pct"] == 0.0
+    one = [dict(t, lighting_current="dusk") for t in trials]
+    assert bench.tables(one, ["indoor", "yard"], ("stage1", "capture"))["lightings"] == []  # one lighting: none
+
+
 def test_run_writes_trials_tables_and_markdown(tmp_path, monkeypatch):
     def fake_site(site, work, out_dir, config):
         return [_trial(site, "full", 1.5, True), _trial(site, "stage1", 6.0, False)]
@@ -73,9 +85,10 @@ def test_run_writes_trials_tables_and_markdown(tmp_path, monkeypatch):
     assert set(d) >= {"trials", "tables", "conditions"} and len(d["trials"]) == 2
     assert json.dumps(res["tables"], sort_keys=True) == json.dumps(d["tables"], sort_keys=True)
     assert d["conditions"] == "calm" and "targets (calm)" in d["targets"]
-    assert set(d["tables"]) == {"table1", "table2"}
+    assert set(d["tables"]) == {"table1", "table2", "lightings"} and d["tables"]["lightings"] == []  # one lighting
     md = (out / "rephoto.md").read_text()
-    assert "Table I" in md and "Table II" in md and "| indoor | full | 1 | 2.5 | 2.5 | 100 | 1.5 | 1.5 | 2 |" in md
+    assert "Table I" in md and "Table II" in md and "By patrol lighting" not in md
+    assert "| indoor | full | 1 | 2.5 | 2.5 | 100 | 1.5 | 1.5 | 2 |" in md
     assert json.loads((out / "rephoto.json").read_text())["trials"][0]["site"] == "indoor"
     with pytest.raises(ConfigError, match="unknown sites"):
         bench.run(out, sites=["moon"], quick=True)

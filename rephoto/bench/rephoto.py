@@ -84,6 +84,7 @@ from rephoto.bench.rephoto_flight import (
     vehicle_seed,
 )
 from rephoto.bench.rephoto_score import (
+    LIGHTING_COLUMNS,
     TABLE_COLUMNS,
     TARGETS,
     TrueScore,
@@ -326,6 +327,8 @@ def run(out_dir: Path, sites: Sequence[str] | None = None, *, quick: bool = Fals
     md.write_text(md.read_text().replace("### rephoto\n", f"### rephoto: Table I (Stage 1 alone vs full), "
                                                         f"conditions {config.conditions}\n", 1)
                   + "\n#### Table II (modes)\n\n" + markdown_table(tabs["table2"], TABLE_COLUMNS)
+                  + ("\n#### By patrol lighting (all sites)\n\n" + markdown_table(tabs["lightings"], LIGHTING_COLUMNS)
+                     if tabs["lightings"] else "")
                   + f"\n{targets}. Total {total:.0f} s.\n")
     if json_out is not None:
         json_out = Path(json_out)

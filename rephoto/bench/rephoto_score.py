@@ -18,6 +18,7 @@ TABLE_COLUMNS = ("autopilot", "conditions", "site", "mode", "trials", "mean_e_kp
                  "success_true_pct", "mean_e_kpa", "median_e_kpa", "mean_e_kpa_ref", "success_pct", "median_pos_cm",
                  "median_rot_deg", "median_iterations", "median_frames", "median_to_capture_s", "median_flight_s",
                  "compute_s_per_iter", "method", "controller", "note")
+LIGHTING_COLUMNS = ("lighting", *(c for c in TABLE_COLUMNS if c != "site"))  # the lightings table
 
 
 def reference_e_kpa(align: Any, target_rgb: np.ndarray, final_rgb: np.ndarray | None) -> float:
@@ -65,12 +66,15 @@ def last_finite(values: Sequence[float]) -> float:
     return math.nan
 
 
-def summarize(trials: Sequence[dict[str, Any]], site: str | None, mode: str) -> dict[str, Any]:
-    """One table row over the trials of ``site`` (None: all sites) and ``mode``."""
-    rows = [t for t in trials if t["mode"] == mode and (site is None or t["site"] == site)]
+def summarize(trials: Sequence[dict[str, Any]], site: str | None, mode: str,
+              lighting: str | None = None) -> dict[str, Any]:
+    """One table row over the trials of ``site`` (None: all sites) and ``mode``, under the patrol lighting
+    ``lighting`` (None: all)."""
+    rows = [t for t in trials if t["mode"] == mode and (site is None or t["site"] == site)
+            and (lighting is None or t.get("lighting_current") == lighting)]
     flown = [t for t in rows if not t.get("skipped")]
     out: dict[str, Any] = {"autopilot": _flown_by(rows), "conditions": rows[0].get("conditions", "") if rows else "",
-                           "site": site or "all", "mode": mode, "trials": len(flown)}
+                           "site": site or "all", "mode": mode, "trials": len(flown), "lighting": lighting or "all"}
     if not flown:
         out["note"] = rows[0]["reason"] if rows else "not run"
         return out
@@ -104,10 +108,14 @@ def _flown_by(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def tables(trials: Sequence[dict[str, Any]], sites: Sequence[str], modes: Sequence[str]) -> dict[str, list[dict]]:
-    """Table I (stage1 vs full per site), Table II (every mode per site and over all sites)."""
+    """Table I (stage1 vs full per site), Table II (every mode per site and over all sites), and, when the
+    trials flew under more than one patrol lighting, the lightings table (every mode per lighting, all sites)."""
     table1 = [summarize(trials, s, m) for s in sites for m in ("stage1", "full") if m in modes]
     table2 = [summarize(trials, s, m) for m in modes for s in (*sites, None) if m != "stage1"]
-    return {"table1": table1, "table2": table2}
+    lightings = list(dict.fromkeys(t["lighting_current"] for t in trials if t.get("lighting_current")))
+    by_lighting = ([summarize(trials, None, m, light) for m in modes if m != "stage1" for light in lightings]
+                   if len(lightings) > 1 else [])
+    return {"table1": table1, "table2": table2, "lightings": by_lighting}
 
 
 TARGETS = {
@@ -119,4 +127,5 @@ TARGETS = {
 }
 
 
-__all__ = ["TABLE_COLUMNS", "TARGETS", "TrueScore", "last_finite", "reference_e_kpa", "summarize", "tables"]
+__all__ = ["LIGHTING_COLUMNS", "TABLE_COLUMNS", "TARGETS", "TrueScore", "last_finite", "reference_e_kpa", "summarize",
+           "tables"]
