@@ -1,11 +1,14 @@
 """KADFP's cost per look against DIS's, as Stage 2 pays it (issue 27): ``align_images`` with the target's
 features cached (the target is the same for a whole Stage 2) and the model loaded once.
 
-Usage: python scripts/kadfp_per_look.py [--pairs N] [--rounds R] [--before] [--out FILE.json]
+Usage: python scripts/kadfp_per_look.py [--pairs N] [--rounds R] [--looks L] [--before] [--out FILE.json]
 
 The pairs are ``rephoto bench batch``'s (640×480, held-out Strecha photos, or seeded synthetic ones
 without ../shared). Methods are interleaved pair by pair, so they see the same machine load. ``--before``
 adds KADFP as configured before issue 27 (torch, 4 GRU iterations, one thread) in the same run.
+``--looks L`` aligns each target against L looks, as Stage 2 does: the current view shifted by 0..L-1 px.
+KADFP then reuses the target's encodings after its first look; ``kadfp_nocache`` (added when L > 1)
+encodes the target on every look, so the two rows give the cache's gain.
 Prints one row per method: median seconds per look, its ratio to DIS, and the median key flows.
 """
 
@@ -19,9 +22,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from rephoto.bench.batch import REAL_DIR, BatchBenchConfig, make_pairs
 from rephoto.stage2.align import TargetFeatureCache, align_images
 from rephoto.stage2.imageio import read_rgb
+from rephoto.stage2.kadfp.runtime import EncodingCache
 from rephoto.stage2.methods import KADFPInferenceConfig, make_method
 
 
@@ -29,10 +35,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=12)
     ap.add_argument("--rounds", type=int, default=2, help="times each pair is aligned per method")
+    ap.add_argument("--looks", type=int, default=1, help="looks per target (shifted current views)")
     ap.add_argument("--before", action="store_true", help="also KADFP as configured before issue 27")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     methods = {"dis": make_method("dis"), "kadfp": make_method("kadfp")}
+    if args.looks > 1:
+        methods["kadfp_nocache"] = make_method("kadfp")
+        methods["kadfp_nocache"].net.encodings = EncodingCache(0)
     if args.before:
         methods["kadfp_before"] = make_method("kadfp", kadfp=KADFPInferenceConfig(iters=4, runtime="torch", threads=1))
     with tempfile.TemporaryDirectory() as tmp:
@@ -46,23 +56,30 @@ def main(argv: list[str] | None = None) -> int:
     kfs: dict[str, list[int]] = {n: [] for n in methods}
     for _ in range(args.rounds):
         for target, current in pairs:
-            for n, m in methods.items():
-                ft = caches[n](target)  # cached, as in Stage 2: computed once per target
-                t0 = time.perf_counter()
-                res = align_images(target, current, m, target_features=ft)
-                secs[n].append(time.perf_counter() - t0)
-                kfs[n].append(res.n_keyflow)
+            for look in _looks(current, args.looks):
+                for n, m in methods.items():
+                    ft = caches[n](target)  # cached, as in Stage 2: computed once per target
+                    t0 = time.perf_counter()
+                    res = align_images(target, look, m, target_features=ft)
+                    secs[n].append(time.perf_counter() - t0)
+                    kfs[n].append(res.n_keyflow)
     dis = statistics.median(secs["dis"])
     rows = [{"method": n, "looks": len(s), "median_look_s": round(statistics.median(s), 4),
              "ratio_to_dis": round(statistics.median(s) / dis, 2), "median_keyflow": statistics.median(kfs[n])}
             for n, s in secs.items()]
-    print(f"{args.pairs} pairs × {args.rounds} rounds, 640×480 ({source})")
+    print(f"{args.pairs} pairs × {args.rounds} rounds × {args.looks} looks, 640×480 ({source})")
     print("| method | looks | median_look_s | ratio_to_dis | median_keyflow |\n|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['method']} | {r['looks']} | {r['median_look_s']} | {r['ratio_to_dis']} | {r['median_keyflow']} |")
     if args.out:
-        Path(args.out).write_text(json.dumps({"source": source, "rows": rows}, indent=1) + "\n")
+        Path(args.out).write_text(json.dumps({"source": source, "looks": args.looks, "rows": rows}, indent=1) + "\n")
     return 0
+
+
+def _looks(current: np.ndarray, n: int) -> list[np.ndarray]:
+    """``n`` looks at one target: the current view shifted right by 0..n-1 px (edge column repeated)."""
+    return [np.concatenate([current[:, :1].repeat(k, axis=1), current[:, : current.shape[1] - k]], axis=1)
+            for k in range(n)]
 
 
 if __name__ == "__main__":
