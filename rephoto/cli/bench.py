@@ -20,6 +20,8 @@ from rephoto.errors import ConfigError
 # name: (the module whose ``add_parser(bench, add)`` registers it, the help it gives there); a test checks
 # that the help here is the module's
 LAZY_BENCHES = {
+    "compare": ("rephoto.bench.compare",
+                "two bench rephoto or basin runs paired trial by trial: true E_kpa, success, cm, compute, as ratios"),
     "basin": ("rephoto.bench.basin",
               "Stage 2 alone from starts at a true E_kpa of 10-200 px: success, true E_kpa, steps"),
     "faults": ("rephoto.bench.faults", "inject faults on loopback into real patrols; prove 0 archived data lost"),
