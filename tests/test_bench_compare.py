@@ -52,6 +52,12 @@ def test_unpaired_trials_are_left_out_and_no_common_trial_is_refused():
         cmp.compare(base, _trials("kadfp", [1.0], 0.3, seed0=500))
 
 
+def test_rows_without_a_seed_are_left_out_of_a_run(tmp_path):
+    trials = _trials("dis", [1.0, 2.0], 0.2) + [{"mode": "stage1", "site": "indoor", "e_kpa_true": 9.0}]
+    loaded = cmp.load_trials(_write(tmp_path / "a.json", trials))
+    assert [t["mode"] for t in loaded] == ["capture", "capture"]
+
+
 def test_labels_name_what_tells_the_runs_apart():
     a, b = _trials("dis", [1.0], 0.2), _trials("dis", [1.0], 0.2)
     for t in b:

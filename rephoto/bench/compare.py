@@ -30,15 +30,17 @@ MEASURES = (("median_e_kpa_true", "e_kpa_true", 1.0), ("median_cm", "pos_err_m",
 
 
 def load_trials(path: str | Path) -> list[dict[str, Any]]:
-    """The flown trials of a bench JSON (``{"trials": [...]}``); ConfigError naming the file otherwise."""
+    """The flown trials of a bench JSON (``{"trials": [...]}``) that carry a seed (a ``stage1`` row read at the
+    handover of a ``capture`` flight has none of its own); ConfigError naming the file when none does."""
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ConfigError(f"bench compare: cannot read {path}: {type(e).__name__}") from None
     trials = data.get("trials") if isinstance(data, dict) else None
-    if not isinstance(trials, list) or not all(isinstance(t, dict) and "trial_seed" in t for t in trials):
+    seeded = [t for t in trials if isinstance(t, dict) and "trial_seed" in t] if isinstance(trials, list) else []
+    if not seeded:
         raise ConfigError(f"bench compare: {path} holds no trials with seeds (write it with bench rephoto --json)")
-    return [t for t in trials if not t.get("skipped")]
+    return [t for t in seeded if not t.get("skipped")]
 
 
 def labels(base: Sequence[dict[str, Any]], cand: Sequence[dict[str, Any]]) -> tuple[str, str]:
