@@ -11,12 +11,18 @@ $(STAMP): pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
 	touch $@
 
-# Two at a time (pytest-xdist), then the tests that fly or time on the wall clock alone (tests/conftest.py).
+# Two at a time (pytest-xdist); then the tests that fly or time on the wall clock and mostly wait, two at a time;
+# then the wall-clock tests that keep a core busy, one at a time (tests/conftest.py). The three share one cache
+# (generated textures, KADFP's ONNX exports) of this run's own, removed at the end.
+PYTEST := $(BIN)/pytest -q -p no:cacheprovider
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
-	$(BIN)/pytest -q -n 2 --dist worksteal --durations=15 -m "not realtime"
-	$(BIN)/pytest -q --durations=15 -m realtime
+	cache=$$(mktemp -d -t rephoto-test-cache-XXXXXX) && trap 'rm -rf "$$cache"' EXIT && \
+	export REPHOTO_CACHE_DIR=$$cache && \
+	$(PYTEST) -n 2 --dist worksteal --durations=15 -m "not realtime" && \
+	$(PYTEST) -n 2 --dist worksteal --durations=10 -m "realtime and not alone" && \
+	$(PYTEST) --durations=15 -m alone
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
