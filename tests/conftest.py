@@ -27,8 +27,9 @@ REALTIME = (
 
 
 # Each file's mean load while it ran by itself (busy CPU seconds / wall seconds, from /proc/stat, on the
-# 2-core machine, 2026-12-25): 0.62-1.41 cores here, under 0.55 for every other realtime file. A single test
-# elsewhere can carry both marks itself (test_cli.py's running vehicle).
+# 2-core machine, 2026-12-25): 0.62-1.41 cores here (test_bench_faults.py for its 1.35-core localizer test),
+# under 0.55 for every other realtime file that runs over a second. A single test elsewhere can carry both
+# marks itself (test_cli.py's running vehicle).
 ALONE = (
     "firmware/", "stage1/test_survey.py", "stage1/test_localize_worker.py", "stage2/test_gpu_job.py",
     "test_bench_faults.py", "test_bench_soak.py", "test_cli_sigterm.py", "test_demo.py", "test_real_site.py",
