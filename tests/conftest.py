@@ -18,7 +18,7 @@ import pytest
 REALTIME = (
     "drone/", "firmware/", "thirdparty/",
     "sim/test_autopilot.py", "sim/test_camera_rtp.py", "sim/test_camera_rtsp.py", "sim/test_camera_service.py",
-    "sim/test_companion_gnss_wander.py", "sim/test_fuzz_inputs.py",
+    "sim/test_companion_gnss_wander.py", "sim/test_fuzz_inputs.py", "sim/test_radio.py",
     "stage1/test_survey.py", "stage1/test_localize_worker.py", "stage2/test_gpu_job.py",
     "test_bench_faults.py", "test_bench_faults_tcp.py", "test_bench_soak.py", "test_bench_video.py",
     "test_cli_sigterm.py", "test_demo.py", "test_flightlog.py", "test_real_site.py", "test_rephotograph_sim.py",
