@@ -58,7 +58,6 @@ def test_snapshot_writes_png_and_metric_depth(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 @pytest.mark.alone
 def test_drone_commands_against_a_running_vehicle():
     # each command is a ground station of its own: the link-loss failsafe (30 simulated s here, 15 s of wall
