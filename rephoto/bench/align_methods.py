@@ -5,8 +5,10 @@ ground-truth flow."""
 from __future__ import annotations
 
 from collections.abc import Iterable
+from concurrent.futures import Executor
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -15,7 +17,7 @@ from rephoto.stage2.kadfp.checkpoint import TRAIN_HINT, default_checkpoint, read
 from rephoto.stage2.kadfp.scenes import trained_sites
 from rephoto.stage2.kadfp.variants import variant_encoder
 from rephoto.stage2.keyflow import KeyFlowConfig
-from rephoto.stage2.methods import FlowMethod, KADFPInferenceConfig, KADFPMethod, make_method
+from rephoto.stage2.methods import FlowMethod, KADFPInferenceConfig, KADFPMethod, SideQueued, make_method
 from rephoto.stage2.refine import KeypointRefineConfig
 
 KADFP_VARIANTS = {
@@ -29,7 +31,7 @@ REFINE_VARIANTS = {
     "sift_lk": "SIFT + LK key-flow refinement",
 }
 # The fusion's choices (issues 18, 27), each the shipped configuration with one part taken out; ``kadfp_prev``
-# takes out issue 18's four (the configuration before issue 18); ``kadfp_bwvr`` puts one back.
+# takes out issue 18's four (the configuration before issue 18); ``kadfp_bwvr`` and ``kadfp_disvr`` put one back.
 FUSION_VARIANTS = {
     "kadfp_novr": "shipped KADFP without the variational refinement of the fused flow",
     "kadfp_gateonly": "shipped KADFP, DIS never a candidate beyond the 16-px gate (no margin)",
@@ -37,6 +39,7 @@ FUSION_VARIANTS = {
     "kadfp_nofallback": "shipped KADFP, key flow on LK-refined ends only (no raw-flow fallback)",
     "kadfp_nonoise": "shipped KADFP, sensor noise not discounted in the census (issue 27)",
     "kadfp_bwvr": "shipped KADFP, the backward flow refined variationally too (as before issue 27's speed-up)",
+    "kadfp_disvr": "shipped KADFP, the forward fusion's DIS runs refining their own flows too (as before 2026-12-25)",
     "kadfp_prev": "the fusion and key flow before issue 18 (none of the five)",
 }
 REFERENCE_METHODS = ("zero", "gt")  # the identity flow and the ground-truth flow (where there is one)
@@ -51,6 +54,23 @@ class WithKeyFlow:
 
     def flow_pair(self, target: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.method.flow_pair(target, current)
+
+
+class QueuedWithKeyFlow(WithKeyFlow):
+    """``WithKeyFlow`` of a ``SideQueued`` method: its side work keeps its place in ``align_images``."""
+
+    method: SideQueued
+
+    def queue(self, target: np.ndarray, current: np.ndarray, side: Executor) -> Any:
+        return self.method.queue(target, current, side)
+
+    def finish(self, queued: Any, side: Executor) -> tuple[np.ndarray, np.ndarray]:
+        return self.method.finish(queued, side)
+
+
+def with_keyflow(method: FlowMethod, name: str, keyflow: KeyFlowConfig) -> WithKeyFlow:
+    """``method`` under another name and key-flow rule, queued as it would be itself."""
+    return (QueuedWithKeyFlow if isinstance(method, SideQueued) else WithKeyFlow)(method, name, keyflow)
 
 
 class ZeroFlow:
@@ -102,12 +122,14 @@ def with_radius(method: FlowMethod, radius: float | None) -> FlowMethod:
 
 def fusion_variant(name: str, cfg: KADFPInferenceConfig) -> KADFPInferenceConfig:
     """``cfg`` with the part of the fusion that ``name`` (``FUSION_VARIANTS``) takes out taken out (or, for
-    ``kadfp_bwvr``, put in)."""
+    ``kadfp_bwvr`` and ``kadfp_disvr``, put in)."""
     fuse, refine = cfg.fuse, cfg.refine
     if fuse is None or refine is None:
         raise ConfigError(f"{name}: a fusion variant needs a configuration with fusion and LK refinement")
     if name == "kadfp_bwvr":
         return replace(cfg, fuse=replace(fuse, backward_variational=True))
+    if name == "kadfp_disvr":
+        return replace(cfg, fuse=replace(fuse, dis_own_refinement=True))
     off = {"kadfp_novr": {"variational"}, "kadfp_gateonly": {"margin"}, "kadfp_nodisbw": {"disbw"},
            "kadfp_nofallback": {"fallback"}, "kadfp_nonoise": {"noise"},
            "kadfp_prev": {"variational", "margin", "disbw", "fallback", "noise"}}[name]
@@ -131,12 +153,12 @@ def build_method(
     if name == "kadfp_raw":
         raw = replace(kadfp_cfg or KADFPInferenceConfig(), refine=None, fuse=None)
         m = build_method("kadfp", checkpoints, raw)
-        return m if isinstance(m, str) else WithKeyFlow(m, name, m.keyflow)
+        return m if isinstance(m, str) else with_keyflow(m, name, m.keyflow)
     if name in FUSION_VARIANTS:
         m = build_method("kadfp", checkpoints, fusion_variant(name, kadfp_cfg or KADFPInferenceConfig()))
-        return m if isinstance(m, str) else WithKeyFlow(m, name, m.keyflow)
+        return m if isinstance(m, str) else with_keyflow(m, name, m.keyflow)
     if name in ("dis_lk", "sift_lk"):
-        return WithKeyFlow(make_method(name.removesuffix("_lk")), name, KeyFlowConfig(refine=KeypointRefineConfig()))
+        return with_keyflow(make_method(name.removesuffix("_lk")), name, KeyFlowConfig(refine=KeypointRefineConfig()))
     if name in KADFP_VARIANTS:
         ckpt = checkpoints.get(name) or (default_checkpoint() if name == "kadfp" else None)
         if ckpt is None or not Path(ckpt).is_file():
@@ -161,5 +183,5 @@ def trained_sites_of(checkpoints: dict[str, Path], methods: Iterable[str]) -> se
 
 
 __all__ = ["FUSION_VARIANTS", "KADFP_METHODS", "KADFP_VARIANTS", "REFERENCE_METHODS", "REFINE_VARIANTS",
-           "GroundTruthFlow", "WithKeyFlow", "ZeroFlow", "build_method", "fusion_variant", "trained_sites_of",
-           "with_radius"]
+           "GroundTruthFlow", "QueuedWithKeyFlow", "WithKeyFlow", "ZeroFlow", "build_method", "fusion_variant",
+           "trained_sites_of", "with_keyflow", "with_radius"]

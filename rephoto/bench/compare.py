@@ -95,9 +95,14 @@ def row(pairs: Sequence[tuple[dict, dict]], names: tuple[str, str], **key: Any) 
 
 def compare(base: Sequence[dict[str, Any]], cand: Sequence[dict[str, Any]], by: str = "site") -> list[dict[str, Any]]:
     """Rows per mode and ``by`` group, then per mode over all groups; ConfigError when no trial pairs."""
+    return compare_pairs(pair(base, cand), labels(base, cand), by)
+
+
+def compare_pairs(pairs: Sequence[tuple[dict, dict]], names: tuple[str, str], by: str = "site") -> list[dict[str, Any]]:
+    """``compare`` on trials already paired (``pair``)."""
     if by not in GROUPS:
         raise ConfigError(f"bench compare: --by must be one of {', '.join(GROUPS)}, got {by!r}")
-    pairs, names, field = pair(base, cand), labels(base, cand), GROUPS[by]
+    field = GROUPS[by]
     if not pairs:
         raise ConfigError("bench compare: the two runs share no trial (same seed and mode): fly them with the same "
                           "sites, lightings, preset, trials and seed")
@@ -119,9 +124,9 @@ def columns(names: tuple[str, str], by: str) -> list[str]:
 
 def cmd_bench_compare(args: argparse.Namespace) -> int:
     base, cand = load_trials(args.baseline), load_trials(args.candidate)
-    rows = compare(base, cand, args.by)
-    names = labels(base, cand)
-    unpaired = len(base) + len(cand) - 2 * len(pair(base, cand))
+    pairs, names = pair(base, cand), labels(base, cand)
+    rows = compare_pairs(pairs, names, args.by)
+    unpaired = len(base) + len(cand) - 2 * len(pairs)
     write_results("compare", "rephoto " + " ".join(sys.argv[1:]), rows, Path(args.out), columns=columns(names, args.by),
                   extra={"baseline": str(args.baseline), "candidate": str(args.candidate), "names": list(names),
                          "unpaired_trials": unpaired})
@@ -141,4 +146,4 @@ def add_parser(bench_subparsers: Any, add: Callable[..., Any]) -> Any:
     return p
 
 
-__all__ = ["GROUPS", "add_parser", "compare", "labels", "load_trials", "pair"]
+__all__ = ["GROUPS", "add_parser", "compare", "compare_pairs", "labels", "load_trials", "pair"]

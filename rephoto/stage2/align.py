@@ -38,7 +38,14 @@ from rephoto.stage2 import regrid
 from rephoto.stage2.imageio import check_rgb, read_rgb, write_rgb
 from rephoto.stage2.keyflow import KeyFlowConfig, e_kpa, select_key_flow
 from rephoto.stage2.keypoints import describe_normalized
-from rephoto.stage2.methods import AlignmentFailed, FlowMethod, KADFPInferenceConfig, KADFPMethod, make_method
+from rephoto.stage2.methods import (
+    AlignmentFailed,
+    FlowMethod,
+    KADFPInferenceConfig,
+    KADFPMethod,
+    SideQueued,
+    make_method,
+)
 from rephoto.stage2.normalize import normalize_gray
 from rephoto.stage2.refine import KeypointRefineConfig
 from rephoto.stage2.regrid import Regrid, RegridConfig
@@ -147,7 +154,7 @@ def align_images(
 
     ``cfg`` None: the method's own key-flow rule (``method.keyflow``). The SIFT keypoints are found
     on a second thread while the flow runs (OpenCV and torch both release the GIL), after KADFP's DIS
-    runs there (``KADFPMethod.queue``);
+    runs there (a ``SideQueued`` method's, as KADFP's DIS runs);
     ``target_features`` (``image_features(target, cfg)``) skips the target's, for a target aligned
     against many views.
     """
@@ -158,8 +165,8 @@ def align_images(
     measure = regrid.choose(target.shape[:2], current.shape[:2], K_target, K_current, rcfg)
     fit = measure is None or not measure.identity or rcfg.estimate_same_size  # a grid fitted to the SIFT
     with ThreadPoolExecutor(max_workers=1) as side:
-        # KADFP's DIS runs go first on the second thread: the SIFT keypoints are needed only at the end
-        queued = method.queue(target, current, side) if isinstance(method, KADFPMethod) and not fit else None
+        # a method's own side work (KADFP's DIS runs) goes first: the SIFT keypoints are needed only at the end
+        queued = method.queue(target, current, side) if isinstance(method, SideQueued) and not fit else None
         found_t = None if target_features is not None else side.submit(image_features, target, cfg)
         found_c = side.submit(image_features, current, cfg)
         grid = measure

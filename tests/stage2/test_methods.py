@@ -169,3 +169,13 @@ def test_baselines_survive_a_night_view(photo: np.ndarray, method: type) -> None
     err = np.linalg.norm(res.keyflow[:, 2:] - T.forward(res.keyflow[:, :2]), axis=1)
     assert np.median(err) < 1.0
     assert res.e_kpa == pytest.approx(np.hypot(6.3, 4.7), abs=0.5)
+
+
+def test_kadfp_and_its_bench_variants_queue_their_side_work_and_dis_does_not(photo: np.ndarray) -> None:
+    from rephoto.bench.align_methods import with_keyflow
+    from rephoto.stage2.methods import DISMethod, SideQueued
+
+    m = KADFPMethod(KADFP(MODEL_PRESETS["tiny"]))
+    assert isinstance(m, SideQueued) and isinstance(with_keyflow(m, "v", m.keyflow), SideQueued)
+    assert not isinstance(DISMethod(), SideQueued) and not isinstance(with_keyflow(DISMethod(), "v", m.keyflow),
+                                                                       SideQueued)

@@ -110,3 +110,13 @@ def test_forward_both_equals_two_forward_calls() -> None:
         ab, ba = m.forward_both(a, b)
         assert torch.allclose(ab["flow"], m(a, b)["flow"], atol=1e-5)
         assert torch.allclose(ba["flow"], m(b, a)["flow"], atol=1e-5)
+
+
+def test_the_exported_softmax_over_neighbours_is_torchs(monkeypatch) -> None:
+    from rephoto.stage2.kadfp import update
+
+    x = torch.randn(2, 1, 9, 8, 8, 3, 4, generator=torch.Generator().manual_seed(0)) * 5
+    want = torch.softmax(x, dim=2)
+    monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)  # the exp / sum form
+    got = update._softmax_over_neighbours(x)
+    assert torch.allclose(got, want, atol=1e-6) and torch.allclose(got.sum(dim=2), torch.ones(2, 1, 8, 8, 3, 4))

@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 RUNTIMES = ("auto", "torch", "onnxruntime")
 STRIDE = 8  # the network's output stride: inputs are padded to a multiple of it
 MIN_SIDE = 2 * STRIDE  # the smallest image side (px, at the network's work size) it can flow
-EXPORT_FORMAT = "rephoto-kadfp-onnx-2"  # 2: an encoder graph and a refinement graph
+EXPORT_FORMAT = "rephoto-kadfp-onnx-3"  # 2: an encoder graph and a refinement graph; 3: exp / sum softmax
 OPSET = 17
 # Largest flow difference (px) allowed between an export and its torch checkpoint on the test pair;
 # the two agree to ~1e-4 px in float32.
