@@ -36,7 +36,7 @@ import numpy as np
 
 from rephoto.stage2 import regrid
 from rephoto.stage2.imageio import check_rgb, read_rgb, write_rgb
-from rephoto.stage2.keyflow import KeyFlowConfig, e_kpa, select_key_flow
+from rephoto.stage2.keyflow import KeyFlowConfig, e_kpa, match_ends, trace_ends
 from rephoto.stage2.keypoints import describe_normalized
 from rephoto.stage2.methods import (
     AlignmentFailed,
@@ -175,13 +175,15 @@ def align_images(
             grid = _fitted_grid(ft, found_c.result(), target.shape[:2], current.shape[:2], rcfg, measure)
         on_grid = grid.warp(current)
         fw, bw = method.flow_pair(target, on_grid) if queued is None else method.finish(queued, side)
+        if grid.fitted and rcfg.track_ends:
+            cfg = replace(cfg, endpoint="flow", refine=cfg.refine or KeypointRefineConfig())
         ft = target_features if found_t is None else found_t.result()
+        # the LK refinement needs no current keypoint: it runs while the second thread ends the SIFT
+        gray_c = None if cfg.refine is None else normalize_gray(on_grid, cfg.sift.normalize)
+        traced = trace_ends(fw, ft.keypoints, cfg, bw, ft.gray, gray_c)
         fc = found_c.result()
-    fg = fc if grid.identity else _features_on_grid(fc, grid, on_grid, cfg)
-    if grid.fitted and rcfg.track_ends:
-        cfg = replace(cfg, endpoint="flow", refine=cfg.refine or KeypointRefineConfig())
-    kf_grid = select_key_flow(fw, ft.keypoints, fg.keypoints, cfg, flow_bw=bw, desc_target=ft.descriptors,
-                              desc_current=fg.descriptors, gray_target=ft.gray, gray_current=fg.gray)
+    fg = fc if grid.identity else _features_on_grid(fc, grid, on_grid, cfg, gray_c)
+    kf_grid = match_ends(traced, fg.keypoints, cfg, ft.descriptors, fg.descriptors)
     fw, bw = grid.flows_to_current(fw, bw)
     kf = grid.keyflow_to_current(kf_grid)
     measure = measure or grid
@@ -219,13 +221,14 @@ def _keyflow_on(grid: Regrid, keyflow: np.ndarray) -> np.ndarray:
     return np.concatenate([kf[:, :2], grid.to_grid(kf[:, 2:4]).astype(np.float32)], axis=1)
 
 
-def _features_on_grid(fc: ImageFeatures, grid: Regrid, on_grid: np.ndarray, cfg: KeyFlowConfig) -> ImageFeatures:
+def _features_on_grid(fc: ImageFeatures, grid: Regrid, on_grid: np.ndarray, cfg: KeyFlowConfig,
+                      gray: np.ndarray | None = None) -> ImageFeatures:
     """The current image's SIFT (found in its own pixels, where they are sharpest) moved onto the grid;
-    the grey image for the LK refinement is the warped one."""
+    the grey image for the LK refinement is the warped one (``gray``, when it is already made)."""
     pts = grid.to_grid(fc.keypoints)
     H, W = grid.grid_hw
     inside = (pts[:, 0] >= 0) & (pts[:, 0] <= W - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= H - 1)
-    gray = normalize_gray(on_grid, cfg.sift.normalize)
+    gray = normalize_gray(on_grid, cfg.sift.normalize) if gray is None else gray
     return ImageFeatures(gray, pts[inside].astype(np.float32), fc.descriptors[inside])
 
 

@@ -65,37 +65,84 @@ def select_key_flow(
     keypoints N×2 (x, y) in each image's own pixels; ``desc_*`` their N×128 SIFT descriptors
     (optional; both or neither: the descriptor check); ``gray_*`` the contrast-normalised uint8
     grey images, needed when ``cfg.refine`` is set. Target keypoints outside the flow grid and flow
-    ends outside the current image are dropped.
+    ends outside the current image are dropped. ``trace_ends`` then ``match_ends``, in two steps.
     """
+    traced = trace_ends(flow_fw, kp_target, cfg, flow_bw, gray_target, gray_current)
+    return match_ends(traced, kp_current, cfg, desc_target, desc_current)
+
+
+@dataclass(frozen=True)
+class TracedEnds:
+    """The part of the key-flow rule that needs no current keypoint (``trace_ends``): where the flow takes
+    each target keypoint inside its grid, and whether the round trip brings it back, for the raw flow
+    ends and, with ``cfg.refine``, the LK-refined ones. A caller still waiting for the current image's
+    SIFT runs it first (``align_images``)."""
+
+    inside: np.ndarray  # bool, over the target keypoints given: those on the flow grid (``kp_target``)
+    kp_target: np.ndarray  # N×2
+    ends: np.ndarray  # N×2 raw flow ends (current pixels)
+    back: np.ndarray  # N bool: the raw end's round trip passes (all True without a backward check)
+    refined: np.ndarray | None = None  # N×2 LK-refined ends; None: no refinement
+    refined_back: np.ndarray | None = None  # N bool: tracked, and the refined end's round trip passes
+
+
+def trace_ends(
+    flow_fw: np.ndarray,
+    kp_target: np.ndarray,
+    cfg: KeyFlowConfig = KeyFlowConfig(),
+    flow_bw: np.ndarray | None = None,
+    gray_target: np.ndarray | None = None,
+    gray_current: np.ndarray | None = None,
+) -> TracedEnds:
+    """``select_key_flow``'s first step (its arguments)."""
     flow_fw = check_flow(flow_fw, "flow_fw")
     kp_t = np.asarray(kp_target, np.float64).reshape(-1, 2)
-    kp_c = np.asarray(kp_current, np.float64).reshape(-1, 2)
-    empty = np.zeros((0, 4), np.float32)
-    if len(kp_t) == 0 or len(kp_c) == 0:
-        return empty
     H, W = flow_fw.shape[:2]
     inside = (kp_t[:, 0] >= 0) & (kp_t[:, 0] <= W - 1) & (kp_t[:, 1] >= 0) & (kp_t[:, 1] <= H - 1)
     kp_t = kp_t[inside]
+    refine = cfg.refine
+    if refine is not None and (gray_target is None or gray_current is None):
+        raise ValueError("select_key_flow: KeyFlowConfig.refine needs gray_target and gray_current")
+    # checked once, for both the raw and the refined ends; None: no backward check
+    flow_bw = check_flow(flow_bw, "flow_bw") if flow_bw is not None and cfg.fb_threshold > 0 else None
+    ends = kp_t + sample_flow(flow_fw, kp_t)
+    traced = TracedEnds(inside, kp_t, ends, _round_trip(ends, None, kp_t, cfg, flow_bw))
+    if refine is None or len(kp_t) == 0:
+        return traced
+    refined, tracked = refine_ends(gray_target, gray_current, kp_t, ends, refine)
+    lk = (gray_target, gray_current, refine)
+    return replace(traced, refined=refined, refined_back=tracked & _round_trip(refined, lk, kp_t, cfg, flow_bw))
+
+
+def match_ends(
+    traced: TracedEnds,
+    kp_current: np.ndarray,
+    cfg: KeyFlowConfig = KeyFlowConfig(),
+    desc_target: np.ndarray | None = None,
+    desc_current: np.ndarray | None = None,
+) -> np.ndarray:
+    """``select_key_flow``'s second step: the traced ends (``trace_ends``, under the same ``cfg``) matched
+    to the current keypoints (N×2) and, with both descriptor sets, checked by RootSIFT."""
+    kp_t, kp_c = traced.kp_target, np.asarray(kp_current, np.float64).reshape(-1, 2)
+    empty = np.zeros((0, 4), np.float32)
+    if len(kp_t) == 0 or len(kp_c) == 0:
+        return empty
     use_desc = desc_target is not None and desc_current is not None and cfg.max_descriptor_distance is not None
     if use_desc:
-        d_t = root_sift(np.asarray(desc_target).reshape(-1, 128)[inside])
+        d_t = root_sift(np.asarray(desc_target).reshape(-1, 128)[traced.inside])
         d_c = root_sift(np.asarray(desc_current).reshape(-1, 128))
         if len(d_t) != len(kp_t) or len(d_c) != len(kp_c):
             raise ValueError("select_key_flow: one descriptor per keypoint expected")
     refine = cfg.refine
-    if refine is not None and (gray_target is None or gray_current is None):
-        raise ValueError("select_key_flow: KeyFlowConfig.refine needs gray_target and gray_current")
-    if flow_bw is not None and cfg.fb_threshold > 0:
-        flow_bw = check_flow(flow_bw, "flow_bw")  # once, for both the raw and the refined ends
-    ends = kp_t + sample_flow(flow_fw, kp_t)
-    fallback = -1.0 if refine is None or refine.fallback_radius is None else refine.fallback_radius
-    raw_cfg = cfg if refine is None else replace(cfg, radius=fallback)  # -1: no raw end passes
-    ok, dist, nn = _passes(ends, None, kp_t, kp_c, raw_cfg, flow_bw)
-    if refine is not None:  # LK-refined ends where they pass, else the raw flow's
-        refined, tracked = refine_ends(gray_target, gray_current, kp_t, ends, refine)
-        lk = (gray_target, gray_current, refine)
-        ok_r, dist_r, nn_r = _passes(refined, lk, kp_t, kp_c, cfg, flow_bw, tracked)
-        ends = np.where(ok_r[:, None], refined, ends)
+    # with refinement, a raw end is judged only where its refined end fails, within the fallback radius
+    radius = cfg.radius if refine is None else (-1.0 if refine.fallback_radius is None else refine.fallback_radius)
+    dist, nn = nearest_within(kp_c, traced.ends, radius)
+    ok = traced.back & (dist <= radius)
+    ends = traced.ends
+    if traced.refined is not None and traced.refined_back is not None:  # LK-refined ends where they pass
+        dist_r, nn_r = nearest_within(kp_c, traced.refined, cfg.radius)
+        ok_r = traced.refined_back & (dist_r <= cfg.radius)
+        ends = np.where(ok_r[:, None], traced.refined, ends)
         dist, nn, ok = np.where(ok_r, dist_r, dist), np.where(ok_r, nn_r, nn), ok | ok_r
     if use_desc:
         ok &= np.linalg.norm(d_t - d_c[nn], axis=1) <= cfg.max_descriptor_distance
@@ -143,30 +190,26 @@ def nearest_within(points: np.ndarray, queries: np.ndarray, bound: float) -> tup
     return dist, idx
 
 
-def _passes(
+def _round_trip(
     ends: np.ndarray,
     lk: tuple[np.ndarray, np.ndarray, KeypointRefineConfig] | None,
     kp_t: np.ndarray,
-    kp_c: np.ndarray,
     cfg: KeyFlowConfig,
     flow_bw: np.ndarray | None,
-    tracked: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(passes, distance to and index of the nearest current keypoint) for each flow end: within
-    ``cfg.radius`` of a keypoint and, with ``flow_bw``, back to within ``cfg.fb_threshold`` of its
-    start (the backward end refined by LK too when ``lk`` = (grey target, grey current, config)).
-    ``flow_bw`` is already checked."""
-    dist, nn = nearest_within(kp_c, ends, cfg.radius)
-    ok = (dist <= cfg.radius) if tracked is None else tracked & (dist <= cfg.radius)
-    if flow_bw is not None and cfg.fb_threshold > 0:
-        h2, w2 = flow_bw.shape[:2]
-        in_cur = (ends[:, 0] >= 0) & (ends[:, 0] <= w2 - 1) & (ends[:, 1] >= 0) & (ends[:, 1] <= h2 - 1)
-        back = ends + sample_flow(flow_bw, ends)
-        if lk is not None:
-            back, back_tracked = refine_ends(lk[1], lk[0], ends, back, lk[2])
-            ok &= back_tracked
-        ok &= in_cur & (np.linalg.norm(back - kp_t, axis=1) <= cfg.fb_threshold)
-    return ok, dist, nn
+) -> np.ndarray:
+    """Per flow end, whether the backward flow (already checked; None: no check, all pass) leads back to
+    within ``cfg.fb_threshold`` of its start, the backward end refined by LK too when ``lk`` = (grey target,
+    grey current, config)."""
+    if flow_bw is None or len(ends) == 0:
+        return np.ones(len(ends), bool)
+    h2, w2 = flow_bw.shape[:2]
+    in_cur = (ends[:, 0] >= 0) & (ends[:, 0] <= w2 - 1) & (ends[:, 1] >= 0) & (ends[:, 1] <= h2 - 1)
+    back = ends + sample_flow(flow_bw, ends)
+    ok = in_cur
+    if lk is not None:
+        back, back_tracked = refine_ends(lk[1], lk[0], ends, back, lk[2])
+        ok = ok & back_tracked
+    return ok & (np.linalg.norm(back - kp_t, axis=1) <= cfg.fb_threshold)
 
 
 def e_kpa(keyflow: np.ndarray) -> float:

@@ -108,3 +108,20 @@ def test_wrong_flow_gets_no_false_alignment(photo: np.ndarray) -> None:
     assert len(paper) > 20 and e_kpa(paper) < 2.5  # the false "aligned"
     assert len(checked) < 0.25 * len(paper)
     assert len(right) > 3 * len(checked) and e_kpa(right) > 8.0
+
+
+def test_traced_ends_need_no_current_keypoint_and_match_as_the_whole_rule() -> None:
+    """``trace_ends`` (run before the current SIFT is known) then ``match_ends`` is ``select_key_flow``."""
+    from rephoto.stage2.keyflow import match_ends, trace_ends
+
+    kp_t = np.array([[10.0, 10.0], [20.0, 30.0], [40.0, 20.0], [70.0, 5.0]])  # last one off-grid
+    bw = _flow(shift=-SHIFT)
+    bw[12:22, 40:50] += 3.0  # the round trip of the third (its end at 44, 17) fails
+    cfg = KeyFlowConfig(radius=1.0, fb_threshold=1.0)
+    traced = trace_ends(_flow(), kp_t, cfg, flow_bw=bw)
+    assert traced.inside.tolist() == [True, True, True, False]
+    assert traced.back.tolist() == [True, True, False]
+    kp_c = np.array([[14.5, 7.0], [24.0, 27.0], [44.0, 17.0]])
+    np.testing.assert_array_equal(match_ends(traced, kp_c, cfg), select_key_flow(_flow(), kp_t, kp_c, cfg, flow_bw=bw))
+    np.testing.assert_allclose(match_ends(traced, kp_c, cfg)[:, :2], kp_t[:2])
+    assert len(match_ends(traced, kp_c[:1], cfg)) == 1 and len(match_ends(traced, np.zeros((0, 2)), cfg)) == 0
