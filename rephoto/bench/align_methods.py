@@ -31,7 +31,7 @@ REFINE_VARIANTS = {
     "sift_lk": "SIFT + LK key-flow refinement",
 }
 # The fusion's choices (issues 18, 27), each the shipped configuration with one part taken out; ``kadfp_prev``
-# takes out issue 18's four (the configuration before issue 18); ``kadfp_bwvr`` and ``kadfp_disvr`` put one back.
+# takes out issue 18's four (the configuration before issue 18); ``kadfp_bwvr`` puts one back.
 FUSION_VARIANTS = {
     "kadfp_novr": "shipped KADFP without the variational refinement of the fused flow",
     "kadfp_gateonly": "shipped KADFP, DIS never a candidate beyond the 16-px gate (no margin)",
@@ -39,7 +39,6 @@ FUSION_VARIANTS = {
     "kadfp_nofallback": "shipped KADFP, key flow on LK-refined ends only (no raw-flow fallback)",
     "kadfp_nonoise": "shipped KADFP, sensor noise not discounted in the census (issue 27)",
     "kadfp_bwvr": "shipped KADFP, the backward flow refined variationally too (as before issue 27's speed-up)",
-    "kadfp_disvr": "shipped KADFP, the forward fusion's DIS runs refining their own flows too (as before 2026-12-25)",
     "kadfp_prev": "the fusion and key flow before issue 18 (none of the five)",
 }
 REFERENCE_METHODS = ("zero", "gt")  # the identity flow and the ground-truth flow (where there is one)
@@ -122,14 +121,12 @@ def with_radius(method: FlowMethod, radius: float | None) -> FlowMethod:
 
 def fusion_variant(name: str, cfg: KADFPInferenceConfig) -> KADFPInferenceConfig:
     """``cfg`` with the part of the fusion that ``name`` (``FUSION_VARIANTS``) takes out taken out (or, for
-    ``kadfp_bwvr`` and ``kadfp_disvr``, put in)."""
+    ``kadfp_bwvr``, put in)."""
     fuse, refine = cfg.fuse, cfg.refine
     if fuse is None or refine is None:
         raise ConfigError(f"{name}: a fusion variant needs a configuration with fusion and LK refinement")
     if name == "kadfp_bwvr":
         return replace(cfg, fuse=replace(fuse, backward_variational=True))
-    if name == "kadfp_disvr":
-        return replace(cfg, fuse=replace(fuse, dis_own_refinement=True))
     off = {"kadfp_novr": {"variational"}, "kadfp_gateonly": {"margin"}, "kadfp_nodisbw": {"disbw"},
            "kadfp_nofallback": {"fallback"}, "kadfp_nonoise": {"noise"},
            "kadfp_prev": {"variational", "margin", "disbw", "fallback", "noise"}}[name]

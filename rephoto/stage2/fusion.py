@@ -43,15 +43,11 @@ _NOISE_MASK = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
 _CENSUS_OFFSETS = ((-2, -2), (-2, 0), (-2, 2), (0, -2), (0, 2), (2, -2), (2, 0), (2, 2))
 
 
-def dis_flow(a: np.ndarray, b: np.ndarray, preset: str, *, variational: bool = True) -> np.ndarray:
-    """OpenCV DIS flow a->b between two same-size uint8 grey images (H×W×2 float32); ``variational``
-    False: without DIS's own variational refinement (at each of its pyramid levels)."""
+def dis_flow(a: np.ndarray, b: np.ndarray, preset: str) -> np.ndarray:
+    """OpenCV DIS flow a->b between two same-size uint8 grey images (H×W×2 float32)."""
     if preset not in DIS_PRESETS:
         raise ConfigError(f"DIS preset: unknown preset {preset!r}; choose one of {sorted(DIS_PRESETS)}")
-    dis = cv2.DISOpticalFlow_create(DIS_PRESETS[preset])
-    if not variational:
-        dis.setVariationalRefinementIterations(0)
-    return dis.calc(a, b, None)
+    return cv2.DISOpticalFlow_create(DIS_PRESETS[preset]).calc(a, b, None)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -145,15 +141,6 @@ class DenseFusionConfig:
     backward_variational: bool = False
     # Sensor noise discounted in the census (None: the census as it is).
     noise: NoiseAwareConfig | None = field(default_factory=lambda: NoiseAwareConfig())
-    # The DIS runs (alone and on the residual) keep DIS's own variational refinement even where the
-    # fused flow is refined after them (``dis_refined``). Off, the fused flow's refinement is the only
-    # one there: DIS medium takes 14 ms instead of 21 at 640 px, fast 3 instead of 6.
-    dis_own_refinement: bool = False
-
-    @property
-    def dis_refined(self) -> bool:
-        """Whether this fusion's DIS runs refine their own flow: where nothing refines the fused one after."""
-        return self.variational is None or self.dis_own_refinement
 
     def __post_init__(self) -> None:
         check_fields(self, {"window": self.window >= 1 and self.window % 2 == 1}, "must be odd and >= 1")
@@ -171,11 +158,9 @@ def warp_by_flow(img: np.ndarray, flow: np.ndarray) -> np.ndarray:
     return cv2.remap(img, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
-def residual_flow(
-    a: np.ndarray, b: np.ndarray, flow: np.ndarray, preset: str, *, variational: bool = True
-) -> np.ndarray:
+def residual_flow(a: np.ndarray, b: np.ndarray, flow: np.ndarray, preset: str) -> np.ndarray:
     """``flow`` (a->b) corrected by DIS between a and b warped by it: f'(x) = r(x) + f(x + r(x))."""
-    r = dis_flow(a, warp_by_flow(b, flow), preset, variational=variational)
+    r = dis_flow(a, warp_by_flow(b, flow), preset)
     return r + warp_by_flow(flow, r)
 
 
@@ -257,7 +242,7 @@ def fuse_with_dis(
     Under noise the census is taken on smoothed images and the network preferred (``cfg.noise``)."""
     ca, cb, prefer = _noise_discount(a, b, cfg.noise)
     census_a = census(ca)
-    candidates = [network, residual_flow(a, b, network, cfg.residual_preset, variational=cfg.dis_refined)]
+    candidates = [network, residual_flow(a, b, network, cfg.residual_preset)]
     costs = [census_cost(census_a, cb, f, cfg.window) for f in candidates]
     if dis is not None:
         d = dis - network

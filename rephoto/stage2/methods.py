@@ -262,10 +262,8 @@ class KADFPMethod:
         hw_f = _work_size(target.shape[:2], fuse.long_side)
         a = normalize_gray(_resize_to(target, hw_f))
         b = normalize_gray(_resize_to(current, hw_f))
-        dis_fw = side.submit(dis_flow, a, b, fuse.dis_preset, variational=fuse.dis_refined)
-        back = _backward(fuse)
-        dis_bw = None if not fuse.dis_backward else side.submit(dis_flow, b, a, back.dis_preset,
-                                                                variational=back.dis_refined)
+        dis_fw = side.submit(dis_flow, a, b, fuse.dis_preset)
+        dis_bw = side.submit(dis_flow, b, a, fuse.dis_preset) if fuse.dis_backward else None
         return QueuedPair(target, current, hw, hw_f, a, b, dis_fw, dis_bw)
 
     def finish(self, q: QueuedPair, side: Executor) -> tuple[np.ndarray, np.ndarray]:
@@ -276,7 +274,7 @@ class KADFPMethod:
         if fuse is None or q.dis_fw is None:
             return _lift(fw, bw, q.hw, q.target, q.current)
         bw = resize_flow(bw, q.hw_f, q.hw, q.hw_f)
-        back_cfg = _backward(fuse)
+        back_cfg = fuse if fuse.backward_variational else replace(fuse, variational=None)
 
         def fuse_back() -> np.ndarray:
             return fuse_with_dis(q.b, q.a, bw, None if q.dis_bw is None else q.dis_bw.result(), back_cfg)
@@ -285,11 +283,6 @@ class KADFPMethod:
         fw = fuse_with_dis(q.a, q.b, resize_flow(fw, q.hw_f, q.hw, q.hw_f), q.dis_fw.result(), fuse)
         bw = fuse_back() if back.cancel() else back.result()
         return _lift(fw, bw, q.hw_f, q.target, q.current)
-
-
-def _backward(fuse: DenseFusionConfig) -> DenseFusionConfig:
-    """The backward flow's fusion: the forward one, refined only with ``backward_variational``."""
-    return fuse if fuse.backward_variational else replace(fuse, variational=None)
 
 
 @dataclass(frozen=True)

@@ -190,23 +190,3 @@ def test_noise_config_refuses_bad_values() -> None:
     with pytest.raises(ConfigError, match="NoiseAwareConfig"):
         NoiseAwareConfig(min_blur_px=2.0, max_blur_px=1.0)
 
-
-def test_dis_refines_its_own_flow_only_where_nothing_refines_the_fused_one() -> None:
-    assert not DenseFusionConfig().dis_refined  # the fused flow is refined: DIS's own refinement is skipped
-    assert DenseFusionConfig(variational=None).dis_refined
-    assert DenseFusionConfig(dis_own_refinement=True).dis_refined
-
-
-def test_dis_without_its_own_refinement_differs_and_the_fused_flow_stays_as_close(photo: np.ndarray) -> None:
-    a, b, true = _pair(photo)
-    inner = (slice(16, -16), slice(16, -16))
-    plain, refined = dis_flow(a, b, "medium", variational=False), dis_flow(a, b, "medium")
-    assert np.abs(plain - refined).max() > 1e-3  # the switch reaches DIS
-    network = true + np.array((1.6, -1.2), np.float32)  # a network a pixel or two off
-
-    def epe(cfg: DenseFusionConfig) -> float:
-        dis = dis_flow(a, b, cfg.dis_preset, variational=cfg.dis_refined)
-        return float(np.median(np.linalg.norm(fuse_with_dis(a, b, network, dis, cfg) - true, axis=-1)[inner]))
-
-    shipped, both = epe(DenseFusionConfig()), epe(DenseFusionConfig(dis_own_refinement=True))
-    assert shipped < 0.3 and shipped <= 1.1 * both + 0.02
