@@ -9,7 +9,9 @@ adds KADFP as configured before issue 27 (torch, 4 GRU iterations, one thread) i
 ``--looks L`` aligns each target against L looks, as Stage 2 does: the current view shifted by 0..L-1 px.
 KADFP then reuses the target's encodings after its first look; ``kadfp_nocache`` (added when L > 1)
 encodes the target on every look, so the two rows give the cache's gain.
-Prints one row per method: median seconds per look, its ratio to DIS, and the median key flows.
+Prints one row per method: median seconds per look, its ratio to DIS, the median CPU seconds per look (every
+thread of the process: on a machine whose cores are all busy through a look, the wall time follows this), its
+ratio to DIS, and the median key flows.
 """
 
 from __future__ import annotations
@@ -53,24 +55,29 @@ def main(argv: list[str] | None = None) -> int:
     for n, m in methods.items():  # warm-up: exports, sessions, first-call costs
         align_images(*pairs[0], m, target_features=caches[n](pairs[0][0]))
     secs: dict[str, list[float]] = {n: [] for n in methods}
+    cpu: dict[str, list[float]] = {n: [] for n in methods}
     kfs: dict[str, list[int]] = {n: [] for n in methods}
     for _ in range(args.rounds):
         for target, current in pairs:
             for look in _looks(current, args.looks):
                 for n, m in methods.items():
                     ft = caches[n](target)  # cached, as in Stage 2: computed once per target
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     res = align_images(target, look, m, target_features=ft)
                     secs[n].append(time.perf_counter() - t0)
+                    cpu[n].append(time.process_time() - c0)
                     kfs[n].append(res.n_keyflow)
-    dis = statistics.median(secs["dis"])
+    dis, dis_cpu = statistics.median(secs["dis"]), statistics.median(cpu["dis"])
     rows = [{"method": n, "looks": len(s), "median_look_s": round(statistics.median(s), 4),
-             "ratio_to_dis": round(statistics.median(s) / dis, 2), "median_keyflow": statistics.median(kfs[n])}
+             "ratio_to_dis": round(statistics.median(s) / dis, 2),
+             "median_cpu_s": round(statistics.median(cpu[n]), 4),
+             "cpu_ratio_to_dis": round(statistics.median(cpu[n]) / dis_cpu, 2),
+             "median_keyflow": statistics.median(kfs[n])}
             for n, s in secs.items()]
     print(f"{args.pairs} pairs × {args.rounds} rounds × {args.looks} looks, 640×480 ({source})")
-    print("| method | looks | median_look_s | ratio_to_dis | median_keyflow |\n|---|---|---|---|---|")
+    print("| " + " | ".join(rows[0]) + " |\n" + "|---" * len(rows[0]) + "|")
     for r in rows:
-        print(f"| {r['method']} | {r['looks']} | {r['median_look_s']} | {r['ratio_to_dis']} | {r['median_keyflow']} |")
+        print("| " + " | ".join(str(v) for v in r.values()) + " |")
     if args.out:
         Path(args.out).write_text(json.dumps({"source": source, "looks": args.looks, "rows": rows}, indent=1) + "\n")
     return 0
