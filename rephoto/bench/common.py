@@ -4,6 +4,7 @@ statistics their tables report."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import platform
@@ -34,12 +35,22 @@ def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None
     return "\n".join(lines) + "\n"
 
 
-def git_commit() -> str:
+REPO = Path(__file__).resolve().parents[2]
+
+
+@functools.cache
+def git_commit(repo: Path = REPO) -> str:
+    """The checkout's commit, short, with ``-dirty`` where tracked files have uncommitted changes; "unknown"
+    outside a git checkout. Kept from the first call: ``rephoto bench`` makes it at start, so a run that
+    outlasts a commit records the code it imported."""
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5)
-        return out.stdout.strip() or "unknown"
+        head = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=5).stdout.strip()
+        changed = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                                 capture_output=True, text=True, timeout=5).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+    return f"{head}-dirty" if head and changed else head or "unknown"
 
 
 def write_results(

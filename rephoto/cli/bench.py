@@ -47,6 +47,9 @@ class BenchParser(argparse.ArgumentParser):
 
     def load(self) -> BenchParser:
         if self.module is not None:
+            from rephoto.bench.common import git_commit
+
+            git_commit()  # the code this run imported, whatever is committed while it runs
             module, self.module = importlib.import_module(self.module), None
 
             def add_here(_parent: Any, _name: str, fn: Any, help: str) -> BenchParser:
