@@ -153,8 +153,9 @@ def align_images(
     key flows give a result with ``aligned`` False and a ``reason``.
 
     ``cfg`` None: the method's own key-flow rule (``method.keyflow``). The SIFT keypoints are found
-    on a second thread while the flow runs (OpenCV and torch both release the GIL), after KADFP's DIS
-    runs there (a ``SideQueued`` method's, as KADFP's DIS runs);
+    on a second thread while the flow runs (OpenCV and torch both release the GIL), after the side work
+    of a ``SideQueued`` method (KADFP's DIS runs); the key-flow rule's part that needs no current
+    keypoint (``keyflow.trace_ends``) runs before the current view's are waited for;
     ``target_features`` (``image_features(target, cfg)``) skips the target's, for a target aligned
     against many views.
     """

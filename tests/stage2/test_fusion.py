@@ -189,4 +189,3 @@ def test_noise_config_refuses_bad_values() -> None:
         NoiseAwareConfig(network_preference=2.0)
     with pytest.raises(ConfigError, match="NoiseAwareConfig"):
         NoiseAwareConfig(min_blur_px=2.0, max_blur_px=1.0)
-

@@ -99,8 +99,8 @@ def convex_upsample(flow: torch.Tensor, mask: torch.Tensor, factor: int = 8) -> 
 
 def _softmax_over_neighbours(mask: torch.Tensor) -> torch.Tensor:
     """Softmax over dim 2 (the 9 coarse neighbours). Exported as exp / sum: ONNX Runtime runs a Softmax
-    on a middle axis through two transposes (9.5 of the refinement graph's 64 ms at 224 px); the
-    explicit form is the same function (outputs equal to 1e-6 px) in 57 ms."""
+    on a middle axis through two transposes (9.5 of the refinement graph's 64 ms at 224 px). The
+    explicit form is the same function (flows equal to 1e-6 px), and the graph takes 57 ms."""
     if not torch.onnx.is_in_onnx_export():
         return torch.softmax(mask, dim=2)
     e = torch.exp(mask - mask.amax(dim=2, keepdim=True))
