@@ -17,7 +17,8 @@ Suites (one table row per suite × condition × method; ``align.json`` / ``align
   ``worse_pairs`` (the shipped ``kadfp`` only, when ``dis`` and ``kadfp_raw`` run too) counts the pairs
   whose error is over 2 % above the better of the fusion's two candidates on that pair.
 - ``strecha``: real pairs with ground-truth poses (Strecha fountain-P11, Herz-Jesus-P8, entry-P10,
-  neighbouring images): Sampson error of the key flow under the true F.
+  neighbouring images): Sampson error of the key flow under the true F. The current view is also relit
+  (``strecha_lightings``: conditions ``neighbours/dusk``, ``neighbours/night``; ``neighbours`` as taken).
 - ``curve``: accuracy against time over the work resolution (DIS, KADFP) and GRU iterations
   (KADFP) on the simulator's dusk and night pairs.
 
@@ -124,6 +125,7 @@ class AlignBenchConfig:
     suites: tuple[str, ...] = SUITES  # which suites run (``--suites``)
     strecha_pairs_per_scene: int = 9  # neighbouring pairs per Strecha scene (0: skip the suite)
     strecha_long_side: int = 640
+    strecha_lightings: tuple[str, ...] = ("none", "dusk", "night")  # the current view relit (``bench.lighting``)
     curve_long_sides: tuple[int, ...] = (160, 224, 320, 480)
     curve_iters: tuple[int, ...] = (4, 8, 12)  # KADFP GRU iterations for the curve
     keyflow: KeyFlowConfig | None = None  # None: each method's own rule (``method.keyflow``)
@@ -337,7 +339,9 @@ def strecha_cases(real_dir: Path, cfg: AlignBenchConfig, skip_sites: set[str] = 
             a, b = resize_long(a, cfg.strecha_long_side), resize_long(b, cfg.strecha_long_side)
             Ka, Kb = pair.K_a.scaled(min(sa, 1.0)), pair.K_b.scaled(min(sb, 1.0))
             F = geometry.fundamental_from_poses(Ka, pair.pose_a, Kb, pair.pose_b)
-            cases.append(("neighbours", a, b, None, None, F))
+            rng = np.random.default_rng([cfg.seed, 29, len(cases)])
+            cases += [("neighbours" if light == "none" else f"neighbours/{light}", a, relight(b, light, rng), None,
+                       None, F) for light in cfg.strecha_lightings]
     return cases
 
 

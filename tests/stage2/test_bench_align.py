@@ -262,3 +262,14 @@ def test_a_pair_counts_as_worse_only_past_the_better_candidate_on_that_pair() ->
         ("kadfp_raw", [2.00, 0.99, 0.90, 0.50]))}
     assert bench.worse_than_candidates(tallies, "night") == 2  # pair 1 (0.50 > 0.40·1.02) and the failed one
     assert np.isnan(bench.worse_than_candidates(tallies, "dusk"))
+
+
+def test_strecha_neighbours_are_scored_as_taken_and_relit(real_dir: Path) -> None:
+    cfg = bench.AlignBenchConfig(strecha_pairs_per_scene=1, strecha_long_side=256)
+    cases = bench.strecha_cases(real_dir, cfg, {"Herz-Jesus"})
+    conds = [c[0] for c in cases]
+    assert conds[:3] == ["neighbours", "neighbours/dusk", "neighbours/night"] and len(cases) % 3 == 0
+    taken, night = cases[0][2], cases[2][2]
+    assert night.shape == taken.shape and night.mean() < 0.5 * taken.mean()  # the current view, darkened
+    np.testing.assert_array_equal(cases[2][1], cases[0][1])  # the target stays as taken
+    assert all(c[5] is not None for c in cases)  # each with the true F
