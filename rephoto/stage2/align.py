@@ -119,7 +119,11 @@ class ImageFeatures:
 
 
 def image_features(img: np.ndarray, cfg: KeyFlowConfig) -> ImageFeatures:
-    gray = normalize_gray(img, cfg.sift.normalize)
+    return gray_features(normalize_gray(img, cfg.sift.normalize), cfg)
+
+
+def gray_features(gray: np.ndarray, cfg: KeyFlowConfig) -> ImageFeatures:
+    """``image_features`` of an image already contrast-normalised by ``cfg.sift.normalize``."""
     return ImageFeatures(gray, *describe_normalized(gray, cfg.sift))
 
 
@@ -169,7 +173,8 @@ def align_images(
         # a method's own side work (KADFP's DIS runs) goes first: the SIFT keypoints are needed only at the end
         queued = method.queue(target, current, side) if isinstance(method, SideQueued) and not fit else None
         found_t = None if target_features is not None else side.submit(image_features, target, cfg)
-        found_c = side.submit(image_features, current, cfg)
+        gray_cur = normalize_gray(current, cfg.sift.normalize)  # for its SIFT, and for LK on the same grid
+        found_c = side.submit(gray_features, gray_cur, cfg)
         grid = measure
         if fit:
             ft = target_features if found_t is None else found_t.result()
@@ -180,10 +185,10 @@ def align_images(
             cfg = replace(cfg, endpoint="flow", refine=cfg.refine or KeypointRefineConfig())
         ft = target_features if found_t is None else found_t.result()
         # the LK refinement needs no current keypoint: it runs while the second thread ends the SIFT
-        gray_c = None if cfg.refine is None else normalize_gray(on_grid, cfg.sift.normalize)
+        gray_c = gray_cur if grid.identity else normalize_gray(on_grid, cfg.sift.normalize)
         traced = trace_ends(fw, ft.keypoints, cfg, bw, ft.gray, gray_c)
         fc = found_c.result()
-    fg = fc if grid.identity else _features_on_grid(fc, grid, on_grid, cfg, gray_c)
+    fg = fc if grid.identity else _features_on_grid(fc, grid, gray_c)
     kf_grid = match_ends(traced, fg.keypoints, cfg, ft.descriptors, fg.descriptors)
     fw, bw = grid.flows_to_current(fw, bw)
     kf = grid.keyflow_to_current(kf_grid)
@@ -222,14 +227,12 @@ def _keyflow_on(grid: Regrid, keyflow: np.ndarray) -> np.ndarray:
     return np.concatenate([kf[:, :2], grid.to_grid(kf[:, 2:4]).astype(np.float32)], axis=1)
 
 
-def _features_on_grid(fc: ImageFeatures, grid: Regrid, on_grid: np.ndarray, cfg: KeyFlowConfig,
-                      gray: np.ndarray | None = None) -> ImageFeatures:
+def _features_on_grid(fc: ImageFeatures, grid: Regrid, gray: np.ndarray) -> ImageFeatures:
     """The current image's SIFT (found in its own pixels, where they are sharpest) moved onto the grid;
-    the grey image for the LK refinement is the warped one (``gray``, when it is already made)."""
+    ``gray``, the contrast-normalised image warped onto it, for the LK refinement."""
     pts = grid.to_grid(fc.keypoints)
     H, W = grid.grid_hw
     inside = (pts[:, 0] >= 0) & (pts[:, 0] <= W - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= H - 1)
-    gray = normalize_gray(on_grid, cfg.sift.normalize) if gray is None else gray
     return ImageFeatures(gray, pts[inside].astype(np.float32), fc.descriptors[inside])
 
 
