@@ -22,6 +22,17 @@ from rephoto.errors import LinkError, LinkTimeout, ModeChanged, VehicleNotReady
 NAN = float("nan")
 
 
+# Pre-arm failures that clear by themselves once the sensors settle: ArduPilot passes its gyro and accel
+# consistency checks only after its IMUs have agreed for 10 s since boot, so a SITL started on a loaded machine
+# can report "PreArm: Gyros inconsistent" for longer than the patience (seen once in five fresh-clone suites).
+SETTLING_PREARM = ("gyros inconsistent", "accels inconsistent")
+
+
+def settling_prearm(texts: list[str]) -> bool:
+    """Whether the vehicle's current pre-arm reasons (``PreArm: ...`` texts) are all ones that clear by themselves."""
+    return bool(texts) and all(any(k in t.lower() for k in SETTLING_PREARM) for t in texts)
+
+
 @dataclass(frozen=True)
 class Telemetry:
     """The vehicle as its telemetry reports it. Arrays are shape (3,) float64; NaN where unknown."""
@@ -227,7 +238,8 @@ class TelemetryPlugin:
         pre-arm checks have kept failing with a healthy EKF for ``prearm_patience_s`` of vehicle time (a low
         battery, a spot outside the fence: waiting will not help), with what was missing and the vehicle's own
         latest pre-arm STATUSTEXTs (asked for with MAV_CMD_RUN_PREARM_CHECKS when none came); LinkError when
-        the link is lost."""
+        the link is lost. A check that passes by itself once the sensors settle (``settling_prearm``) starts
+        the patience again, within ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
         failing_since = math.nan  # vehicle time the pre-arm checks were first seen failing with a healthy EKF
         waited = f"within {timeout_s:g} s"
@@ -242,21 +254,38 @@ class TelemetryPlugin:
             elif math.isnan(failing_since):
                 failing_since = tel.time_s
             elif tel.time_s - failing_since > prearm_patience_s:
-                waited = f"(its pre-arm checks kept failing for {prearm_patience_s:g} s with a healthy EKF)"
-                break
+                if not settling_prearm(self._prearm_reasons(fresh=True)):
+                    waited = f"(its pre-arm checks kept failing for {prearm_patience_s:g} s with a healthy EKF)"
+                    break
+                failing_since = tel.time_s
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
             with self._core.cond:
                 self._core.cond.wait(min(remaining, 0.1))
-        if not self.prearm_texts():  # the firmware repeats them only every 30 s: ask for them once, bounded
+        said = self._prearm_reasons(fresh=False)
+        says = f"; it says: {'; '.join(said)}" if said else "; it sent no PreArm message"
+        raise VehicleNotReady(f"the vehicle at {self._core.url} was not ready to arm {waited}: {missing}{says}")
+
+    def _prearm_reasons(self, fresh: bool) -> list[str]:
+        """The vehicle's latest pre-arm STATUSTEXTs. The firmware repeats them only every 30 s, so they are asked
+        for (MAV_CMD_RUN_PREARM_CHECKS, bounded by a second) when none came or, with ``fresh``, to hear the
+        checks failing now rather than those of earlier."""
+        if fresh or not self.prearm_texts():
+            mark = time.monotonic()
             with contextlib.suppress(LinkError):
                 self._cmd.command_long(self._core.d.MAV_CMD_RUN_PREARM_CHECKS, (), 1.0)
                 with self._core.cond:
-                    self._core.cond.wait_for(lambda: bool(self.prearm_texts()), 1.0)
-        said = self.prearm_texts()
-        says = f"; it says: {'; '.join(said)}" if said else "; it sent no PreArm message"
-        raise VehicleNotReady(f"the vehicle at {self._core.url} was not ready to arm {waited}: {missing}{says}")
+                    self._core.cond.wait_for(lambda: bool(self._prearm_since(mark)), 1.0)
+            if fresh and self._prearm_since(mark):
+                return self._prearm_since(mark)
+        return self.prearm_texts()
+
+    def _prearm_since(self, mark: float) -> list[str]:
+        """The distinct pre-arm STATUSTEXTs received since ``mark`` (``time.monotonic()``)."""
+        with self._core.cond:
+            texts = [text for t, _, text in self._core.statustext_log if t >= mark]
+        return list(dict.fromkeys(t for t in texts if t.lower().startswith("prearm")))
 
 
 def _interpolated(hist: list[tuple[float, ...]], t: np.ndarray, k: int, unwrap: bool = False) -> np.ndarray:

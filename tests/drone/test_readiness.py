@@ -46,3 +46,43 @@ def test_a_vehicle_that_cannot_pass_its_pre_arm_checks_is_not_waited_for_until_t
             drone.wait_ready(timeout_s=30.0, prearm_patience_s=2.0)
         assert time.monotonic() - t0 < 2.0 / SPEEDUP + 3.0, "the patience, in vehicle time, not the 30 s"
         assert "\n" not in str(e.value) and "kept failing for 2 s" in str(e.value)
+
+
+class _Failing:
+    """A vehicle whose pre-arm checks fail until ``ready_at_s`` of vehicle time, saying ``texts`` (stands in
+    for the link: ``TelemetryPlugin.wait_ready``'s decisions alone)."""
+
+    def __init__(self, texts: list[str], ready_at_s: float) -> None:
+        import threading
+
+        from rephoto.drone.telemetry import TelemetryPlugin
+
+        self.t, self.texts, self.ready_at_s = 0.0, texts, ready_at_s
+        self.plugin = TelemetryPlugin.__new__(TelemetryPlugin)
+        self.plugin._core = type("Core", (), {"cond": threading.Condition(), "url": "fake:0"})()
+        self.plugin.readiness = lambda: (True, "") if self.t >= ready_at_s else (False, "pre-arm checks failing")
+        self.plugin.telemetry = self._tick
+        self.plugin.check_heartbeat = lambda tel, what: None
+        self.plugin._prearm_reasons = lambda fresh: self.texts
+
+    def _tick(self):
+        self.t += 0.5  # half a second of vehicle time per look
+        return type("Tel", (), {"time_s": self.t})()
+
+
+@pytest.mark.parametrize("text", ["PreArm: Gyros inconsistent", "PreArm: Accels inconsistent"])
+def test_a_consistency_check_that_clears_by_itself_is_waited_out_within_the_timeout(text):
+    from rephoto.drone.telemetry import settling_prearm
+
+    v = _Failing([text], ready_at_s=12.0)  # ArduPilot: 10 s of agreeing IMUs after boot
+    v.plugin.wait_ready(timeout_s=30.0, prearm_patience_s=3.0)  # returns: the patience started again
+    assert v.t >= 12.0
+    assert settling_prearm([text]) and not settling_prearm([text, "PreArm: Fence requires position"])
+    assert not settling_prearm([])
+
+
+def test_a_settling_check_beside_another_failure_still_ends_at_the_patience():
+    v = _Failing(["PreArm: Gyros inconsistent", "PreArm: Battery 1 below minimum arming voltage"], 12.0)
+    with pytest.raises(VehicleNotReady, match=r"kept failing for 3 s.*Battery 1 below"):
+        v.plugin.wait_ready(timeout_s=30.0, prearm_patience_s=3.0)
+    assert v.t < 5.0
